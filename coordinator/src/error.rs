@@ -1,0 +1,17 @@
+use std::path::PathBuf;
+
+/// Everything that can go wrong in the coordinator crate.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error("{path}: cannot open the database: {source}")]
+    Open { path: PathBuf, source: sqlx::Error },
+    #[error("{path}: cannot apply migrations: {source}")]
+    Migrate {
+        path: PathBuf,
+        source: sqlx::migrate::MigrateError,
+    },
+    #[error("database: {0}")]
+    Sqlx(#[from] sqlx::Error),
+}
+
+pub type Result<T, E = Error> = std::result::Result<T, E>;

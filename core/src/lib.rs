@@ -1,0 +1,8 @@
+//! flywheel's pure core: plain functions over plain data.
+//!
+//! Nothing in this crate touches the filesystem, the network, a clock, MuJoCo or
+//! libtorch. Idle detection, perturbations, statistics, scheduling decisions and spec
+//! validation live here (or will, as their issues land) so that each is unit-tested
+//! against hand-computed cases without a runtime.
+
+pub mod versions;

@@ -1,0 +1,35 @@
+//! flywheel's gRPC wire types, generated from `flywheel.proto` at build time.
+//!
+//! This is the only crate that knows protobuf: other crates convert these messages to
+//! their own domain types in one place.
+
+#[allow(clippy::all, missing_debug_implementations, unused_qualifications)]
+pub mod v1 {
+    tonic::include_proto!("flywheel.v1");
+}
+
+#[cfg(test)]
+mod tests {
+    use prost::Message;
+
+    use super::v1::{Capabilities, Versions};
+
+    /// The generated types encode and decode losslessly, nested messages included.
+    #[test]
+    fn capabilities_round_trip() {
+        let caps = Capabilities {
+            slots: 16,
+            can_train: true,
+            has_gpu: false,
+            versions: Some(Versions {
+                flywheel: "0.1.0".into(),
+                mujoco: "3.17.0".into(),
+                libtorch: "2.13.0+cu130".into(),
+            }),
+        };
+        let bytes = caps.encode_to_vec();
+        assert_eq!(Capabilities::decode(bytes.as_slice()).unwrap(), caps);
+        // Field 1 (slots), varint 16: the wire format really is protobuf.
+        assert_eq!(&bytes[..2], &[0x08, 16]);
+    }
+}

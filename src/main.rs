@@ -1,0 +1,45 @@
+//! The `flywheel` command line: parses arguments and calls into the library crates.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+mod doctor;
+
+/// Runs robot-learning experiments at scale: rollouts, idle detection, PIP and
+/// iterative self-improvement.
+#[derive(Debug, Parser)]
+#[command(name = "flywheel", version, about)]
+struct Cli {
+    /// Directory holding the database and the artifacts.
+    #[arg(long, global = true, env = "FLYWHEEL_DATA", default_value = coordinator::DEFAULT_DATA_DIR)]
+    data_dir: PathBuf,
+    /// Directory of the task assets (gym-aloha's scenes); default: FLYWHEEL_ASSETS,
+    /// else the .deps/assets that scripts/setup.sh made when this binary was built.
+    #[arg(long, global = true)]
+    assets: Option<PathBuf>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Checks the native libraries, the assets and the database path, and steps a real
+    /// ALOHA scene; exits non-zero when something is missing or mismatched.
+    Doctor(doctor::Args),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Doctor(args) => doctor::run(&args, &cli.data_dir, cli.assets.as_deref()),
+    };
+    match result {
+        Ok(code) => code,
+        Err(err) => {
+            eprintln!("flywheel: error: {err:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

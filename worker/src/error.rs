@@ -1,0 +1,21 @@
+use std::path::PathBuf;
+
+/// Everything that can go wrong in the worker crate.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error("{origin}: MuJoCo could not load the model: {message}")]
+    ModelLoad { origin: String, message: String },
+    #[error(
+        "assets directory {path} ({source_of_path}) does not exist: run scripts/setup.sh from the repository root, or point FLYWHEEL_ASSETS at gym-aloha's assets"
+    )]
+    AssetsMissing {
+        path: PathBuf,
+        source_of_path: &'static str,
+    },
+    #[error("{path}: no such scene in the assets directory: run scripts/setup.sh again")]
+    SceneMissing { path: PathBuf },
+    #[error("libtorch: {0}")]
+    Libtorch(String),
+}
+
+pub type Result<T, E = Error> = std::result::Result<T, E>;
