@@ -27,25 +27,14 @@ pub fn run(args: &Args, data_dir: &Path, assets: Option<&Path>) -> anyhow::Resul
 
     let mujoco = native::mujoco_version();
     let verdict = versions::check("MuJoCo", versions::MUJOCO, mujoco).map_err(|e| e.to_string());
-    println!(
-        "mujoco    {mujoco} (pinned {}){}",
-        versions::MUJOCO,
-        mark(&verdict)
-    );
+    println!("mujoco    {mujoco} (pinned {}){}", versions::MUJOCO, mark(&verdict));
     problems.extend(verdict.err());
 
     match native::libtorch_version() {
         Ok(found) => {
-            let verdict =
-                versions::check("libtorch", versions::LIBTORCH, &found).map_err(|e| e.to_string());
-            let at = native::libtorch_path()
-                .map(|p| p.display().to_string())
-                .unwrap_or_default();
-            println!(
-                "libtorch  {found} (pinned {}) at {at}{}",
-                versions::LIBTORCH,
-                mark(&verdict)
-            );
+            let verdict = versions::check("libtorch", versions::LIBTORCH, &found).map_err(|e| e.to_string());
+            let at = native::libtorch_path().map(|p| p.display().to_string()).unwrap_or_default();
+            println!("libtorch  {found} (pinned {}) at {at}{}", versions::LIBTORCH, mark(&verdict));
             problems.extend(verdict.err());
         }
         Err(err) => {
@@ -67,18 +56,11 @@ pub fn run(args: &Args, data_dir: &Path, assets: Option<&Path>) -> anyhow::Resul
     };
 
     let db = data_dir.join(coordinator::DB_FILE_NAME);
-    let state = if db.is_file() {
-        "exists"
-    } else {
-        "would be created"
-    };
+    let state = if db.is_file() { "exists" } else { "would be created" };
     println!("database  {} ({state})", db.display());
 
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    println!(
-        "threads   {cores} CPU threads available, libtorch uses {}",
-        native::libtorch_threads()
-    );
+    println!("threads   {cores} CPU threads available, libtorch uses {}", native::libtorch_threads());
 
     if let Some(assets) = assets.filter(|_| args.smoke_steps > 0) {
         match smoke(&assets, args.smoke_steps) {

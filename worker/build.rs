@@ -13,9 +13,7 @@ fn main() {
     for (var, sub) in [("MUJOCO_DYNAMIC_LINK_DIR", ""), ("LIBTORCH", "lib")] {
         println!("cargo::rerun-if-env-changed={var}");
         let Some(dir) = env::var_os(var) else {
-            println!(
-                "cargo::warning={var} is not set: run scripts/setup.sh from the repository root"
-            );
+            println!("cargo::warning={var} is not set: run scripts/setup.sh from the repository root");
             continue;
         };
         let dir = Path::new(&dir).join(sub);

@@ -29,10 +29,7 @@ impl Db {
     /// Opens the database at `path`, creating it and its parent directory if missing,
     /// in WAL mode, and applies every pending migration.
     pub async fn open(path: &Path) -> Result<Db> {
-        let open_err = |source| Error::Open {
-            path: path.to_path_buf(),
-            source,
-        };
+        let open_err = |source| Error::Open { path: path.to_path_buf(), source };
         if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
             std::fs::create_dir_all(parent).map_err(|err| open_err(sqlx::Error::Io(err)))?;
         }
@@ -43,19 +40,10 @@ impl Db {
             .synchronous(SqliteSynchronous::Normal)
             .foreign_keys(true)
             .busy_timeout(Duration::from_secs(5));
-        let pool = SqlitePoolOptions::new()
-            .max_connections(4)
-            .connect_with(options)
-            .await
-            .map_err(open_err)?;
-        MIGRATOR.run(&pool).await.map_err(|source| Error::Migrate {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        Ok(Db {
-            pool,
-            path: path.to_path_buf(),
-        })
+        let pool =
+            SqlitePoolOptions::new().max_connections(4).connect_with(options).await.map_err(open_err)?;
+        MIGRATOR.run(&pool).await.map_err(|source| Error::Migrate { path: path.to_path_buf(), source })?;
+        Ok(Db { pool, path: path.to_path_buf() })
     }
 
     pub fn path(&self) -> &Path {
@@ -64,9 +52,7 @@ impl Db {
 
     /// Appends an event to the log, stamped with the current wall-clock time.
     pub async fn record_event(&self, kind: &str, detail: &str) -> Result<()> {
-        let now = SystemTime::now()
-            .duration_since(UNIX_EPOCH)
-            .unwrap_or_default();
+        let now = SystemTime::now().duration_since(UNIX_EPOCH).unwrap_or_default();
         sqlx::query("INSERT INTO events (at_unix_ms, kind, detail) VALUES (?, ?, ?)")
             .bind(i64::try_from(now.as_millis()).unwrap_or(i64::MAX))
             .bind(kind)
@@ -83,11 +69,7 @@ impl Db {
             .await?;
         rows.iter()
             .map(|row| {
-                Ok(Event {
-                    at_unix_ms: row.try_get(0)?,
-                    kind: row.try_get(1)?,
-                    detail: row.try_get(2)?,
-                })
+                Ok(Event { at_unix_ms: row.try_get(0)?, kind: row.try_get(1)?, detail: row.try_get(2)? })
             })
             .collect()
     }
@@ -115,20 +97,10 @@ mod tests {
 
         let db = Db::open(&path).await.unwrap();
         let events = db.events().await.unwrap();
-        let kinds: Vec<_> = events
-            .iter()
-            .map(|e| (e.kind.as_str(), e.detail.as_str()))
-            .collect();
+        let kinds: Vec<_> = events.iter().map(|e| (e.kind.as_str(), e.detail.as_str())).collect();
         assert_eq!(kinds, [("started", "first"), ("stopped", "second")]);
-        assert!(
-            events[0].at_unix_ms > 1_600_000_000_000,
-            "timestamp {}",
-            events[0].at_unix_ms
-        );
-        let mode: String = sqlx::query_scalar("PRAGMA journal_mode")
-            .fetch_one(&db.pool)
-            .await
-            .unwrap();
+        assert!(events[0].at_unix_ms > 1_600_000_000_000, "timestamp {}", events[0].at_unix_ms);
+        let mode: String = sqlx::query_scalar("PRAGMA journal_mode").fetch_one(&db.pool).await.unwrap();
         assert_eq!(mode, "wal");
     }
 
@@ -137,12 +109,6 @@ mod tests {
     async fn unopenable_path_is_named() {
         let dir = tempfile::tempdir().unwrap();
         let err = Db::open(dir.path()).await.unwrap_err().to_string();
-        assert!(
-            err.starts_with(&format!(
-                "{}: cannot open the database",
-                dir.path().display()
-            )),
-            "{err}"
-        );
+        assert!(err.starts_with(&format!("{}: cannot open the database", dir.path().display())), "{err}");
     }
 }

@@ -6,10 +6,7 @@ pub enum Error {
     #[error("{path}: cannot open the database: {source}")]
     Open { path: PathBuf, source: sqlx::Error },
     #[error("{path}: cannot apply migrations: {source}")]
-    Migrate {
-        path: PathBuf,
-        source: sqlx::migrate::MigrateError,
-    },
+    Migrate { path: PathBuf, source: sqlx::migrate::MigrateError },
     #[error("database: {0}")]
     Sqlx(#[from] sqlx::Error),
 }

@@ -1,1 +1,7 @@
+//! flywheel's integration tests: one binary, real MuJoCo, real libtorch, and the real
+//! `flywheel` executable.
 
+mod cli;
+mod libtorch;
+mod mujoco;
+mod support;

@@ -8,10 +8,7 @@ pub enum Error {
     #[error(
         "assets directory {path} ({source_of_path}) does not exist: run scripts/setup.sh from the repository root, or point FLYWHEEL_ASSETS at gym-aloha's assets"
     )]
-    AssetsMissing {
-        path: PathBuf,
-        source_of_path: &'static str,
-    },
+    AssetsMissing { path: PathBuf, source_of_path: &'static str },
     #[error("{path}: no such scene in the assets directory: run scripts/setup.sh again")]
     SceneMissing { path: PathBuf },
     #[error("libtorch: {0}")]

@@ -71,38 +71,22 @@ impl AssetsDir {
     /// then the directory baked in at build time. Fails if it does not exist.
     pub fn resolve(explicit: Option<&Path>) -> Result<AssetsDir> {
         let dir = if let Some(path) = explicit {
-            AssetsDir {
-                path: path.to_path_buf(),
-                source: "--assets",
-            }
+            AssetsDir { path: path.to_path_buf(), source: "--assets" }
         } else if let Some(path) = std::env::var_os(ASSETS_ENV) {
-            AssetsDir {
-                path: PathBuf::from(path),
-                source: ASSETS_ENV,
-            }
+            AssetsDir { path: PathBuf::from(path), source: ASSETS_ENV }
         } else {
-            AssetsDir {
-                path: PathBuf::from(BUILT_IN_ASSETS.unwrap_or(".deps/assets")),
-                source: "built in",
-            }
+            AssetsDir { path: PathBuf::from(BUILT_IN_ASSETS.unwrap_or(".deps/assets")), source: "built in" }
         };
         if dir.path.is_dir() {
             Ok(dir)
         } else {
-            Err(Error::AssetsMissing {
-                path: dir.path,
-                source_of_path: dir.source,
-            })
+            Err(Error::AssetsMissing { path: dir.path, source_of_path: dir.source })
         }
     }
 
     /// The path of a scene file inside the directory; fails if it is not there.
     pub fn scene(&self, file_name: &str) -> Result<PathBuf> {
         let path = self.path.join(file_name);
-        if path.is_file() {
-            Ok(path)
-        } else {
-            Err(Error::SceneMissing { path })
-        }
+        if path.is_file() { Ok(path) } else { Err(Error::SceneMissing { path }) }
     }
 }

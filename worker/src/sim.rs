@@ -20,10 +20,8 @@ pub struct Scene {
 impl Scene {
     /// Loads a model from MJCF text; `origin` names it in errors.
     pub fn from_xml_str(origin: &str, xml: &str) -> Result<Scene> {
-        let model = MjModel::from_xml_string(xml).map_err(|err| Error::ModelLoad {
-            origin: origin.to_owned(),
-            message: err.to_string(),
-        })?;
+        let model = MjModel::from_xml_string(xml)
+            .map_err(|err| Error::ModelLoad { origin: origin.to_owned(), message: err.to_string() })?;
         Ok(Scene::new(model))
     }
 
@@ -38,10 +36,7 @@ impl Scene {
 
     fn new(model: MjModel) -> Scene {
         let model = Arc::new(model);
-        Scene {
-            data: MjData::new(Arc::clone(&model)),
-            model,
-        }
+        Scene { data: MjData::new(Arc::clone(&model)), model }
     }
 
     pub fn model(&self) -> &MjModel {
@@ -68,12 +63,10 @@ impl Scene {
 
     /// Resets to keyframe `key` and recomputes derived quantities (positions, contacts).
     pub fn reset_to_keyframe(&mut self, key: usize) -> Result<()> {
-        self.data
-            .reset_keyframe(key)
-            .map_err(|err| Error::ModelLoad {
-                origin: format!("keyframe {key}"),
-                message: err.to_string(),
-            })?;
+        self.data.reset_keyframe(key).map_err(|err| Error::ModelLoad {
+            origin: format!("keyframe {key}"),
+            message: err.to_string(),
+        })?;
         self.data.forward();
         Ok(())
     }

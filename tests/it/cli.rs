@@ -1,0 +1,49 @@
+//! The built `flywheel` executable, run as a user would.
+
+use std::process::Command;
+
+use crate::support::flywheel_bin;
+
+/// With an empty environment (`env -i`: no LD_LIBRARY_PATH, no HOME, no PATH) the
+/// binary still starts, because its runpaths find libmujoco and libtorch, and doctor
+/// finds the built-in assets and steps a real scene.
+#[test]
+fn doctor_runs_in_an_empty_environment() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = Command::new(flywheel_bin())
+        .env_clear()
+        .current_dir(dir.path())
+        .args(["doctor", "--smoke-steps", "20"])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "doctor failed: {}\nstdout:\n{stdout}\nstderr:\n{stderr}", out.status);
+    for want in ["mujoco    3.17.0 (pinned 3.17.0)", "libtorch  2.13.0", "held its pose for 20 control steps"]
+    {
+        assert!(stdout.contains(want), "missing {want:?} in:\n{stdout}");
+    }
+    assert!(stdout.contains("database  flywheel-data/flywheel.db (would be created)"), "{stdout}");
+    assert!(stdout.ends_with("all checks passed\n"), "{stdout}");
+    assert!(!dir.path().join("flywheel-data").exists(), "doctor must not create the database");
+}
+
+/// A missing assets directory fails doctor with a message that names the path and
+/// says how to fix it.
+#[test]
+fn doctor_fails_on_missing_assets() {
+    let out = Command::new(flywheel_bin())
+        .env_clear()
+        .env("FLYWHEEL_ASSETS", "/nonexistent/assets")
+        .arg("doctor")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "stderr:\n{stderr}");
+    assert!(
+        stderr.contains(
+            "assets directory /nonexistent/assets (FLYWHEEL_ASSETS) does not exist: run scripts/setup.sh"
+        ),
+        "{stderr}"
+    );
+}
