@@ -5,4 +5,6 @@
 //! validation live here (or will, as their issues land) so that each is unit-tested
 //! against hand-computed cases without a runtime.
 
+pub mod rng;
+pub mod script;
 pub mod versions;
