@@ -5,6 +5,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+mod demos;
 mod doctor;
 
 /// Runs robot-learning experiments at scale: rollouts, idle detection, PIP and
@@ -28,12 +29,15 @@ enum Command {
     /// Checks the native libraries, the assets and the database path, and steps a real
     /// ALOHA scene; exits non-zero when something is missing or mismatched.
     Doctor(doctor::Args),
+    /// Records scripted demonstrations, with human-like pauses, as MCAP files.
+    Demos(demos::Args),
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Doctor(args) => doctor::run(&args, &cli.data_dir, cli.assets.as_deref()),
+        Command::Demos(args) => demos::run(&args, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS),
     };
     match result {
         Ok(code) => code,

@@ -5,6 +5,7 @@
 //! validation live here (or will, as their issues land) so that each is unit-tested
 //! against hand-computed cases without a runtime.
 
+pub mod episode;
 pub mod rng;
 pub mod script;
 pub mod versions;

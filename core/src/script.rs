@@ -7,6 +7,8 @@
 
 use std::fmt;
 
+use serde::{Deserialize, Serialize};
+
 use crate::rng::Rng;
 
 /// At script step `t` the trajectory passes through `values`.
@@ -96,7 +98,7 @@ impl Script {
 }
 
 /// Where and how long the expert pauses, and how much it trembles meanwhile.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PauseConfig {
     /// Off switch: no pauses at all when false.
     pub enabled: bool,
@@ -286,7 +288,7 @@ mod tests {
         );
 
         // Restricting the sites keeps the draws of the others: same seed, same lengths.
-        let only_insertion = PauseConfig { sites: vec!["insertion".into()], ..always.clone() };
+        let only_insertion = PauseConfig { sites: vec!["insertion".into()], ..always };
         let restricted = plan_pauses(&only_insertion, &sites, &mut Rng::new(1));
         assert_eq!(restricted, [plan[1].clone()]);
     }

@@ -2,6 +2,8 @@
 //! `flywheel` executable.
 
 mod cli;
+mod demos;
 mod libtorch;
 mod mujoco;
 mod support;
+mod tasks;

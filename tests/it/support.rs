@@ -2,6 +2,7 @@
 
 use std::path::PathBuf;
 
+use flywheel_core::episode::Episode;
 use worker::native::AssetsDir;
 
 /// Asserts `|got - want| <= tol`, printing both values and the difference.
@@ -20,4 +21,15 @@ pub fn assets() -> AssetsDir {
 /// The `flywheel` executable cargo built for these tests.
 pub fn flywheel_bin() -> PathBuf {
     PathBuf::from(env!("CARGO_BIN_EXE_flywheel"))
+}
+
+/// Asserts two episodes are equal, naming the first field or step that differs
+/// instead of printing both episodes whole.
+#[track_caller]
+pub fn assert_same_episode(got: &Episode, want: &Episode) {
+    assert_eq!(got.meta, want.meta, "episode metadata");
+    assert_eq!(got.steps.len(), want.steps.len(), "number of steps");
+    for (g, w) in got.steps.iter().zip(&want.steps) {
+        assert_eq!(g, w, "step {}", w.step);
+    }
 }

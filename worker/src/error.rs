@@ -11,6 +11,16 @@ pub enum Error {
     AssetsMissing { path: PathBuf, source_of_path: &'static str },
     #[error("{path}: no such scene in the assets directory: run scripts/setup.sh again")]
     SceneMissing { path: PathBuf },
+    #[error("the model has no {what} named {name:?}")]
+    MissingElement { what: &'static str, name: String },
+    #[error("unknown task {name:?} (expected one of peg-slot, aloha-insertion, aloha-transfer-cube)")]
+    UnknownTask { name: String },
+    #[error("scripted expert, episode seed {seed}: {message}")]
+    ExpertUnstable { seed: u64, message: String },
+    #[error(transparent)]
+    Record(crate::record::RecordError),
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
     #[error("libtorch: {0}")]
     Libtorch(String),
 }

@@ -3,9 +3,15 @@
 //! - [`native`] reports which native libraries this process loaded and where the
 //!   task assets are, for `flywheel doctor`.
 //! - [`sim`] wraps a MuJoCo model and its data as a steppable [`sim::Scene`].
+//! - [`task`] is the `Task` abstraction; [`tasks`] holds `peg-slot` and the ALOHA tasks.
 
+pub mod demos;
+pub mod expert;
 pub mod native;
+pub mod record;
 pub mod sim;
+pub mod task;
+pub mod tasks;
 
 mod error;
 

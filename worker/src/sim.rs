@@ -4,7 +4,8 @@ use std::path::Path;
 use std::sync::Arc;
 
 use mujoco_rs::prelude::*;
-use mujoco_rs::wrappers::mj_model::MjtTrn;
+use mujoco_rs::wrappers::mj_data::MjtWarning;
+use mujoco_rs::wrappers::mj_model::{MjtObjBase, MjtTrn};
 
 use crate::{Error, Result};
 
@@ -27,10 +28,17 @@ impl Scene {
 
     /// Loads a model from an MJCF file (relative includes and meshes resolve next to it).
     pub fn from_file(path: &Path) -> Result<Scene> {
-        let model = MjModel::from_xml(path).map_err(|err| Error::ModelLoad {
+        Scene::from_file_edited(path, |_| {})
+    }
+
+    /// Loads a model from an MJCF file and lets `edit` change its numeric parameters
+    /// before any data exists.
+    pub fn from_file_edited(path: &Path, edit: impl FnOnce(&mut MjModel)) -> Result<Scene> {
+        let mut model = MjModel::from_xml(path).map_err(|err| Error::ModelLoad {
             origin: path.display().to_string(),
             message: err.to_string(),
         })?;
+        edit(&mut model);
         Ok(Scene::new(model))
     }
 
@@ -103,4 +111,79 @@ impl Scene {
             self.data.step();
         }
     }
+
+    /// Like [`Scene::step`], but fails as soon as MuJoCo reports the simulation
+    /// unstable (bad qacc, qpos or qvel: MuJoCo then resets the state by itself).
+    pub fn step_checked(&mut self, n: usize) -> Result<(), Unstable> {
+        for _ in 0..n {
+            self.data.step();
+            let warnings = self.data.warning();
+            for (kind, name) in UNSTABLE_WARNINGS {
+                let stat = &warnings[kind as usize];
+                if stat.number > 0 {
+                    return Err(Unstable { warning: name, time: self.data.time(), info: stat.lastinfo });
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Clears MuJoCo's warning counters and resets the data to the model defaults.
+    pub fn reset(&mut self) {
+        self.data.reset();
+    }
+
+    /// Recomputes positions, contacts and everything derived from qpos and qvel.
+    pub fn forward(&mut self) {
+        self.data.forward();
+    }
+
+    fn id(&self, kind: MjtObjBase, what: &'static str, name: &str) -> Result<usize> {
+        self.model.name_to_id(kind, name).ok_or_else(|| Error::MissingElement { what, name: name.to_owned() })
+    }
+
+    pub fn geom_id(&self, name: &str) -> Result<usize> {
+        self.id(MjtObjBase::mjOBJ_GEOM, "geom", name)
+    }
+
+    pub fn body_id(&self, name: &str) -> Result<usize> {
+        self.id(MjtObjBase::mjOBJ_BODY, "body", name)
+    }
+
+    pub fn site_id(&self, name: &str) -> Result<usize> {
+        self.id(MjtObjBase::mjOBJ_SITE, "site", name)
+    }
+
+    /// The `qpos` address of a named joint.
+    pub fn joint_qpos(&self, name: &str) -> Result<usize> {
+        let id = self.id(MjtObjBase::mjOBJ_JOINT, "joint", name)?;
+        Ok(self.model.jnt_qposadr()[id] as usize)
+    }
+
+    /// The `qvel` address of a named joint.
+    pub fn joint_qvel(&self, name: &str) -> Result<usize> {
+        let id = self.id(MjtObjBase::mjOBJ_JOINT, "joint", name)?;
+        Ok(self.model.jnt_dofadr()[id] as usize)
+    }
+
+    /// The geom pairs of the current contacts, in MuJoCo's order.
+    pub fn contact_pairs(&self) -> impl Iterator<Item = (usize, usize)> + '_ {
+        self.data.contact().iter().map(|c| (c.geom1 as usize, c.geom2 as usize))
+    }
+}
+
+/// MuJoCo warnings that mean the simulation diverged.
+const UNSTABLE_WARNINGS: [(MjtWarning, &str); 3] = [
+    (MjtWarning::mjWARN_BADQACC, "bad qacc"),
+    (MjtWarning::mjWARN_BADQPOS, "bad qpos"),
+    (MjtWarning::mjWARN_BADQVEL, "bad qvel"),
+];
+
+/// The simulation went unstable: MuJoCo raised `warning` at simulated `time`.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("simulation unstable at t = {time:.3} s: MuJoCo warned {warning} (info {info})")]
+pub struct Unstable {
+    pub warning: &'static str,
+    pub time: f64,
+    pub info: i32,
 }

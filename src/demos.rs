@@ -1,0 +1,107 @@
+//! `flywheel demos`: scripted, paused demonstrations recorded as MCAP.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+use flywheel_core::script::PauseConfig;
+use worker::demos::{DemoJob, generate};
+use worker::native::AssetsDir;
+
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Task: peg-slot (built in), aloha-insertion or aloha-transfer-cube.
+    #[arg(long, default_value = "peg-slot")]
+    task: String,
+    /// Demonstrations to attempt; only successful ones are kept.
+    #[arg(long, default_value_t = 50)]
+    episodes: usize,
+    /// Base seed: episode i uses a seed derived from (seed, i).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Directory for the MCAP files (one per kept episode).
+    #[arg(long, default_value = "demos")]
+    out: PathBuf,
+    /// Simulation threads; default: one per CPU thread.
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Record no pauses at all.
+    #[arg(long)]
+    no_pauses: bool,
+    /// Chance of pausing at each pause site.
+    #[arg(long, default_value_t = PauseConfig::teleop().probability)]
+    pause_probability: f64,
+    /// Shortest pause, in control steps.
+    #[arg(long, default_value_t = PauseConfig::teleop().min_steps)]
+    pause_min_steps: u32,
+    /// Longest pause, in control steps.
+    #[arg(long, default_value_t = PauseConfig::teleop().max_steps)]
+    pause_max_steps: u32,
+    /// Standard deviation of the tremor while paused (metres of end-effector or hand position).
+    #[arg(long, default_value_t = PauseConfig::teleop().jitter)]
+    pause_jitter: f64,
+    /// Pause only at these sites (comma separated, e.g. grasp,insertion); default: all.
+    #[arg(long, value_delimiter = ',')]
+    pause_at: Vec<String>,
+}
+
+pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
+    let pauses = PauseConfig {
+        enabled: !args.no_pauses,
+        probability: args.pause_probability,
+        min_steps: args.pause_min_steps,
+        max_steps: args.pause_max_steps,
+        jitter: args.pause_jitter,
+        sites: args.pause_at.clone(),
+    };
+    anyhow::ensure!(
+        (0.0..=1.0).contains(&pauses.probability),
+        "--pause-probability {}: expected a probability in [0, 1]",
+        pauses.probability
+    );
+    anyhow::ensure!(
+        pauses.min_steps <= pauses.max_steps,
+        "--pause-min-steps {} is above --pause-max-steps {}",
+        pauses.min_steps,
+        pauses.max_steps
+    );
+    let assets = match assets {
+        Some(path) => Some(AssetsDir::resolve(Some(path))?),
+        None => None,
+    };
+    let threads = args.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let job = DemoJob {
+        task: &args.task,
+        episodes: args.episodes,
+        seed: args.seed,
+        pauses: &pauses,
+        out: &args.out,
+        threads,
+        assets: assets.as_ref(),
+    };
+    let started = Instant::now();
+    let total = args.episodes;
+    let summary = generate(&job, &|done| {
+        if done == total || done % 10 == 0 {
+            eprint!("\rdemos: {done}/{total}");
+        }
+    })
+    .with_context(|| format!("demos for {}", args.task))?;
+    eprintln!();
+    let seconds = started.elapsed().as_secs_f64();
+    println!(
+        "{}: kept {} of {} ({} discarded), mean length {:.1} steps, {:.1}% of steps paused, {:.1} s on {threads} threads",
+        args.task,
+        summary.kept,
+        args.episodes,
+        summary.discarded,
+        summary.mean_steps,
+        100.0 * summary.paused_share,
+        seconds
+    );
+    for (i, end, max_reward) in summary.failures.iter().take(10) {
+        println!("  discarded episode {i}: {end:?}, max reward {max_reward}");
+    }
+    println!("wrote {} files to {}", summary.files.len(), args.out.display());
+    Ok(())
+}

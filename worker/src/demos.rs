@@ -1,0 +1,204 @@
+//! Demonstrations: scripted experts executed on their tasks, recorded as MCAP, on
+//! every core (one simulation per thread).
+
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use flywheel_core::episode::{EndReason, Episode, EpisodeMeta, Step};
+use flywheel_core::rng::derive_seed;
+use flywheel_core::script::PauseConfig;
+
+use crate::expert::{Demo, Expert, expert_for, reset_seed};
+use crate::native::AssetsDir;
+use crate::record::{RecordError, write_episode};
+use crate::task::{Task, make_task};
+use crate::{Error, Result};
+
+/// Name recorded as the policy of scripted episodes.
+pub const SCRIPTED_POLICY: &str = "scripted-expert";
+
+/// Executes an expert's demonstration for `seed` on `task` and records every step.
+/// The episode succeeds if the reward reached the task's maximum at any step.
+pub fn record_demo(
+    task: &mut dyn Task,
+    expert: &mut dyn Expert,
+    seed: u64,
+    pauses: &PauseConfig,
+) -> Result<Episode> {
+    let demo = expert.demo(task, seed, pauses)?;
+    Ok(execute(task, seed, &demo, pauses))
+}
+
+fn execute(task: &mut dyn Task, seed: u64, demo: &Demo, pauses: &PauseConfig) -> Episode {
+    task.reset(reset_seed(seed));
+    let spec = task.spec().clone();
+    let mut joints = vec![0.0; spec.act_dim];
+    task.joint_positions(&mut joints);
+    let initial_joints = joints.clone();
+    let initial_objects = task.object_state();
+    let mut observation = vec![0.0; spec.obs_dim];
+    let mut steps = Vec::with_capacity(demo.actions.len());
+    let mut max_reward = 0;
+    let mut end = EndReason::ScriptEnded;
+    for (k, (action, &paused)) in demo.actions.iter().zip(&demo.paused).enumerate() {
+        task.observe(&mut observation);
+        task.joint_positions(&mut joints);
+        let reward_stage = match task.step(action) {
+            Ok(stage) => stage,
+            Err(unstable) => {
+                end = EndReason::Unstable(unstable.to_string());
+                break;
+            }
+        };
+        max_reward = max_reward.max(reward_stage);
+        steps.push(Step {
+            step: k as u32,
+            observation: observation.clone(),
+            action: action.clone(),
+            predicted_action: None,
+            joints: joints.clone(),
+            reward_stage,
+            idle: false,
+            perturbed: false,
+            paused,
+        });
+    }
+    let success = max_reward >= spec.max_reward;
+    if success {
+        end = EndReason::Success;
+    }
+    let meta = EpisodeMeta {
+        task: spec.name.to_owned(),
+        seed,
+        initial_joints,
+        initial_objects,
+        policy: SCRIPTED_POLICY.to_owned(),
+        strategy: "demo".to_owned(),
+        params: serde_json::to_string(pauses).expect("pause configs serialise"),
+        joint_names: spec.joint_names.iter().map(|s| (*s).to_owned()).collect(),
+        control_hz: spec.control_hz,
+        success,
+        max_reward,
+        end,
+        steps: steps.len() as u32,
+    };
+    Episode { meta, steps }
+}
+
+/// What `generate` did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DemoSummary {
+    pub kept: usize,
+    pub discarded: usize,
+    /// Mean length in control steps of the kept episodes.
+    pub mean_steps: f64,
+    /// Share of the kept episodes' steps in which the expert paused.
+    pub paused_share: f64,
+    pub files: Vec<PathBuf>,
+    /// Why each discarded episode failed: (episode index, end reason, max reward).
+    pub failures: Vec<(usize, EndReason, u8)>,
+}
+
+/// What `generate` runs.
+#[derive(Debug, Clone)]
+pub struct DemoJob<'a> {
+    pub task: &'a str,
+    pub episodes: usize,
+    pub seed: u64,
+    pub pauses: &'a PauseConfig,
+    pub out: &'a Path,
+    pub threads: usize,
+    pub assets: Option<&'a AssetsDir>,
+}
+
+/// Runs `episodes` demonstrations (episode `i` has seed `derive_seed(seed, i)`) on
+/// `threads` threads and writes each successful one to `out/<task>-<i>.mcap`.
+/// Files depend only on the seeds, not on the thread count or scheduling.
+pub fn generate(job: &DemoJob<'_>, progress: &(dyn Fn(usize) + Sync)) -> Result<DemoSummary> {
+    std::fs::create_dir_all(job.out).map_err(|source| Error::Io { path: job.out.to_path_buf(), source })?;
+    let next = AtomicUsize::new(0);
+    let results: Mutex<Vec<(usize, Result<EpisodeOutcome>)>> = Mutex::new(Vec::with_capacity(job.episodes));
+    let threads = job.threads.clamp(1, job.episodes.max(1));
+    std::thread::scope(|scope| {
+        for _ in 0..threads {
+            scope.spawn(|| {
+                let mut worker = match make_task(job.task, job.assets)
+                    .and_then(|task| Ok((expert_for(task.as_ref(), job.assets)?, task)))
+                {
+                    Ok(pair) => pair,
+                    Err(err) => {
+                        results.lock().unwrap().push((usize::MAX, Err(err)));
+                        return;
+                    }
+                };
+                loop {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    if i >= job.episodes {
+                        break;
+                    }
+                    let outcome = run_one(job, i, &mut worker);
+                    let mut results = results.lock().unwrap();
+                    results.push((i, outcome));
+                    progress(results.len());
+                }
+            });
+        }
+    });
+    let mut results = results.into_inner().unwrap();
+    results.sort_by_key(|(i, _)| *i);
+    let mut summary = DemoSummary {
+        kept: 0,
+        discarded: 0,
+        mean_steps: 0.0,
+        paused_share: 0.0,
+        files: Vec::new(),
+        failures: Vec::new(),
+    };
+    let (mut total_steps, mut paused_steps) = (0usize, 0usize);
+    for (i, outcome) in results {
+        match outcome? {
+            EpisodeOutcome::Kept { path, steps, paused } => {
+                summary.kept += 1;
+                summary.files.push(path);
+                total_steps += steps;
+                paused_steps += paused;
+            }
+            EpisodeOutcome::Discarded { end, max_reward } => {
+                summary.discarded += 1;
+                summary.failures.push((i, end, max_reward));
+            }
+        }
+    }
+    if summary.kept > 0 {
+        summary.mean_steps = total_steps as f64 / summary.kept as f64;
+        summary.paused_share = paused_steps as f64 / total_steps.max(1) as f64;
+    }
+    Ok(summary)
+}
+
+enum EpisodeOutcome {
+    Kept { path: PathBuf, steps: usize, paused: usize },
+    Discarded { end: EndReason, max_reward: u8 },
+}
+
+fn run_one(
+    job: &DemoJob<'_>,
+    i: usize,
+    (expert, task): &mut (Box<dyn Expert>, Box<dyn Task>),
+) -> Result<EpisodeOutcome> {
+    let episode = record_demo(task.as_mut(), expert.as_mut(), derive_seed(job.seed, i as u64), job.pauses)?;
+    if !episode.meta.success {
+        return Ok(EpisodeOutcome::Discarded { end: episode.meta.end, max_reward: episode.meta.max_reward });
+    }
+    let path = job.out.join(format!("{}-{i:05}.mcap", job.task));
+    write_episode(&path, &episode).map_err(Error::Record)?;
+    let paused = episode.steps.iter().filter(|s| s.paused).count();
+    Ok(EpisodeOutcome::Kept { path, steps: episode.steps.len(), paused })
+}
+
+impl From<RecordError> for Error {
+    fn from(err: RecordError) -> Error {
+        Error::Record(err)
+    }
+}

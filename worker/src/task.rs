@@ -1,0 +1,86 @@
+//! The `Task` abstraction: a MuJoCo scene plus what makes it a task (seeded
+//! randomisation, observation, action space, reward stages, success).
+
+use crate::native::AssetsDir;
+use crate::sim::{Scene, Unstable};
+use crate::tasks::{aloha, peg_slot};
+use crate::{Error, Result};
+
+/// The names `make_task` accepts, the built-in default first.
+pub const TASK_NAMES: [&str; 3] = [peg_slot::NAME, aloha::INSERTION, aloha::TRANSFER_CUBE];
+
+/// What a policy or a scheduler needs to know about a task without running it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TaskSpec {
+    pub name: &'static str,
+    /// Length of the observation vector.
+    pub obs_dim: usize,
+    /// Length of the action vector: absolute joint position targets, grippers included.
+    pub act_dim: usize,
+    /// One name per action coordinate; `joint_positions` reports the same coordinates.
+    pub joint_names: Vec<&'static str>,
+    /// One name per observation entry.
+    pub obs_names: Vec<String>,
+    /// Lower and upper bound of each action coordinate.
+    pub action_low: Vec<f64>,
+    pub action_high: Vec<f64>,
+    /// Control steps per second.
+    pub control_hz: f64,
+    /// Physics steps per control step.
+    pub substeps: usize,
+    /// Default episode length in control steps.
+    pub max_steps: usize,
+    /// The reward stage that means success.
+    pub max_reward: u8,
+}
+
+/// A task instance owns its simulation; one per simulation slot (it is `Send`).
+pub trait Task: Send + std::fmt::Debug {
+    fn spec(&self) -> &TaskSpec;
+    fn scene(&self) -> &Scene;
+    fn scene_mut(&mut self) -> &mut Scene;
+
+    /// Resets the robot to its start pose and samples the object poses from `seed`.
+    /// The same seed gives the same initial state, bit for bit.
+    fn reset(&mut self, seed: u64);
+
+    /// The observation vector (`spec().obs_dim` entries).
+    fn observe(&self, out: &mut [f64]);
+
+    /// The robot's joint positions in action coordinates (`spec().act_dim` entries).
+    fn joint_positions(&self, out: &mut [f64]);
+
+    /// Sets the actuator controls for an action (`spec().act_dim` entries).
+    fn set_action(&mut self, action: &[f64]);
+
+    /// The reward stage of the current state, `0..=spec().max_reward`.
+    fn reward_stage(&self) -> u8;
+
+    /// Poses (position and quaternion) of the task's free objects, concatenated.
+    fn object_state(&self) -> Vec<f64>;
+
+    /// Applies `action` for one control period and returns the reward stage after it.
+    fn step(&mut self, action: &[f64]) -> Result<u8, Unstable> {
+        self.set_action(action);
+        let substeps = self.spec().substeps;
+        self.scene_mut().step_checked(substeps)?;
+        Ok(self.reward_stage())
+    }
+
+    fn is_success(&self) -> bool {
+        self.reward_stage() >= self.spec().max_reward
+    }
+}
+
+/// Builds a task by name. The ALOHA tasks load their scene from the assets directory.
+pub fn make_task(name: &str, assets: Option<&AssetsDir>) -> Result<Box<dyn Task>> {
+    let assets = || match assets {
+        Some(dir) => Ok(dir.clone()),
+        None => AssetsDir::resolve(None),
+    };
+    match name {
+        peg_slot::NAME => Ok(Box::new(peg_slot::PegSlot::new()?)),
+        aloha::INSERTION | aloha::TRANSFER_CUBE => Ok(Box::new(aloha::Aloha::new(name, &assets()?)?)),
+        _ => Err(Error::UnknownTask { name: name.to_owned() }),
+    }
+}
