@@ -1,5 +1,6 @@
 //! `flywheel demos`: scripted, paused demonstrations recorded as MCAP.
 
+use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -81,13 +82,16 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
     };
     let started = Instant::now();
     let total = args.episodes;
+    let tty = std::io::stderr().is_terminal();
     let summary = generate(&job, &|done| {
-        if done == total || done % 10 == 0 {
-            eprint!("\rdemos: {done}/{total}");
+        if tty && (done == total || done % 10 == 0) {
+            eprint!("\rdemos: {done}/{total} episodes");
         }
     })
     .with_context(|| format!("demos for {}", args.task))?;
-    eprintln!();
+    if tty {
+        eprintln!();
+    }
     let seconds = started.elapsed().as_secs_f64();
     println!(
         "{}: kept {} of {} ({} discarded), mean length {:.1} steps, {:.1}% of steps paused, {:.1} s on {threads} threads",

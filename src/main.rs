@@ -5,6 +5,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+mod bench;
 mod demos;
 mod doctor;
 
@@ -31,6 +32,8 @@ enum Command {
     Doctor(doctor::Args),
     /// Records scripted demonstrations, with human-like pauses, as MCAP files.
     Demos(demos::Args),
+    /// Measures speed against a baseline taken in the same run.
+    Bench(bench::Args),
 }
 
 fn main() -> ExitCode {
@@ -38,6 +41,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Doctor(args) => doctor::run(&args, &cli.data_dir, cli.assets.as_deref()),
         Command::Demos(args) => demos::run(&args, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS),
+        Command::Bench(args) => bench::run(&args, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS),
     };
     match result {
         Ok(code) => code,

@@ -1,0 +1,84 @@
+//! `flywheel bench`: speed measured against a baseline taken in the same run.
+
+use std::path::Path;
+use std::time::Instant;
+
+use worker::native::AssetsDir;
+use worker::task::{make_task, Task, TASK_NAMES};
+
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    #[command(subcommand)]
+    what: What,
+}
+
+#[derive(Debug, clap::Subcommand)]
+enum What {
+    /// Control steps/s of each task's episode loop (observe, act, step, reward)
+    /// against raw mj_step on the same model and state.
+    Sim {
+        /// Tasks to measure; default: all.
+        #[arg(long, value_delimiter = ',')]
+        tasks: Vec<String>,
+        /// Control steps per measurement.
+        #[arg(long, default_value_t = 2000)]
+        steps: usize,
+        /// Measurements of each kind; the fastest counts.
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+    },
+}
+
+pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
+    match &args.what {
+        What::Sim { tasks, steps, repeats } => {
+            let assets = match assets {
+                Some(path) => Some(AssetsDir::resolve(Some(path))?),
+                None => None,
+            };
+            let names: Vec<&str> =
+                if tasks.is_empty() { TASK_NAMES.to_vec() } else { tasks.iter().map(String::as_str).collect() };
+            println!("{:<22} {:>16} {:>16} {:>7}", "task", "raw mj_step/s", "loop steps/s", "ratio");
+            for name in names {
+                let mut task = make_task(name, assets.as_ref())?;
+                let (raw, looped) = sim(task.as_mut(), *steps, (*repeats).max(1))?;
+                let substeps = task.spec().substeps as f64;
+                println!(
+                    "{name:<22} {raw:>16.0} {looped:>16.0} {:>7.3}   (control steps/s: raw {:.0}, loop {looped:.0})",
+                    looped * substeps / raw,
+                    raw / substeps
+                );
+            }
+            Ok(())
+        }
+    }
+}
+
+/// Best-of-`repeats` physics steps/s of bare stepping and control steps/s of the full
+/// episode loop, both from the state after `reset(0)` with the start pose held.
+fn sim(task: &mut dyn Task, steps: usize, repeats: usize) -> anyhow::Result<(f64, f64)> {
+    let spec = task.spec().clone();
+    let mut hold = vec![0.0; spec.act_dim];
+    let mut obs = vec![0.0; spec.obs_dim];
+    let mut joints = vec![0.0; spec.act_dim];
+    let (mut raw, mut looped) = (0.0f64, 0.0f64);
+    for _ in 0..repeats {
+        task.reset(0);
+        task.joint_positions(&mut hold);
+        task.set_action(&hold);
+        let started = Instant::now();
+        task.scene_mut().step(steps * spec.substeps);
+        raw = raw.max((steps * spec.substeps) as f64 / started.elapsed().as_secs_f64());
+
+        task.reset(0);
+        let started = Instant::now();
+        for _ in 0..steps {
+            task.observe(&mut obs);
+            task.joint_positions(&mut joints);
+            task.step(&hold)?;
+        }
+        looped = looped.max(steps as f64 / started.elapsed().as_secs_f64());
+        std::hint::black_box((&obs, &joints));
+    }
+    Ok((raw, looped))
+}
