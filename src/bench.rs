@@ -4,7 +4,7 @@ use std::path::Path;
 use std::time::Instant;
 
 use worker::native::AssetsDir;
-use worker::task::{make_task, Task, TASK_NAMES};
+use worker::task::{TASK_NAMES, Task, make_task};
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -36,8 +36,11 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
                 Some(path) => Some(AssetsDir::resolve(Some(path))?),
                 None => None,
             };
-            let names: Vec<&str> =
-                if tasks.is_empty() { TASK_NAMES.to_vec() } else { tasks.iter().map(String::as_str).collect() };
+            let names: Vec<&str> = if tasks.is_empty() {
+                TASK_NAMES.to_vec()
+            } else {
+                tasks.iter().map(String::as_str).collect()
+            };
             println!("{:<22} {:>16} {:>16} {:>7}", "task", "raw mj_step/s", "loop steps/s", "ratio");
             for name in names {
                 let mut task = make_task(name, assets.as_ref())?;

@@ -8,6 +8,7 @@ use anyhow::Context;
 use flywheel_core::script::PauseConfig;
 use worker::demos::{DemoJob, generate};
 use worker::native::AssetsDir;
+use worker::render::RenderConfig;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -44,6 +45,28 @@ pub struct Args {
     /// Pause only at these sites (comma separated, e.g. grasp,insertion); default: all.
     #[arg(long, value_delimiter = ',')]
     pause_at: Vec<String>,
+    /// Also record camera frames (PNG, foxglove.CompressedImage on /camera); needs EGL.
+    #[arg(long)]
+    render: bool,
+    /// Scene camera to render; default: the task's overview camera.
+    #[arg(long, requires = "render")]
+    camera: Option<String>,
+    /// Frame size, WIDTHxHEIGHT.
+    #[arg(long, default_value = "320x240", value_parser = parse_size, requires = "render")]
+    render_size: (u32, u32),
+    /// Render after every N-th control step.
+    #[arg(long, default_value_t = 5, requires = "render")]
+    render_every: u32,
+}
+
+fn parse_size(text: &str) -> Result<(u32, u32), String> {
+    let parse = |s: &str| s.parse::<u32>().ok().filter(|&n| n > 0);
+    match text.split_once('x') {
+        Some((w, h)) => {
+            parse(w).zip(parse(h)).ok_or_else(|| format!("{text:?}: expected WIDTHxHEIGHT, e.g. 320x240"))
+        }
+        None => Err(format!("{text:?}: expected WIDTHxHEIGHT, e.g. 320x240")),
+    }
 }
 
 pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
@@ -70,6 +93,12 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
         Some(path) => Some(AssetsDir::resolve(Some(path))?),
         None => None,
     };
+    let render = args.render.then(|| RenderConfig {
+        camera: args.camera.clone(),
+        width: args.render_size.0,
+        height: args.render_size.1,
+        every: args.render_every,
+    });
     let threads = args.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     let job = DemoJob {
         task: &args.task,
@@ -79,6 +108,7 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
         out: &args.out,
         threads,
         assets: assets.as_ref(),
+        render: render.as_ref(),
     };
     let started = Instant::now();
     let total = args.episodes;
@@ -103,8 +133,13 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
         100.0 * summary.paused_share,
         seconds
     );
-    for (i, end, max_reward) in summary.failures.iter().take(10) {
-        println!("  discarded episode {i}: {end:?}, max reward {max_reward}");
+    for failure in summary.failures.iter().take(10) {
+        let twin =
+            failure.twin_max_reward.map(|r| format!(", on the expert's twin scene {r}")).unwrap_or_default();
+        println!(
+            "  discarded episode {}: {:?}, max reward {}{twin}",
+            failure.episode, failure.end, failure.max_reward
+        );
     }
     println!("wrote {} files to {}", summary.files.len(), args.out.display());
     Ok(())

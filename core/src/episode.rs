@@ -66,10 +66,22 @@ pub struct EpisodeMeta {
     pub steps: u32,
 }
 
+/// A camera image taken after control step `step`, compressed (`format` "png").
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Frame {
+    pub step: u32,
+    pub camera: String,
+    pub format: String,
+    pub data: Vec<u8>,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Episode {
     pub meta: EpisodeMeta,
     pub steps: Vec<Step>,
+    /// Camera frames, when the episode was rendered (empty otherwise).
+    #[serde(default)]
+    pub frames: Vec<Frame>,
 }
 
 impl Episode {

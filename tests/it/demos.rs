@@ -3,11 +3,12 @@
 use flywheel_core::script::PauseConfig;
 use worker::demos::{DemoJob, generate};
 use worker::record::{read_episode, write_episode};
+use worker::render::RenderConfig;
 
 use crate::support::assert_same_episode;
 
 fn job<'a>(task: &'a str, episodes: usize, pauses: &'a PauseConfig, out: &'a std::path::Path) -> DemoJob<'a> {
-    DemoJob { task, episodes, seed: 2026, pauses, out, threads: 2, assets: None }
+    DemoJob { task, episodes, seed: 2026, pauses, out, threads: 2, assets: None, render: None }
 }
 
 /// Without pauses the scripted experts succeed on at least 90% of seeds on
@@ -120,4 +121,28 @@ fn truncated_mcap_is_refused_with_its_path() {
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
     let err = read_episode(&cut).unwrap_err().to_string();
     assert!(err.starts_with(&format!("{}: not a valid MCAP file", cut.display())), "{err}");
+}
+
+/// `--render` records real camera frames: PNGs of the configured size that show a
+/// scene (not a blank buffer), stored on `/camera` and read back unchanged.
+#[test]
+fn rendered_demo_has_real_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    let pauses = PauseConfig::off();
+    let render = RenderConfig { camera: None, width: 160, height: 120, every: 100 };
+    let job = DemoJob { render: Some(&render), ..job("peg-slot", 1, &pauses, dir.path()) };
+    let summary = generate(&job, &|_| {}).unwrap();
+    let episode = read_episode(&summary.files[0]).unwrap();
+    let steps: Vec<u32> = episode.frames.iter().map(|f| f.step).collect();
+    assert_eq!(steps, [0, 100, 200]);
+    for frame in &episode.frames {
+        assert_eq!((frame.camera.as_str(), frame.format.as_str()), ("overview", "png"));
+        let decoder = png::Decoder::new(std::io::Cursor::new(&frame.data));
+        let mut reader = decoder.read_info().unwrap();
+        let mut pixels = vec![0; reader.output_buffer_size().unwrap()];
+        let info = reader.next_frame(&mut pixels).unwrap();
+        assert_eq!((info.width, info.height), (160, 120));
+        let distinct: std::collections::BTreeSet<&[u8]> = pixels.chunks(3).collect();
+        assert!(distinct.len() > 20, "frame {} has only {} colours", frame.step, distinct.len());
+    }
 }

@@ -12,6 +12,7 @@ use flywheel_core::script::PauseConfig;
 use crate::expert::{Demo, Expert, expert_for, reset_seed};
 use crate::native::AssetsDir;
 use crate::record::{RecordError, write_episode};
+use crate::render::{Camera, RenderConfig};
 use crate::task::{Task, make_task};
 use crate::{Error, Result};
 
@@ -27,10 +28,16 @@ pub fn record_demo(
     pauses: &PauseConfig,
 ) -> Result<Episode> {
     let demo = expert.demo(task, seed, pauses)?;
-    Ok(execute(task, seed, &demo, pauses))
+    execute(task, seed, &demo, pauses, None)
 }
 
-fn execute(task: &mut dyn Task, seed: u64, demo: &Demo, pauses: &PauseConfig) -> Episode {
+fn execute(
+    task: &mut dyn Task,
+    seed: u64,
+    demo: &Demo,
+    pauses: &PauseConfig,
+    mut camera: Option<&mut Camera>,
+) -> Result<Episode> {
     task.reset(reset_seed(seed));
     let spec = task.spec().clone();
     let mut joints = vec![0.0; spec.act_dim];
@@ -39,6 +46,7 @@ fn execute(task: &mut dyn Task, seed: u64, demo: &Demo, pauses: &PauseConfig) ->
     let initial_objects = task.object_state();
     let mut observation = vec![0.0; spec.obs_dim];
     let mut steps = Vec::with_capacity(demo.actions.len());
+    let mut frames = Vec::new();
     let mut max_reward = 0;
     let mut end = EndReason::ScriptEnded;
     for (k, (action, &paused)) in demo.actions.iter().zip(&demo.paused).enumerate() {
@@ -63,6 +71,9 @@ fn execute(task: &mut dyn Task, seed: u64, demo: &Demo, pauses: &PauseConfig) ->
             perturbed: false,
             paused,
         });
+        if let Some(camera) = camera.as_deref_mut().filter(|c| c.due(k as u32)) {
+            frames.push(camera.capture(task.scene_mut(), k as u32)?);
+        }
     }
     let success = max_reward >= spec.max_reward;
     if success {
@@ -83,7 +94,7 @@ fn execute(task: &mut dyn Task, seed: u64, demo: &Demo, pauses: &PauseConfig) ->
         end,
         steps: steps.len() as u32,
     };
-    Episode { meta, steps }
+    Ok(Episode { meta, steps, frames })
 }
 
 /// What `generate` did.
@@ -96,8 +107,20 @@ pub struct DemoSummary {
     /// Share of the kept episodes' steps in which the expert paused.
     pub paused_share: f64,
     pub files: Vec<PathBuf>,
-    /// Why each discarded episode failed: (episode index, end reason, max reward).
-    pub failures: Vec<(usize, EndReason, u8)>,
+    /// Why each discarded episode failed.
+    pub failures: Vec<DemoFailure>,
+}
+
+/// A discarded demonstration.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DemoFailure {
+    pub episode: usize,
+    pub end: EndReason,
+    /// The highest reward stage the executed demonstration reached.
+    pub max_reward: u8,
+    /// The highest stage the expert reached on its twin scene (ALOHA), if it had one:
+    /// a success there and a failure here means the replay lost it.
+    pub twin_max_reward: Option<u8>,
 }
 
 /// What `generate` runs.
@@ -110,6 +133,8 @@ pub struct DemoJob<'a> {
     pub out: &'a Path,
     pub threads: usize,
     pub assets: Option<&'a AssetsDir>,
+    /// Record camera frames too.
+    pub render: Option<&'a RenderConfig>,
 }
 
 /// Runs `episodes` demonstrations (episode `i` has seed `derive_seed(seed, i)`) on
@@ -123,9 +148,13 @@ pub fn generate(job: &DemoJob<'_>, progress: &(dyn Fn(usize) + Sync)) -> Result<
     std::thread::scope(|scope| {
         for _ in 0..threads {
             scope.spawn(|| {
-                let mut worker = match make_task(job.task, job.assets)
-                    .and_then(|task| Ok((expert_for(task.as_ref(), job.assets)?, task)))
-                {
+                let mut worker = match make_task(job.task, job.assets).and_then(|task| {
+                    let camera = match job.render {
+                        Some(config) => Some(Camera::new(task.scene(), task.spec().camera, config)?),
+                        None => None,
+                    };
+                    Ok(Worker { expert: expert_for(task.as_ref(), job.assets)?, task, camera })
+                }) {
                     Ok(pair) => pair,
                     Err(err) => {
                         results.lock().unwrap().push((usize::MAX, Err(err)));
@@ -164,9 +193,9 @@ pub fn generate(job: &DemoJob<'_>, progress: &(dyn Fn(usize) + Sync)) -> Result<
                 total_steps += steps;
                 paused_steps += paused;
             }
-            EpisodeOutcome::Discarded { end, max_reward } => {
+            EpisodeOutcome::Discarded { end, max_reward, twin_max_reward } => {
                 summary.discarded += 1;
-                summary.failures.push((i, end, max_reward));
+                summary.failures.push(DemoFailure { episode: i, end, max_reward, twin_max_reward });
             }
         }
     }
@@ -179,17 +208,23 @@ pub fn generate(job: &DemoJob<'_>, progress: &(dyn Fn(usize) + Sync)) -> Result<
 
 enum EpisodeOutcome {
     Kept { path: PathBuf, steps: usize, paused: usize },
-    Discarded { end: EndReason, max_reward: u8 },
+    Discarded { end: EndReason, max_reward: u8, twin_max_reward: Option<u8> },
 }
 
-fn run_one(
-    job: &DemoJob<'_>,
-    i: usize,
-    (expert, task): &mut (Box<dyn Expert>, Box<dyn Task>),
-) -> Result<EpisodeOutcome> {
-    let episode = record_demo(task.as_mut(), expert.as_mut(), derive_seed(job.seed, i as u64), job.pauses)?;
+/// What one demo thread owns.
+struct Worker {
+    expert: Box<dyn Expert>,
+    task: Box<dyn Task>,
+    camera: Option<Camera>,
+}
+
+fn run_one(job: &DemoJob<'_>, i: usize, worker: &mut Worker) -> Result<EpisodeOutcome> {
+    let seed = derive_seed(job.seed, i as u64);
+    let demo = worker.expert.demo(worker.task.as_mut(), seed, job.pauses)?;
+    let episode = execute(worker.task.as_mut(), seed, &demo, job.pauses, worker.camera.as_mut())?;
     if !episode.meta.success {
-        return Ok(EpisodeOutcome::Discarded { end: episode.meta.end, max_reward: episode.meta.max_reward });
+        let (end, max_reward) = (episode.meta.end, episode.meta.max_reward);
+        return Ok(EpisodeOutcome::Discarded { end, max_reward, twin_max_reward: demo.twin_max_reward });
     }
     let path = job.out.join(format!("{}-{i:05}.mcap", job.task));
     write_episode(&path, &episode).map_err(Error::Record)?;

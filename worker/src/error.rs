@@ -21,6 +21,8 @@ pub enum Error {
     Record(crate::record::RecordError),
     #[error("{path}: {source}")]
     Io { path: PathBuf, source: std::io::Error },
+    #[error("rendering: {0} (offscreen rendering needs EGL: Debian's libegl1 and libegl-mesa0)")]
+    Render(String),
     #[error("libtorch: {0}")]
     Libtorch(String),
 }

@@ -17,7 +17,7 @@ use mujoco_rs::wrappers::mj_model::{MjModel, MjtEq};
 use crate::native::AssetsDir;
 use crate::sim::Scene;
 use crate::task::Task;
-use crate::tasks::aloha::{self, Layout, Variant, gripper_normalize, gripper_unnormalize};
+use crate::tasks::aloha::{self, Layout, Stages, Variant, gripper_unnormalize};
 use crate::tasks::peg_slot::{self, HOME};
 use crate::{Error, Result};
 
@@ -33,6 +33,9 @@ pub struct Demo {
     /// Whether the expert was pausing at each step.
     pub paused: Vec<bool>,
     pub pauses: Vec<Pause>,
+    /// The highest reward stage the expert reached where it acted, when that is not
+    /// the task itself (the ALOHA experts act on a mocap twin).
+    pub twin_max_reward: Option<u8>,
 }
 
 /// Builds the expert of a task. `assets` is needed by the ALOHA experts' twin scenes.
@@ -115,7 +118,8 @@ impl Expert for PegSlotExpert {
         task.reset(reset_seed(seed));
         let objects = task.object_state();
         let script = PegSlotExpert::script([objects[0], objects[1]], [objects[7], objects[8]]);
-        let mut demo = Demo { actions: Vec::new(), paused: Vec::new(), pauses: Vec::new() };
+        let mut demo =
+            Demo { actions: Vec::new(), paused: Vec::new(), pauses: Vec::new(), twin_max_reward: None };
         let mut target = [0.0; 4];
         demo.pauses = play(script.duration(), &PEG_SLOT_SITES, seed, pauses, |t, paused, rng| {
             script.at(t, &mut target);
@@ -138,6 +142,7 @@ pub struct AlohaExpert {
     variant: Variant,
     scene: Scene,
     layout: Layout,
+    stages: Stages,
     /// Mocap indices of `mocap_left` and `mocap_right`.
     mocap: [usize; 2],
 }
@@ -151,7 +156,7 @@ pub struct AlohaExpert {
 /// episodes touched the box. With this impedance the grippers track within ~1 cm and
 /// all 6 succeed. Only the expert's twin is changed; policies run on the unmodified
 /// joint-position scene.
-pub const WELD_SOLIMP: [f64; 5] = [0.9, 0.95, 0.001, 0.5, 2.0];
+pub const WELD_SOLIMP: [f64; 5] = [0.95, 0.99, 0.001, 0.5, 2.0];
 
 fn stiffen_welds(model: &mut MjModel) {
     let welds: Vec<bool> = model.eq_type().iter().map(|t| *t == MjtEq::mjEQ_WELD).collect();
@@ -176,7 +181,8 @@ impl AlohaExpert {
                 .map_err(|_| Error::MissingElement { what: "mocap body", name: String::from(name) })
         };
         let mocap = [mocap_of("mocap_left")?, mocap_of("mocap_right")?];
-        Ok(AlohaExpert { variant, scene, layout, mocap })
+        let stages = Stages::new(&scene, variant)?;
+        Ok(AlohaExpert { variant, scene, layout, stages, mocap })
     }
 
     /// The pause sites of each task's script.
@@ -279,21 +285,14 @@ impl Expert for AlohaExpert {
         data.ctrl_mut().copy_from_slice(&[closed, -closed, closed, -closed]);
         self.scene.forward();
 
-        let mut demo = Demo { actions: Vec::new(), paused: Vec::new(), pauses: Vec::new() };
+        let mut demo =
+            Demo { actions: Vec::new(), paused: Vec::new(), pauses: Vec::new(), twin_max_reward: Some(0) };
         let (mut l, mut r) = ([0.0; 8], [0.0; 8]);
         let mut joints = [0.0; 14];
-        let (scene, layout, mocap) = (&mut self.scene, &self.layout, self.mocap);
+        let (scene, layout, stages, mocap) = (&mut self.scene, &self.layout, &self.stages, self.mocap);
+        let mut twin_max = 0;
         demo.pauses =
             play(left.duration(), &AlohaExpert::sites(self.variant), seed, pauses, |t, paused, rng| {
-                // Record the observed joints with the grippers as currently commanded (ACT
-                // record_sim_episodes.py), then advance the twin by one control step.
-                layout.joint_positions(scene, &mut joints);
-                let ctrl = scene.data().ctrl();
-                joints[6] = gripper_normalize(ctrl[0]);
-                joints[13] = gripper_normalize(ctrl[2]);
-                demo.actions.push(joints.to_vec());
-                demo.paused.push(paused);
-
                 left.at(t, &mut l);
                 right.at(t, &mut r);
                 if paused {
@@ -310,8 +309,21 @@ impl Expert for AlohaExpert {
                     data.ctrl_mut()[2 * arm] = finger;
                     data.ctrl_mut()[2 * arm + 1] = -finger;
                 }
-                scene.step_checked(10).map_err(|err| Error::ExpertUnstable { seed, message: err.to_string() })
+                scene
+                    .step_checked(10)
+                    .map_err(|err| Error::ExpertUnstable { seed, message: err.to_string() })?;
+                // The action of this step is where the twin's joints went, with the grippers
+                // as commanded. (ACT records the joints before the step, which makes the
+                // replay trail the twin by one control step and loses grasps.)
+                layout.joint_positions(scene, &mut joints);
+                joints[6] = l[7];
+                joints[13] = r[7];
+                demo.actions.push(joints.to_vec());
+                demo.paused.push(paused);
+                twin_max = twin_max.max(stages.stage(scene));
+                Ok(())
             })?;
+        demo.twin_max_reward = Some(twin_max);
         Ok(demo)
     }
 }

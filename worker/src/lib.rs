@@ -9,6 +9,7 @@ pub mod demos;
 pub mod expert;
 pub mod native;
 pub mod record;
+pub mod render;
 pub mod sim;
 pub mod task;
 pub mod tasks;

@@ -5,6 +5,7 @@
 //! | --- | --- | --- |
 //! | `/joint_states` | `foxglove.JointStates` | joint names and positions (plots out of the box) |
 //! | `/step` | `flywheel.Step` | observation, action, predicted action, reward stage, idle / perturbed / paused flags |
+//! | `/camera` | `foxglove.CompressedImage` | PNG frames, only in rendered episodes |
 //!
 //! The episode's [`EpisodeMeta`] is a metadata record named `flywheel.episode`, one
 //! JSON value per field. Message times are simulated time from the episode start, so
@@ -15,11 +16,15 @@ use std::collections::BTreeMap;
 use std::io::{Seek, Write};
 use std::path::{Path, PathBuf};
 
+use base64::Engine;
+use base64::engine::general_purpose::STANDARD as BASE64;
+use flywheel_core::episode::Frame;
 use flywheel_core::episode::{Episode, EpisodeMeta, Step};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 pub const JOINT_STATES_TOPIC: &str = "/joint_states";
 pub const STEP_TOPIC: &str = "/step";
+pub const CAMERA_TOPIC: &str = "/camera";
 pub const METADATA_NAME: &str = "flywheel.episode";
 
 /// What can go wrong reading or writing an episode file; every variant names the file.
@@ -39,10 +44,27 @@ const JOINT_STATES_SCHEMA: &str = r#"{"title":"foxglove.JointStates","type":"obj
 
 const STEP_SCHEMA: &str = r#"{"title":"flywheel.Step","type":"object","properties":{"step":{"type":"integer"},"observation":{"type":"array","items":{"type":"number"}},"action":{"type":"array","items":{"type":"number"}},"predicted_action":{"type":["array","null"],"items":{"type":"number"}},"joints":{"type":"array","items":{"type":"number"}},"reward_stage":{"type":"integer"},"idle":{"type":"boolean"},"perturbed":{"type":"boolean"},"paused":{"type":"boolean"}}}"#;
 
-#[derive(Serialize)]
+const COMPRESSED_IMAGE_SCHEMA: &str = r#"{"title":"foxglove.CompressedImage","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer","minimum":0},"nsec":{"type":"integer","minimum":0,"maximum":999999999}}},"frame_id":{"type":"string"},"data":{"type":"string","contentEncoding":"base64"},"format":{"type":"string"}}}"#;
+
+#[derive(Serialize, Deserialize)]
 struct Timestamp {
     sec: u64,
     nsec: u32,
+}
+
+impl Timestamp {
+    fn from_ns(ns: u64) -> Timestamp {
+        Timestamp { sec: ns / 1_000_000_000, nsec: (ns % 1_000_000_000) as u32 }
+    }
+}
+
+/// `foxglove.CompressedImage` in its JSON form: bytes as base64.
+#[derive(Serialize, Deserialize)]
+struct CompressedImage {
+    timestamp: Timestamp,
+    frame_id: String,
+    data: String,
+    format: String,
 }
 
 #[derive(Serialize)]
@@ -92,7 +114,7 @@ pub fn write_to<W: Write + Seek>(w: W, path: &Path, episode: &Episode) -> Result
     for (sequence, step) in (0u32..).zip(&episode.steps) {
         let time = u64::from(step.step) * period_ns;
         let message = JointStates {
-            timestamp: Timestamp { sec: time / 1_000_000_000, nsec: (time % 1_000_000_000) as u32 },
+            timestamp: Timestamp::from_ns(time),
             joints: episode
                 .meta
                 .joint_names
@@ -113,6 +135,31 @@ pub fn write_to<W: Write + Seek>(w: W, path: &Path, episode: &Episode) -> Result
         serde_json::to_writer(&mut buf, step).map_err(|e| json_err("step", e))?;
         writer.write_to_known_channel(&header(steps), &buf).map_err(mcap_err)?;
         buf.clear();
+    }
+
+    if !episode.frames.is_empty() {
+        let schema =
+            writer.add_schema("foxglove.CompressedImage", "jsonschema", COMPRESSED_IMAGE_SCHEMA.as_bytes());
+        let camera = writer.add_channel(schema.map_err(mcap_err)?, CAMERA_TOPIC, "json", &no_metadata);
+        let camera = camera.map_err(mcap_err)?;
+        for (sequence, frame) in (0u32..).zip(&episode.frames) {
+            let time = u64::from(frame.step) * period_ns;
+            let message = CompressedImage {
+                timestamp: Timestamp::from_ns(time),
+                frame_id: frame.camera.clone(),
+                data: BASE64.encode(&frame.data),
+                format: frame.format.clone(),
+            };
+            serde_json::to_writer(&mut buf, &message).map_err(|e| json_err("camera frame", e))?;
+            let header = mcap::records::MessageHeader {
+                channel_id: camera,
+                sequence,
+                log_time: time,
+                publish_time: time,
+            };
+            writer.write_to_known_channel(&header, &buf).map_err(mcap_err)?;
+            buf.clear();
+        }
     }
 
     let metadata = meta_to_map(&episode.meta).map_err(|e| json_err("metadata", e))?;
@@ -165,6 +212,8 @@ pub fn read_from(bytes: &[u8], path: &Path) -> Result<Episode, RecordError> {
     let meta = meta.ok_or_else(|| malformed(format!("no {METADATA_NAME} metadata record")))?;
 
     let mut steps: Vec<Step> = Vec::with_capacity(meta.steps as usize);
+    let mut frames = Vec::new();
+    let period_ns = (1e9 / meta.control_hz).round() as u64;
     for message in mcap::MessageStream::new(bytes).map_err(mcap_err)? {
         let message = message.map_err(mcap_err)?;
         if message.channel.topic == STEP_TOPIC {
@@ -175,6 +224,18 @@ pub fn read_from(bytes: &[u8], path: &Path) -> Result<Episode, RecordError> {
                 source,
             })?;
             steps.push(step);
+        } else if message.channel.topic == CAMERA_TOPIC {
+            let image: CompressedImage =
+                serde_json::from_slice(&message.data).map_err(|source| RecordError::Json {
+                    path: path.to_path_buf(),
+                    what: format!("camera message {}", message.sequence),
+                    source,
+                })?;
+            let data = BASE64
+                .decode(image.data.as_bytes())
+                .map_err(|err| malformed(format!("camera message {}: {err}", message.sequence)))?;
+            let step = (message.log_time / period_ns.max(1)) as u32;
+            frames.push(Frame { step, camera: image.frame_id, format: image.format, data });
         }
     }
     if steps.len() != meta.steps as usize {
@@ -183,5 +244,5 @@ pub fn read_from(bytes: &[u8], path: &Path) -> Result<Episode, RecordError> {
     if let Some((i, s)) = steps.iter().enumerate().find(|(i, s)| s.step as usize != *i) {
         return Err(malformed(format!("step message {i} is numbered {}", s.step)));
     }
-    Ok(Episode { meta, steps })
+    Ok(Episode { meta, steps, frames })
 }

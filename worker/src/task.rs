@@ -32,6 +32,8 @@ pub struct TaskSpec {
     pub max_steps: usize,
     /// The reward stage that means success.
     pub max_reward: u8,
+    /// The scene camera that `--render` records by default.
+    pub camera: &'static str,
 }
 
 /// A task instance owns its simulation; one per simulation slot (it is `Send`).

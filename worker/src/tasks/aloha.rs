@@ -165,12 +165,11 @@ impl Layout {
     }
 }
 
-#[derive(Debug)]
-pub struct Aloha {
+/// The contact-based reward stages of an ALOHA task, for either of its scenes (the
+/// geom names are the same in the joint-position scene and its mocap twin).
+#[derive(Debug, Clone)]
+pub struct Stages {
     variant: Variant,
-    scene: Scene,
-    spec: TaskSpec,
-    layout: Layout,
     /// Left and right gripper finger geoms (ACT: `10_left_gripper_finger` of the left
     /// arm, `10_right_gripper_finger` of the right arm).
     left_finger: usize,
@@ -180,17 +179,93 @@ pub struct Aloha {
     objects: Vec<usize>,
 }
 
+impl Stages {
+    pub fn new(scene: &Scene, variant: Variant) -> Result<Stages> {
+        let object_names: &[&str] = match variant {
+            Variant::TransferCube => &["red_box"],
+            Variant::Insertion => &["red_peg", "pin", "socket-1", "socket-2", "socket-3", "socket-4"],
+        };
+        Ok(Stages {
+            variant,
+            left_finger: scene.geom_id("vx300s_left/10_left_gripper_finger")?,
+            right_finger: scene.geom_id("vx300s_right/10_right_gripper_finger")?,
+            table: scene.geom_id("table")?,
+            objects: object_names.iter().map(|g| scene.geom_id(g)).collect::<Result<_>>()?,
+        })
+    }
+
+    /// The reward stage of the scene's current contacts.
+    pub fn stage(&self, scene: &Scene) -> u8 {
+        let pairs = || scene.contact_pairs();
+        let fingers_and_table = [self.left_finger, self.right_finger, self.table];
+        match self.variant {
+            Variant::TransferCube => {
+                let t = touching(pairs(), self.objects[0], &fingers_and_table);
+                let (left, right, table) = (t[0], t[1], t[2]);
+                let mut stage = 0;
+                if right {
+                    stage = 1;
+                }
+                if right && !table {
+                    stage = 2;
+                }
+                if left {
+                    stage = 3;
+                }
+                if left && !table {
+                    stage = 4;
+                }
+                stage
+            }
+            Variant::Insertion => {
+                let (peg, pin, sockets) = (self.objects[0], self.objects[1], &self.objects[2..]);
+                let mut others = vec![self.right_finger, self.table, pin];
+                others.extend_from_slice(sockets);
+                let p = touching(pairs(), peg, &others);
+                let (right, peg_table, pin_touched) = (p[0], p[1], p[2]);
+                let peg_socket = p[3..].iter().any(|&t| t);
+                let mut left = false;
+                let mut socket_table = false;
+                for &socket in sockets {
+                    let s = touching(pairs(), socket, &[self.left_finger, self.table]);
+                    left |= s[0];
+                    socket_table |= s[1];
+                }
+                let mut stage = 0;
+                if left && right {
+                    stage = 1;
+                }
+                if left && right && !peg_table && !socket_table {
+                    stage = 2;
+                }
+                if peg_socket && !peg_table && !socket_table {
+                    stage = 3;
+                }
+                if pin_touched {
+                    stage = 4;
+                }
+                stage
+            }
+        }
+    }
+}
+
+#[derive(Debug)]
+pub struct Aloha {
+    variant: Variant,
+    scene: Scene,
+    spec: TaskSpec,
+    layout: Layout,
+    stages: Stages,
+}
+
 impl Aloha {
     pub fn new(name: &str, assets: &AssetsDir) -> Result<Aloha> {
         let variant =
             Variant::from_name(name).ok_or_else(|| crate::Error::UnknownTask { name: name.to_owned() })?;
         let scene = Scene::from_file(&assets.scene(variant.scene_file())?)?;
         let layout = Layout::new(&scene, variant)?;
-        let object_names: &[&str] = match variant {
-            Variant::TransferCube => &["red_box"],
-            Variant::Insertion => &["red_peg", "pin", "socket-1", "socket-2", "socket-3", "socket-4"],
-        };
-        let objects = object_names.iter().map(|g| scene.geom_id(g)).collect::<Result<_>>()?;
+        let stages = Stages::new(&scene, variant)?;
 
         let mut joint_names = Vec::with_capacity(14);
         let mut action_low = Vec::with_capacity(14);
@@ -224,17 +299,9 @@ impl Aloha {
             substeps: 10,
             max_steps: 400,
             max_reward: 4,
+            camera: "top",
         };
-        Ok(Aloha {
-            variant,
-            left_finger: scene.geom_id("vx300s_left/10_left_gripper_finger")?,
-            right_finger: scene.geom_id("vx300s_right/10_right_gripper_finger")?,
-            table: scene.geom_id("table")?,
-            scene,
-            spec,
-            layout,
-            objects,
-        })
+        Ok(Aloha { variant, scene, spec, layout, stages })
     }
 
     pub fn variant(&self) -> Variant {
@@ -315,57 +382,7 @@ impl Task for Aloha {
     }
 
     fn reward_stage(&self) -> u8 {
-        let pairs = || self.scene.contact_pairs();
-        let fingers_and_table = [self.left_finger, self.right_finger, self.table];
-        match self.variant {
-            Variant::TransferCube => {
-                let t = touching(pairs(), self.objects[0], &fingers_and_table);
-                let (left, right, table) = (t[0], t[1], t[2]);
-                let mut stage = 0;
-                if right {
-                    stage = 1;
-                }
-                if right && !table {
-                    stage = 2;
-                }
-                if left {
-                    stage = 3;
-                }
-                if left && !table {
-                    stage = 4;
-                }
-                stage
-            }
-            Variant::Insertion => {
-                let (peg, pin, sockets) = (self.objects[0], self.objects[1], &self.objects[2..]);
-                let mut others = vec![self.right_finger, self.table, pin];
-                others.extend_from_slice(sockets);
-                let p = touching(pairs(), peg, &others);
-                let (right, peg_table, pin_touched) = (p[0], p[1], p[2]);
-                let peg_socket = p[3..].iter().any(|&t| t);
-                let mut left = false;
-                let mut socket_table = false;
-                for &socket in sockets {
-                    let s = touching(pairs(), socket, &[self.left_finger, self.table]);
-                    left |= s[0];
-                    socket_table |= s[1];
-                }
-                let mut stage = 0;
-                if left && right {
-                    stage = 1;
-                }
-                if left && right && !peg_table && !socket_table {
-                    stage = 2;
-                }
-                if peg_socket && !peg_table && !socket_table {
-                    stage = 3;
-                }
-                if pin_touched {
-                    stage = 4;
-                }
-                stage
-            }
-        }
+        self.stages.stage(&self.scene)
     }
 
     fn object_state(&self) -> Vec<f64> {

@@ -95,6 +95,7 @@ impl PegSlot {
             substeps: 10,
             max_steps: 400,
             max_reward: 4,
+            camera: "overview",
         };
         Ok(PegSlot { scene, spec, qpos, qvel, peg_geom, contact_geoms })
     }
