@@ -313,8 +313,9 @@ impl Expert for AlohaExpert {
                     .step_checked(10)
                     .map_err(|err| Error::ExpertUnstable { seed, message: err.to_string() })?;
                 // The action of this step is where the twin's joints went, with the grippers
-                // as commanded. (ACT records the joints before the step, which makes the
-                // replay trail the twin by one control step and loses grasps.)
+                // as commanded. ACT records the joints before the step, so its replay trails
+                // the twin by one control step; on 200 seeds of each task both choices kept
+                // the same episodes, this one has no lag to explain.
                 layout.joint_positions(scene, &mut joints);
                 joints[6] = l[7];
                 joints[13] = r[7];
