@@ -8,6 +8,8 @@ use clap::{Parser, Subcommand};
 mod bench;
 mod demos;
 mod doctor;
+mod rollout;
+mod train;
 
 /// Runs robot-learning experiments at scale: rollouts, idle detection, PIP and
 /// iterative self-improvement.
@@ -32,6 +34,10 @@ enum Command {
     Doctor(doctor::Args),
     /// Records scripted demonstrations, with human-like pauses, as MCAP files.
     Demos(demos::Args),
+    /// Trains a policy by behaviour cloning on recorded episodes.
+    Train(train::Args),
+    /// Rolls a policy out on a task on all cores, without a coordinator.
+    Rollout(rollout::Args),
     /// Measures speed against a baseline taken in the same run.
     Bench(bench::Args),
 }
@@ -41,6 +47,8 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Doctor(args) => doctor::run(&args, &cli.data_dir, cli.assets.as_deref()),
         Command::Demos(args) => demos::run(&args, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS),
+        Command::Train(args) => train::run(&args, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS),
+        Command::Rollout(args) => rollout::run(&args, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS),
         Command::Bench(args) => bench::run(&args, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS),
     };
     match result {

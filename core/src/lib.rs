@@ -5,7 +5,10 @@
 //! validation live here (or will, as their issues land) so that each is unit-tested
 //! against hand-computed cases without a runtime.
 
+pub mod chunking;
+pub mod dataset;
 pub mod episode;
+pub mod laplace;
 pub mod rng;
 pub mod script;
 pub mod versions;

@@ -2,8 +2,6 @@
 //! every core (one simulation per thread).
 
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 use flywheel_core::episode::{EndReason, Episode, EpisodeMeta, Step};
 use flywheel_core::rng::derive_seed;
@@ -11,6 +9,7 @@ use flywheel_core::script::PauseConfig;
 
 use crate::expert::{Demo, Expert, expert_for, reset_seed};
 use crate::native::AssetsDir;
+use crate::pool::run_indexed;
 use crate::record::{RecordError, write_episode};
 use crate::render::{Camera, RenderConfig};
 use crate::task::{Task, make_task};
@@ -142,40 +141,16 @@ pub struct DemoJob<'a> {
 /// Files depend only on the seeds, not on the thread count or scheduling.
 pub fn generate(job: &DemoJob<'_>, progress: &(dyn Fn(usize) + Sync)) -> Result<DemoSummary> {
     std::fs::create_dir_all(job.out).map_err(|source| Error::Io { path: job.out.to_path_buf(), source })?;
-    let next = AtomicUsize::new(0);
-    let results: Mutex<Vec<(usize, Result<EpisodeOutcome>)>> = Mutex::new(Vec::with_capacity(job.episodes));
-    let threads = job.threads.clamp(1, job.episodes.max(1));
-    std::thread::scope(|scope| {
-        for _ in 0..threads {
-            scope.spawn(|| {
-                let mut worker = match make_task(job.task, job.assets).and_then(|task| {
-                    let camera = match job.render {
-                        Some(config) => Some(Camera::new(task.scene(), task.spec().camera, config)?),
-                        None => None,
-                    };
-                    Ok(Worker { expert: expert_for(task.as_ref(), job.assets)?, task, camera })
-                }) {
-                    Ok(pair) => pair,
-                    Err(err) => {
-                        results.lock().unwrap().push((usize::MAX, Err(err)));
-                        return;
-                    }
-                };
-                loop {
-                    let i = next.fetch_add(1, Ordering::Relaxed);
-                    if i >= job.episodes {
-                        break;
-                    }
-                    let outcome = run_one(job, i, &mut worker);
-                    let mut results = results.lock().unwrap();
-                    results.push((i, outcome));
-                    progress(results.len());
-                }
-            });
-        }
-    });
-    let mut results = results.into_inner().unwrap();
-    results.sort_by_key(|(i, _)| *i);
+    let init = || -> Result<Worker> {
+        let task = make_task(job.task, job.assets)?;
+        let camera = match job.render {
+            Some(config) => Some(Camera::new(task.scene(), task.spec().camera, config)?),
+            None => None,
+        };
+        Ok(Worker { expert: expert_for(task.as_ref(), job.assets)?, task, camera })
+    };
+    let outcomes =
+        run_indexed(job.episodes, job.threads, &init, &|worker, i| run_one(job, i, worker), progress)?;
     let mut summary = DemoSummary {
         kept: 0,
         discarded: 0,
@@ -185,8 +160,8 @@ pub fn generate(job: &DemoJob<'_>, progress: &(dyn Fn(usize) + Sync)) -> Result<
         failures: Vec::new(),
     };
     let (mut total_steps, mut paused_steps) = (0usize, 0usize);
-    for (i, outcome) in results {
-        match outcome? {
+    for (i, outcome) in outcomes.into_iter().enumerate() {
+        match outcome {
             EpisodeOutcome::Kept { path, steps, paused } => {
                 summary.kept += 1;
                 summary.files.push(path);

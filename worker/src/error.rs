@@ -23,6 +23,12 @@ pub enum Error {
     Io { path: PathBuf, source: std::io::Error },
     #[error("rendering: {0} (offscreen rendering needs EGL: Debian's libegl1 and libegl-mesa0)")]
     Render(String),
+    #[error("{path}: {message}")]
+    Policy { path: PathBuf, message: String },
+    #[error("{path}: the policy is {policy} but the task is {task}")]
+    PolicyMismatch { path: PathBuf, policy: String, task: String },
+    #[error("training: {0}")]
+    Training(String),
     #[error("libtorch: {0}")]
     Libtorch(String),
 }

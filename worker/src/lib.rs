@@ -8,8 +8,11 @@
 pub mod demos;
 pub mod expert;
 pub mod native;
+pub mod policy;
+pub mod pool;
 pub mod record;
 pub mod render;
+pub mod rollout;
 pub mod sim;
 pub mod task;
 pub mod tasks;

@@ -1,0 +1,174 @@
+//! Behaviour-cloning samples from episodes: observations paired with the chunk of
+//! actions that followed, padded at the episode end and masked, plus the
+//! normalisation statistics that travel with a policy.
+
+use serde::{Deserialize, Serialize};
+
+/// One episode's rows: `obs[t]` was seen, `actions[t]` executed.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Trajectory {
+    pub obs: Vec<Vec<f64>>,
+    pub actions: Vec<Vec<f64>>,
+}
+
+/// Keeps the steps whose action moved by at least `eps` (l2) from the previous kept
+/// action: the pause-filtered baseline (the paper filters consecutive actions closer
+/// than 0.0015). The first step is always kept.
+pub fn filter_small_actions(trajectory: &Trajectory, eps: f64) -> Trajectory {
+    let mut out = Trajectory { obs: Vec::new(), actions: Vec::new() };
+    for (o, a) in trajectory.obs.iter().zip(&trajectory.actions) {
+        let keep = out.actions.last().is_none_or(|prev: &Vec<f64>| l2(prev, a) >= eps);
+        if keep {
+            out.obs.push(o.clone());
+            out.actions.push(a.clone());
+        }
+    }
+    out
+}
+
+pub fn l2(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f64>().sqrt()
+}
+
+/// Flat, row-major training arrays.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Samples {
+    pub n: usize,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub chunk: usize,
+    /// `n * obs_dim`.
+    pub obs: Vec<f32>,
+    /// `n * chunk * act_dim`: the actions at t, t+1, ..., padded with the last action.
+    pub actions: Vec<f32>,
+    /// `n * chunk`: 1 where the action is real, 0 where it is padding.
+    pub mask: Vec<f32>,
+}
+
+/// One sample per step of every trajectory.
+pub fn chunk_samples(trajectories: &[Trajectory], chunk: usize) -> Samples {
+    let obs_dim = trajectories.iter().find_map(|t| t.obs.first()).map_or(0, Vec::len);
+    let act_dim = trajectories.iter().find_map(|t| t.actions.first()).map_or(0, Vec::len);
+    let mut s = Samples { obs_dim, act_dim, chunk, ..Samples::default() };
+    for trajectory in trajectories {
+        let len = trajectory.actions.len();
+        for t in 0..len {
+            s.obs.extend(trajectory.obs[t].iter().map(|&x| x as f32));
+            for i in 0..chunk {
+                let real = t + i < len;
+                let a = &trajectory.actions[(t + i).min(len - 1)];
+                s.actions.extend(a.iter().map(|&x| x as f32));
+                s.mask.push(if real { 1.0 } else { 0.0 });
+            }
+            s.n += 1;
+        }
+    }
+    s
+}
+
+/// Per-dimension mean and standard deviation (floored so constant features stay
+/// finite), for normalising observations and actions.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Normalizer {
+    pub mean: Vec<f64>,
+    pub std: Vec<f64>,
+}
+
+/// Standard deviations below this are treated as this.
+pub const STD_FLOOR: f64 = 1e-2;
+
+impl Normalizer {
+    /// Fits to `rows` (each of the same length); an empty input gives an empty normalizer.
+    pub fn fit<'a>(rows: impl IntoIterator<Item = &'a [f64]>) -> Normalizer {
+        let mut n = 0usize;
+        let mut sum: Vec<f64> = Vec::new();
+        let mut sum_sq: Vec<f64> = Vec::new();
+        for row in rows {
+            if sum.is_empty() {
+                sum = vec![0.0; row.len()];
+                sum_sq = vec![0.0; row.len()];
+            }
+            for ((s, q), &x) in sum.iter_mut().zip(&mut sum_sq).zip(row) {
+                *s += x;
+                *q += x * x;
+            }
+            n += 1;
+        }
+        let n = n.max(1) as f64;
+        let mean: Vec<f64> = sum.iter().map(|s| s / n).collect();
+        let std =
+            sum_sq.iter().zip(&mean).map(|(q, m)| (q / n - m * m).max(0.0).sqrt().max(STD_FLOOR)).collect();
+        Normalizer { mean, std }
+    }
+
+    pub fn normalize(&self, x: &[f64], out: &mut [f32]) {
+        for ((o, &v), (m, s)) in out.iter_mut().zip(x).zip(self.mean.iter().zip(&self.std)) {
+            *o = ((v - m) / s) as f32;
+        }
+    }
+
+    pub fn denormalize(&self, x: &[f32], out: &mut [f64]) {
+        for ((o, &v), (m, s)) in out.iter_mut().zip(x).zip(self.mean.iter().zip(&self.std)) {
+            *o = f64::from(v) * s + m;
+        }
+    }
+
+    pub fn dim(&self) -> usize {
+        self.mean.len()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn traj(actions: &[f64]) -> Trajectory {
+        Trajectory {
+            obs: actions.iter().map(|&a| vec![a * 10.0]).collect(),
+            actions: actions.iter().map(|&a| vec![a]).collect(),
+        }
+    }
+
+    #[test]
+    fn chunks_are_padded_with_the_last_action_and_masked() {
+        let s = chunk_samples(&[traj(&[1.0, 2.0, 3.0])], 2);
+        assert_eq!((s.n, s.obs_dim, s.act_dim, s.chunk), (3, 1, 1, 2));
+        assert_eq!(s.obs, [10.0, 20.0, 30.0]);
+        assert_eq!(s.actions, [1.0, 2.0, 2.0, 3.0, 3.0, 3.0]);
+        assert_eq!(s.mask, [1.0, 1.0, 1.0, 1.0, 1.0, 0.0]);
+    }
+
+    #[test]
+    fn samples_from_several_trajectories_do_not_mix() {
+        let s = chunk_samples(&[traj(&[1.0]), traj(&[5.0, 6.0])], 3);
+        assert_eq!(s.n, 3);
+        assert_eq!(s.actions, [1.0, 1.0, 1.0, 5.0, 6.0, 6.0, 6.0, 6.0, 6.0]);
+        assert_eq!(s.mask, [1.0, 0.0, 0.0, 1.0, 1.0, 0.0, 1.0, 0.0, 0.0]);
+    }
+
+    /// Steps whose action is within eps of the last kept action are dropped; a long
+    /// crawl of small steps is kept once it has moved eps in total.
+    #[test]
+    fn small_actions_are_filtered_against_the_last_kept_one() {
+        let t = traj(&[0.0, 0.0005, 0.001, 0.0016, 0.01, 0.0101]);
+        let kept = filter_small_actions(&t, 0.0015);
+        let actions: Vec<f64> = kept.actions.iter().map(|a| a[0]).collect();
+        assert_eq!(actions, [0.0, 0.0016, 0.01]);
+        assert_eq!(kept.obs.len(), 3);
+        assert_eq!(filter_small_actions(&t, 0.0).actions.len(), 6);
+    }
+
+    #[test]
+    fn normalizer_by_hand() {
+        let rows = [vec![1.0, 5.0], vec![3.0, 5.0]];
+        let n = Normalizer::fit(rows.iter().map(Vec::as_slice));
+        assert_eq!(n.mean, [2.0, 5.0]);
+        assert_eq!(n.std, [1.0, STD_FLOOR]);
+        let mut out = [0.0f32; 2];
+        n.normalize(&[3.0, 5.0], &mut out);
+        assert_eq!(out, [1.0, 0.0]);
+        let mut back = [0.0; 2];
+        n.denormalize(&out, &mut back);
+        assert_eq!(back, [3.0, 5.0]);
+    }
+}

@@ -1,0 +1,197 @@
+//! Policy artifacts on disk, their content hash, and the runtime that queries them.
+
+use std::path::{Path, PathBuf};
+
+use flywheel_core::dataset::Normalizer;
+use flywheel_core::rng::Rng;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use tch::{CModule, Device, Kind, Tensor};
+
+use crate::task::TaskSpec;
+use crate::{Error, Result};
+
+pub const MODULE_FILE: &str = "policy.pt";
+pub const META_FILE: &str = "policy.json";
+pub const WEIGHTS_FILE: &str = "weights.safetensors";
+
+/// Where a policy's trainable weights live.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum Source {
+    /// Built by flywheel: an [`super::Mlp`] with these hidden widths, weights in
+    /// `weights.safetensors`.
+    Mlp { hidden: Vec<usize> },
+    /// A module scripted in Python (`torch.jit.script`): it holds its own parameters.
+    Scripted,
+}
+
+/// `policy.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicyMeta {
+    pub task: String,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub chunk: usize,
+    pub obs_norm: Normalizer,
+    pub act_norm: Normalizer,
+    pub source: Source,
+    /// Id of the policy this one was fine-tuned from.
+    pub parent: Option<String>,
+    /// The training recipe and its parameters, as JSON.
+    pub recipe: serde_json::Value,
+    /// The episodes it was trained on (file names).
+    pub data: Vec<String>,
+}
+
+/// One query's result, in action units: `chunk * act_dim` values each, row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Prediction {
+    pub loc: Vec<f64>,
+    pub scale: Vec<f64>,
+}
+
+impl Prediction {
+    /// Draws a chunk from the Laplace distribution (inverse CDF with `rng`).
+    pub fn sample(&self, rng: &mut Rng) -> Vec<f64> {
+        self.loc
+            .iter()
+            .zip(&self.scale)
+            .map(|(&mu, &b)| {
+                let u = rng.next_f64() - 0.5;
+                mu - b * u.signum() * (1.0 - 2.0 * u.abs()).ln()
+            })
+            .collect()
+    }
+}
+
+/// A loaded policy, ready for queries.
+#[derive(Debug)]
+pub struct Policy {
+    pub meta: PolicyMeta,
+    module: CModule,
+    id: String,
+    dir: PathBuf,
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
+    move |source| Error::Io { path: path.to_path_buf(), source }
+}
+
+fn policy_err(path: &Path, message: impl std::fmt::Display) -> Error {
+    Error::Policy { path: path.to_path_buf(), message: message.to_string() }
+}
+
+impl Policy {
+    /// Loads the artifact in `dir` and checks its module against its metadata.
+    pub fn load(dir: &Path) -> Result<Policy> {
+        let meta_path = dir.join(META_FILE);
+        let meta_text = std::fs::read_to_string(&meta_path).map_err(io_err(&meta_path))?;
+        let meta: PolicyMeta = serde_json::from_str(&meta_text).map_err(|e| policy_err(&meta_path, e))?;
+        if meta.obs_norm.dim() != meta.obs_dim || meta.act_norm.dim() != meta.act_dim {
+            return Err(policy_err(
+                &meta_path,
+                format!(
+                    "normalisers have {} and {} dimensions, expected obs_dim {} and act_dim {}",
+                    meta.obs_norm.dim(),
+                    meta.act_norm.dim(),
+                    meta.obs_dim,
+                    meta.act_dim
+                ),
+            ));
+        }
+        let module_path = dir.join(MODULE_FILE);
+        let mut module = CModule::load(&module_path).map_err(|e| policy_err(&module_path, e))?;
+        module.set_eval();
+        let id = artifact_id(dir)?;
+        let policy = Policy { meta, module, id, dir: dir.to_path_buf() };
+        let out =
+            policy.forward(&Tensor::zeros([1, policy.meta.obs_dim as i64], (Kind::Float, Device::Cpu)))?;
+        let want = [1, 2, policy.meta.chunk as i64, policy.meta.act_dim as i64];
+        if out.size() != want {
+            return Err(policy_err(
+                &module_path,
+                format!("forward gives shape {:?}, the contract (policy.json) says {want:?}", out.size()),
+            ));
+        }
+        Ok(policy)
+    }
+
+    /// The artifact's content hash (hex SHA-256).
+    pub fn id(&self) -> &str {
+        &self.id
+    }
+
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// Refuses a task whose observation or action size differs from the policy's.
+    pub fn check_task(&self, spec: &TaskSpec) -> Result<()> {
+        let (m, s) = (&self.meta, spec);
+        if m.task != s.name || m.obs_dim != s.obs_dim || m.act_dim != s.act_dim {
+            return Err(Error::PolicyMismatch {
+                path: self.dir.clone(),
+                policy: format!("{} obs [{}] -> action [{}]", m.task, m.obs_dim, m.act_dim),
+                task: format!("{} obs [{}] -> action [{}]", s.name, s.obs_dim, s.act_dim),
+            });
+        }
+        Ok(())
+    }
+
+    fn forward(&self, obs: &Tensor) -> Result<Tensor> {
+        tch::no_grad(|| self.module.forward_ts(&[obs]))
+            .map_err(|e| policy_err(&self.dir.join(MODULE_FILE), e))
+    }
+
+    /// Queries the policy for one observation (raw units in, action units out).
+    pub fn predict(&self, obs: &[f64]) -> Result<Prediction> {
+        let mut normalized = vec![0f32; self.meta.obs_dim];
+        self.meta.obs_norm.normalize(obs, &mut normalized);
+        let input = Tensor::from_slice(&normalized).view([1, self.meta.obs_dim as i64]);
+        let out = self.forward(&input)?;
+        let flat: Vec<f32> = Vec::try_from(out.flatten(0, -1)).map_err(|e| policy_err(&self.dir, e))?;
+        let n = self.meta.chunk * self.meta.act_dim;
+        let (loc_n, log_scale) = flat.split_at(n);
+        let mut loc = vec![0.0; n];
+        let d = self.meta.act_dim;
+        for (row, out) in loc_n.chunks(d).zip(loc.chunks_mut(d)) {
+            self.meta.act_norm.denormalize(row, out);
+        }
+        let scale = log_scale
+            .iter()
+            .enumerate()
+            .map(|(i, &ls)| f64::from(ls).exp() * self.meta.act_norm.std[i % d])
+            .collect();
+        Ok(Prediction { loc, scale })
+    }
+}
+
+/// The files that make up the artifact in `dir`, in hashing order.
+fn artifact_files(dir: &Path) -> Vec<PathBuf> {
+    let mut files = vec![dir.join(META_FILE), dir.join(MODULE_FILE)];
+    let weights = dir.join(WEIGHTS_FILE);
+    if weights.is_file() {
+        files.push(weights);
+    }
+    files
+}
+
+/// The content hash of the artifact in `dir`.
+pub fn artifact_id(dir: &Path) -> Result<String> {
+    let mut hasher = Sha256::new();
+    for file in artifact_files(dir) {
+        let bytes = std::fs::read(&file).map_err(io_err(&file))?;
+        hasher.update((bytes.len() as u64).to_le_bytes());
+        hasher.update(&bytes);
+    }
+    Ok(hasher.finalize().iter().map(|b| format!("{b:02x}")).collect())
+}
+
+/// Writes `policy.json` for an artifact whose module (and weights) are already in `dir`.
+pub fn write_meta(dir: &Path, meta: &PolicyMeta) -> Result<()> {
+    let path = dir.join(META_FILE);
+    let text = serde_json::to_string_pretty(meta).map_err(|e| policy_err(&path, e))?;
+    std::fs::write(&path, text + "\n").map_err(io_err(&path))
+}

@@ -1,0 +1,26 @@
+//! Policies: TorchScript modules with a Laplace action-chunk head, stored as
+//! content-addressed artifacts, run one query at a time on a simulation thread.
+//!
+//! # The policy contract
+//!
+//! A policy artifact is a directory:
+//!
+//! | file | what |
+//! | --- | --- |
+//! | `policy.pt` | TorchScript module. `forward(obs: float32[B, obs_dim]) -> float32[B, 2, chunk, act_dim]`: input the normalised observation, output `[:, 0]` the Laplace location and `[:, 1]` the log scale of each action of the chunk, in normalised action units. |
+//! | `policy.json` | [`PolicyMeta`]: task, `obs_dim`, `act_dim`, `chunk`, the observation and action normalisers (mean, std per dimension), where the weights came from, parent policy, training recipe and data. |
+//! | `weights.safetensors` | for policies built by flywheel (`tch::nn`): the trainable weights, because a traced module stores its weights as constants. |
+//!
+//! Normalisation: `obs_n = (obs - obs_mean) / obs_std`; an action is
+//! `loc * act_std + act_mean`, its scale `exp(log_scale) * act_std`.
+//! [`Policy::load`] checks the output shape with a dummy query, and
+//! [`Policy::check_task`] refuses a task whose dimensions differ, naming both shapes.
+//! The artifact's id is the SHA-256 of `policy.json`, `policy.pt` and the weights
+//! (when present), in that order.
+
+mod artifact;
+mod model;
+pub mod train;
+
+pub use artifact::{Policy, PolicyMeta, Prediction, Source};
+pub use model::Mlp;
