@@ -5,5 +5,6 @@ mod cli;
 mod demos;
 mod libtorch;
 mod mujoco;
+mod policy;
 mod support;
 mod tasks;

@@ -3,14 +3,15 @@
 
 use std::path::{Path, PathBuf};
 
-use flywheel_core::episode::{EndReason, Episode, EpisodeMeta, Step};
+use flywheel_core::episode::{EndReason, Episode};
 use flywheel_core::rng::derive_seed;
 use flywheel_core::script::PauseConfig;
 
-use crate::expert::{Demo, Expert, expert_for, reset_seed};
+use crate::expert::{Demo, Expert, expert_for};
 use crate::native::AssetsDir;
 use crate::pool::run_indexed;
 use crate::record::{RecordError, write_episode};
+use crate::recorder::{Recorder, StepFlags};
 use crate::render::{Camera, RenderConfig};
 use crate::task::{Task, make_task};
 use crate::{Error, Result};
@@ -37,63 +38,21 @@ fn execute(
     pauses: &PauseConfig,
     mut camera: Option<&mut Camera>,
 ) -> Result<Episode> {
-    task.reset(reset_seed(seed));
-    let spec = task.spec().clone();
-    let mut joints = vec![0.0; spec.act_dim];
-    task.joint_positions(&mut joints);
-    let initial_joints = joints.clone();
-    let initial_objects = task.object_state();
-    let mut observation = vec![0.0; spec.obs_dim];
-    let mut steps = Vec::with_capacity(demo.actions.len());
-    let mut frames = Vec::new();
-    let mut max_reward = 0;
+    let mut recorder = Recorder::start(task, seed);
     let mut end = EndReason::ScriptEnded;
-    for (k, (action, &paused)) in demo.actions.iter().zip(&demo.paused).enumerate() {
-        task.observe(&mut observation);
-        task.joint_positions(&mut joints);
-        let reward_stage = match task.step(action) {
-            Ok(stage) => stage,
-            Err(unstable) => {
-                end = EndReason::Unstable(unstable.to_string());
-                break;
-            }
-        };
-        max_reward = max_reward.max(reward_stage);
-        steps.push(Step {
-            step: k as u32,
-            observation: observation.clone(),
-            action: action.clone(),
-            predicted_action: None,
-            joints: joints.clone(),
-            reward_stage,
-            idle: false,
-            perturbed: false,
-            paused,
-        });
-        if let Some(camera) = camera.as_deref_mut().filter(|c| c.due(k as u32)) {
-            frames.push(camera.capture(task.scene_mut(), k as u32)?);
+    for (action, &paused) in demo.actions.iter().zip(&demo.paused) {
+        recorder.observe(task);
+        let k = recorder.next_step();
+        if let Err(reason) = recorder.step(task, action, None, StepFlags { paused, ..StepFlags::default() }) {
+            end = reason;
+            break;
+        }
+        if let Some(camera) = camera.as_deref_mut().filter(|c| c.due(k)) {
+            recorder.push_frame(camera.capture(task.scene_mut(), k)?);
         }
     }
-    let success = max_reward >= spec.max_reward;
-    if success {
-        end = EndReason::Success;
-    }
-    let meta = EpisodeMeta {
-        task: spec.name.to_owned(),
-        seed,
-        initial_joints,
-        initial_objects,
-        policy: SCRIPTED_POLICY.to_owned(),
-        strategy: "demo".to_owned(),
-        params: serde_json::to_string(pauses).expect("pause configs serialise"),
-        joint_names: spec.joint_names.iter().map(|s| (*s).to_owned()).collect(),
-        control_hz: spec.control_hz,
-        success,
-        max_reward,
-        end,
-        steps: steps.len() as u32,
-    };
-    Ok(Episode { meta, steps, frames })
+    let params = serde_json::to_string(pauses).expect("pause configs serialise");
+    Ok(recorder.finish(SCRIPTED_POLICY, "demo", params, end))
 }
 
 /// What `generate` did.

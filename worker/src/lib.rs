@@ -11,6 +11,7 @@ pub mod native;
 pub mod policy;
 pub mod pool;
 pub mod record;
+pub mod recorder;
 pub mod render;
 pub mod rollout;
 pub mod sim;

@@ -41,7 +41,7 @@ pub struct PolicyMeta {
     pub parent: Option<String>,
     /// The training recipe and its parameters, as JSON.
     pub recipe: serde_json::Value,
-    /// The episodes it was trained on (file names).
+    /// The episodes it was trained on (file names; held-out ones are in the recipe).
     pub data: Vec<String>,
 }
 

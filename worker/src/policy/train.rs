@@ -130,6 +130,7 @@ pub fn train_bc(
         )));
     }
     let mut trajectories = Vec::with_capacity(episodes.len());
+    let mut names = Vec::with_capacity(episodes.len());
     let mut filtered_steps = 0;
     for (name, episode) in episodes {
         if episode.meta.task != spec.name {
@@ -168,6 +169,7 @@ pub fn train_bc(
         }
         if !trajectory.actions.is_empty() {
             trajectories.push(trajectory);
+            names.push(name.clone());
         }
     }
 
@@ -183,6 +185,8 @@ pub fn train_bc(
     let (val_idx, train_idx) = order.split_at(n_val);
     let pick = |idx: &[usize]| idx.iter().map(|&i| trajectories[i].clone()).collect::<Vec<_>>();
     let (train, val) = (pick(train_idx), pick(val_idx));
+    let train_names: Vec<String> = train_idx.iter().map(|&i| names[i].clone()).collect();
+    let val_names: Vec<String> = val_idx.iter().map(|&i| names[i].clone()).collect();
 
     let obs_norm = Normalizer::fit(train.iter().flat_map(|t| t.obs.iter().map(Vec::as_slice)));
     let act_norm = Normalizer::fit(train.iter().flat_map(|t| t.actions.iter().map(Vec::as_slice)));
@@ -246,8 +250,8 @@ pub fn train_bc(
         act_norm,
         source: Source::Mlp { hidden: config.hidden.clone() },
         parent: None,
-        recipe: serde_json::json!({ "bc": config }),
-        data: episodes.iter().map(|(name, _)| name.clone()).collect(),
+        recipe: serde_json::json!({ "bc": config, "validation": val_names }),
+        data: train_names,
     };
     artifact::write_meta(out, &meta)?;
     Ok(TrainReport {

@@ -1,7 +1,7 @@
 //! `peg-slot`, the built-in task: its MJCF is embedded in the binary.
 //!
 //! A gantry gripper picks a 2 cm square peg off the table and inserts it 3 cm deep
-//! into a slot with 1.5 mm clearance per side. Action and joint coordinates:
+//! into a slot with 4 mm clearance per side. Action and joint coordinates:
 //! `x, y, z` of the hand (metres) and `gripper` (0 closed, 1 open: 6 cm between the
 //! fingers). Reward stages, after the ALOHA insertion task: 1 both fingers touch the
 //! peg, 2 the peg is held off the table, 3 the held peg touches the slot, 4 the peg
@@ -25,7 +25,7 @@ pub const HOME: [f64; 4] = [0.0, 0.0, 0.15, 1.0];
 pub const PEG_HALF_WIDTH: f64 = 0.01;
 pub const PEG_HALF_HEIGHT: f64 = 0.03;
 /// Half width of the square hole and height of its walls.
-pub const HOLE_HALF_WIDTH: f64 = 0.0115;
+pub const HOLE_HALF_WIDTH: f64 = 0.014;
 pub const WALL_HEIGHT: f64 = 0.04;
 /// The peg counts as inserted when its bottom is this close to the table inside the hole.
 pub const INSERTED_BOTTOM: f64 = 0.012;

@@ -1,6 +1,6 @@
 <!-- peg-slot: flywheel's built-in task. A gantry gripper (x, y, z slides and two
      mirrored finger slides) picks a square peg off the table and inserts it into a
-     slot with 1.5 mm clearance per side. The insertion is the precision phase.
+     slot with 4 mm clearance per side. The insertion is the precision phase.
      Units: metres, kilograms, seconds. The hand frame's origin is the fingertips'
      lower edge, between the fingers. -->
 <mujoco model="peg-slot">
@@ -39,12 +39,12 @@
     </body>
 
     <!-- The slot is a mocap body: placed at reset, immovable by contacts. Hole half
-         width 0.0115 around a peg of half width 0.01; walls 4 cm tall. -->
+         width 0.014 around a peg of half width 0.01; walls 4 cm tall. -->
     <body name="slot" mocap="true" pos="0.1 0 0">
-      <geom name="slot_px" class="wall" pos="0.0215 0 0.02" size="0.01 0.0315 0.02"/>
-      <geom name="slot_nx" class="wall" pos="-0.0215 0 0.02" size="0.01 0.0315 0.02"/>
-      <geom name="slot_py" class="wall" pos="0 0.0215 0.02" size="0.0115 0.01 0.02"/>
-      <geom name="slot_ny" class="wall" pos="0 -0.0215 0.02" size="0.0115 0.01 0.02"/>
+      <geom name="slot_px" class="wall" pos="0.024 0 0.02" size="0.01 0.034 0.02"/>
+      <geom name="slot_nx" class="wall" pos="-0.024 0 0.02" size="0.01 0.034 0.02"/>
+      <geom name="slot_py" class="wall" pos="0 0.024 0.02" size="0.014 0.01 0.02"/>
+      <geom name="slot_ny" class="wall" pos="0 -0.024 0.02" size="0.014 0.01 0.02"/>
     </body>
   </worldbody>
   <contact>

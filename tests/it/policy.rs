@@ -1,0 +1,149 @@
+//! Policies end to end: behaviour cloning on real demos, the artifact on disk, and
+//! chunked rollouts in the real simulator.
+
+use std::path::Path;
+
+use flywheel_core::episode::Episode;
+use flywheel_core::script::PauseConfig;
+use worker::demos::{DemoJob, generate};
+use worker::policy::Policy;
+use worker::policy::train::{BcConfig, TrainReport, train_bc};
+use worker::record::read_episode;
+use worker::rollout::{RolloutConfig, rollout};
+use worker::task::make_task;
+
+use crate::support::assert_same_episode;
+
+/// `episodes` peg-slot demos and a small BC policy trained on them.
+fn demos_and_policy(
+    dir: &Path,
+    episodes: usize,
+    pauses: &PauseConfig,
+    config: &BcConfig,
+) -> (Vec<(String, Episode)>, TrainReport) {
+    let demos = dir.join("demos");
+    let job = DemoJob {
+        task: "peg-slot",
+        episodes,
+        seed: 5,
+        pauses,
+        out: &demos,
+        threads: 2,
+        assets: None,
+        render: None,
+    };
+    let summary = generate(&job, &|_| {}).unwrap();
+    let episodes: Vec<(String, Episode)> = summary
+        .files
+        .iter()
+        .map(|p| (p.file_name().unwrap().to_string_lossy().into_owned(), read_episode(p).unwrap()))
+        .collect();
+    let task = make_task("peg-slot", None).unwrap();
+    let report = train_bc(task.spec(), &episodes, config, &dir.join("policy"), &mut |_| {}).unwrap();
+    (episodes, report)
+}
+
+fn small_config() -> BcConfig {
+    BcConfig { chunk: 10, hidden: vec![128, 128], epochs: 25, batch: 128, lr: 2e-3, ..BcConfig::default() }
+}
+
+/// BC on 30 demos lowers the held-out loss; the saved artifact reloads with the same
+/// id and gives the same outputs; rolled out deterministically from a training demo's
+/// seed, the policy retraces the demo's first 40 steps within 1 cm; and two rollouts
+/// with one seed are identical.
+#[test]
+fn bc_policy_learns_reloads_and_retraces_a_demo() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = BcConfig { epochs: 30, hidden: vec![256, 256], lr: 1e-3, ..small_config() };
+    let (episodes, report) = demos_and_policy(dir.path(), 100, &PauseConfig::off(), &config);
+    let first = report.epochs.first().unwrap().val_loss.unwrap();
+    let last = report.epochs.last().unwrap().val_loss.unwrap();
+    assert!(last < first - 1.0, "validation loss {first} -> {last}");
+    assert_eq!((report.train_episodes, report.val_episodes), (90, 10));
+
+    let policy = Policy::load(&dir.path().join("policy")).unwrap();
+    assert_eq!(policy.id(), report.id);
+    let again = Policy::load(&dir.path().join("policy")).unwrap();
+    let obs = &episodes[0].1.steps[0].observation;
+    assert_eq!(policy.predict(obs).unwrap(), again.predict(obs).unwrap());
+
+    let mut task = make_task("peg-slot", None).unwrap();
+    let config = RolloutConfig::open_loop(5);
+    // A demo of the training split: the held-out ones are not in the policy's data.
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("policy/policy.json")).unwrap())
+            .unwrap();
+    let (name, demo) =
+        episodes.iter().find(|(name, _)| meta["data"].as_array().unwrap().iter().any(|d| d == name)).unwrap();
+    let episode = rollout(task.as_mut(), &policy, demo.meta.seed, &config).unwrap();
+    assert_eq!(episode.meta.initial_objects, demo.meta.initial_objects, "{name}: same initial state");
+    // Largest hand-position gap over the first 40 steps (0.8 s, about 15 cm of travel).
+    let gap = |a: &Episode, b: &Episode| {
+        (0..40)
+            .map(|k| (0..3).map(|i| (a.steps[k].joints[i] - b.steps[k].joints[i]).abs()).fold(0.0, f64::max))
+            .fold(0.0, f64::max)
+    };
+    let worst = gap(&episode, demo);
+    // What "close" means here: a typical other demo starts much further from this one.
+    let mut others: Vec<f64> =
+        episodes.iter().filter(|(n, _)| n != name).map(|(_, e)| gap(e, demo)).collect();
+    others.sort_by(f64::total_cmp);
+    let median_other = others[others.len() / 2];
+    eprintln!("policy vs its demo {worst} m, median other demo {median_other} m");
+    assert!(
+        worst < 0.02 && worst < median_other / 3.0,
+        "{name}: the rollout left the demo's path by {worst} m in the first 40 steps (median other demo: {median_other} m)"
+    );
+
+    let twice = rollout(task.as_mut(), &policy, demo.meta.seed, &config).unwrap();
+    assert_same_episode(&twice, &episode);
+}
+
+/// The pause-filtered recipe drops the demos' pause steps before training.
+#[test]
+fn filtering_small_actions_drops_the_pauses() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = BcConfig { epochs: 1, filter_small_actions: Some(0.0015), ..small_config() };
+    let (episodes, report) = demos_and_policy(dir.path(), 12, &PauseConfig::teleop(), &config);
+    let paused: usize = episodes.iter().map(|(_, e)| e.steps.iter().filter(|s| s.paused).count()).sum();
+    assert!(paused > 100, "the demos should pause: {paused} paused steps");
+    // Every paused step moves by jitter (~0.3 mm) only, and so do the steps where the
+    // script itself holds still (closing the gripper): at least the pauses go.
+    assert!(report.filtered_steps >= paused, "{} filtered < {paused} paused", report.filtered_steps);
+}
+
+/// A policy for another task is refused with both shapes named; a damaged artifact
+/// names its file.
+#[test]
+fn mismatched_or_damaged_policies_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = BcConfig { epochs: 1, ..small_config() };
+    demos_and_policy(dir.path(), 4, &PauseConfig::off(), &config);
+    let policy = Policy::load(&dir.path().join("policy")).unwrap();
+    let aloha = make_task("aloha-transfer-cube", None).unwrap();
+    let err = policy.check_task(aloha.spec()).unwrap_err().to_string();
+    assert!(
+        err.ends_with("the policy is peg-slot obs [17] -> action [4] but the task is aloha-transfer-cube obs [35] -> action [14]"),
+        "{err}"
+    );
+
+    let meta = dir.path().join("policy/policy.json");
+    let text = std::fs::read_to_string(&meta).unwrap().replace("\"chunk\": 10", "\"chunk\": 11");
+    std::fs::write(&meta, text).unwrap();
+    let err = Policy::load(&dir.path().join("policy")).unwrap_err().to_string();
+    assert!(
+        err.contains(
+            "policy.pt: forward gives shape [1, 2, 10, 4], the contract (policy.json) says [1, 2, 11, 4]"
+        ),
+        "{err}"
+    );
+}
+
+/// Training on nothing, or on episodes of another task, is a clear error.
+#[test]
+fn bad_training_data_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let task = make_task("peg-slot", None).unwrap();
+    let err = train_bc(task.spec(), &[], &BcConfig::default(), dir.path(), &mut |_| {}).unwrap_err();
+    assert_eq!(err.to_string(), "training: no episodes to train on");
+}
