@@ -4,6 +4,8 @@ use std::path::Path;
 use std::time::Instant;
 
 use worker::native::AssetsDir;
+use worker::policy::Policy;
+use worker::rollout::{RolloutConfig, rollout};
 use worker::task::{TASK_NAMES, Task, make_task};
 
 #[derive(Debug, clap::Args)]
@@ -14,6 +16,18 @@ pub struct Args {
 
 #[derive(Debug, clap::Subcommand)]
 enum What {
+    /// Microseconds per policy query at batch 1, and the share of a rollout's time that
+    /// the queries take (open loop 20, one thread).
+    Policy {
+        #[arg(long, default_value = "peg-slot")]
+        task: String,
+        #[arg(long)]
+        policy: std::path::PathBuf,
+        #[arg(long, default_value_t = 2000)]
+        queries: usize,
+        #[arg(long, default_value_t = 20)]
+        episodes: usize,
+    },
     /// Control steps/s of each task's episode loop (observe, act, step, reward)
     /// against raw mj_step on the same model and state.
     Sim {
@@ -31,6 +45,42 @@ enum What {
 
 pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
     match &args.what {
+        What::Policy { task, policy, queries, episodes } => {
+            let assets = assets.map(|p| AssetsDir::resolve(Some(p))).transpose()?;
+            let mut task = make_task(task, assets.as_ref())?;
+            let policy = Policy::load(policy)?;
+            policy.check_task(task.spec())?;
+            tch::set_num_threads(1);
+            task.reset(0);
+            let mut obs = vec![0.0; task.spec().obs_dim];
+            task.observe(&mut obs);
+            for _ in 0..50 {
+                policy.predict(&obs)?; // warm up
+            }
+            let started = Instant::now();
+            for _ in 0..*queries {
+                std::hint::black_box(policy.predict(&obs)?);
+            }
+            let per_query = started.elapsed().as_secs_f64() / *queries as f64;
+            let config = RolloutConfig::open_loop(20);
+            let started = Instant::now();
+            let mut steps = 0u64;
+            for i in 0..*episodes {
+                steps += u64::from(rollout(task.as_mut(), &policy, 7_000 + i as u64, &config)?.meta.steps);
+            }
+            let total = started.elapsed().as_secs_f64();
+            let query_time = (steps as f64 / 20.0).ceil() * per_query;
+            println!(
+                "{}: {:.1} us per query at batch 1 (chunk {}, {} threads); rollouts {:.0} steps/s, queries {:.1}% of rollout time",
+                task.spec().name,
+                per_query * 1e6,
+                policy.meta.chunk,
+                tch::get_num_threads(),
+                steps as f64 / total,
+                100.0 * query_time / total
+            );
+            Ok(())
+        }
         What::Sim { tasks, steps, repeats } => {
             let assets = match assets {
                 Some(path) => Some(AssetsDir::resolve(Some(path))?),

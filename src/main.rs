@@ -8,6 +8,7 @@ use clap::{Parser, Subcommand};
 mod bench;
 mod demos;
 mod doctor;
+mod finetune;
 mod rollout;
 mod train;
 
@@ -36,6 +37,8 @@ enum Command {
     Demos(demos::Args),
     /// Trains a policy by behaviour cloning on recorded episodes.
     Train(train::Args),
+    /// Fine-tunes a policy on rollouts (BC on successes, or PMPO).
+    Finetune(finetune::Args),
     /// Rolls a policy out on a task on all cores, without a coordinator.
     Rollout(rollout::Args),
     /// Measures speed against a baseline taken in the same run.
@@ -48,6 +51,7 @@ fn main() -> ExitCode {
         Command::Doctor(args) => doctor::run(&args, &cli.data_dir, cli.assets.as_deref()),
         Command::Demos(args) => demos::run(&args, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS),
         Command::Train(args) => train::run(&args, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS),
+        Command::Finetune(args) => finetune::run(&args, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS),
         Command::Rollout(args) => rollout::run(&args, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS),
         Command::Bench(args) => bench::run(&args, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS),
     };

@@ -47,26 +47,21 @@ pub struct Args {
     threads: Option<i32>,
 }
 
-/// Reads every `*.mcap` in `dir`, sorted by name, keeping the successful episodes.
-pub fn load_episodes(dir: &Path) -> anyhow::Result<(Vec<(String, Episode)>, usize)> {
+/// Reads every `*.mcap` in `dir`, sorted by name.
+pub fn load_episodes(dir: &Path) -> anyhow::Result<Vec<(String, Episode)>> {
     let mut paths: Vec<PathBuf> = std::fs::read_dir(dir)
         .with_context(|| format!("{}: cannot list episodes", dir.display()))?
         .filter_map(|entry| entry.ok().map(|e| e.path()))
         .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
         .collect();
     paths.sort();
-    let mut kept = Vec::new();
-    let mut failed = 0;
-    for path in paths {
-        let episode = read_episode(&path)?;
-        if episode.meta.success {
+    paths
+        .iter()
+        .map(|path| {
             let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-            kept.push((name, episode));
-        } else {
-            failed += 1;
-        }
-    }
-    Ok((kept, failed))
+            Ok((name, read_episode(path)?))
+        })
+        .collect()
 }
 
 pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
@@ -75,7 +70,9 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
     }
     let assets = assets.map(|p| AssetsDir::resolve(Some(p))).transpose()?;
     let task = make_task(&args.task, assets.as_ref())?;
-    let (episodes, failed) = load_episodes(&args.demos)?;
+    let (episodes, failed): (Vec<_>, Vec<_>) =
+        load_episodes(&args.demos)?.into_iter().partition(|(_, e)| e.meta.success);
+    let failed = failed.len();
     anyhow::ensure!(!episodes.is_empty(), "{}: no successful episodes to train on", args.demos.display());
     let config = BcConfig {
         chunk: args.chunk,

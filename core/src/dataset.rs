@@ -47,12 +47,22 @@ pub struct Samples {
 
 /// One sample per step of every trajectory.
 pub fn chunk_samples(trajectories: &[Trajectory], chunk: usize) -> Samples {
+    chunk_samples_where(trajectories, chunk, |_, _| true)
+}
+
+/// One sample per step `t` of trajectory `i` for which `keep(i, t)`; the chunk still
+/// runs over the trajectory's following steps, kept or not.
+pub fn chunk_samples_where(
+    trajectories: &[Trajectory],
+    chunk: usize,
+    keep: impl Fn(usize, usize) -> bool,
+) -> Samples {
     let obs_dim = trajectories.iter().find_map(|t| t.obs.first()).map_or(0, Vec::len);
     let act_dim = trajectories.iter().find_map(|t| t.actions.first()).map_or(0, Vec::len);
     let mut s = Samples { obs_dim, act_dim, chunk, ..Samples::default() };
-    for trajectory in trajectories {
+    for (index, trajectory) in trajectories.iter().enumerate() {
         let len = trajectory.actions.len();
-        for t in 0..len {
+        for t in (0..len).filter(|&t| keep(index, t)) {
             s.obs.extend(trajectory.obs[t].iter().map(|&x| x as f32));
             for i in 0..chunk {
                 let real = t + i < len;
@@ -136,6 +146,17 @@ mod tests {
         assert_eq!(s.obs, [10.0, 20.0, 30.0]);
         assert_eq!(s.actions, [1.0, 2.0, 2.0, 3.0, 3.0, 3.0]);
         assert_eq!(s.mask, [1.0, 1.0, 1.0, 1.0, 1.0, 0.0]);
+    }
+
+    #[test]
+    fn selected_steps_keep_their_full_chunks() {
+        let s = chunk_samples_where(&[traj(&[1.0, 2.0, 3.0]), traj(&[7.0, 8.0])], 2, |i, t| {
+            (i, t) != (0, 0) && t != 1
+        });
+        assert_eq!(s.n, 2);
+        assert_eq!(s.obs, [30.0, 70.0]);
+        assert_eq!(s.actions, [3.0, 3.0, 7.0, 8.0]);
+        assert_eq!(s.mask, [1.0, 0.0, 1.0, 1.0]);
     }
 
     #[test]

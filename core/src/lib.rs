@@ -8,6 +8,7 @@
 pub mod chunking;
 pub mod dataset;
 pub mod episode;
+pub mod idle;
 pub mod laplace;
 pub mod rng;
 pub mod script;

@@ -7,6 +7,7 @@ use flywheel_core::episode::Episode;
 use flywheel_core::script::PauseConfig;
 use worker::demos::{DemoJob, generate};
 use worker::policy::Policy;
+use worker::policy::finetune::{FineTuneConfig, Recipe, fine_tune};
 use worker::policy::train::{BcConfig, TrainReport, train_bc};
 use worker::record::read_episode;
 use worker::rollout::{RolloutConfig, rollout};
@@ -20,7 +21,7 @@ fn demos_and_policy(
     episodes: usize,
     pauses: &PauseConfig,
     config: &BcConfig,
-) -> (Vec<(String, Episode)>, TrainReport) {
+) -> (Named, TrainReport) {
     let demos = dir.join("demos");
     let job = DemoJob {
         task: "peg-slot",
@@ -146,4 +147,95 @@ fn bad_training_data_is_refused() {
     let task = make_task("peg-slot", None).unwrap();
     let err = train_bc(task.spec(), &[], &BcConfig::default(), dir.path(), &mut |_| {}).unwrap_err();
     assert_eq!(err.to_string(), "training: no episodes to train on");
+}
+
+/// Episodes with the names they are recorded under.
+type Named = Vec<(String, Episode)>;
+
+/// 12 paused demos and a policy trained on them, with the demos split into
+/// successes and "failures": the last 6 demos with their outcome flipped, real
+/// episodes whose pauses are idle segments, standing in for failed rollouts that idle.
+fn preference_fixture(dir: &Path) -> (Named, Named) {
+    let config = BcConfig { epochs: 3, ..small_config() };
+    let (episodes, _) =
+        demos_and_policy(dir, 12, &PauseConfig { probability: 1.0, ..PauseConfig::teleop() }, &config);
+    let (good, bad) = episodes.split_at(6);
+    let failed = bad
+        .iter()
+        .map(|(name, e)| {
+            let mut e = e.clone();
+            e.meta.success = false;
+            (format!("failed-{name}"), e)
+        })
+        .collect();
+    (good.to_vec(), failed)
+}
+
+/// Pauses jitter by ~0.3 mm a step: idle under 2 mm for more than 8 steps.
+fn pmpo(alpha: f64, beta: f64) -> Recipe {
+    Recipe::Pmpo { alpha, beta, window: 20, idle_epsilon: 2e-3, idle_t: 8, reject_cap: 5.0 }
+}
+
+fn config(recipe: Recipe) -> FineTuneConfig {
+    FineTuneConfig { recipe, epochs: 2, batch: 64, lr: 1e-3, seed: 3 }
+}
+
+/// PMPO with alpha = 1 and beta = 0 is BC on the successes: the same weights, bit for
+/// bit, from the same data, even though PMPO also sees rejected samples.
+#[test]
+fn pmpo_with_alpha_one_and_beta_zero_is_bc_on_successes() {
+    let dir = tempfile::tempdir().unwrap();
+    let (good, failed) = preference_fixture(dir.path());
+    let data: Vec<(String, Episode)> = good.into_iter().chain(failed).collect();
+    let parent = dir.path().join("policy");
+    let bc = fine_tune(&parent, &data, &config(Recipe::Bc), &dir.path().join("bc"), &mut |_, _| {}).unwrap();
+    let pm =
+        fine_tune(&parent, &data, &config(pmpo(1.0, 0.0)), &dir.path().join("pmpo"), &mut |_, _| {}).unwrap();
+    assert!(pm.rejected > 0, "the failed episodes should contain idling");
+    assert_eq!(bc.accepted, pm.accepted);
+    let weights = |d: &str| std::fs::read(dir.path().join(d).join("weights.safetensors")).unwrap();
+    assert!(weights("bc") == weights("pmpo"), "alpha 1, beta 0 must train exactly like BC on successes");
+    let meta = Policy::load(&dir.path().join("pmpo")).unwrap().meta;
+    assert_eq!(meta.parent.as_deref(), Some(Policy::load(&parent).unwrap().id()));
+}
+
+/// On rejected samples alone PMPO lowers their likelihood, and a larger beta keeps
+/// the fine-tuned policy closer (in KL) to the one it started from.
+#[test]
+fn pmpo_pushes_rejected_samples_down_and_beta_holds_it_back() {
+    let dir = tempfile::tempdir().unwrap();
+    let (_, data) = preference_fixture(dir.path());
+    let parent = dir.path().join("policy");
+    let free =
+        fine_tune(&parent, &data, &config(pmpo(0.9, 0.0)), &dir.path().join("free"), &mut |_, _| {}).unwrap();
+    assert_eq!(free.accepted, 0);
+    let (before, after) = free.rejected_nll.unwrap();
+    assert!(after > before, "rejected NLL {before} -> {after}: their likelihood should fall");
+    let held =
+        fine_tune(&parent, &data, &config(pmpo(0.9, 3.0)), &dir.path().join("held"), &mut |_, _| {}).unwrap();
+    assert!(
+        held.kl_to_reference < free.kl_to_reference,
+        "KL to the reference: beta 3 {} vs beta 0 {}",
+        held.kl_to_reference,
+        free.kl_to_reference
+    );
+}
+
+/// Fine-tuning on nothing usable, or on data with NaN, is a clear error.
+#[test]
+fn fine_tuning_refuses_empty_and_nan_data() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut data, _) = preference_fixture(dir.path());
+    let parent = dir.path().join("policy");
+    let err =
+        fine_tune(&parent, &[], &config(pmpo(0.9, 0.3)), &dir.path().join("x"), &mut |_, _| {}).unwrap_err();
+    assert_eq!(
+        err.to_string(),
+        "training: nothing to fine-tune on: 0 episodes, none successful and no idle segment in the failed ones"
+    );
+    data[0].1.steps[3].observation[0] = f64::NAN;
+    let err =
+        fine_tune(&parent, &data, &config(Recipe::Bc), &dir.path().join("y"), &mut |_, _| {}).unwrap_err();
+    let name = data[0].0.clone();
+    assert_eq!(err.to_string(), format!("training: {name}: step 3 has a NaN or infinite value"));
 }

@@ -19,6 +19,7 @@
 //! (when present), in that order.
 
 mod artifact;
+pub mod finetune;
 mod model;
 pub mod train;
 

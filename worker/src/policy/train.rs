@@ -73,22 +73,32 @@ pub struct TrainReport {
 /// The masked Laplace NLL of `target` `[B, chunk, act]` under `out` `[B, 2, chunk, act]`:
 /// per executed step the sum over action dimensions, averaged over unmasked steps.
 pub fn laplace_nll(out: &Tensor, target: &Tensor, mask: &Tensor) -> Tensor {
+    laplace_nll_capped(out, target, mask, None)
+}
+
+/// [`laplace_nll`] with each action dimension's NLL clamped at `cap` nats (no gradient
+/// beyond it), so that pushing a rejected sample's likelihood down stops once it is
+/// unlikely enough.
+pub fn laplace_nll_capped(out: &Tensor, target: &Tensor, mask: &Tensor, cap: Option<f64>) -> Tensor {
     let loc = out.select(1, 0);
     let log_scale = out.select(1, 1);
-    let nll = (target - loc).abs() * (-&log_scale).exp() + log_scale + std::f64::consts::LN_2;
+    let mut nll = (target - loc).abs() * (-&log_scale).exp() + log_scale + std::f64::consts::LN_2;
+    if let Some(cap) = cap {
+        nll = nll.clamp_max(cap);
+    }
     let per_step = nll.sum_dim_intlist([2].as_slice(), false, Kind::Float);
     (per_step * mask).sum(Kind::Float) / mask.sum(Kind::Float).clamp_min(1.0)
 }
 
 /// Tensors of one split, normalised.
-struct Split {
-    obs: Tensor,
-    actions: Tensor,
-    mask: Tensor,
-    n: usize,
+pub(crate) struct Split {
+    pub obs: Tensor,
+    pub actions: Tensor,
+    pub mask: Tensor,
+    pub n: usize,
 }
 
-fn to_split(samples: &Samples, obs_norm: &Normalizer, act_norm: &Normalizer) -> Split {
+pub(crate) fn to_split(samples: &Samples, obs_norm: &Normalizer, act_norm: &Normalizer) -> Split {
     let mut obs = vec![0f32; samples.obs.len()];
     for (row, out) in samples.obs.chunks(samples.obs_dim.max(1)).zip(obs.chunks_mut(samples.obs_dim.max(1))) {
         let raw: Vec<f64> = row.iter().map(|&x| f64::from(x)).collect();
@@ -267,7 +277,7 @@ pub fn train_bc(
 }
 
 /// Fisher-Yates with flywheel's rng.
-fn shuffle<T>(items: &mut [T], rng: &mut Rng) {
+pub(crate) fn shuffle<T>(items: &mut [T], rng: &mut Rng) {
     for i in (1..items.len()).rev() {
         let j = rng.int_inclusive(0, i as u64) as usize;
         items.swap(i, j);
