@@ -26,7 +26,7 @@ use flywheel_core::idle::{Segment, idle_segments};
 use flywheel_core::rng::{Rng, derive_seed};
 use serde::Serialize;
 use tch::nn::{self, OptimizerConfig};
-use tch::{CModule, Device, Kind, Tensor};
+use tch::{CModule, Device, Kind, Tensor, TrainableCModule};
 
 use super::artifact::{self, MODULE_FILE, Policy, PolicyMeta, Source, WEIGHTS_FILE};
 use super::model::Mlp;
@@ -139,12 +139,6 @@ pub fn fine_tune(
     let started = Instant::now();
     let reference = Policy::load(parent)?;
     let meta = reference.meta.clone();
-    let Source::Mlp { hidden } = &meta.source else {
-        return Err(Error::Policy {
-            path: parent.to_path_buf(),
-            message: "fine-tuning needs a policy flywheel built (source mlp)".into(),
-        });
-    };
     let (accepted, rejected) = preference_data(episodes, &config.recipe)?;
     let (alpha, beta, window, cap) = match config.recipe {
         Recipe::Bc => (1.0, 0.0, 0, None),
@@ -166,26 +160,21 @@ pub fn fine_tune(
     let ds = to_split(&accepted_samples, &meta.obs_norm, &meta.act_norm);
     let df = to_split(&rejected_samples, &meta.obs_norm, &meta.act_norm);
 
-    let load = |vs: &mut nn::VarStore| -> Result<Mlp> {
-        let net = Mlp::new(&vs.root(), meta.obs_dim, hidden, meta.chunk, meta.act_dim);
-        let weights = parent.join(WEIGHTS_FILE);
-        vs.load(&weights).map_err(|e| Error::Policy { path: weights, message: e.to_string() })?;
-        Ok(net)
-    };
     let mut ref_vs = nn::VarStore::new(Device::Cpu);
-    let ref_net = load(&mut ref_vs)?;
+    let ref_net = Net::load(parent, &meta, &mut ref_vs)?;
     ref_vs.freeze();
     let mut vs = nn::VarStore::new(Device::Cpu);
-    let net = load(&mut vs)?;
+    let net = Net::load(parent, &meta, &mut vs)?;
     let mut opt = nn::Adam::default().build(&vs, config.lr).map_err(|e| Error::Training(e.to_string()))?;
 
-    let nll_of = |split: &Split| {
-        (split.n > 0).then(|| {
-            tch::no_grad(|| laplace_nll(&net.forward(&split.obs), &split.actions, &split.mask))
-                .double_value(&[])
-        })
+    let nll_of = |split: &Split| -> Result<Option<f64>> {
+        if split.n == 0 {
+            return Ok(None);
+        }
+        let out = tch::no_grad(|| net.forward(&split.obs))?;
+        Ok(Some(laplace_nll(&out, &split.actions, &split.mask).double_value(&[])))
     };
-    let rejected_before = nll_of(&df);
+    let rejected_before = nll_of(&df)?;
     let mut order_s = Rng::new(derive_seed(config.seed, 0));
     let mut order_f = Rng::new(derive_seed(config.seed, 1));
     let mut idx_s: Vec<i64> = (0..ds.n as i64).collect();
@@ -214,11 +203,11 @@ pub fn fine_tune(
                 let rows = Tensor::from_slice(&rows);
                 let obs = split.obs.index_select(0, &rows);
                 let mask = split.mask.index_select(0, &rows);
-                let out = net.forward(&obs);
+                let out = net.forward(&obs)?;
                 let nll = laplace_nll_capped(&out, &split.actions.index_select(0, &rows), &mask, cap);
                 loss += nll * (sign * weight);
                 if beta > 0.0 {
-                    let reference = tch::no_grad(|| ref_net.forward(&obs));
+                    let reference = tch::no_grad(|| ref_net.forward(&obs))?;
                     kl_terms.push(laplace_kl(&reference, &out, &mask));
                 }
             }
@@ -239,32 +228,17 @@ pub fn fine_tune(
         progress(epoch, mean);
         losses.push(mean);
     }
-    let rejected_nll = rejected_before.zip(nll_of(&df));
-    let kl_to_reference = {
-        let kls: Vec<f64> = [&ds, &df]
-            .into_iter()
-            .filter(|s| s.n > 0)
-            .map(|s| {
-                tch::no_grad(|| laplace_kl(&ref_net.forward(&s.obs), &net.forward(&s.obs), &s.mask))
-                    .double_value(&[])
-            })
-            .collect();
-        kls.iter().sum::<f64>() / kls.len() as f64
-    };
+    let rejected_nll = rejected_before.zip(nll_of(&df)?);
+    let mut kls = Vec::new();
+    for split in [&ds, &df].into_iter().filter(|s| s.n > 0) {
+        let (p, q) =
+            tch::no_grad(|| Ok::<_, Error>((ref_net.forward(&split.obs)?, net.forward(&split.obs)?)))?;
+        kls.push(laplace_kl(&p, &q, &split.mask).double_value(&[]));
+    }
+    let kl_to_reference = kls.iter().sum::<f64>() / kls.len() as f64;
 
     std::fs::create_dir_all(out).map_err(|source| Error::Io { path: out.to_path_buf(), source })?;
-    vs.freeze();
-    let example = Tensor::zeros([1, meta.obs_dim as i64], (Kind::Float, Device::Cpu));
-    let traced =
-        CModule::create_by_tracing("FlywheelMlp", "forward", &[example], &mut |x| vec![net.forward(&x[0])])
-            .map_err(|e| Error::Training(format!("tracing the policy: {e}")))?;
-    let module_path = out.join(MODULE_FILE);
-    traced
-        .save(&module_path)
-        .map_err(|e| Error::Policy { path: module_path.clone(), message: e.to_string() })?;
-    let weights_path = out.join(WEIGHTS_FILE);
-    vs.save(&weights_path)
-        .map_err(|e| Error::Policy { path: weights_path.clone(), message: e.to_string() })?;
+    net.save(&mut vs, out, meta.obs_dim)?;
     let new_meta = PolicyMeta {
         parent: Some(reference.id().to_owned()),
         recipe: serde_json::json!({ "fine_tune": config }),
@@ -281,4 +255,64 @@ pub fn fine_tune(
         rejected_nll,
         seconds: started.elapsed().as_secs_f64(),
     })
+}
+
+/// The trainable network behind either kind of policy.
+enum Net {
+    /// Built by flywheel: weights from `weights.safetensors`, saved as a traced module.
+    Mlp(Mlp),
+    /// Scripted in Python: the module holds its parameters and is saved as itself.
+    Scripted(TrainableCModule),
+}
+
+impl Net {
+    fn load(dir: &Path, meta: &PolicyMeta, vs: &mut nn::VarStore) -> Result<Net> {
+        match &meta.source {
+            Source::Mlp { hidden } => {
+                let net = Mlp::new(&vs.root(), meta.obs_dim, hidden, meta.chunk, meta.act_dim);
+                let weights = dir.join(WEIGHTS_FILE);
+                vs.load(&weights).map_err(|e| Error::Policy { path: weights, message: e.to_string() })?;
+                Ok(Net::Mlp(net))
+            }
+            Source::Scripted => {
+                let path = dir.join(MODULE_FILE);
+                let mut module = TrainableCModule::load(&path, vs.root())
+                    .map_err(|e| Error::Policy { path: path.clone(), message: e.to_string() })?;
+                module.set_train();
+                Ok(Net::Scripted(module))
+            }
+        }
+    }
+
+    fn forward(&self, obs: &Tensor) -> Result<Tensor> {
+        match self {
+            Net::Mlp(net) => Ok(net.forward(obs)),
+            Net::Scripted(module) => module
+                .forward_ts(&[obs])
+                .map_err(|e| Error::Training(format!("scripted policy forward: {e}"))),
+        }
+    }
+
+    /// Writes `policy.pt` (and the weights of an MLP) into `out`.
+    fn save(&self, vs: &mut nn::VarStore, out: &Path, obs_dim: usize) -> Result<()> {
+        let module_path = out.join(MODULE_FILE);
+        let save_err = |path: &Path, e: tch::TchError| Error::Policy {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        };
+        match self {
+            Net::Mlp(net) => {
+                vs.freeze();
+                let example = Tensor::zeros([1, obs_dim as i64], (Kind::Float, Device::Cpu));
+                let traced = CModule::create_by_tracing("FlywheelMlp", "forward", &[example], &mut |x| {
+                    vec![net.forward(&x[0])]
+                })
+                .map_err(|e| Error::Training(format!("tracing the policy: {e}")))?;
+                traced.save(&module_path).map_err(|e| save_err(&module_path, e))?;
+                let weights = out.join(WEIGHTS_FILE);
+                vs.save(&weights).map_err(|e| save_err(&weights, e))
+            }
+            Net::Scripted(module) => module.save(&module_path).map_err(|e| save_err(&module_path, e)),
+        }
+    }
 }

@@ -98,6 +98,20 @@ pub(crate) struct Split {
     pub n: usize,
 }
 
+impl Split {
+    fn into_device(self, device: Device) -> Split {
+        if device == Device::Cpu {
+            return self;
+        }
+        Split {
+            obs: self.obs.to_device(device),
+            actions: self.actions.to_device(device),
+            mask: self.mask.to_device(device),
+            n: self.n,
+        }
+    }
+}
+
 pub(crate) fn to_split(samples: &Samples, obs_norm: &Normalizer, act_norm: &Normalizer) -> Split {
     let mut obs = vec![0f32; samples.obs.len()];
     for (row, out) in samples.obs.chunks(samples.obs_dim.max(1)).zip(obs.chunks_mut(samples.obs_dim.max(1))) {
@@ -203,8 +217,11 @@ pub fn train_bc(
     let train_split = to_split(&chunk_samples(&train, config.chunk), &obs_norm, &act_norm);
     let val_split = to_split(&chunk_samples(&val, config.chunk), &obs_norm, &act_norm);
 
+    // Training uses CUDA when libtorch sees a GPU; the artifact is always saved for CPU.
+    let device = Device::cuda_if_available();
+    let (train_split, val_split) = (train_split.into_device(device), val_split.into_device(device));
     tch::manual_seed(config.seed as i64);
-    let mut vs = nn::VarStore::new(Device::Cpu);
+    let mut vs = nn::VarStore::new(device);
     let net = Mlp::new(&vs.root(), spec.obs_dim, &config.hidden, config.chunk, spec.act_dim);
     let mut opt = nn::Adam::default().build(&vs, config.lr).map_err(|e| Error::Training(e.to_string()))?;
 
@@ -214,7 +231,7 @@ pub fn train_bc(
         shuffle(&mut index, &mut rng);
         let (mut total, mut batches) = (0.0, 0usize);
         for batch in index.chunks(config.batch) {
-            let idx = Tensor::from_slice(batch);
+            let idx = Tensor::from_slice(batch).to_device(device);
             let out = net.forward(&train_split.obs.index_select(0, &idx));
             let loss = laplace_nll(
                 &out,
@@ -239,6 +256,7 @@ pub fn train_bc(
     }
 
     std::fs::create_dir_all(out).map_err(|source| Error::Io { path: out.to_path_buf(), source })?;
+    vs.set_device(Device::Cpu);
     vs.freeze();
     let example = Tensor::zeros([1, spec.obs_dim as i64], (Kind::Float, Device::Cpu));
     let traced =
