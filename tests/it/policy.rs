@@ -239,3 +239,30 @@ fn fine_tuning_refuses_empty_and_nan_data() {
     let name = data[0].0.clone();
     assert_eq!(err.to_string(), format!("training: {name}: step 3 has a NaN or infinite value"));
 }
+
+/// The Python-scripted fixture (tests/fixtures/scripted-policy, made by its
+/// make_policy.py) loads under the contract, rolls out with chunking, and fine-tunes
+/// through TrainableCModule: BC on demos lowers its NLL on them, and the new artifact
+/// reloads, records its parent and predicts differently.
+#[test]
+fn python_scripted_policy_runs_and_fine_tunes() {
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/scripted-policy");
+    let policy = Policy::load(&fixture).unwrap();
+    let mut task = make_task("peg-slot", None).unwrap();
+    let config = RolloutConfig { max_steps: Some(60), ..RolloutConfig::open_loop(5) };
+    let episode = rollout(task.as_mut(), &policy, 1, &config).unwrap();
+    assert_eq!(episode.steps.len(), 60);
+    assert_eq!(episode.meta.policy, policy.id());
+
+    let dir = tempfile::tempdir().unwrap();
+    let (demos, _) =
+        demos_and_policy(dir.path(), 4, &PauseConfig::off(), &BcConfig { epochs: 1, ..small_config() });
+    let out = dir.path().join("tuned");
+    let config = FineTuneConfig { recipe: Recipe::Bc, epochs: 3, batch: 64, lr: 1e-3, seed: 0 };
+    let report = fine_tune(&fixture, &demos, &config, &out, &mut |_, _| {}).unwrap();
+    assert!(report.losses.last().unwrap() < report.losses.first().unwrap(), "{:?}", report.losses);
+    let tuned = Policy::load(&out).unwrap();
+    assert_eq!(tuned.meta.parent.as_deref(), Some(policy.id()));
+    let obs = &demos[0].1.steps[0].observation;
+    assert_ne!(tuned.predict(obs).unwrap(), policy.predict(obs).unwrap());
+}

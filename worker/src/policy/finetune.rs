@@ -157,13 +157,19 @@ pub fn fine_tune(
             }
         )));
     }
-    let ds = to_split(&accepted_samples, &meta.obs_norm, &meta.act_norm);
-    let df = to_split(&rejected_samples, &meta.obs_norm, &meta.act_norm);
+    // Flywheel's MLPs train on CUDA when libtorch sees a GPU; scripted modules stay on
+    // the CPU they were loaded on. Artifacts are always saved for the CPU.
+    let device = match meta.source {
+        Source::Mlp { .. } => Device::cuda_if_available(),
+        Source::Scripted => Device::Cpu,
+    };
+    let ds = to_split(&accepted_samples, &meta.obs_norm, &meta.act_norm).into_device(device);
+    let df = to_split(&rejected_samples, &meta.obs_norm, &meta.act_norm).into_device(device);
 
-    let mut ref_vs = nn::VarStore::new(Device::Cpu);
+    let mut ref_vs = nn::VarStore::new(device);
     let ref_net = Net::load(parent, &meta, &mut ref_vs)?;
     ref_vs.freeze();
-    let mut vs = nn::VarStore::new(Device::Cpu);
+    let mut vs = nn::VarStore::new(device);
     let net = Net::load(parent, &meta, &mut vs)?;
     let mut opt = nn::Adam::default().build(&vs, config.lr).map_err(|e| Error::Training(e.to_string()))?;
 
@@ -190,7 +196,7 @@ pub fn fine_tune(
         shuffle(&mut idx_f, &mut order_f);
         let mut total = 0.0;
         for b in 0..batches_per_epoch {
-            let mut loss = Tensor::zeros([], (Kind::Float, Device::Cpu));
+            let mut loss = Tensor::zeros([], (Kind::Float, device));
             let mut kl_terms = Vec::new();
             for (split, idx, sign, weight, cap) in
                 [(&ds, &idx_s, 1.0, alpha, None), (&df, &idx_f, -1.0, 1.0 - alpha, cap)]
@@ -200,7 +206,7 @@ pub fn fine_tune(
                 }
                 let rows: Vec<i64> =
                     (0..config.batch).map(|i| idx[(b * config.batch + i) % split.n]).collect();
-                let rows = Tensor::from_slice(&rows);
+                let rows = Tensor::from_slice(&rows).to_device(device);
                 let obs = split.obs.index_select(0, &rows);
                 let mask = split.mask.index_select(0, &rows);
                 let out = net.forward(&obs)?;
@@ -214,8 +220,7 @@ pub fn fine_tune(
             if !kl_terms.is_empty() {
                 let n = kl_terms.len() as f64;
                 let kl =
-                    kl_terms.into_iter().fold(Tensor::zeros([], (Kind::Float, Device::Cpu)), |a, k| a + k)
-                        / n;
+                    kl_terms.into_iter().fold(Tensor::zeros([], (Kind::Float, device)), |a, k| a + k) / n;
                 loss += kl * beta;
             }
             opt.backward_step(&loss);
@@ -302,6 +307,7 @@ impl Net {
         };
         match self {
             Net::Mlp(net) => {
+                vs.set_device(Device::Cpu);
                 vs.freeze();
                 let example = Tensor::zeros([1, obs_dim as i64], (Kind::Float, Device::Cpu));
                 let traced = CModule::create_by_tracing("FlywheelMlp", "forward", &[example], &mut |x| {

@@ -99,7 +99,7 @@ pub(crate) struct Split {
 }
 
 impl Split {
-    fn into_device(self, device: Device) -> Split {
+    pub(crate) fn into_device(self, device: Device) -> Split {
         if device == Device::Cpu {
             return self;
         }
