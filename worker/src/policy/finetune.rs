@@ -26,7 +26,7 @@ use flywheel_core::idle::{Segment, idle_segments};
 use flywheel_core::rng::{Rng, derive_seed};
 use serde::Serialize;
 use tch::nn::{self, OptimizerConfig};
-use tch::{CModule, Device, Kind, Tensor, TrainableCModule};
+use tch::{Device, Kind, Tensor, TrainableCModule};
 
 use super::artifact::{self, MODULE_FILE, Policy, PolicyMeta, Source, WEIGHTS_FILE};
 use super::model::Mlp;
@@ -300,25 +300,12 @@ impl Net {
 
     /// Writes `policy.pt` (and the weights of an MLP) into `out`.
     fn save(&self, vs: &mut nn::VarStore, out: &Path, obs_dim: usize) -> Result<()> {
-        let module_path = out.join(MODULE_FILE);
-        let save_err = |path: &Path, e: tch::TchError| Error::Policy {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        };
         match self {
-            Net::Mlp(net) => {
-                vs.set_device(Device::Cpu);
-                vs.freeze();
-                let example = Tensor::zeros([1, obs_dim as i64], (Kind::Float, Device::Cpu));
-                let traced = CModule::create_by_tracing("FlywheelMlp", "forward", &[example], &mut |x| {
-                    vec![net.forward(&x[0])]
-                })
-                .map_err(|e| Error::Training(format!("tracing the policy: {e}")))?;
-                traced.save(&module_path).map_err(|e| save_err(&module_path, e))?;
-                let weights = out.join(WEIGHTS_FILE);
-                vs.save(&weights).map_err(|e| save_err(&weights, e))
+            Net::Mlp(net) => net.save(vs, obs_dim, out),
+            Net::Scripted(module) => {
+                let path = out.join(MODULE_FILE);
+                module.save(&path).map_err(|e| Error::Policy { path, message: e.to_string() })
             }
-            Net::Scripted(module) => module.save(&module_path).map_err(|e| save_err(&module_path, e)),
         }
     }
 }

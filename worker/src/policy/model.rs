@@ -1,8 +1,13 @@
 //! The policy network flywheel builds from scratch: an MLP from the normalised
 //! observation to the Laplace location and log scale of an action chunk.
 
-use tch::Tensor;
+use std::path::Path;
+
 use tch::nn::{self, Module};
+use tch::{CModule, Device, Kind, Tensor};
+
+use super::artifact::{MODULE_FILE, WEIGHTS_FILE};
+use crate::{Error, Result};
 
 /// Log scales are clamped to this range (scales from 1e-3 to 7 normalised units).
 pub const LOG_SCALE_RANGE: (f64, f64) = (-7.0, 2.0);
@@ -35,5 +40,27 @@ impl Mlp {
         let loc = out.select(1, 0);
         let log_scale = out.select(1, 1).clamp(LOG_SCALE_RANGE.0, LOG_SCALE_RANGE.1);
         Tensor::stack(&[loc, log_scale], 1)
+    }
+}
+
+impl Mlp {
+    /// Writes the artifact's `policy.pt` (traced, for the CPU) and `weights.safetensors`
+    /// into `out`. Moves `vs` to the CPU and freezes it.
+    pub fn save(&self, vs: &mut nn::VarStore, obs_dim: usize, out: &Path) -> Result<()> {
+        let save_err = |path: &Path, e: tch::TchError| Error::Policy {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        };
+        vs.set_device(Device::Cpu);
+        vs.freeze();
+        let example = Tensor::zeros([1, obs_dim as i64], (Kind::Float, Device::Cpu));
+        let traced = CModule::create_by_tracing("FlywheelMlp", "forward", &[example], &mut |x| {
+            vec![self.forward(&x[0])]
+        })
+        .map_err(|e| Error::Training(format!("tracing the policy: {e}")))?;
+        let module_path = out.join(MODULE_FILE);
+        traced.save(&module_path).map_err(|e| save_err(&module_path, e))?;
+        let weights = out.join(WEIGHTS_FILE);
+        vs.save(&weights).map_err(|e| save_err(&weights, e))
     }
 }

@@ -9,9 +9,9 @@ use flywheel_core::episode::Episode;
 use flywheel_core::rng::Rng;
 use serde::Serialize;
 use tch::nn::{self, OptimizerConfig};
-use tch::{CModule, Device, Kind, Tensor};
+use tch::{Device, Kind, Tensor};
 
-use super::artifact::{self, MODULE_FILE, PolicyMeta, Source, WEIGHTS_FILE};
+use super::artifact::{self, PolicyMeta, Source};
 use super::model::Mlp;
 use crate::task::TaskSpec;
 use crate::{Error, Result};
@@ -256,19 +256,7 @@ pub fn train_bc(
     }
 
     std::fs::create_dir_all(out).map_err(|source| Error::Io { path: out.to_path_buf(), source })?;
-    vs.set_device(Device::Cpu);
-    vs.freeze();
-    let example = Tensor::zeros([1, spec.obs_dim as i64], (Kind::Float, Device::Cpu));
-    let traced =
-        CModule::create_by_tracing("FlywheelMlp", "forward", &[example], &mut |x| vec![net.forward(&x[0])])
-            .map_err(|e| Error::Training(format!("tracing the policy: {e}")))?;
-    let module_path = out.join(MODULE_FILE);
-    traced
-        .save(&module_path)
-        .map_err(|e| Error::Policy { path: module_path.clone(), message: e.to_string() })?;
-    let weights_path = out.join(WEIGHTS_FILE);
-    vs.save(&weights_path)
-        .map_err(|e| Error::Policy { path: weights_path.clone(), message: e.to_string() })?;
+    net.save(&mut vs, spec.obs_dim, out)?;
     let meta = PolicyMeta {
         task: spec.name.to_owned(),
         obs_dim: spec.obs_dim,
