@@ -1,6 +1,14 @@
-//! Idle detection (paper, Sec. IV-A): a policy idles when the l2 norm of the change
-//! in joint positions between consecutive steps stays under epsilon for more than T
-//! steps. Streaming and O(1) per step.
+//! Idle detection (paper, Sec. IV-A): a policy idles when a motion measure stays under
+//! epsilon for more than T consecutive steps. The three measures the paper uses:
+//!
+//! - [`Measure::Step`]: l2 norm of the change in joint positions between consecutive
+//!   steps (the general definition);
+//! - [`Measure::Chunk`]: l2 norm of the joint pose change across one executed chunk,
+//!   `|q_t - q_(t - len)|` (the PAC setting: epsilon 0.06, chunk 20, T 8);
+//! - [`Measure::Prediction`]: mean absolute difference between consecutive action
+//!   predictions (real robot: epsilon 0.001, T 2; diffusion: 0.02, 200).
+//!
+//! Streaming and O(1) per step (the chunk measure keeps a ring of `len` poses).
 
 use serde::{Deserialize, Serialize};
 
@@ -31,40 +39,78 @@ impl std::fmt::Display for IdleError {
 
 impl std::error::Error for IdleError {}
 
-/// The per-step detector. Step k's motion is `|q_k - q_{k-1}|`; a run of `n`
-/// consecutive still steps (motion < epsilon) is idle once `n > t`, and the segment
-/// covers the whole run.
+/// What a detector measures at each step (see the module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "measure", rename_all = "snake_case")]
+pub enum Measure {
+    Step,
+    Chunk { len: u32 },
+    Prediction,
+}
+
+/// A streaming idle detector. A step is still when its measure is under epsilon
+/// (strictly); a run of `n` consecutive still steps is idle once `n > t`, and its
+/// segment covers the whole run. Steps without a measure yet (the first step, the
+/// first `len` of the chunk measure) are not still.
 #[derive(Debug, Clone)]
-pub struct StepIdleDetector {
+pub struct IdleDetector {
+    measure: Measure,
     epsilon: f64,
     t: u32,
-    previous: Option<Vec<f64>>,
+    /// The last input (step, prediction) or the last `len` inputs (chunk), oldest first.
+    history: std::collections::VecDeque<Vec<f64>>,
     step: u32,
     /// Start of the current still run, if any.
     run_start: Option<u32>,
     segments: Vec<Segment>,
 }
 
-impl StepIdleDetector {
-    pub fn new(epsilon: f64, t: u32) -> StepIdleDetector {
-        StepIdleDetector { epsilon, t, previous: None, step: 0, run_start: None, segments: Vec::new() }
+impl IdleDetector {
+    pub fn new(measure: Measure, epsilon: f64, t: u32) -> IdleDetector {
+        IdleDetector {
+            measure,
+            epsilon,
+            t,
+            history: std::collections::VecDeque::new(),
+            step: 0,
+            run_start: None,
+            segments: Vec::new(),
+        }
     }
 
-    /// Feeds the joint positions observed at the next step; returns whether that step
-    /// is idle.
-    pub fn push(&mut self, joints: &[f64]) -> Result<bool, IdleError> {
+    /// The per-step detector on joint positions.
+    pub fn per_step(epsilon: f64, t: u32) -> IdleDetector {
+        IdleDetector::new(Measure::Step, epsilon, t)
+    }
+
+    /// Feeds the next step's input (joint positions, or the action predicted for this
+    /// step with [`Measure::Prediction`]); returns whether that step is idle.
+    pub fn push(&mut self, input: &[f64]) -> Result<bool, IdleError> {
         let step = self.step;
-        if joints.iter().any(|x| !x.is_finite()) {
+        if input.iter().any(|x| !x.is_finite()) {
             return Err(IdleError::NotFinite { step });
         }
-        let still = match &self.previous {
-            None => false,
-            Some(prev) if prev.len() != joints.len() => {
-                return Err(IdleError::DimensionChanged { step, got: joints.len(), expected: prev.len() });
-            }
-            Some(prev) => crate::dataset::l2(prev, joints) < self.epsilon,
+        if let Some(prev) = self.history.back().filter(|p| p.len() != input.len()) {
+            return Err(IdleError::DimensionChanged { step, got: input.len(), expected: prev.len() });
+        }
+        let keep = match self.measure {
+            Measure::Chunk { len } => len.max(1) as usize,
+            Measure::Step | Measure::Prediction => 1,
         };
-        self.previous = Some(joints.to_vec());
+        let measure = match self.measure {
+            Measure::Step => self.history.back().map(|prev| crate::dataset::l2(prev, input)),
+            Measure::Chunk { .. } => {
+                (self.history.len() == keep).then(|| crate::dataset::l2(&self.history[0], input))
+            }
+            Measure::Prediction => self.history.back().map(|prev| {
+                prev.iter().zip(input).map(|(a, b)| (a - b).abs()).sum::<f64>() / input.len().max(1) as f64
+            }),
+        };
+        let still = measure.is_some_and(|m| m < self.epsilon);
+        if self.history.len() == keep {
+            self.history.pop_front();
+        }
+        self.history.push_back(input.to_vec());
         self.step += 1;
         if still {
             let start = *self.run_start.get_or_insert(step);
@@ -99,7 +145,17 @@ impl StepIdleDetector {
 
 /// Runs the per-step detector over a whole trace.
 pub fn idle_segments(trace: &[Vec<f64>], epsilon: f64, t: u32) -> Result<Vec<Segment>, IdleError> {
-    let mut detector = StepIdleDetector::new(epsilon, t);
+    segments_of(Measure::Step, trace, epsilon, t)
+}
+
+/// Runs a detector over a whole trace.
+pub fn segments_of(
+    measure: Measure,
+    trace: &[Vec<f64>],
+    epsilon: f64,
+    t: u32,
+) -> Result<Vec<Segment>, IdleError> {
+    let mut detector = IdleDetector::new(measure, epsilon, t);
     for joints in trace {
         detector.push(joints)?;
     }
@@ -119,7 +175,7 @@ mod tests {
     #[test]
     fn a_run_longer_than_t_is_one_segment() {
         let t = trace(&[0.0, 1.0, 2.0, 2.0, 2.0, 2.0, 2.0, 3.0]);
-        let mut d = StepIdleDetector::new(0.1, 3);
+        let mut d = IdleDetector::per_step(0.1, 3);
         let flags: Vec<bool> = t.iter().map(|q| d.push(q).unwrap()).collect();
         assert_eq!(flags, [false, false, false, false, false, false, true, false]);
         assert_eq!(d.finish(), [Segment { start: 3, end: 7 }]);
@@ -156,7 +212,7 @@ mod tests {
 
     #[test]
     fn rearm_ends_the_current_run() {
-        let mut d = StepIdleDetector::new(0.1, 1);
+        let mut d = IdleDetector::per_step(0.1, 1);
         for _ in 0..4 {
             d.push(&[0.0]).unwrap();
         }
@@ -165,9 +221,39 @@ mod tests {
         assert_eq!(d.finish(), [Segment { start: 1, end: 4 }]);
     }
 
+    /// Chunk measure with len 2: the pose change over the last two steps. Poses
+    /// 0, 1, 1.05, 1.1, 1.15, 3: changes over two steps from step 2 on are 1.05, 0.1,
+    /// 0.1, 1.9; under 0.2 at steps 3 and 4, a run of 2 > T = 1.
+    #[test]
+    fn chunk_measure_compares_poses_a_chunk_apart() {
+        let t = trace(&[0.0, 1.0, 1.05, 1.1, 1.15, 3.0]);
+        assert_eq!(
+            segments_of(Measure::Chunk { len: 2 }, &t, 0.2, 1).unwrap(),
+            [Segment { start: 3, end: 5 }]
+        );
+        // The per-step measure sees 0.05 steps as still from step 2 on: run 2..5.
+        assert_eq!(segments_of(Measure::Step, &t, 0.2, 1).unwrap(), [Segment { start: 2, end: 5 }]);
+    }
+
+    /// Prediction measure: the mean absolute change of the predicted action.
+    /// [0, 0] -> [0.001, 0.003] (mean 0.002) -> [0.0015, 0.0035] (0.0005) ->
+    /// [0.002, 0.003] (0.0005) -> [0.5, 0.5] (0.4975).
+    #[test]
+    fn prediction_measure_averages_over_dimensions() {
+        let t = vec![
+            vec![0.0, 0.0],
+            vec![0.001, 0.003],
+            vec![0.0015, 0.0035],
+            vec![0.002, 0.003],
+            vec![0.5, 0.5],
+        ];
+        assert_eq!(segments_of(Measure::Prediction, &t, 0.001, 1).unwrap(), [Segment { start: 2, end: 4 }]);
+        assert_eq!(segments_of(Measure::Prediction, &t, 0.0025, 2).unwrap(), [Segment { start: 1, end: 4 }]);
+    }
+
     #[test]
     fn nan_and_dimension_changes_are_errors() {
-        let mut d = StepIdleDetector::new(0.1, 1);
+        let mut d = IdleDetector::per_step(0.1, 1);
         d.push(&[0.0, 0.0]).unwrap();
         assert_eq!(d.push(&[f64::NAN, 0.0]).unwrap_err(), IdleError::NotFinite { step: 1 });
         let err = d.push(&[0.0]).unwrap_err();

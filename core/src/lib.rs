@@ -10,6 +10,7 @@ pub mod dataset;
 pub mod episode;
 pub mod idle;
 pub mod laplace;
+pub mod perturb;
 pub mod rng;
 pub mod script;
 pub mod versions;
