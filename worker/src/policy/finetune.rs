@@ -30,7 +30,7 @@ use tch::{Device, Kind, Tensor, TrainableCModule};
 
 use super::artifact::{self, MODULE_FILE, Policy, PolicyMeta, Source, WEIGHTS_FILE};
 use super::model::Mlp;
-use super::train::{Split, laplace_nll, laplace_nll_capped, shuffle, to_split};
+use super::train::{Split, laplace_nll, laplace_nll_capped, shuffle, to_split, trajectory_of};
 use crate::{Error, Result};
 
 /// Which objective a fine-tune optimises.
@@ -93,26 +93,18 @@ pub fn preference_data(
     episodes: &[(String, Episode)],
     recipe: &Recipe,
 ) -> Result<(Vec<Trajectory>, Vec<Rejected>)> {
-    let trajectory = |e: &Episode| Trajectory {
-        obs: e.steps.iter().map(|s| s.observation.clone()).collect(),
-        actions: e.steps.iter().map(|s| s.action.clone()).collect(),
-    };
     let mut accepted = Vec::new();
     let mut rejected = Vec::new();
     for (name, episode) in episodes {
-        if let Some(step) =
-            episode.steps.iter().find(|s| s.observation.iter().chain(&s.action).any(|x| !x.is_finite()))
-        {
-            return Err(Error::Training(format!("{name}: step {} has a NaN or infinite value", step.step)));
-        }
+        let trajectory = trajectory_of(name, episode)?;
         if episode.meta.success {
-            accepted.push(trajectory(episode));
+            accepted.push(trajectory);
         } else if let Recipe::Pmpo { idle_epsilon, idle_t, .. } = recipe {
             let joints: Vec<Vec<f64>> = episode.steps.iter().map(|s| s.joints.clone()).collect();
             let segments = idle_segments(&joints, *idle_epsilon, *idle_t)
                 .map_err(|e| Error::Training(format!("{name}: {e}")))?;
             if !segments.is_empty() {
-                rejected.push((trajectory(episode), segments));
+                rejected.push((trajectory, segments));
             }
         }
     }

@@ -177,15 +177,7 @@ pub fn train_bc(
                 spec.act_dim
             )));
         }
-        if let Some(step) =
-            episode.steps.iter().find(|s| s.observation.iter().chain(&s.action).any(|x| !x.is_finite()))
-        {
-            return Err(Error::Training(format!("{name}: step {} has a NaN or infinite value", step.step)));
-        }
-        let mut trajectory = Trajectory {
-            obs: episode.steps.iter().map(|s| s.observation.clone()).collect(),
-            actions: episode.steps.iter().map(|s| s.action.clone()).collect(),
-        };
+        let mut trajectory = trajectory_of(name, episode)?;
         if let Some(eps) = config.filter_small_actions {
             let before = trajectory.actions.len();
             trajectory = filter_small_actions(&trajectory, eps);
@@ -279,6 +271,20 @@ pub fn train_bc(
         val_episodes: val.len(),
         filtered_steps,
         seconds: started.elapsed().as_secs_f64(),
+    })
+}
+
+/// The (observation, action) rows of an episode; a NaN or infinite value is an error
+/// that names the episode and the step.
+pub(crate) fn trajectory_of(name: &str, episode: &Episode) -> Result<Trajectory> {
+    if let Some(step) =
+        episode.steps.iter().find(|s| s.observation.iter().chain(&s.action).any(|x| !x.is_finite()))
+    {
+        return Err(Error::Training(format!("{name}: step {} has a NaN or infinite value", step.step)));
+    }
+    Ok(Trajectory {
+        obs: episode.steps.iter().map(|s| s.observation.clone()).collect(),
+        actions: episode.steps.iter().map(|s| s.action.clone()).collect(),
     })
 }
 
