@@ -3,7 +3,6 @@
 use std::path::Path;
 use std::time::Instant;
 
-use worker::native::AssetsDir;
 use worker::policy::Policy;
 use worker::rollout::{RolloutConfig, rollout};
 use worker::task::{TASK_NAMES, Task, make_task};
@@ -46,7 +45,7 @@ enum What {
 pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
     match &args.what {
         What::Policy { task, policy, queries, episodes } => {
-            let assets = assets.map(|p| AssetsDir::resolve(Some(p))).transpose()?;
+            let assets = crate::explicit_assets(assets)?;
             let mut task = make_task(task, assets.as_ref())?;
             let policy = Policy::load(policy)?;
             policy.check_task(task.spec())?;
@@ -82,10 +81,7 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
             Ok(())
         }
         What::Sim { tasks, steps, repeats } => {
-            let assets = match assets {
-                Some(path) => Some(AssetsDir::resolve(Some(path))?),
-                None => None,
-            };
+            let assets = crate::explicit_assets(assets)?;
             let names: Vec<&str> = if tasks.is_empty() {
                 TASK_NAMES.to_vec()
             } else {

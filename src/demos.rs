@@ -7,7 +7,6 @@ use std::time::Instant;
 use anyhow::Context;
 use flywheel_core::script::PauseConfig;
 use worker::demos::{DemoJob, generate};
-use worker::native::AssetsDir;
 use worker::render::RenderConfig;
 
 #[derive(Debug, clap::Args)]
@@ -89,17 +88,14 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
         pauses.min_steps,
         pauses.max_steps
     );
-    let assets = match assets {
-        Some(path) => Some(AssetsDir::resolve(Some(path))?),
-        None => None,
-    };
+    let assets = crate::explicit_assets(assets)?;
     let render = args.render.then(|| RenderConfig {
         camera: args.camera.clone(),
         width: args.render_size.0,
         height: args.render_size.1,
         every: args.render_every,
     });
-    let threads = args.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let threads = args.threads.unwrap_or_else(crate::default_threads);
     let job = DemoJob {
         task: &args.task,
         episodes: args.episodes,

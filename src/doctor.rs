@@ -59,7 +59,7 @@ pub fn run(args: &Args, data_dir: &Path, assets: Option<&Path>) -> anyhow::Resul
     let state = if db.is_file() { "exists" } else { "would be created" };
     println!("database  {} ({state})", db.display());
 
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let cores = crate::default_threads();
     println!("threads   {cores} CPU threads available, libtorch uses {}", native::libtorch_threads());
 
     if let Some(assets) = assets.filter(|_| args.smoke_steps > 0) {

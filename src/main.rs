@@ -45,6 +45,17 @@ enum Command {
     Bench(bench::Args),
 }
 
+/// The assets directory named on the command line, checked; `None` lets each task
+/// resolve its own (FLYWHEEL_ASSETS, then the built-in one).
+fn explicit_assets(path: Option<&std::path::Path>) -> anyhow::Result<Option<worker::native::AssetsDir>> {
+    Ok(path.map(|p| worker::native::AssetsDir::resolve(Some(p))).transpose()?)
+}
+
+/// Simulation threads unless told otherwise: one per CPU thread.
+fn default_threads() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {

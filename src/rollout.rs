@@ -6,7 +6,6 @@ use std::time::Instant;
 
 use flywheel_core::chunking::Execution;
 use flywheel_core::rng::derive_seed;
-use worker::native::AssetsDir;
 use worker::policy::Policy;
 use worker::pool::run_indexed;
 use worker::record::write_episode;
@@ -46,7 +45,7 @@ pub struct Args {
 }
 
 pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
-    let assets = assets.map(|p| AssetsDir::resolve(Some(p))).transpose()?;
+    let assets = crate::explicit_assets(assets)?;
     let config = RolloutConfig {
         execution: match args.ensemble {
             Some(m) => Execution::Ensemble { m },
@@ -64,7 +63,7 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
     drop(probe);
     // Batch-1 inference gains nothing from intra-op threads; the simulations use the cores.
     tch::set_num_threads(1);
-    let threads = args.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let threads = args.threads.unwrap_or_else(crate::default_threads);
     let init = || Ok((make_task(&args.task, assets.as_ref())?, Policy::load(&args.policy)?));
     let tty = std::io::stderr().is_terminal();
     let started = Instant::now();

@@ -5,7 +5,6 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use flywheel_core::episode::Episode;
-use worker::native::AssetsDir;
 use worker::policy::train::{BcConfig, train_bc};
 use worker::record::read_episode;
 use worker::task::make_task;
@@ -68,7 +67,7 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
     if let Some(threads) = args.threads {
         tch::set_num_threads(threads);
     }
-    let assets = assets.map(|p| AssetsDir::resolve(Some(p))).transpose()?;
+    let assets = crate::explicit_assets(assets)?;
     let task = make_task(&args.task, assets.as_ref())?;
     let (episodes, failed): (Vec<_>, Vec<_>) =
         load_episodes(&args.demos)?.into_iter().partition(|(_, e)| e.meta.success);

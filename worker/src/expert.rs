@@ -45,11 +45,7 @@ pub fn expert_for(task: &dyn Task, assets: Option<&AssetsDir>) -> Result<Box<dyn
         return Ok(Box::new(PegSlotExpert));
     }
     let variant = Variant::from_name(name).ok_or_else(|| Error::UnknownTask { name: name.to_owned() })?;
-    let assets = match assets {
-        Some(dir) => dir.clone(),
-        None => AssetsDir::resolve(None)?,
-    };
-    Ok(Box::new(AlohaExpert::new(variant, &assets)?))
+    Ok(Box::new(AlohaExpert::new(variant, &AssetsDir::given_or_resolved(assets)?)?))
 }
 
 /// Produces the demonstration for an episode seed.

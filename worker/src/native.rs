@@ -84,6 +84,14 @@ impl AssetsDir {
         }
     }
 
+    /// `given`, or else the directory [`AssetsDir::resolve`] finds.
+    pub fn given_or_resolved(given: Option<&AssetsDir>) -> Result<AssetsDir> {
+        match given {
+            Some(dir) => Ok(dir.clone()),
+            None => AssetsDir::resolve(None),
+        }
+    }
+
     /// The path of a scene file inside the directory; fails if it is not there.
     pub fn scene(&self, file_name: &str) -> Result<PathBuf> {
         let path = self.path.join(file_name);

@@ -36,6 +36,13 @@ pub struct TaskSpec {
     pub camera: &'static str,
 }
 
+/// Observation names of a task's joint positions and velocities: `<joint>.pos`, then
+/// `<joint>.vel`.
+pub(crate) fn joint_obs_names(joint_names: &[&str]) -> Vec<String> {
+    let pos = joint_names.iter().map(|n| format!("{n}.pos"));
+    pos.chain(joint_names.iter().map(|n| format!("{n}.vel"))).collect()
+}
+
 /// A task instance owns its simulation; one per simulation slot (it is `Send`).
 pub trait Task: Send + std::fmt::Debug {
     fn spec(&self) -> &TaskSpec;
@@ -76,13 +83,11 @@ pub trait Task: Send + std::fmt::Debug {
 
 /// Builds a task by name. The ALOHA tasks load their scene from the assets directory.
 pub fn make_task(name: &str, assets: Option<&AssetsDir>) -> Result<Box<dyn Task>> {
-    let assets = || match assets {
-        Some(dir) => Ok(dir.clone()),
-        None => AssetsDir::resolve(None),
-    };
     match name {
         peg_slot::NAME => Ok(Box::new(peg_slot::PegSlot::new()?)),
-        aloha::INSERTION | aloha::TRANSFER_CUBE => Ok(Box::new(aloha::Aloha::new(name, &assets()?)?)),
+        aloha::INSERTION | aloha::TRANSFER_CUBE => {
+            Ok(Box::new(aloha::Aloha::new(name, &AssetsDir::given_or_resolved(assets)?)?))
+        }
         _ => Err(Error::UnknownTask { name: name.to_owned() }),
     }
 }

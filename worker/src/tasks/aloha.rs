@@ -21,7 +21,7 @@ use super::touching;
 use crate::Result;
 use crate::native::AssetsDir;
 use crate::sim::Scene;
-use crate::task::{Task, TaskSpec};
+use crate::task::{Task, TaskSpec, joint_obs_names};
 
 pub const INSERTION: &str = "aloha-insertion";
 pub const TRANSFER_CUBE: &str = "aloha-transfer-cube";
@@ -281,8 +281,7 @@ impl Aloha {
             action_low.push(0.0);
             action_high.push(1.0);
         }
-        let mut obs_names: Vec<String> = joint_names.iter().map(|n| format!("{n}.pos")).collect();
-        obs_names.extend(joint_names.iter().map(|n| format!("{n}.vel")));
+        let mut obs_names = joint_obs_names(&joint_names);
         for joint in variant.object_joints() {
             let object = joint.trim_end_matches("_joint");
             obs_names.extend(["x", "y", "z", "qw", "qx", "qy", "qz"].map(|c| format!("{object}.{c}")));

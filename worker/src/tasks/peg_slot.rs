@@ -12,7 +12,7 @@ use flywheel_core::rng::Rng;
 use super::touching;
 use crate::Result;
 use crate::sim::Scene;
-use crate::task::{Task, TaskSpec};
+use crate::task::{Task, TaskSpec, joint_obs_names};
 
 pub const NAME: &str = "peg-slot";
 pub const MJCF: &str = include_str!("peg_slot.xml");
@@ -77,8 +77,7 @@ impl PegSlot {
             *slot = scene.geom_id(name)?;
         }
         let joint_names = vec!["x", "y", "z", "gripper"];
-        let mut obs_names: Vec<String> = joint_names.iter().map(|n| format!("{n}.pos")).collect();
-        obs_names.extend(joint_names.iter().map(|n| format!("{n}.vel")));
+        let mut obs_names = joint_obs_names(&joint_names);
         obs_names.extend(
             ["peg.x", "peg.y", "peg.z", "peg.qw", "peg.qx", "peg.qy", "peg.qz", "slot.x", "slot.y"]
                 .map(String::from),
