@@ -24,6 +24,10 @@ pub struct Step {
     pub perturbed: bool,
     /// A scripted expert was pausing at this step.
     pub paused: bool,
+    /// At steps where the policy was queried: the variance of its action distribution
+    /// for this step, averaged over the action coordinates (paper, Table II).
+    #[serde(default)]
+    pub action_variance: Option<f64>,
 }
 
 /// Why an episode ended.
@@ -64,6 +68,9 @@ pub struct EpisodeMeta {
     pub max_reward: u8,
     pub end: EndReason,
     pub steps: u32,
+    /// The idle detector's segments over the whole episode (empty for demos).
+    #[serde(default)]
+    pub idle_segments: Vec<crate::idle::Segment>,
 }
 
 /// A camera image taken after control step `step`, compressed (`format` "png").

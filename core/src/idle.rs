@@ -62,6 +62,8 @@ pub struct IdleDetector {
     step: u32,
     /// Start of the current still run, if any.
     run_start: Option<u32>,
+    /// Steps before this one are never still (the cooldown after a re-arm).
+    armed_from: u32,
     segments: Vec<Segment>,
 }
 
@@ -74,6 +76,7 @@ impl IdleDetector {
             history: std::collections::VecDeque::new(),
             step: 0,
             run_start: None,
+            armed_from: 0,
             segments: Vec::new(),
         }
     }
@@ -106,7 +109,7 @@ impl IdleDetector {
                 prev.iter().zip(input).map(|(a, b)| (a - b).abs()).sum::<f64>() / input.len().max(1) as f64
             }),
         };
-        let still = measure.is_some_and(|m| m < self.epsilon);
+        let still = step >= self.armed_from && measure.is_some_and(|m| m < self.epsilon);
         if self.history.len() == keep {
             self.history.pop_front();
         }
@@ -129,10 +132,24 @@ impl IdleDetector {
         }
     }
 
-    /// Forgets the current run (after a perturbation): the detector re-arms.
-    pub fn rearm(&mut self) {
+    /// Ends the current run (a perturbation starts at the next step) and ignores the
+    /// next `cooldown` steps: none of them is still, so the next segment can start at
+    /// the step after the last push plus `cooldown`, and fire `t` steps later at the
+    /// earliest.
+    pub fn rearm(&mut self, cooldown: u32) {
         let end = self.step;
         self.close_run(end);
+        self.armed_from = end + cooldown;
+    }
+
+    /// The number of steps pushed so far.
+    pub fn steps(&self) -> u32 {
+        self.step
+    }
+
+    /// The segments closed so far (a run still going on is not among them).
+    pub fn segments(&self) -> &[Segment] {
+        &self.segments
     }
 
     /// The idle segments, closing a run that reaches the episode's end.
@@ -216,9 +233,24 @@ mod tests {
         for _ in 0..4 {
             d.push(&[0.0]).unwrap();
         }
-        d.rearm();
+        d.rearm(0);
         assert!(!d.push(&[0.0]).unwrap(), "a fresh run starts after re-arming");
-        assert_eq!(d.finish(), [Segment { start: 1, end: 4 }]);
+        assert!(d.push(&[0.0]).unwrap(), "and is idle after T + 1 still steps");
+        assert_eq!(d.finish(), [Segment { start: 1, end: 4 }, Segment { start: 4, end: 6 }]);
+    }
+
+    /// Re-armed after step 3 (4 pushes) with cooldown 3: steps 4, 5, 6 are never still;
+    /// the run starts at 7 and with T = 1 is idle at step 8.
+    #[test]
+    fn cooldown_ignores_steps_after_a_rearm() {
+        let mut d = IdleDetector::per_step(0.1, 1);
+        for _ in 0..4 {
+            d.push(&[0.0]).unwrap();
+        }
+        d.rearm(3);
+        let flags: Vec<bool> = (0..6).map(|_| d.push(&[0.0]).unwrap()).collect();
+        assert_eq!(flags, [false, false, false, false, true, true]);
+        assert_eq!(d.finish(), [Segment { start: 1, end: 4 }, Segment { start: 7, end: 10 }]);
     }
 
     /// Chunk measure with len 2: the pose change over the last two steps. Poses

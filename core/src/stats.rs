@@ -1,0 +1,200 @@
+//! Statistics for success rates: Wilson score intervals, the exact McNemar test for
+//! paired episodes (the arms share initial states) and an interval for the paired
+//! difference. Checked against published and hand-computed values.
+
+/// A two-sided interval `[lo, hi]`.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Interval {
+    pub lo: f64,
+    pub hi: f64,
+}
+
+/// The standard normal quantile (Acklam's rational approximation, relative error
+/// under 1.2e-9).
+pub fn normal_quantile(p: f64) -> f64 {
+    assert!(p > 0.0 && p < 1.0, "quantile of p = {p}");
+    const A: [f64; 6] = [
+        -3.969683028665376e1,
+        2.209460984245205e2,
+        -2.759285104469687e2,
+        1.383577518672690e2,
+        -3.066479806614716e1,
+        2.506628277459239,
+    ];
+    const B: [f64; 5] = [
+        -5.447609879822406e1,
+        1.615858368580409e2,
+        -1.556989798598866e2,
+        6.680131188771972e1,
+        -1.328068155288572e1,
+    ];
+    const C: [f64; 6] = [
+        -7.784894002430293e-3,
+        -3.223964580411365e-1,
+        -2.400758277161838,
+        -2.549732539343734,
+        4.374664141464968,
+        2.938163982698783,
+    ];
+    const D: [f64; 4] = [7.784695709041462e-3, 3.224671290700398e-1, 2.445134137142996, 3.754408661907416];
+    let tail = |q: f64| {
+        (((((C[0] * q + C[1]) * q + C[2]) * q + C[3]) * q + C[4]) * q + C[5])
+            / ((((D[0] * q + D[1]) * q + D[2]) * q + D[3]) * q + 1.0)
+    };
+    if p < 0.02425 {
+        tail((-2.0 * p.ln()).sqrt())
+    } else if p > 1.0 - 0.02425 {
+        -tail((-2.0 * (1.0 - p).ln()).sqrt())
+    } else {
+        let q = p - 0.5;
+        let r = q * q;
+        (((((A[0] * r + A[1]) * r + A[2]) * r + A[3]) * r + A[4]) * r + A[5]) * q
+            / (((((B[0] * r + B[1]) * r + B[2]) * r + B[3]) * r + B[4]) * r + 1.0)
+    }
+}
+
+/// z for a two-sided interval at `confidence` (0.9 gives 1.6449).
+pub fn z_two_sided(confidence: f64) -> f64 {
+    normal_quantile(0.5 + confidence / 2.0)
+}
+
+/// The Wilson score interval for `successes` out of `n` at `confidence`
+/// (`[0, 1]` when `n` is 0).
+pub fn wilson(successes: u64, n: u64, confidence: f64) -> Interval {
+    if n == 0 {
+        return Interval { lo: 0.0, hi: 1.0 };
+    }
+    let (k, n) = (successes as f64, n as f64);
+    let z = z_two_sided(confidence);
+    let p = k / n;
+    let denom = 1.0 + z * z / n;
+    let centre = (p + z * z / (2.0 * n)) / denom;
+    let half = z * (p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt() / denom;
+    Interval { lo: (centre - half).max(0.0), hi: (centre + half).min(1.0) }
+}
+
+/// Paired binary outcomes of two arms over the same trials.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct Pairs {
+    pub n: u64,
+    /// Trials the other arm won and the base lost.
+    pub only_other: u64,
+    /// Trials the base won and the other arm lost.
+    pub only_base: u64,
+}
+
+impl Pairs {
+    /// Counts from outcomes aligned by trial.
+    pub fn of(base: &[bool], other: &[bool]) -> Pairs {
+        assert_eq!(base.len(), other.len(), "paired outcomes");
+        let only_other = base.iter().zip(other).filter(|&(b, o)| !b && *o).count() as u64;
+        let only_base = base.iter().zip(other).filter(|&(b, o)| *b && !o).count() as u64;
+        Pairs { n: base.len() as u64, only_other, only_base }
+    }
+
+    /// Success rate of the other arm minus the base's.
+    pub fn difference(&self) -> f64 {
+        if self.n == 0 { 0.0 } else { (self.only_other as f64 - self.only_base as f64) / self.n as f64 }
+    }
+
+    /// The Wald interval for the paired difference:
+    /// `d +- z sqrt((b + c) - (b - c)^2 / n) / n`, clipped to [-1, 1].
+    pub fn difference_interval(&self, confidence: f64) -> Interval {
+        if self.n == 0 {
+            return Interval { lo: -1.0, hi: 1.0 };
+        }
+        let (b, c, n) = (self.only_other as f64, self.only_base as f64, self.n as f64);
+        let d = (b - c) / n;
+        let se = ((b + c) - (b - c) * (b - c) / n).max(0.0).sqrt() / n;
+        let z = z_two_sided(confidence);
+        Interval { lo: (d - z * se).max(-1.0), hi: (d + z * se).min(1.0) }
+    }
+
+    /// The exact McNemar test: two-sided binomial test of the discordant pairs against
+    /// p = 1/2; 1 when there are none.
+    pub fn mcnemar_p(&self) -> f64 {
+        binomial_two_sided_half(self.only_other + self.only_base, self.only_other.min(self.only_base))
+    }
+}
+
+/// `min(1, 2 P(X <= k))` for X ~ Binomial(n, 1/2), summed in log space so that large
+/// `n` does not underflow.
+fn binomial_two_sided_half(n: u64, k: u64) -> f64 {
+    if n == 0 {
+        return 1.0;
+    }
+    let mut log_pmf = -(n as f64) * std::f64::consts::LN_2;
+    let mut terms = vec![log_pmf];
+    for i in 1..=k {
+        log_pmf += ((n - i + 1) as f64).ln() - (i as f64).ln();
+        terms.push(log_pmf);
+    }
+    let max = terms.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let cdf = max.exp() * terms.iter().map(|t| (t - max).exp()).sum::<f64>();
+    (2.0 * cdf).min(1.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn close(a: f64, b: f64, tol: f64) {
+        assert!((a - b).abs() < tol, "{a} vs {b}");
+    }
+
+    #[test]
+    fn normal_quantiles() {
+        close(z_two_sided(0.90), 1.644854, 1e-6);
+        close(z_two_sided(0.95), 1.959964, 1e-6);
+        close(normal_quantile(0.001), -3.090232, 1e-6);
+        close(normal_quantile(0.5), 0.0, 1e-12);
+    }
+
+    /// Newcombe (1998), Statistics in Medicine 17:857, Table I, method 3 (Wilson),
+    /// 95%: 81/263 -> 0.2553-0.3662; 15/148 -> 0.0624-0.1605; 0/20 -> 0-0.1611;
+    /// 1/29 -> 0.0061-0.1718.
+    #[test]
+    fn wilson_matches_newcombe() {
+        for (k, n, lo, hi) in [
+            (81, 263, 0.2553, 0.3662),
+            (15, 148, 0.0624, 0.1605),
+            (0, 20, 0.0, 0.1611),
+            (1, 29, 0.0061, 0.1718),
+        ] {
+            let i = wilson(k, n, 0.95);
+            close(i.lo, lo, 6e-5);
+            close(i.hi, hi, 6e-5);
+        }
+        assert_eq!(wilson(0, 0, 0.9), Interval { lo: 0.0, hi: 1.0 });
+        // 90% is narrower than 95%.
+        let (w90, w95) = (wilson(50, 100, 0.9), wilson(50, 100, 0.95));
+        assert!(w90.lo > w95.lo && w90.hi < w95.hi);
+    }
+
+    /// b = 8 trials only the other arm won, c = 2 only the base: two-sided exact
+    /// p = 2 (1 + 10 + 45) / 1024 = 0.109375.
+    #[test]
+    fn mcnemar_by_hand() {
+        let base = [true, true, false, false, false, false, false, false, false, false, false, true];
+        let other = [false, false, true, true, true, true, true, true, true, true, false, true];
+        let pairs = Pairs::of(&base, &other);
+        assert_eq!(pairs, Pairs { n: 12, only_other: 8, only_base: 2 });
+        close(pairs.mcnemar_p(), 0.109375, 1e-12);
+        close(pairs.difference(), 0.5, 1e-12);
+        assert_eq!(Pairs { n: 5, only_other: 0, only_base: 0 }.mcnemar_p(), 1.0);
+        // Equal discordant counts: p = 1.
+        assert_eq!(Pairs { n: 10, only_other: 3, only_base: 3 }.mcnemar_p(), 1.0);
+        // Large n does not underflow: 600 vs 400 of 1000 discordant is very significant.
+        let p = Pairs { n: 1000, only_other: 600, only_base: 400 }.mcnemar_p();
+        assert!(p > 0.0 && p < 1e-9, "{p}");
+    }
+
+    /// b = 8, c = 2, n = 12: d = 0.5, se = sqrt(10 - 36/12)/12 = sqrt(7)/12 = 0.220479;
+    /// at 90%: 0.5 +- 1.644854 * 0.220479 = [0.137344, 0.862656].
+    #[test]
+    fn paired_difference_interval_by_hand() {
+        let i = Pairs { n: 12, only_other: 8, only_base: 2 }.difference_interval(0.9);
+        close(i.lo, 0.137344, 1e-6);
+        close(i.hi, 0.862656, 1e-6);
+    }
+}
