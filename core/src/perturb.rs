@@ -115,6 +115,10 @@ impl Retreat {
         Retreat { start, dq, steps: steps.max(1) }
     }
 
+    pub fn steps(&self) -> u32 {
+        self.steps
+    }
+
     /// The action of step `i` (0-based) of the retreat.
     pub fn action(&self, i: u32, out: &mut [f64]) {
         let f = f64::from(i.min(self.steps - 1) + 1) / f64::from(self.steps);

@@ -195,13 +195,13 @@ mod tests {
         let (loss, grad) = rnd.gradient(&batch);
         assert!((loss - mean).abs() < 1e-12);
         let h = 1e-6;
-        for i in 0..grad.len() {
+        for (i, &g) in grad.iter().enumerate() {
             let mut plus = rnd.clone();
             plus.predictor.params[i] += h;
             let mut minus = rnd.clone();
             minus.predictor.params[i] -= h;
             let numeric = (plus.gradient(&batch).0 - minus.gradient(&batch).0) / (2.0 * h);
-            assert!((numeric - grad[i]).abs() < 1e-6, "parameter {i}: {numeric} vs {}", grad[i]);
+            assert!((numeric - g).abs() < 1e-6, "parameter {i}: {numeric} vs {g}");
         }
         assert!((rnd.train(&batch) - mean).abs() < 1e-12);
         let after = (rnd.novelty(&batch[0]) + rnd.novelty(&batch[1])) / 2.0;

@@ -6,5 +6,6 @@ mod demos;
 mod libtorch;
 mod mujoco;
 mod policy;
+mod strategies;
 mod support;
 mod tasks;

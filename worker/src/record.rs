@@ -4,7 +4,7 @@
 //! | channel | schema (jsonschema) | per control step |
 //! | --- | --- | --- |
 //! | `/joint_states` | `foxglove.JointStates` | joint names and positions (plots out of the box) |
-//! | `/step` | `flywheel.Step` | observation, action, predicted action, reward stage, idle / perturbed / paused flags |
+//! | `/step` | `flywheel.Step` | observation, action, predicted action, reward stage, idle / perturbed / paused flags, action variance at queries |
 //! | `/camera` | `foxglove.CompressedImage` | PNG frames, only in rendered episodes |
 //!
 //! The episode's [`EpisodeMeta`] is a metadata record named `flywheel.episode`, one
@@ -42,7 +42,7 @@ pub enum RecordError {
 
 const JOINT_STATES_SCHEMA: &str = r#"{"title":"foxglove.JointStates","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer","minimum":0},"nsec":{"type":"integer","minimum":0,"maximum":999999999}}},"joints":{"type":"array","items":{"type":"object","properties":{"name":{"type":"string"},"position":{"type":"number"}}}}}}"#;
 
-const STEP_SCHEMA: &str = r#"{"title":"flywheel.Step","type":"object","properties":{"step":{"type":"integer"},"observation":{"type":"array","items":{"type":"number"}},"action":{"type":"array","items":{"type":"number"}},"predicted_action":{"type":["array","null"],"items":{"type":"number"}},"joints":{"type":"array","items":{"type":"number"}},"reward_stage":{"type":"integer"},"idle":{"type":"boolean"},"perturbed":{"type":"boolean"},"paused":{"type":"boolean"}}}"#;
+const STEP_SCHEMA: &str = r#"{"title":"flywheel.Step","type":"object","properties":{"step":{"type":"integer"},"observation":{"type":"array","items":{"type":"number"}},"action":{"type":"array","items":{"type":"number"}},"predicted_action":{"type":["array","null"],"items":{"type":"number"}},"joints":{"type":"array","items":{"type":"number"}},"reward_stage":{"type":"integer"},"idle":{"type":"boolean"},"perturbed":{"type":"boolean"},"paused":{"type":"boolean"},"action_variance":{"type":["number","null"]}}}"#;
 
 const COMPRESSED_IMAGE_SCHEMA: &str = r#"{"title":"foxglove.CompressedImage","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer","minimum":0},"nsec":{"type":"integer","minimum":0,"maximum":999999999}}},"frame_id":{"type":"string"},"data":{"type":"string","contentEncoding":"base64"},"format":{"type":"string"}}}"#;
 

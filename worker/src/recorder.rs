@@ -2,16 +2,19 @@
 //! Demonstrations and policy rollouts both record through a [`Recorder`].
 
 use flywheel_core::episode::{EndReason, Episode, EpisodeMeta, Frame, Step};
+use flywheel_core::idle::Segment;
 
 use crate::expert::reset_seed;
 use crate::task::{Task, TaskSpec};
 
 /// Per-step flags set by whoever chose the action.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct StepFlags {
     pub idle: bool,
     pub perturbed: bool,
     pub paused: bool,
+    /// The policy's action variance when it was queried at this step.
+    pub action_variance: Option<f64>,
 }
 
 /// Records one episode of a task.
@@ -57,6 +60,16 @@ impl Recorder {
         self.steps.len() as u32
     }
 
+    /// The joints at reset, in action coordinates.
+    pub fn initial_joints(&self) -> &[f64] {
+        &self.initial_joints
+    }
+
+    /// The joints read by the last `observe`.
+    pub fn joints(&self) -> &[f64] {
+        &self.joints
+    }
+
     /// Reads the observation (and the joints) the next action is chosen from.
     pub fn observe(&mut self, task: &dyn Task) -> &[f64] {
         task.observe(&mut self.observation);
@@ -90,6 +103,7 @@ impl Recorder {
             idle: flags.idle,
             perturbed: flags.perturbed,
             paused: flags.paused,
+            action_variance: flags.action_variance,
         });
         Ok(reward_stage)
     }
@@ -106,6 +120,18 @@ impl Recorder {
     /// Ends the episode. Success (the maximum stage reached at any step) overrides
     /// `end`; otherwise `end` says why it stopped.
     pub fn finish(self, policy: &str, strategy: &str, params: String, end: EndReason) -> Episode {
+        self.finish_with_idle(policy, strategy, params, end, Vec::new())
+    }
+
+    /// [`Recorder::finish`] for a rollout whose idle detector found `idle_segments`.
+    pub fn finish_with_idle(
+        self,
+        policy: &str,
+        strategy: &str,
+        params: String,
+        end: EndReason,
+        idle_segments: Vec<Segment>,
+    ) -> Episode {
         let success = self.succeeded();
         let meta = EpisodeMeta {
             task: self.spec.name.to_owned(),
@@ -121,6 +147,7 @@ impl Recorder {
             max_reward: self.max_reward,
             end: if success { EndReason::Success } else { end },
             steps: self.steps.len() as u32,
+            idle_segments,
         };
         Episode { meta, steps: self.steps, frames: self.frames }
     }

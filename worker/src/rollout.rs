@@ -1,17 +1,35 @@
-//! Policy rollouts: one episode of a policy on a task, chunked, recorded step by step.
+//! Policy rollouts: one episode loop shared by every strategy. The idle detector runs
+//! in every episode (its segments and flags are recorded); PIP acts on it, noise and
+//! RND change how the policy's actions are chosen, pause-filtered is a policy and an
+//! open-loop length.
+//!
+//! Per step `k`: observe; unless a perturbation is under way, query the policy when the
+//! chunk executor asks (recording the action variance of the query) and take its action
+//! for `k`; push the joints (or the predicted action, for the prediction measure) into
+//! the detector; then the strategy decides what is executed.
+//!
+//! Seed streams, all derived from the episode seed: 0 the initial state (as for demos),
+//! 3 Laplace samples, 4 noise, 5 the RND networks.
 
 use flywheel_core::chunking::{ChunkExecutor, Execution};
 use flywheel_core::episode::{EndReason, Episode};
+use flywheel_core::idle::IdleError;
+use flywheel_core::perturb::{Pip, Retreat, damped_least_squares};
+use flywheel_core::rnd::{Rnd, argmax};
 use flywheel_core::rng::{Rng, derive_seed};
+use flywheel_core::strategy::{IdleConfig, MeasureName, PerturbationKind, Strategy};
 use serde::Serialize;
 
-use crate::policy::Policy;
+use crate::policy::{Policy, Prediction};
 use crate::recorder::{Recorder, StepFlags};
 use crate::task::Task;
 use crate::{Error, Result};
 
+/// Damping of the retreat's least-squares inverse kinematics (metres per radian).
+pub const RETREAT_DAMPING: f64 = 1e-3;
+
 /// How a policy is executed.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct RolloutConfig {
     #[serde(skip)]
     pub execution: Execution,
@@ -19,48 +37,296 @@ pub struct RolloutConfig {
     pub sample: bool,
     /// Step budget; the task's default when `None`.
     pub max_steps: Option<usize>,
+    pub idle: IdleConfig,
+    pub strategy: Strategy,
 }
 
 impl RolloutConfig {
-    /// The paper's PAC setting: chunks of the policy, 20 actions open loop, deterministic.
+    /// The base strategy in the paper's PAC setting: chunks of the policy, 20 actions
+    /// open loop, deterministic, the PAC idle detector.
     pub fn open_loop(open_loop: usize) -> RolloutConfig {
-        RolloutConfig { execution: Execution::OpenLoop { open_loop }, sample: false, max_steps: None }
+        RolloutConfig {
+            execution: Execution::OpenLoop { open_loop },
+            sample: false,
+            max_steps: None,
+            idle: IdleConfig::default(),
+            strategy: Strategy::Base,
+        }
+    }
+
+    /// The execution actually used: pause-filtered sets its own open loop.
+    pub fn effective_execution(&self) -> Execution {
+        match self.strategy {
+            Strategy::PauseFiltered { open_loop } => Execution::OpenLoop { open_loop: open_loop as usize },
+            _ => self.execution,
+        }
+    }
+
+    /// The parameters recorded with each episode, as JSON.
+    pub fn params_json(&self, max_steps: usize) -> serde_json::Value {
+        let execution = match self.effective_execution() {
+            Execution::OpenLoop { open_loop } => serde_json::json!({ "open_loop": open_loop }),
+            Execution::Ensemble { m } => serde_json::json!({ "ensemble": m }),
+        };
+        serde_json::json!({
+            "strategy": self.strategy,
+            "execution": execution,
+            "sample": self.sample,
+            "max_steps": max_steps,
+            "idle": self.idle,
+        })
     }
 }
 
-/// Runs `policy` on `task` from the initial state of episode seed `seed` until success
-/// or the step budget. Non-finite actions end the episode as a failure with a reason.
-pub fn rollout(task: &mut dyn Task, policy: &Policy, seed: u64, config: &RolloutConfig) -> Result<Episode> {
+/// Whether `policy` was trained with small actions filtered out (what the
+/// pause-filtered strategy requires).
+fn trained_filtered(policy: &Policy) -> bool {
+    policy.meta.recipe.pointer("/bc/filter_small_actions").is_some_and(|v| v.is_number())
+}
+
+/// Checks a configuration against a policy and a task before any episode runs.
+pub fn check(task: &dyn Task, policy: &Policy, config: &RolloutConfig) -> Result<()> {
     policy.check_task(task.spec())?;
+    let invalid = |message: String| Error::Policy { path: policy.dir().to_path_buf(), message };
+    config.strategy.validate().map_err(|e| invalid(e.to_string()))?;
+    config.idle.validate().map_err(|e| invalid(e.to_string()))?;
+    match &config.strategy {
+        Strategy::PauseFiltered { .. } if !trained_filtered(policy) => Err(invalid(
+            "pause-filtered runs a policy trained with `flywheel train --filter-small-actions`; this one was not \
+             (use `base` with --open-loop to run it with a longer open loop)"
+                .to_owned(),
+        )),
+        Strategy::PauseFiltered { .. } if matches!(config.execution, Execution::Ensemble { .. }) => {
+            Err(invalid("pause-filtered sets its own open loop; it cannot run with --ensemble".to_owned()))
+        }
+        Strategy::Pip { perturbation: PerturbationKind::Retreat, sites, .. } => {
+            for site in retreat_sites(task, sites) {
+                task.site_jacobian(site)?;
+            }
+            Ok(())
+        }
+        _ => Ok(()),
+    }?;
+    ChunkExecutor::new(config.effective_execution(), policy.meta.chunk, task.spec().act_dim)
+        .map_err(|e| invalid(e.to_string()))?;
+    Ok(())
+}
+
+fn retreat_sites<'a>(task: &'a dyn Task, sites: &'a [String]) -> Vec<&'a str> {
+    if sites.is_empty() {
+        task.end_effector_sites().to_vec()
+    } else {
+        sites.iter().map(String::as_str).collect()
+    }
+}
+
+/// A perturbation under way.
+#[derive(Debug)]
+enum Perturbation {
+    Home { pip: Pip, done: u32 },
+    Retreat { retreat: Retreat, done: u32 },
+}
+
+impl Perturbation {
+    /// Writes this step's action; returns whether the perturbation is over after it.
+    fn action(&mut self, joints: &[f64], initial: &[f64], out: &mut [f64]) -> bool {
+        match self {
+            Perturbation::Home { pip, done } => {
+                pip.action(joints, initial, out);
+                *done += 1;
+                *done >= pip.steps()
+            }
+            Perturbation::Retreat { retreat, done } => {
+                retreat.action(*done, out);
+                *done += 1;
+                *done >= retreat.steps()
+            }
+        }
+    }
+}
+
+/// RND state of one episode: the networks and the normalisation of its inputs.
+struct Novelty {
+    rnd: Rnd,
+    samples: u32,
+    /// The policy's action normaliser (joints are in action coordinates too).
+    mean: Vec<f64>,
+    std: Vec<f64>,
+}
+
+impl Novelty {
+    fn input(&self, state: &[f64], action: &[f64]) -> Vec<f64> {
+        let norm = |x: &[f64]| {
+            x.iter().zip(&self.mean).zip(&self.std).map(|((x, m), s)| (x - m) / s).collect::<Vec<f64>>()
+        };
+        let mut input = norm(state);
+        input.extend(norm(action));
+        input
+    }
+
+    /// The mean novelty of the planned (state, action) pairs of a chunk's first
+    /// `horizon` actions; the state before action i is the target of action i - 1
+    /// (position control), the first is the current joints.
+    fn score(&mut self, joints: &[f64], chunk: &[f64], act_dim: usize, horizon: usize) -> f64 {
+        let mut state = joints.to_vec();
+        let mut total = 0.0;
+        let rows: Vec<&[f64]> = chunk.chunks(act_dim).take(horizon.max(1)).collect();
+        for action in &rows {
+            let x = self.input(&state, action);
+            total += self.rnd.novelty(&x);
+            state = action.to_vec();
+        }
+        total / rows.len() as f64
+    }
+}
+
+/// Mean over the action coordinates of the Laplace variance 2 b^2 of the first action
+/// of a predicted chunk.
+fn action_variance(prediction: &Prediction, act_dim: usize) -> f64 {
+    prediction.scale[..act_dim].iter().map(|b| 2.0 * b * b).sum::<f64>() / act_dim as f64
+}
+
+/// Runs `policy` on `task` with `config.strategy` from the initial state of episode
+/// seed `seed` until success or the step budget. Non-finite actions and unstable
+/// simulations end the episode as a failure with a reason.
+pub fn rollout(task: &mut dyn Task, policy: &Policy, seed: u64, config: &RolloutConfig) -> Result<Episode> {
+    check(task, policy, config)?;
     let spec = task.spec().clone();
+    let d = spec.act_dim;
     let max_steps = config.max_steps.unwrap_or(spec.max_steps);
-    let mut executor = ChunkExecutor::new(config.execution, policy.meta.chunk, spec.act_dim)
+    let execution = config.effective_execution();
+    let mut executor = ChunkExecutor::new(execution, policy.meta.chunk, d)
         .map_err(|e| Error::Policy { path: policy.dir().to_path_buf(), message: e.to_string() })?;
+    let horizon = match execution {
+        Execution::OpenLoop { open_loop } => open_loop,
+        Execution::Ensemble { .. } => 1,
+    };
     let mut sampler = Rng::new(derive_seed(seed, 3));
+    let mut noise_rng = Rng::new(derive_seed(seed, 4));
+    let mut novelty = match config.strategy {
+        Strategy::Rnd { samples, hidden, features, lr } => Some(Novelty {
+            rnd: Rnd::new(2 * d, hidden as usize, features as usize, lr, derive_seed(seed, 5)),
+            samples,
+            mean: policy.meta.act_norm.mean.clone(),
+            std: policy.meta.act_norm.std.clone(),
+        }),
+        _ => None,
+    };
+    let mut detector = config.idle.detector();
     let mut recorder = Recorder::start(task, seed);
-    let mut action = vec![0.0; spec.act_dim];
+    let mut observation = vec![0.0; spec.obs_dim];
+    let mut joints = vec![0.0; d];
+    let mut policy_action = vec![0.0; d];
+    let mut action = vec![0.0; d];
+    let mut last_action: Option<Vec<f64>> = None;
+    let mut perturbation: Option<Perturbation> = None;
     let mut end = EndReason::MaxSteps;
     for k in 0..max_steps as u32 {
-        let observation = recorder.observe(task);
-        if executor.needs_query(k) {
-            let prediction = policy.predict(observation)?;
-            let chunk = if config.sample { prediction.sample(&mut sampler) } else { prediction.loc };
-            executor.push(k, chunk);
+        observation.copy_from_slice(recorder.observe(task));
+        joints.copy_from_slice(recorder.joints());
+        let mut flags = StepFlags::default();
+        let policy_ran = perturbation.is_none();
+        if policy_ran {
+            if executor.needs_query(k) {
+                let prediction = policy.predict(&observation)?;
+                flags.action_variance = Some(action_variance(&prediction, d));
+                let chunk = match &mut novelty {
+                    Some(n) => {
+                        let candidates: Vec<Vec<f64>> =
+                            (0..n.samples).map(|_| prediction.sample(&mut sampler)).collect();
+                        let scores: Vec<f64> =
+                            candidates.iter().map(|c| n.score(&joints, c, d, horizon)).collect();
+                        match argmax(&scores) {
+                            Some(best) => candidates.into_iter().nth(best).expect("argmax is in range"),
+                            None => prediction.loc,
+                        }
+                    }
+                    None if config.sample => prediction.sample(&mut sampler),
+                    None => prediction.loc,
+                };
+                executor.push(k, chunk);
+            }
+            executor.action(k, &mut policy_action);
         }
-        executor.action(k, &mut action);
-        if let Err(reason) = recorder.step(task, &action, Some(&action), StepFlags::default()) {
+        let input = match config.idle.measure {
+            MeasureName::Prediction if policy_ran => &policy_action,
+            MeasureName::Prediction => last_action.as_ref().unwrap_or(&joints),
+            MeasureName::Step | MeasureName::Chunk => &joints,
+        };
+        flags.idle = match detector.push(input) {
+            Ok(idle) => idle,
+            Err(IdleError::NotFinite { step }) => {
+                end = EndReason::BadAction(format!("idle detector input not finite at step {step}"));
+                break;
+            }
+            Err(e) => return Err(Error::Policy { path: policy.dir().to_path_buf(), message: e.to_string() }),
+        };
+        if perturbation.is_none()
+            && flags.idle
+            && let Strategy::Pip { perturbation: kind, sigma, steps, cooldown, sites, offset } =
+                &config.strategy
+        {
+            perturbation = Some(match kind {
+                PerturbationKind::Home => Perturbation::Home {
+                    pip: Pip::new(*sigma, *steps).map_err(|e| Error::Policy {
+                        path: policy.dir().to_path_buf(),
+                        message: e.to_string(),
+                    })?,
+                    done: 0,
+                },
+                PerturbationKind::Retreat => {
+                    let sites = retreat_sites(task, sites);
+                    let mut jac = Vec::with_capacity(3 * sites.len() * d);
+                    let mut dx = Vec::with_capacity(3 * sites.len());
+                    for site in sites {
+                        jac.extend(task.site_jacobian(site)?);
+                        dx.extend(offset);
+                    }
+                    let dq =
+                        damped_least_squares(&jac, d, &dx, RETREAT_DAMPING).unwrap_or_else(|| vec![0.0; d]);
+                    let start = last_action.clone().unwrap_or_else(|| joints.clone());
+                    Perturbation::Retreat { retreat: Retreat::new(start, dq, *steps), done: 0 }
+                }
+            });
+            detector.rearm(steps + cooldown);
+        }
+        if let Some(p) = &mut perturbation {
+            flags.perturbed = true;
+            if p.action(&joints, recorder.initial_joints(), &mut action) {
+                perturbation = None;
+                executor.reset();
+            }
+        } else {
+            action.copy_from_slice(&policy_action);
+            if let Strategy::Noise { probability, std } = config.strategy
+                && noise_rng.chance(probability)
+            {
+                flags.perturbed = true;
+                for (a, s) in action.iter_mut().zip(&policy.meta.act_norm.std) {
+                    *a += std * s * noise_rng.normal();
+                }
+            }
+        }
+        let predicted = policy_ran.then_some(policy_action.as_slice());
+        if let Err(reason) = recorder.step(task, &action, predicted, flags) {
             end = reason;
             break;
         }
+        if let Some(n) = &mut novelty {
+            let x = n.input(&joints, &action);
+            n.rnd.train(&[x]);
+        }
+        last_action = Some(action.clone());
         if recorder.succeeded() {
             break;
         }
     }
-    let execution = match config.execution {
-        Execution::OpenLoop { open_loop } => serde_json::json!({ "open_loop": open_loop }),
-        Execution::Ensemble { m } => serde_json::json!({ "ensemble": m }),
-    };
-    let params =
-        serde_json::json!({ "execution": execution, "sample": config.sample, "max_steps": max_steps });
-    Ok(recorder.finish(policy.id(), "base", params.to_string(), end))
+    let params = config.params_json(max_steps);
+    Ok(recorder.finish_with_idle(
+        policy.id(),
+        config.strategy.name(),
+        params.to_string(),
+        end,
+        detector.finish(),
+    ))
 }

@@ -68,6 +68,32 @@ pub trait Task: Send + std::fmt::Debug {
     /// Poses (position and quaternion) of the task's free objects, concatenated.
     fn object_state(&self) -> Vec<f64>;
 
+    /// For each action coordinate, the `qvel` (dof) address of the joint it sets, or
+    /// `None` for a coordinate that drives no single joint (a gripper).
+    fn action_dofs(&self) -> Vec<Option<usize>>;
+
+    /// The sites a scripted retreat moves unless told otherwise: the end effectors.
+    fn end_effector_sites(&self) -> &'static [&'static str];
+
+    /// The position Jacobian of a named site in action coordinates: 3 rows (world x,
+    /// y, z) by `act_dim` columns, row-major; gripper columns are zero. Uses the
+    /// kinematics of the last physics step.
+    fn site_jacobian(&self, site: &str) -> Result<Vec<f64>> {
+        let scene = self.scene();
+        let (jacp, _) = scene.data().jac_site(true, false, scene.site_id(site)?);
+        let nv = jacp.len() / 3;
+        let dofs = self.action_dofs();
+        let mut out = vec![0.0; 3 * dofs.len()];
+        for (c, dof) in dofs.iter().enumerate() {
+            if let Some(dof) = *dof {
+                for r in 0..3 {
+                    out[r * dofs.len() + c] = jacp[r * nv + dof];
+                }
+            }
+        }
+        Ok(out)
+    }
+
     /// Applies `action` for one control period and returns the reward stage after it.
     fn step(&mut self, action: &[f64]) -> Result<u8, Unstable> {
         self.set_action(action);

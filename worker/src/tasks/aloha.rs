@@ -387,4 +387,14 @@ impl Task for Aloha {
     fn object_state(&self) -> Vec<f64> {
         self.layout.object_state(&self.scene)
     }
+
+    fn action_dofs(&self) -> Vec<Option<usize>> {
+        let arm = |a: usize| (0..6).map(move |j| Some(self.layout.robot_qvel[8 * a + j])).chain([None]);
+        arm(0).chain(arm(1)).collect()
+    }
+
+    fn end_effector_sites(&self) -> &'static [&'static str] {
+        // 15 cm ahead of each gripper link, between the fingertips.
+        &["cali_left_site1", "cali_right_site1"]
+    }
 }

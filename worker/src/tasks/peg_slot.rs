@@ -198,6 +198,14 @@ impl Task for PegSlot {
         stage
     }
 
+    fn action_dofs(&self) -> Vec<Option<usize>> {
+        vec![Some(self.qvel[0]), Some(self.qvel[1]), Some(self.qvel[2]), None]
+    }
+
+    fn end_effector_sites(&self) -> &'static [&'static str] {
+        &["grip"]
+    }
+
     fn object_state(&self) -> Vec<f64> {
         let a = self.qpos[5];
         let mut state = self.scene.data().qpos()[a..a + 7].to_vec();

@@ -23,6 +23,7 @@
       <joint name="z" type="slide" axis="0 0 1" range="0 0.3" damping="60"/>
       <inertial pos="0 0 0.06" mass="1" diaginertia="0.005 0.005 0.005"/>
       <geom name="palm" type="box" pos="0 0 0.075" size="0.012 0.045 0.006" rgba="0.8 0.8 0.8 1"/>
+      <site name="grip" pos="0 0 0.02" size="0.004" rgba="1 0.5 0 0"/>
       <body name="finger_left" pos="0 0.004 0.02" gravcomp="1">
         <joint name="finger_left" type="slide" axis="0 1 0" range="0 0.03" damping="2"/>
         <geom name="finger_left" type="box" size="0.008 0.004 0.02" mass="0.02" rgba="0.9 0.6 0.2 1"/>
