@@ -63,8 +63,9 @@ pub struct Args {
     /// consecutive predicted actions).
     #[arg(long, default_value = "chunk", value_parser = parse_measure)]
     idle_measure: MeasureName,
-    #[arg(long, default_value_t = 0.06)]
-    idle_epsilon: f64,
+    /// Default: the task's (0.06 for the ALOHA arms, the paper's; 0.01 for peg-slot).
+    #[arg(long)]
+    idle_epsilon: Option<f64>,
     /// Idle when the measure stays under epsilon for more than T steps.
     #[arg(long, default_value_t = 8)]
     idle_t: u32,
@@ -113,10 +114,11 @@ pub struct Comparison {
 
 pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
     let assets = crate::explicit_assets(assets)?;
+    let probe_task = make_task(&args.task, assets.as_ref())?;
     let idle = IdleConfig {
         measure: args.idle_measure,
         chunk: args.idle_chunk,
-        epsilon: args.idle_epsilon,
+        epsilon: args.idle_epsilon.unwrap_or(probe_task.spec().idle_epsilon),
         t: args.idle_t,
     };
     if !(args.confidence > 0.0 && args.confidence < 1.0) {
@@ -142,7 +144,6 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
         _ => &args.policy,
     };
     // Check every strategy against its policy and the task once, before starting threads.
-    let probe_task = make_task(&args.task, assets.as_ref())?;
     let mut policy_ids = Vec::new();
     for config in &configs {
         let policy = Policy::load(policy_of(config))?;
@@ -230,9 +231,9 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
         args.task,
         args.episodes,
         args.seed,
-        args.idle_measure,
-        args.idle_epsilon,
-        args.idle_t,
+        idle.measure,
+        idle.epsilon,
+        idle.t,
         if args.idle_measure == MeasureName::Chunk {
             format!(", chunk {}", args.idle_chunk)
         } else {

@@ -8,6 +8,12 @@
 //! for `k`; push the joints (or the predicted action, for the prediction measure) into
 //! the detector; then the strategy decides what is executed.
 //!
+//! RND draws its K candidate chunks with [`Prediction::sample_coherent`] (one Laplace
+//! draw per action coordinate shared by the chunk's actions): independent draws per
+//! step are white noise on the joint targets, which alone takes the peg-slot BC policy
+//! from 34% to 1% success (`--sample`), so a novelty search over them would measure the
+//! noise, not the exploration.
+//!
 //! Seed streams, all derived from the episode seed: 0 the initial state (as for demos),
 //! 3 Laplace samples, 4 noise, 5 the RND networks.
 
@@ -233,7 +239,7 @@ pub fn rollout(task: &mut dyn Task, policy: &Policy, seed: u64, config: &Rollout
                 let chunk = match &mut novelty {
                     Some(n) => {
                         let candidates: Vec<Vec<f64>> =
-                            (0..n.samples).map(|_| prediction.sample(&mut sampler)).collect();
+                            (0..n.samples).map(|_| prediction.sample_coherent(d, &mut sampler)).collect();
                         let scores: Vec<f64> =
                             candidates.iter().map(|c| n.score(&joints, c, d, horizon)).collect();
                         match argmax(&scores) {

@@ -34,6 +34,9 @@ pub struct TaskSpec {
     pub max_reward: u8,
     /// The scene camera that `--render` records by default.
     pub camera: &'static str,
+    /// The idle detector's epsilon for the chunk measure in this task's joint units:
+    /// the paper's 0.06 for the ALOHA arms (radians); the gantry moves in metres.
+    pub idle_epsilon: f64,
 }
 
 /// Observation names of a task's joint positions and velocities: `<joint>.pos`, then

@@ -66,6 +66,22 @@ impl Prediction {
     }
 }
 
+impl Prediction {
+    /// Draws a chunk whose actions share one standard Laplace draw per action
+    /// coordinate: `loc[t][d] + scale[t][d] z[d]`. Each entry has the same Laplace
+    /// marginal as in [`Prediction::sample`], but the chunk is a smooth trajectory
+    /// instead of white noise around the location.
+    pub fn sample_coherent(&self, act_dim: usize, rng: &mut Rng) -> Vec<f64> {
+        let z: Vec<f64> = (0..act_dim)
+            .map(|_| {
+                let u = rng.next_f64() - 0.5;
+                -u.signum() * (1.0 - 2.0 * u.abs()).ln()
+            })
+            .collect();
+        self.loc.iter().zip(&self.scale).enumerate().map(|(i, (&mu, &b))| mu + b * z[i % act_dim]).collect()
+    }
+}
+
 /// A loaded policy, ready for queries.
 #[derive(Debug)]
 pub struct Policy {
@@ -194,4 +210,26 @@ pub fn write_meta(dir: &Path, meta: &PolicyMeta) -> Result<()> {
     let path = dir.join(META_FILE);
     let text = serde_json::to_string_pretty(meta).map_err(|e| policy_err(&path, e))?;
     std::fs::write(&path, text + "\n").map_err(io_err(&path))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Two actions of two coordinates: a coherent sample moves every action of a
+    /// coordinate by the same number of scales; zero scale gives the location.
+    #[test]
+    fn coherent_samples_share_one_draw_per_coordinate() {
+        let p = Prediction { loc: vec![1.0, 2.0, 3.0, 4.0], scale: vec![0.1, 0.0, 0.2, 0.0] };
+        let mut rng = Rng::new(5);
+        for _ in 0..20 {
+            let s = p.sample_coherent(2, &mut rng);
+            assert_eq!((s[1], s[3]), (2.0, 4.0));
+            let (z0, z1) = ((s[0] - 1.0) / 0.1, (s[2] - 3.0) / 0.2);
+            assert!((z0 - z1).abs() < 1e-9, "{z0} vs {z1}");
+        }
+        // The independent sampler draws each entry on its own.
+        let s = p.sample(&mut Rng::new(5));
+        assert!(((s[0] - 1.0) / 0.1 - (s[2] - 3.0) / 0.2).abs() > 1e-6);
+    }
 }

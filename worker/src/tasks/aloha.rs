@@ -299,6 +299,7 @@ impl Aloha {
             max_steps: 400,
             max_reward: 4,
             camera: "top",
+            idle_epsilon: 0.06,
         };
         Ok(Aloha { variant, scene, spec, layout, stages })
     }

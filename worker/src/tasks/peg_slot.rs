@@ -29,6 +29,10 @@ pub const HOLE_HALF_WIDTH: f64 = 0.014;
 pub const WALL_HEIGHT: f64 = 0.04;
 /// The peg counts as inserted when its bottom is this close to the table inside the hole.
 pub const INSERTED_BOTTOM: f64 = 0.012;
+/// Idle threshold of the chunk measure: 1 cm of hand travel across 20 steps (2.5 cm/s).
+/// In the expert's teleop-paused demos, 46% of the 20-step windows that end inside a
+/// pause move less than this, against 16% of the windows that end while it moves.
+pub const IDLE_EPSILON: f64 = 0.01;
 /// Initial peg and slot positions are uniform in these x and y ranges.
 pub const PEG_X: [f64; 2] = [-0.2, -0.05];
 pub const SLOT_X: [f64; 2] = [0.05, 0.2];
@@ -95,6 +99,7 @@ impl PegSlot {
             max_steps: 400,
             max_reward: 4,
             camera: "overview",
+            idle_epsilon: IDLE_EPSILON,
         };
         Ok(PegSlot { scene, spec, qpos, qvel, peg_geom, contact_geoms })
     }
