@@ -73,6 +73,92 @@ pub fn wilson(successes: u64, n: u64, confidence: f64) -> Interval {
     Interval { lo: (centre - half).max(0.0), hi: (centre + half).min(1.0) }
 }
 
+/// The Clopper-Pearson ("exact") interval: the beta quantiles
+/// `B(alpha/2; k, n - k + 1)` and `B(1 - alpha/2; k + 1, n - k)`.
+pub fn clopper_pearson(successes: u64, n: u64, confidence: f64) -> Interval {
+    if n == 0 {
+        return Interval { lo: 0.0, hi: 1.0 };
+    }
+    let (k, nf) = (successes as f64, n as f64);
+    let alpha = 1.0 - confidence;
+    let lo = if successes == 0 { 0.0 } else { beta_quantile(alpha / 2.0, k, nf - k + 1.0) };
+    let hi = if successes >= n { 1.0 } else { beta_quantile(1.0 - alpha / 2.0, k + 1.0, nf - k) };
+    Interval { lo, hi }
+}
+
+/// ln Gamma(x) for x > 0 (Lanczos, g = 7, 9 terms; ~1e-15 relative).
+fn ln_gamma(x: f64) -> f64 {
+    const C: [f64; 9] = [
+        0.999_999_999_999_809_9,
+        676.5203681218851,
+        -1259.1392167224028,
+        771.323_428_777_653_1,
+        -176.615_029_162_140_6,
+        12.507343278686905,
+        -0.13857109526572012,
+        9.984_369_578_019_572e-6,
+        1.5056327351493116e-7,
+    ];
+    if x < 0.5 {
+        let pi = std::f64::consts::PI;
+        return (pi / (pi * x).sin()).ln() - ln_gamma(1.0 - x);
+    }
+    let x = x - 1.0;
+    let mut a = C[0];
+    let t = x + 7.5;
+    for (i, c) in C.iter().enumerate().skip(1) {
+        a += c / (x + i as f64);
+    }
+    0.5 * (2.0 * std::f64::consts::PI).ln() + (x + 0.5) * t.ln() - t + a.ln()
+}
+
+/// The regularised incomplete beta function I_x(a, b) (continued fraction, Lentz).
+pub fn incomplete_beta(x: f64, a: f64, b: f64) -> f64 {
+    if x <= 0.0 {
+        return 0.0;
+    }
+    if x >= 1.0 {
+        return 1.0;
+    }
+    let front = (ln_gamma(a + b) - ln_gamma(a) - ln_gamma(b) + a * x.ln() + b * (1.0 - x).ln()).exp();
+    if x > (a + 1.0) / (a + b + 2.0) {
+        return 1.0 - incomplete_beta(1.0 - x, b, a);
+    }
+    let tiny = 1e-300;
+    let (mut c, mut d) = (1.0, 1.0 - (a + b) * x / (a + 1.0));
+    d = if d.abs() < tiny { tiny } else { d };
+    d = 1.0 / d;
+    let mut f = d;
+    for m in 1..500 {
+        let m = f64::from(m);
+        for numerator in [
+            m * (b - m) * x / ((a + 2.0 * m - 1.0) * (a + 2.0 * m)),
+            -(a + m) * (a + b + m) * x / ((a + 2.0 * m) * (a + 2.0 * m + 1.0)),
+        ] {
+            d = 1.0 + numerator * d;
+            d = if d.abs() < tiny { tiny } else { d };
+            c = 1.0 + numerator / c;
+            c = if c.abs() < tiny { tiny } else { c };
+            d = 1.0 / d;
+            f *= c * d;
+        }
+        if (c * d - 1.0).abs() < 1e-15 {
+            break;
+        }
+    }
+    front * f / a
+}
+
+/// The `p` quantile of Beta(a, b), by bisection on [`incomplete_beta`].
+fn beta_quantile(p: f64, a: f64, b: f64) -> f64 {
+    let (mut lo, mut hi) = (0.0, 1.0);
+    for _ in 0..100 {
+        let mid = 0.5 * (lo + hi);
+        if incomplete_beta(mid, a, b) < p { lo = mid } else { hi = mid }
+    }
+    0.5 * (lo + hi)
+}
+
 /// Paired binary outcomes of two arms over the same trials.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct Pairs {
@@ -169,6 +255,26 @@ mod tests {
         // 90% is narrower than 95%.
         let (w90, w95) = (wilson(50, 100, 0.9), wilson(50, 100, 0.95));
         assert!(w90.lo > w95.lo && w90.hi < w95.hi);
+    }
+
+    /// Closed forms: 0/n has upper bound 1 - (alpha/2)^(1/n), n/n lower bound
+    /// (alpha/2)^(1/n); 5/10 at 95% is [0.187086, 0.812914] (symmetric).
+    #[test]
+    fn clopper_pearson_reference_values() {
+        let i = clopper_pearson(0, 20, 0.95);
+        assert_eq!(i.lo, 0.0);
+        close(i.hi, 1.0 - 0.025f64.powf(1.0 / 20.0), 1e-9);
+        close(clopper_pearson(20, 20, 0.95).lo, 0.025f64.powf(1.0 / 20.0), 1e-9);
+        let i = clopper_pearson(5, 10, 0.95);
+        close(i.lo, 0.187086, 1e-6);
+        close(i.hi, 0.812914, 1e-6);
+        // Exact intervals are wider than Wilson's.
+        let (cp, w) = (clopper_pearson(30, 100, 0.9), wilson(30, 100, 0.9));
+        assert!(cp.lo < w.lo && cp.hi > w.hi);
+        close(incomplete_beta(0.5, 2.0, 2.0), 0.5, 1e-12);
+        // I_x(1, 1) = x; I_x(2, 1) = x^2.
+        close(incomplete_beta(0.3, 1.0, 1.0), 0.3, 1e-12);
+        close(incomplete_beta(0.3, 2.0, 1.0), 0.09, 1e-12);
     }
 
     /// b = 8 trials only the other arm won, c = 2 only the base: two-sided exact

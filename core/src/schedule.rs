@@ -1,0 +1,439 @@
+//! The coordinator's scheduling decisions, as a pure state machine over jobs: which
+//! job a worker gets, when a lease expires, what a report or a release does. Time is
+//! an argument (milliseconds), so every case is testable without a clock.
+//!
+//! A job is a batch of trials of one arm in one round. Jobs move queued -> leased ->
+//! done | failed; a lease lives `ttl` after the last heartbeat; an expired or failed
+//! lease puts the job back with attempt + 1, and after `max_attempts` the job fails
+//! with the last reason. Accounting is per trial and exactly once: a trial already
+//! recorded is a duplicate whoever reports it, so late reports from expired leases
+//! never double count (execution is at least once).
+//!
+//! Jobs are handed out in the order of their [`Order`] key (round, first trial, arm),
+//! so the trials of all arms interleave and partial results stay balanced.
+
+use std::collections::{BTreeMap, BTreeSet, HashMap};
+
+/// Where a job stands.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum JobState {
+    Queued,
+    Leased { worker: String, expires_ms: u64 },
+    Done,
+    Failed { reason: String },
+    Cancelled,
+}
+
+impl JobState {
+    /// The name stored in the database.
+    pub fn name(&self) -> &'static str {
+        match self {
+            JobState::Queued => "queued",
+            JobState::Leased { .. } => "leased",
+            JobState::Done => "done",
+            JobState::Failed { .. } => "failed",
+            JobState::Cancelled => "cancelled",
+        }
+    }
+}
+
+/// The hand-out order: experiment (submission order), round, first trial, arm.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub struct Order {
+    pub experiment: u64,
+    pub round: u32,
+    pub trial_start: u32,
+    pub arm: u32,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Job {
+    pub id: u64,
+    pub experiment: String,
+    pub order: Order,
+    /// Trials `[trial_start, trial_end)`.
+    pub trial_end: u32,
+    pub attempt: u32,
+    pub state: JobState,
+    /// Trials already recorded.
+    pub recorded: BTreeSet<u32>,
+}
+
+impl Job {
+    pub fn trials(&self) -> std::ops::Range<u32> {
+        self.order.trial_start..self.trial_end
+    }
+
+    /// Trials still to run.
+    pub fn pending(&self) -> Vec<u32> {
+        self.trials().filter(|t| !self.recorded.contains(t)).collect()
+    }
+
+    fn complete(&self) -> bool {
+        self.recorded.len() as u32 == self.trial_end - self.order.trial_start
+    }
+}
+
+/// A lease handed to a worker.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Grant {
+    pub job: u64,
+    pub attempt: u32,
+    /// Trials of the job still to run (recorded ones are skipped).
+    pub pending: Vec<u32>,
+}
+
+/// What a report did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Recorded {
+    /// New trial: count it. `job_done` when it was the job's last.
+    New { job_done: bool },
+    /// Already recorded (a retry, or a late report of an expired lease): ignore.
+    Duplicate,
+    /// No such job, or a trial outside it: refuse.
+    Unknown,
+}
+
+/// A state change the coordinator must persist.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Change {
+    pub job: u64,
+    pub attempt: u32,
+    pub state: JobState,
+}
+
+/// Scheduling parameters.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Policy {
+    pub lease_ttl_ms: u64,
+    pub max_attempts: u32,
+}
+
+impl Default for Policy {
+    fn default() -> Policy {
+        Policy { lease_ttl_ms: 30_000, max_attempts: 3 }
+    }
+}
+
+/// All jobs the coordinator knows, and the queue.
+#[derive(Debug, Clone, Default)]
+pub struct Scheduler {
+    policy: Policy,
+    jobs: HashMap<u64, Job>,
+    queue: BTreeMap<Order, u64>,
+    /// Leased job ids per worker.
+    leases: HashMap<String, BTreeSet<u64>>,
+}
+
+impl Scheduler {
+    pub fn new(policy: Policy) -> Scheduler {
+        Scheduler { policy, ..Scheduler::default() }
+    }
+
+    pub fn policy(&self) -> Policy {
+        self.policy
+    }
+
+    /// Adds a job (new, or loaded from the database: a job loaded as leased is queued
+    /// again, since its lease did not survive the restart).
+    pub fn insert(&mut self, mut job: Job) {
+        if matches!(job.state, JobState::Leased { .. }) {
+            job.state = JobState::Queued;
+        }
+        if job.state == JobState::Queued && job.complete() {
+            job.state = JobState::Done;
+        }
+        if job.state == JobState::Queued {
+            self.queue.insert(job.order, job.id);
+        }
+        self.jobs.insert(job.id, job);
+    }
+
+    pub fn job(&self, id: u64) -> Option<&Job> {
+        self.jobs.get(&id)
+    }
+
+    pub fn jobs(&self) -> impl Iterator<Item = &Job> {
+        self.jobs.values()
+    }
+
+    pub fn queued(&self) -> usize {
+        self.queue.len()
+    }
+
+    /// Leases up to `max` queued jobs to `worker`, in order.
+    pub fn lease(&mut self, worker: &str, max: usize, now_ms: u64) -> (Vec<Grant>, Vec<Change>) {
+        let mut grants = Vec::new();
+        let mut changes = Vec::new();
+        while grants.len() < max {
+            let Some((_, id)) = self.queue.pop_first() else { break };
+            let job = self.jobs.get_mut(&id).expect("queued jobs exist");
+            job.state =
+                JobState::Leased { worker: worker.to_owned(), expires_ms: now_ms + self.policy.lease_ttl_ms };
+            self.leases.entry(worker.to_owned()).or_default().insert(id);
+            grants.push(Grant { job: id, attempt: job.attempt, pending: job.pending() });
+            changes.push(Change { job: id, attempt: job.attempt, state: job.state.clone() });
+        }
+        (grants, changes)
+    }
+
+    /// Renews the leases `worker` still holds (job, attempt); returns the ones it
+    /// holds but must drop (expired, given to someone else, cancelled, done).
+    pub fn heartbeat(&mut self, worker: &str, held: &[(u64, u32)], now_ms: u64) -> Vec<(u64, u32)> {
+        let mut revoked = Vec::new();
+        for &(id, attempt) in held {
+            match self.jobs.get_mut(&id) {
+                Some(job)
+                    if job.attempt == attempt
+                        && matches!(&job.state, JobState::Leased { worker: w, .. } if w == worker) =>
+                {
+                    job.state = JobState::Leased {
+                        worker: worker.to_owned(),
+                        expires_ms: now_ms + self.policy.lease_ttl_ms,
+                    };
+                }
+                _ => revoked.push((id, attempt)),
+            }
+        }
+        revoked
+    }
+
+    /// Expires every lease whose deadline has passed.
+    pub fn expire(&mut self, now_ms: u64) -> Vec<Change> {
+        let expired: Vec<u64> = self
+            .jobs
+            .values()
+            .filter(|j| matches!(j.state, JobState::Leased { expires_ms, .. } if expires_ms <= now_ms))
+            .map(|j| j.id)
+            .collect();
+        let mut changes = Vec::new();
+        for id in expired {
+            changes.push(self.retry(id, "lease expired (no heartbeat)".to_owned(), true));
+        }
+        changes.sort_by_key(|c| c.job);
+        changes
+    }
+
+    /// Puts a leased job back: attempt + 1 when `counts`, failed past max attempts.
+    fn retry(&mut self, id: u64, reason: String, counts: bool) -> Change {
+        let job = self.jobs.get_mut(&id).expect("job exists");
+        if let JobState::Leased { worker, .. } = &job.state
+            && let Some(set) = self.leases.get_mut(worker)
+        {
+            set.remove(&id);
+        }
+        if counts {
+            job.attempt += 1;
+        }
+        if job.attempt >= self.policy.max_attempts {
+            job.state = JobState::Failed { reason };
+        } else {
+            job.state = JobState::Queued;
+            self.queue.insert(job.order, id);
+        }
+        Change { job: id, attempt: job.attempt, state: job.state.clone() }
+    }
+
+    /// Records trial `trial` of job `id`, from any attempt.
+    pub fn record(&mut self, id: u64, trial: u32) -> (Recorded, Option<Change>) {
+        let Some(job) = self.jobs.get_mut(&id) else { return (Recorded::Unknown, None) };
+        if !job.trials().contains(&trial) {
+            return (Recorded::Unknown, None);
+        }
+        if !job.recorded.insert(trial) {
+            return (Recorded::Duplicate, None);
+        }
+        if !job.complete() || matches!(job.state, JobState::Done | JobState::Cancelled) {
+            return (Recorded::New { job_done: false }, None);
+        }
+        if let JobState::Leased { worker, .. } = &job.state
+            && let Some(set) = self.leases.get_mut(worker)
+        {
+            set.remove(&id);
+        }
+        self.queue.remove(&job.order);
+        job.state = JobState::Done;
+        (
+            Recorded::New { job_done: true },
+            Some(Change { job: id, attempt: job.attempt, state: JobState::Done }),
+        )
+    }
+
+    /// A worker gives a job back: with an error it counts as a failed attempt,
+    /// without one (shutdown) it is requeued as is. Ignored unless `worker` holds
+    /// that attempt's lease.
+    pub fn release(&mut self, worker: &str, id: u64, attempt: u32, error: Option<String>) -> Option<Change> {
+        let job = self.jobs.get(&id)?;
+        let holds =
+            job.attempt == attempt && matches!(&job.state, JobState::Leased { worker: w, .. } if w == worker);
+        if !holds {
+            return None;
+        }
+        let counts = error.is_some();
+        Some(self.retry(id, error.unwrap_or_default(), counts))
+    }
+
+    /// Cancels every unfinished job of an experiment.
+    pub fn cancel(&mut self, experiment: &str) -> Vec<Change> {
+        let mut changes = Vec::new();
+        for job in self.jobs.values_mut().filter(|j| j.experiment == experiment) {
+            if matches!(job.state, JobState::Queued | JobState::Leased { .. }) {
+                if let JobState::Leased { worker, .. } = &job.state
+                    && let Some(set) = self.leases.get_mut(worker)
+                {
+                    set.remove(&job.id);
+                }
+                self.queue.remove(&job.order);
+                job.state = JobState::Cancelled;
+                changes.push(Change { job: job.id, attempt: job.attempt, state: JobState::Cancelled });
+            }
+        }
+        changes.sort_by_key(|c| c.job);
+        changes
+    }
+
+    /// Jobs leased to `worker` now.
+    pub fn leased_to(&self, worker: &str) -> Vec<u64> {
+        self.leases.get(worker).map(|s| s.iter().copied().collect()).unwrap_or_default()
+    }
+}
+
+/// Splits `trials` trials of `arms` arms into jobs of at most `batch` trials, in
+/// hand-out order: for each block of trials, every arm.
+pub fn plan_jobs(arms: u32, trials: u32, batch: u32) -> Vec<(u32, std::ops::Range<u32>)> {
+    let batch = batch.max(1);
+    let mut jobs = Vec::new();
+    let mut start = 0;
+    while start < trials {
+        let end = (start + batch).min(trials);
+        for arm in 0..arms {
+            jobs.push((arm, start..end));
+        }
+        start = end;
+    }
+    jobs
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn job(id: u64, arm: u32, trials: std::ops::Range<u32>) -> Job {
+        Job {
+            id,
+            experiment: "e".into(),
+            order: Order { experiment: 0, round: 0, trial_start: trials.start, arm },
+            trial_end: trials.end,
+            attempt: 0,
+            state: JobState::Queued,
+            recorded: BTreeSet::new(),
+        }
+    }
+
+    fn scheduler() -> Scheduler {
+        let mut s = Scheduler::new(Policy { lease_ttl_ms: 100, max_attempts: 2 });
+        for (id, (arm, trials)) in plan_jobs(2, 4, 2).into_iter().enumerate() {
+            s.insert(job(id as u64, arm, trials));
+        }
+        s
+    }
+
+    #[test]
+    fn plans_interleave_arms() {
+        assert_eq!(plan_jobs(2, 5, 2), [(0, 0..2), (1, 0..2), (0, 2..4), (1, 2..4), (0, 4..5), (1, 4..5)]);
+        assert_eq!(plan_jobs(1, 0, 10), []);
+    }
+
+    /// Jobs come out in (round, trial, arm) order: arm 0 and 1 of trials 0..2 first.
+    #[test]
+    fn leases_follow_the_order() {
+        let mut s = scheduler();
+        let (grants, changes) = s.lease("w1", 3, 0);
+        let ids: Vec<u64> = grants.iter().map(|g| g.job).collect();
+        assert_eq!(ids, [0, 1, 2]);
+        assert_eq!(grants[0].pending, [0, 1]);
+        assert_eq!(changes[0].state, JobState::Leased { worker: "w1".into(), expires_ms: 100 });
+        assert_eq!(s.queued(), 1);
+        assert_eq!(s.leased_to("w1"), [0, 1, 2]);
+    }
+
+    /// A heartbeat at 80 moves the deadline to 180: at 150 nothing expires, at 180
+    /// the job returns with attempt 1, and the old holder's next heartbeat is revoked.
+    #[test]
+    fn heartbeats_renew_and_silence_expires() {
+        let mut s = scheduler();
+        s.lease("w1", 1, 0);
+        assert!(s.heartbeat("w1", &[(0, 0)], 80).is_empty());
+        assert!(s.expire(150).is_empty());
+        let changes = s.expire(180);
+        assert_eq!(changes, [Change { job: 0, attempt: 1, state: JobState::Queued }]);
+        assert_eq!(s.heartbeat("w1", &[(0, 0)], 181), [(0, 0)]);
+        // The job goes out again first (its order is first) with its new attempt.
+        let (grants, _) = s.lease("w2", 1, 200);
+        assert_eq!((grants[0].job, grants[0].attempt), (0, 1));
+        // Past max attempts (2) it fails with the reason.
+        let changes = s.expire(300);
+        assert_eq!(changes[0].state, JobState::Failed { reason: "lease expired (no heartbeat)".into() });
+        assert_eq!(s.lease("w3", 10, 301).0.iter().filter(|g| g.job == 0).count(), 0);
+    }
+
+    /// Reports count once per trial whoever sends them; the last trial finishes the
+    /// job, and a late report of the expired attempt is a duplicate.
+    #[test]
+    fn trials_count_exactly_once() {
+        let mut s = scheduler();
+        s.lease("w1", 1, 0);
+        assert_eq!(s.record(0, 0).0, Recorded::New { job_done: false });
+        assert_eq!(s.record(0, 0).0, Recorded::Duplicate);
+        s.expire(100);
+        // Re-leased: only trial 1 is still pending.
+        let (grants, _) = s.lease("w2", 1, 100);
+        assert_eq!(grants[0].pending, [1]);
+        let (r, change) = s.record(0, 1);
+        assert_eq!(r, Recorded::New { job_done: true });
+        assert_eq!(change.unwrap().state, JobState::Done);
+        // The first worker, late, reports trial 1 too.
+        assert_eq!(s.record(0, 1).0, Recorded::Duplicate);
+        assert_eq!(s.record(0, 7).0, Recorded::Unknown);
+        assert_eq!(s.record(99, 0).0, Recorded::Unknown);
+        assert_eq!(s.heartbeat("w2", &[(0, 1)], 120), [(0, 1)], "a done job is revoked");
+    }
+
+    #[test]
+    fn releases_requeue_and_errors_count() {
+        let mut s = scheduler();
+        s.lease("w1", 2, 0);
+        // Someone else cannot release it.
+        assert_eq!(s.release("w2", 0, 0, None), None);
+        assert_eq!(s.release("w1", 0, 0, None), Some(Change { job: 0, attempt: 0, state: JobState::Queued }));
+        let c = s.release("w1", 1, 0, Some("policy crashed".into())).unwrap();
+        assert_eq!((c.attempt, c.state), (1, JobState::Queued));
+        let (grants, _) = s.lease("w1", 2, 10);
+        assert_eq!(grants.iter().map(|g| (g.job, g.attempt)).collect::<Vec<_>>(), [(0, 0), (1, 1)]);
+        let c = s.release("w1", 1, 1, Some("policy crashed again".into())).unwrap();
+        assert_eq!(c.state, JobState::Failed { reason: "policy crashed again".into() });
+    }
+
+    #[test]
+    fn cancel_stops_unfinished_jobs_and_restarts_requeue_leases() {
+        let mut s = scheduler();
+        s.lease("w1", 1, 0);
+        let changes = s.cancel("e");
+        assert_eq!(changes.len(), 4);
+        assert_eq!(s.queued(), 0);
+        assert_eq!(s.heartbeat("w1", &[(0, 0)], 10), [(0, 0)]);
+
+        // A job loaded as leased with one trial recorded is queued with that trial done.
+        let mut restarted = Scheduler::new(Policy::default());
+        let mut j = job(5, 0, 0..2);
+        j.state = JobState::Leased { worker: "gone".into(), expires_ms: 1 };
+        j.recorded.insert(0);
+        restarted.insert(j);
+        let (grants, _) = restarted.lease("w", 1, 0);
+        assert_eq!(grants, [Grant { job: 5, attempt: 0, pending: vec![1] }]);
+        let mut complete = job(6, 0, 0..1);
+        complete.recorded.insert(0);
+        restarted.insert(complete);
+        assert_eq!(restarted.job(6).unwrap().state, JobState::Done);
+    }
+}
