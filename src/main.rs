@@ -6,6 +6,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod bench;
+mod cluster;
 mod demos;
 mod doctor;
 mod finetune;
@@ -43,6 +44,19 @@ enum Command {
     Rollout(rollout::Args),
     /// Measures speed against a baseline taken in the same run.
     Bench(bench::Args),
+    /// Serves experiments to workers over gRPC, keeping everything in SQLite.
+    Coordinator(cluster::CoordinatorArgs),
+    /// Runs the trials a coordinator leases, on this machine's cores.
+    Worker(cluster::WorkerArgs),
+    /// Submits an experiment spec (TOML) to a coordinator, uploading its policies.
+    Submit(cluster::SubmitArgs),
+    /// Shows the experiments of a coordinator, or one's progress (--watch to follow).
+    Status(cluster::StatusArgs),
+    /// Prints an experiment's result table (table, csv or json).
+    Results(cluster::ResultsArgs),
+    /// Runs an experiment spec on this machine: an embedded coordinator on the data
+    /// directory's database and a local worker pool, through the same code paths.
+    Run(cluster::RunArgs),
 }
 
 /// The assets directory named on the command line, checked; `None` lets each task
@@ -65,6 +79,16 @@ fn main() -> ExitCode {
         Command::Finetune(args) => finetune::run(&args, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS),
         Command::Rollout(args) => rollout::run(&args, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS),
         Command::Bench(args) => bench::run(&args, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS),
+        Command::Coordinator(args) => cluster::coordinator(&args, &cli.data_dir).map(|()| ExitCode::SUCCESS),
+        Command::Worker(args) => {
+            cluster::worker(&args, &cli.data_dir, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS)
+        }
+        Command::Submit(args) => cluster::submit_cmd(&args).map(|()| ExitCode::SUCCESS),
+        Command::Status(args) => cluster::status(&args).map(|()| ExitCode::SUCCESS),
+        Command::Results(args) => cluster::results_cmd(&args).map(|()| ExitCode::SUCCESS),
+        Command::Run(args) => {
+            cluster::run(&args, &cli.data_dir, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS)
+        }
     };
     match result {
         Ok(code) => code,

@@ -6,6 +6,9 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
 use sqlx::{Row, SqlitePool};
 
+use flywheel_core::episode::EndReason;
+use flywheel_core::metrics::{EpisodeMetrics, Mean};
+
 use crate::{Error, Result};
 
 static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations");
@@ -52,9 +55,8 @@ impl Db {
 
     /// Appends an event to the log, stamped with the current wall-clock time.
     pub async fn record_event(&self, kind: &str, detail: &str) -> Result<()> {
-        let now = SystemTime::now().duration_since(UNIX_EPOCH).unwrap_or_default();
         sqlx::query("INSERT INTO events (at_unix_ms, kind, detail) VALUES (?, ?, ?)")
-            .bind(i64::try_from(now.as_millis()).unwrap_or(i64::MAX))
+            .bind(now_unix_ms())
             .bind(kind)
             .bind(detail)
             .execute(&self.pool)
@@ -78,6 +80,396 @@ impl Db {
     pub async fn close(self) {
         self.pool.close().await;
     }
+}
+
+/// Milliseconds since the Unix epoch, now.
+pub fn now_unix_ms() -> i64 {
+    let now = SystemTime::now().duration_since(UNIX_EPOCH).unwrap_or_default();
+    i64::try_from(now.as_millis()).unwrap_or(i64::MAX)
+}
+
+/// An experiment row.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ExperimentRow {
+    pub id: String,
+    pub seq: i64,
+    pub name: String,
+    pub spec_json: String,
+    pub state: String,
+    pub created_unix_ms: i64,
+}
+
+/// An arm row.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ArmRow {
+    pub arm: u32,
+    pub name: String,
+    pub strategy_json: String,
+    pub policy_artifact: String,
+}
+
+/// A job row as stored.
+#[derive(Debug, Clone, PartialEq)]
+pub struct JobRow {
+    pub id: u64,
+    pub experiment_id: String,
+    pub seq: i64,
+    pub arm: u32,
+    pub round: u32,
+    pub trial_start: u32,
+    pub trial_end: u32,
+    pub state: String,
+    pub attempt: u32,
+    pub last_error: Option<String>,
+}
+
+/// One recorded trial.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeRow {
+    pub experiment_id: String,
+    pub arm: u32,
+    pub round: u32,
+    pub trial: u32,
+    pub metrics: EpisodeMetrics,
+    pub job_id: u64,
+    pub attempt: u32,
+    pub worker_id: String,
+    pub wall_ms: u64,
+    pub episode_artifact: Option<String>,
+}
+
+/// A job state change to store.
+#[derive(Debug, Clone, PartialEq)]
+pub struct JobUpdate {
+    pub job: u64,
+    pub state: &'static str,
+    pub attempt: u32,
+    pub worker_id: Option<String>,
+    pub last_error: Option<String>,
+}
+
+fn end_reason_text(end: &EndReason) -> String {
+    serde_json::to_string(end).unwrap_or_else(|_| "\"unknown\"".to_owned())
+}
+
+impl Db {
+    /// The next experiment sequence number.
+    pub async fn next_experiment_seq(&self) -> Result<i64> {
+        let max: Option<i64> =
+            sqlx::query_scalar("SELECT MAX(seq) FROM experiments").fetch_one(&self.pool).await?;
+        Ok(max.unwrap_or(0) + 1)
+    }
+
+    pub async fn experiment(&self, id: &str) -> Result<Option<ExperimentRow>> {
+        let row = sqlx::query(
+            "SELECT id, seq, name, spec_json, state, created_unix_ms FROM experiments WHERE id = ?",
+        )
+        .bind(id)
+        .fetch_optional(&self.pool)
+        .await?;
+        row.map(|r| experiment_row(&r)).transpose()
+    }
+
+    pub async fn experiments(&self) -> Result<Vec<ExperimentRow>> {
+        let rows = sqlx::query(
+            "SELECT id, seq, name, spec_json, state, created_unix_ms FROM experiments ORDER BY seq",
+        )
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter().map(experiment_row).collect()
+    }
+
+    /// Inserts an experiment with its arms and jobs in one transaction; returns the
+    /// job ids in the order given.
+    pub async fn insert_experiment(
+        &self,
+        experiment: &ExperimentRow,
+        arms: &[ArmRow],
+        jobs: &[(u32, u32, std::ops::Range<u32>)],
+    ) -> Result<Vec<u64>> {
+        let mut tx = self.pool.begin().await?;
+        sqlx::query(
+            "INSERT INTO experiments (id, seq, name, spec_json, state, created_unix_ms) VALUES (?, ?, ?, ?, ?, ?)",
+        )
+        .bind(&experiment.id)
+        .bind(experiment.seq)
+        .bind(&experiment.name)
+        .bind(&experiment.spec_json)
+        .bind(&experiment.state)
+        .bind(experiment.created_unix_ms)
+        .execute(&mut *tx)
+        .await?;
+        for arm in arms {
+            sqlx::query(
+                "INSERT INTO arms (experiment_id, arm, name, strategy_json, policy_artifact) VALUES (?, ?, ?, ?, ?)",
+            )
+            .bind(&experiment.id)
+            .bind(arm.arm)
+            .bind(&arm.name)
+            .bind(&arm.strategy_json)
+            .bind(&arm.policy_artifact)
+            .execute(&mut *tx)
+            .await?;
+        }
+        let mut ids = Vec::with_capacity(jobs.len());
+        for (arm, round, trials) in jobs {
+            let id: i64 = sqlx::query_scalar(
+                "INSERT INTO jobs (experiment_id, arm, round, trial_start, trial_end, state) \
+                 VALUES (?, ?, ?, ?, ?, 'queued') RETURNING id",
+            )
+            .bind(&experiment.id)
+            .bind(arm)
+            .bind(round)
+            .bind(trials.start)
+            .bind(trials.end)
+            .fetch_one(&mut *tx)
+            .await?;
+            ids.push(id as u64);
+        }
+        tx.commit().await?;
+        Ok(ids)
+    }
+
+    pub async fn arms(&self, experiment_id: &str) -> Result<Vec<ArmRow>> {
+        let rows = sqlx::query(
+            "SELECT arm, name, strategy_json, policy_artifact FROM arms WHERE experiment_id = ? ORDER BY arm",
+        )
+        .bind(experiment_id)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter()
+            .map(|r| {
+                Ok(ArmRow {
+                    arm: r.try_get(0)?,
+                    name: r.try_get(1)?,
+                    strategy_json: r.try_get(2)?,
+                    policy_artifact: r.try_get(3)?,
+                })
+            })
+            .collect()
+    }
+
+    /// Every job of the running experiments, with their experiment's sequence number.
+    pub async fn running_jobs(&self) -> Result<Vec<JobRow>> {
+        let rows = sqlx::query(
+            "SELECT j.id, j.experiment_id, e.seq, j.arm, j.round, j.trial_start, j.trial_end, j.state, j.attempt, \
+             j.last_error FROM jobs j JOIN experiments e ON e.id = j.experiment_id WHERE e.state = 'running'",
+        )
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter()
+            .map(|r| {
+                Ok(JobRow {
+                    id: r.try_get::<i64, _>(0)? as u64,
+                    experiment_id: r.try_get(1)?,
+                    seq: r.try_get(2)?,
+                    arm: r.try_get(3)?,
+                    round: r.try_get(4)?,
+                    trial_start: r.try_get(5)?,
+                    trial_end: r.try_get(6)?,
+                    state: r.try_get(7)?,
+                    attempt: r.try_get(8)?,
+                    last_error: r.try_get(9)?,
+                })
+            })
+            .collect()
+    }
+
+    /// The recorded trials of an experiment: (arm, round, trial).
+    pub async fn recorded_trials(&self, experiment_id: &str) -> Result<Vec<(u32, u32, u32)>> {
+        let rows = sqlx::query("SELECT arm, round, trial FROM episodes WHERE experiment_id = ?")
+            .bind(experiment_id)
+            .fetch_all(&self.pool)
+            .await?;
+        rows.iter().map(|r| Ok((r.try_get(0)?, r.try_get(1)?, r.try_get(2)?))).collect()
+    }
+
+    /// Writes episodes (ignoring trials already recorded) and job updates in one
+    /// transaction: the group commit of the report path.
+    pub async fn write_batch(&self, episodes: &[EpisodeRow], jobs: &[JobUpdate]) -> Result<()> {
+        let now = now_unix_ms();
+        let mut tx = self.pool.begin().await?;
+        for e in episodes {
+            let m = &e.metrics;
+            sqlx::query(
+                "INSERT OR IGNORE INTO episodes (experiment_id, arm, round, trial, seed, success, steps, max_reward, \
+                 end_reason, idle_segments, idle_steps, first_idle, perturbations, perturbed_steps, \
+                 variance_idle_sum, variance_idle_n, variance_active_sum, variance_active_n, job_id, attempt, \
+                 worker_id, wall_ms, episode_artifact, recorded_unix_ms) \
+                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            )
+            .bind(&e.experiment_id)
+            .bind(e.arm)
+            .bind(e.round)
+            .bind(e.trial)
+            .bind(m.seed as i64)
+            .bind(m.success)
+            .bind(m.steps)
+            .bind(m.max_reward)
+            .bind(end_reason_text(&m.end))
+            .bind(m.idle_segments)
+            .bind(m.idle_steps)
+            .bind(m.first_idle)
+            .bind(m.perturbations)
+            .bind(m.perturbed_steps)
+            .bind(m.variance_idle.sum)
+            .bind(m.variance_idle.n as i64)
+            .bind(m.variance_active.sum)
+            .bind(m.variance_active.n as i64)
+            .bind(e.job_id as i64)
+            .bind(e.attempt)
+            .bind(&e.worker_id)
+            .bind(e.wall_ms as i64)
+            .bind(&e.episode_artifact)
+            .bind(now)
+            .execute(&mut *tx)
+            .await?;
+        }
+        for j in jobs {
+            sqlx::query("UPDATE jobs SET state = ?, attempt = ?, worker_id = ?, last_error = ? WHERE id = ?")
+                .bind(j.state)
+                .bind(j.attempt)
+                .bind(&j.worker_id)
+                .bind(&j.last_error)
+                .bind(j.job as i64)
+                .execute(&mut *tx)
+                .await?;
+        }
+        tx.commit().await?;
+        Ok(())
+    }
+
+    /// Every recorded episode of an experiment, ordered by arm, round, trial.
+    pub async fn episodes(&self, experiment_id: &str) -> Result<Vec<EpisodeRow>> {
+        let rows = sqlx::query(
+            "SELECT arm, round, trial, seed, success, steps, max_reward, end_reason, idle_segments, idle_steps, \
+             first_idle, perturbations, perturbed_steps, variance_idle_sum, variance_idle_n, variance_active_sum, \
+             variance_active_n, job_id, attempt, worker_id, wall_ms, episode_artifact \
+             FROM episodes WHERE experiment_id = ? ORDER BY arm, round, trial",
+        )
+        .bind(experiment_id)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter()
+            .map(|r| {
+                let end: String = r.try_get(7)?;
+                let metrics = EpisodeMetrics {
+                    seed: r.try_get::<i64, _>(3)? as u64,
+                    success: r.try_get(4)?,
+                    steps: r.try_get(5)?,
+                    max_reward: r.try_get(6)?,
+                    end: serde_json::from_str(&end).unwrap_or(EndReason::MaxSteps),
+                    idle_segments: r.try_get(8)?,
+                    idle_steps: r.try_get(9)?,
+                    first_idle: r.try_get(10)?,
+                    perturbations: r.try_get(11)?,
+                    perturbed_steps: r.try_get(12)?,
+                    variance_idle: Mean { sum: r.try_get(13)?, n: r.try_get::<i64, _>(14)? as u64 },
+                    variance_active: Mean { sum: r.try_get(15)?, n: r.try_get::<i64, _>(16)? as u64 },
+                };
+                Ok(EpisodeRow {
+                    experiment_id: experiment_id.to_owned(),
+                    arm: r.try_get(0)?,
+                    round: r.try_get(1)?,
+                    trial: r.try_get(2)?,
+                    metrics,
+                    job_id: r.try_get::<i64, _>(17)? as u64,
+                    attempt: r.try_get(18)?,
+                    worker_id: r.try_get(19)?,
+                    wall_ms: r.try_get::<i64, _>(20)? as u64,
+                    episode_artifact: r.try_get(21)?,
+                })
+            })
+            .collect()
+    }
+
+    /// Recorded trials and successes per (arm, round).
+    pub async fn progress(&self, experiment_id: &str) -> Result<Vec<(u32, u32, u64, u64)>> {
+        let rows = sqlx::query(
+            "SELECT arm, round, COUNT(*), SUM(success) FROM episodes WHERE experiment_id = ? GROUP BY arm, round",
+        )
+        .bind(experiment_id)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter()
+            .map(|r| {
+                Ok((
+                    r.try_get(0)?,
+                    r.try_get(1)?,
+                    r.try_get::<i64, _>(2)? as u64,
+                    r.try_get::<i64, _>(3)? as u64,
+                ))
+            })
+            .collect()
+    }
+
+    pub async fn set_experiment_state(&self, id: &str, state: &str) -> Result<()> {
+        sqlx::query("UPDATE experiments SET state = ?, finished_unix_ms = ? WHERE id = ?")
+            .bind(state)
+            .bind(now_unix_ms())
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
+    pub async fn upsert_worker(
+        &self,
+        id: &str,
+        name: &str,
+        slots: u32,
+        can_train: bool,
+        has_gpu: bool,
+        versions: &str,
+    ) -> Result<()> {
+        let now = now_unix_ms();
+        sqlx::query(
+            "INSERT INTO workers (id, name, slots, can_train, has_gpu, versions, registered_unix_ms, last_seen_unix_ms) \
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT (id) DO UPDATE SET last_seen_unix_ms = excluded.last_seen_unix_ms",
+        )
+        .bind(id)
+        .bind(name)
+        .bind(slots)
+        .bind(can_train)
+        .bind(has_gpu)
+        .bind(versions)
+        .bind(now)
+        .bind(now)
+        .execute(&self.pool)
+        .await?;
+        Ok(())
+    }
+
+    pub async fn insert_artifact(&self, hash: &str, size: u64) -> Result<()> {
+        sqlx::query("INSERT OR IGNORE INTO artifacts (hash, size, created_unix_ms) VALUES (?, ?, ?)")
+            .bind(hash)
+            .bind(size as i64)
+            .bind(now_unix_ms())
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
+    /// Size of the database file and its WAL, in bytes.
+    pub fn size_bytes(&self) -> u64 {
+        let wal = self.path.with_extension("db-wal");
+        [self.path.as_path(), wal.as_path()]
+            .iter()
+            .filter_map(|p| std::fs::metadata(p).ok())
+            .map(|m| m.len())
+            .sum()
+    }
+}
+
+fn experiment_row(r: &sqlx::sqlite::SqliteRow) -> Result<ExperimentRow> {
+    Ok(ExperimentRow {
+        id: r.try_get(0)?,
+        seq: r.try_get(1)?,
+        name: r.try_get(2)?,
+        spec_json: r.try_get(3)?,
+        state: r.try_get(4)?,
+        created_unix_ms: r.try_get(5)?,
+    })
 }
 
 #[cfg(test)]

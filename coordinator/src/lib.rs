@@ -1,8 +1,14 @@
 //! flywheel's coordinator: the single owner of the database.
 //!
-//! - [`db`] opens (or creates) the SQLite file and applies `migrations/`.
+//! - [`db`] opens (or creates) the SQLite file, applies `migrations/` and runs the
+//!   queries;
+//! - [`server`] is the gRPC service: the scheduler in memory, the database behind a
+//!   group-commit writer, bearer-token checks;
+//! - [`results`] computes and renders the result tables.
 
 pub mod db;
+pub mod results;
+pub mod server;
 
 mod error;
 

@@ -5,10 +5,12 @@
 //! validation live here (or will, as their issues land) so that each is unit-tested
 //! against hand-computed cases without a runtime.
 
+pub mod bundle;
 pub mod chunking;
 pub mod dataset;
 pub mod episode;
 pub mod idle;
+pub mod job;
 pub mod laplace;
 pub mod metrics;
 pub mod perturb;

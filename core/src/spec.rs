@@ -209,6 +209,105 @@ fn line_col(text: &str, offset: usize) -> (usize, usize) {
     (line, column)
 }
 
+/// Which part of a spec a check refers to (to point at it in the TOML).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Field {
+    Name,
+    Task,
+    Trials,
+    Confidence,
+    Batch,
+    MaxSteps,
+    Execution,
+    Idle,
+    Policies,
+    Arms,
+    ArmName(usize),
+    ArmPolicy(usize),
+    ArmStrategy(usize),
+}
+
+impl Spec {
+    /// Every value check of a spec, in one place: TOML parsing points the error at its
+    /// key, the coordinator runs the same checks on what it is sent.
+    pub fn check(&self) -> Result<(), (Field, String)> {
+        if !TASKS.contains(&self.task.as_str()) {
+            return Err((
+                Field::Task,
+                format!("task = {:?} is unknown: expected one of {}", self.task, TASKS.join(", ")),
+            ));
+        }
+        if self.name.trim().is_empty() {
+            return Err((Field::Name, "name is empty".to_owned()));
+        }
+        if self.trials == 0 {
+            return Err((Field::Trials, "trials = 0: expected at least 1".to_owned()));
+        }
+        if !(self.confidence > 0.0 && self.confidence < 1.0) {
+            return Err((
+                Field::Confidence,
+                format!("confidence = {}: expected 0 < confidence < 1", self.confidence),
+            ));
+        }
+        if self.batch == 0 {
+            return Err((Field::Batch, "batch = 0: expected at least 1 trial per job".to_owned()));
+        }
+        if self.max_steps == Some(0) {
+            return Err((Field::MaxSteps, "max_steps = 0: expected at least 1".to_owned()));
+        }
+        if self.execution.open_loop == 0 {
+            return Err((Field::Execution, "execution.open_loop = 0: expected at least 1".to_owned()));
+        }
+        if let Some(m) = self.execution.ensemble
+            && !(m.is_finite() && m >= 0.0)
+        {
+            return Err((Field::Execution, format!("execution.ensemble = {m}: expected a weight >= 0")));
+        }
+        if let Some(idle) = &self.idle {
+            idle.validate().map_err(|e| (Field::Idle, format!("[idle]: {e}")))?;
+        }
+        if self.policies.is_empty() {
+            return Err((Field::Policies, "[policies] is empty: name at least one policy".to_owned()));
+        }
+        if self.arms.is_empty() {
+            return Err((Field::Arms, "arms is empty: define at least one [[arms]]".to_owned()));
+        }
+        for (i, arm) in self.arms.iter().enumerate() {
+            if arm.name.trim().is_empty() {
+                return Err((Field::ArmName(i), "arm name is empty".to_owned()));
+            }
+            if self.arms[..i].iter().any(|a| a.name == arm.name) {
+                return Err((
+                    Field::ArmName(i),
+                    format!("arm {:?} is defined twice: arm names must be unique", arm.name),
+                ));
+            }
+            if !self.policies.contains_key(&arm.policy) {
+                let known: Vec<&str> = self.policies.keys().map(String::as_str).collect();
+                return Err((
+                    Field::ArmPolicy(i),
+                    format!(
+                        "arm {:?}: policy = {:?} is not in [policies] ({})",
+                        arm.name,
+                        arm.policy,
+                        known.join(", ")
+                    ),
+                ));
+            }
+            arm.strategy
+                .validate()
+                .map_err(|e| (Field::ArmStrategy(i), format!("arm {:?}: {e}", arm.name)))?;
+        }
+        Ok(())
+    }
+
+    /// The experiment's id: the SHA-256 of its canonical JSON, so that the same spec
+    /// submitted twice is one experiment.
+    pub fn id(&self) -> String {
+        crate::bundle::sha256_hex(serde_json::to_string(self).expect("specs serialise").as_bytes())
+    }
+}
+
 /// Parses and validates a spec; `origin` (a file name) prefixes every error.
 pub fn parse(origin: &str, text: &str) -> Result<Spec, SpecError> {
     let at = |span: std::ops::Range<usize>, message: String| {
@@ -217,91 +316,62 @@ pub fn parse(origin: &str, text: &str) -> Result<Spec, SpecError> {
     };
     let raw: RawSpec =
         toml::from_str(text).map_err(|e| at(e.span().unwrap_or(0..0), e.message().to_owned()))?;
-
-    if !TASKS.contains(&raw.task.get_ref().as_str()) {
-        return Err(at(
-            raw.task.span(),
-            format!("task = {:?} is unknown: expected one of {}", raw.task.get_ref(), TASKS.join(", ")),
-        ));
-    }
-    if raw.name.get_ref().trim().is_empty() {
-        return Err(at(raw.name.span(), "name is empty".to_owned()));
-    }
-    if *raw.trials.get_ref() == 0 {
-        return Err(at(raw.trials.span(), "trials = 0: expected at least 1".to_owned()));
-    }
-    let confidence = *raw.confidence.get_ref();
-    if !(confidence > 0.0 && confidence < 1.0) {
-        return Err(at(
-            raw.confidence.span(),
-            format!("confidence = {confidence}: expected 0 < confidence < 1"),
-        ));
-    }
-    if *raw.batch.get_ref() == 0 {
-        return Err(at(raw.batch.span(), "batch = 0: expected at least 1 trial per job".to_owned()));
-    }
-    if let Some(m) = &raw.max_steps
-        && *m.get_ref() == 0
-    {
-        return Err(at(m.span(), "max_steps = 0: expected at least 1".to_owned()));
-    }
-    if raw.execution.open_loop == 0 {
-        return Err(at(0..0, "execution.open_loop = 0: expected at least 1".to_owned()));
-    }
-    if let Some(idle) = &raw.idle {
-        idle.validate().map_err(|e| at(0..0, format!("[idle]: {e}")))?;
-    }
     let mut policies = BTreeMap::new();
     for (key, value) in raw.policies.get_ref() {
         let policy = PolicyRef::parse(value.get_ref())
             .map_err(|e| at(value.span(), format!("policies.{key}: {e}: expected a path or sha256:<hex>")))?;
         policies.insert(key.clone(), policy);
     }
-    if policies.is_empty() {
-        return Err(at(raw.policies.span(), "[policies] is empty: name at least one policy".to_owned()));
-    }
-    if raw.arms.get_ref().is_empty() {
-        return Err(at(raw.arms.span(), "arms is empty: define at least one [[arms]]".to_owned()));
-    }
-    let mut arms: Vec<Arm> = Vec::new();
-    for arm in raw.arms.get_ref() {
-        let name = arm.name.get_ref().clone();
-        if name.trim().is_empty() {
-            return Err(at(arm.name.span(), "arm name is empty".to_owned()));
-        }
-        if arms.iter().any(|a| a.name == name) {
-            return Err(at(
-                arm.name.span(),
-                format!("arm {name:?} is defined twice: arm names must be unique"),
-            ));
-        }
-        let policy = arm.policy.get_ref().clone();
-        if !policies.contains_key(&policy) {
-            let known: Vec<&str> = policies.keys().map(String::as_str).collect();
-            return Err(at(
-                arm.policy.span(),
-                format!("arm {name:?}: policy = {policy:?} is not in [policies] ({})", known.join(", ")),
-            ));
-        }
-        let strategy = arm.strategy.get_ref().clone();
-        strategy.validate().map_err(|e| at(arm.strategy.span(), format!("arm {name:?}: {e}")))?;
-        arms.push(Arm { name, policy, strategy });
-    }
-    Ok(Spec {
-        name: raw.name.into_inner(),
-        task: raw.task.into_inner(),
+    let spec = Spec {
+        name: raw.name.get_ref().clone(),
+        task: raw.task.get_ref().clone(),
         seed: raw.seed,
-        trials: raw.trials.into_inner(),
-        confidence,
+        trials: *raw.trials.get_ref(),
+        confidence: *raw.confidence.get_ref(),
         interval: raw.interval,
-        batch: raw.batch.into_inner(),
-        max_steps: raw.max_steps.map(Spanned::into_inner),
+        batch: *raw.batch.get_ref(),
+        max_steps: raw.max_steps.as_ref().map(|m| *m.get_ref()),
         keep: raw.keep,
         policies,
         execution: raw.execution,
         idle: raw.idle,
-        arms,
-    })
+        arms: raw
+            .arms
+            .get_ref()
+            .iter()
+            .map(|a| Arm {
+                name: a.name.get_ref().clone(),
+                policy: a.policy.get_ref().clone(),
+                strategy: a.strategy.get_ref().clone(),
+            })
+            .collect(),
+    };
+    spec.check().map_err(|(field, message)| {
+        let arm = |i: usize| &raw.arms.get_ref()[i];
+        let span = match field {
+            Field::Name => raw.name.span(),
+            Field::Task => raw.task.span(),
+            Field::Trials => raw.trials.span(),
+            Field::Confidence => raw.confidence.span(),
+            Field::Batch => raw.batch.span(),
+            Field::MaxSteps => raw.max_steps.as_ref().map_or(0..0, Spanned::span),
+            Field::Execution | Field::Idle => {
+                key_span(text, if field == Field::Idle { "[idle]" } else { "[execution]" })
+            }
+            Field::Policies => raw.policies.span(),
+            Field::Arms => raw.arms.span(),
+            Field::ArmName(i) => arm(i).name.span(),
+            Field::ArmPolicy(i) => arm(i).policy.span(),
+            Field::ArmStrategy(i) => arm(i).strategy.span(),
+        };
+        at(span, message)
+    })?;
+    Ok(spec)
+}
+
+/// Where a table header starts (for errors about a whole table).
+fn key_span(text: &str, header: &str) -> std::ops::Range<usize> {
+    text.find(header).map_or(0..0, |i| i..i + header.len())
 }
 
 #[cfg(test)]

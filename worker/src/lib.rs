@@ -12,6 +12,7 @@ pub mod policy;
 pub mod pool;
 pub mod record;
 pub mod recorder;
+pub mod remote;
 pub mod render;
 pub mod rollout;
 pub mod sim;

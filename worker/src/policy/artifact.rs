@@ -5,7 +5,6 @@ use std::path::{Path, PathBuf};
 use flywheel_core::dataset::Normalizer;
 use flywheel_core::rng::Rng;
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
 use tch::{CModule, Device, Kind, Tensor};
 
 use crate::task::TaskSpec;
@@ -194,15 +193,32 @@ fn artifact_files(dir: &Path) -> Vec<PathBuf> {
     files
 }
 
-/// The content hash of the artifact in `dir`.
-pub fn artifact_id(dir: &Path) -> Result<String> {
-    let mut hasher = Sha256::new();
+/// The artifact in `dir` as one bundle (see `flywheel_core::bundle`): what is
+/// uploaded to a coordinator, and what its id hashes.
+pub fn bundle(dir: &Path) -> Result<Vec<u8>> {
+    let mut files = Vec::new();
     for file in artifact_files(dir) {
         let bytes = std::fs::read(&file).map_err(io_err(&file))?;
-        hasher.update((bytes.len() as u64).to_le_bytes());
-        hasher.update(&bytes);
+        let name = file.file_name().expect("artifact files have names").to_string_lossy().into_owned();
+        files.push((name, bytes));
     }
-    Ok(hasher.finalize().iter().map(|b| format!("{b:02x}")).collect())
+    flywheel_core::bundle::pack(&files).map_err(|e| policy_err(dir, e))
+}
+
+/// Writes a policy bundle's files into `dir` (created if missing).
+pub fn unbundle(bytes: &[u8], dir: &Path) -> Result<()> {
+    let files = flywheel_core::bundle::unpack(bytes).map_err(|e| policy_err(dir, e))?;
+    std::fs::create_dir_all(dir).map_err(io_err(dir))?;
+    for (name, data) in files {
+        let path = dir.join(name);
+        std::fs::write(&path, data).map_err(io_err(&path))?;
+    }
+    Ok(())
+}
+
+/// The content hash of the artifact in `dir`: the SHA-256 of its bundle.
+pub fn artifact_id(dir: &Path) -> Result<String> {
+    Ok(flywheel_core::bundle::sha256_hex(&bundle(dir)?))
 }
 
 /// Writes `policy.json` for an artifact whose module (and weights) are already in `dir`.

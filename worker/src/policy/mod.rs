@@ -15,13 +15,14 @@
 //! `loc * act_std + act_mean`, its scale `exp(log_scale) * act_std`.
 //! [`Policy::load`] checks the output shape with a dummy query, and
 //! [`Policy::check_task`] refuses a task whose dimensions differ, naming both shapes.
-//! The artifact's id is the SHA-256 of `policy.json`, `policy.pt` and the weights
-//! (when present), in that order.
+//! The artifact's id is the SHA-256 of its bundle ([`bundle`]: `policy.json`,
+//! `policy.pt` and the weights when present, packed by `flywheel_core::bundle`), which
+//! is also what a coordinator stores and serves.
 
 mod artifact;
 pub mod finetune;
 mod model;
 pub mod train;
 
-pub use artifact::{Policy, PolicyMeta, Prediction, Source};
+pub use artifact::{META_FILE, Policy, PolicyMeta, Prediction, Source, bundle, unbundle};
 pub use model::Mlp;

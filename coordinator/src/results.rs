@@ -1,0 +1,230 @@
+//! Result tables: per arm and round, the trials, successes, success rate with its
+//! interval, the paired difference to the first arm (McNemar), the share of failures
+//! that idle, action variance idle / non-idle, mean length and throughput. Computed
+//! from the recorded episodes with the pure `flywheel_core` statistics.
+
+use flywheel_core::metrics::{EpisodeMetrics, Summary, paired};
+use flywheel_core::spec::{IntervalKind, Spec};
+use flywheel_core::stats::{Interval, clopper_pearson};
+use serde::{Deserialize, Serialize};
+
+use crate::db::{ArmRow, EpisodeRow};
+
+/// One row of the table.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Row {
+    pub arm: u32,
+    pub name: String,
+    pub strategy: String,
+    pub round: u32,
+    pub summary: Summary,
+    /// The interval the spec asked for (Wilson or Clopper-Pearson).
+    pub interval: Interval,
+    /// Paired with the first arm on the trials both recorded.
+    pub vs_first: Option<Paired>,
+    /// Episodes per second of worker time (sum of episode wall times).
+    pub episodes_per_worker_second: Option<f64>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Paired {
+    pub trials: u64,
+    pub difference: f64,
+    pub interval: Interval,
+    pub p_value: f64,
+}
+
+/// The results of one experiment.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Results {
+    pub experiment_id: String,
+    pub name: String,
+    pub task: String,
+    pub state: String,
+    pub confidence: f64,
+    pub interval: IntervalKind,
+    pub trials_per_arm: u32,
+    pub rows: Vec<Row>,
+}
+
+/// Builds the table from the arms and the recorded episodes (any order).
+pub fn compute(id: &str, state: &str, spec: &Spec, arms: &[ArmRow], episodes: &[EpisodeRow]) -> Results {
+    let mut rounds: Vec<u32> = episodes.iter().map(|e| e.round).collect();
+    rounds.sort_unstable();
+    rounds.dedup();
+    if rounds.is_empty() {
+        rounds.push(0);
+    }
+    let of = |arm: u32, round: u32| {
+        let mut rows: Vec<&EpisodeRow> =
+            episodes.iter().filter(|e| e.arm == arm && e.round == round).collect();
+        rows.sort_by_key(|e| e.trial);
+        rows
+    };
+    let mut rows = Vec::new();
+    for &round in &rounds {
+        let first = arms.first().map(|a| of(a.arm, round)).unwrap_or_default();
+        for arm in arms {
+            let mine = of(arm.arm, round);
+            let metrics: Vec<EpisodeMetrics> = mine.iter().map(|e| e.metrics.clone()).collect();
+            let summary = Summary::of(&metrics, spec.confidence);
+            let interval = match spec.interval {
+                IntervalKind::Wilson => summary.interval,
+                IntervalKind::ClopperPearson => {
+                    clopper_pearson(summary.successes, summary.episodes, spec.confidence)
+                }
+            };
+            let vs_first = (arm.arm != arms[0].arm).then(|| {
+                // Pair on the trials both arms recorded.
+                let common: Vec<(EpisodeMetrics, EpisodeMetrics)> = first
+                    .iter()
+                    .filter_map(|b| {
+                        mine.iter()
+                            .find(|m| m.trial == b.trial)
+                            .map(|m| (b.metrics.clone(), m.metrics.clone()))
+                    })
+                    .collect();
+                let (base, other): (Vec<EpisodeMetrics>, Vec<EpisodeMetrics>) = common.into_iter().unzip();
+                paired(&base, &other).map(|p| Paired {
+                    trials: p.n,
+                    difference: p.difference(),
+                    interval: p.difference_interval(spec.confidence),
+                    p_value: p.mcnemar_p(),
+                })
+            });
+            let wall: u64 = mine.iter().map(|e| e.wall_ms).sum();
+            rows.push(Row {
+                arm: arm.arm,
+                name: arm.name.clone(),
+                strategy: arm.strategy_json.clone(),
+                round,
+                summary,
+                interval,
+                vs_first: vs_first.flatten(),
+                episodes_per_worker_second: (wall > 0).then(|| mine.len() as f64 / (wall as f64 / 1000.0)),
+            });
+        }
+    }
+    Results {
+        experiment_id: id.to_owned(),
+        name: spec.name.clone(),
+        task: spec.task.clone(),
+        state: state.to_owned(),
+        confidence: spec.confidence,
+        interval: spec.interval,
+        trials_per_arm: spec.trials,
+        rows,
+    }
+}
+
+fn pct(x: f64) -> String {
+    format!("{:.1}", 100.0 * x)
+}
+
+/// The table as text (one row per arm and round), CSV, or JSON.
+pub fn render(results: &Results, format: &str) -> Result<String, String> {
+    match format {
+        "json" => serde_json::to_string_pretty(results).map(|s| s + "\n").map_err(|e| e.to_string()),
+        "csv" => {
+            let mut out = String::from(
+                "task,arm,round,trials,successes,success_rate,ci_lo,ci_hi,diff_vs_first,diff_lo,diff_hi,p_value,\
+                 failures_idle_share,variance_idle,variance_active,mean_steps\n",
+            );
+            for r in &results.rows {
+                let s = &r.summary;
+                let opt = |x: Option<f64>| x.map_or(String::new(), |v| format!("{v}"));
+                let (d, lo, hi, p) = match &r.vs_first {
+                    Some(p) => (
+                        format!("{}", p.difference),
+                        format!("{}", p.interval.lo),
+                        format!("{}", p.interval.hi),
+                        format!("{}", p.p_value),
+                    ),
+                    None => Default::default(),
+                };
+                out += &format!(
+                    "{},{},{},{},{},{},{},{},{d},{lo},{hi},{p},{},{},{},{}\n",
+                    results.task,
+                    r.name,
+                    r.round,
+                    s.episodes,
+                    s.successes,
+                    s.success_rate,
+                    r.interval.lo,
+                    r.interval.hi,
+                    opt(s.failures_idle_share),
+                    opt(s.variance_idle),
+                    opt(s.variance_active),
+                    s.mean_steps
+                );
+            }
+            Ok(out)
+        }
+        "table" => {
+            let ci = format!("{:.0}% CI", 100.0 * results.confidence);
+            let header = [
+                "arm",
+                "round",
+                "trials",
+                "success",
+                &ci,
+                "vs first",
+                "p",
+                "fail idle",
+                "var idle",
+                "var non-idle",
+                "steps",
+            ];
+            let mut rows: Vec<Vec<String>> = vec![header.iter().map(|h| h.to_string()).collect()];
+            for r in &results.rows {
+                let s = &r.summary;
+                let (d, p) = match &r.vs_first {
+                    Some(p) => (
+                        format!(
+                            "{:+.1} [{:+.1}, {:+.1}]",
+                            100.0 * p.difference,
+                            100.0 * p.interval.lo,
+                            100.0 * p.interval.hi
+                        ),
+                        format!("{:.3}", p.p_value),
+                    ),
+                    None => ("-".into(), "-".into()),
+                };
+                rows.push(vec![
+                    r.name.clone(),
+                    r.round.to_string(),
+                    format!("{}/{}", s.episodes, results.trials_per_arm),
+                    format!("{}% ({})", pct(s.success_rate), s.successes),
+                    format!("[{}, {}]", pct(r.interval.lo), pct(r.interval.hi)),
+                    d,
+                    p,
+                    s.failures_idle_share
+                        .map_or("-".into(), |x| format!("{}% ({}/{})", pct(x), s.failures_idle, s.failures)),
+                    s.variance_idle.map_or("-".into(), |v| format!("{v:.2e}")),
+                    s.variance_active.map_or("-".into(), |v| format!("{v:.2e}")),
+                    format!("{:.1}", s.mean_steps),
+                ]);
+            }
+            let widths: Vec<usize> =
+                (0..header.len()).map(|c| rows.iter().map(|r| r[c].len()).max().unwrap_or(0)).collect();
+            let mut out = format!(
+                "{} ({}), {}, {} trials per arm, {} intervals\n",
+                results.name,
+                &results.experiment_id[..12.min(results.experiment_id.len())],
+                results.task,
+                results.trials_per_arm,
+                match results.interval {
+                    IntervalKind::Wilson => "Wilson",
+                    IntervalKind::ClopperPearson => "Clopper-Pearson",
+                }
+            );
+            for row in rows {
+                let cells: Vec<String> = row.iter().zip(&widths).map(|(c, w)| format!("{c:<w$}")).collect();
+                out += cells.join("  ").trim_end();
+                out.push('\n');
+            }
+            Ok(out)
+        }
+        other => Err(format!("unknown format {other:?} (expected table, csv or json)")),
+    }
+}

@@ -1,0 +1,854 @@
+//! The coordinator service: the `Worker` and `Control` gRPC services over one
+//! in-memory [`Scheduler`] (the pure state machine of `flywheel_core::schedule`) and
+//! the database, which a single writer task updates in group commits.
+//!
+//! Ordering that keeps accounting exactly once: a report is checked against the
+//! scheduler (duplicates are acknowledged and dropped), written in the next group
+//! commit (`INSERT OR IGNORE` on the trial's primary key), and acknowledged only once
+//! committed. A coordinator restarted on the same database rebuilds the scheduler from
+//! the jobs and recorded trials of every running experiment.
+
+use std::collections::HashMap;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::pin::Pin;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use flywheel_core::bundle::{is_hash, sha256_hex};
+use flywheel_core::job::RolloutJob;
+use flywheel_core::metrics::EpisodeMetrics;
+use flywheel_core::schedule::{Change, Job, JobState, Order, Policy, Recorded, Scheduler, plan_jobs};
+use flywheel_core::spec::{PolicyRef, Spec};
+use proto::v1 as pb;
+use tokio::sync::{mpsc, oneshot, watch};
+use tokio_stream::Stream;
+use tonic::{Request, Response, Status};
+
+use crate::db::{ArmRow, Db, EpisodeRow, ExperimentRow, JobUpdate, now_unix_ms};
+use crate::results;
+
+/// Largest message either side accepts (artifacts travel in chunks below this).
+pub const MAX_MESSAGE_BYTES: usize = 4 << 20;
+/// Artifact chunk size.
+pub const CHUNK_BYTES: usize = 1 << 20;
+
+/// Who may call what.
+#[derive(Debug, Clone, Default)]
+pub struct Tokens {
+    /// May lease, heartbeat, report and move artifacts, and read status and results.
+    pub worker: Vec<String>,
+    /// May also submit and cancel.
+    pub admin: Vec<String>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Role {
+    Worker,
+    Admin,
+}
+
+/// Coordinator settings.
+#[derive(Debug, Clone)]
+pub struct Config {
+    pub db_path: PathBuf,
+    pub artifacts_dir: PathBuf,
+    pub tokens: Tokens,
+    pub lease_ttl: Duration,
+    pub heartbeat: Duration,
+    pub max_attempts: u32,
+}
+
+impl Config {
+    /// Defaults: artifacts next to the database, 30 s leases, heartbeats every 5 s,
+    /// 3 attempts.
+    pub fn new(db_path: &Path, tokens: Tokens) -> Config {
+        let dir = db_path.parent().unwrap_or(Path::new(".")).join("artifacts");
+        Config {
+            db_path: db_path.to_path_buf(),
+            artifacts_dir: dir,
+            tokens,
+            lease_ttl: Duration::from_secs(30),
+            heartbeat: Duration::from_secs(5),
+            max_attempts: 3,
+        }
+    }
+}
+
+/// A write for the group-commit task.
+struct Write {
+    episode: Option<EpisodeRow>,
+    jobs: Vec<JobUpdate>,
+    done: Option<oneshot::Sender<Result<(), String>>>,
+}
+
+/// What the coordinator keeps about a running experiment.
+#[derive(Debug, Clone)]
+struct Running {
+    /// Rollout JSON per arm.
+    rollouts: Vec<String>,
+}
+
+struct Inner {
+    db: Db,
+    config: Config,
+    scheduler: Mutex<Scheduler>,
+    experiments: Mutex<HashMap<String, Running>>,
+    writer: mpsc::Sender<Write>,
+    /// Bumped on every recorded trial or state change; status streams watch it.
+    progress: watch::Sender<u64>,
+    started: Instant,
+}
+
+/// A handle to a running coordinator; cheap to clone.
+#[derive(Clone)]
+pub struct Coordinator {
+    inner: Arc<Inner>,
+}
+
+impl std::fmt::Debug for Coordinator {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Coordinator").field("db", &self.inner.config.db_path).finish()
+    }
+}
+
+fn internal(e: impl std::fmt::Display) -> Status {
+    Status::internal(e.to_string())
+}
+
+fn job_update(change: &Change, error: Option<String>) -> JobUpdate {
+    let worker_id = match &change.state {
+        JobState::Leased { worker, .. } => Some(worker.clone()),
+        _ => None,
+    };
+    let last_error = match &change.state {
+        JobState::Failed { reason } => Some(reason.clone()),
+        _ => error,
+    };
+    JobUpdate { job: change.job, state: change.state.name(), attempt: change.attempt, worker_id, last_error }
+}
+
+impl Coordinator {
+    /// Opens the database, rebuilds the scheduler from it and starts the writer and
+    /// the lease-expiry tasks (on the current tokio runtime).
+    pub async fn open(config: Config) -> crate::Result<Coordinator> {
+        let db = Db::open(&config.db_path).await?;
+        std::fs::create_dir_all(&config.artifacts_dir).map_err(|e| crate::Error::Open {
+            path: config.artifacts_dir.clone(),
+            source: sqlx::Error::Io(e),
+        })?;
+        let policy =
+            Policy { lease_ttl_ms: config.lease_ttl.as_millis() as u64, max_attempts: config.max_attempts };
+        let mut scheduler = Scheduler::new(policy);
+        let mut experiments = HashMap::new();
+        let jobs = db.running_jobs().await?;
+        let mut by_experiment: HashMap<String, Vec<crate::db::JobRow>> = HashMap::new();
+        for job in jobs {
+            by_experiment.entry(job.experiment_id.clone()).or_default().push(job);
+        }
+        for (id, jobs) in by_experiment {
+            let Some(row) = db.experiment(&id).await? else { continue };
+            let spec: Spec =
+                serde_json::from_str(&row.spec_json).map_err(|e| crate::Error::Corrupt(e.to_string()))?;
+            let arms = db.arms(&id).await?;
+            let recorded = db.recorded_trials(&id).await?;
+            for j in jobs {
+                let mut job = Job {
+                    id: j.id,
+                    experiment: id.clone(),
+                    order: Order {
+                        experiment: j.seq as u64,
+                        round: j.round,
+                        trial_start: j.trial_start,
+                        arm: j.arm,
+                    },
+                    trial_end: j.trial_end,
+                    attempt: j.attempt,
+                    state: match j.state.as_str() {
+                        "done" => JobState::Done,
+                        "failed" => JobState::Failed { reason: j.last_error.clone().unwrap_or_default() },
+                        "cancelled" => JobState::Cancelled,
+                        _ => JobState::Queued,
+                    },
+                    recorded: Default::default(),
+                };
+                job.recorded = recorded
+                    .iter()
+                    .filter(|(a, r, t)| *a == j.arm && *r == j.round && job.trials().contains(t))
+                    .map(|(_, _, t)| *t)
+                    .collect();
+                scheduler.insert(job);
+            }
+            experiments.insert(id, Running { rollouts: rollouts(&spec, &arms) });
+        }
+        let (writer, rx) = mpsc::channel(8192);
+        let (progress, _) = watch::channel(0);
+        let inner = Arc::new(Inner {
+            db,
+            config,
+            scheduler: Mutex::new(scheduler),
+            experiments: Mutex::new(experiments),
+            writer,
+            progress,
+            started: Instant::now(),
+        });
+        tokio::spawn(write_loop(inner.db.clone(), rx));
+        let weak = Arc::downgrade(&inner);
+        tokio::spawn(async move {
+            let period = weak.upgrade().map(|i| i.config.lease_ttl / 4).unwrap_or(Duration::from_secs(1));
+            let mut tick = tokio::time::interval(period.max(Duration::from_millis(10)));
+            loop {
+                tick.tick().await;
+                let Some(inner) = weak.upgrade() else { break };
+                Coordinator { inner }.expire_leases().await;
+            }
+        });
+        let coordinator = Coordinator { inner };
+        coordinator.finish_experiments().await;
+        Ok(coordinator)
+    }
+
+    pub fn db(&self) -> &Db {
+        &self.inner.db
+    }
+
+    /// Serves both services on `listener` until `shutdown` resolves.
+    pub async fn serve(
+        self,
+        listener: tokio::net::TcpListener,
+        shutdown: impl Future<Output = ()> + Send,
+    ) -> Result<(), tonic::transport::Error> {
+        let worker = pb::worker_server::WorkerServer::new(self.clone())
+            .max_decoding_message_size(MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(MAX_MESSAGE_BYTES);
+        let control = pb::control_server::ControlServer::new(self)
+            .max_decoding_message_size(MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(MAX_MESSAGE_BYTES);
+        let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
+        tonic::transport::Server::builder()
+            .add_service(worker)
+            .add_service(control)
+            .serve_with_incoming_shutdown(incoming, shutdown)
+            .await
+    }
+
+    fn authorize<T>(&self, request: &Request<T>, role: Role) -> Result<(), Status> {
+        let header = request.metadata().get("authorization").and_then(|v| v.to_str().ok());
+        let Some(token) = header.and_then(|h| h.strip_prefix("Bearer ")) else {
+            return Err(Status::unauthenticated("missing bearer token (authorization: Bearer <token>)"));
+        };
+        let tokens = &self.inner.config.tokens;
+        let eq = |a: &String| constant_time_eq(a.as_bytes(), token.as_bytes());
+        let admin = tokens.admin.iter().any(eq);
+        let worker = tokens.worker.iter().any(eq);
+        match role {
+            Role::Admin if admin => Ok(()),
+            Role::Admin if worker => Err(Status::permission_denied("this call needs an admin token")),
+            Role::Worker if admin || worker => Ok(()),
+            _ => Err(Status::unauthenticated("unknown token")),
+        }
+    }
+
+    async fn write(&self, jobs: Vec<JobUpdate>) {
+        if !jobs.is_empty() {
+            let _ = self.inner.writer.send(Write { episode: None, jobs, done: None }).await;
+        }
+    }
+
+    async fn expire_leases(&self) {
+        let changes = self.inner.scheduler.lock().expect("scheduler lock").expire(now_ms(&self.inner));
+        if !changes.is_empty() {
+            self.write(changes.iter().map(|c| job_update(c, None)).collect()).await;
+            self.finish_experiments().await;
+            self.inner.progress.send_modify(|p| *p += 1);
+        }
+    }
+
+    /// Marks experiments whose jobs have all ended as done (or failed).
+    async fn finish_experiments(&self) {
+        let ended: Vec<(String, &'static str)> = {
+            let scheduler = self.inner.scheduler.lock().expect("scheduler lock");
+            let experiments = self.inner.experiments.lock().expect("experiments lock");
+            experiments
+                .keys()
+                .filter_map(|id| {
+                    let mut jobs = scheduler.jobs().filter(|j| &j.experiment == id).peekable();
+                    jobs.peek()?;
+                    let mut failed = false;
+                    for j in jobs {
+                        match j.state {
+                            JobState::Queued | JobState::Leased { .. } => return None,
+                            JobState::Failed { .. } => failed = true,
+                            JobState::Done | JobState::Cancelled => {}
+                        }
+                    }
+                    Some((id.clone(), if failed { "failed" } else { "done" }))
+                })
+                .collect()
+        };
+        for (id, state) in ended {
+            // Wait for the writer to commit what came before.
+            let (tx, rx) = oneshot::channel();
+            let _ = self.inner.writer.send(Write { episode: None, jobs: vec![], done: Some(tx) }).await;
+            let _ = rx.await;
+            if self.inner.db.set_experiment_state(&id, state).await.is_ok() {
+                self.inner.experiments.lock().expect("experiments lock").remove(&id);
+                let _ = self.inner.db.record_event("experiment", &format!("{id} {state}")).await;
+            }
+        }
+        self.inner.progress.send_modify(|p| *p += 1);
+    }
+
+    fn artifact_path(&self, hash: &str) -> PathBuf {
+        self.inner.config.artifacts_dir.join(hash)
+    }
+
+    /// Stores an artifact given whole (for `flywheel run` and tests); returns its hash.
+    pub async fn put_artifact(&self, bytes: &[u8]) -> crate::Result<String> {
+        let hash = sha256_hex(bytes);
+        let path = self.artifact_path(&hash);
+        if !path.exists() {
+            let tmp = path.with_extension("partial");
+            std::fs::write(&tmp, bytes)
+                .and_then(|()| std::fs::rename(&tmp, &path))
+                .map_err(|e| crate::Error::Open { path: path.clone(), source: sqlx::Error::Io(e) })?;
+        }
+        self.inner.db.insert_artifact(&hash, bytes.len() as u64).await?;
+        Ok(hash)
+    }
+
+    /// Submits a validated spec whose policies are artifacts already stored.
+    pub async fn submit_spec(&self, spec: Spec) -> Result<(String, bool), Status> {
+        spec.check().map_err(|(_, message)| Status::invalid_argument(message))?;
+        for (key, policy) in &spec.policies {
+            match policy {
+                PolicyRef::Artifact(hash) if self.artifact_path(hash).is_file() => {}
+                PolicyRef::Artifact(hash) => {
+                    return Err(Status::failed_precondition(format!(
+                        "policies.{key}: artifact {hash} is not on the coordinator: upload it first"
+                    )));
+                }
+                PolicyRef::Path(path) => {
+                    return Err(Status::invalid_argument(format!(
+                        "policies.{key} = {path:?} is a local path: submit uploads it and sends its hash"
+                    )));
+                }
+            }
+        }
+        let id = spec.id();
+        if self.inner.db.experiment(&id).await.map_err(internal)?.is_some() {
+            return Ok((id, false));
+        }
+        let seq = self.inner.db.next_experiment_seq().await.map_err(internal)?;
+        let arms: Vec<ArmRow> = spec
+            .arms
+            .iter()
+            .enumerate()
+            .map(|(i, arm)| ArmRow {
+                arm: i as u32,
+                name: arm.name.clone(),
+                strategy_json: serde_json::to_string(&arm.strategy).expect("strategies serialise"),
+                policy_artifact: match &spec.policies[&arm.policy] {
+                    PolicyRef::Artifact(h) => h.clone(),
+                    PolicyRef::Path(p) => p.clone(),
+                },
+            })
+            .collect();
+        let planned: Vec<(u32, u32, std::ops::Range<u32>)> =
+            plan_jobs(arms.len() as u32, spec.trials, spec.batch)
+                .into_iter()
+                .map(|(arm, trials)| (arm, 0, trials))
+                .collect();
+        let row = ExperimentRow {
+            id: id.clone(),
+            seq,
+            name: spec.name.clone(),
+            spec_json: serde_json::to_string(&spec).expect("specs serialise"),
+            state: "running".to_owned(),
+            created_unix_ms: now_unix_ms(),
+        };
+        let ids = self.inner.db.insert_experiment(&row, &arms, &planned).await.map_err(internal)?;
+        {
+            let mut scheduler = self.inner.scheduler.lock().expect("scheduler lock");
+            for (id_job, (arm, round, trials)) in ids.into_iter().zip(planned) {
+                scheduler.insert(Job {
+                    id: id_job,
+                    experiment: id.clone(),
+                    order: Order { experiment: seq as u64, round, trial_start: trials.start, arm },
+                    trial_end: trials.end,
+                    attempt: 0,
+                    state: JobState::Queued,
+                    recorded: Default::default(),
+                });
+            }
+            self.inner
+                .experiments
+                .lock()
+                .expect("experiments lock")
+                .insert(id.clone(), Running { rollouts: rollouts(&spec, &arms) });
+        }
+        let _ = self.inner.db.record_event("submitted", &id).await;
+        self.inner.progress.send_modify(|p| *p += 1);
+        Ok((id, true))
+    }
+
+    async fn info(&self, row: &ExperimentRow) -> Result<pb::ExperimentInfo, Status> {
+        let spec: Spec = serde_json::from_str(&row.spec_json).map_err(internal)?;
+        let progress = self.inner.db.progress(&row.id).await.map_err(internal)?;
+        Ok(pb::ExperimentInfo {
+            experiment_id: row.id.clone(),
+            name: row.name.clone(),
+            state: row.state.clone(),
+            trials_done: progress.iter().map(|p| p.2).sum(),
+            trials_total: u64::from(spec.trials) * spec.arms.len() as u64,
+            created_unix_ms: row.created_unix_ms as u64,
+        })
+    }
+
+    async fn status_of(&self, id: &str) -> Result<pb::StatusReply, Status> {
+        let row = self.experiment_row(id).await?;
+        let spec: Spec = serde_json::from_str(&row.spec_json).map_err(internal)?;
+        let progress = self.inner.db.progress(&row.id).await.map_err(internal)?;
+        let arms = spec
+            .arms
+            .iter()
+            .enumerate()
+            .map(|(i, arm)| {
+                let (done, successes) =
+                    progress.iter().filter(|p| p.0 == i as u32).fold((0, 0), |(d, s), p| (d + p.2, s + p.3));
+                pb::ArmProgress {
+                    arm: i as u32,
+                    name: arm.name.clone(),
+                    round: 0,
+                    done,
+                    total: u64::from(spec.trials),
+                    successes,
+                }
+            })
+            .collect();
+        let info = self.info(&row).await?;
+        let seconds = self.inner.started.elapsed().as_secs_f64().max(1e-3);
+        Ok(pb::StatusReply {
+            episodes_per_second: info.trials_done as f64 / seconds,
+            experiment: Some(info),
+            arms,
+            workers: 0,
+        })
+    }
+
+    async fn experiment_row(&self, id: &str) -> Result<ExperimentRow, Status> {
+        let rows = self.inner.db.experiments().await.map_err(internal)?;
+        let matches: Vec<ExperimentRow> =
+            rows.into_iter().filter(|r| r.id == id || r.id.starts_with(id) || r.name == id).collect();
+        match matches.len() {
+            1 => Ok(matches.into_iter().next().expect("one")),
+            0 => Err(Status::not_found(format!("no experiment {id:?}"))),
+            n => {
+                Err(Status::invalid_argument(format!("{id:?} matches {n} experiments: give more of the id")))
+            }
+        }
+    }
+
+    /// The results of an experiment (by id, id prefix or name).
+    pub async fn results(&self, id: &str) -> Result<results::Results, Status> {
+        let row = self.experiment_row(id).await?;
+        let spec: Spec = serde_json::from_str(&row.spec_json).map_err(internal)?;
+        let arms = self.inner.db.arms(&row.id).await.map_err(internal)?;
+        let episodes = self.inner.db.episodes(&row.id).await.map_err(internal)?;
+        Ok(results::compute(&row.id, &row.state, &spec, &arms, &episodes))
+    }
+}
+
+fn now_ms(inner: &Inner) -> u64 {
+    inner.started.elapsed().as_millis() as u64
+}
+
+fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+/// The rollout JSON of each arm.
+fn rollouts(spec: &Spec, arms: &[ArmRow]) -> Vec<String> {
+    arms.iter()
+        .zip(&spec.arms)
+        .map(|(row, arm)| {
+            let job = RolloutJob {
+                task: spec.task.clone(),
+                policy: row.policy_artifact.clone(),
+                strategy: arm.strategy.clone(),
+                execution: spec.execution,
+                idle: spec.idle,
+                max_steps: spec.max_steps,
+                seed: spec.seed,
+                keep: spec.keep,
+            };
+            serde_json::to_string(&job).expect("jobs serialise")
+        })
+        .collect()
+}
+
+/// The group-commit writer: drains what is queued, writes it in one transaction,
+/// then acknowledges every write in it.
+async fn write_loop(db: Db, mut rx: mpsc::Receiver<Write>) {
+    let mut batch = Vec::new();
+    while rx.recv_many(&mut batch, 1024).await > 0 {
+        let episodes: Vec<EpisodeRow> = batch.iter_mut().filter_map(|w| w.episode.take()).collect();
+        let jobs: Vec<JobUpdate> = batch.iter_mut().flat_map(|w| std::mem::take(&mut w.jobs)).collect();
+        let result = db.write_batch(&episodes, &jobs).await.map_err(|e| e.to_string());
+        for w in batch.drain(..) {
+            if let Some(done) = w.done {
+                let _ = done.send(result.clone());
+            }
+        }
+    }
+}
+
+type ChunkStream = Pin<Box<dyn Stream<Item = Result<pb::ArtifactChunk, Status>> + Send>>;
+type StatusStream = Pin<Box<dyn Stream<Item = Result<pb::StatusReply, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl pb::worker_server::Worker for Coordinator {
+    async fn register(
+        &self,
+        request: Request<pb::RegisterRequest>,
+    ) -> Result<Response<pb::RegisterReply>, Status> {
+        self.authorize(&request, Role::Worker)?;
+        let req = request.into_inner();
+        let caps = req.capabilities.unwrap_or_default();
+        let id = format!("{}-{}", if req.name.is_empty() { "worker" } else { &req.name }, random_hex(6));
+        let versions = caps
+            .versions
+            .map(|v| format!("flywheel {} mujoco {} libtorch {}", v.flywheel, v.mujoco, v.libtorch));
+        self.inner
+            .db
+            .upsert_worker(
+                &id,
+                &req.name,
+                caps.slots,
+                caps.can_train,
+                caps.has_gpu,
+                &versions.unwrap_or_default(),
+            )
+            .await
+            .map_err(internal)?;
+        Ok(Response::new(pb::RegisterReply {
+            worker_id: id,
+            lease_ttl_ms: self.inner.config.lease_ttl.as_millis() as u64,
+            heartbeat_ms: self.inner.config.heartbeat.as_millis() as u64,
+        }))
+    }
+
+    async fn lease(&self, request: Request<pb::LeaseRequest>) -> Result<Response<pb::LeaseReply>, Status> {
+        self.authorize(&request, Role::Worker)?;
+        let req = request.into_inner();
+        if req.worker_id.is_empty() {
+            return Err(Status::invalid_argument("worker_id is empty: register first"));
+        }
+        let (grants, changes, jobs) = {
+            let mut scheduler = self.inner.scheduler.lock().expect("scheduler lock");
+            let (grants, changes) =
+                scheduler.lease(&req.worker_id, req.max_jobs.min(256) as usize, now_ms(&self.inner));
+            let experiments = self.inner.experiments.lock().expect("experiments lock");
+            let jobs: Vec<pb::Job> = grants
+                .iter()
+                .filter_map(|g| {
+                    let job = scheduler.job(g.job)?;
+                    let running = experiments.get(&job.experiment)?;
+                    Some(pb::Job {
+                        job_id: g.job,
+                        attempt: g.attempt,
+                        experiment_id: job.experiment.clone(),
+                        arm: job.order.arm,
+                        round: job.order.round,
+                        trial_start: job.order.trial_start,
+                        trial_end: job.trial_end,
+                        rollout_json: running.rollouts.get(job.order.arm as usize)?.clone(),
+                        pending_trials: g.pending.clone(),
+                    })
+                })
+                .collect();
+            (grants, changes, jobs)
+        };
+        debug_assert_eq!(grants.len(), jobs.len());
+        self.write(changes.iter().map(|c| job_update(c, None)).collect()).await;
+        Ok(Response::new(pb::LeaseReply { jobs }))
+    }
+
+    async fn heartbeat(
+        &self,
+        request: Request<pb::HeartbeatRequest>,
+    ) -> Result<Response<pb::HeartbeatReply>, Status> {
+        self.authorize(&request, Role::Worker)?;
+        let req = request.into_inner();
+        let held: Vec<(u64, u32)> = req.held.iter().map(|h| (h.job_id, h.attempt)).collect();
+        let revoked = self.inner.scheduler.lock().expect("scheduler lock").heartbeat(
+            &req.worker_id,
+            &held,
+            now_ms(&self.inner),
+        );
+        Ok(Response::new(pb::HeartbeatReply {
+            revoked: revoked
+                .into_iter()
+                .map(|(job_id, attempt)| pb::JobAttempt { job_id, attempt })
+                .collect(),
+        }))
+    }
+
+    async fn report(&self, request: Request<pb::ReportRequest>) -> Result<Response<pb::ReportReply>, Status> {
+        self.authorize(&request, Role::Worker)?;
+        let req = request.into_inner();
+        let metrics: EpisodeMetrics = serde_json::from_str(&req.metrics_json)
+            .map_err(|e| Status::invalid_argument(format!("metrics_json: {e}")))?;
+        if !req.episode_artifact.is_empty() && !is_hash(&req.episode_artifact) {
+            return Err(Status::invalid_argument("episode_artifact is not a hex SHA-256"));
+        }
+        let (recorded, change, job) = {
+            let mut scheduler = self.inner.scheduler.lock().expect("scheduler lock");
+            let (recorded, change) = scheduler.record(req.job_id, req.trial);
+            (recorded, change, scheduler.job(req.job_id).cloned())
+        };
+        match (recorded, job) {
+            (Recorded::Unknown, _) | (_, None) => {
+                Err(Status::not_found(format!("job {} has no trial {}", req.job_id, req.trial)))
+            }
+            (Recorded::Duplicate, _) => Ok(Response::new(pb::ReportReply { recorded: false })),
+            (Recorded::New { job_done }, Some(job)) => {
+                let row = EpisodeRow {
+                    experiment_id: job.experiment.clone(),
+                    arm: job.order.arm,
+                    round: job.order.round,
+                    trial: req.trial,
+                    metrics,
+                    job_id: req.job_id,
+                    attempt: req.attempt,
+                    worker_id: req.worker_id,
+                    wall_ms: req.wall_ms,
+                    episode_artifact: (!req.episode_artifact.is_empty()).then_some(req.episode_artifact),
+                };
+                let (tx, rx) = oneshot::channel();
+                let jobs = change.iter().map(|c| job_update(c, None)).collect();
+                self.inner
+                    .writer
+                    .send(Write { episode: Some(row), jobs, done: Some(tx) })
+                    .await
+                    .map_err(|_| Status::unavailable("the coordinator is shutting down"))?;
+                rx.await
+                    .map_err(|_| Status::unavailable("the coordinator is shutting down"))?
+                    .map_err(internal)?;
+                self.inner.progress.send_modify(|p| *p += 1);
+                if job_done {
+                    self.finish_experiments().await;
+                }
+                Ok(Response::new(pb::ReportReply { recorded: true }))
+            }
+        }
+    }
+
+    async fn release(
+        &self,
+        request: Request<pb::ReleaseRequest>,
+    ) -> Result<Response<pb::ReleaseReply>, Status> {
+        self.authorize(&request, Role::Worker)?;
+        let req = request.into_inner();
+        let error = (!req.error.is_empty()).then_some(req.error);
+        let change = self.inner.scheduler.lock().expect("scheduler lock").release(
+            &req.worker_id,
+            req.job_id,
+            req.attempt,
+            error.clone(),
+        );
+        if let Some(change) = change {
+            self.write(vec![job_update(&change, error)]).await;
+            self.finish_experiments().await;
+        }
+        Ok(Response::new(pb::ReleaseReply {}))
+    }
+
+    type FetchArtifactStream = ChunkStream;
+
+    async fn fetch_artifact(
+        &self,
+        request: Request<pb::ArtifactRef>,
+    ) -> Result<Response<ChunkStream>, Status> {
+        self.authorize(&request, Role::Worker)?;
+        let hash = request.into_inner().hash;
+        if !is_hash(&hash) {
+            return Err(Status::invalid_argument(format!("{hash:?} is not a hex SHA-256")));
+        }
+        let bytes = tokio::fs::read(self.artifact_path(&hash))
+            .await
+            .map_err(|_| Status::not_found(format!("no artifact {hash}")))?;
+        let size = bytes.len() as u64;
+        let chunks: Vec<Result<pb::ArtifactChunk, Status>> = bytes
+            .chunks(CHUNK_BYTES)
+            .enumerate()
+            .map(|(i, c)| {
+                Ok(pb::ArtifactChunk {
+                    artifact: (i == 0).then(|| pb::ArtifactRef { hash: hash.clone(), size }),
+                    data: c.to_vec(),
+                })
+            })
+            .collect();
+        let chunks = if chunks.is_empty() {
+            vec![Ok(pb::ArtifactChunk { artifact: Some(pb::ArtifactRef { hash, size: 0 }), data: vec![] })]
+        } else {
+            chunks
+        };
+        Ok(Response::new(Box::pin(tokio_stream::iter(chunks))))
+    }
+
+    async fn upload_artifact(
+        &self,
+        request: Request<tonic::Streaming<pb::ArtifactChunk>>,
+    ) -> Result<Response<pb::ArtifactRef>, Status> {
+        self.authorize(&request, Role::Worker)?;
+        let mut stream = request.into_inner();
+        let mut announced: Option<pb::ArtifactRef> = None;
+        let mut bytes = Vec::new();
+        while let Some(chunk) = stream.message().await? {
+            if let Some(a) = chunk.artifact {
+                if announced.is_some() {
+                    return Err(Status::invalid_argument("artifact announced twice in one upload"));
+                }
+                if a.size > 1 << 32 {
+                    return Err(Status::resource_exhausted(format!(
+                        "artifact of {} bytes is over 4 GiB",
+                        a.size
+                    )));
+                }
+                announced = Some(a);
+            }
+            let Some(a) = &announced else {
+                return Err(Status::invalid_argument("the first chunk must announce the hash and size"));
+            };
+            bytes.extend(chunk.data);
+            if bytes.len() as u64 > a.size {
+                return Err(Status::invalid_argument(format!("more than the announced {} bytes", a.size)));
+            }
+        }
+        let a = announced.ok_or_else(|| Status::invalid_argument("empty upload"))?;
+        let hash = sha256_hex(&bytes);
+        if bytes.len() as u64 != a.size || hash != a.hash {
+            return Err(Status::data_loss(format!(
+                "upload does not match its announcement: {} bytes with hash {hash}, announced {} bytes {}",
+                bytes.len(),
+                a.size,
+                a.hash
+            )));
+        }
+        self.put_artifact(&bytes).await.map_err(internal)?;
+        Ok(Response::new(pb::ArtifactRef { hash, size: a.size }))
+    }
+}
+
+#[tonic::async_trait]
+impl pb::control_server::Control for Coordinator {
+    async fn submit(&self, request: Request<pb::SubmitRequest>) -> Result<Response<pb::SubmitReply>, Status> {
+        self.authorize(&request, Role::Admin)?;
+        let req = request.into_inner();
+        let spec: Spec = serde_json::from_str(&req.spec_json)
+            .map_err(|e| Status::invalid_argument(format!("{}: not a spec: {e}", req.origin)))?;
+        let (experiment_id, created) = self.submit_spec(spec).await?;
+        Ok(Response::new(pb::SubmitReply { experiment_id, created }))
+    }
+
+    async fn list_experiments(
+        &self,
+        request: Request<pb::ListRequest>,
+    ) -> Result<Response<pb::ListReply>, Status> {
+        self.authorize(&request, Role::Worker)?;
+        let mut experiments = Vec::new();
+        for row in self.inner.db.experiments().await.map_err(internal)? {
+            experiments.push(self.info(&row).await?);
+        }
+        Ok(Response::new(pb::ListReply { experiments }))
+    }
+
+    type StatusStream = StatusStream;
+
+    async fn status(&self, request: Request<pb::StatusRequest>) -> Result<Response<StatusStream>, Status> {
+        self.authorize(&request, Role::Worker)?;
+        let req = request.into_inner();
+        let first = self.status_of(&req.experiment_id).await?;
+        let id = first.experiment.as_ref().map(|e| e.experiment_id.clone()).unwrap_or_default();
+        let (tx, rx) = mpsc::channel(4);
+        let this = self.clone();
+        let mut progress = self.inner.progress.subscribe();
+        tokio::spawn(async move {
+            let mut last = first.clone();
+            if tx.send(Ok(first)).await.is_err() || !req.follow {
+                return;
+            }
+            loop {
+                let ended = last.experiment.as_ref().is_some_and(|e| e.state != "running");
+                if ended {
+                    break;
+                }
+                // At most ten updates a second.
+                tokio::time::sleep(Duration::from_millis(100)).await;
+                if progress.changed().await.is_err() {
+                    break;
+                }
+                match this.status_of(&id).await {
+                    Ok(s) if s != last => {
+                        last = s.clone();
+                        if tx.send(Ok(s)).await.is_err() {
+                            break;
+                        }
+                    }
+                    Ok(_) => {}
+                    Err(e) => {
+                        let _ = tx.send(Err(e)).await;
+                        break;
+                    }
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))))
+    }
+
+    async fn results(
+        &self,
+        request: Request<pb::ResultsRequest>,
+    ) -> Result<Response<pb::ResultsReply>, Status> {
+        self.authorize(&request, Role::Worker)?;
+        let results = Coordinator::results(self, &request.into_inner().experiment_id).await?;
+        Ok(Response::new(pb::ResultsReply {
+            results_json: serde_json::to_string(&results).map_err(internal)?,
+        }))
+    }
+
+    async fn cancel(&self, request: Request<pb::CancelRequest>) -> Result<Response<pb::CancelReply>, Status> {
+        self.authorize(&request, Role::Admin)?;
+        let row = self.experiment_row(&request.into_inner().experiment_id).await?;
+        if row.state != "running" {
+            return Ok(Response::new(pb::CancelReply { cancelled: false }));
+        }
+        let changes = self.inner.scheduler.lock().expect("scheduler lock").cancel(&row.id);
+        self.write(changes.iter().map(|c| job_update(c, None)).collect()).await;
+        let (tx, rx) = oneshot::channel();
+        let _ = self.inner.writer.send(Write { episode: None, jobs: vec![], done: Some(tx) }).await;
+        let _ = rx.await;
+        self.inner.db.set_experiment_state(&row.id, "cancelled").await.map_err(internal)?;
+        self.inner.experiments.lock().expect("experiments lock").remove(&row.id);
+        self.inner.progress.send_modify(|p| *p += 1);
+        Ok(Response::new(pb::CancelReply { cancelled: true }))
+    }
+}
+
+/// `n` random bytes as hex, from the kernel.
+pub fn random_hex(n: usize) -> String {
+    use std::io::Read;
+    let mut bytes = vec![0u8; n];
+    if let Ok(mut f) = std::fs::File::open("/dev/urandom") {
+        let _ = f.read_exact(&mut bytes);
+    }
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// Binds `addr` and returns the listener with its actual address (port 0 picks one).
+pub async fn bind(addr: &str) -> std::io::Result<(tokio::net::TcpListener, SocketAddr)> {
+    let listener = tokio::net::TcpListener::bind(addr).await?;
+    let local = listener.local_addr()?;
+    Ok((listener, local))
+}

@@ -1,0 +1,488 @@
+//! A worker of a coordinator: registers, leases jobs for its free slots, runs their
+//! trials on slot threads (one `Task` and its policies per thread), reports each
+//! episode as it ends, heartbeats the leases it holds, and reconnects with backoff.
+//! When told to stop it leases nothing more, lets each slot finish its episode, and
+//! gives back the jobs it did not finish.
+//!
+//! This is the worker's one place that speaks protobuf.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use flywheel_core::bundle::sha256_hex;
+use flywheel_core::chunking::Execution;
+use flywheel_core::job::{RolloutJob, trial_seed};
+use flywheel_core::metrics::EpisodeMetrics;
+use flywheel_core::strategy::IdleConfig;
+use proto::v1 as pb;
+use proto::v1::worker_client::WorkerClient;
+use tokio::sync::mpsc;
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::Channel;
+
+use crate::native::AssetsDir;
+use crate::policy::{Policy, unbundle};
+use crate::rollout::{RolloutConfig, rollout};
+use crate::task::{Task, make_task};
+
+/// What a worker needs to know.
+#[derive(Debug, Clone)]
+pub struct WorkerConfig {
+    /// `http://host:port` of the coordinator.
+    pub url: String,
+    pub token: String,
+    pub name: String,
+    pub slots: usize,
+    /// Where fetched policies are cached, by hash.
+    pub cache_dir: PathBuf,
+    pub assets: Option<AssetsDir>,
+    pub versions: (String, String, String),
+}
+
+/// Counts of what a worker did, returned when it stops.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct WorkerStats {
+    pub jobs: u64,
+    pub episodes: u64,
+    pub duplicates: u64,
+    pub released: u64,
+}
+
+/// A `Worker` service client carrying a bearer token.
+pub type Client = WorkerClient<InterceptedService<Channel, Auth>>;
+
+/// Adds the bearer token to every call.
+#[derive(Clone)]
+pub struct Auth(tonic::metadata::MetadataValue<tonic::metadata::Ascii>);
+
+impl tonic::service::Interceptor for Auth {
+    fn call(&mut self, mut request: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+        request.metadata_mut().insert("authorization", self.0.clone());
+        Ok(request)
+    }
+}
+
+impl std::fmt::Debug for Auth {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Auth(Bearer <redacted>)")
+    }
+}
+
+impl Auth {
+    pub fn new(token: &str) -> Result<Auth, String> {
+        format!("Bearer {token}")
+            .parse()
+            .map(Auth)
+            .map_err(|_| "the token has characters a header cannot carry".into())
+    }
+}
+
+/// Connects to `url`, retrying with exponential backoff (100 ms doubling to 5 s) for
+/// at most `patience`.
+pub async fn connect(url: &str, patience: Duration) -> Result<Channel, String> {
+    let endpoint = Channel::from_shared(url.to_owned())
+        .map_err(|e| format!("coordinator url {url:?}: {e}"))?
+        .connect_timeout(Duration::from_secs(5))
+        .tcp_nodelay(true);
+    let started = Instant::now();
+    let mut delay = Duration::from_millis(100);
+    loop {
+        match endpoint.connect().await {
+            Ok(channel) => return Ok(channel),
+            Err(e) if started.elapsed() >= patience => {
+                return Err(format!("cannot reach the coordinator at {url}: {e}"));
+            }
+            Err(_) => {
+                tokio::time::sleep(delay).await;
+                delay = (delay * 2).min(Duration::from_secs(5));
+            }
+        }
+    }
+}
+
+/// Retries `call` on transport errors (unavailable) with backoff; other statuses are
+/// returned at once.
+async fn retry<T, F, Fut>(mut call: F) -> Result<T, tonic::Status>
+where
+    F: FnMut() -> Fut,
+    Fut: Future<Output = Result<T, tonic::Status>>,
+{
+    let mut delay = Duration::from_millis(100);
+    let mut tries = 0;
+    loop {
+        match call().await {
+            Err(s) if s.code() == tonic::Code::Unavailable && tries < 12 => {
+                tries += 1;
+                tokio::time::sleep(delay).await;
+                delay = (delay * 2).min(Duration::from_secs(5));
+            }
+            other => return other,
+        }
+    }
+}
+
+/// A job on a slot thread.
+struct SlotJob {
+    job: pb::Job,
+    rollout: RolloutJob,
+    policy_dir: PathBuf,
+    revoked: Arc<AtomicBool>,
+}
+
+/// What slot threads send back.
+enum Event {
+    Episode {
+        job: u64,
+        attempt: u32,
+        trial: u32,
+        metrics: EpisodeMetrics,
+        episode: Option<Vec<u8>>,
+        wall_ms: u64,
+    },
+    Finished {
+        job: u64,
+        attempt: u32,
+        error: Option<String>,
+        completed: bool,
+    },
+}
+
+/// Runs one slot: jobs in, events out, one task instance per task name.
+fn slot_thread(
+    jobs: &std::sync::mpsc::Receiver<SlotJob>,
+    events: &mpsc::UnboundedSender<Event>,
+    assets: Option<&AssetsDir>,
+    stop: &AtomicBool,
+) {
+    let mut tasks: HashMap<String, Box<dyn Task>> = HashMap::new();
+    let mut policies: HashMap<PathBuf, Policy> = HashMap::new();
+    while let Ok(slot) = jobs.recv() {
+        let (id, attempt) = (slot.job.job_id, slot.job.attempt);
+        let result = run_job(&slot, &mut tasks, &mut policies, assets, stop, events);
+        let (error, completed) = match result {
+            Ok(completed) => (None, completed),
+            Err(e) => (Some(e), false),
+        };
+        if events.send(Event::Finished { job: id, attempt, error, completed }).is_err() {
+            break;
+        }
+    }
+}
+
+/// Runs a job's pending trials; `Ok(false)` when it stopped early (revoked, stopping).
+fn run_job(
+    slot: &SlotJob,
+    tasks: &mut HashMap<String, Box<dyn Task>>,
+    policies: &mut HashMap<PathBuf, Policy>,
+    assets: Option<&AssetsDir>,
+    stop: &AtomicBool,
+    events: &mpsc::UnboundedSender<Event>,
+) -> Result<bool, String> {
+    let r = &slot.rollout;
+    if !tasks.contains_key(&r.task) {
+        tasks.insert(r.task.clone(), make_task(&r.task, assets).map_err(|e| e.to_string())?);
+    }
+    let task = tasks.get_mut(&r.task).expect("inserted");
+    if !policies.contains_key(&slot.policy_dir) {
+        policies.insert(slot.policy_dir.clone(), Policy::load(&slot.policy_dir).map_err(|e| e.to_string())?);
+    }
+    let policy = &policies[&slot.policy_dir];
+    let config = RolloutConfig {
+        execution: match r.execution.ensemble {
+            Some(m) => Execution::Ensemble { m },
+            None => Execution::OpenLoop { open_loop: r.execution.open_loop as usize },
+        },
+        sample: r.execution.sample,
+        max_steps: r.max_steps.map(|m| m as usize),
+        idle: r.idle.unwrap_or(IdleConfig { epsilon: task.spec().idle_epsilon, ..IdleConfig::default() }),
+        strategy: r.strategy.clone(),
+    };
+    for &trial in &slot.job.pending_trials {
+        if slot.revoked.load(Ordering::Relaxed) || stop.load(Ordering::Relaxed) {
+            return Ok(false);
+        }
+        let started = Instant::now();
+        let episode =
+            rollout(task.as_mut(), policy, trial_seed(r.seed, trial), &config).map_err(|e| e.to_string())?;
+        let metrics = EpisodeMetrics::of(&episode);
+        let bytes = if r.keep.keeps(episode.meta.success) {
+            let mut buf = std::io::Cursor::new(Vec::new());
+            crate::record::write_to(&mut buf, Path::new("episode.mcap"), &episode)
+                .map_err(|e| e.to_string())?;
+            Some(buf.into_inner())
+        } else {
+            None
+        };
+        let event = Event::Episode {
+            job: slot.job.job_id,
+            attempt: slot.job.attempt,
+            trial,
+            metrics,
+            episode: bytes,
+            wall_ms: started.elapsed().as_millis() as u64,
+        };
+        if events.send(event).is_err() {
+            return Ok(false);
+        }
+    }
+    Ok(true)
+}
+
+/// Fetches a policy bundle into the cache unless it is there; returns its directory.
+async fn ensure_policy(client: &mut Client, cache: &Path, hash: &str) -> Result<PathBuf, String> {
+    let dir = cache.join("policies").join(hash);
+    if dir.join(crate::policy::META_FILE).is_file() {
+        return Ok(dir);
+    }
+    let bytes = fetch(client, hash).await?;
+    let tmp = cache.join("policies").join(format!("{hash}.partial"));
+    let _ = std::fs::remove_dir_all(&tmp);
+    unbundle(&bytes, &tmp).map_err(|e| e.to_string())?;
+    std::fs::rename(&tmp, &dir)
+        .or_else(|e| if dir.is_dir() { Ok(()) } else { Err(e) })
+        .map_err(|e| e.to_string())?;
+    Ok(dir)
+}
+
+/// Downloads an artifact and checks its hash.
+pub async fn fetch(client: &mut Client, hash: &str) -> Result<Vec<u8>, String> {
+    let mut stream = retry(|| {
+        let mut c = client.clone();
+        let hash = hash.to_owned();
+        async move { c.fetch_artifact(pb::ArtifactRef { hash, size: 0 }).await }
+    })
+    .await
+    .map_err(|s| format!("fetching artifact {hash}: {}", s.message()))?
+    .into_inner();
+    let mut bytes = Vec::new();
+    while let Some(chunk) =
+        stream.message().await.map_err(|s| format!("fetching artifact {hash}: {}", s.message()))?
+    {
+        bytes.extend(chunk.data);
+    }
+    let got = sha256_hex(&bytes);
+    if got != hash {
+        return Err(format!("artifact {hash} arrived with hash {got}: refusing it"));
+    }
+    Ok(bytes)
+}
+
+/// Uploads an artifact in chunks; returns its hash.
+pub async fn upload(client: &mut Client, bytes: Vec<u8>) -> Result<String, tonic::Status> {
+    let hash = sha256_hex(&bytes);
+    let size = bytes.len() as u64;
+    let mut chunks: Vec<pb::ArtifactChunk> =
+        bytes.chunks(1 << 20).map(|c| pb::ArtifactChunk { artifact: None, data: c.to_vec() }).collect();
+    if chunks.is_empty() {
+        chunks.push(pb::ArtifactChunk { artifact: None, data: vec![] });
+    }
+    chunks[0].artifact = Some(pb::ArtifactRef { hash: hash.clone(), size });
+    let reply = client.upload_artifact(tokio_stream::iter(chunks)).await?.into_inner();
+    Ok(reply.hash)
+}
+
+/// A client with the bearer token on every call.
+pub fn client(channel: Channel, token: &str) -> Result<Client, String> {
+    Ok(WorkerClient::with_interceptor(channel, Auth::new(token)?)
+        .max_decoding_message_size(4 << 20)
+        .max_encoding_message_size(4 << 20))
+}
+
+/// Runs a worker until `stop` is set (then drains) or the coordinator refuses it.
+pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerStats, String> {
+    tch::set_num_threads(1);
+    let channel = connect(&config.url, Duration::from_secs(60)).await?;
+    let mut client = client(channel, &config.token)?;
+    let register = pb::RegisterRequest {
+        name: config.name.clone(),
+        capabilities: Some(pb::Capabilities {
+            slots: config.slots as u32,
+            can_train: false,
+            has_gpu: false,
+            versions: Some(pb::Versions {
+                flywheel: config.versions.0.clone(),
+                mujoco: config.versions.1.clone(),
+                libtorch: config.versions.2.clone(),
+            }),
+        }),
+    };
+    let reply = retry(|| {
+        let mut c = client.clone();
+        let r = register.clone();
+        async move { c.register(r).await }
+    })
+    .await
+    .map_err(|s| format!("register with {}: {}", config.url, s.message()))?
+    .into_inner();
+    let worker_id = reply.worker_id;
+    let heartbeat = Duration::from_millis(reply.heartbeat_ms.max(50));
+
+    let (events_tx, mut events) = mpsc::unbounded_channel();
+    let mut slots = Vec::new();
+    let mut idle_slots: Vec<usize> = Vec::new();
+    for i in 0..config.slots.max(1) {
+        let (tx, rx) = std::sync::mpsc::channel::<SlotJob>();
+        let events_tx = events_tx.clone();
+        let assets = config.assets.clone();
+        let stop = Arc::clone(&stop);
+        std::thread::Builder::new()
+            .name(format!("slot-{i}"))
+            .spawn(move || slot_thread(&rx, &events_tx, assets.as_ref(), &stop))
+            .map_err(|e| format!("cannot start a slot thread: {e}"))?;
+        slots.push(tx);
+        idle_slots.push(i);
+    }
+    drop(events_tx);
+
+    // Held jobs: id -> (attempt, slot, revoked flag).
+    let mut held: HashMap<u64, (u32, usize, Arc<AtomicBool>)> = HashMap::new();
+    let mut stats = WorkerStats::default();
+    let mut next_heartbeat = Instant::now() + heartbeat;
+    let mut poll = Duration::from_millis(50);
+    loop {
+        let stopping = stop.load(Ordering::Relaxed);
+        if stopping && held.is_empty() {
+            break;
+        }
+        if !stopping && !idle_slots.is_empty() {
+            let req = pb::LeaseRequest { worker_id: worker_id.clone(), max_jobs: idle_slots.len() as u32 };
+            let granted = retry(|| {
+                let mut c = client.clone();
+                let r = req.clone();
+                async move { c.lease(r).await }
+            })
+            .await
+            .map_err(|s| format!("lease: {}", s.message()))?
+            .into_inner()
+            .jobs;
+            if granted.is_empty() {
+                poll = (poll * 2).min(Duration::from_millis(500));
+            } else {
+                poll = Duration::from_millis(50);
+            }
+            for job in granted {
+                stats.jobs += 1;
+                let slot = idle_slots.pop().expect("leased no more than the idle slots");
+                let revoked = Arc::new(AtomicBool::new(false));
+                held.insert(job.job_id, (job.attempt, slot, Arc::clone(&revoked)));
+                let prepared = match serde_json::from_str::<RolloutJob>(&job.rollout_json) {
+                    Ok(rollout) => ensure_policy(&mut client, &config.cache_dir, &rollout.policy)
+                        .await
+                        .map(|dir| (rollout, dir)),
+                    Err(e) => Err(format!("job {}: rollout_json: {e}", job.job_id)),
+                };
+                match prepared {
+                    Ok((rollout, policy_dir)) => {
+                        let _ = slots[slot].send(SlotJob { job, rollout, policy_dir, revoked });
+                    }
+                    Err(error) => {
+                        held.remove(&job.job_id);
+                        idle_slots.push(slot);
+                        give_back(&mut client, &worker_id, job.job_id, job.attempt, Some(error), &mut stats)
+                            .await;
+                    }
+                }
+            }
+        }
+        if Instant::now() >= next_heartbeat && !held.is_empty() {
+            let req = pb::HeartbeatRequest {
+                worker_id: worker_id.clone(),
+                held: held
+                    .iter()
+                    .map(|(&job_id, (attempt, ..))| pb::JobAttempt { job_id, attempt: *attempt })
+                    .collect(),
+            };
+            if let Ok(reply) = retry(|| {
+                let mut c = client.clone();
+                let r = req.clone();
+                async move { c.heartbeat(r).await }
+            })
+            .await
+            {
+                for r in reply.into_inner().revoked {
+                    if let Some((_, _, flag)) = held.get(&r.job_id) {
+                        flag.store(true, Ordering::Relaxed);
+                    }
+                }
+            }
+            next_heartbeat = Instant::now() + heartbeat;
+        }
+        let wait = if held.is_empty() { poll } else { heartbeat.min(Duration::from_millis(200)) };
+        let event = tokio::time::timeout(wait, events.recv()).await;
+        let mut pending: Vec<Event> = match event {
+            Ok(Some(e)) => vec![e],
+            Ok(None) => break,
+            Err(_) => continue,
+        };
+        while let Ok(e) = events.try_recv() {
+            pending.push(e);
+        }
+        for event in pending {
+            match event {
+                Event::Episode { job, attempt, trial, metrics, episode, wall_ms } => {
+                    let episode_artifact = match episode {
+                        Some(bytes) => upload(&mut client, bytes)
+                            .await
+                            .map_err(|s| format!("upload: {}", s.message()))?,
+                        None => String::new(),
+                    };
+                    let req = pb::ReportRequest {
+                        worker_id: worker_id.clone(),
+                        job_id: job,
+                        attempt,
+                        trial,
+                        metrics_json: serde_json::to_string(&metrics).expect("metrics serialise"),
+                        episode_artifact,
+                        wall_ms,
+                    };
+                    match retry(|| {
+                        let mut c = client.clone();
+                        let r = req.clone();
+                        async move { c.report(r).await }
+                    })
+                    .await
+                    {
+                        Ok(reply) if reply.get_ref().recorded => stats.episodes += 1,
+                        Ok(_) => stats.duplicates += 1,
+                        Err(s) => return Err(format!("report: {}", s.message())),
+                    }
+                }
+                Event::Finished { job, attempt, error, completed } => {
+                    if let Some((_, slot, _)) = held.remove(&job) {
+                        idle_slots.push(slot);
+                    }
+                    if error.is_some() || !completed {
+                        give_back(&mut client, &worker_id, job, attempt, error, &mut stats).await;
+                    }
+                }
+            }
+        }
+    }
+    Ok(stats)
+}
+
+async fn give_back(
+    client: &mut Client,
+    worker_id: &str,
+    job_id: u64,
+    attempt: u32,
+    error: Option<String>,
+    stats: &mut WorkerStats,
+) {
+    stats.released += 1;
+    let req = pb::ReleaseRequest {
+        worker_id: worker_id.to_owned(),
+        job_id,
+        attempt,
+        error: error.unwrap_or_default(),
+    };
+    let _ = retry(|| {
+        let mut c = client.clone();
+        let r = req.clone();
+        async move { c.release(r).await }
+    })
+    .await;
+}
