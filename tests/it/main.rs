@@ -2,6 +2,7 @@
 //! `flywheel` executable.
 
 mod cli;
+mod cluster;
 mod demos;
 mod libtorch;
 mod mujoco;

@@ -1,0 +1,454 @@
+//! The coordinator on 127.0.0.1:0 with a temp SQLite file, real workers running real
+//! MuJoCo episodes with a real TorchScript policy: completion, exactly-once
+//! accounting under duplicates, late reports, expired leases, a killed worker process
+//! and a coordinator restart; tokens; artifacts.
+
+use std::io::{BufRead, BufReader};
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use coordinator::server::{Config, Coordinator, Tokens, bind};
+use flywheel_core::metrics::{EpisodeMetrics, Summary};
+use flywheel_core::spec::{PolicyRef, Spec};
+use proto::v1 as pb;
+use proto::v1::control_client::ControlClient;
+use tokio::sync::oneshot;
+use tonic::Code;
+use worker::remote::{Auth, WorkerConfig, WorkerStats};
+
+use crate::support::flywheel_bin;
+
+const ADMIN: &str = "admin-secret";
+const WORKER: &str = "worker-secret";
+
+fn fixture() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/scripted-policy")
+}
+
+fn spec_text(trials: u32, batch: u32, policy: &str) -> String {
+    format!(
+        r#"
+name = "cluster-test"
+task = "peg-slot"
+seed = 11
+trials = {trials}
+batch = {batch}
+max_steps = 40
+
+[policies]
+base = "{policy}"
+
+[execution]
+open_loop = 5
+
+[[arms]]
+name = "base"
+policy = "base"
+strategy = {{ name = "base" }}
+
+[[arms]]
+name = "pip"
+policy = "base"
+strategy = {{ name = "pip", sigma = 0.9 }}
+"#
+    )
+}
+
+struct Running {
+    coordinator: Coordinator,
+    addr: SocketAddr,
+    stop: Option<oneshot::Sender<()>>,
+    server: tokio::task::JoinHandle<Result<(), tonic::transport::Error>>,
+}
+
+impl Running {
+    fn url(&self) -> String {
+        format!("http://{}", self.addr)
+    }
+
+    async fn shutdown(mut self) {
+        let _ = self.stop.take().unwrap().send(());
+        self.server.await.unwrap().unwrap();
+    }
+}
+
+async fn start(db: &Path, ttl: Duration) -> Running {
+    let mut config = Config::new(db, Tokens { worker: vec![WORKER.into()], admin: vec![ADMIN.into()] });
+    config.lease_ttl = ttl;
+    config.heartbeat = ttl / 5;
+    let coordinator = Coordinator::open(config).await.unwrap();
+    let (listener, addr) = bind("127.0.0.1:0").await.unwrap();
+    let (stop, stopped) = oneshot::channel::<()>();
+    let server = tokio::spawn(coordinator.clone().serve(listener, async {
+        let _ = stopped.await;
+    }));
+    Running { coordinator, addr, stop: Some(stop), server }
+}
+
+async fn control(
+    url: &str,
+    token: &str,
+) -> ControlClient<tonic::service::interceptor::InterceptedService<tonic::transport::Channel, Auth>> {
+    let channel = worker::remote::connect(url, Duration::from_secs(5)).await.unwrap();
+    ControlClient::with_interceptor(channel, Auth::new(token).unwrap())
+}
+
+async fn workers_client(url: &str, token: &str) -> worker::remote::Client {
+    worker::remote::client(worker::remote::connect(url, Duration::from_secs(5)).await.unwrap(), token)
+        .unwrap()
+}
+
+/// Uploads the fixture policy and submits the spec; returns the experiment id.
+async fn submit(url: &str, trials: u32, batch: u32) -> (String, Spec) {
+    let mut w = workers_client(url, ADMIN).await;
+    let hash = worker::remote::upload(&mut w, worker::policy::bundle(&fixture()).unwrap()).await.unwrap();
+    let mut spec = flywheel_core::spec::parse("test.toml", &spec_text(trials, batch, "unused")).unwrap();
+    spec.policies.insert("base".into(), PolicyRef::Artifact(hash));
+    let reply = control(url, ADMIN)
+        .await
+        .submit(pb::SubmitRequest { spec_json: serde_json::to_string(&spec).unwrap(), origin: "test".into() })
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(reply.created);
+    (reply.experiment_id, spec)
+}
+
+fn worker_config(url: &str, cache: &Path, slots: usize) -> WorkerConfig {
+    WorkerConfig {
+        url: url.to_owned(),
+        token: WORKER.into(),
+        name: "test".into(),
+        slots,
+        cache_dir: cache.to_path_buf(),
+        assets: None,
+        versions: ("test".into(), "3.17.0".into(), "2.13.0".into()),
+    }
+}
+
+fn spawn_worker(
+    url: &str,
+    cache: &Path,
+    slots: usize,
+) -> (Arc<AtomicBool>, tokio::task::JoinHandle<Result<WorkerStats, String>>) {
+    let stop = Arc::new(AtomicBool::new(false));
+    let handle = tokio::spawn(worker::remote::run(worker_config(url, cache, slots), Arc::clone(&stop)));
+    (stop, handle)
+}
+
+async fn wait_done(url: &str, id: &str, limit: Duration) -> String {
+    let started = Instant::now();
+    loop {
+        let list =
+            control(url, WORKER).await.list_experiments(pb::ListRequest {}).await.unwrap().into_inner();
+        let e = list.experiments.iter().find(|e| e.experiment_id == id).unwrap().clone();
+        if e.state != "running" {
+            return e.state;
+        }
+        assert!(started.elapsed() < limit, "experiment still running after {limit:?}: {e:?}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+/// Every (arm, trial) is recorded exactly once, and the results table equals the
+/// summaries recomputed from the episode rows.
+async fn check_complete(coordinator: &Coordinator, id: &str, spec: &Spec) {
+    let episodes = coordinator.db().episodes(id).await.unwrap();
+    let mut keys: Vec<(u32, u32)> = episodes.iter().map(|e| (e.arm, e.trial)).collect();
+    keys.sort_unstable();
+    let want: Vec<(u32, u32)> = (0..2).flat_map(|a| (0..spec.trials).map(move |t| (a, t))).collect();
+    assert_eq!(keys, want, "each trial of each arm exactly once");
+    for e in &episodes {
+        assert_eq!(
+            e.metrics.seed,
+            flywheel_core::job::trial_seed(spec.seed, e.trial),
+            "trial seeds are shared"
+        );
+    }
+    let results = coordinator.results(id).await.unwrap();
+    for row in &results.rows {
+        let metrics: Vec<EpisodeMetrics> =
+            episodes.iter().filter(|e| e.arm == row.arm).map(|e| e.metrics.clone()).collect();
+        assert_eq!(row.summary, Summary::of(&metrics, spec.confidence), "arm {}", row.name);
+    }
+}
+
+/// Two in-process workers complete a two-arm experiment; the table matches the
+/// recorded episodes; a re-submitted spec is the same experiment.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_workers_complete_an_experiment() {
+    let dir = tempfile::tempdir().unwrap();
+    let c = start(&dir.path().join("db/flywheel.db"), Duration::from_secs(10)).await;
+    let (id, spec) = submit(&c.url(), 6, 2).await;
+    let (stop_a, a) = spawn_worker(&c.url(), &dir.path().join("cache-a"), 1);
+    let (stop_b, b) = spawn_worker(&c.url(), &dir.path().join("cache-b"), 1);
+    assert_eq!(wait_done(&c.url(), &id, Duration::from_secs(120)).await, "done");
+    stop_a.store(true, Ordering::Relaxed);
+    stop_b.store(true, Ordering::Relaxed);
+    let (a, b) = (a.await.unwrap().unwrap(), b.await.unwrap().unwrap());
+    assert_eq!(a.episodes + b.episodes, 12, "{a:?} {b:?}");
+    check_complete(&c.coordinator, &id, &spec).await;
+    // The same spec again: no new experiment.
+    let reply = control(&c.url(), ADMIN)
+        .await
+        .submit(pb::SubmitRequest { spec_json: serde_json::to_string(&spec).unwrap(), origin: "test".into() })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!((reply.experiment_id.as_str(), reply.created), (id.as_str(), false));
+    c.shutdown().await;
+}
+
+/// Missing, wrong and under-privileged tokens are refused and change nothing.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn tokens_are_checked() {
+    let dir = tempfile::tempdir().unwrap();
+    let c = start(&dir.path().join("flywheel.db"), Duration::from_secs(10)).await;
+    let spec = flywheel_core::spec::parse("t.toml", &spec_text(2, 1, "x")).unwrap();
+    let request =
+        || pb::SubmitRequest { spec_json: serde_json::to_string(&spec).unwrap(), origin: "t".into() };
+    let channel = worker::remote::connect(&c.url(), Duration::from_secs(5)).await.unwrap();
+    let status = ControlClient::new(channel.clone()).submit(request()).await.unwrap_err();
+    assert_eq!(status.code(), Code::Unauthenticated, "{status:?}");
+    let status = control(&c.url(), "wrong").await.submit(request()).await.unwrap_err();
+    assert_eq!(status.code(), Code::Unauthenticated);
+    let status = control(&c.url(), WORKER).await.submit(request()).await.unwrap_err();
+    assert_eq!(status.code(), Code::PermissionDenied);
+    let mut w = proto::v1::worker_client::WorkerClient::new(channel);
+    let status = w.lease(pb::LeaseRequest { worker_id: "x".into(), max_jobs: 1 }).await.unwrap_err();
+    assert_eq!(status.code(), Code::Unauthenticated);
+    // An admin token with a local path in the spec: refused, naming the key.
+    let status = control(&c.url(), ADMIN).await.submit(request()).await.unwrap_err();
+    assert_eq!(status.code(), Code::InvalidArgument);
+    assert!(status.message().contains("policies.base"), "{}", status.message());
+    assert!(c.coordinator.db().experiments().await.unwrap().is_empty());
+    c.shutdown().await;
+}
+
+/// By hand over the wire: a duplicate report is acknowledged and ignored; a lease
+/// left without heartbeats expires and goes out again with attempt + 1; the late
+/// report of the expired attempt does not double count; uploads are verified.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn duplicates_late_reports_and_expiry() {
+    let dir = tempfile::tempdir().unwrap();
+    let c = start(&dir.path().join("flywheel.db"), Duration::from_millis(300)).await;
+    let (id, _) = submit(&c.url(), 2, 2).await;
+    let mut w = workers_client(&c.url(), WORKER).await;
+    let register = |name: &str| pb::RegisterRequest { name: name.into(), capabilities: None };
+    let w1 = w.register(register("one")).await.unwrap().into_inner().worker_id;
+    let w2 = w.register(register("two")).await.unwrap().into_inner().worker_id;
+    let job =
+        w.lease(pb::LeaseRequest { worker_id: w1.clone(), max_jobs: 1 }).await.unwrap().into_inner().jobs;
+    assert_eq!(job.len(), 1);
+    let job = job[0].clone();
+    assert_eq!((job.arm, job.trial_start, job.trial_end, job.attempt), (0, 0, 2, 0));
+    let metrics = |trial: u32| {
+        let m = EpisodeMetrics {
+            seed: flywheel_core::job::trial_seed(11, trial),
+            success: trial == 0,
+            steps: 40,
+            max_reward: 1,
+            end: flywheel_core::episode::EndReason::MaxSteps,
+            idle_segments: 0,
+            idle_steps: 0,
+            first_idle: None,
+            perturbations: 0,
+            perturbed_steps: 0,
+            variance_idle: Default::default(),
+            variance_active: Default::default(),
+        };
+        serde_json::to_string(&m).unwrap()
+    };
+    let report = |worker: &str, attempt: u32, trial: u32| pb::ReportRequest {
+        worker_id: worker.into(),
+        job_id: job.job_id,
+        attempt,
+        trial,
+        metrics_json: metrics(trial),
+        episode_artifact: String::new(),
+        wall_ms: 5,
+    };
+    assert!(w.report(report(&w1, 0, 0)).await.unwrap().into_inner().recorded);
+    assert!(!w.report(report(&w1, 0, 0)).await.unwrap().into_inner().recorded, "duplicate");
+    let bad =
+        w.report(pb::ReportRequest { metrics_json: "{".into(), ..report(&w1, 0, 1) }).await.unwrap_err();
+    assert_eq!(bad.code(), Code::InvalidArgument);
+    // No heartbeat: after the TTL the job is leased again, trial 1 still pending.
+    tokio::time::sleep(Duration::from_millis(700)).await;
+    let again =
+        w.lease(pb::LeaseRequest { worker_id: w2.clone(), max_jobs: 4 }).await.unwrap().into_inner().jobs;
+    let again = again.iter().find(|j| j.job_id == job.job_id).expect("the expired job goes out again");
+    assert_eq!((again.attempt, again.pending_trials.clone()), (1, vec![1]));
+    let revoked = w
+        .heartbeat(pb::HeartbeatRequest {
+            worker_id: w1.clone(),
+            held: vec![pb::JobAttempt { job_id: job.job_id, attempt: 0 }],
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .revoked;
+    assert_eq!(revoked.len(), 1, "the old holder is told to stop");
+    assert!(w.report(report(&w2, 1, 1)).await.unwrap().into_inner().recorded);
+    assert!(!w.report(report(&w1, 0, 1)).await.unwrap().into_inner().recorded, "late report ignored");
+    let episodes = c.coordinator.db().episodes(&id).await.unwrap();
+    assert_eq!(
+        episodes.iter().map(|e| (e.arm, e.trial, e.attempt)).collect::<Vec<_>>(),
+        [(0, 0, 0), (0, 1, 1)]
+    );
+
+    // Uploads: a wrong announced hash is data loss and stores nothing.
+    let chunk = pb::ArtifactChunk {
+        artifact: Some(pb::ArtifactRef { hash: "0".repeat(64), size: 3 }),
+        data: b"abc".to_vec(),
+    };
+    let status = w.upload_artifact(tokio_stream::iter(vec![chunk])).await.unwrap_err();
+    assert_eq!(status.code(), Code::DataLoss);
+    let big = pb::ArtifactChunk {
+        artifact: Some(pb::ArtifactRef { hash: "0".repeat(64), size: 1 << 40 }),
+        data: vec![],
+    };
+    assert_eq!(
+        w.upload_artifact(tokio_stream::iter(vec![big])).await.unwrap_err().code(),
+        Code::ResourceExhausted
+    );
+    assert!(!dir.path().join("artifacts").join("0".repeat(64)).exists());
+    c.shutdown().await;
+}
+
+/// A coordinator stopped mid-experiment and restarted on the same database resumes:
+/// the trials recorded before are kept, the rest run, none twice.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_restarted_coordinator_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("flywheel.db");
+    let c = start(&db, Duration::from_secs(10)).await;
+    let (id, spec) = submit(&c.url(), 8, 1).await;
+    let (stop, handle) = spawn_worker(&c.url(), &dir.path().join("cache"), 1);
+    // Let a few trials land, then stop the worker and the coordinator.
+    let started = Instant::now();
+    while c.coordinator.db().episodes(&id).await.unwrap().len() < 3 {
+        assert!(started.elapsed() < Duration::from_secs(60));
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    stop.store(true, Ordering::Relaxed);
+    handle.await.unwrap().unwrap();
+    let before = c.coordinator.db().episodes(&id).await.unwrap().len();
+    assert!(before < 16, "the experiment should not be finished yet ({before} episodes)");
+    c.shutdown().await;
+
+    let c = start(&db, Duration::from_secs(10)).await;
+    let (stop, handle) = spawn_worker(&c.url(), &dir.path().join("cache"), 2);
+    assert_eq!(wait_done(&c.url(), &id, Duration::from_secs(120)).await, "done");
+    stop.store(true, Ordering::Relaxed);
+    let stats = handle.await.unwrap().unwrap();
+    assert_eq!(stats.episodes as usize, 16 - before, "{stats:?}");
+    check_complete(&c.coordinator, &id, &spec).await;
+    c.shutdown().await;
+}
+
+/// Reads `listening on ADDR` from a coordinator process's stderr.
+fn coordinator_process(db: &Path) -> (Child, String) {
+    let mut child = Command::new(flywheel_bin())
+        .args([
+            "coordinator",
+            "--listen",
+            "127.0.0.1:0",
+            "--lease-ttl",
+            "2",
+            "--admin-token",
+            ADMIN,
+            "--worker-token",
+            WORKER,
+        ])
+        .arg("--db")
+        .arg(db)
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
+    let line = lines.next().unwrap().unwrap();
+    let addr = line.split("listening on ").nth(1).and_then(|s| s.split(',').next()).unwrap().to_owned();
+    std::thread::spawn(move || for _ in lines {});
+    (child, format!("http://{addr}"))
+}
+
+fn worker_process(url: &str, cache: &Path) -> Child {
+    Command::new(flywheel_bin())
+        .args(["worker", "--slots", "1", "--coordinator", url, "--token", WORKER])
+        .arg("--cache")
+        .arg(cache)
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap()
+}
+
+/// The issue's done-when, with processes: a coordinator, two workers, `flywheel
+/// submit`; one worker is killed (SIGKILL) mid-run; the other finishes; `flywheel
+/// results` shows every trial exactly once.
+#[test]
+fn processes_survive_a_killed_worker() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("flywheel.db");
+    let (mut coordinator, url) = coordinator_process(&db);
+    let spec = dir.path().join("spec.toml");
+    std::fs::write(&spec, spec_text(10, 1, &fixture().display().to_string())).unwrap();
+    let out = Command::new(flywheel_bin())
+        .args(["submit", "--coordinator", &url, "--token", ADMIN])
+        .arg(&spec)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let id = String::from_utf8(out.stdout).unwrap().trim().to_owned();
+    let mut victim = worker_process(&url, &dir.path().join("cache-a"));
+    let mut survivor = worker_process(&url, &dir.path().join("cache-b"));
+    // Kill the first worker once some trials are in.
+    let results = |format: &str| {
+        Command::new(flywheel_bin())
+            .args(["results", "--coordinator", &url, "--token", WORKER, "--format", format, &id])
+            .output()
+            .unwrap()
+    };
+    let started = Instant::now();
+    loop {
+        let r: serde_json::Value = serde_json::from_slice(&results("json").stdout).unwrap();
+        let done: u64 = r["rows"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|row| row["summary"]["episodes"].as_u64().unwrap())
+            .sum();
+        if done >= 4 {
+            break;
+        }
+        assert!(started.elapsed() < Duration::from_secs(120), "no progress");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    victim.kill().unwrap();
+    victim.wait().unwrap();
+    let status = Command::new(flywheel_bin())
+        .args(["status", "--watch", "--coordinator", &url, "--token", WORKER, &id])
+        .output()
+        .unwrap();
+    assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
+    let table = results("table");
+    let text = String::from_utf8_lossy(&table.stdout);
+    assert!(text.contains("base  0      10/10") && text.contains("pip   0      10/10"), "{text}");
+    let _ = survivor.kill();
+    let _ = survivor.wait();
+    let _ = coordinator.kill();
+    let _ = coordinator.wait();
+    // Straight from the database: twenty rows, one per (arm, trial).
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let rows = rt.block_on(async {
+        let db = coordinator::db::Db::open(&db).await.unwrap();
+        db.episodes(&id).await.unwrap()
+    });
+    let mut keys: Vec<(u32, u32)> = rows.iter().map(|e| (e.arm, e.trial)).collect();
+    keys.dedup();
+    assert_eq!(keys.len(), 20);
+}
