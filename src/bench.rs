@@ -15,6 +15,9 @@ pub struct Args {
 
 #[derive(Debug, clap::Subcommand)]
 enum What {
+    /// Leases/s, reports/s and report latency of one coordinator on loopback under many
+    /// simulated workers, against the database alone in the same run.
+    Coordinator(crate::bench_coordinator::Args),
     /// Microseconds per policy query at batch 1, and the share of a rollout's time that
     /// the queries take (open loop 20, one thread).
     Policy {
@@ -44,6 +47,7 @@ enum What {
 
 pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
     match &args.what {
+        What::Coordinator(args) => crate::bench_coordinator::run(args),
         What::Policy { task, policy, queries, episodes } => {
             let assets = crate::explicit_assets(assets)?;
             let mut task = make_task(task, assets.as_ref())?;

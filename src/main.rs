@@ -6,6 +6,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod bench;
+mod bench_coordinator;
 mod cluster;
 mod demos;
 mod doctor;
