@@ -33,7 +33,7 @@ pub struct Args {
 fn metrics(trial: u32) -> EpisodeMetrics {
     EpisodeMetrics {
         seed: u64::from(trial),
-        success: trial % 3 == 0,
+        success: trial.is_multiple_of(3),
         steps: 400,
         max_reward: 3,
         end: EndReason::MaxSteps,
@@ -64,7 +64,8 @@ async fn simulated_worker(url: String, token: String, deadline: Instant) -> Resu
         .into_inner()
         .worker_id;
     let mut load = Load::default();
-    let json: Vec<String> = (0..3).map(|t| serde_json::to_string(&metrics(t)).expect("metrics serialise")).collect();
+    let json: Vec<String> =
+        (0..3).map(|t| serde_json::to_string(&metrics(t)).expect("metrics serialise")).collect();
     while Instant::now() < deadline {
         let jobs = client
             .lease(pb::LeaseRequest { worker_id: id.clone(), max_jobs: 1 })
@@ -104,7 +105,8 @@ fn percentile(sorted: &[u64], p: f64) -> f64 {
 
 pub fn run(args: &Args) -> anyhow::Result<()> {
     let dir = std::env::temp_dir().join(format!("flywheel-bench-{}", random_hex(6)));
-    let result = tokio::runtime::Builder::new_multi_thread().enable_all().build()?.block_on(bench(args, &dir));
+    let result =
+        tokio::runtime::Builder::new_multi_thread().enable_all().build()?.block_on(bench(args, &dir));
     let _ = std::fs::remove_dir_all(&dir);
     result
 }
@@ -137,7 +139,9 @@ async fn bench(args: &Args, dir: &std::path::Path) -> anyhow::Result<()> {
 
     let token = random_hex(16);
     let db_path = dir.join("flywheel.db");
-    let coordinator = Coordinator::open(Config::new(&db_path, Tokens { worker: vec![], admin: vec![token.clone()] })).await?;
+    let coordinator =
+        Coordinator::open(Config::new(&db_path, Tokens { worker: vec![], admin: vec![token.clone()] }))
+            .await?;
     let policy = coordinator.put_artifact(b"bench: no policy runs").await?;
     let spec = Spec {
         name: "bench".into(),
@@ -195,7 +199,11 @@ async fn bench(args: &Args, dir: &std::path::Path) -> anyhow::Result<()> {
         "  baseline (database alone, batches of 500): {baseline:.0} rows/s; ratio {:.3}",
         reports_per_s / baseline
     );
-    println!("  database {:.1} MiB, {:.2} MiB per 10k episodes", size as f64 / 1048576.0, size as f64 / 1048576.0 / (recorded.max(1) as f64 / 10_000.0));
+    println!(
+        "  database {:.1} MiB, {:.2} MiB per 10k episodes",
+        size as f64 / 1048576.0,
+        size as f64 / 1048576.0 / (recorded.max(1) as f64 / 10_000.0)
+    );
     Ok(())
 }
 

@@ -6,11 +6,13 @@ use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use coordinator::db::{ArmRow, EpisodeRow};
+use coordinator::results::{Results, render, rows};
 use flywheel_core::chunking::Execution;
-use flywheel_core::metrics::{EpisodeMetrics, Summary, paired};
-use flywheel_core::rng::derive_seed;
+use flywheel_core::job::trial_seed;
+use flywheel_core::metrics::EpisodeMetrics;
+use flywheel_core::spec::IntervalKind;
 use flywheel_core::strategy::{self, IdleConfig, MeasureName, Strategy};
-use serde::Serialize;
 use worker::policy::Policy;
 use worker::pool::run_indexed;
 use worker::record::write_episode;
@@ -36,16 +38,19 @@ pub struct Args {
     strategies: Vec<Strategy>,
     #[arg(long, default_value_t = 100)]
     episodes: usize,
-    /// Base seed: episode i starts from the initial state of seed derive(seed, i) in
-    /// every strategy.
+    /// Base seed: episode i starts from the initial state of trial seed (seed, i) in
+    /// every strategy, as trial i of an experiment with this seed does.
     #[arg(long, default_value_t = 1_000_000)]
     seed: u64,
     /// Write one MCAP file per episode here.
     #[arg(long)]
     out: Option<PathBuf>,
-    /// Write the per-strategy summaries (and the per-episode metrics) as JSON here.
+    /// Write the table (every summary, the paired comparisons) as JSON here.
     #[arg(long)]
     summary_json: Option<PathBuf>,
+    /// How to print the table.
+    #[arg(long, default_value = "table", value_parser = ["table", "csv", "json"])]
+    format: String,
     /// Actions of each chunk executed before the next query (paper: 20).
     #[arg(long, default_value_t = 20, conflicts_with = "ensemble")]
     open_loop: usize,
@@ -90,26 +95,6 @@ fn parse_measure(text: &str) -> Result<MeasureName, String> {
         "prediction" => Ok(MeasureName::Prediction),
         _ => Err(format!("unknown idle measure {text:?} (expected step, chunk or prediction)")),
     }
-}
-
-/// One strategy's results.
-#[derive(Debug, Serialize)]
-pub struct StrategyResult {
-    pub strategy: Strategy,
-    pub label: String,
-    pub policy: String,
-    pub summary: Summary,
-    /// Paired with the first strategy: the difference of success rates, its interval,
-    /// McNemar's exact p-value.
-    pub vs_first: Option<Comparison>,
-    pub episodes: Vec<EpisodeMetrics>,
-}
-
-#[derive(Debug, Serialize)]
-pub struct Comparison {
-    pub difference: f64,
-    pub interval: flywheel_core::stats::Interval,
-    pub p_value: f64,
 }
 
 pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
@@ -180,7 +165,7 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
                 (Strategy::PauseFiltered { .. }, Some(f)) => f,
                 _ => &*policy,
             };
-            let episode = rollout(task.as_mut(), policy, derive_seed(args.seed, i as u64), config)?;
+            let episode = rollout(task.as_mut(), policy, trial_seed(args.seed, i as u32), config)?;
             if let Some(out) = &args.out {
                 let name = format!("{}-{}-{i:05}.mcap", args.task, config.strategy.name());
                 write_episode(&out.join(name), &episode)?;
@@ -199,34 +184,46 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
         eprintln!();
     }
     let seconds = started.elapsed().as_secs_f64();
-    let mut per_strategy: Vec<Vec<EpisodeMetrics>> = vec![Vec::new(); n_strategies];
-    for (j, metrics) in results.into_iter().enumerate() {
-        per_strategy[j % n_strategies].push(metrics);
-    }
-    let steps: u64 = per_strategy.iter().flatten().map(|m| u64::from(m.steps)).sum();
-    let first = per_strategy[0].clone();
-    let results: Vec<StrategyResult> = configs
+    let steps: u64 = results.iter().map(|m| u64::from(m.steps)).sum();
+    // The same table as an experiment's: one arm per strategy, trials paired by seed.
+    let arms: Vec<ArmRow> = configs
         .iter()
-        .zip(per_strategy)
-        .zip(policy_ids)
+        .zip(&policy_ids)
         .enumerate()
-        .map(|(s, ((config, episodes), policy))| {
-            let vs_first = (s > 0).then(|| paired(&first, &episodes)).flatten().map(|pairs| Comparison {
-                difference: pairs.difference(),
-                interval: pairs.difference_interval(args.confidence),
-                p_value: pairs.mcnemar_p(),
-            });
-            StrategyResult {
-                strategy: config.strategy.clone(),
-                label: config.strategy.label(),
-                policy,
-                summary: Summary::of(&episodes, args.confidence),
-                vs_first,
-                episodes,
-            }
+        .map(|(s, (config, policy))| ArmRow {
+            arm: s as u32,
+            name: config.strategy.label(),
+            strategy_json: serde_json::to_string(&config.strategy).expect("strategies serialise"),
+            policy_artifact: policy.clone(),
         })
         .collect();
-    println!(
+    let episodes: Vec<EpisodeRow> = results
+        .into_iter()
+        .enumerate()
+        .map(|(j, metrics)| EpisodeRow {
+            experiment_id: "local".into(),
+            arm: (j % n_strategies) as u32,
+            round: 0,
+            trial: (j / n_strategies) as u32,
+            metrics,
+            job_id: 0,
+            attempt: 0,
+            worker_id: "local".into(),
+            wall_ms: 0,
+            episode_artifact: None,
+        })
+        .collect();
+    let table = Results {
+        experiment_id: "local".into(),
+        name: "rollout".into(),
+        task: args.task.clone(),
+        state: "done".into(),
+        confidence: args.confidence,
+        interval: IntervalKind::Wilson,
+        trials_per_arm: args.episodes as u32,
+        rows: rows(args.confidence, IntervalKind::Wilson, &arms, &episodes),
+    };
+    eprintln!(
         "{}: {} episodes per strategy on shared seeds from {}; idle: {:?} measure, epsilon {}, T {}{}",
         args.task,
         args.episodes,
@@ -234,93 +231,17 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
         idle.measure,
         idle.epsilon,
         idle.t,
-        if args.idle_measure == MeasureName::Chunk {
-            format!(", chunk {}", args.idle_chunk)
-        } else {
-            String::new()
-        }
+        if idle.measure == MeasureName::Chunk { format!(", chunk {}", idle.chunk) } else { String::new() }
     );
-    print!("{}", table(&results, args.confidence));
-    println!(
+    print!("{}", render(&table, &args.format).map_err(anyhow::Error::msg)?);
+    eprintln!(
         "{total} episodes in {seconds:.1} s: {:.1} episodes/s, {:.0} steps/s on {threads} threads",
         total as f64 / seconds,
         steps as f64 / seconds
     );
     if let Some(path) = &args.summary_json {
-        let text = serde_json::to_string_pretty(&results)?;
+        let text = serde_json::to_string_pretty(&table)?;
         std::fs::write(path, text + "\n").map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     }
     Ok(())
-}
-
-fn percent(x: f64) -> String {
-    format!("{:.1}", 100.0 * x)
-}
-
-fn optional(x: Option<f64>, f: impl Fn(f64) -> String) -> String {
-    x.map_or_else(|| "-".to_owned(), f)
-}
-
-/// The summary table: one row per strategy.
-pub fn table(results: &[StrategyResult], confidence: f64) -> String {
-    let ci = format!("{:.0}% CI", 100.0 * confidence);
-    let header = [
-        "strategy",
-        "success",
-        ci.as_str(),
-        "vs first",
-        "diff CI",
-        "p",
-        "fail idle",
-        "var idle",
-        "var non-idle",
-        "steps",
-        "perturb",
-        "unstable",
-    ];
-    let rows: Vec<[String; 12]> = results
-        .iter()
-        .map(|r| {
-            let s = &r.summary;
-            let (diff, diff_ci, p) = match &r.vs_first {
-                Some(c) => (
-                    format!("{:+.1}", 100.0 * c.difference),
-                    format!("[{:+.1}, {:+.1}]", 100.0 * c.interval.lo, 100.0 * c.interval.hi),
-                    format!("{:.3}", c.p_value),
-                ),
-                None => ("-".to_owned(), "-".to_owned(), "-".to_owned()),
-            };
-            [
-                r.label.clone(),
-                format!("{}% ({}/{})", percent(s.success_rate), s.successes, s.episodes),
-                format!("[{}, {}]", percent(s.interval.lo), percent(s.interval.hi)),
-                diff,
-                diff_ci,
-                p,
-                optional(s.failures_idle_share, |x| {
-                    format!("{}% ({}/{})", percent(x), s.failures_idle, s.failures)
-                }),
-                optional(s.variance_idle, |v| format!("{v:.2e}")),
-                optional(s.variance_active, |v| format!("{v:.2e}")),
-                format!("{:.1}", s.mean_steps),
-                format!("{:.2}", s.mean_perturbations),
-                format!("{}", s.unstable + s.bad_action),
-            ]
-        })
-        .collect();
-    let mut widths: Vec<usize> = header.iter().map(|h| h.len()).collect();
-    for row in &rows {
-        for (w, cell) in widths.iter_mut().zip(row) {
-            *w = (*w).max(cell.len());
-        }
-    }
-    let line = |cells: &mut dyn Iterator<Item = &str>| {
-        let text: Vec<String> = cells.zip(&widths).map(|(c, w)| format!("{c:<w$}")).collect();
-        text.join("  ").trim_end().to_owned() + "\n"
-    };
-    let mut out = line(&mut header.iter().copied());
-    for row in &rows {
-        out += &line(&mut row.iter().map(String::as_str));
-    }
-    out
 }

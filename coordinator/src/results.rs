@@ -47,8 +47,27 @@ pub struct Results {
     pub rows: Vec<Row>,
 }
 
-/// Builds the table from the arms and the recorded episodes (any order).
+/// Builds the table of an experiment from its arms and recorded episodes (any order).
 pub fn compute(id: &str, state: &str, spec: &Spec, arms: &[ArmRow], episodes: &[EpisodeRow]) -> Results {
+    Results {
+        experiment_id: id.to_owned(),
+        name: spec.name.clone(),
+        task: spec.task.clone(),
+        state: state.to_owned(),
+        confidence: spec.confidence,
+        interval: spec.interval,
+        trials_per_arm: spec.trials,
+        rows: rows(spec.confidence, spec.interval, arms, episodes),
+    }
+}
+
+/// One row per arm and round (rounds in order, arms in order).
+pub fn rows(
+    confidence: f64,
+    interval_kind: IntervalKind,
+    arms: &[ArmRow],
+    episodes: &[EpisodeRow],
+) -> Vec<Row> {
     let mut rounds: Vec<u32> = episodes.iter().map(|e| e.round).collect();
     rounds.sort_unstable();
     rounds.dedup();
@@ -67,11 +86,11 @@ pub fn compute(id: &str, state: &str, spec: &Spec, arms: &[ArmRow], episodes: &[
         for arm in arms {
             let mine = of(arm.arm, round);
             let metrics: Vec<EpisodeMetrics> = mine.iter().map(|e| e.metrics.clone()).collect();
-            let summary = Summary::of(&metrics, spec.confidence);
-            let interval = match spec.interval {
+            let summary = Summary::of(&metrics, confidence);
+            let interval = match interval_kind {
                 IntervalKind::Wilson => summary.interval,
                 IntervalKind::ClopperPearson => {
-                    clopper_pearson(summary.successes, summary.episodes, spec.confidence)
+                    clopper_pearson(summary.successes, summary.episodes, confidence)
                 }
             };
             let vs_first = (arm.arm != arms[0].arm).then(|| {
@@ -88,7 +107,7 @@ pub fn compute(id: &str, state: &str, spec: &Spec, arms: &[ArmRow], episodes: &[
                 paired(&base, &other).map(|p| Paired {
                     trials: p.n,
                     difference: p.difference(),
-                    interval: p.difference_interval(spec.confidence),
+                    interval: p.difference_interval(confidence),
                     p_value: p.mcnemar_p(),
                 })
             });
@@ -105,15 +124,15 @@ pub fn compute(id: &str, state: &str, spec: &Spec, arms: &[ArmRow], episodes: &[
             });
         }
     }
-    Results {
-        experiment_id: id.to_owned(),
-        name: spec.name.clone(),
-        task: spec.task.clone(),
-        state: state.to_owned(),
-        confidence: spec.confidence,
-        interval: spec.interval,
-        trials_per_arm: spec.trials,
-        rows,
+    rows
+}
+
+/// A CSV field, quoted when it holds a comma, a quote or a newline.
+fn csv_field(text: &str) -> String {
+    if text.contains([',', '"', '\n']) {
+        format!("\"{}\"", text.replace('"', "\"\""))
+    } else {
+        text.to_owned()
     }
 }
 
@@ -128,7 +147,7 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
         "csv" => {
             let mut out = String::from(
                 "task,arm,round,trials,successes,success_rate,ci_lo,ci_hi,diff_vs_first,diff_lo,diff_hi,p_value,\
-                 failures_idle_share,variance_idle,variance_active,mean_steps\n",
+                 failures_idle_share,variance_idle,variance_active,mean_steps,mean_perturbations,unstable\n",
             );
             for r in &results.rows {
                 let s = &r.summary;
@@ -143,9 +162,9 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
                     None => Default::default(),
                 };
                 out += &format!(
-                    "{},{},{},{},{},{},{},{},{d},{lo},{hi},{p},{},{},{},{}\n",
-                    results.task,
-                    r.name,
+                    "{},{},{},{},{},{},{},{},{d},{lo},{hi},{p},{},{},{},{},{},{}\n",
+                    csv_field(&results.task),
+                    csv_field(&r.name),
                     r.round,
                     s.episodes,
                     s.successes,
@@ -155,7 +174,9 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
                     opt(s.failures_idle_share),
                     opt(s.variance_idle),
                     opt(s.variance_active),
-                    s.mean_steps
+                    s.mean_steps,
+                    s.mean_perturbations,
+                    s.unstable + s.bad_action
                 );
             }
             Ok(out)
@@ -174,6 +195,8 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
                 "var idle",
                 "var non-idle",
                 "steps",
+                "perturb",
+                "unstable",
             ];
             let mut rows: Vec<Vec<String>> = vec![header.iter().map(|h| h.to_string()).collect()];
             for r in &results.rows {
@@ -203,6 +226,8 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
                     s.variance_idle.map_or("-".into(), |v| format!("{v:.2e}")),
                     s.variance_active.map_or("-".into(), |v| format!("{v:.2e}")),
                     format!("{:.1}", s.mean_steps),
+                    format!("{:.2}", s.mean_perturbations),
+                    (s.unstable + s.bad_action).to_string(),
                 ]);
             }
             let widths: Vec<usize> =

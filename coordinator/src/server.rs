@@ -432,7 +432,7 @@ impl Coordinator {
             episodes_per_second: info.trials_done as f64 / seconds,
             experiment: Some(info),
             arms,
-            workers: 0,
+            workers: self.inner.scheduler.lock().expect("scheduler lock").active_workers() as u32,
         })
     }
 

@@ -292,6 +292,11 @@ impl Scheduler {
         changes
     }
 
+    /// Workers holding at least one lease now.
+    pub fn active_workers(&self) -> usize {
+        self.leases.values().filter(|s| !s.is_empty()).count()
+    }
+
     /// Jobs leased to `worker` now.
     pub fn leased_to(&self, worker: &str) -> Vec<u64> {
         self.leases.get(worker).map(|s| s.iter().copied().collect()).unwrap_or_default()
@@ -355,6 +360,7 @@ mod tests {
         assert_eq!(changes[0].state, JobState::Leased { worker: "w1".into(), expires_ms: 100 });
         assert_eq!(s.queued(), 1);
         assert_eq!(s.leased_to("w1"), [0, 1, 2]);
+        assert_eq!(s.active_workers(), 1);
     }
 
     /// A heartbeat at 80 moves the deadline to 180: at 150 nothing expires, at 180

@@ -215,8 +215,7 @@ fn rollout_command_summarises_strategies_and_survives_bad_episodes() {
         .unwrap();
     let stdout = String::from_utf8_lossy(&output.stdout);
     assert!(output.status.success(), "{}\n{stdout}", String::from_utf8_lossy(&output.stderr));
-    for want in ["strategy", "90% CI", "fail idle", "pip(home, sigma 0.8, 10 steps)", "noise(p 0.2, std 0.1)"]
-    {
+    for want in ["arm", "90% CI", "fail idle", "pip(home, sigma 0.8, 10 steps)", "noise(p 0.2, std 0.1)"] {
         assert!(stdout.contains(want), "missing {want:?} in:\n{stdout}");
     }
     let results: serde_json::Value =
@@ -227,12 +226,12 @@ fn rollout_command_summarises_strategies_and_survives_bad_episodes() {
             .collect();
         let metrics: Vec<EpisodeMetrics> = episodes.iter().map(EpisodeMetrics::of).collect();
         let recomputed = serde_json::to_value(Summary::of(&metrics, 0.9)).unwrap();
-        assert_eq!(results[s]["summary"], recomputed, "{name}");
+        assert_eq!(results["rows"][s]["summary"], recomputed, "{name}");
         // Shared seeds: episode i starts from the same state in every strategy.
         let first = read_episode(&out.join(format!("peg-slot-base-{:05}.mcap", 2))).unwrap();
         assert_eq!(episodes[2].meta.initial_objects, first.meta.initial_objects);
     }
-    assert!(results[1]["vs_first"]["p_value"].is_number());
+    assert!(results["rows"][1]["vs_first"]["p_value"].is_number());
 
     let broken = broken_policy(dir.path());
     let output = Command::new(flywheel_bin())
@@ -242,13 +241,15 @@ fn rollout_command_summarises_strategies_and_survives_bad_episodes() {
         .arg(&broken)
         .arg("--summary-json")
         .arg(&summary)
+        .arg("--out")
+        .arg(dir.path().join("broken-episodes"))
         .output()
         .unwrap();
     assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
     let results: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
-    assert_eq!(results[0]["summary"]["bad_action"], 3);
-    let end: EndReason = serde_json::from_value(results[0]["episodes"][0]["end"].clone()).unwrap();
+    assert_eq!(results["rows"][0]["summary"]["bad_action"], 3);
+    let end = read_episode(&dir.path().join("broken-episodes/peg-slot-pip-00000.mcap")).unwrap().meta.end;
     assert!(matches!(&end, EndReason::BadAction(m) if m.contains("step 0")), "{end:?}");
 }
 
