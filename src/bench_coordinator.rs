@@ -55,7 +55,7 @@ struct Load {
 }
 
 async fn simulated_worker(url: String, token: String, deadline: Instant) -> Result<Load, String> {
-    let channel = worker::remote::connect(&url, Duration::from_secs(30)).await?;
+    let channel = worker::remote::connect(&url, None, Duration::from_secs(30)).await?;
     let mut client = worker::remote::client(channel, &token)?;
     let id = client
         .register(pb::RegisterRequest { name: "bench".into(), capabilities: None })

@@ -27,6 +27,9 @@ pub struct Remote {
     /// Bearer token (a worker token, or an admin token to submit and cancel).
     #[arg(long, env = "FLYWHEEL_TOKEN", hide_env_values = true)]
     token: String,
+    /// CA certificate (PEM) that signed an https:// coordinator's certificate.
+    #[arg(long, env = "FLYWHEEL_TLS_CA")]
+    tls_ca: Option<PathBuf>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -51,6 +54,12 @@ pub struct CoordinatorArgs {
     /// Seconds a lease lives after the last heartbeat.
     #[arg(long, default_value_t = 30)]
     lease_ttl: u64,
+    /// Serve TLS with this certificate chain (PEM); needs --tls-key.
+    #[arg(long, requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// The certificate's private key (PEM).
+    #[arg(long, requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -110,9 +119,10 @@ pub struct RunArgs {
 type Control = ControlClient<InterceptedService<Channel, Auth>>;
 
 async fn control(remote: &Remote) -> anyhow::Result<(Control, worker::remote::Client)> {
-    let channel = worker::remote::connect(&remote.coordinator, Duration::from_secs(10))
-        .await
-        .map_err(anyhow::Error::msg)?;
+    let channel =
+        worker::remote::connect(&remote.coordinator, remote.tls_ca.as_deref(), Duration::from_secs(10))
+            .await
+            .map_err(anyhow::Error::msg)?;
     let auth = Auth::new(&remote.token).map_err(anyhow::Error::msg)?;
     let control = ControlClient::with_interceptor(channel.clone(), auth);
     let workers = worker::remote::client(channel, &remote.token).map_err(anyhow::Error::msg)?;
@@ -225,6 +235,7 @@ pub fn coordinator(args: &CoordinatorArgs, data_dir: &Path) -> anyhow::Result<()
     let mut config = Config::new(&db, tokens);
     config.lease_ttl = Duration::from_secs(args.lease_ttl.max(1));
     config.heartbeat = config.lease_ttl / 6;
+    config.tls = args.tls_cert.clone().zip(args.tls_key.clone());
     runtime()?.block_on(async {
         let coordinator = Coordinator::open(config).await?;
         let (listener, addr) =
@@ -260,6 +271,7 @@ pub fn worker(args: &WorkerArgs, data_dir: &Path, assets: Option<&Path>) -> anyh
         cache_dir: args.cache.clone().unwrap_or_else(|| data_dir.join("worker-cache")),
         assets: crate::explicit_assets(assets)?,
         versions: versions(),
+        tls_ca: args.remote.tls_ca.clone(),
     };
     let stop = Arc::new(AtomicBool::new(false));
     runtime()?.block_on(async {
@@ -361,7 +373,7 @@ pub fn run(args: &RunArgs, data_dir: &Path, assets: Option<&Path>) -> anyhow::Re
             let _ = server_stopped.await;
         }));
         let url = format!("http://{addr}");
-        let remote = Remote { coordinator: url.clone(), token: token.clone() };
+        let remote = Remote { coordinator: url.clone(), token: token.clone(), tls_ca: None };
         let (mut control, mut workers) = control(&remote).await?;
         let spec = prepare_spec(&args.spec, &mut workers).await?;
         let started = Instant::now();
@@ -383,6 +395,7 @@ pub fn run(args: &RunArgs, data_dir: &Path, assets: Option<&Path>) -> anyhow::Re
             cache_dir: data_dir.join("worker-cache"),
             assets,
             versions: versions(),
+            tls_ca: None,
         };
         let worker = tokio::spawn(worker::remote::run(worker_config, Arc::clone(&stop)));
         let state = watch(&mut control, &id, false).await?;

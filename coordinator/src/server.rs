@@ -57,6 +57,8 @@ pub struct Config {
     pub lease_ttl: Duration,
     pub heartbeat: Duration,
     pub max_attempts: u32,
+    /// Serve TLS with this certificate chain and private key (PEM files).
+    pub tls: Option<(PathBuf, PathBuf)>,
 }
 
 impl Config {
@@ -71,6 +73,7 @@ impl Config {
             lease_ttl: Duration::from_secs(30),
             heartbeat: Duration::from_secs(5),
             max_attempts: 3,
+            tls: None,
         }
     }
 }
@@ -217,7 +220,16 @@ impl Coordinator {
         self,
         listener: tokio::net::TcpListener,
         shutdown: impl Future<Output = ()> + Send,
-    ) -> Result<(), tonic::transport::Error> {
+    ) -> Result<(), ServeError> {
+        let mut builder = tonic::transport::Server::builder();
+        if let Some((cert, key)) = &self.inner.config.tls {
+            let read =
+                |p: &PathBuf| std::fs::read(p).map_err(|e| ServeError::Tls(format!("{}: {e}", p.display())));
+            let identity = tonic::transport::Identity::from_pem(read(cert)?, read(key)?);
+            builder = builder
+                .tls_config(tonic::transport::ServerTlsConfig::new().identity(identity))
+                .map_err(|e| ServeError::Tls(format!("{} / {}: {e}", cert.display(), key.display())))?;
+        }
         let worker = pb::worker_server::WorkerServer::new(self.clone())
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES);
@@ -225,11 +237,12 @@ impl Coordinator {
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES);
         let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
-        tonic::transport::Server::builder()
+        builder
             .add_service(worker)
             .add_service(control)
             .serve_with_incoming_shutdown(incoming, shutdown)
-            .await
+            .await?;
+        Ok(())
     }
 
     fn authorize<T>(&self, request: &Request<T>, role: Role) -> Result<(), Status> {
@@ -834,6 +847,15 @@ impl pb::control_server::Control for Coordinator {
         self.inner.progress.send_modify(|p| *p += 1);
         Ok(Response::new(pb::CancelReply { cancelled: true }))
     }
+}
+
+/// Why serving stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    #[error("TLS: {0}")]
+    Tls(String),
+    #[error("serving: {0}")]
+    Transport(#[from] tonic::transport::Error),
 }
 
 /// `n` random bytes as hex, from the kernel.

@@ -62,7 +62,7 @@ struct Running {
     coordinator: Coordinator,
     addr: SocketAddr,
     stop: Option<oneshot::Sender<()>>,
-    server: tokio::task::JoinHandle<Result<(), tonic::transport::Error>>,
+    server: tokio::task::JoinHandle<Result<(), coordinator::server::ServeError>>,
 }
 
 impl Running {
@@ -77,7 +77,12 @@ impl Running {
 }
 
 async fn start(db: &Path, ttl: Duration) -> Running {
+    start_with(db, ttl, None).await
+}
+
+async fn start_with(db: &Path, ttl: Duration, tls: Option<(PathBuf, PathBuf)>) -> Running {
     let mut config = Config::new(db, Tokens { worker: vec![WORKER.into()], admin: vec![ADMIN.into()] });
+    config.tls = tls;
     config.lease_ttl = ttl;
     config.heartbeat = ttl / 5;
     let coordinator = Coordinator::open(config).await.unwrap();
@@ -93,12 +98,12 @@ async fn control(
     url: &str,
     token: &str,
 ) -> ControlClient<tonic::service::interceptor::InterceptedService<tonic::transport::Channel, Auth>> {
-    let channel = worker::remote::connect(url, Duration::from_secs(5)).await.unwrap();
+    let channel = worker::remote::connect(url, None, Duration::from_secs(5)).await.unwrap();
     ControlClient::with_interceptor(channel, Auth::new(token).unwrap())
 }
 
 async fn workers_client(url: &str, token: &str) -> worker::remote::Client {
-    worker::remote::client(worker::remote::connect(url, Duration::from_secs(5)).await.unwrap(), token)
+    worker::remote::client(worker::remote::connect(url, None, Duration::from_secs(5)).await.unwrap(), token)
         .unwrap()
 }
 
@@ -127,6 +132,7 @@ fn worker_config(url: &str, cache: &Path, slots: usize) -> WorkerConfig {
         cache_dir: cache.to_path_buf(),
         assets: None,
         versions: ("test".into(), "3.17.0".into(), "2.13.0".into()),
+        tls_ca: None,
     }
 }
 
@@ -211,7 +217,7 @@ async fn tokens_are_checked() {
     let spec = flywheel_core::spec::parse("t.toml", &spec_text(2, 1, "x")).unwrap();
     let request =
         || pb::SubmitRequest { spec_json: serde_json::to_string(&spec).unwrap(), origin: "t".into() };
-    let channel = worker::remote::connect(&c.url(), Duration::from_secs(5)).await.unwrap();
+    let channel = worker::remote::connect(&c.url(), None, Duration::from_secs(5)).await.unwrap();
     let status = ControlClient::new(channel.clone()).submit(request()).await.unwrap_err();
     assert_eq!(status.code(), Code::Unauthenticated, "{status:?}");
     let status = control(&c.url(), "wrong").await.submit(request()).await.unwrap_err();
@@ -317,6 +323,37 @@ async fn duplicates_late_reports_and_expiry() {
         Code::ResourceExhausted
     );
     assert!(!dir.path().join("artifacts").join("0".repeat(64)).exists());
+    c.shutdown().await;
+}
+
+/// With a certificate the coordinator speaks TLS only: a client that trusts the CA
+/// gets through, a plain-text one does not, and https without a CA is refused with
+/// what to pass.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn tls_with_certificate_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let tls = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tls");
+    let c = start_with(
+        &dir.path().join("flywheel.db"),
+        Duration::from_secs(10),
+        Some((tls.join("server.pem"), tls.join("server.key"))),
+    )
+    .await;
+    let url = format!("https://localhost:{}", c.addr.port());
+    let channel =
+        worker::remote::connect(&url, Some(&tls.join("ca.pem")), Duration::from_secs(5)).await.unwrap();
+    let mut client = ControlClient::with_interceptor(channel, Auth::new(WORKER).unwrap());
+    assert!(client.list_experiments(pb::ListRequest {}).await.unwrap().into_inner().experiments.is_empty());
+    let plain = worker::remote::connect(&c.url(), None, Duration::from_millis(300)).await;
+    if let Ok(channel) = plain {
+        let mut client = ControlClient::with_interceptor(channel, Auth::new(WORKER).unwrap());
+        assert!(
+            client.list_experiments(pb::ListRequest {}).await.is_err(),
+            "plain text must not get through"
+        );
+    }
+    let err = worker::remote::connect(&url, None, Duration::from_secs(1)).await.unwrap_err();
+    assert!(err.contains("--tls-ca"), "{err}");
     c.shutdown().await;
 }
 

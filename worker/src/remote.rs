@@ -40,6 +40,8 @@ pub struct WorkerConfig {
     pub cache_dir: PathBuf,
     pub assets: Option<AssetsDir>,
     pub versions: (String, String, String),
+    /// CA certificate (PEM) to verify an `https://` coordinator with.
+    pub tls_ca: Option<PathBuf>,
 }
 
 /// Counts of what a worker did, returned when it stops.
@@ -81,12 +83,24 @@ impl Auth {
 }
 
 /// Connects to `url`, retrying with exponential backoff (100 ms doubling to 5 s) for
-/// at most `patience`.
-pub async fn connect(url: &str, patience: Duration) -> Result<Channel, String> {
-    let endpoint = Channel::from_shared(url.to_owned())
+/// at most `patience`. An `https://` URL needs `tls_ca`, the CA that signed the
+/// coordinator's certificate.
+pub async fn connect(url: &str, tls_ca: Option<&Path>, patience: Duration) -> Result<Channel, String> {
+    let mut endpoint = Channel::from_shared(url.to_owned())
         .map_err(|e| format!("coordinator url {url:?}: {e}"))?
         .connect_timeout(Duration::from_secs(5))
         .tcp_nodelay(true);
+    match (url.starts_with("https://"), tls_ca) {
+        (true, Some(ca)) => {
+            let pem = std::fs::read(ca).map_err(|e| format!("{}: {e}", ca.display()))?;
+            let tls = tonic::transport::ClientTlsConfig::new()
+                .ca_certificate(tonic::transport::Certificate::from_pem(pem));
+            endpoint = endpoint.tls_config(tls).map_err(|e| format!("{}: {e}", ca.display()))?;
+        }
+        (true, None) => return Err(format!("{url} is https: give the CA certificate (--tls-ca)")),
+        (false, Some(_)) => return Err(format!("--tls-ca given but {url} is not https://")),
+        (false, None) => {}
+    }
     let started = Instant::now();
     let mut delay = Duration::from_millis(100);
     loop {
@@ -294,7 +308,7 @@ pub fn client(channel: Channel, token: &str) -> Result<Client, String> {
 /// Runs a worker until `stop` is set (then drains) or the coordinator refuses it.
 pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerStats, String> {
     tch::set_num_threads(1);
-    let channel = connect(&config.url, Duration::from_secs(60)).await?;
+    let channel = connect(&config.url, config.tls_ca.as_deref(), Duration::from_secs(60)).await?;
     let mut client = client(channel, &config.token)?;
     let register = pb::RegisterRequest {
         name: config.name.clone(),
