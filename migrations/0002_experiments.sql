@@ -33,7 +33,13 @@ CREATE TABLE jobs (
     state TEXT NOT NULL CHECK (state IN ('queued', 'leased', 'done', 'failed', 'cancelled')),
     attempt INTEGER NOT NULL DEFAULT 0,
     worker_id TEXT,
-    last_error TEXT
+    last_error TEXT,
+    -- 'rollout' (trials of an arm) or 'finetune' (payload_json is its FineTuneJob).
+    kind TEXT NOT NULL DEFAULT 'rollout' CHECK (kind IN ('rollout', 'finetune')),
+    payload_json TEXT,
+    -- A finished fine-tune: its new policy and its report.
+    output_artifact TEXT,
+    report_json TEXT
 );
 
 CREATE INDEX jobs_by_experiment ON jobs (experiment_id, state);

@@ -121,6 +121,8 @@ pub struct JobRow {
     pub state: String,
     pub attempt: u32,
     pub last_error: Option<String>,
+    pub kind: String,
+    pub payload_json: Option<String>,
 }
 
 /// One recorded trial.
@@ -146,6 +148,8 @@ pub struct JobUpdate {
     pub attempt: u32,
     pub worker_id: Option<String>,
     pub last_error: Option<String>,
+    /// A completed fine-tune's new policy artifact and report.
+    pub output: Option<(String, String)>,
 }
 
 fn end_reason_text(end: &EndReason) -> String {
@@ -253,7 +257,8 @@ impl Db {
     pub async fn running_jobs(&self) -> Result<Vec<JobRow>> {
         let rows = sqlx::query(
             "SELECT j.id, j.experiment_id, e.seq, j.arm, j.round, j.trial_start, j.trial_end, j.state, j.attempt, \
-             j.last_error FROM jobs j JOIN experiments e ON e.id = j.experiment_id WHERE e.state = 'running'",
+             j.last_error, j.kind, j.payload_json \
+             FROM jobs j JOIN experiments e ON e.id = j.experiment_id WHERE e.state = 'running'",
         )
         .fetch_all(&self.pool)
         .await?;
@@ -270,6 +275,8 @@ impl Db {
                     state: r.try_get(7)?,
                     attempt: r.try_get(8)?,
                     last_error: r.try_get(9)?,
+                    kind: r.try_get(10)?,
+                    payload_json: r.try_get(11)?,
                 })
             })
             .collect()
@@ -334,9 +341,47 @@ impl Db {
                 .bind(j.job as i64)
                 .execute(&mut *tx)
                 .await?;
+            if let Some((artifact, report)) = &j.output {
+                sqlx::query("UPDATE jobs SET output_artifact = ?, report_json = ? WHERE id = ?")
+                    .bind(artifact)
+                    .bind(report)
+                    .bind(j.job as i64)
+                    .execute(&mut *tx)
+                    .await?;
+            }
         }
         tx.commit().await?;
         Ok(())
+    }
+
+    /// Adds a fine-tune job to an experiment; returns its id.
+    pub async fn insert_finetune_job(
+        &self,
+        experiment_id: &str,
+        round: u32,
+        payload_json: &str,
+    ) -> Result<u64> {
+        let id: i64 = sqlx::query_scalar(
+            "INSERT INTO jobs (experiment_id, arm, round, trial_start, trial_end, state, kind, payload_json) \
+             VALUES (?, 0, ?, 0, 1, 'queued', 'finetune', ?) RETURNING id",
+        )
+        .bind(experiment_id)
+        .bind(round)
+        .bind(payload_json)
+        .fetch_one(&self.pool)
+        .await?;
+        Ok(id as u64)
+    }
+
+    /// A finished job's output artifact and report, if it has one.
+    pub async fn job_output(&self, job: u64) -> Result<Option<(String, String)>> {
+        let row = sqlx::query(
+            "SELECT output_artifact, report_json FROM jobs WHERE id = ? AND output_artifact IS NOT NULL",
+        )
+        .bind(job as i64)
+        .fetch_optional(&self.pool)
+        .await?;
+        row.map(|r| Ok((r.try_get(0)?, r.try_get(1)?))).transpose()
     }
 
     /// Every recorded episode of an experiment, ordered by arm, round, trial.

@@ -16,7 +16,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use flywheel_core::bundle::{is_hash, sha256_hex};
-use flywheel_core::job::RolloutJob;
+use flywheel_core::job::{FineTuneJob, RolloutJob};
 use flywheel_core::metrics::EpisodeMetrics;
 use flywheel_core::schedule::{Change, Job, JobState, Order, Policy, Recorded, Scheduler, plan_jobs};
 use flywheel_core::spec::{PolicyRef, Spec};
@@ -97,6 +97,8 @@ struct Inner {
     config: Config,
     scheduler: Mutex<Scheduler>,
     experiments: Mutex<HashMap<String, Running>>,
+    /// The payload of every unfinished fine-tune job.
+    finetunes: Mutex<HashMap<u64, String>>,
     writer: mpsc::Sender<Write>,
     /// Bumped on every recorded trial or state change; status streams watch it.
     progress: watch::Sender<u64>,
@@ -119,6 +121,9 @@ fn internal(e: impl std::fmt::Display) -> Status {
     Status::internal(e.to_string())
 }
 
+/// The scheduler's arm number for fine-tune jobs: after every rollout of its round.
+const FINETUNE_ARM: u32 = u32::MAX;
+
 fn job_update(change: &Change, error: Option<String>) -> JobUpdate {
     let worker_id = match &change.state {
         JobState::Leased { worker, .. } => Some(worker.clone()),
@@ -128,7 +133,14 @@ fn job_update(change: &Change, error: Option<String>) -> JobUpdate {
         JobState::Failed { reason } => Some(reason.clone()),
         _ => error,
     };
-    JobUpdate { job: change.job, state: change.state.name(), attempt: change.attempt, worker_id, last_error }
+    JobUpdate {
+        job: change.job,
+        state: change.state.name(),
+        attempt: change.attempt,
+        worker_id,
+        last_error,
+        output: None,
+    }
 }
 
 impl Coordinator {
@@ -144,6 +156,7 @@ impl Coordinator {
             Policy { lease_ttl_ms: config.lease_ttl.as_millis() as u64, max_attempts: config.max_attempts };
         let mut scheduler = Scheduler::new(policy);
         let mut experiments = HashMap::new();
+        let mut finetunes = HashMap::new();
         let jobs = db.running_jobs().await?;
         let mut by_experiment: HashMap<String, Vec<crate::db::JobRow>> = HashMap::new();
         for job in jobs {
@@ -156,6 +169,10 @@ impl Coordinator {
             let arms = db.arms(&id).await?;
             let recorded = db.recorded_trials(&id).await?;
             for j in jobs {
+                let finetune = j.kind == "finetune";
+                if let (true, Some(payload)) = (finetune, &j.payload_json) {
+                    finetunes.insert(j.id, payload.clone());
+                }
                 let mut job = Job {
                     id: j.id,
                     experiment: id.clone(),
@@ -163,7 +180,7 @@ impl Coordinator {
                         experiment: j.seq as u64,
                         round: j.round,
                         trial_start: j.trial_start,
-                        arm: j.arm,
+                        arm: if finetune { FINETUNE_ARM } else { j.arm },
                     },
                     trial_end: j.trial_end,
                     attempt: j.attempt,
@@ -175,11 +192,13 @@ impl Coordinator {
                     },
                     recorded: Default::default(),
                 };
-                job.recorded = recorded
-                    .iter()
-                    .filter(|(a, r, t)| *a == j.arm && *r == j.round && job.trials().contains(t))
-                    .map(|(_, _, t)| *t)
-                    .collect();
+                if !finetune {
+                    job.recorded = recorded
+                        .iter()
+                        .filter(|(a, r, t)| *a == j.arm && *r == j.round && job.trials().contains(t))
+                        .map(|(_, _, t)| *t)
+                        .collect();
+                }
                 scheduler.insert(job);
             }
             experiments.insert(id, Running { rollouts: rollouts(&spec, &arms) });
@@ -191,6 +210,7 @@ impl Coordinator {
             config,
             scheduler: Mutex::new(scheduler),
             experiments: Mutex::new(experiments),
+            finetunes: Mutex::new(finetunes),
             writer,
             progress,
             started: Instant::now(),
@@ -405,6 +425,49 @@ impl Coordinator {
         Ok((id, true))
     }
 
+    /// Adds a fine-tune job to a running experiment (a stage of its pipeline): a worker
+    /// that can train leases it, fine-tunes, uploads the new policy and completes it.
+    pub async fn add_finetune(
+        &self,
+        experiment_id: &str,
+        round: u32,
+        job: &FineTuneJob,
+    ) -> Result<u64, Status> {
+        for hash in std::iter::once(&job.parent).chain(&job.episodes) {
+            if !is_hash(hash) || !self.artifact_path(hash).is_file() {
+                return Err(Status::failed_precondition(format!(
+                    "artifact {hash:?} is not on the coordinator"
+                )));
+            }
+        }
+        let seq = {
+            let scheduler = self.inner.scheduler.lock().expect("scheduler lock");
+            let seq = scheduler.jobs().find(|j| j.experiment == experiment_id).map(|j| j.order.experiment);
+            seq.ok_or_else(|| {
+                Status::failed_precondition(format!("experiment {experiment_id} is not running"))
+            })?
+        };
+        let payload = serde_json::to_string(job).map_err(internal)?;
+        let id = self.inner.db.insert_finetune_job(experiment_id, round, &payload).await.map_err(internal)?;
+        self.inner.finetunes.lock().expect("finetunes lock").insert(id, payload);
+        self.inner.scheduler.lock().expect("scheduler lock").insert(Job {
+            id,
+            experiment: experiment_id.to_owned(),
+            order: Order { experiment: seq, round, trial_start: 0, arm: FINETUNE_ARM },
+            trial_end: 1,
+            attempt: 0,
+            state: JobState::Queued,
+            recorded: Default::default(),
+        });
+        self.inner.progress.send_modify(|p| *p += 1);
+        Ok(id)
+    }
+
+    /// A completed job's output artifact and report.
+    pub async fn job_output(&self, job: u64) -> crate::Result<Option<(String, String)>> {
+        self.inner.db.job_output(job).await
+    }
+
     async fn info(&self, row: &ExperimentRow) -> Result<pb::ExperimentInfo, Status> {
         let spec: Spec = serde_json::from_str(&row.spec_json).map_err(internal)?;
         let progress = self.inner.db.progress(&row.id).await.map_err(internal)?;
@@ -562,11 +625,18 @@ impl pb::worker_server::Worker for Coordinator {
             let (grants, changes) =
                 scheduler.lease(&req.worker_id, req.max_jobs.min(256) as usize, now_ms(&self.inner));
             let experiments = self.inner.experiments.lock().expect("experiments lock");
+            let finetunes = self.inner.finetunes.lock().expect("finetunes lock");
             let jobs: Vec<pb::Job> = grants
                 .iter()
                 .filter_map(|g| {
                     let job = scheduler.job(g.job)?;
                     let running = experiments.get(&job.experiment)?;
+                    let work = match finetunes.get(&g.job) {
+                        Some(payload) => pb::job::Work::FinetuneJson(payload.clone()),
+                        None => {
+                            pb::job::Work::RolloutJson(running.rollouts.get(job.order.arm as usize)?.clone())
+                        }
+                    };
                     Some(pb::Job {
                         job_id: g.job,
                         attempt: g.attempt,
@@ -575,7 +645,7 @@ impl pb::worker_server::Worker for Coordinator {
                         round: job.order.round,
                         trial_start: job.order.trial_start,
                         trial_end: job.trial_end,
-                        rollout_json: running.rollouts.get(job.order.arm as usize)?.clone(),
+                        work: Some(work),
                         pending_trials: g.pending.clone(),
                     })
                 })
@@ -654,6 +724,48 @@ impl pb::worker_server::Worker for Coordinator {
                 }
                 Ok(Response::new(pb::ReportReply { recorded: true }))
             }
+        }
+    }
+
+    async fn complete(
+        &self,
+        request: Request<pb::CompleteRequest>,
+    ) -> Result<Response<pb::ReportReply>, Status> {
+        self.authorize(&request, Role::Worker)?;
+        let req = request.into_inner();
+        if !is_hash(&req.output_artifact) || !self.artifact_path(&req.output_artifact).is_file() {
+            return Err(Status::failed_precondition(format!(
+                "output artifact {:?} is not on the coordinator: upload it first",
+                req.output_artifact
+            )));
+        }
+        if !self.inner.finetunes.lock().expect("finetunes lock").contains_key(&req.job_id) {
+            let done = self.inner.db.job_output(req.job_id).await.map_err(internal)?.is_some();
+            if done {
+                return Ok(Response::new(pb::ReportReply { recorded: false }));
+            }
+            return Err(Status::not_found(format!("job {} is not a fine-tune", req.job_id)));
+        }
+        let (recorded, change) = self.inner.scheduler.lock().expect("scheduler lock").record(req.job_id, 0);
+        match (recorded, change) {
+            (Recorded::New { .. }, Some(change)) => {
+                let mut update = job_update(&change, None);
+                update.output = Some((req.output_artifact, req.report_json));
+                let (tx, rx) = oneshot::channel();
+                self.inner
+                    .writer
+                    .send(Write { episode: None, jobs: vec![update], done: Some(tx) })
+                    .await
+                    .map_err(|_| Status::unavailable("the coordinator is shutting down"))?;
+                rx.await
+                    .map_err(|_| Status::unavailable("the coordinator is shutting down"))?
+                    .map_err(internal)?;
+                self.inner.finetunes.lock().expect("finetunes lock").remove(&req.job_id);
+                self.finish_experiments().await;
+                Ok(Response::new(pb::ReportReply { recorded: true }))
+            }
+            (Recorded::Duplicate, _) => Ok(Response::new(pb::ReportReply { recorded: false })),
+            _ => Err(Status::not_found(format!("job {} cannot be completed", req.job_id))),
         }
     }
 

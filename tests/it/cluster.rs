@@ -326,6 +326,59 @@ async fn duplicates_late_reports_and_expiry() {
     c.shutdown().await;
 }
 
+/// A fine-tune job over the wire: the parent policy and recorded episodes go up as
+/// artifacts, a worker leases the job, fine-tunes (BC), uploads the new policy and
+/// completes it; the coordinator records the new policy, which loads and names its
+/// parent; the experiment ends only when the fine-tune has.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn fine_tune_jobs_produce_a_policy_artifact() {
+    let dir = tempfile::tempdir().unwrap();
+    let c = start(&dir.path().join("flywheel.db"), Duration::from_secs(30)).await;
+    let demos = dir.path().join("demos");
+    let job = worker::demos::DemoJob {
+        task: "peg-slot",
+        episodes: 3,
+        seed: 2,
+        pauses: &flywheel_core::script::PauseConfig::off(),
+        out: &demos,
+        threads: 1,
+        assets: None,
+        render: None,
+    };
+    let summary = worker::demos::generate(&job, &|_| {}).unwrap();
+    let mut w = workers_client(&c.url(), WORKER).await;
+    let mut episodes = Vec::new();
+    for file in &summary.files {
+        episodes.push(worker::remote::upload(&mut w, std::fs::read(file).unwrap()).await.unwrap());
+    }
+    let (id, _) = submit(&c.url(), 1, 1).await;
+    let parent = flywheel_core::bundle::sha256_hex(&worker::policy::bundle(&fixture()).unwrap());
+    let config = flywheel_core::job::FineTuneConfig {
+        recipe: flywheel_core::job::Recipe::Bc,
+        epochs: 2,
+        batch: 64,
+        lr: 1e-3,
+        seed: 0,
+    };
+    let ft = flywheel_core::job::FineTuneJob { parent: parent.clone(), episodes, config };
+    let job_id = c.coordinator.add_finetune(&id, 1, &ft).await.unwrap();
+    let (stop, handle) = spawn_worker(&c.url(), &dir.path().join("cache"), 1);
+    assert_eq!(wait_done(&c.url(), &id, Duration::from_secs(120)).await, "done");
+    stop.store(true, Ordering::Relaxed);
+    let stats = handle.await.unwrap().unwrap();
+    assert_eq!((stats.episodes, stats.trained), (2, 1), "{stats:?}");
+    let (policy, report) = c.coordinator.job_output(job_id).await.unwrap().expect("the fine-tune's output");
+    let report: serde_json::Value = serde_json::from_str(&report).unwrap();
+    assert_eq!(report["losses"].as_array().unwrap().len(), 2);
+    let bytes = worker::remote::fetch(&mut w, &policy).await.unwrap();
+    let out = dir.path().join("tuned");
+    worker::policy::unbundle(&bytes, &out).unwrap();
+    let tuned = worker::policy::Policy::load(&out).unwrap();
+    assert_eq!(tuned.id(), policy, "the policy id is its bundle's hash");
+    assert_eq!(tuned.meta.parent.as_deref(), Some(parent.as_str()));
+    c.shutdown().await;
+}
+
 /// With a certificate the coordinator speaks TLS only: a client that trusts the CA
 /// gets through, a plain-text one does not, and https without a CA is refused with
 /// what to pass.

@@ -14,7 +14,8 @@ use std::time::{Duration, Instant};
 
 use flywheel_core::bundle::sha256_hex;
 use flywheel_core::chunking::Execution;
-use flywheel_core::job::{RolloutJob, trial_seed};
+use flywheel_core::episode::Episode;
+use flywheel_core::job::{FineTuneConfig, FineTuneJob, RolloutJob, trial_seed};
 use flywheel_core::metrics::EpisodeMetrics;
 use flywheel_core::strategy::IdleConfig;
 use proto::v1 as pb;
@@ -24,7 +25,9 @@ use tonic::service::interceptor::InterceptedService;
 use tonic::transport::Channel;
 
 use crate::native::AssetsDir;
+use crate::policy::finetune::fine_tune;
 use crate::policy::{Policy, unbundle};
+use crate::record::read_from;
 use crate::rollout::{RolloutConfig, rollout};
 use crate::task::{Task, make_task};
 
@@ -49,6 +52,8 @@ pub struct WorkerConfig {
 pub struct WorkerStats {
     pub jobs: u64,
     pub episodes: u64,
+    /// Fine-tunes completed.
+    pub trained: u64,
     pub duplicates: u64,
     pub released: u64,
 }
@@ -141,9 +146,22 @@ where
 /// A job on a slot thread.
 struct SlotJob {
     job: pb::Job,
-    rollout: RolloutJob,
-    policy_dir: PathBuf,
+    work: Work,
     revoked: Arc<AtomicBool>,
+}
+
+enum Work {
+    Rollout {
+        rollout: RolloutJob,
+        policy_dir: PathBuf,
+    },
+    /// The parent policy's directory and the episodes (artifact hash, MCAP bytes).
+    FineTune {
+        config: FineTuneConfig,
+        parent_dir: PathBuf,
+        episodes: Vec<(String, Vec<u8>)>,
+        out: PathBuf,
+    },
 }
 
 /// What slot threads send back.
@@ -154,6 +172,14 @@ enum Event {
         trial: u32,
         metrics: EpisodeMetrics,
         episode: Option<Vec<u8>>,
+        wall_ms: u64,
+    },
+    /// A fine-tune's new policy (its bundle) and report.
+    Trained {
+        job: u64,
+        attempt: u32,
+        bundle: Vec<u8>,
+        report_json: String,
         wall_ms: u64,
     },
     Finished {
@@ -175,7 +201,14 @@ fn slot_thread(
     let mut policies: HashMap<PathBuf, Policy> = HashMap::new();
     while let Ok(slot) = jobs.recv() {
         let (id, attempt) = (slot.job.job_id, slot.job.attempt);
-        let result = run_job(&slot, &mut tasks, &mut policies, assets, stop, events);
+        let result = match &slot.work {
+            Work::Rollout { rollout, policy_dir } => {
+                run_job(&slot, rollout, policy_dir, &mut tasks, &mut policies, assets, stop, events)
+            }
+            Work::FineTune { config, parent_dir, episodes, out } => {
+                run_finetune(&slot.job, config, parent_dir, episodes, out, events)
+            }
+        };
         let (error, completed) = match result {
             Ok(completed) => (None, completed),
             Err(e) => (Some(e), false),
@@ -186,24 +219,66 @@ fn slot_thread(
     }
 }
 
+/// Fine-tunes, bundles the new policy and sends it back.
+fn run_finetune(
+    job: &pb::Job,
+    config: &FineTuneConfig,
+    parent: &Path,
+    episodes: &[(String, Vec<u8>)],
+    out: &Path,
+    events: &mpsc::UnboundedSender<Event>,
+) -> Result<bool, String> {
+    let started = Instant::now();
+    let episodes: Vec<(String, Episode)> = episodes
+        .iter()
+        .map(|(hash, bytes)| {
+            Ok((hash.clone(), read_from(bytes, Path::new(hash)).map_err(|e| e.to_string())?))
+        })
+        .collect::<Result<_, String>>()?;
+    let _ = std::fs::remove_dir_all(out);
+    let report = fine_tune(parent, &episodes, config, out, &mut |_, _| {}).map_err(|e| e.to_string())?;
+    let bundle = crate::policy::bundle(out).map_err(|e| e.to_string())?;
+    let report_json = serde_json::json!({
+        "policy": report.id,
+        "accepted": report.accepted,
+        "rejected": report.rejected,
+        "losses": report.losses,
+        "kl_to_reference": report.kl_to_reference,
+        "rejected_nll": report.rejected_nll,
+        "seconds": report.seconds,
+    })
+    .to_string();
+    let _ = std::fs::remove_dir_all(out);
+    let event = Event::Trained {
+        job: job.job_id,
+        attempt: job.attempt,
+        bundle,
+        report_json,
+        wall_ms: started.elapsed().as_millis() as u64,
+    };
+    Ok(events.send(event).is_ok())
+}
+
 /// Runs a job's pending trials; `Ok(false)` when it stopped early (revoked, stopping).
+#[allow(clippy::too_many_arguments)]
 fn run_job(
     slot: &SlotJob,
+    r: &RolloutJob,
+    policy_dir: &Path,
     tasks: &mut HashMap<String, Box<dyn Task>>,
     policies: &mut HashMap<PathBuf, Policy>,
     assets: Option<&AssetsDir>,
     stop: &AtomicBool,
     events: &mpsc::UnboundedSender<Event>,
 ) -> Result<bool, String> {
-    let r = &slot.rollout;
     if !tasks.contains_key(&r.task) {
         tasks.insert(r.task.clone(), make_task(&r.task, assets).map_err(|e| e.to_string())?);
     }
     let task = tasks.get_mut(&r.task).expect("inserted");
-    if !policies.contains_key(&slot.policy_dir) {
-        policies.insert(slot.policy_dir.clone(), Policy::load(&slot.policy_dir).map_err(|e| e.to_string())?);
+    if !policies.contains_key(policy_dir) {
+        policies.insert(policy_dir.to_path_buf(), Policy::load(policy_dir).map_err(|e| e.to_string())?);
     }
-    let policy = &policies[&slot.policy_dir];
+    let policy = &policies[policy_dir];
     let config = RolloutConfig {
         execution: match r.execution.ensemble {
             Some(m) => Execution::Ensemble { m },
@@ -382,15 +457,10 @@ pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerSt
                 let slot = idle_slots.pop().expect("leased no more than the idle slots");
                 let revoked = Arc::new(AtomicBool::new(false));
                 held.insert(job.job_id, (job.attempt, slot, Arc::clone(&revoked)));
-                let prepared = match serde_json::from_str::<RolloutJob>(&job.rollout_json) {
-                    Ok(rollout) => ensure_policy(&mut client, &config.cache_dir, &rollout.policy)
-                        .await
-                        .map(|dir| (rollout, dir)),
-                    Err(e) => Err(format!("job {}: rollout_json: {e}", job.job_id)),
-                };
+                let prepared = prepare(&mut client, &config.cache_dir, &job, slot).await;
                 match prepared {
-                    Ok((rollout, policy_dir)) => {
-                        let _ = slots[slot].send(SlotJob { job, rollout, policy_dir, revoked });
+                    Ok(work) => {
+                        let _ = slots[slot].send(SlotJob { job, work, revoked });
                     }
                     Err(error) => {
                         held.remove(&job.job_id);
@@ -464,6 +534,29 @@ pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerSt
                         Err(s) => return Err(format!("report: {}", s.message())),
                     }
                 }
+                Event::Trained { job, attempt, bundle, report_json, wall_ms } => {
+                    let output_artifact =
+                        upload(&mut client, bundle).await.map_err(|s| format!("upload: {}", s.message()))?;
+                    let req = pb::CompleteRequest {
+                        worker_id: worker_id.clone(),
+                        job_id: job,
+                        attempt,
+                        output_artifact,
+                        report_json,
+                        wall_ms,
+                    };
+                    match retry(|| {
+                        let mut c = client.clone();
+                        let r = req.clone();
+                        async move { c.complete(r).await }
+                    })
+                    .await
+                    {
+                        Ok(reply) if reply.get_ref().recorded => stats.trained += 1,
+                        Ok(_) => stats.duplicates += 1,
+                        Err(s) => return Err(format!("complete: {}", s.message())),
+                    }
+                }
                 Event::Finished { job, attempt, error, completed } => {
                     if let Some((_, slot, _)) = held.remove(&job) {
                         idle_slots.push(slot);
@@ -476,6 +569,30 @@ pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerSt
         }
     }
     Ok(stats)
+}
+
+/// Fetches what a leased job needs (policies, episodes) and says what to run.
+async fn prepare(client: &mut Client, cache: &Path, job: &pb::Job, slot: usize) -> Result<Work, String> {
+    match &job.work {
+        Some(pb::job::Work::RolloutJson(json)) => {
+            let rollout: RolloutJob =
+                serde_json::from_str(json).map_err(|e| format!("job {}: rollout_json: {e}", job.job_id))?;
+            let policy_dir = ensure_policy(client, cache, &rollout.policy).await?;
+            Ok(Work::Rollout { rollout, policy_dir })
+        }
+        Some(pb::job::Work::FinetuneJson(json)) => {
+            let ft: FineTuneJob =
+                serde_json::from_str(json).map_err(|e| format!("job {}: finetune_json: {e}", job.job_id))?;
+            let parent_dir = ensure_policy(client, cache, &ft.parent).await?;
+            let mut episodes = Vec::with_capacity(ft.episodes.len());
+            for hash in &ft.episodes {
+                episodes.push((hash.clone(), fetch(client, hash).await?));
+            }
+            let out = cache.join(format!("finetune-{slot}"));
+            Ok(Work::FineTune { config: ft.config, parent_dir, episodes, out })
+        }
+        None => Err(format!("job {} carries no work", job.job_id)),
+    }
 }
 
 async fn give_back(

@@ -24,7 +24,6 @@ use flywheel_core::dataset::{Samples, Trajectory, chunk_samples, chunk_samples_w
 use flywheel_core::episode::Episode;
 use flywheel_core::idle::{Segment, idle_segments};
 use flywheel_core::rng::{Rng, derive_seed};
-use serde::Serialize;
 use tch::nn::{self, OptimizerConfig};
 use tch::{Device, Kind, Tensor, TrainableCModule};
 
@@ -33,31 +32,7 @@ use super::model::Mlp;
 use super::train::{Split, laplace_nll, laplace_nll_capped, shuffle, to_split, trajectory_of};
 use crate::{Error, Result};
 
-/// Which objective a fine-tune optimises.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-#[serde(tag = "recipe", rename_all = "snake_case")]
-pub enum Recipe {
-    /// BC on the successful episodes.
-    Bc,
-    /// PMPO (paper: alpha 0.9, beta 0.3).
-    Pmpo { alpha: f64, beta: f64, window: u32, idle_epsilon: f64, idle_t: u32, reject_cap: f64 },
-}
-
-impl Recipe {
-    /// The paper's PMPO parameters, with a per-step idle detector on the joints.
-    pub fn pmpo_paper(idle_epsilon: f64, idle_t: u32) -> Recipe {
-        Recipe::Pmpo { alpha: 0.9, beta: 0.3, window: 20, idle_epsilon, idle_t, reject_cap: 5.0 }
-    }
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct FineTuneConfig {
-    pub recipe: Recipe,
-    pub epochs: usize,
-    pub batch: usize,
-    pub lr: f64,
-    pub seed: u64,
-}
+pub use flywheel_core::job::{FineTuneConfig, Recipe};
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct FineTuneReport {
