@@ -326,6 +326,38 @@ async fn duplicates_late_reports_and_expiry() {
     c.shutdown().await;
 }
 
+/// Cancel needs an admin token; it ends the experiment, its queued jobs are not
+/// leased any more and a holder's next heartbeat is told to stop.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn cancel_stops_an_experiment() {
+    let dir = tempfile::tempdir().unwrap();
+    let c = start(&dir.path().join("flywheel.db"), Duration::from_secs(30)).await;
+    let (id, _) = submit(&c.url(), 4, 1).await;
+    let mut w = workers_client(&c.url(), WORKER).await;
+    let me = w
+        .register(pb::RegisterRequest { name: "x".into(), capabilities: None })
+        .await
+        .unwrap()
+        .into_inner()
+        .worker_id;
+    let held =
+        w.lease(pb::LeaseRequest { worker_id: me.clone(), max_jobs: 1 }).await.unwrap().into_inner().jobs;
+    let cancel = || pb::CancelRequest { experiment_id: id[..10].to_owned() };
+    let denied = control(&c.url(), WORKER).await.cancel(cancel()).await.unwrap_err();
+    assert_eq!(denied.code(), Code::PermissionDenied);
+    assert!(control(&c.url(), ADMIN).await.cancel(cancel()).await.unwrap().into_inner().cancelled);
+    assert!(!control(&c.url(), ADMIN).await.cancel(cancel()).await.unwrap().into_inner().cancelled, "once");
+    let more =
+        w.lease(pb::LeaseRequest { worker_id: me.clone(), max_jobs: 8 }).await.unwrap().into_inner().jobs;
+    assert!(more.is_empty());
+    let held = vec![pb::JobAttempt { job_id: held[0].job_id, attempt: 0 }];
+    let revoked =
+        w.heartbeat(pb::HeartbeatRequest { worker_id: me, held }).await.unwrap().into_inner().revoked;
+    assert_eq!(revoked.len(), 1);
+    assert_eq!(c.coordinator.db().experiment(&id).await.unwrap().unwrap().state, "cancelled");
+    c.shutdown().await;
+}
+
 /// A fine-tune job over the wire: the parent policy and recorded episodes go up as
 /// artifacts, a worker leases the job, fine-tunes (BC), uploads the new policy and
 /// completes it; the coordinator records the new policy, which loads and names its
