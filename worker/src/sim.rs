@@ -43,6 +43,7 @@ impl Scene {
     }
 
     fn new(model: MjModel) -> Scene {
+        quiet_warnings();
         let model = Arc::new(model);
         Scene { data: MjData::new(Arc::clone(&model)), model }
     }
@@ -170,6 +171,23 @@ impl Scene {
     pub fn contact_pairs(&self) -> impl Iterator<Item = (usize, usize)> + '_ {
         self.data.contact().iter().map(|c| (c.geom1 as usize, c.geom2 as usize))
     }
+}
+
+/// Replaces MuJoCo's default warning handler, which prints to stdout and appends to
+/// `MUJOCO_LOG.TXT` in the working directory, with one that does nothing: every
+/// warning is also counted in `mjData.warning`, which `step_checked` turns into the
+/// episode's recorded end reason.
+fn quiet_warnings() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    unsafe extern "C" fn ignore(_message: *const std::os::raw::c_char) {}
+    ONCE.call_once(|| {
+        // SAFETY: written once, before the first Scene exists (every Scene is made
+        // through `Scene::new`, which waits for this), so no MuJoCo call reads the
+        // handler while it changes.
+        unsafe {
+            mujoco_rs::mujoco_c::mju_user_warning = Some(ignore);
+        }
+    });
 }
 
 /// MuJoCo warnings that mean the simulation diverged.
