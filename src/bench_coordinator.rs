@@ -13,6 +13,7 @@ use flywheel_core::metrics::{EpisodeMetrics, Mean};
 use flywheel_core::spec::{Arm, ExecutionSpec, IntervalKind, Keep, PolicyRef, Spec};
 use flywheel_core::strategy::Strategy;
 use proto::v1 as pb;
+use worker::remote::retry;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -28,6 +29,10 @@ pub struct Args {
     /// Stop after this many seconds whatever is left.
     #[arg(long, default_value_t = 120)]
     limit: u64,
+    /// Also run a paced phase: the workers together offer this many reports per
+    /// second (each worker 1/N of it), to measure latency at a given load; 0 skips it.
+    #[arg(long, default_value_t = 5000.0)]
+    rate: f64,
 }
 
 fn metrics(trial: u32) -> EpisodeMetrics {
@@ -54,41 +59,73 @@ struct Load {
     latencies_us: Vec<u64>,
 }
 
-async fn simulated_worker(url: String, token: String, deadline: Instant) -> Result<Load, String> {
+/// One simulated worker; paced ones start at `phase` (a fraction of the period) so that
+/// the workers' reports spread evenly instead of arriving in synchronised bursts.
+async fn simulated_worker(
+    url: String,
+    token: String,
+    deadline: Instant,
+    period: Option<Duration>,
+    phase: f64,
+) -> Result<Load, String> {
     let channel = worker::remote::connect(&url, None, Duration::from_secs(30)).await?;
-    let mut client = worker::remote::client(channel, &token)?;
-    let id = client
-        .register(pb::RegisterRequest { name: "bench".into(), capabilities: None })
-        .await
-        .map_err(|s| s.message().to_owned())?
-        .into_inner()
-        .worker_id;
+    let client = worker::remote::client(channel, &token)?;
+    let register = pb::RegisterRequest { name: "bench".into(), capabilities: None };
+    let id = retry(|| {
+        let mut c = client.clone();
+        let r = register.clone();
+        async move { c.register(r).await }
+    })
+    .await
+    .map_err(|s| format!("register: {}", s.message()))?
+    .into_inner()
+    .worker_id;
     let mut load = Load::default();
+    if let Some(p) = period {
+        tokio::time::sleep(p.mul_f64(phase)).await;
+    }
+    let mut pace = period.map(|p| {
+        let mut i = tokio::time::interval(p);
+        i.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        i
+    });
     let json: Vec<String> =
         (0..3).map(|t| serde_json::to_string(&metrics(t)).expect("metrics serialise")).collect();
     while Instant::now() < deadline {
-        let jobs = client
-            .lease(pb::LeaseRequest { worker_id: id.clone(), max_jobs: 1 })
-            .await
-            .map_err(|s| s.message().to_owned())?
-            .into_inner()
-            .jobs;
+        // Retried on transport errors as real workers do.
+        let lease = pb::LeaseRequest { worker_id: id.clone(), max_jobs: 1 };
+        let jobs = retry(|| {
+            let mut c = client.clone();
+            let r = lease.clone();
+            async move { c.lease(r).await }
+        })
+        .await
+        .map_err(|s| format!("lease: {}", s.message()))?
+        .into_inner()
+        .jobs;
         let Some(job) = jobs.into_iter().next() else { break };
         load.leases += 1;
         for trial in job.pending_trials {
+            if let Some(pace) = pace.as_mut() {
+                pace.tick().await;
+            }
             let started = Instant::now();
-            client
-                .report(pb::ReportRequest {
-                    worker_id: id.clone(),
-                    job_id: job.job_id,
-                    attempt: job.attempt,
-                    trial,
-                    metrics_json: json[trial as usize % 3].clone(),
-                    episode_artifact: String::new(),
-                    wall_ms: 1,
-                })
-                .await
-                .map_err(|s| s.message().to_owned())?;
+            let report = pb::ReportRequest {
+                worker_id: id.clone(),
+                job_id: job.job_id,
+                attempt: job.attempt,
+                trial,
+                metrics_json: json[trial as usize % 3].clone(),
+                episode_artifact: String::new(),
+                wall_ms: 1,
+            };
+            retry(|| {
+                let mut c = client.clone();
+                let r = report.clone();
+                async move { c.report(r).await }
+            })
+            .await
+            .map_err(|s| format!("report: {} ({:?})", s.message(), s.code()))?;
             load.latencies_us.push(started.elapsed().as_micros() as u64);
             load.reports += 1;
         }
@@ -137,6 +174,42 @@ async fn bench(args: &Args, dir: &std::path::Path) -> anyhow::Result<()> {
     let baseline = f64::from(baseline_rows) / started.elapsed().as_secs_f64();
     db.close().await;
 
+    println!("baseline (database alone, batches of 500): {baseline:.0} rows/s");
+    let closed = phase(args, &dir.join("closed"), None).await?;
+    println!(
+        "closed loop ({} workers reporting as fast as they can): {:.0} reports/s ({:.3} of the baseline), {:.0} leases/s, \
+         report latency p50 {:.2} ms, p99 {:.2} ms; {} recorded; database {:.2} MiB per 10k episodes",
+        args.workers,
+        closed.reports_per_s,
+        closed.reports_per_s / baseline,
+        closed.leases_per_s,
+        closed.p50,
+        closed.p99,
+        closed.recorded,
+        closed.mib_per_10k
+    );
+    if args.rate > 0.0 {
+        let period = Duration::from_secs_f64(args.workers as f64 / args.rate);
+        let paced = phase(args, &dir.join("paced"), Some(period)).await?;
+        println!(
+            "paced ({} workers offering {:.0} reports/s together): {:.0} reports/s, report latency p50 {:.2} ms, p99 {:.2} ms",
+            args.workers, args.rate, paced.reports_per_s, paced.p50, paced.p99
+        );
+    }
+    Ok(())
+}
+
+struct Phase {
+    reports_per_s: f64,
+    leases_per_s: f64,
+    p50: f64,
+    p99: f64,
+    recorded: u64,
+    mib_per_10k: f64,
+}
+
+/// One coordinator on a fresh database under `args.workers` simulated workers.
+async fn phase(args: &Args, dir: &std::path::Path, period: Option<Duration>) -> anyhow::Result<Phase> {
     let token = random_hex(16);
     let db_path = dir.join("flywheel.db");
     let coordinator =
@@ -168,7 +241,10 @@ async fn bench(args: &Args, dir: &std::path::Path) -> anyhow::Result<()> {
     let deadline = Instant::now() + Duration::from_secs(args.limit);
     let started = Instant::now();
     let tasks: Vec<_> = (0..args.workers)
-        .map(|_| tokio::spawn(simulated_worker(url.to_string(), token.clone(), deadline)))
+        .map(|i| {
+            let phase = i as f64 / args.workers as f64;
+            tokio::spawn(simulated_worker(url.to_string(), token.clone(), deadline, period, phase))
+        })
         .collect();
     let mut total = Load::default();
     for t in tasks {
@@ -183,28 +259,14 @@ async fn bench(args: &Args, dir: &std::path::Path) -> anyhow::Result<()> {
     let recorded = coordinator.db().episodes(&id).await?.len() as u64;
     let size = coordinator.db().size_bytes();
     total.latencies_us.sort_unstable();
-    let reports_per_s = total.reports as f64 / seconds;
-    println!(
-        "coordinator: {} workers, {} reports ({} recorded), {} leases in {seconds:.1} s",
-        args.workers, total.reports, recorded, total.leases
-    );
-    println!(
-        "  {:.0} reports/s, {:.0} leases/s; report latency p50 {:.2} ms, p99 {:.2} ms",
-        reports_per_s,
-        total.leases as f64 / seconds,
-        percentile(&total.latencies_us, 0.5),
-        percentile(&total.latencies_us, 0.99)
-    );
-    println!(
-        "  baseline (database alone, batches of 500): {baseline:.0} rows/s; ratio {:.3}",
-        reports_per_s / baseline
-    );
-    println!(
-        "  database {:.1} MiB, {:.2} MiB per 10k episodes",
-        size as f64 / 1048576.0,
-        size as f64 / 1048576.0 / (recorded.max(1) as f64 / 10_000.0)
-    );
-    Ok(())
+    Ok(Phase {
+        reports_per_s: total.reports as f64 / seconds,
+        leases_per_s: total.leases as f64 / seconds,
+        p50: percentile(&total.latencies_us, 0.5),
+        p99: percentile(&total.latencies_us, 0.99),
+        recorded,
+        mib_per_10k: size as f64 / 1048576.0 / (recorded.max(1) as f64 / 10_000.0),
+    })
 }
 
 /// The baseline's rows need their experiment (foreign key).

@@ -18,7 +18,9 @@ use std::time::{Duration, Instant};
 use flywheel_core::bundle::{is_hash, sha256_hex};
 use flywheel_core::job::{FineTuneJob, RolloutJob};
 use flywheel_core::metrics::EpisodeMetrics;
-use flywheel_core::schedule::{Change, Job, JobState, Order, Policy, Recorded, Scheduler, plan_jobs};
+use flywheel_core::schedule::{
+    Change, Job, JobState, Order, Policy, Progress, Recorded, Scheduler, plan_jobs,
+};
 use flywheel_core::spec::{PolicyRef, Spec};
 use proto::v1 as pb;
 use tokio::sync::{mpsc, oneshot, watch};
@@ -304,18 +306,10 @@ impl Coordinator {
             let experiments = self.inner.experiments.lock().expect("experiments lock");
             experiments
                 .keys()
-                .filter_map(|id| {
-                    let mut jobs = scheduler.jobs().filter(|j| &j.experiment == id).peekable();
-                    jobs.peek()?;
-                    let mut failed = false;
-                    for j in jobs {
-                        match j.state {
-                            JobState::Queued | JobState::Leased { .. } => return None,
-                            JobState::Failed { .. } => failed = true,
-                            JobState::Done | JobState::Cancelled => {}
-                        }
-                    }
-                    Some((id.clone(), if failed { "failed" } else { "done" }))
+                .filter_map(|id| match scheduler.progress(id) {
+                    Progress::Running => None,
+                    Progress::Done => Some((id.clone(), "done")),
+                    Progress::Failed => Some((id.clone(), "failed")),
                 })
                 .collect()
         };

@@ -123,6 +123,19 @@ pub struct Scheduler {
     queue: BTreeMap<Order, u64>,
     /// Leased job ids per worker.
     leases: HashMap<String, BTreeSet<u64>>,
+    /// Per experiment: jobs not yet ended (queued or leased) and jobs failed.
+    open: HashMap<String, (usize, usize)>,
+}
+
+/// How far an experiment's jobs are.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Progress {
+    /// Some job is queued or leased.
+    Running,
+    /// Every job ended, none failed.
+    Done,
+    /// Every job ended, at least one failed.
+    Failed,
 }
 
 impl Scheduler {
@@ -143,10 +156,33 @@ impl Scheduler {
         if job.state == JobState::Queued && job.complete() {
             job.state = JobState::Done;
         }
-        if job.state == JobState::Queued {
-            self.queue.insert(job.order, job.id);
+        let counts = self.open.entry(job.experiment.clone()).or_default();
+        match job.state {
+            JobState::Queued => {
+                counts.0 += 1;
+                self.queue.insert(job.order, job.id);
+            }
+            JobState::Failed { .. } => counts.1 += 1,
+            _ => {}
         }
         self.jobs.insert(job.id, job);
+    }
+
+    /// Whether every job of `experiment` has ended, in O(1).
+    pub fn progress(&self, experiment: &str) -> Progress {
+        match self.open.get(experiment) {
+            Some((open, _)) if *open > 0 => Progress::Running,
+            Some((_, failed)) if *failed > 0 => Progress::Failed,
+            _ => Progress::Done,
+        }
+    }
+
+    /// One of `experiment`'s jobs ended (`failed` or not).
+    fn ended(&mut self, experiment: &str, failed: bool) {
+        if let Some(counts) = self.open.get_mut(experiment) {
+            counts.0 = counts.0.saturating_sub(1);
+            counts.1 += usize::from(failed);
+        }
     }
 
     pub fn job(&self, id: u64) -> Option<&Job> {
@@ -225,13 +261,19 @@ impl Scheduler {
         if counts {
             job.attempt += 1;
         }
-        if job.attempt >= self.policy.max_attempts {
+        let failed = job.attempt >= self.policy.max_attempts;
+        if failed {
             job.state = JobState::Failed { reason };
         } else {
             job.state = JobState::Queued;
             self.queue.insert(job.order, id);
         }
-        Change { job: id, attempt: job.attempt, state: job.state.clone() }
+        let change = Change { job: id, attempt: job.attempt, state: job.state.clone() };
+        if failed {
+            let experiment = job.experiment.clone();
+            self.ended(&experiment, true);
+        }
+        change
     }
 
     /// Records trial `trial` of job `id`, from any attempt.
@@ -243,7 +285,7 @@ impl Scheduler {
         if !job.recorded.insert(trial) {
             return (Recorded::Duplicate, None);
         }
-        if !job.complete() || matches!(job.state, JobState::Done | JobState::Cancelled) {
+        if !job.complete() || !matches!(job.state, JobState::Queued | JobState::Leased { .. }) {
             return (Recorded::New { job_done: false }, None);
         }
         if let JobState::Leased { worker, .. } = &job.state
@@ -253,10 +295,10 @@ impl Scheduler {
         }
         self.queue.remove(&job.order);
         job.state = JobState::Done;
-        (
-            Recorded::New { job_done: true },
-            Some(Change { job: id, attempt: job.attempt, state: JobState::Done }),
-        )
+        let change = Change { job: id, attempt: job.attempt, state: JobState::Done };
+        let experiment = job.experiment.clone();
+        self.ended(&experiment, false);
+        (Recorded::New { job_done: true }, Some(change))
     }
 
     /// A worker gives a job back: with an error it counts as a failed attempt,
@@ -275,6 +317,9 @@ impl Scheduler {
 
     /// Cancels every unfinished job of an experiment.
     pub fn cancel(&mut self, experiment: &str) -> Vec<Change> {
+        if let Some(counts) = self.open.get_mut(experiment) {
+            counts.0 = 0;
+        }
         let mut changes = Vec::new();
         for job in self.jobs.values_mut().filter(|j| j.experiment == experiment) {
             if matches!(job.state, JobState::Queued | JobState::Leased { .. }) {
@@ -403,6 +448,29 @@ mod tests {
         assert_eq!(s.record(0, 7).0, Recorded::Unknown);
         assert_eq!(s.record(99, 0).0, Recorded::Unknown);
         assert_eq!(s.heartbeat("w2", &[(0, 1)], 120), [(0, 1)], "a done job is revoked");
+    }
+
+    /// Progress is counted as jobs end: running while any is open, then done, or
+    /// failed if one failed.
+    #[test]
+    fn progress_counts_open_and_failed_jobs() {
+        let mut s = scheduler();
+        assert_eq!(s.progress("e"), Progress::Running);
+        s.lease("w", 4, 0);
+        for (job, trials) in [(0, 0..2), (1, 0..2), (2, 2..4)] {
+            for t in trials {
+                s.record(job, t);
+            }
+        }
+        assert_eq!(s.progress("e"), Progress::Running);
+        s.release("w", 3, 0, Some("boom".into()));
+        s.lease("w", 1, 1);
+        s.release("w", 3, 1, Some("boom".into()));
+        assert_eq!(s.progress("e"), Progress::Failed);
+        let mut t = scheduler();
+        t.cancel("e");
+        assert_eq!(t.progress("e"), Progress::Done);
+        assert_eq!(t.progress("unknown"), Progress::Done);
     }
 
     #[test]

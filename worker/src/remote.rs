@@ -122,9 +122,11 @@ pub async fn connect(url: &str, tls_ca: Option<&Path>, patience: Duration) -> Re
     }
 }
 
-/// Retries `call` on transport errors (unavailable) with backoff; other statuses are
-/// returned at once.
-async fn retry<T, F, Fut>(mut call: F) -> Result<T, tonic::Status>
+/// Retries `call` with backoff (100 ms doubling to 5 s, 12 tries) on transient
+/// failures: unavailable, cancelled, deadline exceeded, and `Unknown`, which is what a
+/// connection dropped mid-call reports. Other statuses (refused tokens, bad requests)
+/// are returned at once.
+pub async fn retry<T, F, Fut>(mut call: F) -> Result<T, tonic::Status>
 where
     F: FnMut() -> Fut,
     Fut: Future<Output = Result<T, tonic::Status>>,
@@ -133,7 +135,7 @@ where
     let mut tries = 0;
     loop {
         match call().await {
-            Err(s) if s.code() == tonic::Code::Unavailable && tries < 12 => {
+            Err(s) if transient(s.code()) && tries < 12 => {
                 tries += 1;
                 tokio::time::sleep(delay).await;
                 delay = (delay * 2).min(Duration::from_secs(5));
@@ -141,6 +143,11 @@ where
             other => return other,
         }
     }
+}
+
+fn transient(code: tonic::Code) -> bool {
+    use tonic::Code::*;
+    matches!(code, Unavailable | Cancelled | DeadlineExceeded | Unknown)
 }
 
 /// A job on a slot thread.
