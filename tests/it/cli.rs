@@ -47,3 +47,19 @@ fn doctor_fails_on_missing_assets() {
         "{stderr}"
     );
 }
+
+/// Every spec shipped in experiments/ parses and passes the checks.
+#[test]
+fn shipped_specs_parse() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("experiments");
+    let mut n = 0;
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_some_and(|e| e == "toml") {
+            let text = std::fs::read_to_string(&path).unwrap();
+            flywheel_core::spec::parse(&path.display().to_string(), &text).unwrap_or_else(|e| panic!("{e}"));
+            n += 1;
+        }
+    }
+    assert!(n >= 1, "no specs in {}", dir.display());
+}
