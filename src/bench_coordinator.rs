@@ -13,7 +13,7 @@ use flywheel_core::metrics::{EpisodeMetrics, Mean};
 use flywheel_core::spec::{Arm, ExecutionSpec, IntervalKind, Keep, PolicyRef, Spec};
 use flywheel_core::strategy::Strategy;
 use proto::v1 as pb;
-use worker::remote::retry;
+use worker::remote::call;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -71,15 +71,11 @@ async fn simulated_worker(
     let channel = worker::remote::connect(&url, None, Duration::from_secs(30)).await?;
     let client = worker::remote::client(channel, &token)?;
     let register = pb::RegisterRequest { name: "bench".into(), capabilities: None };
-    let id = retry(|| {
-        let mut c = client.clone();
-        let r = register.clone();
-        async move { c.register(r).await }
-    })
-    .await
-    .map_err(|s| format!("register: {}", s.message()))?
-    .into_inner()
-    .worker_id;
+    let id = call(&client, &register, |mut c, r| async move { c.register(r).await })
+        .await
+        .map_err(|s| format!("register: {}", s.message()))?
+        .into_inner()
+        .worker_id;
     let mut load = Load::default();
     if let Some(p) = period {
         tokio::time::sleep(p.mul_f64(phase)).await;
@@ -94,15 +90,11 @@ async fn simulated_worker(
     while Instant::now() < deadline {
         // Retried on transport errors as real workers do.
         let lease = pb::LeaseRequest { worker_id: id.clone(), max_jobs: 1 };
-        let jobs = retry(|| {
-            let mut c = client.clone();
-            let r = lease.clone();
-            async move { c.lease(r).await }
-        })
-        .await
-        .map_err(|s| format!("lease: {}", s.message()))?
-        .into_inner()
-        .jobs;
+        let jobs = call(&client, &lease, |mut c, r| async move { c.lease(r).await })
+            .await
+            .map_err(|s| format!("lease: {}", s.message()))?
+            .into_inner()
+            .jobs;
         let Some(job) = jobs.into_iter().next() else { break };
         load.leases += 1;
         for trial in job.pending_trials {
@@ -119,13 +111,9 @@ async fn simulated_worker(
                 episode_artifact: String::new(),
                 wall_ms: 1,
             };
-            retry(|| {
-                let mut c = client.clone();
-                let r = report.clone();
-                async move { c.report(r).await }
-            })
-            .await
-            .map_err(|s| format!("report: {} ({:?})", s.message(), s.code()))?;
+            call(&client, &report, |mut c, r| async move { c.report(r).await })
+                .await
+                .map_err(|s| format!("report: {} ({:?})", s.message(), s.code()))?;
             load.latencies_us.push(started.elapsed().as_micros() as u64);
             load.reports += 1;
         }

@@ -150,6 +150,21 @@ fn transient(code: tonic::Code) -> bool {
     matches!(code, Unavailable | Cancelled | DeadlineExceeded | Unknown)
 }
 
+/// Calls `method` on a clone of `client` with a clone of `request`, retried as
+/// [`retry`] does.
+pub async fn call<Req, T, F, Fut>(
+    client: &Client,
+    request: &Req,
+    method: F,
+) -> Result<tonic::Response<T>, tonic::Status>
+where
+    Req: Clone,
+    F: Fn(Client, Req) -> Fut,
+    Fut: Future<Output = Result<tonic::Response<T>, tonic::Status>>,
+{
+    retry(|| method(client.clone(), request.clone())).await
+}
+
 /// A job on a slot thread.
 struct SlotJob {
     job: pb::Job,
@@ -345,14 +360,11 @@ async fn ensure_policy(client: &mut Client, cache: &Path, hash: &str) -> Result<
 
 /// Downloads an artifact and checks its hash.
 pub async fn fetch(client: &mut Client, hash: &str) -> Result<Vec<u8>, String> {
-    let mut stream = retry(|| {
-        let mut c = client.clone();
-        let hash = hash.to_owned();
-        async move { c.fetch_artifact(pb::ArtifactRef { hash, size: 0 }).await }
-    })
-    .await
-    .map_err(|s| format!("fetching artifact {hash}: {}", s.message()))?
-    .into_inner();
+    let request = pb::ArtifactRef { hash: hash.to_owned(), size: 0 };
+    let mut stream = call(client, &request, |mut c, r| async move { c.fetch_artifact(r).await })
+        .await
+        .map_err(|s| format!("fetching artifact {hash}: {}", s.message()))?
+        .into_inner();
     let mut bytes = Vec::new();
     while let Some(chunk) =
         stream.message().await.map_err(|s| format!("fetching artifact {hash}: {}", s.message()))?
@@ -405,14 +417,10 @@ pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerSt
             }),
         }),
     };
-    let reply = retry(|| {
-        let mut c = client.clone();
-        let r = register.clone();
-        async move { c.register(r).await }
-    })
-    .await
-    .map_err(|s| format!("register with {}: {}", config.url, s.message()))?
-    .into_inner();
+    let reply = call(&client, &register, |mut c, r| async move { c.register(r).await })
+        .await
+        .map_err(|s| format!("register with {}: {}", config.url, s.message()))?
+        .into_inner();
     let worker_id = reply.worker_id;
     let heartbeat = Duration::from_millis(reply.heartbeat_ms.max(50));
 
@@ -445,15 +453,11 @@ pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerSt
         }
         if !stopping && !idle_slots.is_empty() {
             let req = pb::LeaseRequest { worker_id: worker_id.clone(), max_jobs: idle_slots.len() as u32 };
-            let granted = retry(|| {
-                let mut c = client.clone();
-                let r = req.clone();
-                async move { c.lease(r).await }
-            })
-            .await
-            .map_err(|s| format!("lease: {}", s.message()))?
-            .into_inner()
-            .jobs;
+            let granted = call(&client, &req, |mut c, r| async move { c.lease(r).await })
+                .await
+                .map_err(|s| format!("lease: {}", s.message()))?
+                .into_inner()
+                .jobs;
             if granted.is_empty() {
                 poll = (poll * 2).min(Duration::from_millis(500));
             } else {
@@ -472,7 +476,7 @@ pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerSt
                     Err(error) => {
                         held.remove(&job.job_id);
                         idle_slots.push(slot);
-                        give_back(&mut client, &worker_id, job.job_id, job.attempt, Some(error), &mut stats)
+                        give_back(&client, &worker_id, job.job_id, job.attempt, Some(error), &mut stats)
                             .await;
                     }
                 }
@@ -486,13 +490,7 @@ pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerSt
                     .map(|(&job_id, (attempt, ..))| pb::JobAttempt { job_id, attempt: *attempt })
                     .collect(),
             };
-            if let Ok(reply) = retry(|| {
-                let mut c = client.clone();
-                let r = req.clone();
-                async move { c.heartbeat(r).await }
-            })
-            .await
-            {
+            if let Ok(reply) = call(&client, &req, |mut c, r| async move { c.heartbeat(r).await }).await {
                 for r in reply.into_inner().revoked {
                     if let Some((_, _, flag)) = held.get(&r.job_id) {
                         flag.store(true, Ordering::Relaxed);
@@ -529,13 +527,7 @@ pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerSt
                         episode_artifact,
                         wall_ms,
                     };
-                    match retry(|| {
-                        let mut c = client.clone();
-                        let r = req.clone();
-                        async move { c.report(r).await }
-                    })
-                    .await
-                    {
+                    match call(&client, &req, |mut c, r| async move { c.report(r).await }).await {
                         Ok(reply) if reply.get_ref().recorded => stats.episodes += 1,
                         Ok(_) => stats.duplicates += 1,
                         Err(s) => return Err(format!("report: {}", s.message())),
@@ -552,13 +544,7 @@ pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerSt
                         report_json,
                         wall_ms,
                     };
-                    match retry(|| {
-                        let mut c = client.clone();
-                        let r = req.clone();
-                        async move { c.complete(r).await }
-                    })
-                    .await
-                    {
+                    match call(&client, &req, |mut c, r| async move { c.complete(r).await }).await {
                         Ok(reply) if reply.get_ref().recorded => stats.trained += 1,
                         Ok(_) => stats.duplicates += 1,
                         Err(s) => return Err(format!("complete: {}", s.message())),
@@ -569,7 +555,7 @@ pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerSt
                         idle_slots.push(slot);
                     }
                     if error.is_some() || !completed {
-                        give_back(&mut client, &worker_id, job, attempt, error, &mut stats).await;
+                        give_back(&client, &worker_id, job, attempt, error, &mut stats).await;
                     }
                 }
             }
@@ -603,7 +589,7 @@ async fn prepare(client: &mut Client, cache: &Path, job: &pb::Job, slot: usize) 
 }
 
 async fn give_back(
-    client: &mut Client,
+    client: &Client,
     worker_id: &str,
     job_id: u64,
     attempt: u32,
@@ -617,10 +603,5 @@ async fn give_back(
         attempt,
         error: error.unwrap_or_default(),
     };
-    let _ = retry(|| {
-        let mut c = client.clone();
-        let r = req.clone();
-        async move { c.release(r).await }
-    })
-    .await;
+    let _ = call(client, &req, |mut c, r| async move { c.release(r).await }).await;
 }
