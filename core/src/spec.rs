@@ -314,8 +314,10 @@ pub fn parse(origin: &str, text: &str) -> Result<Spec, SpecError> {
         let (line, column) = line_col(text, span.start);
         SpecError { origin: origin.to_owned(), line, column, message }
     };
-    let raw: RawSpec =
-        toml::from_str(text).map_err(|e| at(e.span().unwrap_or(0..0), e.message().to_owned()))?;
+    let raw: RawSpec = toml::from_str(text).map_err(|e| {
+        let span = e.span().unwrap_or(0..0);
+        at(span.clone(), with_key(text, span.start, e.message()))
+    })?;
     let mut policies = BTreeMap::new();
     for (key, value) in raw.policies.get_ref() {
         let policy = PolicyRef::parse(value.get_ref())
@@ -367,6 +369,23 @@ pub fn parse(origin: &str, text: &str) -> Result<Spec, SpecError> {
         at(span, message)
     })?;
     Ok(spec)
+}
+
+/// Prefixes a value error (wrong type, value or variant) with the key written on its
+/// line, which the TOML parser's message leaves out.
+fn with_key(text: &str, offset: usize, message: &str) -> String {
+    let value_error = ["invalid type", "invalid value", "unknown variant", "invalid length"];
+    if !value_error.iter().any(|p| message.starts_with(p)) {
+        return message.to_owned();
+    }
+    let start = text[..offset.min(text.len())].rfind('\n').map_or(0, |i| i + 1);
+    let line = text[start..].lines().next().unwrap_or("");
+    match line.split_once('=') {
+        Some((key, _)) if !key.trim().is_empty() && !key.contains(['[', '{']) => {
+            format!("{}: {message}", key.trim())
+        }
+        _ => message.to_owned(),
+    }
 }
 
 /// Where a table header starts (for errors about a whole table).

@@ -7,6 +7,7 @@ mod demos;
 mod libtorch;
 mod mujoco;
 mod policy;
+mod specs;
 mod strategies;
 mod support;
 mod tasks;
