@@ -8,10 +8,9 @@ use std::time::Instant;
 
 use coordinator::db::{ArmRow, EpisodeRow};
 use coordinator::results::{Results, render, rows};
-use flywheel_core::chunking::Execution;
 use flywheel_core::job::trial_seed;
 use flywheel_core::metrics::EpisodeMetrics;
-use flywheel_core::spec::IntervalKind;
+use flywheel_core::spec::{ExecutionSpec, IntervalKind};
 use flywheel_core::strategy::{self, IdleConfig, MeasureName, Strategy};
 use worker::policy::Policy;
 use worker::pool::run_indexed;
@@ -113,10 +112,12 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
         .strategies
         .iter()
         .map(|strategy| RolloutConfig {
-            execution: match args.ensemble {
-                Some(m) => Execution::Ensemble { m },
-                None => Execution::OpenLoop { open_loop: args.open_loop },
-            },
+            execution: ExecutionSpec {
+                open_loop: args.open_loop as u32,
+                ensemble: args.ensemble,
+                sample: args.sample,
+            }
+            .execution(),
             sample: args.sample,
             max_steps: args.max_steps,
             idle,

@@ -33,6 +33,7 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 use toml::Spanned;
 
+use crate::chunking::Execution;
 use crate::strategy::{IdleConfig, Strategy};
 
 /// The known task names (the worker's `TASK_NAMES`, repeated here so that validation
@@ -88,6 +89,16 @@ fn default_open_loop() -> u32 {
 impl Default for ExecutionSpec {
     fn default() -> ExecutionSpec {
         ExecutionSpec { open_loop: default_open_loop(), ensemble: None, sample: false }
+    }
+}
+
+impl ExecutionSpec {
+    /// How the chunk executor runs: ensembling when a weight is set, else open loop.
+    pub fn execution(&self) -> Execution {
+        match self.ensemble {
+            Some(m) => Execution::Ensemble { m },
+            None => Execution::OpenLoop { open_loop: self.open_loop as usize },
+        }
     }
 }
 

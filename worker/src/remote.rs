@@ -13,11 +13,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use flywheel_core::bundle::sha256_hex;
-use flywheel_core::chunking::Execution;
 use flywheel_core::episode::Episode;
 use flywheel_core::job::{FineTuneConfig, FineTuneJob, RolloutJob, trial_seed};
 use flywheel_core::metrics::EpisodeMetrics;
-use flywheel_core::strategy::IdleConfig;
 use proto::v1 as pb;
 use proto::v1::worker_client::WorkerClient;
 use tokio::sync::mpsc;
@@ -260,16 +258,7 @@ fn run_finetune(
     let _ = std::fs::remove_dir_all(out);
     let report = fine_tune(parent, &episodes, config, out, &mut |_, _| {}).map_err(|e| e.to_string())?;
     let bundle = crate::policy::bundle(out).map_err(|e| e.to_string())?;
-    let report_json = serde_json::json!({
-        "policy": report.id,
-        "accepted": report.accepted,
-        "rejected": report.rejected,
-        "losses": report.losses,
-        "kl_to_reference": report.kl_to_reference,
-        "rejected_nll": report.rejected_nll,
-        "seconds": report.seconds,
-    })
-    .to_string();
+    let report_json = serde_json::to_string(&report).expect("reports serialise");
     let _ = std::fs::remove_dir_all(out);
     let event = Event::Trained {
         job: job.job_id,
@@ -301,16 +290,7 @@ fn run_job(
         policies.insert(policy_dir.to_path_buf(), Policy::load(policy_dir).map_err(|e| e.to_string())?);
     }
     let policy = &policies[policy_dir];
-    let config = RolloutConfig {
-        execution: match r.execution.ensemble {
-            Some(m) => Execution::Ensemble { m },
-            None => Execution::OpenLoop { open_loop: r.execution.open_loop as usize },
-        },
-        sample: r.execution.sample,
-        max_steps: r.max_steps.map(|m| m as usize),
-        idle: r.idle.unwrap_or(IdleConfig { epsilon: task.spec().idle_epsilon, ..IdleConfig::default() }),
-        strategy: r.strategy.clone(),
-    };
+    let config = RolloutConfig::for_job(r, task.spec().idle_epsilon);
     for &trial in &slot.job.pending_trials {
         if slot.revoked.load(Ordering::Relaxed) || stop.load(Ordering::Relaxed) {
             return Ok(false);

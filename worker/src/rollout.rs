@@ -20,6 +20,7 @@
 use flywheel_core::chunking::{ChunkExecutor, Execution};
 use flywheel_core::episode::{EndReason, Episode};
 use flywheel_core::idle::IdleError;
+use flywheel_core::job::RolloutJob;
 use flywheel_core::perturb::{Pip, Retreat, damped_least_squares};
 use flywheel_core::rnd::{Rnd, argmax};
 use flywheel_core::rng::{Rng, derive_seed};
@@ -57,6 +58,18 @@ impl RolloutConfig {
             max_steps: None,
             idle: IdleConfig::default(),
             strategy: Strategy::Base,
+        }
+    }
+
+    /// The configuration of a coordinator's rollout job on a task whose default idle
+    /// threshold is `task_epsilon` (used when the job names no detector).
+    pub fn for_job(job: &RolloutJob, task_epsilon: f64) -> RolloutConfig {
+        RolloutConfig {
+            execution: job.execution.execution(),
+            sample: job.execution.sample,
+            max_steps: job.max_steps.map(|m| m as usize),
+            idle: job.idle.unwrap_or(IdleConfig { epsilon: task_epsilon, ..IdleConfig::default() }),
+            strategy: job.strategy.clone(),
         }
     }
 

@@ -34,8 +34,10 @@ use crate::{Error, Result};
 
 pub use flywheel_core::job::{FineTuneConfig, Recipe};
 
-#[derive(Debug, Clone, PartialEq)]
+/// What a fine-tune did; serialised as a fine-tune job's report (`id` as `policy`).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct FineTuneReport {
+    #[serde(rename = "policy")]
     pub id: String,
     pub accepted: usize,
     pub rejected: usize,
