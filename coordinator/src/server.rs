@@ -284,6 +284,15 @@ impl Coordinator {
         }
     }
 
+    /// Queues a write and waits until the group commit holding it is done (with no
+    /// episode and no jobs: until everything queued before it is committed).
+    async fn commit(&self, episode: Option<EpisodeRow>, jobs: Vec<JobUpdate>) -> Result<(), Status> {
+        let gone = || Status::unavailable("the coordinator is shutting down");
+        let (tx, rx) = oneshot::channel();
+        self.inner.writer.send(Write { episode, jobs, done: Some(tx) }).await.map_err(|_| gone())?;
+        rx.await.map_err(|_| gone())?.map_err(internal)
+    }
+
     async fn write(&self, jobs: Vec<JobUpdate>) {
         if !jobs.is_empty() {
             let _ = self.inner.writer.send(Write { episode: None, jobs, done: None }).await;
@@ -315,9 +324,7 @@ impl Coordinator {
         };
         for (id, state) in ended {
             // Wait for the writer to commit what came before.
-            let (tx, rx) = oneshot::channel();
-            let _ = self.inner.writer.send(Write { episode: None, jobs: vec![], done: Some(tx) }).await;
-            let _ = rx.await;
+            let _ = self.commit(None, vec![]).await;
             if self.inner.db.set_experiment_state(&id, state).await.is_ok() {
                 self.inner.experiments.lock().expect("experiments lock").remove(&id);
                 let _ = self.inner.db.record_event("experiment", &format!("{id} {state}")).await;
@@ -462,23 +469,19 @@ impl Coordinator {
         self.inner.db.job_output(job).await
     }
 
-    async fn info(&self, row: &ExperimentRow) -> Result<pb::ExperimentInfo, Status> {
+    /// An experiment's spec, and its recorded trials and successes per (arm, round).
+    async fn spec_and_progress(
+        &self,
+        row: &ExperimentRow,
+    ) -> Result<(Spec, Vec<(u32, u32, u64, u64)>), Status> {
         let spec: Spec = serde_json::from_str(&row.spec_json).map_err(internal)?;
         let progress = self.inner.db.progress(&row.id).await.map_err(internal)?;
-        Ok(pb::ExperimentInfo {
-            experiment_id: row.id.clone(),
-            name: row.name.clone(),
-            state: row.state.clone(),
-            trials_done: progress.iter().map(|p| p.2).sum(),
-            trials_total: u64::from(spec.trials) * spec.arms.len() as u64,
-            created_unix_ms: row.created_unix_ms as u64,
-        })
+        Ok((spec, progress))
     }
 
     async fn status_of(&self, id: &str) -> Result<pb::StatusReply, Status> {
         let row = self.experiment_row(id).await?;
-        let spec: Spec = serde_json::from_str(&row.spec_json).map_err(internal)?;
-        let progress = self.inner.db.progress(&row.id).await.map_err(internal)?;
+        let (spec, progress) = self.spec_and_progress(&row).await?;
         let arms = spec
             .arms
             .iter()
@@ -496,7 +499,7 @@ impl Coordinator {
                 }
             })
             .collect();
-        let info = self.info(&row).await?;
+        let info = info(&row, &spec, &progress);
         let seconds = self.inner.started.elapsed().as_secs_f64().max(1e-3);
         Ok(pb::StatusReply {
             episodes_per_second: info.trials_done as f64 / seconds,
@@ -507,6 +510,10 @@ impl Coordinator {
     }
 
     async fn experiment_row(&self, id: &str) -> Result<ExperimentRow, Status> {
+        // A full id (what status streams poll with) is one indexed lookup.
+        if let Some(row) = self.inner.db.experiment(id).await.map_err(internal)? {
+            return Ok(row);
+        }
         let rows = self.inner.db.experiments().await.map_err(internal)?;
         let matches: Vec<ExperimentRow> =
             rows.into_iter().filter(|r| r.id == id || r.id.starts_with(id) || r.name == id).collect();
@@ -526,6 +533,18 @@ impl Coordinator {
         let arms = self.inner.db.arms(&row.id).await.map_err(internal)?;
         let episodes = self.inner.db.episodes(&row.id).await.map_err(internal)?;
         Ok(results::compute(&row.id, &row.state, &spec, &arms, &episodes))
+    }
+}
+
+/// The listing entry of an experiment.
+fn info(row: &ExperimentRow, spec: &Spec, progress: &[(u32, u32, u64, u64)]) -> pb::ExperimentInfo {
+    pb::ExperimentInfo {
+        experiment_id: row.id.clone(),
+        name: row.name.clone(),
+        state: row.state.clone(),
+        trials_done: progress.iter().map(|p| p.2).sum(),
+        trials_total: u64::from(spec.trials) * spec.arms.len() as u64,
+        created_unix_ms: row.created_unix_ms as u64,
     }
 }
 
@@ -702,16 +721,7 @@ impl pb::worker_server::Worker for Coordinator {
                     wall_ms: req.wall_ms,
                     episode_artifact: (!req.episode_artifact.is_empty()).then_some(req.episode_artifact),
                 };
-                let (tx, rx) = oneshot::channel();
-                let jobs = change.iter().map(|c| job_update(c, None)).collect();
-                self.inner
-                    .writer
-                    .send(Write { episode: Some(row), jobs, done: Some(tx) })
-                    .await
-                    .map_err(|_| Status::unavailable("the coordinator is shutting down"))?;
-                rx.await
-                    .map_err(|_| Status::unavailable("the coordinator is shutting down"))?
-                    .map_err(internal)?;
+                self.commit(Some(row), change.iter().map(|c| job_update(c, None)).collect()).await?;
                 self.inner.progress.send_modify(|p| *p += 1);
                 if job_done {
                     self.finish_experiments().await;
@@ -745,15 +755,7 @@ impl pb::worker_server::Worker for Coordinator {
             (Recorded::New { .. }, Some(change)) => {
                 let mut update = job_update(&change, None);
                 update.output = Some((req.output_artifact, req.report_json));
-                let (tx, rx) = oneshot::channel();
-                self.inner
-                    .writer
-                    .send(Write { episode: None, jobs: vec![update], done: Some(tx) })
-                    .await
-                    .map_err(|_| Status::unavailable("the coordinator is shutting down"))?;
-                rx.await
-                    .map_err(|_| Status::unavailable("the coordinator is shutting down"))?
-                    .map_err(internal)?;
+                self.commit(None, vec![update]).await?;
                 self.inner.finetunes.lock().expect("finetunes lock").remove(&req.job_id);
                 self.finish_experiments().await;
                 Ok(Response::new(pb::ReportReply { recorded: true }))
@@ -878,7 +880,8 @@ impl pb::control_server::Control for Coordinator {
         self.authorize(&request, Role::Worker)?;
         let mut experiments = Vec::new();
         for row in self.inner.db.experiments().await.map_err(internal)? {
-            experiments.push(self.info(&row).await?);
+            let (spec, progress) = self.spec_and_progress(&row).await?;
+            experiments.push(info(&row, &spec, &progress));
         }
         Ok(Response::new(pb::ListReply { experiments }))
     }
@@ -944,10 +947,7 @@ impl pb::control_server::Control for Coordinator {
             return Ok(Response::new(pb::CancelReply { cancelled: false }));
         }
         let changes = self.inner.scheduler.lock().expect("scheduler lock").cancel(&row.id);
-        self.write(changes.iter().map(|c| job_update(c, None)).collect()).await;
-        let (tx, rx) = oneshot::channel();
-        let _ = self.inner.writer.send(Write { episode: None, jobs: vec![], done: Some(tx) }).await;
-        let _ = rx.await;
+        let _ = self.commit(None, changes.iter().map(|c| job_update(c, None)).collect()).await;
         self.inner.db.set_experiment_state(&row.id, "cancelled").await.map_err(internal)?;
         self.inner.experiments.lock().expect("experiments lock").remove(&row.id);
         self.inner.progress.send_modify(|p| *p += 1);
