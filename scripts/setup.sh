@@ -21,6 +21,17 @@ die() {
     exit 1
 }
 
+# The PNG figures (flywheel-report) draw their text with DejaVu Sans; FLYWHEEL_FONT
+# names another font instead. Not fatal: only the PNGs need it.
+font=/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf
+if [ ! -f "$font" ] && [ -z "${FLYWHEEL_FONT:-}" ] && command -v apt-get >/dev/null; then
+    say "installing fonts-dejavu-core for the figures' text"
+    apt=(env DEBIAN_FRONTEND=noninteractive apt-get -qq -y)
+    [ "$(id -u)" -eq 0 ] || apt=(sudo "${apt[@]}")
+    { "${apt[@]}" install fonts-dejavu-core || { "${apt[@]}" update && "${apt[@]}" install fonts-dejavu-core; }; } >/dev/null ||
+        say "warning: could not install fonts-dejavu-core: PNG figures will fail until it is installed or FLYWHEEL_FONT names a .ttf file"
+fi
+
 want_stamp="$(sha256sum "$requirements" | cut -d' ' -f1)"
 links_ok() {
     [ -e "$deps/mujoco/libmujoco.so" ] && [ -e "$deps/libtorch/lib/libtorch_cpu.so" ] &&

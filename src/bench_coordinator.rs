@@ -215,9 +215,12 @@ async fn phase(args: &Args, dir: &std::path::Path, period: Option<Duration>) -> 
         max_steps: None,
         keep: Keep::None,
         policies: [("p".to_owned(), PolicyRef::Artifact(policy))].into(),
+        demos: None,
+        train: Default::default(),
+        rounds: None,
         execution: ExecutionSpec::default(),
         idle: None,
-        arms: vec![Arm { name: "base".into(), policy: "p".into(), strategy: Strategy::Base }],
+        arms: vec![Arm { name: "base".into(), policy: "p".into(), strategy: Strategy::Base, improve: None }],
     };
     let (id, _) = coordinator.submit_spec(spec).await.map_err(|s| anyhow::anyhow!("{}", s.message()))?;
     let (listener, addr) = bind("127.0.0.1:0").await?;
@@ -266,7 +269,8 @@ async fn insert_baseline_experiment(db: &Db) -> anyhow::Result<()> {
         spec_json: "{}".into(),
         state: "running".into(),
         created_unix_ms: 0,
+        finished_unix_ms: None,
     };
-    db.insert_experiment(&row, &[], &[]).await?;
+    db.insert_experiment(&row, &[]).await?;
     Ok(())
 }

@@ -32,6 +32,21 @@ pub struct Remote {
     tls_ca: Option<PathBuf>,
 }
 
+/// A coordinator to read from: a remote one, or (without --coordinator) the data
+/// directory's database through an embedded one, as `flywheel run` leaves it.
+#[derive(Debug, clap::Args)]
+pub struct Source {
+    /// Coordinator URL; default: the data directory's database, read locally.
+    #[arg(long, env = "FLYWHEEL_COORDINATOR")]
+    coordinator: Option<String>,
+    /// Bearer token for --coordinator.
+    #[arg(long, env = "FLYWHEEL_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+    /// CA certificate (PEM) that signed an https:// coordinator's certificate.
+    #[arg(long, env = "FLYWHEEL_TLS_CA")]
+    tls_ca: Option<PathBuf>,
+}
+
 #[derive(Debug, clap::Args)]
 pub struct CoordinatorArgs {
     #[arg(long, default_value = "127.0.0.1:50051")]
@@ -88,7 +103,7 @@ pub struct SubmitArgs {
 #[derive(Debug, clap::Args)]
 pub struct StatusArgs {
     #[command(flatten)]
-    remote: Remote,
+    source: Source,
     /// Experiment id (or a prefix, or its name); default: list all.
     experiment: Option<String>,
     /// Follow progress until the experiment ends.
@@ -99,10 +114,25 @@ pub struct StatusArgs {
 #[derive(Debug, clap::Args)]
 pub struct ResultsArgs {
     #[command(flatten)]
-    remote: Remote,
+    source: Source,
+    /// Experiment id (or a prefix, or its name).
     experiment: String,
     #[arg(long, default_value = "table", value_parser = ["table", "csv", "json"])]
     format: String,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ReportArgs {
+    #[command(flatten)]
+    source: Source,
+    /// Experiment id (or a prefix, or its name).
+    experiment: String,
+    /// Directory for the figures (SVG and PNG) and the Markdown summary.
+    #[arg(long)]
+    out: PathBuf,
+    /// Joint-motion figures (paper Fig. 2) to draw per arm of round 0.
+    #[arg(long, default_value_t = 2)]
+    episodes_per_arm: usize,
 }
 
 #[derive(Debug, clap::Args)]
@@ -114,9 +144,13 @@ pub struct RunArgs {
     slots: Option<usize>,
     #[arg(long, default_value = "table", value_parser = ["table", "csv", "json"])]
     format: String,
+    /// Also write the report (figures and summary) to this directory.
+    #[arg(long)]
+    report: Option<PathBuf>,
 }
 
-type Control = ControlClient<InterceptedService<Channel, Auth>>;
+pub(crate) type Control = ControlClient<InterceptedService<Channel, Auth>>;
+pub(crate) type Client = worker::remote::Client;
 
 async fn control(remote: &Remote) -> anyhow::Result<(Control, worker::remote::Client)> {
     let channel =
@@ -129,7 +163,67 @@ async fn control(remote: &Remote) -> anyhow::Result<(Control, worker::remote::Cl
     Ok((control, workers))
 }
 
-fn status_err(what: &str) -> impl FnOnce(tonic::Status) -> anyhow::Error + '_ {
+/// A coordinator served in this process on loopback, with a fresh admin token.
+struct Embedded {
+    coordinator: Coordinator,
+    remote: Remote,
+    stop: tokio::sync::oneshot::Sender<()>,
+    server: tokio::task::JoinHandle<Result<(), coordinator::server::ServeError>>,
+}
+
+impl Embedded {
+    /// Opens DATA_DIR's database and serves it on `127.0.0.1:0`.
+    async fn start(data_dir: &Path) -> anyhow::Result<Embedded> {
+        let token = random_hex(16);
+        let db = data_dir.join(coordinator::DB_FILE_NAME);
+        let config = Config::new(&db, Tokens { worker: vec![], admin: vec![token.clone()] });
+        let coordinator = Coordinator::open(config).await?;
+        let (listener, addr) = bind("127.0.0.1:0").await?;
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let server = tokio::spawn(coordinator.clone().serve(listener, async {
+            let _ = stopped.await;
+        }));
+        let remote = Remote { coordinator: format!("http://{addr}"), token, tls_ca: None };
+        Ok(Embedded { coordinator, remote, stop, server })
+    }
+
+    async fn close(self) -> anyhow::Result<()> {
+        let _ = self.stop.send(());
+        self.server.await??;
+        Ok(())
+    }
+}
+
+/// Connects to the source's coordinator, starting the embedded one when none is named.
+async fn open_source(
+    source: &Source,
+    data_dir: &Path,
+) -> anyhow::Result<(Control, Client, Option<Embedded>)> {
+    match &source.coordinator {
+        Some(url) => {
+            let Some(token) = source.token.clone() else {
+                bail!("--coordinator {url} needs --token (or FLYWHEEL_TOKEN)");
+            };
+            let remote = Remote { coordinator: url.clone(), token, tls_ca: source.tls_ca.clone() };
+            let (control, workers) = control(&remote).await?;
+            Ok((control, workers, None))
+        }
+        None => {
+            let db = data_dir.join(coordinator::DB_FILE_NAME);
+            if !db.is_file() {
+                bail!(
+                    "{}: no database here: give --coordinator URL, or the --data-dir `flywheel run` used",
+                    db.display()
+                );
+            }
+            let embedded = Embedded::start(data_dir).await?;
+            let (control, workers) = control(&embedded.remote).await?;
+            Ok((control, workers, Some(embedded)))
+        }
+    }
+}
+
+pub(crate) fn status_err(what: &str) -> impl FnOnce(tonic::Status) -> anyhow::Error + '_ {
     move |s| anyhow::anyhow!("{what}: {} ({:?})", s.message(), s.code())
 }
 
@@ -179,7 +273,7 @@ async fn submit(control: &mut Control, spec: &Spec, origin: &Path) -> anyhow::Re
     Ok((reply.experiment_id, reply.created))
 }
 
-async fn results(control: &mut Control, id: &str) -> anyhow::Result<Results> {
+pub(crate) async fn results(control: &mut Control, id: &str) -> anyhow::Result<Results> {
     let reply = control
         .results(pb::ResultsRequest { experiment_id: id.to_owned() })
         .await
@@ -187,44 +281,23 @@ async fn results(control: &mut Control, id: &str) -> anyhow::Result<Results> {
     Ok(serde_json::from_str(&reply.into_inner().results_json)?)
 }
 
-fn progress_line(s: &pb::StatusReply, started: Instant) -> String {
-    let e = s.experiment.clone().unwrap_or_default();
-    let arms: Vec<String> = s.arms.iter().map(|a| format!("{} {}/{}", a.name, a.done, a.total)).collect();
-    let elapsed = started.elapsed().as_secs_f64().max(1e-3);
-    let rate = e.trials_done as f64 / elapsed;
-    let eta = if rate > 0.0 { (e.trials_total - e.trials_done) as f64 / rate } else { f64::NAN };
-    format!(
-        "{} {}: {}/{} trials ({}), {rate:.1} episodes/s, ETA {eta:.0} s",
-        e.name,
-        e.state,
-        e.trials_done,
-        e.trials_total,
-        arms.join(", ")
-    )
-}
-
-/// Follows an experiment's status stream, printing progress, until it ends.
+/// Follows an experiment's status stream, drawing progress, until it ends.
 async fn watch(control: &mut Control, id: &str, quiet: bool) -> anyhow::Result<String> {
     let mut stream = control
         .status(pb::StatusRequest { experiment_id: id.to_owned(), follow: true })
         .await
         .map_err(status_err("status"))?
         .into_inner();
-    let tty = std::io::stderr().is_terminal();
-    let started = Instant::now();
+    let mut bars = (!quiet).then(|| crate::progress::Bars::new(std::io::stderr().is_terminal()));
     let mut state = String::new();
     while let Some(s) = stream.message().await.map_err(status_err("status"))? {
         state = s.experiment.as_ref().map(|e| e.state.clone()).unwrap_or_default();
-        if !quiet {
-            if tty {
-                eprint!("\r{}   ", progress_line(&s, started));
-            } else if state != "running" {
-                eprintln!("{}", progress_line(&s, started));
-            }
+        if let Some(bars) = bars.as_mut() {
+            bars.update(&s);
         }
     }
-    if tty && !quiet {
-        eprintln!();
+    if let Some(bars) = bars {
+        bars.finish();
     }
     Ok(state)
 }
@@ -308,9 +381,9 @@ pub fn submit_cmd(args: &SubmitArgs) -> anyhow::Result<()> {
     })
 }
 
-pub fn status(args: &StatusArgs) -> anyhow::Result<()> {
+pub fn status(args: &StatusArgs, data_dir: &Path) -> anyhow::Result<()> {
     runtime()?.block_on(async {
-        let (mut control, _) = control(&args.remote).await?;
+        let (mut control, _, embedded) = open_source(&args.source, data_dir).await?;
         match &args.experiment {
             None => {
                 let list = control
@@ -320,7 +393,7 @@ pub fn status(args: &StatusArgs) -> anyhow::Result<()> {
                     .into_inner();
                 for e in list.experiments {
                     println!(
-                        "{}  {:<9}  {}/{} trials  {}",
+                        "{}  {:<9}  {}/{} episodes  {}",
                         &e.experiment_id[..12],
                         e.state,
                         e.trials_done,
@@ -339,57 +412,82 @@ pub fn status(args: &StatusArgs) -> anyhow::Result<()> {
                     .map_err(status_err("status"))?
                     .into_inner();
                 if let Some(s) = stream.message().await.map_err(status_err("status"))? {
-                    println!("{}", progress_line(&s, Instant::now()));
+                    println!("{}", crate::progress::summary(&s));
                 }
             }
+        }
+        if let Some(e) = embedded {
+            e.close().await?;
         }
         anyhow::Ok(())
     })
 }
 
-pub fn results_cmd(args: &ResultsArgs) -> anyhow::Result<()> {
+pub fn results_cmd(args: &ResultsArgs, data_dir: &Path) -> anyhow::Result<()> {
     runtime()?.block_on(async {
-        let (mut control, _) = control(&args.remote).await?;
+        let (mut control, _, embedded) = open_source(&args.source, data_dir).await?;
         let r = results(&mut control, &args.experiment).await?;
         print!("{}", render(&r, &args.format).map_err(anyhow::Error::msg)?);
+        if let Some(e) = embedded {
+            e.close().await?;
+        }
+        anyhow::Ok(())
+    })
+}
+
+pub fn report_cmd(args: &ReportArgs, data_dir: &Path) -> anyhow::Result<()> {
+    runtime()?.block_on(async {
+        let (mut control, mut workers, embedded) = open_source(&args.source, data_dir).await?;
+        let files = crate::report::write(
+            &mut control,
+            &mut workers,
+            &args.experiment,
+            &args.out,
+            args.episodes_per_arm,
+        )
+        .await?;
+        for f in files {
+            println!("{}", f.display());
+        }
+        if let Some(e) = embedded {
+            e.close().await?;
+        }
         anyhow::Ok(())
     })
 }
 
 /// `flywheel run`: the embedded coordinator on DATA_DIR/flywheel.db, listening on
-/// loopback with fresh tokens, and a local worker with `--slots` slots. Re-running
-/// the same spec resumes it: finished trials are kept, the rest run.
+/// loopback with a fresh token, and a local worker with `--slots` slots, through the
+/// same gRPC paths as a cluster. Every stage of the spec's pipeline runs here.
+/// Re-running the same spec resumes it: finished stages and trials are kept, the rest
+/// run.
 pub fn run(args: &RunArgs, data_dir: &Path, assets: Option<&Path>) -> anyhow::Result<()> {
-    let token = random_hex(16);
-    let db = data_dir.join(coordinator::DB_FILE_NAME);
-    let config = Config::new(&db, Tokens { worker: vec![], admin: vec![token.clone()] });
     let slots = args.slots.unwrap_or_else(crate::default_threads);
     let assets = crate::explicit_assets(assets)?;
     runtime()?.block_on(async {
-        let coordinator = Coordinator::open(config).await?;
-        let (listener, addr) = bind("127.0.0.1:0").await?;
-        let (stop_server, server_stopped) = tokio::sync::oneshot::channel::<()>();
-        let server = tokio::spawn(coordinator.clone().serve(listener, async {
-            let _ = server_stopped.await;
-        }));
-        let url = format!("http://{addr}");
-        let remote = Remote { coordinator: url.clone(), token: token.clone(), tls_ca: None };
-        let (mut control, mut workers) = control(&remote).await?;
+        let embedded = Embedded::start(data_dir).await?;
+        let (mut control, mut workers) = control(&embedded.remote).await?;
         let spec = prepare_spec(&args.spec, &mut workers).await?;
         let started = Instant::now();
         let (id, created) = submit(&mut control, &spec, &args.spec).await?;
+        let stages = spec.stages();
         eprintln!(
-            "run: experiment {} ({}), {} arms x {} trials, {slots} slots, database {}",
+            "run: experiment {} ({}), {} stages: {} arms x {} trials{}, {slots} slots, database {}",
             &id[..12],
             if created { "new" } else { "resumed" },
+            stages.len(),
             spec.arms.len(),
             spec.trials,
-            db.display()
+            match &spec.rounds {
+                Some(r) => format!(", {} rounds of {} rollouts", r.count, r.rollouts),
+                None => String::new(),
+            },
+            embedded.coordinator.db().path().display()
         );
         let stop = Arc::new(AtomicBool::new(false));
         let worker_config = WorkerConfig {
-            url,
-            token,
+            url: embedded.remote.coordinator.clone(),
+            token: embedded.remote.token.clone(),
             name: "local".into(),
             slots,
             cache_dir: data_dir.join("worker-cache"),
@@ -402,18 +500,23 @@ pub fn run(args: &RunArgs, data_dir: &Path, assets: Option<&Path>) -> anyhow::Re
         stop.store(true, Ordering::Relaxed);
         let stats = worker.await?.map_err(anyhow::Error::msg)?;
         let r = results(&mut control, &id).await?;
-        let _ = stop_server.send(());
-        server.await??;
-        let episodes: u64 = r.rows.iter().map(|row| row.summary.episodes).sum();
         print!("{}", render(&r, &args.format).map_err(anyhow::Error::msg)?);
+        if let Some(dir) = &args.report {
+            let files = crate::report::write(&mut control, &mut workers, &id, dir, 2).await?;
+            eprintln!("run: report in {} ({} files)", dir.display(), files.len());
+        }
+        embedded.close().await?;
+        let episodes: u64 = r.rows.iter().map(|row| row.summary.episodes).sum();
         let seconds = started.elapsed().as_secs_f64();
         eprintln!(
-            "run: {state}: {} episodes this run in {seconds:.1} s ({:.1} episodes/s); {episodes} recorded in all",
+            "run: {state}: {} episodes and {} training jobs this run in {seconds:.1} s ({:.2} episodes/s); \
+             {episodes} evaluation episodes recorded in all",
             stats.episodes,
+            stats.outputs,
             stats.episodes as f64 / seconds
         );
         if state != "done" {
-            bail!("experiment {id} ended {state}");
+            bail!("experiment {id} ended {state}: `flywheel status {}` shows which stage failed", &id[..12]);
         }
         anyhow::Ok(())
     })

@@ -2,7 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
-use worker::policy::finetune::{FineTuneConfig, Recipe, fine_tune};
+use worker::policy::finetune::{FineTuneConfig, Recipe, Redetect, fine_tune};
 
 use crate::train::load_episodes;
 
@@ -35,12 +35,14 @@ pub struct Args {
     /// Steps before each idle onset that count as rejected.
     #[arg(long, default_value_t = 20)]
     window: u32,
-    /// Idle detector on failed episodes: joint motion per step under EPSILON ...
-    #[arg(long, default_value_t = 5e-4)]
-    idle_epsilon: f64,
+    /// Find the failed episodes' idle segments again with a per-step detector: joint
+    /// motion per step under EPSILON ... (default: the segments recorded in each
+    /// episode by the rollout's own detector).
+    #[arg(long, requires = "idle_t")]
+    idle_epsilon: Option<f64>,
     /// ... for more than T steps.
-    #[arg(long, default_value_t = 25)]
-    idle_t: u32,
+    #[arg(long, requires = "idle_epsilon")]
+    idle_t: Option<u32>,
     /// Rejected-sample NLL per action dimension above which PMPO stops pushing it down.
     #[arg(long, default_value_t = 5.0)]
     reject_cap: f64,
@@ -59,20 +61,15 @@ pub fn run(args: &Args, _assets: Option<&Path>) -> anyhow::Result<()> {
     let recipe = match args.recipe {
         RecipeName::Bc => Recipe::Bc,
         RecipeName::Pmpo => {
-            anyhow::ensure!(
-                (0.0..=1.0).contains(&args.alpha),
-                "--alpha {}: expected a weight in [0, 1]",
-                args.alpha
-            );
-            anyhow::ensure!(args.beta >= 0.0, "--beta {}: expected a non-negative weight", args.beta);
-            Recipe::Pmpo {
+            let recipe = Recipe::Pmpo {
                 alpha: args.alpha,
                 beta: args.beta,
                 window: args.window,
-                idle_epsilon: args.idle_epsilon,
-                idle_t: args.idle_t,
                 reject_cap: args.reject_cap,
-            }
+                redetect: args.idle_epsilon.zip(args.idle_t).map(|(epsilon, t)| Redetect { epsilon, t }),
+            };
+            recipe.validate().map_err(anyhow::Error::msg)?;
+            recipe
         }
     };
     let config =

@@ -11,6 +11,8 @@ mod cluster;
 mod demos;
 mod doctor;
 mod finetune;
+mod progress;
+mod report;
 mod rollout;
 mod train;
 
@@ -55,6 +57,8 @@ enum Command {
     Status(cluster::StatusArgs),
     /// Prints an experiment's result table (table, csv or json).
     Results(cluster::ResultsArgs),
+    /// Writes an experiment's figures (SVG and PNG) and a Markdown summary.
+    Report(cluster::ReportArgs),
     /// Runs an experiment spec on this machine: an embedded coordinator on the data
     /// directory's database and a local worker pool, through the same code paths.
     Run(cluster::RunArgs),
@@ -85,8 +89,9 @@ fn main() -> ExitCode {
             cluster::worker(&args, &cli.data_dir, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS)
         }
         Command::Submit(args) => cluster::submit_cmd(&args).map(|()| ExitCode::SUCCESS),
-        Command::Status(args) => cluster::status(&args).map(|()| ExitCode::SUCCESS),
-        Command::Results(args) => cluster::results_cmd(&args).map(|()| ExitCode::SUCCESS),
+        Command::Status(args) => cluster::status(&args, &cli.data_dir).map(|()| ExitCode::SUCCESS),
+        Command::Results(args) => cluster::results_cmd(&args, &cli.data_dir).map(|()| ExitCode::SUCCESS),
+        Command::Report(args) => cluster::report_cmd(&args, &cli.data_dir).map(|()| ExitCode::SUCCESS),
         Command::Run(args) => {
             cluster::run(&args, &cli.data_dir, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS)
         }

@@ -223,6 +223,7 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
         interval: IntervalKind::Wilson,
         trials_per_arm: args.episodes as u32,
         rows: rows(args.confidence, IntervalKind::Wilson, &arms, &episodes),
+        policies: Vec::new(),
     };
     eprintln!(
         "{}: {} episodes per strategy on shared seeds from {}; idle: {:?} measure, epsilon {}, T {}{}",

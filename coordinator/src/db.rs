@@ -97,6 +97,7 @@ pub struct ExperimentRow {
     pub spec_json: String,
     pub state: String,
     pub created_unix_ms: i64,
+    pub finished_unix_ms: Option<i64>,
 }
 
 /// An arm row.
@@ -123,6 +124,19 @@ pub struct JobRow {
     pub last_error: Option<String>,
     pub kind: String,
     pub payload_json: Option<String>,
+    pub output_artifact: Option<String>,
+}
+
+/// A job to insert.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NewJob {
+    pub kind: &'static str,
+    pub arm: u32,
+    pub round: u32,
+    pub trials: std::ops::Range<u32>,
+    pub payload_json: String,
+    /// An output already known (a cached stage): the job is stored done.
+    pub output: Option<(String, String)>,
 }
 
 /// One recorded trial.
@@ -140,6 +154,16 @@ pub struct EpisodeRow {
     pub episode_artifact: Option<String>,
 }
 
+/// Recorded trials of an (arm, round), evaluation or collection.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Progress {
+    pub arm: u32,
+    pub round: u32,
+    pub collect: bool,
+    pub done: u64,
+    pub successes: u64,
+}
+
 /// A job state change to store.
 #[derive(Debug, Clone, PartialEq)]
 pub struct JobUpdate {
@@ -148,7 +172,7 @@ pub struct JobUpdate {
     pub attempt: u32,
     pub worker_id: Option<String>,
     pub last_error: Option<String>,
-    /// A completed fine-tune's new policy artifact and report.
+    /// A completed job's output artifact and report.
     pub output: Option<(String, String)>,
 }
 
@@ -166,7 +190,7 @@ impl Db {
 
     pub async fn experiment(&self, id: &str) -> Result<Option<ExperimentRow>> {
         let row = sqlx::query(
-            "SELECT id, seq, name, spec_json, state, created_unix_ms FROM experiments WHERE id = ?",
+            "SELECT id, seq, name, spec_json, state, created_unix_ms, finished_unix_ms FROM experiments WHERE id = ?",
         )
         .bind(id)
         .fetch_optional(&self.pool)
@@ -176,21 +200,15 @@ impl Db {
 
     pub async fn experiments(&self) -> Result<Vec<ExperimentRow>> {
         let rows = sqlx::query(
-            "SELECT id, seq, name, spec_json, state, created_unix_ms FROM experiments ORDER BY seq",
+            "SELECT id, seq, name, spec_json, state, created_unix_ms, finished_unix_ms FROM experiments ORDER BY seq",
         )
         .fetch_all(&self.pool)
         .await?;
         rows.iter().map(experiment_row).collect()
     }
 
-    /// Inserts an experiment with its arms and jobs in one transaction; returns the
-    /// job ids in the order given.
-    pub async fn insert_experiment(
-        &self,
-        experiment: &ExperimentRow,
-        arms: &[ArmRow],
-        jobs: &[(u32, u32, std::ops::Range<u32>)],
-    ) -> Result<Vec<u64>> {
+    /// Inserts an experiment with its arms in one transaction.
+    pub async fn insert_experiment(&self, experiment: &ExperimentRow, arms: &[ArmRow]) -> Result<()> {
         let mut tx = self.pool.begin().await?;
         sqlx::query(
             "INSERT INTO experiments (id, seq, name, spec_json, state, created_unix_ms) VALUES (?, ?, ?, ?, ?, ?)",
@@ -215,23 +233,84 @@ impl Db {
             .execute(&mut *tx)
             .await?;
         }
+        tx.commit().await?;
+        Ok(())
+    }
+
+    /// Inserts jobs of an experiment in one transaction; returns their ids in order.
+    pub async fn insert_jobs(&self, experiment_id: &str, jobs: &[NewJob]) -> Result<Vec<u64>> {
+        let mut tx = self.pool.begin().await?;
         let mut ids = Vec::with_capacity(jobs.len());
-        for (arm, round, trials) in jobs {
+        for job in jobs {
+            let (output, report) = job.output.clone().unzip();
             let id: i64 = sqlx::query_scalar(
-                "INSERT INTO jobs (experiment_id, arm, round, trial_start, trial_end, state) \
-                 VALUES (?, ?, ?, ?, ?, 'queued') RETURNING id",
+                "INSERT INTO jobs (experiment_id, arm, round, trial_start, trial_end, state, kind, payload_json, \
+                 output_artifact, report_json) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
             )
-            .bind(&experiment.id)
-            .bind(arm)
-            .bind(round)
-            .bind(trials.start)
-            .bind(trials.end)
+            .bind(experiment_id)
+            .bind(job.arm)
+            .bind(job.round)
+            .bind(job.trials.start)
+            .bind(job.trials.end)
+            .bind(if output.is_some() { "done" } else { "queued" })
+            .bind(job.kind)
+            .bind(&job.payload_json)
+            .bind(output)
+            .bind(report)
             .fetch_one(&mut *tx)
             .await?;
             ids.push(id as u64);
         }
         tx.commit().await?;
         Ok(ids)
+    }
+
+    /// A cached stage output (artifact, report) by its input key.
+    pub async fn stage_output(&self, key: &str) -> Result<Option<(String, String)>> {
+        let row =
+            sqlx::query("SELECT output_artifact, COALESCE(report_json, '') FROM stage_outputs WHERE key = ?")
+                .bind(key)
+                .fetch_optional(&self.pool)
+                .await?;
+        row.map(|r| Ok((r.try_get(0)?, r.try_get(1)?))).transpose()
+    }
+
+    /// Remembers a stage's output under its input key (the first one stays).
+    pub async fn put_stage_output(&self, key: &str, kind: &str, artifact: &str, report: &str) -> Result<()> {
+        sqlx::query(
+            "INSERT OR IGNORE INTO stage_outputs (key, kind, output_artifact, report_json, created_unix_ms) \
+             VALUES (?, ?, ?, ?, ?)",
+        )
+        .bind(key)
+        .bind(kind)
+        .bind(artifact)
+        .bind(report)
+        .bind(now_unix_ms())
+        .execute(&self.pool)
+        .await?;
+        Ok(())
+    }
+
+    /// The artifacts of the recorded episodes of (arm, round) in `trials`, by trial.
+    pub async fn episode_artifacts(
+        &self,
+        experiment_id: &str,
+        arm: u32,
+        round: u32,
+        trials: std::ops::Range<u32>,
+    ) -> Result<Vec<Option<String>>> {
+        let rows = sqlx::query(
+            "SELECT episode_artifact FROM episodes WHERE experiment_id = ? AND arm = ? AND round = ? \
+             AND trial >= ? AND trial < ? ORDER BY trial",
+        )
+        .bind(experiment_id)
+        .bind(arm)
+        .bind(round)
+        .bind(trials.start)
+        .bind(trials.end)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter().map(|r| Ok(r.try_get(0)?)).collect()
     }
 
     pub async fn arms(&self, experiment_id: &str) -> Result<Vec<ArmRow>> {
@@ -255,13 +334,31 @@ impl Db {
 
     /// Every job of the running experiments, with their experiment's sequence number.
     pub async fn running_jobs(&self) -> Result<Vec<JobRow>> {
-        let rows = sqlx::query(
-            "SELECT j.id, j.experiment_id, e.seq, j.arm, j.round, j.trial_start, j.trial_end, j.state, j.attempt, \
-             j.last_error, j.kind, j.payload_json \
-             FROM jobs j JOIN experiments e ON e.id = j.experiment_id WHERE e.state = 'running'",
-        )
-        .fetch_all(&self.pool)
-        .await?;
+        self.jobs_of(None).await
+    }
+
+    /// Every job of one experiment.
+    pub async fn jobs(&self, experiment_id: &str) -> Result<Vec<JobRow>> {
+        self.jobs_of(Some(experiment_id)).await
+    }
+
+    /// The jobs of one experiment, or of every running one.
+    async fn jobs_of(&self, experiment_id: Option<&str>) -> Result<Vec<JobRow>> {
+        macro_rules! select {
+            ($condition:literal) => {
+                concat!(
+                    "SELECT j.id, j.experiment_id, e.seq, j.arm, j.round, j.trial_start, j.trial_end, j.state, ",
+                    "j.attempt, j.last_error, j.kind, j.payload_json, j.output_artifact ",
+                    "FROM jobs j JOIN experiments e ON e.id = j.experiment_id WHERE ",
+                    $condition,
+                    " ORDER BY j.id"
+                )
+            };
+        }
+        let rows = match experiment_id {
+            Some(id) => sqlx::query(select!("e.id = ?")).bind(id).fetch_all(&self.pool).await?,
+            None => sqlx::query(select!("e.state = 'running'")).fetch_all(&self.pool).await?,
+        };
         rows.iter()
             .map(|r| {
                 Ok(JobRow {
@@ -277,6 +374,7 @@ impl Db {
                     last_error: r.try_get(9)?,
                     kind: r.try_get(10)?,
                     payload_json: r.try_get(11)?,
+                    output_artifact: r.try_get(12)?,
                 })
             })
             .collect()
@@ -354,25 +452,6 @@ impl Db {
         Ok(())
     }
 
-    /// Adds a fine-tune job to an experiment; returns its id.
-    pub async fn insert_finetune_job(
-        &self,
-        experiment_id: &str,
-        round: u32,
-        payload_json: &str,
-    ) -> Result<u64> {
-        let id: i64 = sqlx::query_scalar(
-            "INSERT INTO jobs (experiment_id, arm, round, trial_start, trial_end, state, kind, payload_json) \
-             VALUES (?, 0, ?, 0, 1, 'queued', 'finetune', ?) RETURNING id",
-        )
-        .bind(experiment_id)
-        .bind(round)
-        .bind(payload_json)
-        .fetch_one(&self.pool)
-        .await?;
-        Ok(id as u64)
-    }
-
     /// A finished job's output artifact and report, if it has one.
     pub async fn job_output(&self, job: u64) -> Result<Option<(String, String)>> {
         let row = sqlx::query(
@@ -428,24 +507,37 @@ impl Db {
             .collect()
     }
 
-    /// Recorded trials and successes per (arm, round).
-    pub async fn progress(&self, experiment_id: &str) -> Result<Vec<(u32, u32, u64, u64)>> {
+    /// Recorded trials and successes per (arm, round, trial >= `split`): evaluation and
+    /// collection counted apart.
+    pub async fn progress(&self, experiment_id: &str, split: u32) -> Result<Vec<Progress>> {
         let rows = sqlx::query(
-            "SELECT arm, round, COUNT(*), SUM(success) FROM episodes WHERE experiment_id = ? GROUP BY arm, round",
+            "SELECT arm, round, trial >= ?, COUNT(*), SUM(success) FROM episodes WHERE experiment_id = ? \
+             GROUP BY arm, round, trial >= ?",
         )
+        .bind(split)
         .bind(experiment_id)
+        .bind(split)
         .fetch_all(&self.pool)
         .await?;
         rows.iter()
             .map(|r| {
-                Ok((
-                    r.try_get(0)?,
-                    r.try_get(1)?,
-                    r.try_get::<i64, _>(2)? as u64,
-                    r.try_get::<i64, _>(3)? as u64,
-                ))
+                Ok(Progress {
+                    arm: r.try_get(0)?,
+                    round: r.try_get(1)?,
+                    collect: r.try_get(2)?,
+                    done: r.try_get::<i64, _>(3)? as u64,
+                    successes: r.try_get::<i64, _>(4)? as u64,
+                })
             })
             .collect()
+    }
+
+    /// When the experiment's first episode was recorded.
+    pub async fn first_episode_unix_ms(&self, experiment_id: &str) -> Result<Option<i64>> {
+        Ok(sqlx::query_scalar("SELECT MIN(recorded_unix_ms) FROM episodes WHERE experiment_id = ?")
+            .bind(experiment_id)
+            .fetch_one(&self.pool)
+            .await?)
     }
 
     pub async fn set_experiment_state(&self, id: &str, state: &str) -> Result<()> {
@@ -514,6 +606,7 @@ fn experiment_row(r: &sqlx::sqlite::SqliteRow) -> Result<ExperimentRow> {
         spec_json: r.try_get(3)?,
         state: r.try_get(4)?,
         created_unix_ms: r.try_get(5)?,
+        finished_unix_ms: r.try_get(6)?,
     })
 }
 

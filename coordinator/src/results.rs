@@ -24,6 +24,13 @@ pub struct Row {
     pub vs_first: Option<Paired>,
     /// Episodes per second of worker time (sum of episode wall times).
     pub episodes_per_worker_second: Option<f64>,
+    /// Evaluation trials the spec plans for this row.
+    #[serde(default)]
+    pub planned: Option<u32>,
+    /// Episodes collected with this row's policy for the next fine-tune, and their
+    /// successes.
+    #[serde(default)]
+    pub collected: Option<(u64, u64)>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -45,10 +52,55 @@ pub struct Results {
     pub interval: IntervalKind,
     pub trials_per_arm: u32,
     pub rows: Vec<Row>,
+    /// The policies the pipeline made: (stage, artifact hash).
+    #[serde(default)]
+    pub policies: Vec<(String, String)>,
 }
 
-/// Builds the table of an experiment from its arms and recorded episodes (any order).
+/// A recorded episode, as listed for reports.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeRef {
+    pub arm: u32,
+    pub round: u32,
+    pub trial: u32,
+    pub success: bool,
+    pub steps: u32,
+    pub idle_segments: u32,
+    pub perturbations: u32,
+    /// The kept MCAP episode, if it was kept.
+    pub artifact: Option<String>,
+}
+
+impl EpisodeRef {
+    pub fn of(row: &EpisodeRow) -> EpisodeRef {
+        EpisodeRef {
+            arm: row.arm,
+            round: row.round,
+            trial: row.trial,
+            success: row.metrics.success,
+            steps: row.metrics.steps,
+            idle_segments: row.metrics.idle_segments,
+            perturbations: row.metrics.perturbations,
+            artifact: row.episode_artifact.clone(),
+        }
+    }
+}
+
+/// Builds the table of an experiment from its arms and recorded episodes (any order):
+/// one row per evaluation stage, on its evaluation trials; collected episodes are
+/// counted beside the row of the policy that collected them.
 pub fn compute(id: &str, state: &str, spec: &Spec, arms: &[ArmRow], episodes: &[EpisodeRow]) -> Results {
+    let (eval, collected): (Vec<EpisodeRow>, Vec<EpisodeRow>) =
+        episodes.iter().cloned().partition(|e| e.trial < spec.trials);
+    let eval: Vec<EpisodeRow> = eval.into_iter().filter(|e| e.trial < spec.eval_trials(e.round)).collect();
+    let mut rows = rows(spec.confidence, spec.interval, arms, &eval);
+    rows.retain(|r| r.round == 0 || spec.arms.get(r.arm as usize).is_some_and(|a| a.improve.is_some()));
+    for row in &mut rows {
+        row.planned = Some(spec.eval_trials(row.round));
+        let mine = collected.iter().filter(|e| e.arm == row.arm && e.round == row.round);
+        let (n, s) = mine.fold((0, 0), |(n, s), e| (n + 1, s + u64::from(e.metrics.success)));
+        row.collected = (n > 0).then_some((n, s));
+    }
     Results {
         experiment_id: id.to_owned(),
         name: spec.name.clone(),
@@ -57,7 +109,8 @@ pub fn compute(id: &str, state: &str, spec: &Spec, arms: &[ArmRow], episodes: &[
         confidence: spec.confidence,
         interval: spec.interval,
         trials_per_arm: spec.trials,
-        rows: rows(spec.confidence, spec.interval, arms, episodes),
+        rows,
+        policies: Vec::new(),
     }
 }
 
@@ -82,9 +135,17 @@ pub fn rows(
     };
     let mut rows = Vec::new();
     for &round in &rounds {
-        let first = arms.first().map(|a| of(a.arm, round)).unwrap_or_default();
+        // The first arm in the same round, else in its latest round before (a base arm
+        // that does not improve is compared on the same trials).
+        let first = arms
+            .first()
+            .and_then(|a| (0..=round).rev().map(|r| of(a.arm, r)).find(|rows| !rows.is_empty()))
+            .unwrap_or_default();
         for arm in arms {
             let mine = of(arm.arm, round);
+            if mine.is_empty() && round > 0 {
+                continue;
+            }
             let metrics: Vec<EpisodeMetrics> = mine.iter().map(|e| e.metrics.clone()).collect();
             let summary = Summary::of(&metrics, confidence);
             let interval = match interval_kind {
@@ -121,6 +182,8 @@ pub fn rows(
                 interval,
                 vs_first: vs_first.flatten(),
                 episodes_per_worker_second: (wall > 0).then(|| mine.len() as f64 / (wall as f64 / 1000.0)),
+                planned: None,
+                collected: None,
             });
         }
     }
@@ -147,7 +210,8 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
         "csv" => {
             let mut out = String::from(
                 "task,arm,round,trials,successes,success_rate,ci_lo,ci_hi,diff_vs_first,diff_lo,diff_hi,p_value,\
-                 failures_idle_share,variance_idle,variance_active,mean_steps,mean_perturbations,unstable\n",
+                 failures_idle_share,variance_idle,variance_active,mean_steps,mean_perturbations,unstable,\
+                 collected,collected_successes\n",
             );
             for r in &results.rows {
                 let s = &r.summary;
@@ -162,7 +226,7 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
                     None => Default::default(),
                 };
                 out += &format!(
-                    "{},{},{},{},{},{},{},{},{d},{lo},{hi},{p},{},{},{},{},{},{}\n",
+                    "{},{},{},{},{},{},{},{},{d},{lo},{hi},{p},{},{},{},{},{},{},{},{}\n",
                     csv_field(&results.task),
                     csv_field(&r.name),
                     r.round,
@@ -176,7 +240,9 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
                     opt(s.variance_active),
                     s.mean_steps,
                     s.mean_perturbations,
-                    s.unstable + s.bad_action
+                    s.unstable + s.bad_action,
+                    r.collected.map_or(String::new(), |c| c.0.to_string()),
+                    r.collected.map_or(String::new(), |c| c.1.to_string())
                 );
             }
             Ok(out)
@@ -197,6 +263,7 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
                 "steps",
                 "perturb",
                 "unstable",
+                "collected",
             ];
             let mut rows: Vec<Vec<String>> = vec![header.iter().map(|h| h.to_string()).collect()];
             for r in &results.rows {
@@ -216,7 +283,7 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
                 rows.push(vec![
                     r.name.clone(),
                     r.round.to_string(),
-                    format!("{}/{}", s.episodes, results.trials_per_arm),
+                    format!("{}/{}", s.episodes, r.planned.unwrap_or(results.trials_per_arm)),
                     format!("{}% ({})", pct(s.success_rate), s.successes),
                     format!("[{}, {}]", pct(r.interval.lo), pct(r.interval.hi)),
                     d,
@@ -228,6 +295,7 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
                     format!("{:.1}", s.mean_steps),
                     format!("{:.2}", s.mean_perturbations),
                     (s.unstable + s.bad_action).to_string(),
+                    r.collected.map_or("-".into(), |(n, k)| format!("{k}/{n} ok")),
                 ]);
             }
             let widths: Vec<usize> =
@@ -247,6 +315,9 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
                 let cells: Vec<String> = row.iter().zip(&widths).map(|(c, w)| format!("{c:<w$}")).collect();
                 out += cells.join("  ").trim_end();
                 out.push('\n');
+            }
+            for (stage, hash) in &results.policies {
+                out += &format!("policy {stage}: sha256:{}\n", &hash[..16.min(hash.len())]);
             }
             Ok(out)
         }

@@ -8,7 +8,7 @@
 //! committed. A coordinator restarted on the same database rebuilds the scheduler from
 //! the jobs and recorded trials of every running experiment.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::pin::Pin;
@@ -16,10 +16,11 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use flywheel_core::bundle::{is_hash, sha256_hex};
-use flywheel_core::job::{FineTuneJob, RolloutJob};
+use flywheel_core::job::FineTuneJob;
 use flywheel_core::metrics::EpisodeMetrics;
+use flywheel_core::pipeline::{self, Facts, JobKind, Stage, Work};
 use flywheel_core::schedule::{
-    Change, Job, JobState, Order, Policy, Progress, Recorded, Scheduler, plan_jobs,
+    Change, Job, JobState, Order, Policy, Progress, Recorded, Scheduler, plan_batches,
 };
 use flywheel_core::spec::{PolicyRef, Spec};
 use proto::v1 as pb;
@@ -27,7 +28,9 @@ use tokio::sync::{mpsc, oneshot, watch};
 use tokio_stream::Stream;
 use tonic::{Request, Response, Status};
 
-use crate::db::{ArmRow, Db, EpisodeRow, ExperimentRow, JobUpdate, now_unix_ms};
+use crate::db::{
+    ArmRow, Db, EpisodeRow, ExperimentRow, JobUpdate, NewJob, Progress as DbProgress, now_unix_ms,
+};
 use crate::results;
 
 /// Largest message either side accepts (artifacts travel in chunks below this).
@@ -90,8 +93,28 @@ struct Write {
 /// What the coordinator keeps about a running experiment.
 #[derive(Debug, Clone)]
 struct Running {
-    /// Rollout JSON per arm.
-    rollouts: Vec<String>,
+    spec: Spec,
+    seq: u64,
+    /// The stage of each of its jobs.
+    stages: HashMap<u64, Stage>,
+    /// The output of each done demos, train and fine-tune stage.
+    outputs: BTreeMap<Stage, String>,
+}
+
+impl Running {
+    /// What the pipeline planner needs: stages created, done, and their outputs.
+    fn facts(&self, scheduler: &Scheduler) -> Facts {
+        let mut facts = Facts { outputs: self.outputs.clone(), ..Facts::default() };
+        let mut open = BTreeSet::new();
+        for (id, stage) in &self.stages {
+            facts.created.insert(stage.clone());
+            if scheduler.job(*id).is_none_or(|j| j.state != JobState::Done) {
+                open.insert(stage.clone());
+            }
+        }
+        facts.done = facts.created.difference(&open).cloned().collect();
+        facts
+    }
 }
 
 struct Inner {
@@ -99,8 +122,11 @@ struct Inner {
     config: Config,
     scheduler: Mutex<Scheduler>,
     experiments: Mutex<HashMap<String, Running>>,
-    /// The payload of every unfinished fine-tune job.
-    finetunes: Mutex<HashMap<u64, String>>,
+    /// What each unfinished job runs, as handed to workers.
+    payloads: Mutex<HashMap<u64, pb::job::Work>>,
+    /// Held while planning new stages, so that two finishing jobs do not both create
+    /// the stage they unlock.
+    advancing: tokio::sync::Mutex<()>,
     writer: mpsc::Sender<Write>,
     /// Bumped on every recorded trial or state change; status streams watch it.
     progress: watch::Sender<u64>,
@@ -123,9 +149,6 @@ fn internal(e: impl std::fmt::Display) -> Status {
     Status::internal(e.to_string())
 }
 
-/// The scheduler's arm number for fine-tune jobs: after every rollout of its round.
-const FINETUNE_ARM: u32 = u32::MAX;
-
 fn job_update(change: &Change, error: Option<String>) -> JobUpdate {
     let worker_id = match &change.state {
         JobState::Leased { worker, .. } => Some(worker.clone()),
@@ -145,6 +168,37 @@ fn job_update(change: &Change, error: Option<String>) -> JobUpdate {
     }
 }
 
+/// The work a job carries, from its kind and payload.
+fn work_of(kind: JobKind, payload: String) -> pb::job::Work {
+    match kind {
+        JobKind::Rollout => pb::job::Work::RolloutJson(payload),
+        JobKind::Demos => pb::job::Work::DemosJson(payload),
+        JobKind::Train => pb::job::Work::TrainJson(payload),
+        JobKind::FineTune => pb::job::Work::FinetuneJson(payload),
+    }
+}
+
+/// The payload of a job's work.
+fn payload_of(work: &pb::job::Work) -> &str {
+    match work {
+        pb::job::Work::RolloutJson(p)
+        | pb::job::Work::DemosJson(p)
+        | pb::job::Work::TrainJson(p)
+        | pb::job::Work::FinetuneJson(p) => p,
+    }
+}
+
+/// The key a stage's output is cached under: its kind and whole input.
+fn stage_key(kind: JobKind, payload: &str) -> String {
+    sha256_hex(format!("{}\n{payload}", kind.name()).as_bytes())
+}
+
+/// The scheduler's hand-out order of a job of `stage`.
+fn order(seq: u64, stage: &Stage, spec: &Spec, trial_start: u32) -> Order {
+    let (round, phase) = stage.priority();
+    Order { experiment: seq, round, phase, trial_start, arm: stage.columns(spec).0 }
+}
+
 impl Coordinator {
     /// Opens the database, rebuilds the scheduler from it and starts the writer and
     /// the lease-expiry tasks (on the current tokio runtime).
@@ -158,32 +212,29 @@ impl Coordinator {
             Policy { lease_ttl_ms: config.lease_ttl.as_millis() as u64, max_attempts: config.max_attempts };
         let mut scheduler = Scheduler::new(policy);
         let mut experiments = HashMap::new();
-        let mut finetunes = HashMap::new();
+        let mut payloads = HashMap::new();
         let jobs = db.running_jobs().await?;
-        let mut by_experiment: HashMap<String, Vec<crate::db::JobRow>> = HashMap::new();
+        let mut by_experiment: BTreeMap<String, Vec<crate::db::JobRow>> = BTreeMap::new();
         for job in jobs {
             by_experiment.entry(job.experiment_id.clone()).or_default().push(job);
         }
-        for (id, jobs) in by_experiment {
-            let Some(row) = db.experiment(&id).await? else { continue };
+        for row in db.experiments().await?.into_iter().filter(|r| r.state == "running") {
+            let jobs = by_experiment.remove(&row.id).unwrap_or_default();
             let spec: Spec =
                 serde_json::from_str(&row.spec_json).map_err(|e| crate::Error::Corrupt(e.to_string()))?;
-            let arms = db.arms(&id).await?;
-            let recorded = db.recorded_trials(&id).await?;
+            let recorded = db.recorded_trials(&row.id).await?;
+            let mut running =
+                Running { spec, seq: row.seq as u64, stages: HashMap::new(), outputs: BTreeMap::new() };
             for j in jobs {
-                let finetune = j.kind == "finetune";
-                if let (true, Some(payload)) = (finetune, &j.payload_json) {
-                    finetunes.insert(j.id, payload.clone());
-                }
+                let corrupt =
+                    || crate::Error::Corrupt(format!("job {}: kind {:?} fits no stage", j.id, j.kind));
+                let kind = JobKind::parse(&j.kind).ok_or_else(corrupt)?;
+                let stage =
+                    Stage::of_job(&running.spec, kind, j.arm, j.round, j.trial_start).ok_or_else(corrupt)?;
                 let mut job = Job {
                     id: j.id,
-                    experiment: id.clone(),
-                    order: Order {
-                        experiment: j.seq as u64,
-                        round: j.round,
-                        trial_start: j.trial_start,
-                        arm: if finetune { FINETUNE_ARM } else { j.arm },
-                    },
+                    experiment: row.id.clone(),
+                    order: order(running.seq, &stage, &running.spec, j.trial_start),
                     trial_end: j.trial_end,
                     attempt: j.attempt,
                     state: match j.state.as_str() {
@@ -194,16 +245,36 @@ impl Coordinator {
                     },
                     recorded: Default::default(),
                 };
-                if !finetune {
+                if kind == JobKind::Rollout {
                     job.recorded = recorded
                         .iter()
                         .filter(|(a, r, t)| *a == j.arm && *r == j.round && job.trials().contains(t))
                         .map(|(_, _, t)| *t)
                         .collect();
                 }
+                match (&j.output_artifact, &job.state) {
+                    (Some(output), JobState::Done) => {
+                        running.outputs.insert(stage.clone(), output.clone());
+                    }
+                    _ if job.state == JobState::Queued => {
+                        let payload = match &j.payload_json {
+                            Some(p) => p.clone(),
+                            // A rollout stored before jobs carried payloads.
+                            None => match pipeline::work(&running.spec, &running.facts(&scheduler), &stage) {
+                                Some(Work::Rollouts { job, .. }) => {
+                                    serde_json::to_string(&job).expect("jobs serialise")
+                                }
+                                _ => return Err(corrupt()),
+                            },
+                        };
+                        payloads.insert(j.id, work_of(kind, payload));
+                    }
+                    _ => {}
+                }
+                running.stages.insert(j.id, stage);
                 scheduler.insert(job);
             }
-            experiments.insert(id, Running { rollouts: rollouts(&spec, &arms) });
+            experiments.insert(row.id.clone(), running);
         }
         let (writer, rx) = mpsc::channel(8192);
         let (progress, _) = watch::channel(0);
@@ -212,7 +283,8 @@ impl Coordinator {
             config,
             scheduler: Mutex::new(scheduler),
             experiments: Mutex::new(experiments),
-            finetunes: Mutex::new(finetunes),
+            payloads: Mutex::new(payloads),
+            advancing: tokio::sync::Mutex::new(()),
             writer,
             progress,
             started: Instant::now(),
@@ -229,7 +301,11 @@ impl Coordinator {
             }
         });
         let coordinator = Coordinator { inner };
-        coordinator.finish_experiments().await;
+        let ids: Vec<String> =
+            coordinator.inner.experiments.lock().expect("experiments lock").keys().cloned().collect();
+        for id in ids {
+            coordinator.advance(&id).await.map_err(|s| crate::Error::Corrupt(s.message().to_owned()))?;
+        }
         Ok(coordinator)
     }
 
@@ -308,20 +384,126 @@ impl Coordinator {
         }
     }
 
-    /// Marks experiments whose jobs have all ended as done (or failed).
+    /// Creates the jobs of every stage of `experiment_id` whose inputs are now done
+    /// (outputs already cached from identical work are reused at once), until nothing
+    /// more can start.
+    async fn advance(&self, experiment_id: &str) -> Result<(), Status> {
+        let _guard = self.inner.advancing.lock().await;
+        loop {
+            let (spec, planned) = {
+                let scheduler = self.inner.scheduler.lock().expect("scheduler lock");
+                let experiments = self.inner.experiments.lock().expect("experiments lock");
+                let Some(running) = experiments.get(experiment_id) else { return Ok(()) };
+                (running.spec.clone(), pipeline::next(&running.spec, &running.facts(&scheduler)))
+            };
+            if planned.is_empty() {
+                return Ok(());
+            }
+            let mut jobs: Vec<(Stage, NewJob)> = Vec::new();
+            for p in planned {
+                let (arm, round) = p.stage.columns(&spec);
+                let kind = p.stage.kind();
+                let single = |payload: String| NewJob {
+                    kind: kind.name(),
+                    arm,
+                    round,
+                    trials: 0..1,
+                    payload_json: payload,
+                    output: None,
+                };
+                match p.work {
+                    Work::Rollouts { job, trials } => {
+                        let payload = serde_json::to_string(&job).expect("jobs serialise");
+                        for batch in plan_batches(trials, spec.batch) {
+                            jobs.push((p.stage.clone(), NewJob { trials: batch, ..single(payload.clone()) }));
+                        }
+                    }
+                    Work::Demos(d) => {
+                        jobs.push((p.stage, single(serde_json::to_string(&d).expect("jobs serialise"))))
+                    }
+                    Work::Train(t) => {
+                        jobs.push((p.stage, single(serde_json::to_string(&t).expect("jobs serialise"))))
+                    }
+                    Work::FineTune { parent, config, episodes_of: (arm, round, trials) } => {
+                        let artifacts = self
+                            .inner
+                            .db
+                            .episode_artifacts(experiment_id, arm, round, trials)
+                            .await
+                            .map_err(internal)?;
+                        let episodes: Option<Vec<String>> = artifacts.into_iter().collect();
+                        let episodes = episodes.ok_or_else(|| {
+                            Status::internal(format!(
+                                "{}: a collected episode was not kept",
+                                p.stage.label(&spec)
+                            ))
+                        })?;
+                        let job = FineTuneJob { parent, episodes, config };
+                        jobs.push((p.stage, single(serde_json::to_string(&job).expect("jobs serialise"))));
+                    }
+                }
+            }
+            for (stage, job) in &mut jobs {
+                if stage.kind().has_output() {
+                    let key = stage_key(stage.kind(), &job.payload_json);
+                    if let Some((artifact, report)) =
+                        self.inner.db.stage_output(&key).await.map_err(internal)?
+                        && self.artifact_path(&artifact).is_file()
+                    {
+                        job.output = Some((artifact, report));
+                    }
+                }
+            }
+            let new: Vec<NewJob> = jobs.iter().map(|(_, j)| j.clone()).collect();
+            let ids = self.inner.db.insert_jobs(experiment_id, &new).await.map_err(internal)?;
+            let mut scheduler = self.inner.scheduler.lock().expect("scheduler lock");
+            let mut experiments = self.inner.experiments.lock().expect("experiments lock");
+            let mut payloads = self.inner.payloads.lock().expect("payloads lock");
+            let Some(running) = experiments.get_mut(experiment_id) else { return Ok(()) };
+            for (id, (stage, job)) in ids.into_iter().zip(jobs) {
+                let done = job.output.is_some();
+                if let Some((artifact, _)) = job.output {
+                    running.outputs.insert(stage.clone(), artifact);
+                } else {
+                    payloads.insert(id, work_of(stage.kind(), job.payload_json));
+                }
+                scheduler.insert(Job {
+                    id,
+                    experiment: experiment_id.to_owned(),
+                    order: order(running.seq, &stage, &spec, job.trials.start),
+                    trial_end: job.trials.end,
+                    attempt: 0,
+                    state: if done { JobState::Done } else { JobState::Queued },
+                    recorded: Default::default(),
+                });
+                running.stages.insert(id, stage);
+            }
+        }
+    }
+
+    /// Plans what the ended jobs unlock, then marks experiments whose every stage is
+    /// done as done, and those with a failed job and nothing left running as failed.
     async fn finish_experiments(&self) {
-        let ended: Vec<(String, &'static str)> = {
+        let ids: Vec<String> =
+            self.inner.experiments.lock().expect("experiments lock").keys().cloned().collect();
+        let mut ended = Vec::new();
+        for id in ids {
+            if let Err(e) = self.advance(&id).await {
+                let _ = self.inner.db.record_event("pipeline", &format!("{id}: {}", e.message())).await;
+            }
             let scheduler = self.inner.scheduler.lock().expect("scheduler lock");
             let experiments = self.inner.experiments.lock().expect("experiments lock");
-            experiments
-                .keys()
-                .filter_map(|id| match scheduler.progress(id) {
-                    Progress::Running => None,
-                    Progress::Done => Some((id.clone(), "done")),
-                    Progress::Failed => Some((id.clone(), "failed")),
-                })
-                .collect()
-        };
+            let Some(running) = experiments.get(&id) else { continue };
+            match scheduler.progress(&id) {
+                Progress::Running => {}
+                Progress::Failed => ended.push((id, "failed")),
+                Progress::Done if pipeline::complete(&running.spec, &running.facts(&scheduler)) => {
+                    ended.push((id, "done"));
+                }
+                // Every job ended yet stages are missing: a stage could not be planned.
+                Progress::Done => ended.push((id, "failed")),
+            }
+        }
         for (id, state) in ended {
             // Wait for the writer to commit what came before.
             let _ = self.commit(None, vec![]).await;
@@ -335,6 +517,14 @@ impl Coordinator {
 
     fn artifact_path(&self, hash: &str) -> PathBuf {
         self.inner.config.artifacts_dir.join(hash)
+    }
+
+    /// The bytes of a stored artifact.
+    pub async fn artifact(&self, hash: &str) -> Option<Vec<u8>> {
+        if !is_hash(hash) {
+            return None;
+        }
+        tokio::fs::read(self.artifact_path(hash)).await.ok()
     }
 
     /// Stores an artifact given whole (for `flywheel run` and tests); returns its hash.
@@ -351,7 +541,8 @@ impl Coordinator {
         Ok(hash)
     }
 
-    /// Submits a validated spec whose policies are artifacts already stored.
+    /// Submits a validated spec whose given policies are artifacts already stored; its
+    /// first stages are queued at once. The same spec again is the same experiment.
     pub async fn submit_spec(&self, spec: Spec) -> Result<(String, bool), Status> {
         spec.check().map_err(|(_, message)| Status::invalid_argument(message))?;
         for (key, policy) in &spec.policies {
@@ -382,17 +573,13 @@ impl Coordinator {
                 arm: i as u32,
                 name: arm.name.clone(),
                 strategy_json: serde_json::to_string(&arm.strategy).expect("strategies serialise"),
-                policy_artifact: match &spec.policies[&arm.policy] {
-                    PolicyRef::Artifact(h) => h.clone(),
-                    PolicyRef::Path(p) => p.clone(),
+                policy_artifact: match &spec.policies.get(&arm.policy) {
+                    Some(PolicyRef::Artifact(h)) => h.clone(),
+                    Some(PolicyRef::Path(p)) => p.clone(),
+                    None => format!("train:{}", arm.policy),
                 },
             })
             .collect();
-        let planned: Vec<(u32, u32, std::ops::Range<u32>)> =
-            plan_jobs(arms.len() as u32, spec.trials, spec.batch)
-                .into_iter()
-                .map(|(arm, trials)| (arm, 0, trials))
-                .collect();
         let row = ExperimentRow {
             id: id.clone(),
             seq,
@@ -400,68 +587,16 @@ impl Coordinator {
             spec_json: serde_json::to_string(&spec).expect("specs serialise"),
             state: "running".to_owned(),
             created_unix_ms: now_unix_ms(),
+            finished_unix_ms: None,
         };
-        let ids = self.inner.db.insert_experiment(&row, &arms, &planned).await.map_err(internal)?;
-        {
-            let mut scheduler = self.inner.scheduler.lock().expect("scheduler lock");
-            for (id_job, (arm, round, trials)) in ids.into_iter().zip(planned) {
-                scheduler.insert(Job {
-                    id: id_job,
-                    experiment: id.clone(),
-                    order: Order { experiment: seq as u64, round, trial_start: trials.start, arm },
-                    trial_end: trials.end,
-                    attempt: 0,
-                    state: JobState::Queued,
-                    recorded: Default::default(),
-                });
-            }
-            self.inner
-                .experiments
-                .lock()
-                .expect("experiments lock")
-                .insert(id.clone(), Running { rollouts: rollouts(&spec, &arms) });
-        }
+        self.inner.db.insert_experiment(&row, &arms).await.map_err(internal)?;
+        self.inner.experiments.lock().expect("experiments lock").insert(
+            id.clone(),
+            Running { spec, seq: seq as u64, stages: HashMap::new(), outputs: BTreeMap::new() },
+        );
         let _ = self.inner.db.record_event("submitted", &id).await;
-        self.inner.progress.send_modify(|p| *p += 1);
+        self.finish_experiments().await;
         Ok((id, true))
-    }
-
-    /// Adds a fine-tune job to a running experiment (a stage of its pipeline): a worker
-    /// that can train leases it, fine-tunes, uploads the new policy and completes it.
-    pub async fn add_finetune(
-        &self,
-        experiment_id: &str,
-        round: u32,
-        job: &FineTuneJob,
-    ) -> Result<u64, Status> {
-        for hash in std::iter::once(&job.parent).chain(&job.episodes) {
-            if !is_hash(hash) || !self.artifact_path(hash).is_file() {
-                return Err(Status::failed_precondition(format!(
-                    "artifact {hash:?} is not on the coordinator"
-                )));
-            }
-        }
-        let seq = {
-            let scheduler = self.inner.scheduler.lock().expect("scheduler lock");
-            let seq = scheduler.jobs().find(|j| j.experiment == experiment_id).map(|j| j.order.experiment);
-            seq.ok_or_else(|| {
-                Status::failed_precondition(format!("experiment {experiment_id} is not running"))
-            })?
-        };
-        let payload = serde_json::to_string(job).map_err(internal)?;
-        let id = self.inner.db.insert_finetune_job(experiment_id, round, &payload).await.map_err(internal)?;
-        self.inner.finetunes.lock().expect("finetunes lock").insert(id, payload);
-        self.inner.scheduler.lock().expect("scheduler lock").insert(Job {
-            id,
-            experiment: experiment_id.to_owned(),
-            order: Order { experiment: seq, round, trial_start: 0, arm: FINETUNE_ARM },
-            trial_end: 1,
-            attempt: 0,
-            state: JobState::Queued,
-            recorded: Default::default(),
-        });
-        self.inner.progress.send_modify(|p| *p += 1);
-        Ok(id)
     }
 
     /// A completed job's output artifact and report.
@@ -469,43 +604,42 @@ impl Coordinator {
         self.inner.db.job_output(job).await
     }
 
-    /// An experiment's spec, and its recorded trials and successes per (arm, round).
-    async fn spec_and_progress(
-        &self,
-        row: &ExperimentRow,
-    ) -> Result<(Spec, Vec<(u32, u32, u64, u64)>), Status> {
-        let spec: Spec = serde_json::from_str(&row.spec_json).map_err(internal)?;
-        let progress = self.inner.db.progress(&row.id).await.map_err(internal)?;
-        Ok((spec, progress))
-    }
-
     async fn status_of(&self, id: &str) -> Result<pb::StatusReply, Status> {
         let row = self.experiment_row(id).await?;
-        let (spec, progress) = self.spec_and_progress(&row).await?;
+        let spec: Spec = serde_json::from_str(&row.spec_json).map_err(internal)?;
+        let jobs = self.inner.db.jobs(&row.id).await.map_err(internal)?;
+        let progress = self.inner.db.progress(&row.id, spec.trials).await.map_err(internal)?;
+        let stages = stage_progress(&spec, &jobs, &progress);
         let arms = spec
-            .arms
+            .stages()
             .iter()
-            .enumerate()
-            .map(|(i, arm)| {
-                let (done, successes) =
-                    progress.iter().filter(|p| p.0 == i as u32).fold((0, 0), |(d, s), p| (d + p.2, s + p.3));
-                pb::ArmProgress {
-                    arm: i as u32,
-                    name: arm.name.clone(),
-                    round: 0,
-                    done,
-                    total: u64::from(spec.trials),
-                    successes,
-                }
+            .zip(&stages)
+            .filter_map(|(stage, p)| match stage {
+                Stage::Eval { arm, round } => Some(pb::ArmProgress {
+                    arm: *arm,
+                    name: spec.arms[*arm as usize].name.clone(),
+                    round: *round,
+                    done: p.done,
+                    total: p.total,
+                    successes: p.successes,
+                }),
+                _ => None,
             })
             .collect();
-        let info = info(&row, &spec, &progress);
-        let seconds = self.inner.started.elapsed().as_secs_f64().max(1e-3);
+        let info = info(&row, &stages);
+        let first = self.inner.db.first_episode_unix_ms(&row.id).await.map_err(internal)?;
+        let last = if row.state == "running" {
+            now_unix_ms()
+        } else {
+            row.finished_unix_ms.unwrap_or(now_unix_ms())
+        };
+        let seconds = first.map_or(0.0, |f| (last - f) as f64 / 1e3);
         Ok(pb::StatusReply {
-            episodes_per_second: info.trials_done as f64 / seconds,
+            episodes_per_second: if seconds > 0.0 { info.trials_done as f64 / seconds } else { 0.0 },
             experiment: Some(info),
             arms,
             workers: self.inner.scheduler.lock().expect("scheduler lock").active_workers() as u32,
+            stages,
         })
     }
 
@@ -532,18 +666,102 @@ impl Coordinator {
         let spec: Spec = serde_json::from_str(&row.spec_json).map_err(internal)?;
         let arms = self.inner.db.arms(&row.id).await.map_err(internal)?;
         let episodes = self.inner.db.episodes(&row.id).await.map_err(internal)?;
-        Ok(results::compute(&row.id, &row.state, &spec, &arms, &episodes))
+        let jobs = self.inner.db.jobs(&row.id).await.map_err(internal)?;
+        let policies = jobs
+            .iter()
+            .filter(|j| j.kind == JobKind::Train.name() || j.kind == JobKind::FineTune.name())
+            .filter_map(|j| {
+                let stage = Stage::of_job(&spec, JobKind::parse(&j.kind)?, j.arm, j.round, j.trial_start)?;
+                Some((stage.label(&spec), j.output_artifact.clone()?))
+            })
+            .collect();
+        let mut results = results::compute(&row.id, &row.state, &spec, &arms, &episodes);
+        results.policies = policies;
+        Ok(results)
+    }
+
+    /// The recorded episodes of an experiment (by id, id prefix or name).
+    pub async fn episodes(&self, id: &str, kept_only: bool) -> Result<Vec<results::EpisodeRef>, Status> {
+        let row = self.experiment_row(id).await?;
+        let episodes = self.inner.db.episodes(&row.id).await.map_err(internal)?;
+        Ok(episodes
+            .iter()
+            .filter(|e| !kept_only || e.episode_artifact.is_some())
+            .map(results::EpisodeRef::of)
+            .collect())
     }
 }
 
-/// The listing entry of an experiment.
-fn info(row: &ExperimentRow, spec: &Spec, progress: &[(u32, u32, u64, u64)]) -> pb::ExperimentInfo {
+/// Where each stage of `spec` stands, from its jobs and recorded trials.
+fn stage_progress(
+    spec: &Spec,
+    jobs: &[crate::db::JobRow],
+    progress: &[DbProgress],
+) -> Vec<pb::StageProgress> {
+    let mut of_stage: HashMap<Stage, Vec<&crate::db::JobRow>> = HashMap::new();
+    for j in jobs {
+        let stage =
+            JobKind::parse(&j.kind).and_then(|k| Stage::of_job(spec, k, j.arm, j.round, j.trial_start));
+        if let Some(stage) = stage {
+            of_stage.entry(stage).or_default().push(j);
+        }
+    }
+    spec.stages()
+        .into_iter()
+        .map(|stage| {
+            let jobs = of_stage.get(&stage).map(Vec::as_slice).unwrap_or_default();
+            let any = |state: &str| jobs.iter().any(|j| j.state == state);
+            let state = if jobs.is_empty() {
+                "waiting"
+            } else if any("failed") {
+                "failed"
+            } else if any("cancelled") {
+                "cancelled"
+            } else if jobs.iter().all(|j| j.state == "done") {
+                "done"
+            } else if any("leased") {
+                "running"
+            } else {
+                "queued"
+            };
+            let total = stage.units(spec);
+            let (done, successes) = match &stage {
+                Stage::Eval { arm, round } | Stage::Collect { arm, round } => {
+                    let collect = matches!(stage, Stage::Collect { .. });
+                    progress
+                        .iter()
+                        .find(|p| p.arm == *arm && p.round == *round && p.collect == collect)
+                        .map_or((0, 0), |p| (p.done, p.successes))
+                }
+                _ => (u64::from(state == "done") * total, 0),
+            };
+            pb::StageProgress {
+                name: stage.label(spec),
+                kind: stage.kind_name().to_owned(),
+                round: stage.round(),
+                state: state.to_owned(),
+                done,
+                total,
+                successes,
+                error: jobs
+                    .iter()
+                    .find_map(|j| j.last_error.clone().filter(|_| j.state == "failed"))
+                    .unwrap_or_default(),
+            }
+        })
+        .collect()
+}
+
+/// The listing entry of an experiment: trials count every rollout stage.
+fn info(row: &ExperimentRow, stages: &[pb::StageProgress]) -> pb::ExperimentInfo {
+    let rollouts = stages.iter().filter(|s| s.kind == "eval" || s.kind == "collect");
+    let (done, total) = rollouts.fold((0, 0), |(d, t), s| (d + s.done, t + s.total));
     pb::ExperimentInfo {
         experiment_id: row.id.clone(),
         name: row.name.clone(),
         state: row.state.clone(),
-        trials_done: progress.iter().map(|p| p.2).sum(),
-        trials_total: u64::from(spec.trials) * spec.arms.len() as u64,
+        trials_done: done,
+        trials_total: total,
         created_unix_ms: row.created_unix_ms as u64,
     }
 }
@@ -554,26 +772,6 @@ fn now_ms(inner: &Inner) -> u64 {
 
 fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
     a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
-}
-
-/// The rollout JSON of each arm.
-fn rollouts(spec: &Spec, arms: &[ArmRow]) -> Vec<String> {
-    arms.iter()
-        .zip(&spec.arms)
-        .map(|(row, arm)| {
-            let job = RolloutJob {
-                task: spec.task.clone(),
-                policy: row.policy_artifact.clone(),
-                strategy: arm.strategy.clone(),
-                execution: spec.execution,
-                idle: spec.idle,
-                max_steps: spec.max_steps,
-                seed: spec.seed,
-                keep: spec.keep,
-            };
-            serde_json::to_string(&job).expect("jobs serialise")
-        })
-        .collect()
 }
 
 /// The group-commit writer: drains what is queued, writes it in one transaction,
@@ -638,24 +836,20 @@ impl pb::worker_server::Worker for Coordinator {
             let (grants, changes) =
                 scheduler.lease(&req.worker_id, req.max_jobs.min(256) as usize, now_ms(&self.inner));
             let experiments = self.inner.experiments.lock().expect("experiments lock");
-            let finetunes = self.inner.finetunes.lock().expect("finetunes lock");
+            let payloads = self.inner.payloads.lock().expect("payloads lock");
             let jobs: Vec<pb::Job> = grants
                 .iter()
                 .filter_map(|g| {
                     let job = scheduler.job(g.job)?;
                     let running = experiments.get(&job.experiment)?;
-                    let work = match finetunes.get(&g.job) {
-                        Some(payload) => pb::job::Work::FinetuneJson(payload.clone()),
-                        None => {
-                            pb::job::Work::RolloutJson(running.rollouts.get(job.order.arm as usize)?.clone())
-                        }
-                    };
+                    let (arm, round) = running.stages.get(&g.job)?.columns(&running.spec);
+                    let work = payloads.get(&g.job)?.clone();
                     Some(pb::Job {
                         job_id: g.job,
                         attempt: g.attempt,
                         experiment_id: job.experiment.clone(),
-                        arm: job.order.arm,
-                        round: job.order.round,
+                        arm,
+                        round,
                         trial_start: job.order.trial_start,
                         trial_end: job.trial_end,
                         work: Some(work),
@@ -700,19 +894,30 @@ impl pb::worker_server::Worker for Coordinator {
         }
         let (recorded, change, job) = {
             let mut scheduler = self.inner.scheduler.lock().expect("scheduler lock");
-            let (recorded, change) = scheduler.record(req.job_id, req.trial);
-            (recorded, change, scheduler.job(req.job_id).cloned())
+            let experiments = self.inner.experiments.lock().expect("experiments lock");
+            let stage = scheduler
+                .job(req.job_id)
+                .and_then(|j| experiments.get(&j.experiment))
+                .and_then(|r| Some((r.stages.get(&req.job_id)?, &r.spec)));
+            match stage {
+                Some((stage, spec)) if stage.kind() == JobKind::Rollout => {
+                    let (arm, round) = stage.columns(spec);
+                    let (recorded, change) = scheduler.record(req.job_id, req.trial);
+                    (recorded, change, scheduler.job(req.job_id).map(|j| (j.experiment.clone(), arm, round)))
+                }
+                _ => (Recorded::Unknown, None, None),
+            }
         };
         match (recorded, job) {
             (Recorded::Unknown, _) | (_, None) => {
                 Err(Status::not_found(format!("job {} has no trial {}", req.job_id, req.trial)))
             }
             (Recorded::Duplicate, _) => Ok(Response::new(pb::ReportReply { recorded: false })),
-            (Recorded::New { job_done }, Some(job)) => {
+            (Recorded::New { job_done }, Some((experiment_id, arm, round))) => {
                 let row = EpisodeRow {
-                    experiment_id: job.experiment.clone(),
-                    arm: job.order.arm,
-                    round: job.order.round,
+                    experiment_id,
+                    arm,
+                    round,
                     trial: req.trial,
                     metrics,
                     job_id: req.job_id,
@@ -724,6 +929,7 @@ impl pb::worker_server::Worker for Coordinator {
                 self.commit(Some(row), change.iter().map(|c| job_update(c, None)).collect()).await?;
                 self.inner.progress.send_modify(|p| *p += 1);
                 if job_done {
+                    self.inner.payloads.lock().expect("payloads lock").remove(&req.job_id);
                     self.finish_experiments().await;
                 }
                 Ok(Response::new(pb::ReportReply { recorded: true }))
@@ -743,20 +949,49 @@ impl pb::worker_server::Worker for Coordinator {
                 req.output_artifact
             )));
         }
-        if !self.inner.finetunes.lock().expect("finetunes lock").contains_key(&req.job_id) {
-            let done = self.inner.db.job_output(req.job_id).await.map_err(internal)?.is_some();
-            if done {
-                return Ok(Response::new(pb::ReportReply { recorded: false }));
+        let work = self.inner.payloads.lock().expect("payloads lock").get(&req.job_id).cloned();
+        let kind = match &work {
+            Some(pb::job::Work::DemosJson(_)) => JobKind::Demos,
+            Some(pb::job::Work::TrainJson(_)) => JobKind::Train,
+            Some(pb::job::Work::FinetuneJson(_)) => JobKind::FineTune,
+            Some(pb::job::Work::RolloutJson(_)) => {
+                return Err(Status::invalid_argument(format!(
+                    "job {} is a rollout: report its trials instead",
+                    req.job_id
+                )));
             }
-            return Err(Status::not_found(format!("job {} is not a fine-tune", req.job_id)));
-        }
+            None => {
+                let done = self.inner.db.job_output(req.job_id).await.map_err(internal)?.is_some();
+                if done {
+                    return Ok(Response::new(pb::ReportReply { recorded: false }));
+                }
+                return Err(Status::not_found(format!("job {} has no output to complete", req.job_id)));
+            }
+        };
         let (recorded, change) = self.inner.scheduler.lock().expect("scheduler lock").record(req.job_id, 0);
         match (recorded, change) {
             (Recorded::New { .. }, Some(change)) => {
                 let mut update = job_update(&change, None);
-                update.output = Some((req.output_artifact, req.report_json));
+                update.output = Some((req.output_artifact.clone(), req.report_json.clone()));
                 self.commit(None, vec![update]).await?;
-                self.inner.finetunes.lock().expect("finetunes lock").remove(&req.job_id);
+                let work = self.inner.payloads.lock().expect("payloads lock").remove(&req.job_id);
+                if let Some(work) = work {
+                    let key = stage_key(kind, payload_of(&work));
+                    let _ = self
+                        .inner
+                        .db
+                        .put_stage_output(&key, kind.name(), &req.output_artifact, &req.report_json)
+                        .await;
+                }
+                {
+                    let mut experiments = self.inner.experiments.lock().expect("experiments lock");
+                    if let Some(running) =
+                        experiments.values_mut().find(|r| r.stages.contains_key(&req.job_id))
+                    {
+                        let stage = running.stages[&req.job_id].clone();
+                        running.outputs.insert(stage, req.output_artifact);
+                    }
+                }
                 self.finish_experiments().await;
                 Ok(Response::new(pb::ReportReply { recorded: true }))
             }
@@ -880,8 +1115,7 @@ impl pb::control_server::Control for Coordinator {
         self.authorize(&request, Role::Worker)?;
         let mut experiments = Vec::new();
         for row in self.inner.db.experiments().await.map_err(internal)? {
-            let (spec, progress) = self.spec_and_progress(&row).await?;
-            experiments.push(info(&row, &spec, &progress));
+            experiments.push(self.status_of(&row.id).await?.experiment.unwrap_or_default());
         }
         Ok(Response::new(pb::ListReply { experiments }))
     }
@@ -940,6 +1174,18 @@ impl pb::control_server::Control for Coordinator {
         }))
     }
 
+    async fn episodes(
+        &self,
+        request: Request<pb::EpisodesRequest>,
+    ) -> Result<Response<pb::EpisodesReply>, Status> {
+        self.authorize(&request, Role::Worker)?;
+        let req = request.into_inner();
+        let episodes = Coordinator::episodes(self, &req.experiment_id, req.kept_only).await?;
+        Ok(Response::new(pb::EpisodesReply {
+            episodes_json: serde_json::to_string(&episodes).map_err(internal)?,
+        }))
+    }
+
     async fn cancel(&self, request: Request<pb::CancelRequest>) -> Result<Response<pb::CancelReply>, Status> {
         self.authorize(&request, Role::Admin)?;
         let row = self.experiment_row(&request.into_inner().experiment_id).await?;
@@ -949,7 +1195,13 @@ impl pb::control_server::Control for Coordinator {
         let changes = self.inner.scheduler.lock().expect("scheduler lock").cancel(&row.id);
         let _ = self.commit(None, changes.iter().map(|c| job_update(c, None)).collect()).await;
         self.inner.db.set_experiment_state(&row.id, "cancelled").await.map_err(internal)?;
-        self.inner.experiments.lock().expect("experiments lock").remove(&row.id);
+        let running = self.inner.experiments.lock().expect("experiments lock").remove(&row.id);
+        if let Some(running) = running {
+            let mut payloads = self.inner.payloads.lock().expect("payloads lock");
+            for id in running.stages.keys() {
+                payloads.remove(id);
+            }
+        }
         self.inner.progress.send_modify(|p| *p += 1);
         Ok(Response::new(pb::CancelReply { cancelled: true }))
     }

@@ -14,6 +14,7 @@ pub mod job;
 pub mod laplace;
 pub mod metrics;
 pub mod perturb;
+pub mod pipeline;
 pub mod rnd;
 pub mod rng;
 pub mod schedule;

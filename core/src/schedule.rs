@@ -9,8 +9,8 @@
 //! recorded is a duplicate whoever reports it, so late reports from expired leases
 //! never double count (execution is at least once).
 //!
-//! Jobs are handed out in the order of their [`Order`] key (round, first trial, arm),
-//! so the trials of all arms interleave and partial results stay balanced.
+//! Jobs are handed out in the order of their [`Order`] key (round, phase, first trial,
+//! arm), so the trials of all arms interleave and partial results stay balanced.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 
@@ -37,11 +37,13 @@ impl JobState {
     }
 }
 
-/// The hand-out order: experiment (submission order), round, first trial, arm.
+/// The hand-out order: experiment (submission order), round, phase (the pipeline
+/// stage's place in its round), first trial, arm.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub struct Order {
     pub experiment: u64,
     pub round: u32,
+    pub phase: u8,
     pub trial_start: u32,
     pub arm: u32,
 }
@@ -348,20 +350,10 @@ impl Scheduler {
     }
 }
 
-/// Splits `trials` trials of `arms` arms into jobs of at most `batch` trials, in
-/// hand-out order: for each block of trials, every arm.
-pub fn plan_jobs(arms: u32, trials: u32, batch: u32) -> Vec<(u32, std::ops::Range<u32>)> {
+/// Splits `trials` into consecutive batches of at most `batch` (one job each).
+pub fn plan_batches(trials: std::ops::Range<u32>, batch: u32) -> Vec<std::ops::Range<u32>> {
     let batch = batch.max(1);
-    let mut jobs = Vec::new();
-    let mut start = 0;
-    while start < trials {
-        let end = (start + batch).min(trials);
-        for arm in 0..arms {
-            jobs.push((arm, start..end));
-        }
-        start = end;
-    }
-    jobs
+    (trials.start..trials.end).step_by(batch as usize).map(|s| s..(s + batch).min(trials.end)).collect()
 }
 
 #[cfg(test)]
@@ -372,7 +364,7 @@ mod tests {
         Job {
             id,
             experiment: "e".into(),
-            order: Order { experiment: 0, round: 0, trial_start: trials.start, arm },
+            order: Order { experiment: 0, round: 0, phase: 0, trial_start: trials.start, arm },
             trial_end: trials.end,
             attempt: 0,
             state: JobState::Queued,
@@ -382,16 +374,18 @@ mod tests {
 
     fn scheduler() -> Scheduler {
         let mut s = Scheduler::new(Policy { lease_ttl_ms: 100, max_attempts: 2 });
-        for (id, (arm, trials)) in plan_jobs(2, 4, 2).into_iter().enumerate() {
+        let jobs = plan_batches(0..4, 2).into_iter().flat_map(|t| [(0, t.clone()), (1, t)]);
+        for (id, (arm, trials)) in jobs.enumerate() {
             s.insert(job(id as u64, arm, trials));
         }
         s
     }
 
     #[test]
-    fn plans_interleave_arms() {
-        assert_eq!(plan_jobs(2, 5, 2), [(0, 0..2), (1, 0..2), (0, 2..4), (1, 2..4), (0, 4..5), (1, 4..5)]);
-        assert_eq!(plan_jobs(1, 0, 10), []);
+    fn batches_cover_the_trials() {
+        assert_eq!(plan_batches(0..5, 2), [0..2, 2..4, 4..5]);
+        assert_eq!(plan_batches(10..14, 10), vec![10..14; 1]);
+        assert_eq!(plan_batches(3..3, 10), []);
     }
 
     /// Jobs come out in (round, trial, arm) order: arm 0 and 1 of trials 0..2 first.

@@ -97,8 +97,10 @@ impl Script {
     }
 }
 
-/// Where and how long the expert pauses, and how much it trembles meanwhile.
+/// Where and how long the expert pauses, and how much it trembles meanwhile. Fields
+/// left out (in a spec's `[demos.pauses]`) keep the [`PauseConfig::teleop`] values.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct PauseConfig {
     /// Off switch: no pauses at all when false.
     pub enabled: bool,
@@ -131,6 +133,29 @@ impl PauseConfig {
 
     pub fn off() -> PauseConfig {
         PauseConfig { enabled: false, ..PauseConfig::teleop() }
+    }
+
+    /// Range checks, with the field and value named.
+    pub fn validate(&self) -> Result<(), String> {
+        if !(0.0..=1.0).contains(&self.probability) {
+            return Err(format!("probability = {}: expected a chance in [0, 1]", self.probability));
+        }
+        if self.min_steps > self.max_steps {
+            return Err(format!(
+                "min_steps = {} > max_steps = {}: expected min_steps <= max_steps",
+                self.min_steps, self.max_steps
+            ));
+        }
+        if !(self.jitter.is_finite() && self.jitter >= 0.0) {
+            return Err(format!("jitter = {}: expected a standard deviation >= 0", self.jitter));
+        }
+        Ok(())
+    }
+}
+
+impl Default for PauseConfig {
+    fn default() -> PauseConfig {
+        PauseConfig::teleop()
     }
 }
 

@@ -34,6 +34,8 @@ use serde::{Deserialize, Serialize};
 use toml::Spanned;
 
 use crate::chunking::Execution;
+use crate::job::{Recipe, Redetect, TrainConfig};
+use crate::script::PauseConfig;
 use crate::strategy::{IdleConfig, Strategy};
 
 /// The known task names (the worker's `TASK_NAMES`, repeated here so that validation
@@ -109,6 +111,130 @@ struct RawArm {
     name: Spanned<String>,
     policy: Spanned<String>,
     strategy: Spanned<Strategy>,
+    #[serde(default)]
+    improve: Option<Spanned<RawImprove>>,
+}
+
+/// An arm's `improve = { recipe = ..., ... }` as written.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawImprove {
+    recipe: RecipeName,
+    #[serde(default)]
+    collect: Option<String>,
+    #[serde(default)]
+    alpha: Option<f64>,
+    #[serde(default)]
+    beta: Option<f64>,
+    #[serde(default)]
+    window: Option<u32>,
+    #[serde(default)]
+    reject_cap: Option<f64>,
+    #[serde(default)]
+    redetect: Option<Redetect>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+enum RecipeName {
+    Bc,
+    Pmpo,
+}
+
+impl RawImprove {
+    /// The recipe, with PMPO's defaults from the paper; PMPO's knobs on BC are refused.
+    fn recipe(&self) -> Result<Recipe, String> {
+        let Recipe::Pmpo { alpha, beta, window, reject_cap, redetect } = Recipe::pmpo_paper() else {
+            unreachable!("the paper's recipe is PMPO")
+        };
+        match self.recipe {
+            RecipeName::Bc => {
+                let given = [
+                    ("alpha", self.alpha.is_some()),
+                    ("beta", self.beta.is_some()),
+                    ("window", self.window.is_some()),
+                    ("reject_cap", self.reject_cap.is_some()),
+                    ("redetect", self.redetect.is_some()),
+                ];
+                match given.iter().find(|(_, g)| *g) {
+                    Some((key, _)) => {
+                        Err(format!("improve: {key} is a PMPO setting: recipe = \"bc\" takes none"))
+                    }
+                    None => Ok(Recipe::Bc),
+                }
+            }
+            RecipeName::Pmpo => Ok(Recipe::Pmpo {
+                alpha: self.alpha.unwrap_or(alpha),
+                beta: self.beta.unwrap_or(beta),
+                window: self.window.unwrap_or(window),
+                reject_cap: self.reject_cap.unwrap_or(reject_cap),
+                redetect: self.redetect.or(redetect),
+            }),
+        }
+    }
+}
+
+/// Scripted demonstrations to collect (the `[demos]` table).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DemosSpec {
+    /// Demonstrations to attempt; the successful ones are kept.
+    pub episodes: u32,
+    #[serde(default)]
+    pub seed: u64,
+    /// Demonstrations per job.
+    #[serde(default = "default_demo_batch")]
+    pub batch: u32,
+    #[serde(default)]
+    pub pauses: PauseConfig,
+}
+
+fn default_demo_batch() -> u32 {
+    25
+}
+
+/// Iterative improvement (the `[rounds]` table): each round, every arm with `improve`
+/// collects `rollouts` episodes with its current policy (on trials after the
+/// evaluation's, so no evaluation state is trained on), fine-tunes on them with its
+/// recipe, and evaluates the new policy on the evaluation trials.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RoundsSpec {
+    pub count: u32,
+    /// Episodes collected per improving arm and round.
+    pub rollouts: u32,
+    /// Evaluation trials after each round; default: the spec's `trials`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub trials: Option<u32>,
+    /// Fine-tune settings.
+    #[serde(default = "default_ft_epochs")]
+    pub epochs: u32,
+    #[serde(default = "default_ft_batch")]
+    pub batch: u32,
+    #[serde(default = "default_ft_lr")]
+    pub lr: f64,
+    #[serde(default)]
+    pub seed: u64,
+}
+
+fn default_ft_epochs() -> u32 {
+    10
+}
+fn default_ft_batch() -> u32 {
+    256
+}
+fn default_ft_lr() -> f64 {
+    3e-4
+}
+
+/// How an arm's policy improves from round to round.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Improvement {
+    pub recipe: Recipe,
+    /// The arm whose strategy collects the rollouts (with this arm's policy); default:
+    /// this arm.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub collect: Option<String>,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -129,7 +255,14 @@ struct RawSpec {
     max_steps: Option<Spanned<u32>>,
     #[serde(default)]
     keep: Keep,
-    policies: Spanned<BTreeMap<String, Spanned<String>>>,
+    #[serde(default)]
+    policies: Option<Spanned<BTreeMap<String, Spanned<String>>>>,
+    #[serde(default)]
+    demos: Option<Spanned<DemosSpec>>,
+    #[serde(default)]
+    train: Option<Spanned<BTreeMap<String, Spanned<TrainConfig>>>>,
+    #[serde(default)]
+    rounds: Option<Spanned<RoundsSpec>>,
     #[serde(default)]
     execution: ExecutionSpec,
     #[serde(default)]
@@ -173,6 +306,8 @@ pub struct Arm {
     /// Key into [`Spec::policies`].
     pub policy: String,
     pub strategy: Strategy,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub improve: Option<Improvement>,
 }
 
 /// A validated experiment spec.
@@ -187,7 +322,17 @@ pub struct Spec {
     pub batch: u32,
     pub max_steps: Option<u32>,
     pub keep: Keep,
+    /// Given policies (paths or artifacts).
     pub policies: BTreeMap<String, PolicyRef>,
+    /// Demonstrations to collect for `train`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub demos: Option<DemosSpec>,
+    /// Policies to train by BC on the demos, by name (sharing a namespace with
+    /// `policies`).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub train: BTreeMap<String, TrainConfig>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rounds: Option<RoundsSpec>,
     pub execution: ExecutionSpec,
     /// `None`: the task's default threshold with the PAC measure.
     pub idle: Option<IdleConfig>,
@@ -232,10 +377,14 @@ pub enum Field {
     Execution,
     Idle,
     Policies,
+    Demos,
+    Train(String),
+    Rounds,
     Arms,
     ArmName(usize),
     ArmPolicy(usize),
     ArmStrategy(usize),
+    ArmImprove(usize),
 }
 
 impl Spec {
@@ -277,8 +426,38 @@ impl Spec {
         if let Some(idle) = &self.idle {
             idle.validate().map_err(|e| (Field::Idle, format!("[idle]: {e}")))?;
         }
-        if self.policies.is_empty() {
-            return Err((Field::Policies, "[policies] is empty: name at least one policy".to_owned()));
+        if self.policies.is_empty() && self.train.is_empty() {
+            return Err((
+                Field::Policies,
+                "no policies: name at least one in [policies] or train one with [train.NAME]".to_owned(),
+            ));
+        }
+        if let Some(demos) = &self.demos {
+            for (key, value) in [("episodes", demos.episodes), ("batch", demos.batch)] {
+                if value == 0 {
+                    return Err((Field::Demos, format!("[demos]: {key} = 0: expected at least 1")));
+                }
+            }
+            demos.pauses.validate().map_err(|e| (Field::Demos, format!("[demos.pauses]: {e}")))?;
+            if self.train.is_empty() {
+                return Err((
+                    Field::Demos,
+                    "[demos] are collected but no [train.NAME] trains on them".to_owned(),
+                ));
+            }
+        }
+        for (name, config) in &self.train {
+            let field = || Field::Train(name.clone());
+            if self.demos.is_none() {
+                return Err((field(), format!("[train.{name}] needs [demos] to train on")));
+            }
+            if self.policies.contains_key(name) {
+                return Err((
+                    field(),
+                    format!("[train.{name}]: {name:?} is also in [policies]: policy names must be unique"),
+                ));
+            }
+            config.validate().map_err(|e| (field(), format!("[train.{name}]: {e}")))?;
         }
         if self.arms.is_empty() {
             return Err((Field::Arms, "arms is empty: define at least one [[arms]]".to_owned()));
@@ -293,12 +472,13 @@ impl Spec {
                     format!("arm {:?} is defined twice: arm names must be unique", arm.name),
                 ));
             }
-            if !self.policies.contains_key(&arm.policy) {
-                let known: Vec<&str> = self.policies.keys().map(String::as_str).collect();
+            if !self.policies.contains_key(&arm.policy) && !self.train.contains_key(&arm.policy) {
+                let known: Vec<&str> =
+                    self.policies.keys().chain(self.train.keys()).map(String::as_str).collect();
                 return Err((
                     Field::ArmPolicy(i),
                     format!(
-                        "arm {:?}: policy = {:?} is not in [policies] ({})",
+                        "arm {:?}: policy = {:?} is not in [policies] or [train] ({})",
                         arm.name,
                         arm.policy,
                         known.join(", ")
@@ -308,6 +488,59 @@ impl Spec {
             arm.strategy
                 .validate()
                 .map_err(|e| (Field::ArmStrategy(i), format!("arm {:?}: {e}", arm.name)))?;
+            if let Some(improve) = &arm.improve {
+                let field = || Field::ArmImprove(i);
+                if self.rounds.is_none() {
+                    return Err((
+                        field(),
+                        format!("arm {:?}: improve needs a [rounds] table (count, rollouts)", arm.name),
+                    ));
+                }
+                improve
+                    .recipe
+                    .validate()
+                    .map_err(|e| (field(), format!("arm {:?}: improve: {e}", arm.name)))?;
+                if let Some(other) = &improve.collect
+                    && !self.arms.iter().any(|a| &a.name == other)
+                {
+                    let names: Vec<&str> = self.arms.iter().map(|a| a.name.as_str()).collect();
+                    return Err((
+                        field(),
+                        format!(
+                            "arm {:?}: improve.collect = {other:?} is not an arm ({})",
+                            arm.name,
+                            names.join(", ")
+                        ),
+                    ));
+                }
+            }
+        }
+        if let Some(rounds) = &self.rounds {
+            let bad = |m: String| Err((Field::Rounds, format!("[rounds]: {m}")));
+            for (key, value) in [
+                ("count", rounds.count),
+                ("rollouts", rounds.rollouts),
+                ("epochs", rounds.epochs),
+                ("batch", rounds.batch),
+            ] {
+                if value == 0 {
+                    return bad(format!("{key} = 0: expected at least 1"));
+                }
+            }
+            if let Some(t) = rounds.trials
+                && !(1..=self.trials).contains(&t)
+            {
+                return bad(format!(
+                    "trials = {t}: expected 1 to the spec's trials ({}), so that evaluation and collection never share a start state",
+                    self.trials
+                ));
+            }
+            if !(rounds.lr.is_finite() && rounds.lr > 0.0) {
+                return bad(format!("lr = {}: expected a positive learning rate", rounds.lr));
+            }
+            if !self.arms.iter().any(|a| a.improve.is_some()) {
+                return bad("no arm has improve = { recipe = ... }: nothing to improve".to_owned());
+            }
         }
         Ok(())
     }
@@ -330,7 +563,8 @@ pub fn parse(origin: &str, text: &str) -> Result<Spec, SpecError> {
         at(span.clone(), with_key(text, span.start, e.message()))
     })?;
     let mut policies = BTreeMap::new();
-    for (key, value) in raw.policies.get_ref() {
+    let no_policies = BTreeMap::new();
+    for (key, value) in raw.policies.as_ref().map_or(&no_policies, Spanned::get_ref) {
         let policy = PolicyRef::parse(value.get_ref())
             .map_err(|e| at(value.span(), format!("policies.{key}: {e}: expected a path or sha256:<hex>")))?;
         policies.insert(key.clone(), policy);
@@ -346,18 +580,38 @@ pub fn parse(origin: &str, text: &str) -> Result<Spec, SpecError> {
         max_steps: raw.max_steps.as_ref().map(|m| *m.get_ref()),
         keep: raw.keep,
         policies,
+        demos: raw.demos.as_ref().map(|d| d.get_ref().clone()),
+        train: raw
+            .train
+            .as_ref()
+            .map(|t| t.get_ref().iter().map(|(k, v)| (k.clone(), v.get_ref().clone())).collect())
+            .unwrap_or_default(),
+        rounds: raw.rounds.as_ref().map(|r| r.get_ref().clone()),
         execution: raw.execution,
         idle: raw.idle,
         arms: raw
             .arms
             .get_ref()
             .iter()
-            .map(|a| Arm {
-                name: a.name.get_ref().clone(),
-                policy: a.policy.get_ref().clone(),
-                strategy: a.strategy.get_ref().clone(),
+            .map(|a| {
+                let improve = match &a.improve {
+                    Some(i) => Some(Improvement {
+                        recipe: i
+                            .get_ref()
+                            .recipe()
+                            .map_err(|m| at(i.span(), format!("arm {:?}: {m}", a.name.get_ref())))?,
+                        collect: i.get_ref().collect.clone(),
+                    }),
+                    None => None,
+                };
+                Ok(Arm {
+                    name: a.name.get_ref().clone(),
+                    policy: a.policy.get_ref().clone(),
+                    strategy: a.strategy.get_ref().clone(),
+                    improve,
+                })
             })
-            .collect(),
+            .collect::<Result<_, SpecError>>()?,
     };
     spec.check().map_err(|(field, message)| {
         let arm = |i: usize| &raw.arms.get_ref()[i];
@@ -371,11 +625,19 @@ pub fn parse(origin: &str, text: &str) -> Result<Spec, SpecError> {
             Field::Execution | Field::Idle => {
                 key_span(text, if field == Field::Idle { "[idle]" } else { "[execution]" })
             }
-            Field::Policies => raw.policies.span(),
+            Field::Policies => raw.policies.as_ref().map_or(0..0, Spanned::span),
+            Field::Demos => raw.demos.as_ref().map_or(0..0, Spanned::span),
+            Field::Train(name) => raw
+                .train
+                .as_ref()
+                .and_then(|t| t.get_ref().get(&name).map(Spanned::span))
+                .unwrap_or_else(|| key_span(text, &format!("[train.{name}]"))),
+            Field::Rounds => raw.rounds.as_ref().map_or(0..0, Spanned::span),
             Field::Arms => raw.arms.span(),
             Field::ArmName(i) => arm(i).name.span(),
             Field::ArmPolicy(i) => arm(i).policy.span(),
             Field::ArmStrategy(i) => arm(i).strategy.span(),
+            Field::ArmImprove(i) => arm(i).improve.as_ref().map_or(arm(i).name.span(), Spanned::span),
         };
         at(span, message)
     })?;
@@ -452,7 +714,10 @@ strategy = { name = "pip", sigma = 0.9 }
         let e = error(&GOOD.replace("seed = 7", "sede = 7"));
         assert!(e.starts_with("bad.toml:4:1: unknown field `sede`, expected one of"), "{e}");
         let e = error(&GOOD.replace("policy = \"other\"", "policy = \"missing\""));
-        assert_eq!(e, "bad.toml:18:10: arm \"pip\": policy = \"missing\" is not in [policies] (base, other)");
+        assert_eq!(
+            e,
+            "bad.toml:18:10: arm \"pip\": policy = \"missing\" is not in [policies] or [train] (base, other)"
+        );
         let e = error(&GOOD.replace("sigma = 0.9", "sigma = 1.9"));
         assert!(e.starts_with("bad.toml:19:12: arm \"pip\": pip: sigma = 1.9 is invalid"), "{e}");
         let e = error(&GOOD.replace("name = \"pip\"", "name = \"base\""));

@@ -358,56 +358,49 @@ async fn cancel_stops_an_experiment() {
     c.shutdown().await;
 }
 
-/// A fine-tune job over the wire: the parent policy and recorded episodes go up as
-/// artifacts, a worker leases the job, fine-tunes (BC), uploads the new policy and
-/// completes it; the coordinator records the new policy, which loads and names its
-/// parent; the experiment ends only when the fine-tune has.
+/// An improvement round over the wire: the arm's collection episodes are kept as
+/// artifacts, a worker leases the fine-tune stage the coordinator plans from them
+/// (PMPO, idle segments found again per step so the short failures have some), trains,
+/// uploads the new policy and completes it; the coordinator records the policy, which
+/// loads and names its parent, and evaluates it in round 1.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn fine_tune_jobs_produce_a_policy_artifact() {
+async fn improvement_rounds_fine_tune_over_the_wire() {
     let dir = tempfile::tempdir().unwrap();
     let c = start(&dir.path().join("flywheel.db"), Duration::from_secs(30)).await;
-    let demos = dir.path().join("demos");
-    let job = worker::demos::DemoJob {
-        task: "peg-slot",
-        episodes: 3,
-        seed: 2,
-        pauses: &flywheel_core::script::PauseConfig::off(),
-        out: &demos,
-        threads: 1,
-        assets: None,
-        render: None,
-    };
-    let summary = worker::demos::generate(&job, &|_| {}).unwrap();
-    let mut w = workers_client(&c.url(), WORKER).await;
-    let mut episodes = Vec::new();
-    for file in &summary.files {
-        episodes.push(worker::remote::upload(&mut w, std::fs::read(file).unwrap()).await.unwrap());
-    }
-    let (id, _) = submit(&c.url(), 1, 1).await;
-    let parent = flywheel_core::bundle::sha256_hex(&worker::policy::bundle(&fixture()).unwrap());
-    let config = flywheel_core::job::FineTuneConfig {
-        recipe: flywheel_core::job::Recipe::Bc,
-        epochs: 2,
-        batch: 64,
-        lr: 1e-3,
-        seed: 0,
-    };
-    let ft = flywheel_core::job::FineTuneJob { parent: parent.clone(), episodes, config };
-    let job_id = c.coordinator.add_finetune(&id, 1, &ft).await.unwrap();
+    let mut w = workers_client(&c.url(), ADMIN).await;
+    let parent = worker::remote::upload(&mut w, worker::policy::bundle(&fixture()).unwrap()).await.unwrap();
+    let pip = r#"strategy = { name = "pip", sigma = 0.9 }"#;
+    let improve = r#"improve = { recipe = "pmpo", redetect = { epsilon = 10.0, t = 3 } }"#;
+    let text = spec_text(1, 1, "unused").replace(pip, &format!("{pip}\n{improve}"))
+        + "\n[rounds]\ncount = 1\nrollouts = 2\nepochs = 2\nbatch = 64\n";
+    let mut spec = flywheel_core::spec::parse("test.toml", &text).unwrap();
+    spec.policies.insert("base".into(), PolicyRef::Artifact(parent.clone()));
+    let (id, created) = c.coordinator.submit_spec(spec).await.unwrap();
+    assert!(created);
     let (stop, handle) = spawn_worker(&c.url(), &dir.path().join("cache"), 1);
     assert_eq!(wait_done(&c.url(), &id, Duration::from_secs(120)).await, "done");
     stop.store(true, Ordering::Relaxed);
     let stats = handle.await.unwrap().unwrap();
-    assert_eq!((stats.episodes, stats.trained), (2, 1), "{stats:?}");
-    let (policy, report) = c.coordinator.job_output(job_id).await.unwrap().expect("the fine-tune's output");
+    // Round 0: 1 trial per arm and 2 collected by pip; round 1: pip's 1 trial.
+    assert_eq!((stats.episodes, stats.outputs), (5, 1), "{stats:?}");
+    let jobs = c.coordinator.db().jobs(&id).await.unwrap();
+    let ft = jobs.iter().find(|j| j.kind == "finetune").expect("a fine-tune job");
+    assert_eq!((ft.arm, ft.round, ft.state.as_str()), (1, 1, "done"));
+    let (policy, report) = c.coordinator.job_output(ft.id).await.unwrap().expect("the fine-tune's output");
     let report: serde_json::Value = serde_json::from_str(&report).unwrap();
-    assert_eq!(report["losses"].as_array().unwrap().len(), 2);
+    assert_eq!(report["losses"].as_array().unwrap().len(), 2, "{report}");
+    assert!(report["rejected"].as_u64().unwrap() > 0, "{report}");
     let bytes = worker::remote::fetch(&mut w, &policy).await.unwrap();
     let out = dir.path().join("tuned");
     worker::policy::unbundle(&bytes, &out).unwrap();
     let tuned = worker::policy::Policy::load(&out).unwrap();
     assert_eq!(tuned.id(), policy, "the policy id is its bundle's hash");
     assert_eq!(tuned.meta.parent.as_deref(), Some(parent.as_str()));
+    // Round 1 ran the new policy on the evaluation trial; collection kept its episodes.
+    let episodes = c.coordinator.db().episodes(&id).await.unwrap();
+    let of = |arm, round| episodes.iter().filter(|e| e.arm == arm && e.round == round).count();
+    assert_eq!((of(0, 0), of(1, 0), of(1, 1), of(0, 1)), (1, 3, 1, 0));
+    assert!(episodes.iter().filter(|e| e.trial >= 1).all(|e| e.episode_artifact.is_some()));
     c.shutdown().await;
 }
 

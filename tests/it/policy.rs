@@ -7,7 +7,7 @@ use flywheel_core::episode::Episode;
 use flywheel_core::script::PauseConfig;
 use worker::demos::{DemoJob, generate};
 use worker::policy::Policy;
-use worker::policy::finetune::{FineTuneConfig, Recipe, fine_tune};
+use worker::policy::finetune::{FineTuneConfig, Recipe, Redetect, fine_tune};
 use worker::policy::train::{BcConfig, TrainReport, train_bc};
 use worker::record::read_episode;
 use worker::rollout::{RolloutConfig, rollout};
@@ -173,7 +173,13 @@ fn preference_fixture(dir: &Path) -> (Named, Named) {
 
 /// Pauses jitter by ~0.3 mm a step: idle under 2 mm for more than 8 steps.
 fn pmpo(alpha: f64, beta: f64) -> Recipe {
-    Recipe::Pmpo { alpha, beta, window: 20, idle_epsilon: 2e-3, idle_t: 8, reject_cap: 5.0 }
+    Recipe::Pmpo {
+        alpha,
+        beta,
+        window: 20,
+        reject_cap: 5.0,
+        redetect: Some(Redetect { epsilon: 2e-3, t: 8 }),
+    }
 }
 
 fn config(recipe: Recipe) -> FineTuneConfig {

@@ -153,17 +153,61 @@ struct Worker {
 }
 
 fn run_one(job: &DemoJob<'_>, i: usize, worker: &mut Worker) -> Result<EpisodeOutcome> {
-    let seed = derive_seed(job.seed, i as u64);
-    let demo = worker.expert.demo(worker.task.as_mut(), seed, job.pauses)?;
-    let episode = execute(worker.task.as_mut(), seed, &demo, job.pauses, worker.camera.as_mut())?;
-    if !episode.meta.success {
-        let (end, max_reward) = (episode.meta.end, episode.meta.max_reward);
-        return Ok(EpisodeOutcome::Discarded { end, max_reward, twin_max_reward: demo.twin_max_reward });
-    }
-    let path = job.out.join(format!("{}-{i:05}.mcap", job.task));
+    let episode = match attempt(worker, derive_seed(job.seed, i as u64), job.pauses)? {
+        Ok(episode) => episode,
+        Err(discarded) => return Ok(discarded),
+    };
+    let path = job.out.join(demo_file_name(job.task, i));
     write_episode(&path, &episode).map_err(Error::Record)?;
     let paused = episode.steps.iter().filter(|s| s.paused).count();
     Ok(EpisodeOutcome::Kept { path, steps: episode.steps.len(), paused })
+}
+
+/// The file name of demonstration `i`.
+fn demo_file_name(task: &str, i: usize) -> String {
+    format!("{task}-{i:05}.mcap")
+}
+
+/// Executes one demonstration: the episode if it succeeded, else why not.
+fn attempt(
+    worker: &mut Worker,
+    seed: u64,
+    pauses: &PauseConfig,
+) -> Result<std::result::Result<Episode, EpisodeOutcome>> {
+    let demo = worker.expert.demo(worker.task.as_mut(), seed, pauses)?;
+    let episode = execute(worker.task.as_mut(), seed, &demo, pauses, worker.camera.as_mut())?;
+    if !episode.meta.success {
+        let (end, max_reward) = (episode.meta.end, episode.meta.max_reward);
+        return Ok(Err(EpisodeOutcome::Discarded { end, max_reward, twin_max_reward: demo.twin_max_reward }));
+    }
+    Ok(Ok(episode))
+}
+
+/// Demonstrations recorded in memory: (file name, MCAP bytes) of the successful ones.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct DemoFiles {
+    pub files: Vec<(String, Vec<u8>)>,
+    pub discarded: usize,
+}
+
+/// Records the demonstrations of a pipeline job on this thread, named and seeded as
+/// [`generate`] does.
+pub fn record_job(job: &flywheel_core::job::DemosJob, assets: Option<&AssetsDir>) -> Result<DemoFiles> {
+    let task = make_task(&job.task, assets)?;
+    let mut worker = Worker { expert: expert_for(task.as_ref(), assets)?, task, camera: None };
+    let mut out = DemoFiles::default();
+    for i in job.first..job.end {
+        match attempt(&mut worker, derive_seed(job.seed, u64::from(i)), &job.pauses)? {
+            Ok(episode) => {
+                let name = demo_file_name(&job.task, i as usize);
+                let mut buf = std::io::Cursor::new(Vec::new());
+                crate::record::write_to(&mut buf, Path::new(&name), &episode).map_err(Error::Record)?;
+                out.files.push((name, buf.into_inner()));
+            }
+            Err(_) => out.discarded += 1,
+        }
+    }
+    Ok(out)
 }
 
 impl From<RecordError> for Error {

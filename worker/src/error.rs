@@ -29,6 +29,9 @@ pub enum Error {
     PolicyMismatch { path: PathBuf, policy: String, task: String },
     #[error("training: {0}")]
     Training(String),
+    /// The episodes hold nothing the recipe learns from (no success, no idling).
+    #[error("training: nothing to fine-tune on: {0}")]
+    NothingToLearn(String),
     #[error("libtorch: {0}")]
     Libtorch(String),
 }

@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 
 use flywheel_core::bundle::sha256_hex;
 use flywheel_core::episode::Episode;
-use flywheel_core::job::{FineTuneConfig, FineTuneJob, RolloutJob, trial_seed};
+use flywheel_core::job::{DemosJob, FineTuneConfig, FineTuneJob, RolloutJob, TrainJob, trial_seed};
 use flywheel_core::metrics::EpisodeMetrics;
 use proto::v1 as pb;
 use proto::v1::worker_client::WorkerClient;
@@ -50,8 +50,8 @@ pub struct WorkerConfig {
 pub struct WorkerStats {
     pub jobs: u64,
     pub episodes: u64,
-    /// Fine-tunes completed.
-    pub trained: u64,
+    /// Jobs completed with an output artifact (demos, trained and fine-tuned policies).
+    pub outputs: u64,
     pub duplicates: u64,
     pub released: u64,
 }
@@ -182,6 +182,13 @@ enum Work {
         episodes: Vec<(String, Vec<u8>)>,
         out: PathBuf,
     },
+    Demos(DemosJob),
+    /// The demo bundles, fetched.
+    Train {
+        job: TrainJob,
+        demos: Vec<Vec<u8>>,
+        out: PathBuf,
+    },
 }
 
 /// What slot threads send back.
@@ -194,8 +201,8 @@ enum Event {
         episode: Option<Vec<u8>>,
         wall_ms: u64,
     },
-    /// A fine-tune's new policy (its bundle) and report.
-    Trained {
+    /// A job's output artifact (a demo bundle, a new policy's bundle) and report.
+    Output {
         job: u64,
         attempt: u32,
         bundle: Vec<u8>,
@@ -226,7 +233,11 @@ fn slot_thread(
                 run_job(&slot, rollout, policy_dir, &mut tasks, &mut policies, assets, stop, events)
             }
             Work::FineTune { config, parent_dir, episodes, out } => {
-                run_finetune(&slot.job, config, parent_dir, episodes, out, events)
+                output(&slot.job, events, || run_finetune(config, parent_dir, episodes, out))
+            }
+            Work::Demos(job) => output(&slot.job, events, || run_demos(job, assets)),
+            Work::Train { job, demos, out } => {
+                output(&slot.job, events, || run_train(job, demos, out, assets))
             }
         };
         let (error, completed) = match result {
@@ -239,28 +250,15 @@ fn slot_thread(
     }
 }
 
-/// Fine-tunes, bundles the new policy and sends it back.
-fn run_finetune(
+/// Runs a job whose result is one artifact and sends it back.
+fn output(
     job: &pb::Job,
-    config: &FineTuneConfig,
-    parent: &Path,
-    episodes: &[(String, Vec<u8>)],
-    out: &Path,
     events: &mpsc::UnboundedSender<Event>,
+    run: impl FnOnce() -> Result<(Vec<u8>, String), String>,
 ) -> Result<bool, String> {
     let started = Instant::now();
-    let episodes: Vec<(String, Episode)> = episodes
-        .iter()
-        .map(|(hash, bytes)| {
-            Ok((hash.clone(), read_from(bytes, Path::new(hash)).map_err(|e| e.to_string())?))
-        })
-        .collect::<Result<_, String>>()?;
-    let _ = std::fs::remove_dir_all(out);
-    let report = fine_tune(parent, &episodes, config, out, &mut |_, _| {}).map_err(|e| e.to_string())?;
-    let bundle = crate::policy::bundle(out).map_err(|e| e.to_string())?;
-    let report_json = serde_json::to_string(&report).expect("reports serialise");
-    let _ = std::fs::remove_dir_all(out);
-    let event = Event::Trained {
+    let (bundle, report_json) = run()?;
+    let event = Event::Output {
         job: job.job_id,
         attempt: job.attempt,
         bundle,
@@ -268,6 +266,70 @@ fn run_finetune(
         wall_ms: started.elapsed().as_millis() as u64,
     };
     Ok(events.send(event).is_ok())
+}
+
+/// Fine-tunes; returns the new policy's bundle and the report.
+fn run_finetune(
+    config: &FineTuneConfig,
+    parent: &Path,
+    episodes: &[(String, Vec<u8>)],
+    out: &Path,
+) -> Result<(Vec<u8>, String), String> {
+    let episodes: Vec<(String, Episode)> = episodes
+        .iter()
+        .map(|(hash, bytes)| {
+            Ok((hash.clone(), read_from(bytes, Path::new(hash)).map_err(|e| e.to_string())?))
+        })
+        .collect::<Result<_, String>>()?;
+    let _ = std::fs::remove_dir_all(out);
+    let report = match fine_tune(parent, &episodes, config, out, &mut |_, _| {}) {
+        Ok(report) => report,
+        // A round whose rollouts teach the recipe nothing leaves the policy as it was.
+        Err(crate::Error::NothingToLearn(reason)) => {
+            let bundle = crate::policy::bundle(parent).map_err(|e| e.to_string())?;
+            let report = serde_json::json!({ "unchanged": reason, "episodes": episodes.len() });
+            return Ok((bundle, report.to_string()));
+        }
+        Err(e) => return Err(e.to_string()),
+    };
+    let bundle = crate::policy::bundle(out).map_err(|e| e.to_string())?;
+    let _ = std::fs::remove_dir_all(out);
+    Ok((bundle, serde_json::to_string(&report).expect("reports serialise")))
+}
+
+/// Records demonstrations; returns the bundle of the successful ones' MCAP files.
+fn run_demos(job: &DemosJob, assets: Option<&AssetsDir>) -> Result<(Vec<u8>, String), String> {
+    let demos = crate::demos::record_job(job, assets).map_err(|e| e.to_string())?;
+    let report = serde_json::json!({ "kept": demos.files.len(), "discarded": demos.discarded });
+    let bundle = flywheel_core::bundle::pack(&demos.files).map_err(|e| e.to_string())?;
+    Ok((bundle, report.to_string()))
+}
+
+/// Trains a policy by BC on the successful demonstrations of the bundles; returns its
+/// bundle and the training report.
+fn run_train(
+    job: &TrainJob,
+    demos: &[Vec<u8>],
+    out: &Path,
+    assets: Option<&AssetsDir>,
+) -> Result<(Vec<u8>, String), String> {
+    let mut episodes = Vec::new();
+    for bundle in demos {
+        for (name, bytes) in flywheel_core::bundle::unpack(bundle).map_err(|e| e.to_string())? {
+            let episode = read_from(&bytes, Path::new(&name)).map_err(|e| e.to_string())?;
+            if episode.meta.success {
+                episodes.push((name, episode));
+            }
+        }
+    }
+    let task = make_task(&job.task, assets).map_err(|e| e.to_string())?;
+    let _ = std::fs::remove_dir_all(out);
+    let config = crate::policy::train::BcConfig::of(&job.config);
+    let report = crate::policy::train::train_bc(task.spec(), &episodes, &config, out, &mut |_| {})
+        .map_err(|e| e.to_string())?;
+    let bundle = crate::policy::bundle(out).map_err(|e| e.to_string())?;
+    let _ = std::fs::remove_dir_all(out);
+    Ok((bundle, serde_json::to_string(&report).expect("reports serialise")))
 }
 
 /// Runs a job's pending trials; `Ok(false)` when it stopped early (revoked, stopping).
@@ -513,7 +575,7 @@ pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerSt
                         Err(s) => return Err(format!("report: {}", s.message())),
                     }
                 }
-                Event::Trained { job, attempt, bundle, report_json, wall_ms } => {
+                Event::Output { job, attempt, bundle, report_json, wall_ms } => {
                     let output_artifact =
                         upload(&mut client, bundle).await.map_err(|s| format!("upload: {}", s.message()))?;
                     let req = pb::CompleteRequest {
@@ -525,7 +587,7 @@ pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerSt
                         wall_ms,
                     };
                     match call(&client, &req, |mut c, r| async move { c.complete(r).await }).await {
-                        Ok(reply) if reply.get_ref().recorded => stats.trained += 1,
+                        Ok(reply) if reply.get_ref().recorded => stats.outputs += 1,
                         Ok(_) => stats.duplicates += 1,
                         Err(s) => return Err(format!("complete: {}", s.message())),
                     }
@@ -563,6 +625,20 @@ async fn prepare(client: &mut Client, cache: &Path, job: &pb::Job, slot: usize) 
             }
             let out = cache.join(format!("finetune-{slot}"));
             Ok(Work::FineTune { config: ft.config, parent_dir, episodes, out })
+        }
+        Some(pb::job::Work::DemosJson(json)) => {
+            let demos: DemosJob =
+                serde_json::from_str(json).map_err(|e| format!("job {}: demos_json: {e}", job.job_id))?;
+            Ok(Work::Demos(demos))
+        }
+        Some(pb::job::Work::TrainJson(json)) => {
+            let train: TrainJob =
+                serde_json::from_str(json).map_err(|e| format!("job {}: train_json: {e}", job.job_id))?;
+            let mut demos = Vec::with_capacity(train.demos.len());
+            for hash in &train.demos {
+                demos.push(fetch(client, hash).await?);
+            }
+            Ok(Work::Train { job: train, demos, out: cache.join(format!("train-{slot}")) })
         }
         None => Err(format!("job {} carries no work", job.job_id)),
     }

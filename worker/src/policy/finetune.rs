@@ -4,7 +4,8 @@
 //! PMPO (paper, Sec. IV-B) minimises
 //! `alpha * NLL(D_s) - (1 - alpha) * NLL(D_f) + beta * KL(pi_ref || pi)` where `D_s` is
 //! every transition of the successful episodes, `D_f` the transitions leading into idle
-//! segments of failed episodes (the `window` steps before each segment's onset,
+//! segments of failed episodes (the segments the rollout's detector recorded, or found
+//! again with a per-step detector; the `window` steps before each segment's onset,
 //! default 20: one open-loop chunk of the paper's setting), `pi_ref` the policy before
 //! fine-tuning, and the KL is the closed-form Laplace KL summed over the chunk's actions,
 //! averaged over the states of both sets. BC on successes is the same objective with
@@ -32,7 +33,7 @@ use super::model::Mlp;
 use super::train::{Split, laplace_nll, laplace_nll_capped, shuffle, to_split, trajectory_of};
 use crate::{Error, Result};
 
-pub use flywheel_core::job::{FineTuneConfig, Recipe};
+pub use flywheel_core::job::{FineTuneConfig, Recipe, Redetect};
 
 /// What a fine-tune did; serialised as a fine-tune job's report (`id` as `policy`).
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
@@ -76,10 +77,15 @@ pub fn preference_data(
         let trajectory = trajectory_of(name, episode)?;
         if episode.meta.success {
             accepted.push(trajectory);
-        } else if let Recipe::Pmpo { idle_epsilon, idle_t, .. } = recipe {
-            let joints: Vec<Vec<f64>> = episode.steps.iter().map(|s| s.joints.clone()).collect();
-            let segments = idle_segments(&joints, *idle_epsilon, *idle_t)
-                .map_err(|e| Error::Training(format!("{name}: {e}")))?;
+        } else if let Recipe::Pmpo { redetect, .. } = recipe {
+            let segments = match redetect {
+                None => episode.meta.idle_segments.clone(),
+                Some(Redetect { epsilon, t }) => {
+                    let joints: Vec<Vec<f64>> = episode.steps.iter().map(|s| s.joints.clone()).collect();
+                    idle_segments(&joints, *epsilon, *t)
+                        .map_err(|e| Error::Training(format!("{name}: {e}")))?
+                }
+            };
             if !segments.is_empty() {
                 rejected.push((trajectory, segments));
             }
@@ -116,8 +122,8 @@ pub fn fine_tune(
     let accepted_samples = chunk_samples(&accepted, meta.chunk);
     let rejected_samples = rejected_samples(&rejected, window, meta.chunk);
     if accepted_samples.n == 0 && rejected_samples.n == 0 {
-        return Err(Error::Training(format!(
-            "nothing to fine-tune on: {} episodes, none successful{}",
+        return Err(Error::NothingToLearn(format!(
+            "{} episodes, none successful{}",
             episodes.len(),
             if matches!(config.recipe, Recipe::Pmpo { .. }) {
                 " and no idle segment in the failed ones"

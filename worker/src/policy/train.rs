@@ -33,6 +33,22 @@ pub struct BcConfig {
     pub filter_small_actions: Option<f64>,
 }
 
+impl BcConfig {
+    /// The settings of a pipeline's training job (validation split: the default).
+    pub fn of(config: &flywheel_core::job::TrainConfig) -> BcConfig {
+        BcConfig {
+            chunk: config.chunk as usize,
+            hidden: config.hidden.iter().map(|&h| h as usize).collect(),
+            epochs: config.epochs as usize,
+            batch: config.batch as usize,
+            lr: config.lr,
+            seed: config.seed,
+            filter_small_actions: config.filter_small_actions,
+            ..BcConfig::default()
+        }
+    }
+}
+
 impl Default for BcConfig {
     fn default() -> BcConfig {
         BcConfig {
@@ -49,7 +65,7 @@ impl Default for BcConfig {
 }
 
 /// Losses after one epoch (mean Laplace NLL per executed action, nats).
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct EpochLog {
     pub epoch: usize,
     pub train_loss: f64,
@@ -57,7 +73,7 @@ pub struct EpochLog {
     pub val_loss: Option<f64>,
 }
 
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct TrainReport {
     pub id: String,
     pub epochs: Vec<EpochLog>,

@@ -1,0 +1,538 @@
+//! An experiment as a pipeline of stages, planned purely from what is already done.
+//!
+//! ```text
+//! demos (parts) -> train (each [train.NAME]) -> eval arms, round 0
+//!                                           \-> collect (improving arms, round r)
+//!                                                 -> fine-tune (round r + 1)
+//!                                                       -> eval round r + 1 -> collect ...
+//! ```
+//!
+//! The coordinator keeps the jobs; this module only answers "given the stages created
+//! and done so far, which stages can start now, with what work". Because every input
+//! is an artifact hash and every stage is deterministic, replanning from the same facts
+//! gives the same jobs: a restarted coordinator or a re-submitted spec picks up where
+//! the last one stopped.
+//!
+//! Trial numbering keeps evaluation and collection apart: round r evaluates trials
+//! `0..eval_trials(r)`, and collection with round r's policy runs trials
+//! `trials..trials + rollouts`, so no policy is trained on a start state it is later
+//! evaluated on, and every arm collects from the same start states.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::ops::Range;
+
+use serde::{Deserialize, Serialize};
+
+use crate::job::{DemosJob, FineTuneConfig, RolloutJob, TrainJob};
+use crate::rng::derive_seed;
+use crate::spec::{Keep, PolicyRef, Spec};
+
+/// One stage of an experiment.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+pub enum Stage {
+    /// Demonstrations `part * batch..` (one job).
+    Demos { part: u32 },
+    /// BC on every demo part into the policy named in `[train.NAME]` (one job).
+    Train { policy: String },
+    /// The evaluation trials of an arm's round-`round` policy (jobs of `batch` trials).
+    Eval { arm: u32, round: u32 },
+    /// Rollouts of an arm's round-`round` policy for its next fine-tune.
+    Collect { arm: u32, round: u32 },
+    /// The fine-tune that makes an arm's round-`round` policy (`round >= 1`; one job).
+    FineTune { arm: u32, round: u32 },
+}
+
+/// What a job row holds: its kind name in the database.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum JobKind {
+    Demos,
+    Train,
+    Rollout,
+    FineTune,
+}
+
+impl JobKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            JobKind::Demos => "demos",
+            JobKind::Train => "train",
+            JobKind::Rollout => "rollout",
+            JobKind::FineTune => "finetune",
+        }
+    }
+
+    pub fn parse(name: &str) -> Option<JobKind> {
+        [JobKind::Demos, JobKind::Train, JobKind::Rollout, JobKind::FineTune]
+            .into_iter()
+            .find(|k| k.name() == name)
+    }
+
+    /// Whether the job ends with one output artifact (rather than recorded trials).
+    pub fn has_output(self) -> bool {
+        self != JobKind::Rollout
+    }
+}
+
+impl Stage {
+    pub fn kind(&self) -> JobKind {
+        match self {
+            Stage::Demos { .. } => JobKind::Demos,
+            Stage::Train { .. } => JobKind::Train,
+            Stage::Eval { .. } | Stage::Collect { .. } => JobKind::Rollout,
+            Stage::FineTune { .. } => JobKind::FineTune,
+        }
+    }
+
+    /// The (arm, round) columns of the stage's job rows: demos store their part as the
+    /// arm, train jobs the index of their policy among `[train]`'s names.
+    pub fn columns(&self, spec: &Spec) -> (u32, u32) {
+        match self {
+            Stage::Demos { part } => (*part, 0),
+            Stage::Train { policy } => (spec.train.keys().position(|k| k == policy).unwrap_or(0) as u32, 0),
+            Stage::Eval { arm, round } | Stage::Collect { arm, round } | Stage::FineTune { arm, round } => {
+                (*arm, *round)
+            }
+        }
+    }
+
+    /// The stage of a stored job (`None` for a row that fits no stage of the spec).
+    pub fn of_job(spec: &Spec, kind: JobKind, arm: u32, round: u32, trial_start: u32) -> Option<Stage> {
+        let stage = match kind {
+            JobKind::Demos => Stage::Demos { part: arm },
+            JobKind::Train => Stage::Train { policy: spec.train.keys().nth(arm as usize)?.clone() },
+            JobKind::Rollout if trial_start >= spec.trials => Stage::Collect { arm, round },
+            JobKind::Rollout => Stage::Eval { arm, round },
+            JobKind::FineTune => Stage::FineTune { arm, round },
+        };
+        Some(stage)
+    }
+
+    /// Hand-out priority (round, phase), lower first: within a round collection goes
+    /// before evaluation, so fine-tunes (on the critical path) start as early as they
+    /// can while the evaluation keeps the other slots busy.
+    pub fn priority(&self) -> (u32, u8) {
+        match self {
+            Stage::Demos { .. } => (0, 0),
+            Stage::Train { .. } => (0, 1),
+            Stage::Collect { round, .. } => (*round, 2),
+            Stage::FineTune { round, .. } => (round.saturating_sub(1), 3),
+            Stage::Eval { round, .. } => (*round, 4),
+        }
+    }
+
+    /// A short human name: `demos 2`, `train base`, `eval pip r1`, ...
+    pub fn label(&self, spec: &Spec) -> String {
+        let arm = |a: &u32| spec.arms.get(*a as usize).map_or("?", |a| a.name.as_str()).to_owned();
+        match self {
+            Stage::Demos { part } => format!("demos {part}"),
+            Stage::Train { policy } => format!("train {policy}"),
+            Stage::Eval { arm: a, round } => format!("eval {} r{round}", arm(a)),
+            Stage::Collect { arm: a, round } => format!("collect {} r{round}", arm(a)),
+            Stage::FineTune { arm: a, round } => format!("fine-tune {} r{round}", arm(a)),
+        }
+    }
+
+    /// The stage's kind as shown to users: demos, train, eval, collect, fine-tune.
+    pub fn kind_name(&self) -> &'static str {
+        match self {
+            Stage::Demos { .. } => "demos",
+            Stage::Train { .. } => "train",
+            Stage::Eval { .. } => "eval",
+            Stage::Collect { .. } => "collect",
+            Stage::FineTune { .. } => "fine-tune",
+        }
+    }
+
+    /// The round the stage belongs to (0 for demos and training).
+    pub fn round(&self) -> u32 {
+        match self {
+            Stage::Demos { .. } | Stage::Train { .. } => 0,
+            Stage::Eval { round, .. } | Stage::Collect { round, .. } | Stage::FineTune { round, .. } => {
+                *round
+            }
+        }
+    }
+
+    /// Units of work: demo episodes, trials, or 1 for a training job.
+    pub fn units(&self, spec: &Spec) -> u64 {
+        match self {
+            Stage::Demos { part } => demo_range(spec, *part).map_or(0, |r| u64::from(r.end - r.start)),
+            Stage::Train { .. } | Stage::FineTune { .. } => 1,
+            Stage::Eval { round, .. } => u64::from(spec.eval_trials(*round)),
+            Stage::Collect { .. } => spec.collect_trials().map_or(0, |r| u64::from(r.end - r.start)),
+        }
+    }
+}
+
+/// The demo episodes of part `part`.
+fn demo_range(spec: &Spec, part: u32) -> Option<Range<u32>> {
+    let demos = spec.demos.as_ref()?;
+    let start = part.checked_mul(demos.batch)?;
+    (start < demos.episodes).then(|| start..(start + demos.batch).min(demos.episodes))
+}
+
+impl Spec {
+    /// Improvement rounds (0 without `[rounds]`).
+    pub fn round_count(&self) -> u32 {
+        self.rounds.as_ref().map_or(0, |r| r.count)
+    }
+
+    /// Evaluation trials of round `round`.
+    pub fn eval_trials(&self, round: u32) -> u32 {
+        match (&self.rounds, round) {
+            (Some(r), 1..) => r.trials.unwrap_or(self.trials),
+            _ => self.trials,
+        }
+    }
+
+    /// The trials collection runs (after every evaluation trial).
+    pub fn collect_trials(&self) -> Option<Range<u32>> {
+        self.rounds.as_ref().map(|r| self.trials..self.trials + r.rollouts)
+    }
+
+    /// Every stage the experiment has, in pipeline order.
+    pub fn stages(&self) -> Vec<Stage> {
+        let mut stages = Vec::new();
+        if let Some(demos) = &self.demos {
+            stages.extend((0..demos.episodes.div_ceil(demos.batch)).map(|part| Stage::Demos { part }));
+        }
+        stages.extend(self.train.keys().map(|policy| Stage::Train { policy: policy.clone() }));
+        for round in 0..=self.round_count() {
+            for (i, arm) in self.arms.iter().enumerate() {
+                let arm_id = i as u32;
+                let improves = arm.improve.is_some();
+                if round > 0 && improves {
+                    stages.push(Stage::FineTune { arm: arm_id, round });
+                }
+                if round == 0 || improves {
+                    stages.push(Stage::Eval { arm: arm_id, round });
+                }
+                if improves && round < self.round_count() {
+                    stages.push(Stage::Collect { arm: arm_id, round });
+                }
+            }
+        }
+        stages
+    }
+}
+
+/// What is known about an experiment's stages.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Facts {
+    /// Stages that have jobs.
+    pub created: BTreeSet<Stage>,
+    /// Stages all of whose jobs are done.
+    pub done: BTreeSet<Stage>,
+    /// The output artifact of each done demos, train and fine-tune stage.
+    pub outputs: BTreeMap<Stage, String>,
+}
+
+/// The work of a stage that can start.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Work {
+    Demos(DemosJob),
+    Train(TrainJob),
+    /// Trials of one rollout, to split into jobs of the spec's batch.
+    Rollouts {
+        job: RolloutJob,
+        trials: Range<u32>,
+    },
+    /// A fine-tune on the episodes the coordinator recorded for `episodes_of`
+    /// (arm, round, trials): filled in by the coordinator, which holds them.
+    FineTune {
+        parent: String,
+        config: FineTuneConfig,
+        episodes_of: (u32, u32, Range<u32>),
+    },
+}
+
+/// A stage ready to start.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Planned {
+    pub stage: Stage,
+    pub work: Work,
+}
+
+/// The policy artifact arm `arm` runs in round `round`, once it exists.
+pub fn policy_of(spec: &Spec, facts: &Facts, arm: u32, round: u32) -> Option<String> {
+    if round > 0 {
+        return facts.outputs.get(&Stage::FineTune { arm, round }).cloned();
+    }
+    let name = &spec.arms.get(arm as usize)?.policy;
+    match spec.policies.get(name) {
+        Some(PolicyRef::Artifact(hash)) => Some(hash.clone()),
+        Some(PolicyRef::Path(_)) => None,
+        None => facts.outputs.get(&Stage::Train { policy: name.clone() }).cloned(),
+    }
+}
+
+/// The stages that can start now: not yet created, every input done.
+pub fn next(spec: &Spec, facts: &Facts) -> Vec<Planned> {
+    let mut planned = Vec::new();
+    for stage in spec.stages() {
+        if facts.created.contains(&stage) {
+            continue;
+        }
+        if let Some(work) = work(spec, facts, &stage) {
+            planned.push(Planned { stage, work });
+        }
+    }
+    planned
+}
+
+/// Whether every stage of the spec is done.
+pub fn complete(spec: &Spec, facts: &Facts) -> bool {
+    spec.stages().iter().all(|s| facts.done.contains(s))
+}
+
+fn rollout(spec: &Spec, policy: String, strategy_arm: usize, keep: Keep) -> RolloutJob {
+    RolloutJob {
+        task: spec.task.clone(),
+        policy,
+        strategy: spec.arms[strategy_arm].strategy.clone(),
+        execution: spec.execution,
+        idle: spec.idle,
+        max_steps: spec.max_steps,
+        seed: spec.seed,
+        keep,
+    }
+}
+
+/// The work of `stage` once its inputs are done (planned again the same way after a
+/// restart).
+pub fn work(spec: &Spec, facts: &Facts, stage: &Stage) -> Option<Work> {
+    match stage {
+        Stage::Demos { part } => {
+            let demos = spec.demos.as_ref()?;
+            let range = demo_range(spec, *part)?;
+            Some(Work::Demos(DemosJob {
+                task: spec.task.clone(),
+                seed: demos.seed,
+                first: range.start,
+                end: range.end,
+                pauses: demos.pauses.clone(),
+            }))
+        }
+        Stage::Train { policy } => {
+            let parts = spec.stages().into_iter().filter(|s| matches!(s, Stage::Demos { .. }));
+            let demos: Option<Vec<String>> = parts.map(|s| facts.outputs.get(&s).cloned()).collect();
+            Some(Work::Train(TrainJob {
+                task: spec.task.clone(),
+                demos: demos?,
+                config: spec.train.get(policy)?.clone(),
+            }))
+        }
+        Stage::Eval { arm, round } => {
+            let policy = policy_of(spec, facts, *arm, *round)?;
+            let job = rollout(spec, policy, *arm as usize, spec.keep);
+            Some(Work::Rollouts { job, trials: 0..spec.eval_trials(*round) })
+        }
+        Stage::Collect { arm, round } => {
+            let policy = policy_of(spec, facts, *arm, *round)?;
+            let improve = spec.arms[*arm as usize].improve.as_ref()?;
+            let by = match &improve.collect {
+                Some(name) => spec.arms.iter().position(|a| &a.name == name)?,
+                None => *arm as usize,
+            };
+            // Every collected episode is kept: the fine-tune reads them.
+            let job = rollout(spec, policy, by, Keep::All);
+            Some(Work::Rollouts { job, trials: spec.collect_trials()? })
+        }
+        Stage::FineTune { arm, round } => {
+            let previous = round.checked_sub(1)?;
+            if !facts.done.contains(&Stage::Collect { arm: *arm, round: previous }) {
+                return None;
+            }
+            let parent = policy_of(spec, facts, *arm, previous)?;
+            let rounds = spec.rounds.as_ref()?;
+            let improve = spec.arms[*arm as usize].improve.as_ref()?;
+            let config = FineTuneConfig {
+                recipe: improve.recipe,
+                epochs: rounds.epochs as usize,
+                batch: rounds.batch as usize,
+                lr: rounds.lr,
+                seed: derive_seed(rounds.seed, u64::from(*round)),
+            };
+            Some(Work::FineTune { parent, config, episodes_of: (*arm, previous, spec.collect_trials()?) })
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const SPEC: &str = r#"
+name = "flywheel"
+task = "peg-slot"
+trials = 10
+batch = 5
+
+[demos]
+episodes = 30
+batch = 12
+
+[train.base]
+epochs = 2
+
+[policies]
+given = "sha256:00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff"
+
+[rounds]
+count = 2
+rollouts = 4
+
+[[arms]]
+name = "base"
+policy = "base"
+strategy = { name = "base" }
+improve = { recipe = "bc" }
+
+[[arms]]
+name = "pip"
+policy = "base"
+strategy = { name = "pip" }
+improve = { recipe = "pmpo", collect = "pip" }
+
+[[arms]]
+name = "given"
+policy = "given"
+strategy = { name = "base" }
+"#;
+
+    fn spec() -> Spec {
+        crate::spec::parse("pipeline.toml", SPEC).unwrap()
+    }
+
+    /// Marks `stage` done (with an output named after it when it has one).
+    fn finish(facts: &mut Facts, stage: &Stage) {
+        facts.created.insert(stage.clone());
+        facts.done.insert(stage.clone());
+        if stage.kind().has_output() {
+            facts.outputs.insert(stage.clone(), format!("out-{stage:?}"));
+        }
+    }
+
+    fn stages(planned: &[Planned]) -> Vec<Stage> {
+        planned.iter().map(|p| p.stage.clone()).collect()
+    }
+
+    #[test]
+    fn the_stages_of_a_spec() {
+        let spec = spec();
+        let all = spec.stages();
+        // 3 demo parts (12, 12, 6), 1 training, 3 evals in round 0, 2 collects per
+        // improving round, 2 fine-tunes and 2 evals in rounds 1 and 2.
+        assert_eq!(all.len(), 3 + 1 + 3 + 2 + (2 + 2 + 2) + (2 + 2));
+        assert_eq!(Stage::Demos { part: 2 }.units(&spec), 6);
+        assert_eq!(Stage::Collect { arm: 0, round: 1 }.units(&spec), 4);
+        assert!(!all.contains(&Stage::Collect { arm: 0, round: 2 }), "the last round collects nothing");
+        assert!(
+            !all.contains(&Stage::Eval { arm: 2, round: 1 }),
+            "arms that do not improve are evaluated once"
+        );
+    }
+
+    #[test]
+    fn stages_start_when_their_inputs_are_done() {
+        let spec = spec();
+        let mut facts = Facts::default();
+        // The given policy's arm and every demo part start at once.
+        let first = next(&spec, &facts);
+        assert_eq!(
+            stages(&first),
+            vec![
+                Stage::Demos { part: 0 },
+                Stage::Demos { part: 1 },
+                Stage::Demos { part: 2 },
+                Stage::Eval { arm: 2, round: 0 }
+            ]
+        );
+        let Work::Demos(d) = &first[2].work else { panic!("demos work") };
+        assert_eq!((d.first, d.end), (24, 30));
+        for p in &first {
+            facts.created.insert(p.stage.clone());
+        }
+        finish(&mut facts, &Stage::Demos { part: 0 });
+        finish(&mut facts, &Stage::Demos { part: 1 });
+        assert!(next(&spec, &facts).is_empty(), "training waits for every part");
+        finish(&mut facts, &Stage::Demos { part: 2 });
+        let train = next(&spec, &facts);
+        assert_eq!(stages(&train), vec![Stage::Train { policy: "base".into() }]);
+        let Work::Train(t) = &train[0].work else { panic!("train work") };
+        assert_eq!(t.demos.len(), 3);
+        assert_eq!(t.demos[2], format!("out-{:?}", Stage::Demos { part: 2 }));
+        finish(&mut facts, &Stage::Train { policy: "base".into() });
+        let round0 = next(&spec, &facts);
+        assert_eq!(
+            stages(&round0),
+            vec![
+                Stage::Eval { arm: 0, round: 0 },
+                Stage::Collect { arm: 0, round: 0 },
+                Stage::Eval { arm: 1, round: 0 },
+                Stage::Collect { arm: 1, round: 0 },
+            ]
+        );
+        let Work::Rollouts { job, trials } = &round0[1].work else { panic!("rollouts") };
+        assert_eq!((trials.clone(), job.keep), (10..14, Keep::All), "collection follows the eval trials");
+        let Work::Rollouts { job, trials } = &round0[0].work else { panic!("rollouts") };
+        assert_eq!((trials.clone(), job.keep), (0..10, Keep::None));
+        assert_eq!(job.policy, format!("out-{:?}", Stage::Train { policy: "base".into() }));
+        for p in &round0 {
+            facts.created.insert(p.stage.clone());
+        }
+        // The pip arm's collection ends first: its fine-tune starts, base's does not.
+        finish(&mut facts, &Stage::Collect { arm: 1, round: 0 });
+        let ft = next(&spec, &facts);
+        assert_eq!(stages(&ft), vec![Stage::FineTune { arm: 1, round: 1 }]);
+        let Work::FineTune { parent, config, episodes_of } = &ft[0].work else { panic!("fine-tune") };
+        assert_eq!(parent, &format!("out-{:?}", Stage::Train { policy: "base".into() }));
+        assert_eq!(episodes_of, &(1, 0, 10..14));
+        assert_eq!(config.recipe, crate::job::Recipe::pmpo_paper());
+        finish(&mut facts, &Stage::FineTune { arm: 1, round: 1 });
+        let after = stages(&next(&spec, &facts));
+        assert_eq!(after, vec![Stage::Eval { arm: 1, round: 1 }, Stage::Collect { arm: 1, round: 1 }]);
+        assert!(!complete(&spec, &facts));
+    }
+
+    #[test]
+    fn collection_by_another_arm_uses_its_strategy_with_this_policy() {
+        let text =
+            SPEC.replace(r#"improve = { recipe = "bc" }"#, r#"improve = { recipe = "bc", collect = "pip" }"#);
+        let spec = crate::spec::parse("p.toml", &text).unwrap();
+        let mut facts = Facts::default();
+        finish(&mut facts, &Stage::Train { policy: "base".into() });
+        let planned = next(&spec, &facts);
+        let collect = planned.iter().find(|p| p.stage == Stage::Collect { arm: 0, round: 0 }).unwrap();
+        let Work::Rollouts { job, .. } = &collect.work else { panic!("rollouts") };
+        assert_eq!(job.strategy.name(), "pip");
+    }
+
+    #[test]
+    fn everything_done_is_complete_and_plans_nothing() {
+        let spec = spec();
+        let mut facts = Facts::default();
+        for stage in spec.stages() {
+            finish(&mut facts, &stage);
+        }
+        assert!(complete(&spec, &facts));
+        assert!(next(&spec, &facts).is_empty());
+    }
+
+    #[test]
+    fn job_rows_map_back_to_their_stages() {
+        let spec = spec();
+        for stage in spec.stages() {
+            let (arm, round) = stage.columns(&spec);
+            let trial_start = match &stage {
+                Stage::Collect { .. } => spec.trials,
+                _ => 0,
+            };
+            assert_eq!(Stage::of_job(&spec, stage.kind(), arm, round, trial_start), Some(stage.clone()));
+            assert_eq!(JobKind::parse(stage.kind().name()), Some(stage.kind()));
+        }
+        assert!(
+            Stage::FineTune { arm: 0, round: 1 }.priority() < Stage::Eval { arm: 0, round: 0 }.priority()
+        );
+    }
+}

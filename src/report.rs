@@ -1,0 +1,115 @@
+//! `flywheel report`: an experiment's figures (paper Figs. 3, 5-6 and 2) as SVG and
+//! PNG, and a Markdown summary with the result table, from a coordinator (or the
+//! local database).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use coordinator::results::{EpisodeRef, Results, render};
+use flywheel_report::{Rate, Trace};
+use proto::v1 as pb;
+
+use crate::cluster::{Client, Control, results, status_err};
+
+/// The figures' data: one rate per result row.
+fn rates(results: &Results) -> Vec<Rate> {
+    results
+        .rows
+        .iter()
+        .map(|r| Rate {
+            arm: r.name.clone(),
+            round: r.round,
+            successes: r.summary.successes,
+            episodes: r.summary.episodes,
+            lo: r.interval.lo,
+            hi: r.interval.hi,
+        })
+        .collect()
+}
+
+/// The kept round-0 episodes worth drawing, `per_arm` per arm: perturbed successes
+/// first (a perturbation that got the policy unstuck), then failures that idled.
+fn chosen(episodes: &[EpisodeRef], arms: usize, per_arm: usize) -> Vec<&EpisodeRef> {
+    let mut picked = Vec::new();
+    for arm in 0..arms as u32 {
+        let mut mine: Vec<&EpisodeRef> =
+            episodes.iter().filter(|e| e.arm == arm && e.round == 0 && e.artifact.is_some()).collect();
+        mine.retain(|e| e.idle_segments > 0 || e.perturbations > 0);
+        mine.sort_by_key(|e| (!(e.success && e.perturbations > 0), e.success, e.trial));
+        picked.extend(mine.into_iter().take(per_arm));
+    }
+    picked
+}
+
+/// Writes the report of `experiment` into `out`; returns the files written.
+pub async fn write(
+    control: &mut Control,
+    workers: &mut Client,
+    experiment: &str,
+    out: &Path,
+    per_arm: usize,
+) -> anyhow::Result<Vec<PathBuf>> {
+    std::fs::create_dir_all(out)
+        .with_context(|| format!("{}: cannot create the report directory", out.display()))?;
+    let results = results(control, experiment).await?;
+    let rates = rates(&results);
+    let mut files = Vec::new();
+    let title = format!("{}: {}", results.name, results.task);
+    let round0: Vec<Rate> = rates.iter().filter(|r| r.round == 0).cloned().collect();
+    files.extend(flywheel_report::success_bars(
+        &round0,
+        &format!("{title}, success per arm"),
+        results.confidence,
+        &out.join("fig3-success"),
+    )?);
+    if rates.iter().any(|r| r.round > 0) {
+        files.extend(flywheel_report::rounds_lines(
+            &rates,
+            &format!("{title}, success across improvement rounds"),
+            results.confidence,
+            &out.join("fig5-rounds"),
+        )?);
+    }
+    let reply = control
+        .episodes(pb::EpisodesRequest { experiment_id: results.experiment_id.clone(), kept_only: true })
+        .await
+        .map_err(status_err("episodes"))?;
+    let episodes: Vec<EpisodeRef> = serde_json::from_str(&reply.into_inner().episodes_json)?;
+    let arms: Vec<String> = results.rows.iter().filter(|r| r.round == 0).map(|r| r.name.clone()).collect();
+    for e in chosen(&episodes, arms.len(), per_arm) {
+        let hash = e.artifact.as_deref().expect("chosen episodes are kept");
+        let bytes = worker::remote::fetch(workers, hash).await.map_err(anyhow::Error::msg)?;
+        let episode = worker::record::read_from(&bytes, Path::new(hash))?;
+        let arm = &arms[e.arm as usize];
+        let label = format!(
+            "{arm}, trial {}: {} idle segments, {} perturbations",
+            e.trial, e.idle_segments, e.perturbations
+        );
+        let stem = out.join(format!("fig2-{arm}-trial{}", e.trial));
+        files.extend(flywheel_report::joint_motion(&Trace { label, episode: &episode }, None, &stem)?);
+    }
+    let table = render(&results, "table").map_err(anyhow::Error::msg)?;
+    let notes = vec![
+        format!("Experiment `{}`, {}.", results.experiment_id, results.state),
+        format!(
+            "Success rates with {:.0}% {:?} intervals; differences paired on the same trial seeds (McNemar p).",
+            100.0 * results.confidence,
+            results.interval
+        ),
+        "Fig. 2 panels: l2 norm of the change in joint positions per step; shaded: idle segments found by the \
+         rollout's detector; marks: perturbed steps."
+            .to_owned(),
+    ];
+    let summary = out.join("README.md");
+    let text = flywheel_report::markdown(
+        &format!("{} ({})", results.name, results.task),
+        &table,
+        &notes,
+        &files,
+        out,
+    );
+    std::fs::write(&summary, text)
+        .with_context(|| format!("{}: cannot write the summary", summary.display()))?;
+    files.push(summary);
+    Ok(files)
+}
