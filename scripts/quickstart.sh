@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
 # The main job for a newcomer: sets up the native dependencies (idempotent), builds
 # flywheel in release mode, runs `flywheel doctor` (loaded MuJoCo and libtorch, a real
-# ALOHA scene stepped), then a small flywheel on the built-in task under
-# flywheel-data/quickstart/: paused scripted demonstrations, a behaviour-cloned policy
-# and a pause-filtered one, and experiments/quickstart-strategies.toml (the five
-# strategies, paired trials) on the embedded coordinator, ending with its result table.
+# ALOHA scene stepped), then the whole flywheel of experiments/quickstart.toml on the
+# embedded coordinator under flywheel-data/quickstart/: paused scripted demonstrations
+# on the built-in task, a BC policy and a pause-filtered one, the five strategies on
+# paired trials, one improvement round (BC on successes, PIP + PMPO), ending with the
+# result table and the figures in flywheel-data/quickstart/report/. Run it again and it
+# resumes (or, when done, prints the same table).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 bash scripts/setup.sh
@@ -12,9 +14,5 @@ cargo build --release --locked --bin flywheel
 flywheel=./target/release/flywheel
 $flywheel doctor
 work=flywheel-data/quickstart
-rm -rf "$work"
-$flywheel demos --task peg-slot --episodes 300 --seed 0 --out "$work/demos"
-$flywheel train --task peg-slot --demos "$work/demos" --out "$work/policy" --epochs 20 --seed 0
-$flywheel train --task peg-slot --demos "$work/demos" --out "$work/policy-filtered" --epochs 20 --seed 0 \
-    --filter-small-actions 0.0015
-$flywheel --data-dir "$work" run experiments/quickstart-strategies.toml
+$flywheel --data-dir "$work" run experiments/quickstart.toml --report "$work/report"
+echo "report: $work/report/README.md"

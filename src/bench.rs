@@ -18,6 +18,10 @@ enum What {
     /// Leases/s, reports/s and report latency of one coordinator on loopback under many
     /// simulated workers, against the database alone in the same run.
     Coordinator(crate::bench_coordinator::Args),
+    /// Episodes/s of an evaluation through `flywheel run` (coordinator, gRPC, SQLite,
+    /// local workers) against `flywheel rollout`'s in-process pool: the ratio is what
+    /// the orchestration leaves of the simulation speed.
+    Run(crate::bench_run::Args),
     /// Microseconds per policy query at batch 1, and the share of a rollout's time that
     /// the queries take (open loop 20, one thread).
     Policy {
@@ -48,6 +52,7 @@ enum What {
 pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
     match &args.what {
         What::Coordinator(args) => crate::bench_coordinator::run(args),
+        What::Run(args) => crate::bench_run::run(args, assets),
         What::Policy { task, policy, queries, episodes } => {
             let assets = crate::explicit_assets(assets)?;
             let mut task = make_task(task, assets.as_ref())?;

@@ -23,10 +23,10 @@ use worker::remote::{Auth, WorkerConfig};
 pub struct Remote {
     /// Coordinator URL.
     #[arg(long, env = "FLYWHEEL_COORDINATOR", default_value = "http://127.0.0.1:50051")]
-    coordinator: String,
+    pub(crate) coordinator: String,
     /// Bearer token (a worker token, or an admin token to submit and cancel).
     #[arg(long, env = "FLYWHEEL_TOKEN", hide_env_values = true)]
-    token: String,
+    pub(crate) token: String,
     /// CA certificate (PEM) that signed an https:// coordinator's certificate.
     #[arg(long, env = "FLYWHEEL_TLS_CA")]
     tls_ca: Option<PathBuf>,
@@ -152,7 +152,7 @@ pub struct RunArgs {
 pub(crate) type Control = ControlClient<InterceptedService<Channel, Auth>>;
 pub(crate) type Client = worker::remote::Client;
 
-async fn control(remote: &Remote) -> anyhow::Result<(Control, worker::remote::Client)> {
+pub(crate) async fn control(remote: &Remote) -> anyhow::Result<(Control, worker::remote::Client)> {
     let channel =
         worker::remote::connect(&remote.coordinator, remote.tls_ca.as_deref(), Duration::from_secs(10))
             .await
@@ -164,19 +164,21 @@ async fn control(remote: &Remote) -> anyhow::Result<(Control, worker::remote::Cl
 }
 
 /// A coordinator served in this process on loopback, with a fresh admin token.
-struct Embedded {
+pub(crate) struct Embedded {
     coordinator: Coordinator,
-    remote: Remote,
+    pub(crate) remote: Remote,
     stop: tokio::sync::oneshot::Sender<()>,
     server: tokio::task::JoinHandle<Result<(), coordinator::server::ServeError>>,
 }
 
 impl Embedded {
-    /// Opens DATA_DIR's database and serves it on `127.0.0.1:0`.
-    async fn start(data_dir: &Path) -> anyhow::Result<Embedded> {
+    /// Opens DATA_DIR's database (to run experiments, or only to read it) and serves
+    /// it on `127.0.0.1:0`.
+    pub(crate) async fn start(data_dir: &Path, read_only: bool) -> anyhow::Result<Embedded> {
         let token = random_hex(16);
         let db = data_dir.join(coordinator::DB_FILE_NAME);
-        let config = Config::new(&db, Tokens { worker: vec![], admin: vec![token.clone()] });
+        let mut config = Config::new(&db, Tokens { worker: vec![], admin: vec![token.clone()] });
+        config.read_only = read_only;
         let coordinator = Coordinator::open(config).await?;
         let (listener, addr) = bind("127.0.0.1:0").await?;
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
@@ -187,7 +189,7 @@ impl Embedded {
         Ok(Embedded { coordinator, remote, stop, server })
     }
 
-    async fn close(self) -> anyhow::Result<()> {
+    pub(crate) async fn close(self) -> anyhow::Result<()> {
         let _ = self.stop.send(());
         self.server.await??;
         Ok(())
@@ -216,7 +218,7 @@ async fn open_source(
                     db.display()
                 );
             }
-            let embedded = Embedded::start(data_dir).await?;
+            let embedded = Embedded::start(data_dir, true).await?;
             let (control, workers) = control(&embedded.remote).await?;
             Ok((control, workers, Some(embedded)))
         }
@@ -261,7 +263,11 @@ async fn prepare_spec(path: &Path, workers: &mut worker::remote::Client) -> anyh
     Ok(spec)
 }
 
-async fn submit(control: &mut Control, spec: &Spec, origin: &Path) -> anyhow::Result<(String, bool)> {
+pub(crate) async fn submit(
+    control: &mut Control,
+    spec: &Spec,
+    origin: &Path,
+) -> anyhow::Result<(String, bool)> {
     let reply = control
         .submit(pb::SubmitRequest {
             spec_json: serde_json::to_string(spec)?,
@@ -282,7 +288,7 @@ pub(crate) async fn results(control: &mut Control, id: &str) -> anyhow::Result<R
 }
 
 /// Follows an experiment's status stream, drawing progress, until it ends.
-async fn watch(control: &mut Control, id: &str, quiet: bool) -> anyhow::Result<String> {
+pub(crate) async fn watch(control: &mut Control, id: &str, quiet: bool) -> anyhow::Result<String> {
     let mut stream = control
         .status(pb::StatusRequest { experiment_id: id.to_owned(), follow: true })
         .await
@@ -323,7 +329,7 @@ pub fn coordinator(args: &CoordinatorArgs, data_dir: &Path) -> anyhow::Result<()
     })
 }
 
-fn versions() -> (String, String, String) {
+pub(crate) fn versions() -> (String, String, String) {
     (
         env!("CARGO_PKG_VERSION").to_owned(),
         worker::native::mujoco_version().to_owned(),
@@ -465,7 +471,7 @@ pub fn run(args: &RunArgs, data_dir: &Path, assets: Option<&Path>) -> anyhow::Re
     let slots = args.slots.unwrap_or_else(crate::default_threads);
     let assets = crate::explicit_assets(assets)?;
     runtime()?.block_on(async {
-        let embedded = Embedded::start(data_dir).await?;
+        let embedded = Embedded::start(data_dir, false).await?;
         let (mut control, mut workers) = control(&embedded.remote).await?;
         let spec = prepare_spec(&args.spec, &mut workers).await?;
         let started = Instant::now();

@@ -7,6 +7,7 @@ use clap::{Parser, Subcommand};
 
 mod bench;
 mod bench_coordinator;
+mod bench_run;
 mod cluster;
 mod demos;
 mod doctor;

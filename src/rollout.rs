@@ -83,7 +83,7 @@ pub struct Args {
     threads: Option<usize>,
 }
 
-fn parse_strategy(text: &str) -> Result<Strategy, String> {
+pub(crate) fn parse_strategy(text: &str) -> Result<Strategy, String> {
     strategy::parse(text).map_err(|e| e.to_string())
 }
 

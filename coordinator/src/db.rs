@@ -125,6 +125,8 @@ pub struct JobRow {
     pub kind: String,
     pub payload_json: Option<String>,
     pub output_artifact: Option<String>,
+    /// The last worker that leased it (`None` for a stage whose output was cached).
+    pub worker_id: Option<String>,
 }
 
 /// A job to insert.
@@ -348,7 +350,7 @@ impl Db {
             ($condition:literal) => {
                 concat!(
                     "SELECT j.id, j.experiment_id, e.seq, j.arm, j.round, j.trial_start, j.trial_end, j.state, ",
-                    "j.attempt, j.last_error, j.kind, j.payload_json, j.output_artifact ",
+                    "j.attempt, j.last_error, j.kind, j.payload_json, j.output_artifact, j.worker_id ",
                     "FROM jobs j JOIN experiments e ON e.id = j.experiment_id WHERE ",
                     $condition,
                     " ORDER BY j.id"
@@ -375,6 +377,7 @@ impl Db {
                     kind: r.try_get(10)?,
                     payload_json: r.try_get(11)?,
                     output_artifact: r.try_get(12)?,
+                    worker_id: r.try_get(13)?,
                 })
             })
             .collect()
@@ -431,7 +434,7 @@ impl Db {
             .await?;
         }
         for j in jobs {
-            sqlx::query("UPDATE jobs SET state = ?, attempt = ?, worker_id = ?, last_error = ? WHERE id = ?")
+            sqlx::query("UPDATE jobs SET state = ?, attempt = ?, worker_id = COALESCE(?, worker_id), last_error = ? WHERE id = ?")
                 .bind(j.state)
                 .bind(j.attempt)
                 .bind(&j.worker_id)

@@ -11,6 +11,10 @@ pub enum Error {
     Corrupt(String),
     #[error("database: {0}")]
     Sqlx(#[from] sqlx::Error),
+    #[error(
+        "{path}: another coordinator (a `flywheel coordinator` or `flywheel run`) is using this database; stop it, or read it through that one with --coordinator"
+    )]
+    InUse { path: PathBuf },
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;

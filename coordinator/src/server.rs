@@ -64,6 +64,9 @@ pub struct Config {
     pub max_attempts: u32,
     /// Serve TLS with this certificate chain and private key (PEM files).
     pub tls: Option<(PathBuf, PathBuf)>,
+    /// Serve the database for reading only (status, results, episodes, artifacts),
+    /// without taking the writer's lock: every call that would change it is refused.
+    pub read_only: bool,
 }
 
 impl Config {
@@ -79,6 +82,7 @@ impl Config {
             heartbeat: Duration::from_secs(5),
             max_attempts: 3,
             tls: None,
+            read_only: false,
         }
     }
 }
@@ -120,6 +124,8 @@ impl Running {
 struct Inner {
     db: Db,
     config: Config,
+    /// The exclusive lock on `DB.lock` a writing coordinator holds while it runs.
+    _lock: Option<std::fs::File>,
     scheduler: Mutex<Scheduler>,
     experiments: Mutex<HashMap<String, Running>>,
     /// What each unfinished job runs, as handed to workers.
@@ -203,6 +209,7 @@ impl Coordinator {
     /// Opens the database, rebuilds the scheduler from it and starts the writer and
     /// the lease-expiry tasks (on the current tokio runtime).
     pub async fn open(config: Config) -> crate::Result<Coordinator> {
+        let lock = if config.read_only { None } else { Some(lock(&config.db_path)?) };
         let db = Db::open(&config.db_path).await?;
         std::fs::create_dir_all(&config.artifacts_dir).map_err(|e| crate::Error::Open {
             path: config.artifacts_dir.clone(),
@@ -278,9 +285,11 @@ impl Coordinator {
         }
         let (writer, rx) = mpsc::channel(8192);
         let (progress, _) = watch::channel(0);
+        let read_only = config.read_only;
         let inner = Arc::new(Inner {
             db,
             config,
+            _lock: lock,
             scheduler: Mutex::new(scheduler),
             experiments: Mutex::new(experiments),
             payloads: Mutex::new(payloads),
@@ -290,6 +299,9 @@ impl Coordinator {
             started: Instant::now(),
         });
         tokio::spawn(write_loop(inner.db.clone(), rx));
+        if read_only {
+            return Ok(Coordinator { inner });
+        }
         let weak = Arc::downgrade(&inner);
         tokio::spawn(async move {
             let period = weak.upgrade().map(|i| i.config.lease_ttl / 4).unwrap_or(Duration::from_secs(1));
@@ -301,11 +313,8 @@ impl Coordinator {
             }
         });
         let coordinator = Coordinator { inner };
-        let ids: Vec<String> =
-            coordinator.inner.experiments.lock().expect("experiments lock").keys().cloned().collect();
-        for id in ids {
-            coordinator.advance(&id).await.map_err(|s| crate::Error::Corrupt(s.message().to_owned()))?;
-        }
+        // Plan what the jobs done before the restart unlock, and end what has ended.
+        coordinator.finish_experiments().await;
         Ok(coordinator)
     }
 
@@ -340,6 +349,16 @@ impl Coordinator {
             .add_service(control)
             .serve_with_incoming_shutdown(incoming, shutdown)
             .await?;
+        Ok(())
+    }
+
+    /// Refuses a call that would change the database of a read-only coordinator.
+    fn writable(&self) -> Result<(), Status> {
+        if self.inner.config.read_only {
+            return Err(Status::failed_precondition(
+                "this coordinator serves its database read-only: submit and run workers against the one that owns it",
+            ));
+        }
         Ok(())
     }
 
@@ -544,6 +563,7 @@ impl Coordinator {
     /// Submits a validated spec whose given policies are artifacts already stored; its
     /// first stages are queued at once. The same spec again is the same experiment.
     pub async fn submit_spec(&self, spec: Spec) -> Result<(String, bool), Status> {
+        self.writable()?;
         spec.check().map_err(|(_, message)| Status::invalid_argument(message))?;
         for (key, policy) in &spec.policies {
             match policy {
@@ -800,6 +820,7 @@ impl pb::worker_server::Worker for Coordinator {
         request: Request<pb::RegisterRequest>,
     ) -> Result<Response<pb::RegisterReply>, Status> {
         self.authorize(&request, Role::Worker)?;
+        self.writable()?;
         let req = request.into_inner();
         let caps = req.capabilities.unwrap_or_default();
         let id = format!("{}-{}", if req.name.is_empty() { "worker" } else { &req.name }, random_hex(6));
@@ -827,6 +848,7 @@ impl pb::worker_server::Worker for Coordinator {
 
     async fn lease(&self, request: Request<pb::LeaseRequest>) -> Result<Response<pb::LeaseReply>, Status> {
         self.authorize(&request, Role::Worker)?;
+        self.writable()?;
         let req = request.into_inner();
         if req.worker_id.is_empty() {
             return Err(Status::invalid_argument("worker_id is empty: register first"));
@@ -886,6 +908,7 @@ impl pb::worker_server::Worker for Coordinator {
 
     async fn report(&self, request: Request<pb::ReportRequest>) -> Result<Response<pb::ReportReply>, Status> {
         self.authorize(&request, Role::Worker)?;
+        self.writable()?;
         let req = request.into_inner();
         let metrics: EpisodeMetrics = serde_json::from_str(&req.metrics_json)
             .map_err(|e| Status::invalid_argument(format!("metrics_json: {e}")))?;
@@ -942,6 +965,7 @@ impl pb::worker_server::Worker for Coordinator {
         request: Request<pb::CompleteRequest>,
     ) -> Result<Response<pb::ReportReply>, Status> {
         self.authorize(&request, Role::Worker)?;
+        self.writable()?;
         let req = request.into_inner();
         if !is_hash(&req.output_artifact) || !self.artifact_path(&req.output_artifact).is_file() {
             return Err(Status::failed_precondition(format!(
@@ -1005,6 +1029,7 @@ impl pb::worker_server::Worker for Coordinator {
         request: Request<pb::ReleaseRequest>,
     ) -> Result<Response<pb::ReleaseReply>, Status> {
         self.authorize(&request, Role::Worker)?;
+        self.writable()?;
         let req = request.into_inner();
         let error = (!req.error.is_empty()).then_some(req.error);
         let change = self.inner.scheduler.lock().expect("scheduler lock").release(
@@ -1058,6 +1083,7 @@ impl pb::worker_server::Worker for Coordinator {
         request: Request<tonic::Streaming<pb::ArtifactChunk>>,
     ) -> Result<Response<pb::ArtifactRef>, Status> {
         self.authorize(&request, Role::Worker)?;
+        self.writable()?;
         let mut stream = request.into_inner();
         let mut announced: Option<pb::ArtifactRef> = None;
         let mut bytes = Vec::new();
@@ -1188,6 +1214,7 @@ impl pb::control_server::Control for Coordinator {
 
     async fn cancel(&self, request: Request<pb::CancelRequest>) -> Result<Response<pb::CancelReply>, Status> {
         self.authorize(&request, Role::Admin)?;
+        self.writable()?;
         let row = self.experiment_row(&request.into_inner().experiment_id).await?;
         if row.state != "running" {
             return Ok(Response::new(pb::CancelReply { cancelled: false }));
@@ -1214,6 +1241,28 @@ pub enum ServeError {
     Tls(String),
     #[error("serving: {0}")]
     Transport(#[from] tonic::transport::Error),
+}
+
+/// Takes the exclusive lock of a database (`DB.lock` beside it) for this process.
+fn lock(db: &Path) -> crate::Result<std::fs::File> {
+    let path = db.with_extension("db.lock");
+    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent)
+            .map_err(|e| crate::Error::Open { path: db.to_path_buf(), source: sqlx::Error::Io(e) })?;
+    }
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)
+        .map_err(|e| crate::Error::Open { path: path.clone(), source: sqlx::Error::Io(e) })?;
+    match file.try_lock() {
+        Ok(()) => Ok(file),
+        Err(std::fs::TryLockError::WouldBlock) => Err(crate::Error::InUse { path: db.to_path_buf() }),
+        Err(std::fs::TryLockError::Error(e)) => {
+            Err(crate::Error::Open { path, source: sqlx::Error::Io(e) })
+        }
+    }
 }
 
 /// `n` random bytes as hex, from the kernel.

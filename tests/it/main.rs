@@ -6,6 +6,7 @@ mod cluster;
 mod demos;
 mod libtorch;
 mod mujoco;
+mod pipeline;
 mod policy;
 mod specs;
 mod strategies;

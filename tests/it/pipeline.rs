@@ -1,0 +1,303 @@
+//! Whole experiments through the real `flywheel run`: scripted demonstrations, BC
+//! training, the strategies, an improvement round with its fine-tunes, the result
+//! table and the report; checked against the database, resumed after a SIGKILL, and
+//! reused by a changed spec.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+use coordinator::db::{Db, EpisodeRow};
+use coordinator::results::Results;
+
+use crate::support::flywheel_bin;
+
+/// Every stage, tiny: 2 demo parts, 2 trainings, 3 arms x 4 trials, one round of 4
+/// collected rollouts per improving arm, PMPO finding idling again per step so that
+/// its short failures give it rejected samples, 2 fine-tunes, 2 round-1 evaluations.
+const TINY: &str = r#"
+name = "tiny-pipeline"
+task = "peg-slot"
+seed = 41
+trials = 4
+batch = 2
+max_steps = 120
+keep = "failures"
+
+[demos]
+episodes = 12
+batch = 6
+
+[train.base]
+epochs = 1
+hidden = [32, 32]
+
+[train.filtered]
+epochs = 1
+hidden = [32, 32]
+filter_small_actions = 0.0015
+
+[rounds]
+count = 1
+rollouts = 4
+epochs = 1
+batch = 64
+
+[[arms]]
+name = "base"
+policy = "base"
+strategy = { name = "base" }
+improve = { recipe = "bc" }
+
+[[arms]]
+name = "pip"
+policy = "base"
+strategy = { name = "pip", sigma = 0.9 }
+improve = { recipe = "pmpo", redetect = { epsilon = 10.0, t = 3 } }
+
+[[arms]]
+name = "pause-filtered"
+policy = "filtered"
+strategy = { name = "pause-filtered" }
+"#;
+
+fn write_spec(dir: &Path, text: &str) -> PathBuf {
+    let path = dir.join("tiny.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+fn run(data: &Path, spec: &Path, extra: &[&str]) -> Output {
+    Command::new(flywheel_bin())
+        .arg("--data-dir")
+        .arg(data)
+        .arg("run")
+        .arg(spec)
+        .args(["--slots", "2", "--format", "json"])
+        .args(extra)
+        .output()
+        .unwrap()
+}
+
+#[track_caller]
+fn results_of(out: &Output) -> Results {
+    assert!(out.status.success(), "flywheel run failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+async fn episodes(data: &Path, id: &str) -> Vec<EpisodeRow> {
+    let db = Db::open(&data.join("flywheel.db")).await.unwrap();
+    let rows = db.episodes(id).await.unwrap();
+    db.close().await;
+    rows
+}
+
+/// The Wilson interval written out from its formula (z for 90%: 1.6448536).
+fn wilson(k: u64, n: u64) -> (f64, f64) {
+    let (k, n, z) = (k as f64, n as f64, 1.644_853_626_951_472_2);
+    let p = k / n;
+    let centre = (p + z * z / (2.0 * n)) / (1.0 + z * z / n);
+    let half = z / (1.0 + z * z / n) * (p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt();
+    (centre - half, centre + half)
+}
+
+/// A full `flywheel run` of the tiny pipeline: every stage ran once, the table's
+/// numbers equal those recomputed here from the database's episode rows, every
+/// collected episode was kept for its fine-tune, and the report holds its figures.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_tiny_pipeline_runs_and_its_table_matches_the_database() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let spec = write_spec(dir.path(), TINY);
+    let report = dir.path().join("report");
+    let results = results_of(&run(&data, &spec, &["--report", report.to_str().unwrap()]));
+    assert_eq!(results.state, "done");
+    let rows = episodes(&data, &results.experiment_id).await;
+
+    // Evaluation: trials 0..4 of every arm in round 0, of the improving arms in round 1.
+    let table: Vec<(String, u32)> = results.rows.iter().map(|r| (r.name.clone(), r.round)).collect();
+    let want = [("base", 0), ("pip", 0), ("pause-filtered", 0), ("base", 1), ("pip", 1)];
+    assert_eq!(table, want.map(|(n, r)| (n.to_owned(), r)));
+    for row in &results.rows {
+        let mine: Vec<&EpisodeRow> =
+            rows.iter().filter(|e| e.arm == row.arm && e.round == row.round && e.trial < 4).collect();
+        let trials: Vec<u32> = mine.iter().map(|e| e.trial).collect();
+        assert_eq!(trials, [0, 1, 2, 3], "{} r{}", row.name, row.round);
+        let n = mine.len() as u64;
+        let k = mine.iter().filter(|e| e.metrics.success).count() as u64;
+        let idle_failures = mine.iter().filter(|e| !e.metrics.success && e.metrics.idle_segments > 0).count();
+        let steps = mine.iter().map(|e| f64::from(e.metrics.steps)).sum::<f64>() / n as f64;
+        let s = &row.summary;
+        assert_eq!((s.episodes, s.successes, s.failures_idle), (n, k, idle_failures as u64), "{}", row.name);
+        assert!((s.success_rate - k as f64 / n as f64).abs() < 1e-12);
+        assert!((s.mean_steps - steps).abs() < 1e-9, "{} vs {steps}", s.mean_steps);
+        let (lo, hi) = wilson(k, n);
+        assert!(
+            (row.interval.lo - lo).abs() < 1e-6 && (row.interval.hi - hi).abs() < 1e-6,
+            "{:?}",
+            row.interval
+        );
+        for e in &mine {
+            assert_eq!(e.metrics.seed, flywheel_core::job::trial_seed(41, e.trial), "paired seeds");
+        }
+        // Collection: trials 4..8 of the improving arms with their round-0 policy.
+        let collected: Vec<&EpisodeRow> =
+            rows.iter().filter(|e| e.arm == row.arm && e.round == row.round && e.trial >= 4).collect();
+        match (row.name.as_str(), row.round) {
+            ("base" | "pip", 0) => {
+                assert_eq!(collected.len(), 4);
+                assert!(
+                    collected.iter().all(|e| e.episode_artifact.is_some()),
+                    "collected episodes are kept"
+                );
+                let ok = collected.iter().filter(|e| e.metrics.success).count() as u64;
+                assert_eq!(row.collected, Some((4, ok)));
+            }
+            _ => assert!(collected.is_empty() && row.collected.is_none(), "{} r{}", row.name, row.round),
+        }
+    }
+
+    // Every stage ran exactly once, by a worker, and ended done.
+    let db = Db::open(&data.join("flywheel.db")).await.unwrap();
+    let jobs = db.jobs(&results.experiment_id).await.unwrap();
+    let count = |kind: &str| jobs.iter().filter(|j| j.kind == kind).count();
+    assert_eq!((count("demos"), count("train"), count("finetune")), (2, 2, 2));
+    assert_eq!(count("rollout"), 2 * 3 + 2 * 2 + 2 * 2, "2-trial batches: 3 evals, 2 collections, 2 evals");
+    assert!(jobs.iter().all(|j| j.state == "done" && j.worker_id.is_some()), "{jobs:?}");
+    db.close().await;
+    // The PMPO fine-tune trained on rejected samples; the round-1 policies are new.
+    let policies: Vec<&str> = results.policies.iter().map(|(s, _)| s.as_str()).collect();
+    assert_eq!(policies, ["train base", "train filtered", "fine-tune base r1", "fine-tune pip r1"]);
+    let hash = |stage: &str| &results.policies.iter().find(|(s, _)| s == stage).unwrap().1;
+    assert_ne!(hash("fine-tune pip r1"), hash("train base"), "PMPO changed the policy");
+
+    for file in ["README.md", "fig3-success.svg", "fig3-success.png", "fig5-rounds.svg", "fig5-rounds.png"] {
+        assert!(report.join(file).is_file(), "report/{file} missing");
+    }
+    let summary = std::fs::read_to_string(report.join("README.md")).unwrap();
+    assert!(summary.contains("fig3-success") && summary.contains("pause-filtered"), "{summary}");
+
+    // `flywheel results` reads the same table from the local database afterwards.
+    let out = Command::new(flywheel_bin())
+        .arg("--data-dir")
+        .arg(&data)
+        .args(["results", "tiny-pipeline", "--format", "json"])
+        .env_remove("FLYWHEEL_COORDINATOR")
+        .output()
+        .unwrap();
+    let again = results_of(&out);
+    assert_eq!(again.rows, results.rows);
+}
+
+/// What must not depend on being interrupted: the table and every recorded episode.
+fn comparable(results: &Results) -> serde_json::Value {
+    let mut value = serde_json::to_value(results).unwrap();
+    for row in value["rows"].as_array_mut().unwrap() {
+        row.as_object_mut().unwrap().remove("episodes_per_worker_second");
+    }
+    value
+}
+
+/// A run killed with SIGKILL mid-way and run again resumes (the same experiment, done
+/// stages and recorded trials kept) and ends with exactly the table and episodes of an
+/// uninterrupted run: every stage is deterministic from its inputs.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_killed_run_resumes_to_the_same_results() {
+    let dir = tempfile::tempdir().unwrap();
+    let spec = write_spec(dir.path(), TINY);
+    let whole = results_of(&run(&dir.path().join("whole"), &spec, &[]));
+
+    let data = dir.path().join("killed");
+    let mut child = Command::new(flywheel_bin())
+        .arg("--data-dir")
+        .arg(&data)
+        .arg("run")
+        .arg(&spec)
+        .args(["--slots", "2"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    // Kill it once the first evaluation episodes are in (demos and training done).
+    let started = Instant::now();
+    loop {
+        assert!(started.elapsed() < Duration::from_secs(120), "no episode recorded in 120 s");
+        if let Ok(n) = recorded(&data).await
+            && n >= 3
+        {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let db = Db::open(&data.join("flywheel.db")).await.unwrap();
+    let state = db.experiments().await.unwrap()[0].state.clone();
+    let partial = db.episodes(&whole.experiment_id).await.unwrap().len();
+    db.close().await;
+    assert_eq!(state, "running", "the kill came after the end: the test proves nothing");
+    assert!(partial < 28, "{partial} of 28 episodes were in before the kill");
+
+    let resumed = results_of(&run(&data, &spec, &[]));
+    assert_eq!(resumed.experiment_id, whole.experiment_id, "the same spec is the same experiment");
+    assert_eq!(comparable(&resumed), comparable(&whole));
+    let key = |e: &EpisodeRow| (e.arm, e.round, e.trial, e.metrics.clone(), e.episode_artifact.clone());
+    let a: Vec<_> = episodes(&dir.path().join("whole"), &whole.experiment_id).await.iter().map(key).collect();
+    let b: Vec<_> = episodes(&data, &whole.experiment_id).await.iter().map(key).collect();
+    assert_eq!(a.len(), 28);
+    assert!(a == b, "the resumed run's episodes differ from the uninterrupted run's");
+}
+
+async fn recorded(data: &Path) -> Result<usize, Box<dyn std::error::Error>> {
+    if !data.join("flywheel.db").is_file() {
+        return Ok(0);
+    }
+    let db = Db::open(&data.join("flywheel.db")).await?;
+    let mut n = 0;
+    for e in db.experiments().await? {
+        n += db.episodes(&e.id).await?.len();
+    }
+    db.close().await;
+    Ok(n)
+}
+
+/// A changed spec is a new experiment, but its demos and trainings are the same work
+/// with the same inputs: their outputs are reused without a worker running them.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_changed_spec_reuses_the_stages_it_shares() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let first = results_of(&run(&data, &write_spec(dir.path(), TINY), &[]));
+    let changed = TINY.replace("sigma = 0.9", "sigma = 0.8").replace("count = 1", "count = 1\ntrials = 2");
+    let second = results_of(&run(&data, &write_spec(dir.path(), &changed), &[]));
+    assert_ne!(first.experiment_id, second.experiment_id);
+    let db = Db::open(&data.join("flywheel.db")).await.unwrap();
+    let jobs = db.jobs(&second.experiment_id).await.unwrap();
+    for kind in ["demos", "train"] {
+        let mine: Vec<_> = jobs.iter().filter(|j| j.kind == kind).collect();
+        assert!(!mine.is_empty() && mine.iter().all(|j| j.worker_id.is_none()), "{kind} ran again: {mine:?}");
+    }
+    // The base arm's fine-tune had the same inputs too (its collection is unchanged).
+    let reused =
+        |arm| jobs.iter().find(|j| j.kind == "finetune" && j.arm == arm).unwrap().worker_id.is_none();
+    assert_eq!((reused(0), reused(1)), (true, false), "base's fine-tune reused, pip's (new strategy) run");
+    db.close().await;
+    assert_eq!(first.policies[..2], second.policies[..2]);
+    assert_eq!(second.rows.iter().find(|r| r.round == 1).unwrap().planned, Some(2));
+}
+
+/// The shipped ALOHA smoke specs run every stage of the paper's protocol, tiny.
+#[test]
+fn the_aloha_smoke_specs_run() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("experiments");
+    for name in ["aloha-transfer-cube-smoke", "aloha-insertion-smoke"] {
+        let dir = tempfile::tempdir().unwrap();
+        let started = Instant::now();
+        let results = results_of(&run(dir.path(), &root.join(format!("{name}.toml")), &[]));
+        assert_eq!(results.state, "done", "{name}");
+        let rounds: Vec<u32> = results.rows.iter().map(|r| r.round).collect();
+        assert_eq!(rounds, [0, 0, 0, 0, 0, 0, 1, 1, 1], "{name}: six arms, three improving");
+        assert!(results.rows.iter().all(|r| r.summary.episodes == 4), "{name}");
+        eprintln!("{name}: {:.1} s", started.elapsed().as_secs_f64());
+    }
+}
