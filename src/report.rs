@@ -28,7 +28,8 @@ fn rates(results: &Results) -> Vec<Rate> {
 }
 
 /// The kept round-0 episodes worth drawing, `per_arm` per arm: perturbed successes
-/// first (a perturbation that got the policy unstuck), then failures that idled.
+/// first (a perturbation that got the policy unstuck; with `keep = "failures"` only
+/// collection episodes have them), then failures that idled.
 fn chosen(episodes: &[EpisodeRef], arms: usize, per_arm: usize) -> Vec<&EpisodeRef> {
     let mut picked = Vec::new();
     for arm in 0..arms as u32 {
@@ -81,8 +82,10 @@ pub async fn write(
         let bytes = worker::remote::fetch(workers, hash).await.map_err(anyhow::Error::msg)?;
         let episode = worker::record::read_from(&bytes, Path::new(hash))?;
         let arm = &arms[e.arm as usize];
+        // Trials past the evaluation's were collected for a fine-tune (all kept).
+        let phase = if e.trial >= results.trials_per_arm { "collection trial" } else { "trial" };
         let label = format!(
-            "{arm}, trial {}: {} idle segments, {} perturbations",
+            "{arm}, {phase} {}: {} idle segments, {} perturbations",
             e.trial, e.idle_segments, e.perturbations
         );
         let stem = out.join(format!("fig2-{arm}-trial{}", e.trial));

@@ -687,14 +687,19 @@ impl Coordinator {
         let arms = self.inner.db.arms(&row.id).await.map_err(internal)?;
         let episodes = self.inner.db.episodes(&row.id).await.map_err(internal)?;
         let jobs = self.inner.db.jobs(&row.id).await.map_err(internal)?;
-        let policies = jobs
+        // In pipeline order, whatever order the jobs ended in.
+        let order = spec.stages();
+        let mut made: Vec<(usize, String, String)> = jobs
             .iter()
             .filter(|j| j.kind == JobKind::Train.name() || j.kind == JobKind::FineTune.name())
             .filter_map(|j| {
                 let stage = Stage::of_job(&spec, JobKind::parse(&j.kind)?, j.arm, j.round, j.trial_start)?;
-                Some((stage.label(&spec), j.output_artifact.clone()?))
+                let at = order.iter().position(|s| *s == stage).unwrap_or(usize::MAX);
+                Some((at, stage.label(&spec), j.output_artifact.clone()?))
             })
             .collect();
+        made.sort();
+        let policies = made.into_iter().map(|(_, stage, hash)| (stage, hash)).collect();
         let mut results = results::compute(&row.id, &row.state, &spec, &arms, &episodes);
         results.policies = policies;
         Ok(results)
@@ -1259,9 +1264,7 @@ fn lock(db: &Path) -> crate::Result<std::fs::File> {
     match file.try_lock() {
         Ok(()) => Ok(file),
         Err(std::fs::TryLockError::WouldBlock) => Err(crate::Error::InUse { path: db.to_path_buf() }),
-        Err(std::fs::TryLockError::Error(e)) => {
-            Err(crate::Error::Open { path, source: sqlx::Error::Io(e) })
-        }
+        Err(std::fs::TryLockError::Error(e)) => Err(crate::Error::Open { path, source: sqlx::Error::Io(e) }),
     }
 }
 
