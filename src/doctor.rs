@@ -59,6 +59,12 @@ pub fn run(args: &Args, data_dir: &Path, assets: Option<&Path>) -> anyhow::Resul
     let state = if db.is_file() { "exists" } else { "would be created" };
     println!("database  {} ({state})", db.display());
 
+    match flywheel_report::font::ensure() {
+        Ok(font) => println!("font      {} (for the PNG figures)", font.display()),
+        // Not fatal: reports still write every figure as SVG.
+        Err(err) => println!("font      missing: {err}; reports will write SVG figures only"),
+    }
+
     let cores = crate::default_threads();
     println!("threads   {cores} CPU threads available, libtorch uses {}", native::libtorch_threads());
 

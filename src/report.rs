@@ -42,6 +42,20 @@ fn chosen(episodes: &[EpisodeRef], arms: usize, per_arm: usize) -> Vec<&EpisodeR
     picked
 }
 
+/// The files a figure wrote; without a font for its PNG, its SVG alone (once warned).
+fn kept(figure: flywheel_report::Result<Vec<PathBuf>>, warned: &mut bool) -> anyhow::Result<Vec<PathBuf>> {
+    match figure {
+        Ok(files) => Ok(files),
+        Err(flywheel_report::Error::Font { svg, problem, .. }) => {
+            if !std::mem::replace(warned, true) {
+                eprintln!("report: {problem}: writing SVG figures only");
+            }
+            Ok(vec![svg])
+        }
+        Err(e) => Err(e.into()),
+    }
+}
+
 /// Writes the report of `experiment` into `out`; returns the files written.
 pub async fn write(
     control: &mut Control,
@@ -55,20 +69,27 @@ pub async fn write(
     let results = results(control, experiment).await?;
     let rates = rates(&results);
     let mut files = Vec::new();
+    let mut warned = false;
     let title = format!("{}: {}", results.name, results.task);
     let round0: Vec<Rate> = rates.iter().filter(|r| r.round == 0).cloned().collect();
-    files.extend(flywheel_report::success_bars(
-        &round0,
-        &format!("{title}, success per arm"),
-        results.confidence,
-        &out.join("fig3-success"),
+    files.extend(kept(
+        flywheel_report::success_bars(
+            &round0,
+            &format!("{title}, success per arm"),
+            results.confidence,
+            &out.join("fig3-success"),
+        ),
+        &mut warned,
     )?);
     if rates.iter().any(|r| r.round > 0) {
-        files.extend(flywheel_report::rounds_lines(
-            &rates,
-            &format!("{title}, success across improvement rounds"),
-            results.confidence,
-            &out.join("fig5-rounds"),
+        files.extend(kept(
+            flywheel_report::rounds_lines(
+                &rates,
+                &format!("{title}, success across improvement rounds"),
+                results.confidence,
+                &out.join("fig5-rounds"),
+            ),
+            &mut warned,
         )?);
     }
     let reply = control
@@ -89,7 +110,8 @@ pub async fn write(
             e.trial, e.idle_segments, e.perturbations
         );
         let stem = out.join(format!("fig2-{arm}-trial{}", e.trial));
-        files.extend(flywheel_report::joint_motion(&Trace { label, episode: &episode }, None, &stem)?);
+        let figure = flywheel_report::joint_motion(&Trace { label, episode: &episode }, None, &stem);
+        files.extend(kept(figure, &mut warned)?);
     }
     let table = render(&results, "table").map_err(anyhow::Error::msg)?;
     let notes = vec![
