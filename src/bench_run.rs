@@ -17,7 +17,6 @@ use flywheel_core::strategy::Strategy;
 use proto::v1 as pb;
 use worker::policy::Policy;
 use worker::pool::run_indexed;
-use worker::remote::WorkerConfig;
 use worker::rollout::{RolloutConfig, rollout};
 use worker::task::make_task;
 
@@ -121,16 +120,7 @@ async fn orchestrated(
         }],
     };
     let stop = Arc::new(AtomicBool::new(false));
-    let config = WorkerConfig {
-        url: embedded.remote.coordinator.clone(),
-        token: embedded.remote.token.clone(),
-        name: "bench".into(),
-        slots,
-        cache_dir: dir.join("worker-cache"),
-        assets,
-        versions: crate::cluster::versions(),
-        tls_ca: None,
-    };
+    let config = embedded.local_worker("bench", slots, dir.join("worker-cache"), assets);
     // The worker is up before the clock starts, as one on a cluster would be; fetching
     // the policy counts.
     let worker = tokio::spawn(worker::remote::run(config, Arc::clone(&stop)));

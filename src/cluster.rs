@@ -189,6 +189,26 @@ impl Embedded {
         Ok(Embedded { coordinator, remote, stop, server })
     }
 
+    /// A worker of this process for this coordinator.
+    pub(crate) fn local_worker(
+        &self,
+        name: &str,
+        slots: usize,
+        cache_dir: PathBuf,
+        assets: Option<worker::native::AssetsDir>,
+    ) -> WorkerConfig {
+        WorkerConfig {
+            url: self.remote.coordinator.clone(),
+            token: self.remote.token.clone(),
+            name: name.to_owned(),
+            slots,
+            cache_dir,
+            assets,
+            versions: versions(),
+            tls_ca: None,
+        }
+    }
+
     pub(crate) async fn close(self) -> anyhow::Result<()> {
         let _ = self.stop.send(());
         self.server.await??;
@@ -329,7 +349,7 @@ pub fn coordinator(args: &CoordinatorArgs, data_dir: &Path) -> anyhow::Result<()
     })
 }
 
-pub(crate) fn versions() -> (String, String, String) {
+fn versions() -> (String, String, String) {
     (
         env!("CARGO_PKG_VERSION").to_owned(),
         worker::native::mujoco_version().to_owned(),
@@ -491,16 +511,7 @@ pub fn run(args: &RunArgs, data_dir: &Path, assets: Option<&Path>) -> anyhow::Re
             embedded.coordinator.db().path().display()
         );
         let stop = Arc::new(AtomicBool::new(false));
-        let worker_config = WorkerConfig {
-            url: embedded.remote.coordinator.clone(),
-            token: embedded.remote.token.clone(),
-            name: "local".into(),
-            slots,
-            cache_dir: data_dir.join("worker-cache"),
-            assets,
-            versions: versions(),
-            tls_ca: None,
-        };
+        let worker_config = embedded.local_worker("local", slots, data_dir.join("worker-cache"), assets);
         let worker = tokio::spawn(worker::remote::run(worker_config, Arc::clone(&stop)));
         let state = watch(&mut control, &id, false).await?;
         stop.store(true, Ordering::Relaxed);

@@ -9,52 +9,41 @@ use std::time::Instant;
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 use proto::v1 as pb;
 
-/// A group of stages: their kind and round, in pipeline order.
-#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]
-struct Group {
-    order: usize,
-    name: String,
-}
-
-/// What a group adds up to.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+/// What a group of stages (one kind in one round) adds up to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 struct Tally {
     done: u64,
     total: u64,
     successes: u64,
+    /// Every stage of the group is done.
     finished: bool,
     failed: bool,
 }
 
-/// Sums the stages of a status reply by group (kind and round).
-fn groups(status: &pb::StatusReply) -> BTreeMap<Group, Tally> {
-    let mut order: Vec<String> = Vec::new();
-    let mut tallies: BTreeMap<String, Tally> = BTreeMap::new();
-    let mut finished: BTreeMap<String, bool> = BTreeMap::new();
+/// Sums the stages of a status reply by group (kind and round), in pipeline order.
+fn groups(status: &pb::StatusReply) -> Vec<(String, Tally)> {
+    let mut groups: Vec<(String, Tally)> = Vec::new();
     for stage in &status.stages {
         let name = match stage.kind.as_str() {
             "demos" | "train" => stage.kind.clone(),
             kind => format!("{kind} r{}", stage.round),
         };
-        if !order.contains(&name) {
-            order.push(name.clone());
-        }
-        let t = tallies.entry(name.clone()).or_default();
+        let at = match groups.iter().position(|(n, _)| *n == name) {
+            Some(at) => at,
+            None => {
+                let empty = Tally { done: 0, total: 0, successes: 0, finished: true, failed: false };
+                groups.push((name, empty));
+                groups.len() - 1
+            }
+        };
+        let t = &mut groups[at].1;
         t.done += stage.done;
         t.total += stage.total;
         t.successes += stage.successes;
+        t.finished &= stage.state == "done";
         t.failed |= stage.state == "failed";
-        let all_done = finished.entry(name).or_insert(true);
-        *all_done &= stage.state == "done";
     }
-    tallies
-        .into_iter()
-        .map(|(name, mut t)| {
-            t.finished = finished[&name];
-            let order = order.iter().position(|n| n == &name).unwrap_or(usize::MAX);
-            (Group { order, name }, t)
-        })
-        .collect()
+    groups
 }
 
 /// One line per group, for `flywheel status`.
@@ -64,8 +53,8 @@ pub fn summary(status: &pb::StatusReply) -> String {
         "{} {}: {}/{} episodes, {:.1} episodes/s, {} workers",
         e.name, e.state, e.trials_done, e.trials_total, status.episodes_per_second, status.workers
     );
-    for (group, t) in groups(status) {
-        out += &format!("\n  {:<14} {:>6}/{:<6} {}", group.name, t.done, t.total, note(&group.name, &t));
+    for (name, t) in groups(status) {
+        out += &format!("\n  {name:<14} {:>6}/{:<6} {}", t.done, t.total, note(&name, &t));
     }
     for stage in status.stages.iter().filter(|s| s.state == "failed") {
         out += &format!("\n  failed: {}: {}", stage.name, stage.error);
@@ -91,8 +80,9 @@ fn note(name: &str, t: &Tally) -> String {
 /// Live bars (or, without a terminal, a line per finished group).
 pub struct Bars {
     multi: MultiProgress,
-    bars: BTreeMap<Group, ProgressBar>,
-    reported: BTreeMap<Group, bool>,
+    style: ProgressStyle,
+    /// One bar per group, by name; a finished bar is a group already reported.
+    bars: BTreeMap<String, ProgressBar>,
     started: Instant,
     tty: bool,
 }
@@ -106,42 +96,39 @@ impl std::fmt::Debug for Bars {
 impl Bars {
     pub fn new(tty: bool) -> Bars {
         let target = if tty { ProgressDrawTarget::stderr_with_hz(10) } else { ProgressDrawTarget::hidden() };
+        let style = ProgressStyle::with_template(
+            "{prefix:<14} [{bar:30}] {pos:>6}/{len:<6} {per_sec:>10} ETA {eta:>4} {msg}",
+        )
+        .expect("a valid template")
+        .progress_chars("=> ");
         Bars {
             multi: MultiProgress::with_draw_target(target),
+            style,
             bars: BTreeMap::new(),
-            reported: BTreeMap::new(),
             started: Instant::now(),
             tty,
         }
     }
 
     pub fn update(&mut self, status: &pb::StatusReply) {
-        let style = ProgressStyle::with_template(
-            "{prefix:<14} [{bar:30}] {pos:>6}/{len:<6} {per_sec:>10} ETA {eta:>4} {msg}",
-        )
-        .expect("a valid template")
-        .progress_chars("=> ");
-        for (group, t) in groups(status) {
-            let bar = self.bars.entry(group.clone()).or_insert_with(|| {
+        for (name, t) in groups(status) {
+            let bar = self.bars.entry(name.clone()).or_insert_with(|| {
                 let bar = self.multi.add(ProgressBar::new(t.total));
-                bar.set_style(style.clone());
-                bar.set_prefix(group.name.clone());
+                bar.set_style(self.style.clone());
+                bar.set_prefix(name.clone());
                 bar
             });
             bar.set_length(t.total);
             bar.set_position(t.done);
-            bar.set_message(note(&group.name, &t));
-            let ended = t.finished || t.failed;
-            if ended && !self.reported.get(&group).copied().unwrap_or(false) {
-                self.reported.insert(group.clone(), true);
+            bar.set_message(note(&name, &t));
+            if (t.finished || t.failed) && !bar.is_finished() {
                 bar.finish();
                 if !self.tty {
                     eprintln!(
-                        "{:<14} {}/{} {} at {:.0} s",
-                        group.name,
+                        "{name:<14} {}/{} {} at {:.0} s",
                         t.done,
                         t.total,
-                        note(&group.name, &t),
+                        note(&name, &t),
                         self.started.elapsed().as_secs_f64()
                     );
                 }
@@ -195,7 +182,7 @@ mod tests {
             ],
             ..Default::default()
         };
-        let g: Vec<(String, Tally)> = groups(&status).into_iter().map(|(g, t)| (g.name, t)).collect();
+        let g = groups(&status);
         let names: Vec<&str> = g.iter().map(|(n, _)| n.as_str()).collect();
         assert_eq!(names, ["demos", "eval r0", "collect r0", "eval r1"]);
         assert_eq!((g[0].1.done, g[0].1.total, g[0].1.finished), (30, 50, false));

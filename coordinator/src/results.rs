@@ -90,9 +90,10 @@ impl EpisodeRef {
 /// one row per evaluation stage, on its evaluation trials; collected episodes are
 /// counted beside the row of the policy that collected them.
 pub fn compute(id: &str, state: &str, spec: &Spec, arms: &[ArmRow], episodes: &[EpisodeRow]) -> Results {
-    let (eval, collected): (Vec<EpisodeRow>, Vec<EpisodeRow>) =
-        episodes.iter().cloned().partition(|e| e.trial < spec.trials);
-    let eval: Vec<EpisodeRow> = eval.into_iter().filter(|e| e.trial < spec.eval_trials(e.round)).collect();
+    // eval_trials(r) <= trials (the spec checks it): evaluation and collection never overlap.
+    let eval: Vec<EpisodeRow> =
+        episodes.iter().filter(|e| e.trial < spec.eval_trials(e.round)).cloned().collect();
+    let collected: Vec<&EpisodeRow> = episodes.iter().filter(|e| e.trial >= spec.trials).collect();
     let mut rows = rows(spec.confidence, spec.interval, arms, &eval);
     rows.retain(|r| r.round == 0 || spec.arms.get(r.arm as usize).is_some_and(|a| a.improve.is_some()));
     for row in &mut rows {

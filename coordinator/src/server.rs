@@ -184,13 +184,13 @@ fn work_of(kind: JobKind, payload: String) -> pb::job::Work {
     }
 }
 
-/// The payload of a job's work.
-fn payload_of(work: &pb::job::Work) -> &str {
+/// The kind and payload of a job's work (the inverse of [`work_of`]).
+fn unpack(work: &pb::job::Work) -> (JobKind, &str) {
     match work {
-        pb::job::Work::RolloutJson(p)
-        | pb::job::Work::DemosJson(p)
-        | pb::job::Work::TrainJson(p)
-        | pb::job::Work::FinetuneJson(p) => p,
+        pb::job::Work::RolloutJson(p) => (JobKind::Rollout, p),
+        pb::job::Work::DemosJson(p) => (JobKind::Demos, p),
+        pb::job::Work::TrainJson(p) => (JobKind::Train, p),
+        pb::job::Work::FinetuneJson(p) => (JobKind::FineTune, p),
     }
 }
 
@@ -266,8 +266,9 @@ impl Coordinator {
                     _ if job.state == JobState::Queued => {
                         let payload = match &j.payload_json {
                             Some(p) => p.clone(),
-                            // A rollout stored before jobs carried payloads.
-                            None => match pipeline::work(&running.spec, &running.facts(&scheduler), &stage) {
+                            // A rollout stored before jobs carried payloads: its spec names
+                            // artifacts only, so planning it needs no facts.
+                            None => match pipeline::work(&running.spec, &Facts::default(), &stage) {
                                 Some(Work::Rollouts { job, .. }) => {
                                     serde_json::to_string(&job).expect("jobs serialise")
                                 }
@@ -314,7 +315,7 @@ impl Coordinator {
         });
         let coordinator = Coordinator { inner };
         // Plan what the jobs done before the restart unlock, and end what has ended.
-        coordinator.finish_experiments().await;
+        coordinator.settle_all().await;
         Ok(coordinator)
     }
 
@@ -398,8 +399,7 @@ impl Coordinator {
         let changes = self.inner.scheduler.lock().expect("scheduler lock").expire(now_ms(&self.inner));
         if !changes.is_empty() {
             self.write(changes.iter().map(|c| job_update(c, None)).collect()).await;
-            self.finish_experiments().await;
-            self.inner.progress.send_modify(|p| *p += 1);
+            self.settle_all().await;
         }
     }
 
@@ -500,50 +500,53 @@ impl Coordinator {
         }
     }
 
-    /// Plans what the ended jobs unlock, then marks experiments whose every stage is
-    /// done as done, and those with a failed job and nothing left running as failed.
-    async fn finish_experiments(&self) {
+    /// Settles every running experiment (after a restart, or lease expiries).
+    async fn settle_all(&self) {
         let ids: Vec<String> =
             self.inner.experiments.lock().expect("experiments lock").keys().cloned().collect();
-        let mut ended = Vec::new();
         for id in ids {
-            if let Err(e) = self.advance(&id).await {
-                let _ = self.inner.db.record_event("pipeline", &format!("{id}: {}", e.message())).await;
-            }
+            self.settle(&id).await;
+        }
+    }
+
+    /// Plans what the ended jobs of `experiment_id` unlock, then marks it done when
+    /// every stage is done, or failed when a job failed and nothing is left running.
+    async fn settle(&self, experiment_id: &str) {
+        if let Err(e) = self.advance(experiment_id).await {
+            let _ =
+                self.inner.db.record_event("pipeline", &format!("{experiment_id}: {}", e.message())).await;
+        }
+        let ended = {
             let scheduler = self.inner.scheduler.lock().expect("scheduler lock");
             let experiments = self.inner.experiments.lock().expect("experiments lock");
-            let Some(running) = experiments.get(&id) else { continue };
-            match scheduler.progress(&id) {
-                Progress::Running => {}
-                Progress::Failed => ended.push((id, "failed")),
+            experiments.get(experiment_id).and_then(|running| match scheduler.progress(experiment_id) {
+                Progress::Running => None,
+                Progress::Failed => Some("failed"),
                 Progress::Done if pipeline::complete(&running.spec, &running.facts(&scheduler)) => {
-                    ended.push((id, "done"));
+                    Some("done")
                 }
                 // Every job ended yet stages are missing: a stage could not be planned.
-                Progress::Done => ended.push((id, "failed")),
-            }
-        }
-        for (id, state) in ended {
+                Progress::Done => Some("failed"),
+            })
+        };
+        if let Some(state) = ended {
             // Wait for the writer to commit what came before.
             let _ = self.commit(None, vec![]).await;
-            if self.inner.db.set_experiment_state(&id, state).await.is_ok() {
-                self.inner.experiments.lock().expect("experiments lock").remove(&id);
-                let _ = self.inner.db.record_event("experiment", &format!("{id} {state}")).await;
+            if self.inner.db.set_experiment_state(experiment_id, state).await.is_ok() {
+                self.inner.experiments.lock().expect("experiments lock").remove(experiment_id);
+                let _ = self.inner.db.record_event("experiment", &format!("{experiment_id} {state}")).await;
             }
         }
         self.inner.progress.send_modify(|p| *p += 1);
     }
 
-    fn artifact_path(&self, hash: &str) -> PathBuf {
-        self.inner.config.artifacts_dir.join(hash)
+    /// The experiment a job belongs to.
+    fn experiment_of(&self, job: u64) -> Option<String> {
+        self.inner.scheduler.lock().expect("scheduler lock").job(job).map(|j| j.experiment.clone())
     }
 
-    /// The bytes of a stored artifact.
-    pub async fn artifact(&self, hash: &str) -> Option<Vec<u8>> {
-        if !is_hash(hash) {
-            return None;
-        }
-        tokio::fs::read(self.artifact_path(hash)).await.ok()
+    fn artifact_path(&self, hash: &str) -> PathBuf {
+        self.inner.config.artifacts_dir.join(hash)
     }
 
     /// Stores an artifact given whole (for `flywheel run` and tests); returns its hash.
@@ -615,7 +618,7 @@ impl Coordinator {
             Running { spec, seq: seq as u64, stages: HashMap::new(), outputs: BTreeMap::new() },
         );
         let _ = self.inner.db.record_event("submitted", &id).await;
-        self.finish_experiments().await;
+        self.settle(&id).await;
         Ok((id, true))
     }
 
@@ -629,11 +632,9 @@ impl Coordinator {
         let spec: Spec = serde_json::from_str(&row.spec_json).map_err(internal)?;
         let jobs = self.inner.db.jobs(&row.id).await.map_err(internal)?;
         let progress = self.inner.db.progress(&row.id, spec.trials).await.map_err(internal)?;
-        let stages = stage_progress(&spec, &jobs, &progress);
-        let arms = spec
-            .stages()
+        let staged = stage_progress(&spec, &jobs, &progress);
+        let arms = staged
             .iter()
-            .zip(&stages)
             .filter_map(|(stage, p)| match stage {
                 Stage::Eval { arm, round } => Some(pb::ArmProgress {
                     arm: *arm,
@@ -646,6 +647,7 @@ impl Coordinator {
                 _ => None,
             })
             .collect();
+        let stages: Vec<pb::StageProgress> = staged.into_iter().map(|(_, p)| p).collect();
         let info = info(&row, &stages);
         let first = self.inner.db.first_episode_unix_ms(&row.id).await.map_err(internal)?;
         let last = if row.state == "running" {
@@ -722,7 +724,7 @@ fn stage_progress(
     spec: &Spec,
     jobs: &[crate::db::JobRow],
     progress: &[DbProgress],
-) -> Vec<pb::StageProgress> {
+) -> Vec<(Stage, pb::StageProgress)> {
     let mut of_stage: HashMap<Stage, Vec<&crate::db::JobRow>> = HashMap::new();
     for j in jobs {
         let stage =
@@ -760,7 +762,7 @@ fn stage_progress(
                 }
                 _ => (u64::from(state == "done") * total, 0),
             };
-            pb::StageProgress {
+            let reply = pb::StageProgress {
                 name: stage.label(spec),
                 kind: stage.kind_name().to_owned(),
                 round: stage.round(),
@@ -772,7 +774,8 @@ fn stage_progress(
                     .iter()
                     .find_map(|j| j.last_error.clone().filter(|_| j.state == "failed"))
                     .unwrap_or_default(),
-            }
+            };
+            (stage, reply)
         })
         .collect()
 }
@@ -943,7 +946,7 @@ impl pb::worker_server::Worker for Coordinator {
             (Recorded::Duplicate, _) => Ok(Response::new(pb::ReportReply { recorded: false })),
             (Recorded::New { job_done }, Some((experiment_id, arm, round))) => {
                 let row = EpisodeRow {
-                    experiment_id,
+                    experiment_id: experiment_id.clone(),
                     arm,
                     round,
                     trial: req.trial,
@@ -958,7 +961,7 @@ impl pb::worker_server::Worker for Coordinator {
                 self.inner.progress.send_modify(|p| *p += 1);
                 if job_done {
                     self.inner.payloads.lock().expect("payloads lock").remove(&req.job_id);
-                    self.finish_experiments().await;
+                    self.settle(&experiment_id).await;
                 }
                 Ok(Response::new(pb::ReportReply { recorded: true }))
             }
@@ -978,17 +981,15 @@ impl pb::worker_server::Worker for Coordinator {
                 req.output_artifact
             )));
         }
-        let work = self.inner.payloads.lock().expect("payloads lock").get(&req.job_id).cloned();
-        let kind = match &work {
-            Some(pb::job::Work::DemosJson(_)) => JobKind::Demos,
-            Some(pb::job::Work::TrainJson(_)) => JobKind::Train,
-            Some(pb::job::Work::FinetuneJson(_)) => JobKind::FineTune,
-            Some(pb::job::Work::RolloutJson(_)) => {
+        let kind = self.inner.payloads.lock().expect("payloads lock").get(&req.job_id).map(|w| unpack(w).0);
+        match kind {
+            Some(JobKind::Rollout) => {
                 return Err(Status::invalid_argument(format!(
                     "job {} is a rollout: report its trials instead",
                     req.job_id
                 )));
             }
+            Some(_) => {}
             None => {
                 let done = self.inner.db.job_output(req.job_id).await.map_err(internal)?.is_some();
                 if done {
@@ -996,7 +997,7 @@ impl pb::worker_server::Worker for Coordinator {
                 }
                 return Err(Status::not_found(format!("job {} has no output to complete", req.job_id)));
             }
-        };
+        }
         let (recorded, change) = self.inner.scheduler.lock().expect("scheduler lock").record(req.job_id, 0);
         match (recorded, change) {
             (Recorded::New { .. }, Some(change)) => {
@@ -1005,23 +1006,24 @@ impl pb::worker_server::Worker for Coordinator {
                 self.commit(None, vec![update]).await?;
                 let work = self.inner.payloads.lock().expect("payloads lock").remove(&req.job_id);
                 if let Some(work) = work {
-                    let key = stage_key(kind, payload_of(&work));
+                    let (kind, payload) = unpack(&work);
+                    let key = stage_key(kind, payload);
                     let _ = self
                         .inner
                         .db
                         .put_stage_output(&key, kind.name(), &req.output_artifact, &req.report_json)
                         .await;
                 }
+                let Some(experiment_id) = self.experiment_of(req.job_id) else {
+                    return Ok(Response::new(pb::ReportReply { recorded: true }));
+                };
+                if let Some(running) =
+                    self.inner.experiments.lock().expect("experiments lock").get_mut(&experiment_id)
+                    && let Some(stage) = running.stages.get(&req.job_id).cloned()
                 {
-                    let mut experiments = self.inner.experiments.lock().expect("experiments lock");
-                    if let Some(running) =
-                        experiments.values_mut().find(|r| r.stages.contains_key(&req.job_id))
-                    {
-                        let stage = running.stages[&req.job_id].clone();
-                        running.outputs.insert(stage, req.output_artifact);
-                    }
+                    running.outputs.insert(stage, req.output_artifact);
                 }
-                self.finish_experiments().await;
+                self.settle(&experiment_id).await;
                 Ok(Response::new(pb::ReportReply { recorded: true }))
             }
             (Recorded::Duplicate, _) => Ok(Response::new(pb::ReportReply { recorded: false })),
@@ -1045,7 +1047,9 @@ impl pb::worker_server::Worker for Coordinator {
         );
         if let Some(change) = change {
             self.write(vec![job_update(&change, error)]).await;
-            self.finish_experiments().await;
+            if let Some(experiment_id) = self.experiment_of(req.job_id) {
+                self.settle(&experiment_id).await;
+            }
         }
         Ok(Response::new(pb::ReleaseReply {}))
     }

@@ -190,12 +190,15 @@ impl Spec {
         self.rounds.as_ref().map(|r| self.trials..self.trials + r.rollouts)
     }
 
+    /// The demo parts (one job each; empty without `[demos]`).
+    pub fn demo_parts(&self) -> Range<u32> {
+        0..self.demos.as_ref().map_or(0, |d| d.episodes.div_ceil(d.batch))
+    }
+
     /// Every stage the experiment has, in pipeline order.
     pub fn stages(&self) -> Vec<Stage> {
         let mut stages = Vec::new();
-        if let Some(demos) = &self.demos {
-            stages.extend((0..demos.episodes.div_ceil(demos.batch)).map(|part| Stage::Demos { part }));
-        }
+        stages.extend(self.demo_parts().map(|part| Stage::Demos { part }));
         stages.extend(self.train.keys().map(|policy| Stage::Train { policy: policy.clone() }));
         for round in 0..=self.round_count() {
             for (i, arm) in self.arms.iter().enumerate() {
@@ -314,8 +317,8 @@ pub fn work(spec: &Spec, facts: &Facts, stage: &Stage) -> Option<Work> {
             }))
         }
         Stage::Train { policy } => {
-            let parts = spec.stages().into_iter().filter(|s| matches!(s, Stage::Demos { .. }));
-            let demos: Option<Vec<String>> = parts.map(|s| facts.outputs.get(&s).cloned()).collect();
+            let demos: Option<Vec<String>> =
+                spec.demo_parts().map(|part| facts.outputs.get(&Stage::Demos { part }).cloned()).collect();
             Some(Work::Train(TrainJob {
                 task: spec.task.clone(),
                 demos: demos?,
