@@ -76,20 +76,24 @@ fn default_threads() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
-/// Makes libtorch's MKL give the same results whatever the memory alignment of its
-/// operands (`MKL_CBWR=AUTO,STRICT`), unless the user chose a mode. Without it a
-/// training's bits depended on how allocations happened to interleave with other
-/// threads under load, so the same stage could produce two different policies.
-fn reproducible_mkl() {
-    if std::env::var_os("MKL_CBWR").is_none() {
-        // SAFETY: called first thing in `main`, before any other thread exists.
-        unsafe { std::env::set_var("MKL_CBWR", "AUTO,STRICT") };
-    }
-}
-
 fn main() -> ExitCode {
-    reproducible_mkl();
+    // SAFETY: first thing in `main`, before any other thread exists and before libtorch
+    // runs: the kernels it picks, and so every trained policy's bits, depend on it.
+    let kernels = match unsafe { worker::kernels::Kernels::configure() } {
+        Ok(kernels) => kernels,
+        Err(err) => {
+            eprintln!("flywheel: error: {err}");
+            return ExitCode::FAILURE;
+        }
+    };
     let cli = Cli::parse();
+    let trains = matches!(
+        cli.command,
+        Command::Train(_) | Command::Finetune(_) | Command::Run(_) | Command::Worker(_)
+    );
+    if let Some(caveat) = kernels.caveat().filter(|_| trains) {
+        eprintln!("flywheel: warning: {caveat}");
+    }
     let result = match cli.command {
         Command::Doctor(args) => doctor::run(&args, &cli.data_dir, cli.assets.as_deref()),
         Command::Demos(args) => demos::run(&args, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS),

@@ -7,6 +7,7 @@
 
 pub mod demos;
 pub mod expert;
+pub mod kernels;
 pub mod native;
 pub mod policy;
 pub mod pool;
