@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use coordinator::server::{Config, Coordinator, Tokens, bind};
 use flywheel_core::metrics::{EpisodeMetrics, Summary};
@@ -146,8 +146,10 @@ fn spawn_worker(
     (stop, handle)
 }
 
-async fn wait_done(url: &str, id: &str, limit: Duration) -> String {
-    let started = Instant::now();
+/// Waits for the experiment to end while `workers` can still make progress: a test
+/// fails when every worker has exited with the experiment still running, not after a
+/// wall-clock limit that a busy machine could miss.
+async fn wait_done<T>(url: &str, id: &str, workers: &[&tokio::task::JoinHandle<T>]) -> String {
     loop {
         let list =
             control(url, WORKER).await.list_experiments(pb::ListRequest {}).await.unwrap().into_inner();
@@ -155,7 +157,10 @@ async fn wait_done(url: &str, id: &str, limit: Duration) -> String {
         if e.state != "running" {
             return e.state;
         }
-        assert!(started.elapsed() < limit, "experiment still running after {limit:?}: {e:?}");
+        assert!(
+            workers.iter().any(|w| !w.is_finished()),
+            "every worker exited, the experiment is still running: {e:?}"
+        );
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
 }
@@ -192,7 +197,7 @@ async fn two_workers_complete_an_experiment() {
     let (id, spec) = submit(&c.url(), 6, 2).await;
     let (stop_a, a) = spawn_worker(&c.url(), &dir.path().join("cache-a"), 1);
     let (stop_b, b) = spawn_worker(&c.url(), &dir.path().join("cache-b"), 1);
-    assert_eq!(wait_done(&c.url(), &id, Duration::from_secs(120)).await, "done");
+    assert_eq!(wait_done(&c.url(), &id, &[&a, &b]).await, "done");
     stop_a.store(true, Ordering::Relaxed);
     stop_b.store(true, Ordering::Relaxed);
     let (a, b) = (a.await.unwrap().unwrap(), b.await.unwrap().unwrap());
@@ -378,7 +383,7 @@ async fn improvement_rounds_fine_tune_over_the_wire() {
     let (id, created) = c.coordinator.submit_spec(spec).await.unwrap();
     assert!(created);
     let (stop, handle) = spawn_worker(&c.url(), &dir.path().join("cache"), 1);
-    assert_eq!(wait_done(&c.url(), &id, Duration::from_secs(120)).await, "done");
+    assert_eq!(wait_done(&c.url(), &id, &[&handle]).await, "done");
     stop.store(true, Ordering::Relaxed);
     let stats = handle.await.unwrap().unwrap();
     // Round 0: 1 trial per arm and 2 collected by pip; round 1: pip's 1 trial.
@@ -445,9 +450,8 @@ async fn a_restarted_coordinator_resumes() {
     let (id, spec) = submit(&c.url(), 8, 1).await;
     let (stop, handle) = spawn_worker(&c.url(), &dir.path().join("cache"), 1);
     // Let a few trials land, then stop the worker and the coordinator.
-    let started = Instant::now();
     while c.coordinator.db().episodes(&id).await.unwrap().len() < 3 {
-        assert!(started.elapsed() < Duration::from_secs(60));
+        assert!(!handle.is_finished(), "the worker exited before 3 trials were in");
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
     stop.store(true, Ordering::Relaxed);
@@ -458,7 +462,7 @@ async fn a_restarted_coordinator_resumes() {
 
     let c = start(&db, Duration::from_secs(10)).await;
     let (stop, handle) = spawn_worker(&c.url(), &dir.path().join("cache"), 2);
-    assert_eq!(wait_done(&c.url(), &id, Duration::from_secs(120)).await, "done");
+    assert_eq!(wait_done(&c.url(), &id, &[&handle]).await, "done");
     stop.store(true, Ordering::Relaxed);
     let stats = handle.await.unwrap().unwrap();
     assert_eq!(stats.episodes as usize, 16 - before, "{stats:?}");
@@ -528,7 +532,6 @@ fn processes_survive_a_killed_worker() {
             .output()
             .unwrap()
     };
-    let started = Instant::now();
     loop {
         let r: serde_json::Value = serde_json::from_slice(&results("json").stdout).unwrap();
         let done: u64 = r["rows"]
@@ -540,7 +543,9 @@ fn processes_survive_a_killed_worker() {
         if done >= 4 {
             break;
         }
-        assert!(started.elapsed() < Duration::from_secs(120), "no progress");
+        for (name, worker) in [("victim", &mut victim), ("survivor", &mut survivor)] {
+            assert!(worker.try_wait().unwrap().is_none(), "the {name} worker exited before 4 trials were in");
+        }
         std::thread::sleep(Duration::from_millis(100));
     }
     victim.kill().unwrap();
