@@ -220,7 +220,14 @@ async fn phase(args: &Args, dir: &std::path::Path, period: Option<Duration>) -> 
         rounds: None,
         execution: ExecutionSpec::default(),
         idle: None,
-        arms: vec![Arm { name: "base".into(), policy: "p".into(), strategy: Strategy::Base, improve: None }],
+        replicates: 1,
+        arms: vec![Arm {
+            name: "base".into(),
+            policy: "p".into(),
+            strategy: Strategy::Base,
+            improve: None,
+            replicate: None,
+        }],
     };
     let (id, _) = coordinator.submit_spec(spec).await.map_err(|s| anyhow::anyhow!("{}", s.message()))?;
     let (listener, addr) = bind("127.0.0.1:0").await?;

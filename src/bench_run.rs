@@ -112,11 +112,13 @@ async fn orchestrated(
         rounds: None,
         execution: job.execution,
         idle: None,
+        replicates: 1,
         arms: vec![Arm {
             name: "arm".into(),
             policy: "policy".into(),
             strategy: job.strategy,
             improve: None,
+            replicate: None,
         }],
     };
     let stop = Arc::new(AtomicBool::new(false));

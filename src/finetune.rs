@@ -2,7 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
-use worker::policy::finetune::{FineTuneConfig, Recipe, Redetect, fine_tune};
+use worker::policy::finetune::{FineTuneConfig, Init, Recipe, Redetect, RoundData, fine_tune};
 
 use crate::train::load_episodes;
 
@@ -54,6 +54,25 @@ pub struct Args {
     lr: f64,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Demonstrations (MCAP directory) to replay as --demo-share of every batch: the
+    /// "demos+rollouts" data of a spec's rounds. Without it, the rollouts only.
+    #[arg(long)]
+    demos: Option<PathBuf>,
+    /// Share of each batch from --demos.
+    #[arg(long, default_value_t = flywheel_core::job::default_demo_share())]
+    demo_share: f64,
+    /// Start from fresh weights of the policy's shape instead of its own.
+    #[arg(long)]
+    scratch: bool,
+    /// Weight of KL(parent || policy) in the BC recipe (PMPO uses --beta).
+    #[arg(long, default_value_t = 0.0)]
+    kl: f64,
+    /// Share of the accepted episodes held out for early stopping (0: none).
+    #[arg(long, default_value_t = flywheel_core::job::default_ft_val_fraction())]
+    val_fraction: f64,
+    /// Epochs without a lower held-out NLL before stopping.
+    #[arg(long, default_value_t = flywheel_core::job::default_patience())]
+    patience: u32,
 }
 
 pub fn run(args: &Args, _assets: Option<&Path>) -> anyhow::Result<()> {
@@ -72,20 +91,45 @@ pub fn run(args: &Args, _assets: Option<&Path>) -> anyhow::Result<()> {
             recipe
         }
     };
-    let config =
-        FineTuneConfig { recipe, epochs: args.epochs, batch: args.batch, lr: args.lr, seed: args.seed };
-    let report = fine_tune(&args.policy, &episodes, &config, &args.out, &mut |epoch, loss| {
+    let demos = match &args.demos {
+        Some(dir) => load_episodes(dir)?.into_iter().filter(|(_, e)| e.meta.success).collect(),
+        None => Vec::new(),
+    };
+    let config = FineTuneConfig {
+        recipe,
+        epochs: args.epochs,
+        batch: args.batch,
+        lr: args.lr,
+        seed: args.seed,
+        data: if args.demos.is_some() { RoundData::DemosAndRollouts } else { RoundData::Rollouts },
+        demo_share: args.demo_share,
+        init: if args.scratch { Init::Scratch } else { Init::Parent },
+        kl: args.kl,
+        val_fraction: args.val_fraction,
+        patience: args.patience,
+    };
+    config.validate().map_err(anyhow::Error::msg)?;
+    let report = fine_tune(&args.policy, &episodes, &demos, &config, &args.out, &mut |epoch, loss| {
         eprintln!("epoch {epoch:>3}/{}  objective {loss:.4}", config.epochs);
     })?;
     let rejected = report
         .rejected_nll
         .map(|(before, after)| format!(", rejected NLL {before:.3} -> {after:.3}"))
         .unwrap_or_default();
+    let held_out = match report.val_losses.as_slice() {
+        [] => String::new(),
+        losses => format!(
+            ", held-out NLL {}, epoch {} kept",
+            losses.iter().map(|l| format!("{l:.3}")).collect::<Vec<_>>().join(" "),
+            report.kept_epoch
+        ),
+    };
     println!(
-        "policy {} in {}: {} accepted / {} rejected samples, KL to the parent {:.4}{rejected}, {:.1} s",
+        "policy {} in {}: {} accepted + {} demo / {} rejected samples, KL to the parent {:.4}{rejected}{held_out}, {:.1} s",
         &report.id[..16],
         args.out.display(),
         report.accepted,
+        report.demo_samples,
         report.rejected,
         report.kl_to_reference,
         report.seconds

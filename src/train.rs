@@ -5,8 +5,10 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use flywheel_core::episode::Episode;
-use worker::policy::train::{BcConfig, train_bc};
+use flywheel_core::spec::ExecutionSpec;
+use worker::policy::train::{TrainConfig, train_bc};
 use worker::record::read_episode;
+use worker::rollout::RolloutConfig;
 use worker::task::make_task;
 
 #[derive(Debug, clap::Args)]
@@ -21,20 +23,47 @@ pub struct Args {
     #[arg(long, default_value = "policy")]
     out: PathBuf,
     /// Actions predicted per query.
-    #[arg(long, default_value_t = BcConfig::default().chunk)]
-    chunk: usize,
+    #[arg(long, default_value_t = TrainConfig::default().chunk)]
+    chunk: u32,
     /// Hidden layer widths, comma separated.
-    #[arg(long, value_delimiter = ',', default_values_t = BcConfig::default().hidden)]
-    hidden: Vec<usize>,
-    #[arg(long, default_value_t = BcConfig::default().epochs)]
-    epochs: usize,
-    #[arg(long, default_value_t = BcConfig::default().batch)]
-    batch: usize,
-    /// Adam learning rate.
-    #[arg(long, default_value_t = BcConfig::default().lr)]
+    #[arg(long, value_delimiter = ',', default_values_t = TrainConfig::default().hidden)]
+    hidden: Vec<u32>,
+    #[arg(long, default_value_t = TrainConfig::default().epochs)]
+    epochs: u32,
+    #[arg(long, default_value_t = TrainConfig::default().batch)]
+    batch: u32,
+    /// Peak learning rate of AdamW (after the warmup, cosine-decayed to 0).
+    #[arg(long, default_value_t = TrainConfig::default().lr)]
     lr: f64,
+    /// AdamW's decoupled weight decay.
+    #[arg(long, default_value_t = TrainConfig::default().weight_decay)]
+    weight_decay: f64,
+    /// Optimiser steps of linear warmup.
+    #[arg(long, default_value_t = TrainConfig::default().warmup_steps)]
+    warmup_steps: u32,
+    /// Power of the EMA decay 1 - (1 + step)^-power; 0 saves the live weights.
+    #[arg(long, default_value_t = TrainConfig::default().ema_power)]
+    ema_power: f64,
+    /// Largest EMA decay.
+    #[arg(long, default_value_t = TrainConfig::default().ema_max)]
+    ema_max: f64,
+    /// Floor of the Laplace scale (normalised action units).
+    #[arg(long, default_value_t = TrainConfig::default().min_scale)]
+    min_scale: f64,
+    /// Held-out start states each checkpoint is rolled out from (0: keep the last weights).
+    #[arg(long, default_value_t = TrainConfig::default().select_trials)]
+    select_trials: u32,
+    /// Epochs between checkpoint evaluations (the last is always evaluated).
+    #[arg(long, default_value_t = TrainConfig::default().select_every)]
+    select_every: u32,
+    /// Open-loop steps of the selection rollouts (the experiment's execution).
+    #[arg(long, default_value_t = ExecutionSpec::default().open_loop)]
+    open_loop: u32,
+    /// Step budget of the selection rollouts; default: the task's.
+    #[arg(long)]
+    max_steps: Option<u32>,
     /// Share of episodes held out for validation.
-    #[arg(long, default_value_t = BcConfig::default().val_fraction)]
+    #[arg(long, default_value_t = TrainConfig::default().val_fraction)]
     val_fraction: f64,
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -68,21 +97,31 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
         tch::set_num_threads(threads);
     }
     let assets = crate::explicit_assets(assets)?;
-    let task = make_task(&args.task, assets.as_ref())?;
+    let mut task = make_task(&args.task, assets.as_ref())?;
     let (episodes, failed): (Vec<_>, Vec<_>) =
         load_episodes(&args.demos)?.into_iter().partition(|(_, e)| e.meta.success);
     let failed = failed.len();
     anyhow::ensure!(!episodes.is_empty(), "{}: no successful episodes to train on", args.demos.display());
-    let config = BcConfig {
+    let config = TrainConfig {
         chunk: args.chunk,
         hidden: args.hidden.clone(),
         epochs: args.epochs,
         batch: args.batch,
         lr: args.lr,
+        weight_decay: args.weight_decay,
+        warmup_steps: args.warmup_steps,
+        ema_power: args.ema_power,
+        ema_max: args.ema_max,
+        min_scale: args.min_scale,
+        select_trials: args.select_trials,
+        select_every: args.select_every,
         val_fraction: args.val_fraction,
         seed: args.seed,
         filter_small_actions: args.filter_small_actions,
     };
+    config.validate().map_err(|e| anyhow::anyhow!("flywheel train: {e}"))?;
+    let execution = ExecutionSpec { open_loop: args.open_loop, ..ExecutionSpec::default() };
+    let select = RolloutConfig::base(&execution, args.max_steps, task.spec().idle_epsilon);
     eprintln!(
         "train: {} episodes from {} ({failed} failed ones skipped), chunk {}, {} epochs",
         episodes.len(),
@@ -91,10 +130,13 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
         config.epochs
     );
     let tty = std::io::stderr().is_terminal();
-    let report = train_bc(task.spec(), &episodes, &config, &args.out, &mut |log| {
+    let report = train_bc(task.as_mut(), &episodes, &config, &select, &args.out, &mut |log| {
         let val = log.val_loss.map(|v| format!("{v:.4}")).unwrap_or_else(|| "-".into());
-        let line =
-            format!("epoch {:>3}/{}  train {:.4}  val {val}", log.epoch, config.epochs, log.train_loss);
+        let rollouts = log.select.map(|(k, n)| format!("  select {k}/{n}")).unwrap_or_default();
+        let line = format!(
+            "epoch {:>3}/{}  lr {:.2e}  train {:.4}  val {val}{rollouts}",
+            log.epoch, config.epochs, log.lr, log.train_loss
+        );
         if tty {
             eprint!("\r{line}");
         } else {
@@ -105,8 +147,12 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
         eprintln!();
     }
     let last = report.epochs.last();
+    let selected = match report.selected {
+        Some(c) => format!("epoch {} kept ({}/{} held-out successes)", c.epoch, c.successes, c.trials),
+        None => "the last epoch kept".to_owned(),
+    };
     println!(
-        "policy {} in {}: {} train / {} val samples ({} / {} episodes{}), final train loss {:.4}, val {}, {:.1} s ({:.0} samples/s)",
+        "policy {} in {}: {} train / {} val samples ({} / {} episodes{}), final train loss {:.4}, val {}, {selected}, {:.1} s ({:.1} s of selection rollouts, {:.0} samples/s)",
         &report.id[..16],
         args.out.display(),
         report.train_samples,
@@ -121,7 +167,8 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
         last.map_or(f64::NAN, |l| l.train_loss),
         last.and_then(|l| l.val_loss).map_or("-".into(), |v| format!("{v:.4}")),
         report.seconds,
-        (report.train_samples * config.epochs) as f64 / report.seconds
+        report.select_seconds,
+        (report.train_samples * config.epochs as usize) as f64 / report.seconds
     );
     Ok(())
 }

@@ -443,21 +443,24 @@ impl Coordinator {
                     Work::Train(t) => {
                         jobs.push((p.stage, single(serde_json::to_string(&t).expect("jobs serialise"))))
                     }
-                    Work::FineTune { parent, config, episodes_of: (arm, round, trials) } => {
-                        let artifacts = self
-                            .inner
-                            .db
-                            .episode_artifacts(experiment_id, arm, round, trials)
-                            .await
-                            .map_err(internal)?;
-                        let episodes: Option<Vec<String>> = artifacts.into_iter().collect();
-                        let episodes = episodes.ok_or_else(|| {
-                            Status::internal(format!(
-                                "{}: a collected episode was not kept",
-                                p.stage.label(&spec)
-                            ))
-                        })?;
-                        let job = FineTuneJob { parent, episodes, config };
+                    Work::FineTune { parent, config, episodes_of, demos } => {
+                        let mut episodes = Vec::new();
+                        for (arm, round, trials) in episodes_of {
+                            let artifacts = self
+                                .inner
+                                .db
+                                .episode_artifacts(experiment_id, arm, round, trials)
+                                .await
+                                .map_err(internal)?;
+                            let kept: Option<Vec<String>> = artifacts.into_iter().collect();
+                            episodes.extend(kept.ok_or_else(|| {
+                                Status::internal(format!(
+                                    "{}: a collected episode was not kept",
+                                    p.stage.label(&spec)
+                                ))
+                            })?);
+                        }
+                        let job = FineTuneJob { parent, episodes, demos, config };
                         jobs.push((p.stage, single(serde_json::to_string(&job).expect("jobs serialise"))));
                     }
                 }

@@ -9,18 +9,36 @@ use serde::{Deserialize, Serialize};
 pub struct Trajectory {
     pub obs: Vec<Vec<f64>>,
     pub actions: Vec<Vec<f64>>,
+    /// `imitate[t]`: whether `actions[t]` may be a training target. False where a
+    /// perturbation (PIP's, a retreat) replaced the policy's action: that is the
+    /// strategy's action, not behaviour to clone, and a chunk that straddles it is
+    /// masked there. Empty means every step.
+    pub imitate: Vec<bool>,
+}
+
+impl Trajectory {
+    /// A trajectory whose every action is a target.
+    pub fn new(obs: Vec<Vec<f64>>, actions: Vec<Vec<f64>>) -> Trajectory {
+        Trajectory { obs, actions, imitate: Vec::new() }
+    }
+
+    /// Whether `actions[t]` may be a training target.
+    pub fn imitates(&self, t: usize) -> bool {
+        self.imitate.get(t).copied().unwrap_or(true)
+    }
 }
 
 /// Keeps the steps whose action moved by at least `eps` (l2) from the previous kept
 /// action: the pause-filtered baseline (the paper filters consecutive actions closer
 /// than 0.0015). The first step is always kept.
 pub fn filter_small_actions(trajectory: &Trajectory, eps: f64) -> Trajectory {
-    let mut out = Trajectory { obs: Vec::new(), actions: Vec::new() };
-    for (o, a) in trajectory.obs.iter().zip(&trajectory.actions) {
+    let mut out = Trajectory::new(Vec::new(), Vec::new());
+    for (t, (o, a)) in trajectory.obs.iter().zip(&trajectory.actions).enumerate() {
         let keep = out.actions.last().is_none_or(|prev: &Vec<f64>| l2(prev, a) >= eps);
         if keep {
             out.obs.push(o.clone());
             out.actions.push(a.clone());
+            out.imitate.push(trajectory.imitates(t));
         }
     }
     out
@@ -51,7 +69,8 @@ pub fn chunk_samples(trajectories: &[Trajectory], chunk: usize) -> Samples {
 }
 
 /// One sample per step `t` of trajectory `i` for which `keep(i, t)`; the chunk still
-/// runs over the trajectory's following steps, kept or not.
+/// runs over the trajectory's following steps, kept or not. Padding and steps that
+/// are not imitated ([`Trajectory::imitate`]) are masked out.
 pub fn chunk_samples_where(
     trajectories: &[Trajectory],
     chunk: usize,
@@ -65,7 +84,7 @@ pub fn chunk_samples_where(
         for t in (0..len).filter(|&t| keep(index, t)) {
             s.obs.extend(trajectory.obs[t].iter().map(|&x| x as f32));
             for i in 0..chunk {
-                let real = t + i < len;
+                let real = t + i < len && trajectory.imitates(t + i);
                 let a = &trajectory.actions[(t + i).min(len - 1)];
                 s.actions.extend(a.iter().map(|&x| x as f32));
                 s.mask.push(if real { 1.0 } else { 0.0 });
@@ -76,15 +95,21 @@ pub fn chunk_samples_where(
     s
 }
 
-/// Per-dimension mean and standard deviation (floored so constant features stay
-/// finite), for normalising observations and actions.
+/// Per-dimension mean and standard deviation, for normalising observations and
+/// actions. A dimension that barely varies in the data (standard deviation under
+/// [`STD_FLOOR`]) is only centred, with scale 1, as diffusion_policy's and robomimic's
+/// Gaussian normalisers do for constant dimensions: it carries nothing to learn from,
+/// and scaling it up would turn any motion at run time into an input far outside the
+/// data. (peg-slot's peg quaternion is exactly constant in the demos; with the earlier
+/// floor of 1e-2 a tumbling peg read as 30-100 standard deviations and the policy
+/// answered with gripper targets 16x past their range.)
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Normalizer {
     pub mean: Vec<f64>,
     pub std: Vec<f64>,
 }
 
-/// Standard deviations below this are treated as this.
+/// Dimensions whose standard deviation is below this are centred only (scale 1).
 pub const STD_FLOOR: f64 = 1e-2;
 
 impl Normalizer {
@@ -106,8 +131,14 @@ impl Normalizer {
         }
         let n = n.max(1) as f64;
         let mean: Vec<f64> = sum.iter().map(|s| s / n).collect();
-        let std =
-            sum_sq.iter().zip(&mean).map(|(q, m)| (q / n - m * m).max(0.0).sqrt().max(STD_FLOOR)).collect();
+        let std = sum_sq
+            .iter()
+            .zip(&mean)
+            .map(|(q, m)| {
+                let std = (q / n - m * m).max(0.0).sqrt();
+                if std < STD_FLOOR { 1.0 } else { std }
+            })
+            .collect();
         Normalizer { mean, std }
     }
 
@@ -133,10 +164,25 @@ mod tests {
     use super::*;
 
     fn traj(actions: &[f64]) -> Trajectory {
-        Trajectory {
-            obs: actions.iter().map(|&a| vec![a * 10.0]).collect(),
-            actions: actions.iter().map(|&a| vec![a]).collect(),
-        }
+        Trajectory::new(
+            actions.iter().map(|&a| vec![a * 10.0]).collect(),
+            actions.iter().map(|&a| vec![a]).collect(),
+        )
+    }
+
+    /// A perturbed step is masked in every chunk that reaches it, its own included,
+    /// and the filter carries the flags of the steps it keeps.
+    #[test]
+    fn perturbed_steps_are_never_targets() {
+        let t = Trajectory { imitate: vec![true, false, true], ..traj(&[1.0, 2.0, 3.0]) };
+        let s = chunk_samples(std::slice::from_ref(&t), 2);
+        assert_eq!(s.n, 3);
+        assert_eq!(s.mask, [1.0, 0.0, 0.0, 1.0, 1.0, 0.0]);
+        let kept = filter_small_actions(&t, 1.5);
+        assert_eq!(kept.actions, [vec![1.0], vec![3.0]]);
+        assert_eq!(kept.imitate, [true, true]);
+        let kept = filter_small_actions(&t, 0.5);
+        assert_eq!(kept.imitate, [true, false, true]);
     }
 
     #[test]
@@ -184,7 +230,9 @@ mod tests {
         let rows = [vec![1.0, 5.0], vec![3.0, 5.0]];
         let n = Normalizer::fit(rows.iter().map(Vec::as_slice));
         assert_eq!(n.mean, [2.0, 5.0]);
-        assert_eq!(n.std, [1.0, STD_FLOOR]);
+        assert_eq!(n.std, [1.0, 1.0], "the constant dimension is centred only");
+        let small = Normalizer::fit([[0.0], [0.01]].iter().map(|r| r.as_slice()));
+        assert_eq!((small.mean[0], small.std[0]), (0.005, 1.0), "std 0.005 < the floor: centred only");
         let mut out = [0.0f32; 2];
         n.normalize(&[3.0, 5.0], &mut out);
         assert_eq!(out, [1.0, 0.0]);

@@ -99,15 +99,104 @@ impl Recipe {
     }
 }
 
+/// What a round fine-tunes on, after Collect and Infer (Riedmiller et al. 2021: every
+/// transition is kept and reused) and lerobot's and robomimic's replay of expert data.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum RoundData {
+    /// The round's own rollouts only.
+    #[serde(rename = "rollouts")]
+    Rollouts,
+    /// The round's rollouts, with the demonstrations replayed as `demo_share` of every
+    /// batch.
+    #[default]
+    #[serde(rename = "demos+rollouts")]
+    DemosAndRollouts,
+    /// The demonstrations (as `demo_share` of every batch) and the rollouts of every
+    /// round so far.
+    #[serde(rename = "accumulate")]
+    Accumulate,
+}
+
+impl RoundData {
+    pub fn uses_demos(self) -> bool {
+        self != RoundData::Rollouts
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            RoundData::Rollouts => "rollouts",
+            RoundData::DemosAndRollouts => "demos+rollouts",
+            RoundData::Accumulate => "accumulate",
+        }
+    }
+}
+
+/// Where a round's weights start.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Init {
+    /// The previous round's policy.
+    #[default]
+    Parent,
+    /// Fresh weights (seeded) of the parent's shape, with its normalisers.
+    Scratch,
+}
+
 /// A fine-tune's recipe and optimiser settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FineTuneConfig {
     pub recipe: Recipe,
+    /// The most epochs; early stopping may end it sooner.
     pub epochs: usize,
     pub batch: usize,
     pub lr: f64,
     pub seed: u64,
+    #[serde(default)]
+    pub data: RoundData,
+    /// Share of each batch drawn from the demonstrations, when the data has them.
+    #[serde(default = "default_demo_share")]
+    pub demo_share: f64,
+    #[serde(default)]
+    pub init: Init,
+    /// Weight of KL(parent || policy) for the BC recipe (PMPO has its own beta).
+    #[serde(default)]
+    pub kl: f64,
+    /// Share of the accepted episodes held out (by episode) for early stopping on their
+    /// NLL; 0 holds out none and trains every epoch.
+    #[serde(default = "default_ft_val_fraction")]
+    pub val_fraction: f64,
+    /// Epochs without a lower held-out NLL before stopping; the best epoch's weights
+    /// are kept.
+    #[serde(default = "default_patience")]
+    pub patience: u32,
+}
+
+pub fn default_demo_share() -> f64 {
+    0.5
+}
+pub fn default_ft_val_fraction() -> f64 {
+    0.1
+}
+pub fn default_patience() -> u32 {
+    2
+}
+
+impl FineTuneConfig {
+    /// Range checks, with the field and value named.
+    pub fn validate(&self) -> Result<(), String> {
+        self.recipe.validate()?;
+        if !(0.0..=1.0).contains(&self.demo_share) {
+            return Err(format!("demo_share = {}: expected a share in [0, 1]", self.demo_share));
+        }
+        if !(self.kl.is_finite() && self.kl >= 0.0) {
+            return Err(format!("kl = {}: expected a weight >= 0", self.kl));
+        }
+        if !(0.0..1.0).contains(&self.val_fraction) {
+            return Err(format!("val_fraction = {}: expected a share in [0, 1)", self.val_fraction));
+        }
+        Ok(())
+    }
 }
 
 /// A fine-tune a worker is asked to run: the parent policy and the recorded episodes,
@@ -118,10 +207,19 @@ pub struct FineTuneJob {
     pub parent: String,
     /// MCAP episode artifacts (successes and failures; the recipe picks).
     pub episodes: Vec<String>,
+    /// Demonstration bundles (as a train job's `demos`), when the data mixes them in.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub demos: Vec<String>,
     pub config: FineTuneConfig,
 }
 
-/// Behaviour cloning settings (the worker's `BcConfig` without its validation split).
+/// Behaviour cloning settings: a spec's `[train.NAME]`, `flywheel train`'s flags, and
+/// what a worker's training job runs. The defaults are the recipe the learning issue
+/// measured (README, "The BC recipe"): AdamW with decoupled weight decay (ACT), linear
+/// warmup then cosine decay per batch and an EMA of the weights (diffusion_policy), a
+/// softplus scale with an additive floor (robomimic's GMM head, beta-NLL), and the
+/// checkpoint chosen by rollout success on held-out start states (robomimic,
+/// diffusion_policy).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TrainConfig {
@@ -134,8 +232,37 @@ pub struct TrainConfig {
     pub epochs: u32,
     #[serde(default = "default_train_batch")]
     pub batch: u32,
+    /// Peak learning rate (reached after the warmup, then cosine-decayed to 0).
     #[serde(default = "default_lr")]
     pub lr: f64,
+    /// AdamW's decoupled weight decay (ACT: 1e-4).
+    #[serde(default = "default_weight_decay")]
+    pub weight_decay: f64,
+    /// Optimiser steps of linear warmup (diffusion_policy: 500).
+    #[serde(default = "default_warmup_steps")]
+    pub warmup_steps: u32,
+    /// Power of the EMA decay `1 - (1 + step)^-power` (diffusion_policy: 0.75); 0 keeps
+    /// no average and saves the live weights.
+    #[serde(default = "default_ema_power")]
+    pub ema_power: f64,
+    /// Largest EMA decay (diffusion_policy: 0.9999).
+    #[serde(default = "default_ema_max")]
+    pub ema_max: f64,
+    /// Floor of the Laplace scale, in normalised action units: `b = softplus(raw) +
+    /// min_scale`, so that the scale keeps its gradient down to the floor.
+    #[serde(default = "default_min_scale")]
+    pub min_scale: f64,
+    /// Held-out start states each checkpoint is rolled out from; 0 keeps the final
+    /// weights without rollouts.
+    #[serde(default = "default_select_trials")]
+    pub select_trials: u32,
+    /// Epochs between checkpoint evaluations (the last epoch is always evaluated).
+    #[serde(default = "default_select_every")]
+    pub select_every: u32,
+    /// Share of episodes held out for the validation loss (at least one episode when
+    /// there are two or more; 0 holds out none).
+    #[serde(default = "default_val_fraction")]
+    pub val_fraction: f64,
     #[serde(default)]
     pub seed: u64,
     /// The pause-filtered baseline: drop steps whose action moved less than this (l2)
@@ -159,6 +286,30 @@ fn default_train_batch() -> u32 {
 fn default_lr() -> f64 {
     1e-3
 }
+fn default_weight_decay() -> f64 {
+    1e-4
+}
+fn default_warmup_steps() -> u32 {
+    500
+}
+fn default_ema_power() -> f64 {
+    0.75
+}
+fn default_ema_max() -> f64 {
+    0.9999
+}
+fn default_min_scale() -> f64 {
+    0.01
+}
+fn default_select_trials() -> u32 {
+    50
+}
+fn default_select_every() -> u32 {
+    5
+}
+fn default_val_fraction() -> f64 {
+    0.1
+}
 
 impl Default for TrainConfig {
     fn default() -> TrainConfig {
@@ -168,6 +319,14 @@ impl Default for TrainConfig {
             epochs: default_epochs(),
             batch: default_train_batch(),
             lr: default_lr(),
+            weight_decay: default_weight_decay(),
+            warmup_steps: default_warmup_steps(),
+            ema_power: default_ema_power(),
+            ema_max: default_ema_max(),
+            min_scale: default_min_scale(),
+            select_trials: default_select_trials(),
+            select_every: default_select_every(),
+            val_fraction: default_val_fraction(),
             seed: 0,
             filter_small_actions: None,
         }
@@ -176,7 +335,12 @@ impl Default for TrainConfig {
 
 impl TrainConfig {
     pub fn validate(&self) -> Result<(), String> {
-        for (key, value) in [("chunk", self.chunk), ("epochs", self.epochs), ("batch", self.batch)] {
+        for (key, value) in [
+            ("chunk", self.chunk),
+            ("epochs", self.epochs),
+            ("batch", self.batch),
+            ("select_every", self.select_every),
+        ] {
             if value == 0 {
                 return Err(format!("{key} = 0: expected at least 1"));
             }
@@ -186,6 +350,24 @@ impl TrainConfig {
         }
         if !(self.lr.is_finite() && self.lr > 0.0) {
             return Err(format!("lr = {}: expected a positive learning rate", self.lr));
+        }
+        if !(self.weight_decay.is_finite() && self.weight_decay >= 0.0) {
+            return Err(format!("weight_decay = {}: expected a decay >= 0", self.weight_decay));
+        }
+        if !(self.ema_power.is_finite() && self.ema_power >= 0.0) {
+            return Err(format!("ema_power = {}: expected a power >= 0 (0: no average)", self.ema_power));
+        }
+        if !(0.0..1.0).contains(&self.ema_max) {
+            return Err(format!("ema_max = {}: expected a decay in [0, 1)", self.ema_max));
+        }
+        if !(self.min_scale.is_finite() && self.min_scale > 0.0) {
+            return Err(format!(
+                "min_scale = {}: expected a positive scale (normalised units)",
+                self.min_scale
+            ));
+        }
+        if !(0.0..1.0).contains(&self.val_fraction) {
+            return Err(format!("val_fraction = {}: expected a share in [0, 1)", self.val_fraction));
         }
         if let Some(eps) = self.filter_small_actions
             && !(eps.is_finite() && eps > 0.0)
@@ -217,4 +399,10 @@ pub struct TrainJob {
     pub task: String,
     pub demos: Vec<String>,
     pub config: TrainConfig,
+    /// How the checkpoint-selection rollouts execute the policy: the experiment's own
+    /// execution and step budget, so that the checkpoint is chosen for how it is used.
+    #[serde(default)]
+    pub execution: ExecutionSpec,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_steps: Option<u32>,
 }

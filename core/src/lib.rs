@@ -13,6 +13,7 @@ pub mod idle;
 pub mod job;
 pub mod laplace;
 pub mod metrics;
+pub mod optim;
 pub mod perturb;
 pub mod pipeline;
 pub mod rnd;

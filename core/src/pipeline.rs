@@ -23,7 +23,7 @@ use std::ops::Range;
 
 use serde::{Deserialize, Serialize};
 
-use crate::job::{DemosJob, FineTuneConfig, RolloutJob, TrainJob};
+use crate::job::{DemosJob, FineTuneConfig, Recipe, RolloutJob, RoundData, TrainJob};
 use crate::rng::derive_seed;
 use crate::spec::{Keep, PolicyRef, Spec};
 
@@ -185,6 +185,36 @@ impl Spec {
         }
     }
 
+    /// What the rounds train on (`None` without `[rounds]`): as written, else
+    /// "demos+rollouts" when the spec records demonstrations and "rollouts" when not.
+    pub fn round_data(&self) -> Option<RoundData> {
+        let rounds = self.rounds.as_ref()?;
+        Some(rounds.data.unwrap_or(if self.demos.is_some() {
+            RoundData::DemosAndRollouts
+        } else {
+            RoundData::Rollouts
+        }))
+    }
+
+    /// The fine-tune of round `round` (1-based) with `recipe`: the `[rounds]` settings,
+    /// seeded per round.
+    pub fn fine_tune_config(&self, recipe: Recipe, round: u32) -> Option<FineTuneConfig> {
+        let rounds = self.rounds.as_ref()?;
+        Some(FineTuneConfig {
+            recipe,
+            epochs: rounds.epochs as usize,
+            batch: rounds.batch as usize,
+            lr: rounds.lr,
+            seed: derive_seed(rounds.seed, u64::from(round)),
+            data: self.round_data()?,
+            demo_share: rounds.demo_share,
+            init: rounds.init,
+            kl: rounds.kl,
+            val_fraction: rounds.val_fraction,
+            patience: rounds.patience,
+        })
+    }
+
     /// The trials collection runs (after every evaluation trial).
     pub fn collect_trials(&self) -> Option<Range<u32>> {
         self.rounds.as_ref().map(|r| self.trials..self.trials + r.rollouts)
@@ -240,12 +270,14 @@ pub enum Work {
         job: RolloutJob,
         trials: Range<u32>,
     },
-    /// A fine-tune on the episodes the coordinator recorded for `episodes_of`
-    /// (arm, round, trials): filled in by the coordinator, which holds them.
+    /// A fine-tune on the episodes the coordinator recorded for each of `episodes_of`
+    /// (arm, round, trials; filled in by the coordinator, which holds them), with the
+    /// demonstration bundles `demos` when the round's data replays them.
     FineTune {
         parent: String,
         config: FineTuneConfig,
-        episodes_of: (u32, u32, Range<u32>),
+        episodes_of: Vec<(u32, u32, Range<u32>)>,
+        demos: Vec<String>,
     },
 }
 
@@ -323,6 +355,8 @@ pub fn work(spec: &Spec, facts: &Facts, stage: &Stage) -> Option<Work> {
                 task: spec.task.clone(),
                 demos: demos?,
                 config: spec.train.get(policy)?.clone(),
+                execution: spec.execution,
+                max_steps: spec.max_steps,
             }))
         }
         Stage::Eval { arm, round } => {
@@ -347,16 +381,19 @@ pub fn work(spec: &Spec, facts: &Facts, stage: &Stage) -> Option<Work> {
                 return None;
             }
             let parent = policy_of(spec, facts, *arm, previous)?;
-            let rounds = spec.rounds.as_ref()?;
             let improve = spec.arms[*arm as usize].improve.as_ref()?;
-            let config = FineTuneConfig {
-                recipe: improve.recipe,
-                epochs: rounds.epochs as usize,
-                batch: rounds.batch as usize,
-                lr: rounds.lr,
-                seed: derive_seed(rounds.seed, u64::from(*round)),
+            let config = spec.fine_tune_config(improve.recipe, *round)?;
+            let trials = spec.collect_trials()?;
+            let from = if config.data == RoundData::Accumulate { 0 } else { previous };
+            let episodes_of = (from..=previous).map(|r| (*arm, r, trials.clone())).collect();
+            let demos = if config.data.uses_demos() {
+                spec.demo_parts()
+                    .map(|part| facts.outputs.get(&Stage::Demos { part }).cloned())
+                    .collect::<Option<_>>()?
+            } else {
+                Vec::new()
             };
-            Some(Work::FineTune { parent, config, episodes_of: (*arm, previous, spec.collect_trials()?) })
+            Some(Work::FineTune { parent, config, episodes_of, demos })
         }
     }
 }
@@ -488,10 +525,14 @@ strategy = { name = "base" }
         finish(&mut facts, &Stage::Collect { arm: 1, round: 0 });
         let ft = next(&spec, &facts);
         assert_eq!(stages(&ft), vec![Stage::FineTune { arm: 1, round: 1 }]);
-        let Work::FineTune { parent, config, episodes_of } = &ft[0].work else { panic!("fine-tune") };
+        let Work::FineTune { parent, config, episodes_of, demos } = &ft[0].work else { panic!("fine-tune") };
         assert_eq!(parent, &format!("out-{:?}", Stage::Train { policy: "base".into() }));
-        assert_eq!(episodes_of, &(1, 0, 10..14));
-        assert_eq!(config.recipe, crate::job::Recipe::pmpo_paper());
+        assert_eq!(episodes_of, &[(1, 0, 10..14)]);
+        assert_eq!(config.recipe, Recipe::pmpo_paper());
+        assert_eq!(config.data, RoundData::DemosAndRollouts, "the default with [demos]");
+        let parts: Vec<String> =
+            spec.demo_parts().map(|part| format!("out-{:?}", Stage::Demos { part })).collect();
+        assert_eq!(demos, &parts, "the demonstrations are replayed");
         finish(&mut facts, &Stage::FineTune { arm: 1, round: 1 });
         let after = stages(&next(&spec, &facts));
         assert_eq!(after, vec![Stage::Eval { arm: 1, round: 1 }, Stage::Collect { arm: 1, round: 1 }]);
@@ -520,6 +561,32 @@ strategy = { name = "base" }
         }
         assert!(complete(&spec, &facts));
         assert!(next(&spec, &facts).is_empty());
+    }
+
+    /// Round 2 of an accumulating arm fine-tunes on the collections of rounds 0 and 1
+    /// and the demos; a "rollouts" round sees its own collection only, no demos.
+    #[test]
+    fn accumulate_reads_every_earlier_collection_and_rollouts_only_its_own() {
+        let fine_tune_of = |data: &str| {
+            let text = SPEC.replace("rollouts = 4\n", &format!("rollouts = 4\ndata = {data:?}\n"));
+            let spec = crate::spec::parse("p.toml", &text).unwrap();
+            let mut facts = Facts::default();
+            for stage in spec.stages() {
+                if stage != (Stage::FineTune { arm: 0, round: 2 }) {
+                    finish(&mut facts, &stage);
+                }
+            }
+            let planned = next(&spec, &facts);
+            let ft = planned.iter().find(|p| p.stage == Stage::FineTune { arm: 0, round: 2 }).unwrap();
+            let Work::FineTune { episodes_of, demos, config, .. } = ft.work.clone() else {
+                panic!("fine-tune")
+            };
+            (episodes_of, demos.len(), config.data)
+        };
+        let (of, demos, data) = fine_tune_of("accumulate");
+        assert_eq!((of, demos, data), (vec![(0, 0, 10..14), (0, 1, 10..14)], 3, RoundData::Accumulate));
+        let (of, demos, data) = fine_tune_of("rollouts");
+        assert_eq!((of, demos, data), (vec![(0, 1, 10..14)], 0, RoundData::Rollouts));
     }
 
     #[test]

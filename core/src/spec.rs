@@ -34,7 +34,10 @@ use serde::{Deserialize, Serialize};
 use toml::Spanned;
 
 use crate::chunking::Execution;
-use crate::job::{Recipe, Redetect, TrainConfig};
+use crate::job::{
+    Init, Recipe, Redetect, RoundData, TrainConfig, default_demo_share, default_ft_val_fraction,
+    default_patience,
+};
 use crate::script::PauseConfig;
 use crate::strategy::{IdleConfig, Strategy};
 
@@ -215,6 +218,25 @@ pub struct RoundsSpec {
     pub lr: f64,
     #[serde(default)]
     pub seed: u64,
+    /// What each round trains on: "rollouts", "demos+rollouts" or "accumulate";
+    /// default "demos+rollouts" when the spec records demonstrations, else "rollouts".
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub data: Option<RoundData>,
+    /// Share of each batch from the demonstrations (with "demos+rollouts", "accumulate").
+    #[serde(default = "default_demo_share")]
+    pub demo_share: f64,
+    /// "parent" (the previous round's weights) or "scratch".
+    #[serde(default)]
+    pub init: Init,
+    /// KL(parent || policy) weight of BC rounds.
+    #[serde(default)]
+    pub kl: f64,
+    /// Held-out share of the accepted episodes, for early stopping.
+    #[serde(default = "default_ft_val_fraction")]
+    pub val_fraction: f64,
+    /// Epochs without a lower held-out NLL before a round stops.
+    #[serde(default = "default_patience")]
+    pub patience: u32,
 }
 
 fn default_ft_epochs() -> u32 {
@@ -267,8 +289,17 @@ struct RawSpec {
     execution: ExecutionSpec,
     #[serde(default)]
     idle: Option<IdleConfig>,
+    #[serde(default = "default_replicates")]
+    replicates: Spanned<u32>,
     arms: Spanned<Vec<RawArm>>,
 }
+
+fn default_replicates() -> Spanned<u32> {
+    Spanned::new(0..0, 1)
+}
+
+/// The most replicates a spec may ask for.
+pub const MAX_REPLICATES: u32 = 10;
 
 fn default_confidence() -> Spanned<f64> {
     Spanned::new(0..0, 0.9)
@@ -308,6 +339,20 @@ pub struct Arm {
     pub strategy: Strategy,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub improve: Option<Improvement>,
+    /// In a spec with `replicates`: which written arm this is a replicate of.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub replicate: Option<Replicate>,
+}
+
+/// One replicate of a written arm: the same strategy, with its own draw of every
+/// trained policy.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Replicate {
+    /// The arm's name as written.
+    pub arm: String,
+    /// 0-based: replicate `index` trains with seed `derive_seed(seed, index)` (the
+    /// written seed for 0).
+    pub index: u32,
 }
 
 /// A validated experiment spec.
@@ -336,7 +381,20 @@ pub struct Spec {
     pub execution: ExecutionSpec,
     /// `None`: the task's default threshold with the PAC measure.
     pub idle: Option<IdleConfig>,
+    /// Independent training draws: every `[train.NAME]` is trained this many times from
+    /// independent seeds and every arm runs with each draw, as arms `NAME/rK` (see
+    /// [`Spec::expanded`]); 1 (the default) keeps the spec as written.
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub replicates: u32,
     pub arms: Vec<Arm>,
+}
+
+fn one() -> u32 {
+    1
+}
+
+fn is_one(n: &u32) -> bool {
+    *n == 1
 }
 
 /// A spec error: where and what.
@@ -380,6 +438,7 @@ pub enum Field {
     Demos,
     Train(String),
     Rounds,
+    Replicates,
     Arms,
     ArmName(usize),
     ArmPolicy(usize),
@@ -458,6 +517,34 @@ impl Spec {
                 ));
             }
             config.validate().map_err(|e| (field(), format!("[train.{name}]: {e}")))?;
+        }
+        if !(1..=MAX_REPLICATES).contains(&self.replicates) {
+            return Err((
+                Field::Replicates,
+                format!("replicates = {}: expected 1 to {MAX_REPLICATES}", self.replicates),
+            ));
+        }
+        if self.replicates > 1 && self.train.is_empty() {
+            return Err((
+                Field::Replicates,
+                format!(
+                    "replicates = {}: replicates are independent trainings, but the spec trains no policy ([train.NAME])",
+                    self.replicates
+                ),
+            ));
+        }
+        if let Some((arm, r)) = self
+            .arms
+            .iter()
+            .find_map(|a| a.replicate.as_ref().filter(|r| r.index >= self.replicates).map(|r| (a, r)))
+        {
+            return Err((
+                Field::Replicates,
+                format!(
+                    "arm {:?} is replicate {} of {}, but replicates = {}",
+                    arm.name, r.index, r.arm, self.replicates
+                ),
+            ));
         }
         if self.arms.is_empty() {
             return Err((Field::Arms, "arms is empty: define at least one [[arms]]".to_owned()));
@@ -538,11 +625,73 @@ impl Spec {
             if !(rounds.lr.is_finite() && rounds.lr > 0.0) {
                 return bad(format!("lr = {}: expected a positive learning rate", rounds.lr));
             }
+            let data = self.round_data().expect("rounds exist");
+            if data.uses_demos() && self.demos.is_none() {
+                return bad(format!(
+                    "data = {:?} replays demonstrations, but the spec has no [demos] table: add one, or use data = \"rollouts\"",
+                    data.name()
+                ));
+            }
+            if let Err(e) = self.fine_tune_config(Recipe::Bc, 1).expect("rounds exist").validate() {
+                return bad(e);
+            }
             if !self.arms.iter().any(|a| a.improve.is_some()) {
                 return bad("no arm has improve = { recipe = ... }: nothing to improve".to_owned());
             }
         }
         Ok(())
+    }
+
+    /// The spec with its replicates spelled out (itself when `replicates` is 1, or when
+    /// they already are): each `[train.NAME]` becomes `NAME/r0` .. `NAME/r{N-1}`, trained
+    /// with seeds `seed`, `derive_seed(seed, 1)`, ...; each arm on a trained policy
+    /// becomes one arm per replicate, `ARM/rK` on `NAME/rK` (collecting with `COLLECT/rK`
+    /// when that arm is replicated too), in replicate order; arms on given policies are
+    /// kept once, as written. Every other key is shared: the demos, the trials (so each
+    /// replicate's arms are paired with each other), the rounds.
+    pub fn expanded(mut self) -> Spec {
+        if self.replicates <= 1 || self.arms.iter().any(|a| a.replicate.is_some()) {
+            return self;
+        }
+        let n = self.replicates;
+        let name = |base: &str, r: u32| format!("{base}/r{r}");
+        self.train = std::mem::take(&mut self.train)
+            .into_iter()
+            .flat_map(|(policy, config)| {
+                (0..n).map(move |r| {
+                    let seed =
+                        if r == 0 { config.seed } else { crate::rng::derive_seed(config.seed, u64::from(r)) };
+                    (name(&policy, r), TrainConfig { seed, ..config.clone() })
+                })
+            })
+            .collect();
+        let trained = |arm: &Arm| !self.policies.contains_key(&arm.policy);
+        let replicated: Vec<String> =
+            self.arms.iter().filter(|a| trained(a)).map(|a| a.name.clone()).collect();
+        let mut arms = Vec::new();
+        for r in 0..n {
+            for arm in &self.arms {
+                if !trained(arm) {
+                    if r == 0 {
+                        arms.push(arm.clone());
+                    }
+                    continue;
+                }
+                let improve = arm.improve.clone().map(|i| Improvement {
+                    collect: i.collect.map(|c| if replicated.contains(&c) { name(&c, r) } else { c }),
+                    ..i
+                });
+                arms.push(Arm {
+                    name: name(&arm.name, r),
+                    policy: name(&arm.policy, r),
+                    strategy: arm.strategy.clone(),
+                    improve,
+                    replicate: Some(Replicate { arm: arm.name.clone(), index: r }),
+                });
+            }
+        }
+        self.arms = arms;
+        self
     }
 
     /// The experiment's id: the SHA-256 of its canonical JSON, so that the same spec
@@ -589,6 +738,7 @@ pub fn parse(origin: &str, text: &str) -> Result<Spec, SpecError> {
         rounds: raw.rounds.as_ref().map(|r| r.get_ref().clone()),
         execution: raw.execution,
         idle: raw.idle,
+        replicates: *raw.replicates.get_ref(),
         arms: raw
             .arms
             .get_ref()
@@ -609,6 +759,7 @@ pub fn parse(origin: &str, text: &str) -> Result<Spec, SpecError> {
                     policy: a.policy.get_ref().clone(),
                     strategy: a.strategy.get_ref().clone(),
                     improve,
+                    replicate: None,
                 })
             })
             .collect::<Result<_, SpecError>>()?,
@@ -633,6 +784,7 @@ pub fn parse(origin: &str, text: &str) -> Result<Spec, SpecError> {
                 .and_then(|t| t.get_ref().get(&name).map(Spanned::span))
                 .unwrap_or_else(|| key_span(text, &format!("[train.{name}]"))),
             Field::Rounds => raw.rounds.as_ref().map_or(0..0, Spanned::span),
+            Field::Replicates => raw.replicates.span(),
             Field::Arms => raw.arms.span(),
             Field::ArmName(i) => arm(i).name.span(),
             Field::ArmPolicy(i) => arm(i).policy.span(),
@@ -641,7 +793,7 @@ pub fn parse(origin: &str, text: &str) -> Result<Spec, SpecError> {
         };
         at(span, message)
     })?;
-    Ok(spec)
+    Ok(spec.expanded())
 }
 
 /// Prefixes a value error (wrong type, value or variant) with the key written on its
@@ -741,5 +893,94 @@ strategy = { name = "pip", sigma = 0.9 }
     fn keep_policies() {
         assert!(Keep::All.keeps(true) && Keep::Failures.keeps(false) && !Keep::Failures.keeps(true));
         assert!(!Keep::None.keeps(false));
+    }
+}
+
+#[cfg(test)]
+mod replicate_tests {
+    use super::*;
+
+    const SPEC: &str = r#"
+name = "replicated"
+task = "peg-slot"
+trials = 10
+replicates = 3
+
+[demos]
+episodes = 20
+
+[train.base]
+seed = 4
+
+[policies]
+given = "sha256:00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff"
+
+[rounds]
+count = 1
+rollouts = 4
+
+[[arms]]
+name = "base"
+policy = "base"
+strategy = { name = "base" }
+improve = { recipe = "bc" }
+
+[[arms]]
+name = "pip"
+policy = "base"
+strategy = { name = "pip" }
+improve = { recipe = "pmpo", collect = "pip" }
+
+[[arms]]
+name = "given"
+policy = "given"
+strategy = { name = "base" }
+"#;
+
+    /// Each replicate trains its own draw of every trained policy, from the written seed
+    /// and then derived ones; every arm on a trained policy runs once per replicate, in
+    /// replicate order, collecting within its replicate; arms on given policies once.
+    #[test]
+    fn replicates_expand_trainings_and_arms() {
+        let spec = parse("r.toml", SPEC).unwrap();
+        let seeds: Vec<(&str, u64)> = spec.train.iter().map(|(k, c)| (k.as_str(), c.seed)).collect();
+        assert_eq!(
+            seeds,
+            [
+                ("base/r0", 4),
+                ("base/r1", crate::rng::derive_seed(4, 1)),
+                ("base/r2", crate::rng::derive_seed(4, 2))
+            ]
+        );
+        let arms: Vec<(&str, &str)> =
+            spec.arms.iter().map(|a| (a.name.as_str(), a.policy.as_str())).collect();
+        assert_eq!(
+            arms,
+            [
+                ("base/r0", "base/r0"),
+                ("pip/r0", "base/r0"),
+                ("given", "given"),
+                ("base/r1", "base/r1"),
+                ("pip/r1", "base/r1"),
+                ("base/r2", "base/r2"),
+                ("pip/r2", "base/r2"),
+            ]
+        );
+        assert_eq!(spec.arms[4].improve.as_ref().unwrap().collect.as_deref(), Some("pip/r1"));
+        assert_eq!(spec.arms[4].replicate, Some(Replicate { arm: "pip".into(), index: 1 }));
+        assert_eq!(spec.arms[2].replicate, None);
+        assert_eq!(spec.clone().expanded(), spec, "expanding twice changes nothing");
+        spec.check().unwrap();
+    }
+
+    #[test]
+    fn one_replicate_is_the_spec_as_written_and_bounds_are_checked() {
+        let one = parse("r.toml", &SPEC.replace("replicates = 3", "replicates = 1")).unwrap();
+        let none = parse("r.toml", &SPEC.replace("replicates = 3\n", "")).unwrap();
+        assert_eq!(one, none);
+        assert_eq!(one.id(), none.id());
+        assert!(one.train.contains_key("base") && one.arms.iter().all(|a| a.replicate.is_none()));
+        let err = parse("r.toml", &SPEC.replace("replicates = 3", "replicates = 11")).unwrap_err();
+        assert_eq!(err.to_string(), "r.toml:5:14: replicates = 11: expected 1 to 10");
     }
 }

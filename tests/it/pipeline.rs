@@ -31,10 +31,12 @@ batch = 6
 [train.base]
 epochs = 1
 hidden = [32, 32]
+select_trials = 2
 
 [train.filtered]
 epochs = 1
 hidden = [32, 32]
+select_trials = 0
 filter_small_actions = 0.0015
 
 [rounds]
@@ -219,9 +221,9 @@ async fn a_killed_run_resumes_to_the_same_results() {
         .spawn()
         .unwrap();
     // Kill it once the first evaluation episodes are in (demos and training done).
-    let started = Instant::now();
     loop {
-        assert!(started.elapsed() < Duration::from_secs(120), "no episode recorded in 120 s");
+        // A progress condition, not a deadline: the run is alive until it has done all.
+        assert!(child.try_wait().unwrap().is_none(), "the run ended before 3 episodes were recorded");
         if let Ok(n) = recorded(&data).await
             && n >= 3
         {

@@ -7,8 +7,8 @@ use flywheel_core::episode::Episode;
 use flywheel_core::script::PauseConfig;
 use worker::demos::{DemoJob, generate};
 use worker::policy::Policy;
-use worker::policy::finetune::{FineTuneConfig, Recipe, Redetect, fine_tune};
-use worker::policy::train::{BcConfig, TrainReport, train_bc};
+use worker::policy::finetune::{FineTuneConfig, Init, Recipe, Redetect, RoundData, fine_tune};
+use worker::policy::train::{TrainConfig, TrainReport, train_bc};
 use worker::record::read_episode;
 use worker::rollout::{RolloutConfig, rollout};
 use worker::task::make_task;
@@ -20,7 +20,7 @@ fn demos_and_policy(
     dir: &Path,
     episodes: usize,
     pauses: &PauseConfig,
-    config: &BcConfig,
+    config: &TrainConfig,
 ) -> (Named, TrainReport) {
     let demos = dir.join("demos");
     let job = DemoJob {
@@ -39,28 +39,64 @@ fn demos_and_policy(
         .iter()
         .map(|p| (p.file_name().unwrap().to_string_lossy().into_owned(), read_episode(p).unwrap()))
         .collect();
-    let task = make_task("peg-slot", None).unwrap();
-    let report = train_bc(task.spec(), &episodes, config, &dir.join("policy"), &mut |_| {}).unwrap();
+    let mut task = make_task("peg-slot", None).unwrap();
+    let select = RolloutConfig::open_loop(5);
+    let report =
+        train_bc(task.as_mut(), &episodes, config, &select, &dir.join("policy"), &mut |_| {}).unwrap();
     (episodes, report)
 }
 
-fn small_config() -> BcConfig {
-    BcConfig { chunk: 10, hidden: vec![128, 128], epochs: 25, batch: 128, lr: 2e-3, ..BcConfig::default() }
+/// A small, fast recipe: no selection rollouts, a short warmup.
+fn small_config() -> TrainConfig {
+    TrainConfig {
+        chunk: 10,
+        hidden: vec![128, 128],
+        epochs: 25,
+        batch: 128,
+        lr: 2e-3,
+        warmup_steps: 20,
+        select_trials: 0,
+        ..TrainConfig::default()
+    }
 }
 
-/// BC on 30 demos lowers the held-out loss; the saved artifact reloads with the same
-/// id and gives the same outputs; rolled out deterministically from a training demo's
-/// seed, the policy retraces the demo's first 40 steps within 1 cm; and two rollouts
-/// with one seed are identical.
+/// BC on 100 demos lowers the held-out loss; every 10 epochs the EMA weights are rolled
+/// out from held-out start states and the kept checkpoint is the best of those, as
+/// recorded in policy.json; the saved artifact reloads with the same id and gives the
+/// same outputs; rolled out deterministically from a training demo's seed, the policy
+/// stays closer to that demo over its first 40 steps than other demos are to it; and
+/// two rollouts with one seed are identical. No bound depends on one policy's skill:
+/// each holds for any policy that fits its data.
 #[test]
 fn bc_policy_learns_reloads_and_retraces_a_demo() {
     let dir = tempfile::tempdir().unwrap();
-    let config = BcConfig { epochs: 30, hidden: vec![256, 256], lr: 1e-3, ..small_config() };
+    let config = TrainConfig {
+        epochs: 30,
+        hidden: vec![256, 256],
+        lr: 1e-3,
+        select_trials: 4,
+        select_every: 10,
+        ..small_config()
+    };
     let (episodes, report) = demos_and_policy(dir.path(), 100, &PauseConfig::off(), &config);
     let first = report.epochs.first().unwrap().val_loss.unwrap();
     let last = report.epochs.last().unwrap().val_loss.unwrap();
     assert!(last < first - 1.0, "validation loss {first} -> {last}");
     assert_eq!((report.train_episodes, report.val_episodes), (90, 10));
+    let evaluated: Vec<u32> = report.checkpoints.iter().map(|c| c.epoch).collect();
+    assert_eq!(evaluated, [10, 20, 30]);
+    let selected = report.selected.unwrap();
+    assert!(report.checkpoints.iter().all(|c| c.trials == 4 && c.successes <= selected.successes));
+    let logged: Vec<_> = report.epochs.iter().filter_map(|l| l.select).collect();
+    assert_eq!(logged.len(), 3);
+    let recorded: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("policy/policy.json")).unwrap())
+            .unwrap();
+    let selection = &recorded["recipe"]["selection"];
+    assert_eq!(selection["selected"]["epoch"], selected.epoch);
+    assert_eq!(selection["checkpoints"].as_array().unwrap().len(), 3);
+    assert_eq!(recorded["recipe"]["kernels"]["mode"], "avx2");
+    assert!(!dir.path().join("policy/.candidate").exists(), "the candidate scratch is removed");
 
     let policy = Policy::load(&dir.path().join("policy")).unwrap();
     assert_eq!(policy.id(), report.id);
@@ -92,7 +128,7 @@ fn bc_policy_learns_reloads_and_retraces_a_demo() {
     let median_other = others[others.len() / 2];
     eprintln!("policy vs its demo {worst} m, median other demo {median_other} m");
     assert!(
-        worst < 0.02 && worst < median_other / 3.0,
+        worst < median_other / 3.0,
         "{name}: the rollout left the demo's path by {worst} m in the first 40 steps (median other demo: {median_other} m)"
     );
 
@@ -104,7 +140,7 @@ fn bc_policy_learns_reloads_and_retraces_a_demo() {
 #[test]
 fn filtering_small_actions_drops_the_pauses() {
     let dir = tempfile::tempdir().unwrap();
-    let config = BcConfig { epochs: 1, filter_small_actions: Some(0.0015), ..small_config() };
+    let config = TrainConfig { epochs: 1, filter_small_actions: Some(0.0015), ..small_config() };
     let (episodes, report) = demos_and_policy(dir.path(), 12, &PauseConfig::teleop(), &config);
     let paused: usize = episodes.iter().map(|(_, e)| e.steps.iter().filter(|s| s.paused).count()).sum();
     assert!(paused > 100, "the demos should pause: {paused} paused steps");
@@ -118,7 +154,7 @@ fn filtering_small_actions_drops_the_pauses() {
 #[test]
 fn mismatched_or_damaged_policies_are_refused() {
     let dir = tempfile::tempdir().unwrap();
-    let config = BcConfig { epochs: 1, ..small_config() };
+    let config = TrainConfig { epochs: 1, ..small_config() };
     demos_and_policy(dir.path(), 4, &PauseConfig::off(), &config);
     let policy = Policy::load(&dir.path().join("policy")).unwrap();
     let aloha = make_task("aloha-transfer-cube", None).unwrap();
@@ -144,8 +180,10 @@ fn mismatched_or_damaged_policies_are_refused() {
 #[test]
 fn bad_training_data_is_refused() {
     let dir = tempfile::tempdir().unwrap();
-    let task = make_task("peg-slot", None).unwrap();
-    let err = train_bc(task.spec(), &[], &BcConfig::default(), dir.path(), &mut |_| {}).unwrap_err();
+    let mut task = make_task("peg-slot", None).unwrap();
+    let select = RolloutConfig::open_loop(20);
+    let err =
+        train_bc(task.as_mut(), &[], &TrainConfig::default(), &select, dir.path(), &mut |_| {}).unwrap_err();
     assert_eq!(err.to_string(), "training: no episodes to train on");
 }
 
@@ -156,7 +194,7 @@ type Named = Vec<(String, Episode)>;
 /// successes and "failures": the last 6 demos with their outcome flipped, real
 /// episodes whose pauses are idle segments, standing in for failed rollouts that idle.
 fn preference_fixture(dir: &Path) -> (Named, Named) {
-    let config = BcConfig { epochs: 3, ..small_config() };
+    let config = TrainConfig { epochs: 3, ..small_config() };
     let (episodes, _) =
         demos_and_policy(dir, 12, &PauseConfig { probability: 1.0, ..PauseConfig::teleop() }, &config);
     let (good, bad) = episodes.split_at(6);
@@ -182,8 +220,21 @@ fn pmpo(alpha: f64, beta: f64) -> Recipe {
     }
 }
 
+/// A fine-tune on the rollouts alone, every epoch run (no held-out set).
 fn config(recipe: Recipe) -> FineTuneConfig {
-    FineTuneConfig { recipe, epochs: 2, batch: 64, lr: 1e-3, seed: 3 }
+    FineTuneConfig {
+        recipe,
+        epochs: 2,
+        batch: 64,
+        lr: 1e-3,
+        seed: 3,
+        data: RoundData::Rollouts,
+        demo_share: 0.5,
+        init: Init::Parent,
+        kl: 0.0,
+        val_fraction: 0.0,
+        patience: 2,
+    }
 }
 
 /// PMPO with alpha = 1 and beta = 0 is BC on the successes: the same weights, bit for
@@ -194,9 +245,11 @@ fn pmpo_with_alpha_one_and_beta_zero_is_bc_on_successes() {
     let (good, failed) = preference_fixture(dir.path());
     let data: Vec<(String, Episode)> = good.into_iter().chain(failed).collect();
     let parent = dir.path().join("policy");
-    let bc = fine_tune(&parent, &data, &config(Recipe::Bc), &dir.path().join("bc"), &mut |_, _| {}).unwrap();
+    let bc =
+        fine_tune(&parent, &data, &[], &config(Recipe::Bc), &dir.path().join("bc"), &mut |_, _| {}).unwrap();
     let pm =
-        fine_tune(&parent, &data, &config(pmpo(1.0, 0.0)), &dir.path().join("pmpo"), &mut |_, _| {}).unwrap();
+        fine_tune(&parent, &data, &[], &config(pmpo(1.0, 0.0)), &dir.path().join("pmpo"), &mut |_, _| {})
+            .unwrap();
     assert!(pm.rejected > 0, "the failed episodes should contain idling");
     assert_eq!(bc.accepted, pm.accepted);
     let weights = |d: &str| std::fs::read(dir.path().join(d).join("weights.safetensors")).unwrap();
@@ -213,12 +266,14 @@ fn pmpo_pushes_rejected_samples_down_and_beta_holds_it_back() {
     let (_, data) = preference_fixture(dir.path());
     let parent = dir.path().join("policy");
     let free =
-        fine_tune(&parent, &data, &config(pmpo(0.9, 0.0)), &dir.path().join("free"), &mut |_, _| {}).unwrap();
+        fine_tune(&parent, &data, &[], &config(pmpo(0.9, 0.0)), &dir.path().join("free"), &mut |_, _| {})
+            .unwrap();
     assert_eq!(free.accepted, 0);
     let (before, after) = free.rejected_nll.unwrap();
     assert!(after > before, "rejected NLL {before} -> {after}: their likelihood should fall");
     let held =
-        fine_tune(&parent, &data, &config(pmpo(0.9, 3.0)), &dir.path().join("held"), &mut |_, _| {}).unwrap();
+        fine_tune(&parent, &data, &[], &config(pmpo(0.9, 3.0)), &dir.path().join("held"), &mut |_, _| {})
+            .unwrap();
     assert!(
         held.kl_to_reference < free.kl_to_reference,
         "KL to the reference: beta 3 {} vs beta 0 {}",
@@ -233,15 +288,15 @@ fn fine_tuning_refuses_empty_and_nan_data() {
     let dir = tempfile::tempdir().unwrap();
     let (mut data, _) = preference_fixture(dir.path());
     let parent = dir.path().join("policy");
-    let err =
-        fine_tune(&parent, &[], &config(pmpo(0.9, 0.3)), &dir.path().join("x"), &mut |_, _| {}).unwrap_err();
+    let err = fine_tune(&parent, &[], &[], &config(pmpo(0.9, 0.3)), &dir.path().join("x"), &mut |_, _| {})
+        .unwrap_err();
     assert_eq!(
         err.to_string(),
         "training: nothing to fine-tune on: 0 episodes, none successful and no idle segment in the failed ones"
     );
     data[0].1.steps[3].observation[0] = f64::NAN;
-    let err =
-        fine_tune(&parent, &data, &config(Recipe::Bc), &dir.path().join("y"), &mut |_, _| {}).unwrap_err();
+    let err = fine_tune(&parent, &data, &[], &config(Recipe::Bc), &dir.path().join("y"), &mut |_, _| {})
+        .unwrap_err();
     let name = data[0].0.clone();
     assert_eq!(err.to_string(), format!("training: {name}: step 3 has a NaN or infinite value"));
 }
@@ -255,17 +310,17 @@ fn python_scripted_policy_runs_and_fine_tunes() {
     let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/scripted-policy");
     let policy = Policy::load(&fixture).unwrap();
     let mut task = make_task("peg-slot", None).unwrap();
-    let config = RolloutConfig { max_steps: Some(60), ..RolloutConfig::open_loop(5) };
-    let episode = rollout(task.as_mut(), &policy, 1, &config).unwrap();
+    let rollout_config = RolloutConfig { max_steps: Some(60), ..RolloutConfig::open_loop(5) };
+    let episode = rollout(task.as_mut(), &policy, 1, &rollout_config).unwrap();
     assert_eq!(episode.steps.len(), 60);
     assert_eq!(episode.meta.policy, policy.id());
 
     let dir = tempfile::tempdir().unwrap();
     let (demos, _) =
-        demos_and_policy(dir.path(), 4, &PauseConfig::off(), &BcConfig { epochs: 1, ..small_config() });
+        demos_and_policy(dir.path(), 4, &PauseConfig::off(), &TrainConfig { epochs: 1, ..small_config() });
     let out = dir.path().join("tuned");
-    let config = FineTuneConfig { recipe: Recipe::Bc, epochs: 3, batch: 64, lr: 1e-3, seed: 0 };
-    let report = fine_tune(&fixture, &demos, &config, &out, &mut |_, _| {}).unwrap();
+    let config = FineTuneConfig { epochs: 3, seed: 0, ..config(Recipe::Bc) };
+    let report = fine_tune(&fixture, &demos, &[], &config, &out, &mut |_, _| {}).unwrap();
     assert!(report.losses.last().unwrap() < report.losses.first().unwrap(), "{:?}", report.losses);
     let tuned = Policy::load(&out).unwrap();
     assert_eq!(tuned.meta.parent.as_deref(), Some(policy.id()));

@@ -180,6 +180,8 @@ enum Work {
         config: FineTuneConfig,
         parent_dir: PathBuf,
         episodes: Vec<(String, Vec<u8>)>,
+        /// The demo bundles, fetched (empty unless the round replays them).
+        demos: Vec<Vec<u8>>,
         out: PathBuf,
     },
     Demos(DemosJob),
@@ -232,8 +234,8 @@ fn slot_thread(
             Work::Rollout { rollout, policy_dir } => {
                 run_job(&slot, rollout, policy_dir, &mut tasks, &mut policies, assets, stop, events)
             }
-            Work::FineTune { config, parent_dir, episodes, out } => {
-                output(&slot.job, events, || run_finetune(config, parent_dir, episodes, out))
+            Work::FineTune { config, parent_dir, episodes, demos, out } => {
+                output(&slot.job, events, || run_finetune(config, parent_dir, episodes, demos, out))
             }
             Work::Demos(job) => output(&slot.job, events, || run_demos(job, assets)),
             Work::Train { job, demos, out } => {
@@ -273,6 +275,7 @@ fn run_finetune(
     config: &FineTuneConfig,
     parent: &Path,
     episodes: &[(String, Vec<u8>)],
+    demos: &[Vec<u8>],
     out: &Path,
 ) -> Result<(Vec<u8>, String), String> {
     let episodes: Vec<(String, Episode)> = episodes
@@ -281,8 +284,9 @@ fn run_finetune(
             Ok((hash.clone(), read_from(bytes, Path::new(hash)).map_err(|e| e.to_string())?))
         })
         .collect::<Result<_, String>>()?;
+    let demos = successful_demos(demos)?;
     let _ = std::fs::remove_dir_all(out);
-    let report = match fine_tune(parent, &episodes, config, out, &mut |_, _| {}) {
+    let report = match fine_tune(parent, &episodes, &demos, config, out, &mut |_, _| {}) {
         Ok(report) => report,
         // A round whose rollouts teach the recipe nothing leaves the policy as it was.
         Err(crate::Error::NothingToLearn(reason)) => {
@@ -305,6 +309,20 @@ fn run_demos(job: &DemosJob, assets: Option<&AssetsDir>) -> Result<(Vec<u8>, Str
     Ok((bundle, report.to_string()))
 }
 
+/// The successful demonstrations in demo bundles, named by their file in the bundle.
+fn successful_demos(bundles: &[Vec<u8>]) -> Result<Vec<(String, Episode)>, String> {
+    let mut episodes = Vec::new();
+    for bundle in bundles {
+        for (name, bytes) in flywheel_core::bundle::unpack(bundle).map_err(|e| e.to_string())? {
+            let episode = read_from(&bytes, Path::new(&name)).map_err(|e| e.to_string())?;
+            if episode.meta.success {
+                episodes.push((name, episode));
+            }
+        }
+    }
+    Ok(episodes)
+}
+
 /// Trains a policy by BC on the successful demonstrations of the bundles; returns its
 /// bundle and the training report.
 fn run_train(
@@ -313,20 +331,13 @@ fn run_train(
     out: &Path,
     assets: Option<&AssetsDir>,
 ) -> Result<(Vec<u8>, String), String> {
-    let mut episodes = Vec::new();
-    for bundle in demos {
-        for (name, bytes) in flywheel_core::bundle::unpack(bundle).map_err(|e| e.to_string())? {
-            let episode = read_from(&bytes, Path::new(&name)).map_err(|e| e.to_string())?;
-            if episode.meta.success {
-                episodes.push((name, episode));
-            }
-        }
-    }
-    let task = make_task(&job.task, assets).map_err(|e| e.to_string())?;
+    let episodes = successful_demos(demos)?;
+    let mut task = make_task(&job.task, assets).map_err(|e| e.to_string())?;
     let _ = std::fs::remove_dir_all(out);
-    let config = crate::policy::train::BcConfig::of(&job.config);
-    let report = crate::policy::train::train_bc(task.spec(), &episodes, &config, out, &mut |_| {})
-        .map_err(|e| e.to_string())?;
+    let select = RolloutConfig::base(&job.execution, job.max_steps, task.spec().idle_epsilon);
+    let report =
+        crate::policy::train::train_bc(task.as_mut(), &episodes, &job.config, &select, out, &mut |_| {})
+            .map_err(|e| e.to_string())?;
     let bundle = crate::policy::bundle(out).map_err(|e| e.to_string())?;
     let _ = std::fs::remove_dir_all(out);
     Ok((bundle, serde_json::to_string(&report).expect("reports serialise")))
@@ -623,8 +634,12 @@ async fn prepare(client: &mut Client, cache: &Path, job: &pb::Job, slot: usize) 
             for hash in &ft.episodes {
                 episodes.push((hash.clone(), fetch(client, hash).await?));
             }
+            let mut demos = Vec::with_capacity(ft.demos.len());
+            for hash in &ft.demos {
+                demos.push(fetch(client, hash).await?);
+            }
             let out = cache.join(format!("finetune-{slot}"));
-            Ok(Work::FineTune { config: ft.config, parent_dir, episodes, out })
+            Ok(Work::FineTune { config: ft.config, parent_dir, episodes, demos, out })
         }
         Some(pb::job::Work::DemosJson(json)) => {
             let demos: DemosJob =

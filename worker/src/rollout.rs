@@ -24,6 +24,7 @@ use flywheel_core::job::RolloutJob;
 use flywheel_core::perturb::{Pip, Retreat, damped_least_squares};
 use flywheel_core::rnd::{Rnd, argmax};
 use flywheel_core::rng::{Rng, derive_seed};
+use flywheel_core::spec::ExecutionSpec;
 use flywheel_core::strategy::{IdleConfig, MeasureName, PerturbationKind, Strategy};
 use serde::Serialize;
 
@@ -65,11 +66,21 @@ impl RolloutConfig {
     /// threshold is `task_epsilon` (used when the job names no detector).
     pub fn for_job(job: &RolloutJob, task_epsilon: f64) -> RolloutConfig {
         RolloutConfig {
-            execution: job.execution.execution(),
-            sample: job.execution.sample,
-            max_steps: job.max_steps.map(|m| m as usize),
             idle: job.idle.unwrap_or(IdleConfig { epsilon: task_epsilon, ..IdleConfig::default() }),
             strategy: job.strategy.clone(),
+            ..RolloutConfig::base(&job.execution, job.max_steps, task_epsilon)
+        }
+    }
+
+    /// The base strategy under an experiment's execution and step budget, with the
+    /// task's idle threshold: how a training job rolls its checkpoints out.
+    pub fn base(execution: &ExecutionSpec, max_steps: Option<u32>, task_epsilon: f64) -> RolloutConfig {
+        RolloutConfig {
+            execution: execution.execution(),
+            sample: execution.sample,
+            max_steps: max_steps.map(|m| m as usize),
+            idle: IdleConfig { epsilon: task_epsilon, ..IdleConfig::default() },
+            strategy: Strategy::Base,
         }
     }
 

@@ -19,8 +19,13 @@ pub const WEIGHTS_FILE: &str = "weights.safetensors";
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum Source {
     /// Built by flywheel: an [`super::Mlp`] with these hidden widths, weights in
-    /// `weights.safetensors`.
-    Mlp { hidden: Vec<usize> },
+    /// `weights.safetensors`. `min_scale`: the softplus head's scale floor; absent in
+    /// policies trained before it, whose head clamps the log scale.
+    Mlp {
+        hidden: Vec<usize>,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        min_scale: Option<f64>,
+    },
     /// A module scripted in Python (`torch.jit.script`): it holds its own parameters.
     Scripted,
 }
@@ -42,6 +47,22 @@ pub struct PolicyMeta {
     pub recipe: serde_json::Value,
     /// The episodes it was trained on (file names; held-out ones are in the recipe).
     pub data: Vec<String>,
+}
+
+impl PolicyMeta {
+    /// The network of a flywheel-built policy; `None` for a scripted one.
+    pub fn mlp_shape(&self) -> Option<super::model::MlpShape> {
+        match &self.source {
+            Source::Mlp { hidden, min_scale } => Some(super::model::MlpShape {
+                obs_dim: self.obs_dim,
+                hidden: hidden.clone(),
+                chunk: self.chunk,
+                act_dim: self.act_dim,
+                head: super::model::ScaleHead::of(*min_scale),
+            }),
+            Source::Scripted => None,
+        }
+    }
 }
 
 /// One query's result, in action units: `chunk * act_dim` values each, row-major.

@@ -17,6 +17,23 @@
 //! action dimension's rejected NLL is therefore clamped at `reject_cap` nats (default
 //! 5, a likelihood e^-5 below a unit-scale density's peak): past it a rejected action
 //! counts as rejected enough and gives no gradient.
+//!
+//! Around the objective, after Collect and Infer and the anchors in
+//! `../shared/LEARNING-ANCHORS.md`:
+//! - **Data** ([`RoundData`]): the round's rollouts, or with the demonstrations
+//!   replayed as `demo_share` of every batch (lerobot's `online_ratio`, robomimic's
+//!   dataset weights), or those plus every earlier round's rollouts (`accumulate`).
+//! - **Init** ([`Init`]): the parent's weights, or fresh ones of its shape.
+//! - **KL for BC too**: `kl` weights KL(parent || policy) in the BC recipe, as beta
+//!   does in PMPO.
+//! - **Early stopping**: `val_fraction` of the accepted episodes are held out by
+//!   episode; after every epoch their NLL is measured, the weights with the lowest one
+//!   (the parent's included, as epoch 0) are kept, and training stops after `patience`
+//!   epochs without a new low.
+//! - **Perturbed steps are never targets**: the actions a perturbation executed are
+//!   masked in every chunk that reaches them ([`Trajectory::imitate`]).
+//! - AdamW (weight decay 1e-4, as ACT) with a cosine decay over the most epochs, and
+//!   the weights kept are an EMA of the trajectory, as in the BC recipe.
 
 use std::path::Path;
 use std::time::Instant;
@@ -24,26 +41,35 @@ use std::time::Instant;
 use flywheel_core::dataset::{Samples, Trajectory, chunk_samples, chunk_samples_where};
 use flywheel_core::episode::Episode;
 use flywheel_core::idle::{Segment, idle_segments};
+use flywheel_core::optim::warmup_cosine;
 use flywheel_core::rng::{Rng, derive_seed};
 use tch::nn::{self, OptimizerConfig};
 use tch::{Device, Kind, Tensor, TrainableCModule};
 
 use super::artifact::{self, MODULE_FILE, Policy, PolicyMeta, Source, WEIGHTS_FILE};
-use super::model::Mlp;
+use super::model::{Average, Mlp, Snapshot};
 use super::train::{Split, laplace_nll, laplace_nll_capped, shuffle, to_split, trajectory_of};
+use crate::kernels::Kernels;
 use crate::{Error, Result};
 
-pub use flywheel_core::job::{FineTuneConfig, Recipe, Redetect};
+pub use flywheel_core::job::{FineTuneConfig, Init, Recipe, Redetect, RoundData};
 
 /// What a fine-tune did; serialised as a fine-tune job's report (`id` as `policy`).
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct FineTuneReport {
     #[serde(rename = "policy")]
     pub id: String,
+    /// Accepted samples from rollouts and from demonstrations (training split).
     pub accepted: usize,
+    pub demo_samples: usize,
     pub rejected: usize,
-    /// Per epoch: the objective's value, averaged over its batches.
+    /// Per epoch run: the objective's value, averaged over its batches.
     pub losses: Vec<f64>,
+    /// Per epoch, from 0 (the starting weights): the held-out NLL, when there is a
+    /// held-out set.
+    pub val_losses: Vec<f64>,
+    /// The epoch whose weights were kept (0: the starting weights).
+    pub kept_epoch: usize,
     /// Mean KL(pi_ref || pi) over the states of both sets after training.
     pub kl_to_reference: f64,
     /// Mean NLL of the rejected samples before and after (None without rejected samples).
@@ -66,17 +92,17 @@ pub fn laplace_kl(p: &Tensor, q: &Tensor, mask: &Tensor) -> Tensor {
 /// A failed episode with its idle segments.
 pub type Rejected = (Trajectory, Vec<Segment>);
 
-/// The accepted and rejected transitions of a set of rollouts.
-pub fn preference_data(
-    episodes: &[(String, Episode)],
-    recipe: &Recipe,
-) -> Result<(Vec<Trajectory>, Vec<Rejected>)> {
+/// Trajectories with the names of their episodes.
+pub type Named = Vec<(String, Trajectory)>;
+
+/// The accepted (with their names) and rejected transitions of a set of rollouts.
+pub fn preference_data(episodes: &[(String, Episode)], recipe: &Recipe) -> Result<(Named, Vec<Rejected>)> {
     let mut accepted = Vec::new();
     let mut rejected = Vec::new();
     for (name, episode) in episodes {
         let trajectory = trajectory_of(name, episode)?;
         if episode.meta.success {
-            accepted.push(trajectory);
+            accepted.push((name.clone(), trajectory));
         } else if let Recipe::Pmpo { redetect, .. } = recipe {
             let segments = match redetect {
                 None => episode.meta.idle_segments.clone(),
@@ -102,26 +128,67 @@ fn rejected_samples(rejected: &[Rejected], window: u32, chunk: usize) -> Samples
     })
 }
 
-/// Fine-tunes the flywheel-built policy in `parent` on `episodes` and writes the new
+/// Splits named trajectories into (train, held out) by episode: a seeded share
+/// `fraction` held out, at least one when there are two or more and the share is
+/// positive.
+fn split_episodes(items: Named, fraction: f64, rng: &mut Rng) -> (Named, Named) {
+    let n_val = if items.len() >= 2 && fraction > 0.0 {
+        ((items.len() as f64 * fraction).ceil() as usize).clamp(1, items.len() - 1)
+    } else {
+        0
+    };
+    let mut order: Vec<usize> = (0..items.len()).collect();
+    shuffle(&mut order, rng);
+    let held: std::collections::BTreeSet<usize> = order[..n_val].iter().copied().collect();
+    let (mut train, mut val) = (Vec::new(), Vec::new());
+    for (i, item) in items.into_iter().enumerate() {
+        if held.contains(&i) { val.push(item) } else { train.push(item) }
+    }
+    (train, val)
+}
+
+fn trajectories(items: &[(String, Trajectory)]) -> Vec<Trajectory> {
+    items.iter().map(|(_, t)| t.clone()).collect()
+}
+
+/// One source of rows for the batches: a split, its share of each batch, the sign and
+/// weight of its NLL, its cap, and its shuffled order.
+struct Rows<'a> {
+    split: &'a Split,
+    rows: usize,
+    sign: f64,
+    weight: f64,
+    cap: Option<f64>,
+    order: Vec<i64>,
+    rng: Rng,
+}
+
+/// Fine-tunes the policy in `parent` on the rollouts `episodes` (and the
+/// demonstrations `demos`, when the round's data replays them) and writes the new
 /// artifact to `out` (same architecture and normalisers, `parent` recorded).
 pub fn fine_tune(
     parent: &Path,
     episodes: &[(String, Episode)],
+    demos: &[(String, Episode)],
     config: &FineTuneConfig,
     out: &Path,
     progress: &mut dyn FnMut(usize, f64),
 ) -> Result<FineTuneReport> {
     let started = Instant::now();
+    config.validate().map_err(Error::Training)?;
     let reference = Policy::load(parent)?;
     let meta = reference.meta.clone();
     let (accepted, rejected) = preference_data(episodes, &config.recipe)?;
     let (alpha, beta, window, cap) = match config.recipe {
-        Recipe::Bc => (1.0, 0.0, 0, None),
+        Recipe::Bc => (1.0, config.kl, 0, None),
         Recipe::Pmpo { alpha, beta, window, reject_cap, .. } => (alpha, beta, window, Some(reject_cap)),
     };
-    let accepted_samples = chunk_samples(&accepted, meta.chunk);
-    let rejected_samples = rejected_samples(&rejected, window, meta.chunk);
-    if accepted_samples.n == 0 && rejected_samples.n == 0 {
+    let demos: Named = if config.data.uses_demos() && config.demo_share > 0.0 {
+        demos.iter().map(|(name, e)| Ok((name.clone(), trajectory_of(name, e)?))).collect::<Result<_>>()?
+    } else {
+        Vec::new()
+    };
+    if accepted.is_empty() && rejected.is_empty() {
         return Err(Error::NothingToLearn(format!(
             "{} episodes, none successful{}",
             episodes.len(),
@@ -132,21 +199,48 @@ pub fn fine_tune(
             }
         )));
     }
+    let mut split_rng = Rng::new(derive_seed(config.seed, 2));
+    let (accepted, val_accepted) = split_episodes(accepted, config.val_fraction, &mut split_rng);
+    let (demos, val_demos) = split_episodes(demos, config.val_fraction, &mut split_rng);
+    let held_out: Vec<Trajectory> =
+        trajectories(&val_accepted).into_iter().chain(trajectories(&val_demos)).collect();
+
     // Flywheel's MLPs train on CUDA when libtorch sees a GPU; scripted modules stay on
     // the CPU they were loaded on. Artifacts are always saved for the CPU.
     let device = match meta.source {
         Source::Mlp { .. } => Device::cuda_if_available(),
         Source::Scripted => Device::Cpu,
     };
-    let ds = to_split(&accepted_samples, &meta.obs_norm, &meta.act_norm).into_device(device);
-    let df = to_split(&rejected_samples, &meta.obs_norm, &meta.act_norm).into_device(device);
+    let split = |t: &[Trajectory], keep: Option<(&[Rejected], u32)>| {
+        let samples = match keep {
+            None => chunk_samples(t, meta.chunk),
+            Some((rejected, window)) => rejected_samples(rejected, window, meta.chunk),
+        };
+        to_split(&samples, &meta.obs_norm, &meta.act_norm).into_device(device)
+    };
+    let ds = split(&trajectories(&accepted), None);
+    let dd = split(&trajectories(&demos), None);
+    let df = split(&[], Some((&rejected, window)));
+    let dv = split(&held_out, None);
 
     let mut ref_vs = nn::VarStore::new(device);
     let ref_net = Net::load(parent, &meta, &mut ref_vs)?;
     ref_vs.freeze();
     let mut vs = nn::VarStore::new(device);
     let net = Net::load(parent, &meta, &mut vs)?;
-    let mut opt = nn::Adam::default().build(&vs, config.lr).map_err(|e| Error::Training(e.to_string()))?;
+    if config.init == Init::Scratch {
+        let Net::Mlp(_) = &net else {
+            return Err(Error::Training("init = scratch needs a flywheel-built MLP policy".into()));
+        };
+        tch::manual_seed(config.seed as i64);
+        let mut fresh = nn::VarStore::new(device);
+        let _ = Mlp::new(&fresh.root(), &meta.mlp_shape().expect("an MLP"));
+        fresh.freeze();
+        vs.copy(&fresh).map_err(|e| Error::Training(format!("fresh weights: {e}")))?;
+    }
+    let mut opt = nn::AdamW { wd: 1e-4, ..nn::AdamW::default() }
+        .build(&vs, config.lr)
+        .map_err(|e| Error::Training(e.to_string()))?;
 
     let nll_of = |split: &Split| -> Result<Option<f64>> {
         if split.n == 0 {
@@ -156,37 +250,77 @@ pub fn fine_tune(
         Ok(Some(laplace_nll(&out, &split.actions, &split.mask).double_value(&[])))
     };
     let rejected_before = nll_of(&df)?;
-    let mut order_s = Rng::new(derive_seed(config.seed, 0));
-    let mut order_f = Rng::new(derive_seed(config.seed, 1));
-    let mut idx_s: Vec<i64> = (0..ds.n as i64).collect();
-    let mut idx_f: Vec<i64> = (0..df.n as i64).collect();
+
+    // Each batch: `demo_share` of its rows from the demonstrations (when there are
+    // any and there are accepted rollouts to mix them with), the rest from the accepted
+    // rollouts, and as many rejected rows.
+    let demo_rows = if dd.n > 0 {
+        if ds.n > 0 {
+            ((config.batch as f64 * config.demo_share).round() as usize).min(config.batch)
+        } else {
+            config.batch
+        }
+    } else {
+        0
+    };
+    let mut sources: Vec<Rows<'_>> = Vec::new();
+    for (i, (split, rows, sign, weight, cap)) in [
+        (&ds, config.batch - demo_rows, 1.0, alpha, None),
+        (&dd, demo_rows, 1.0, alpha, None),
+        (&df, config.batch, -1.0, 1.0 - alpha, cap),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        if split.n > 0 && rows > 0 {
+            let rng = Rng::new(derive_seed(config.seed, [0, 3, 1][i]));
+            sources.push(Rows { split, rows, sign, weight, cap, order: (0..split.n as i64).collect(), rng });
+        }
+    }
+    // An epoch is a pass over the accepted rollouts (the other sources cycle within it),
+    // or over the first source there is: so that with alpha = 1, beta = 0 and no demos
+    // the updates are exactly those of BC on the successes.
+    let lead = &sources[0];
+    let batches_per_epoch = lead.split.n.div_ceil(lead.rows).max(1);
+    let total_steps = (batches_per_epoch * config.epochs) as u64;
+    let mut step = 0u64;
     let mut losses = Vec::with_capacity(config.epochs);
-    // An epoch is a pass over the accepted samples (the rejected ones cycle within it),
-    // or over the rejected ones when nothing was accepted: so that with alpha = 1 and
-    // beta = 0 the updates are exactly those of BC on the successes.
-    let epoch_len = if ds.n > 0 { ds.n } else { df.n };
-    let batches_per_epoch = epoch_len.div_ceil(config.batch.max(1)).max(1);
+    let mut val_losses = Vec::new();
+    // The weights evaluated and saved are an EMA of the trajectory (the parent's BC
+    // recipe ends on one too): a fresh optimiser's first steps move every weight by
+    // about the learning rate whatever its gradient, and on their own those steps
+    // undid the parent's fit (see the module docs).
+    let defaults = flywheel_core::job::TrainConfig::default();
+    let mut average = Average::detached(&vs, defaults.ema_power, defaults.ema_max);
+    let mut best: Option<(usize, f64, Snapshot)> = None;
+    let keep_best = |epoch: usize, loss: f64, best: &mut Option<(usize, f64, Snapshot)>| {
+        if best.as_ref().is_none_or(|(_, b, _)| loss < *b) {
+            *best = Some((epoch, loss, Snapshot::of(&vs)));
+        }
+    };
+    if let Some(v) = nll_of(&dv)? {
+        val_losses.push(v);
+        keep_best(0, v, &mut best);
+    }
     for epoch in 1..=config.epochs {
-        shuffle(&mut idx_s, &mut order_s);
-        shuffle(&mut idx_f, &mut order_f);
+        for source in &mut sources {
+            shuffle(&mut source.order, &mut source.rng);
+        }
         let mut total = 0.0;
         for b in 0..batches_per_epoch {
+            opt.set_lr(warmup_cosine(step, 0, total_steps, config.lr));
             let mut loss = Tensor::zeros([], (Kind::Float, device));
             let mut kl_terms = Vec::new();
-            for (split, idx, sign, weight, cap) in
-                [(&ds, &idx_s, 1.0, alpha, None), (&df, &idx_f, -1.0, 1.0 - alpha, cap)]
-            {
-                if split.n == 0 {
-                    continue;
-                }
+            for source in &sources {
                 let rows: Vec<i64> =
-                    (0..config.batch).map(|i| idx[(b * config.batch + i) % split.n]).collect();
+                    (0..source.rows).map(|i| source.order[(b * source.rows + i) % source.split.n]).collect();
                 let rows = Tensor::from_slice(&rows).to_device(device);
+                let split = source.split;
                 let obs = split.obs.index_select(0, &rows);
                 let mask = split.mask.index_select(0, &rows);
                 let out = net.forward(&obs)?;
-                let nll = laplace_nll_capped(&out, &split.actions.index_select(0, &rows), &mask, cap);
-                loss += nll * (sign * weight);
+                let nll = laplace_nll_capped(&out, &split.actions.index_select(0, &rows), &mask, source.cap);
+                loss += nll * (source.sign * source.weight);
                 if beta > 0.0 {
                     let reference = tch::no_grad(|| ref_net.forward(&obs))?;
                     kl_terms.push(laplace_kl(&reference, &out, &mask));
@@ -199,6 +333,8 @@ pub fn fine_tune(
                 loss += kl * beta;
             }
             opt.backward_step(&loss);
+            step += 1;
+            average.update(step);
             total += loss.double_value(&[]);
         }
         let mean = total / batches_per_epoch as f64;
@@ -207,30 +343,60 @@ pub fn fine_tune(
         }
         progress(epoch, mean);
         losses.push(mean);
+        average.swap();
+        let held_out = nll_of(&dv)?;
+        if let Some(v) = held_out {
+            val_losses.push(v);
+            keep_best(epoch, v, &mut best);
+        }
+        average.swap();
+        let best_epoch = best.as_ref().map_or(epoch, |(e, _, _)| *e);
+        if held_out.is_some() && config.patience > 0 && epoch - best_epoch >= config.patience as usize {
+            break;
+        }
     }
+    let kept_epoch = match best {
+        Some((epoch, _, weights)) => {
+            weights.restore(&vs)?;
+            epoch
+        }
+        None => {
+            average.swap();
+            losses.len()
+        }
+    };
     let rejected_nll = rejected_before.zip(nll_of(&df)?);
     let mut kls = Vec::new();
-    for split in [&ds, &df].into_iter().filter(|s| s.n > 0) {
+    for split in [&ds, &dd, &df].into_iter().filter(|s| s.n > 0) {
         let (p, q) =
             tch::no_grad(|| Ok::<_, Error>((ref_net.forward(&split.obs)?, net.forward(&split.obs)?)))?;
         kls.push(laplace_kl(&p, &q, &split.mask).double_value(&[]));
     }
-    let kl_to_reference = kls.iter().sum::<f64>() / kls.len() as f64;
+    let kl_to_reference = kls.iter().sum::<f64>() / kls.len().max(1) as f64;
 
     std::fs::create_dir_all(out).map_err(|source| Error::Io { path: out.to_path_buf(), source })?;
-    net.save(&mut vs, out, meta.obs_dim)?;
+    net.save(&vs, out)?;
+    let names = |items: &[(String, Trajectory)]| items.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>();
     let new_meta = PolicyMeta {
         parent: Some(reference.id().to_owned()),
-        recipe: serde_json::json!({ "fine_tune": config }),
-        data: episodes.iter().map(|(name, _)| name.clone()).collect(),
+        recipe: serde_json::json!({
+            "fine_tune": config,
+            "validation": names(&val_accepted).into_iter().chain(names(&val_demos)).collect::<Vec<_>>(),
+            "kept_epoch": kept_epoch,
+            "kernels": Kernels::record(),
+        }),
+        data: episodes.iter().map(|(name, _)| name.clone()).chain(names(&demos)).collect(),
         ..meta
     };
     artifact::write_meta(out, &new_meta)?;
     Ok(FineTuneReport {
         id: artifact::artifact_id(out)?,
         accepted: ds.n,
+        demo_samples: dd.n,
         rejected: df.n,
         losses,
+        val_losses,
+        kept_epoch,
         kl_to_reference,
         rejected_nll,
         seconds: started.elapsed().as_secs_f64(),
@@ -248,8 +414,9 @@ enum Net {
 impl Net {
     fn load(dir: &Path, meta: &PolicyMeta, vs: &mut nn::VarStore) -> Result<Net> {
         match &meta.source {
-            Source::Mlp { hidden } => {
-                let net = Mlp::new(&vs.root(), meta.obs_dim, hidden, meta.chunk, meta.act_dim);
+            Source::Mlp { .. } => {
+                let shape = meta.mlp_shape().expect("an MLP source has a shape");
+                let net = Mlp::new(&vs.root(), &shape);
                 let weights = dir.join(WEIGHTS_FILE);
                 vs.load(&weights).map_err(|e| Error::Policy { path: weights, message: e.to_string() })?;
                 Ok(Net::Mlp(net))
@@ -274,9 +441,9 @@ impl Net {
     }
 
     /// Writes `policy.pt` (and the weights of an MLP) into `out`.
-    fn save(&self, vs: &mut nn::VarStore, out: &Path, obs_dim: usize) -> Result<()> {
+    fn save(&self, vs: &nn::VarStore, out: &Path) -> Result<()> {
         match self {
-            Net::Mlp(net) => net.save(vs, obs_dim, out),
+            Net::Mlp(net) => net.save(vs, out),
             Net::Scripted(module) => {
                 let path = out.join(MODULE_FILE);
                 module.save(&path).map_err(|e| Error::Policy { path, message: e.to_string() })

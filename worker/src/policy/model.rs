@@ -9,58 +9,179 @@ use tch::{CModule, Device, Kind, Tensor};
 use super::artifact::{MODULE_FILE, WEIGHTS_FILE};
 use crate::{Error, Result};
 
-/// Log scales are clamped to this range (scales from 1e-3 to 7 normalised units).
+/// Log scales of the legacy head are clamped to this range (scales from 1e-3 to 7
+/// normalised units). Below the floor the clamp passes no gradient.
 pub const LOG_SCALE_RANGE: (f64, f64) = (-7.0, 2.0);
+
+/// How the head's second output becomes a log scale.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ScaleHead {
+    /// `clamp(raw, -7, 2)`: policies trained before the softplus head (their
+    /// `policy.json` names no `min_scale`).
+    Clamp,
+    /// `log(softplus(raw) + min_scale)`: an additive floor that keeps the gradient
+    /// everywhere, as robomimic's GMM head (`softplus + min_std`) and beta-NLL's
+    /// variance head (`softplus + 1e-8`) do.
+    Softplus { min_scale: f64 },
+}
+
+impl ScaleHead {
+    pub fn of(min_scale: Option<f64>) -> ScaleHead {
+        min_scale.map_or(ScaleHead::Clamp, |min_scale| ScaleHead::Softplus { min_scale })
+    }
+}
+
+/// Everything that fixes an [`Mlp`]'s parameters and function.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MlpShape {
+    pub obs_dim: usize,
+    pub hidden: Vec<usize>,
+    pub chunk: usize,
+    pub act_dim: usize,
+    pub head: ScaleHead,
+}
 
 #[derive(Debug)]
 pub struct Mlp {
     net: nn::Sequential,
-    chunk: i64,
-    act_dim: i64,
+    shape: MlpShape,
 }
 
 impl Mlp {
-    pub fn new(vs: &nn::Path<'_>, obs_dim: usize, hidden: &[usize], chunk: usize, act_dim: usize) -> Mlp {
+    pub fn new(vs: &nn::Path<'_>, shape: &MlpShape) -> Mlp {
         let mut net = nn::seq();
-        let mut width = obs_dim as i64;
-        for (i, &h) in hidden.iter().enumerate() {
+        let mut width = shape.obs_dim as i64;
+        for (i, &h) in shape.hidden.iter().enumerate() {
             net = net
                 .add(nn::linear(vs / format!("hidden{i}"), width, h as i64, Default::default()))
                 .add_fn(|x| x.relu());
             width = h as i64;
         }
-        let out = 2 * chunk as i64 * act_dim as i64;
+        let out = 2 * shape.chunk as i64 * shape.act_dim as i64;
         net = net.add(nn::linear(vs / "head", width, out, Default::default()));
-        Mlp { net, chunk: chunk as i64, act_dim: act_dim as i64 }
+        Mlp { net, shape: shape.clone() }
     }
 
-    /// `[B, obs_dim] -> [B, 2, chunk, act_dim]` (location, clamped log scale).
+    /// `[B, obs_dim] -> [B, 2, chunk, act_dim]` (location, log scale).
     pub fn forward(&self, obs: &Tensor) -> Tensor {
-        let out = self.net.forward(obs).view([-1, 2, self.chunk, self.act_dim]);
+        let out = self.net.forward(obs).view([-1, 2, self.shape.chunk as i64, self.shape.act_dim as i64]);
         let loc = out.select(1, 0);
-        let log_scale = out.select(1, 1).clamp(LOG_SCALE_RANGE.0, LOG_SCALE_RANGE.1);
+        let raw = out.select(1, 1);
+        let log_scale = match self.shape.head {
+            ScaleHead::Clamp => raw.clamp(LOG_SCALE_RANGE.0, LOG_SCALE_RANGE.1),
+            ScaleHead::Softplus { min_scale } => (raw.softplus() + min_scale).log(),
+        };
         Tensor::stack(&[loc, log_scale], 1)
     }
-}
 
-impl Mlp {
     /// Writes the artifact's `policy.pt` (traced, for the CPU) and `weights.safetensors`
-    /// into `out`. Moves `vs` to the CPU and freezes it.
-    pub fn save(&self, vs: &mut nn::VarStore, obs_dim: usize, out: &Path) -> Result<()> {
+    /// into `out`, from the weights in `weights` (this network's store or one of the same
+    /// shape, such as its EMA), which stays as it is: the export is a CPU copy.
+    pub fn save(&self, weights: &nn::VarStore, out: &Path) -> Result<()> {
         let save_err = |path: &Path, e: tch::TchError| Error::Policy {
             path: path.to_path_buf(),
             message: e.to_string(),
         };
-        vs.set_device(Device::Cpu);
+        let mut vs = nn::VarStore::new(Device::Cpu);
+        let copy = Mlp::new(&vs.root(), &self.shape);
+        vs.copy(weights).map_err(|e| Error::Training(format!("copying the weights for export: {e}")))?;
         vs.freeze();
-        let example = Tensor::zeros([1, obs_dim as i64], (Kind::Float, Device::Cpu));
+        let example = Tensor::zeros([1, self.shape.obs_dim as i64], (Kind::Float, Device::Cpu));
         let traced = CModule::create_by_tracing("FlywheelMlp", "forward", &[example], &mut |x| {
-            vec![self.forward(&x[0])]
+            vec![copy.forward(&x[0])]
         })
         .map_err(|e| Error::Training(format!("tracing the policy: {e}")))?;
         let module_path = out.join(MODULE_FILE);
         traced.save(&module_path).map_err(|e| save_err(&module_path, e))?;
         let weights = out.join(WEIGHTS_FILE);
         vs.save(&weights).map_err(|e| save_err(&weights, e))
+    }
+}
+
+/// A deep copy of a store's weights, by name: to keep a checkpoint while training goes on.
+#[derive(Debug)]
+pub struct Snapshot(Vec<(String, Tensor)>);
+
+impl Snapshot {
+    pub fn of(vs: &nn::VarStore) -> Snapshot {
+        let mut weights: Vec<(String, Tensor)> =
+            vs.variables().into_iter().map(|(name, t)| (name, t.detach().copy())).collect();
+        weights.sort_by(|a, b| a.0.cmp(&b.0));
+        Snapshot(weights)
+    }
+
+    /// Writes the weights back into `vs` (the store they were taken from, or one with
+    /// the same variables).
+    pub fn restore(&self, vs: &nn::VarStore) -> Result<()> {
+        let mut live = vs.variables();
+        tch::no_grad(|| {
+            for (name, weights) in &self.0 {
+                let target = live
+                    .get_mut(name)
+                    .ok_or_else(|| Error::Training(format!("restoring weights: no variable {name}")))?;
+                target.copy_(weights);
+            }
+            Ok(())
+        })
+    }
+}
+
+/// An exponential moving average of a store's weights (diffusion_policy's `EMAModel`
+/// decay, [`flywheel_core::optim::ema_decay`]).
+#[derive(Debug)]
+pub struct Average {
+    /// (average, live) pairs, in name order.
+    pairs: Vec<(Tensor, Tensor)>,
+    power: f64,
+    max: f64,
+}
+
+impl Average {
+    /// Averages `live`'s weights into `average`'s variables of the same names, which
+    /// start as a copy of them.
+    pub fn into_store(
+        average: &mut nn::VarStore,
+        live: &nn::VarStore,
+        power: f64,
+        max: f64,
+    ) -> Result<Average> {
+        average.copy(live).map_err(|e| Error::Training(format!("starting the average: {e}")))?;
+        average.freeze();
+        let averages = average.variables();
+        let mut names: Vec<(String, Tensor)> = live.variables().into_iter().collect();
+        names.sort_by(|a, b| a.0.cmp(&b.0));
+        let pairs = names.into_iter().map(|(name, live)| (averages[&name].shallow_clone(), live)).collect();
+        Ok(Average { pairs, power, max })
+    }
+
+    /// Averages `live`'s weights into copies of their own.
+    pub fn detached(live: &nn::VarStore, power: f64, max: f64) -> Average {
+        let mut names: Vec<(String, Tensor)> = live.variables().into_iter().collect();
+        names.sort_by(|a, b| a.0.cmp(&b.0));
+        let pairs = names.into_iter().map(|(_, live)| (live.detach().copy(), live)).collect();
+        Average { pairs, power, max }
+    }
+
+    /// After optimiser step `step` (1-based).
+    pub fn update(&mut self, step: u64) {
+        let decay = flywheel_core::optim::ema_decay(step, self.power, self.max);
+        tch::no_grad(|| {
+            for (average, live) in &mut self.pairs {
+                let mixed = &*average * decay + &*live * (1.0 - decay);
+                average.copy_(&mixed);
+            }
+        });
+    }
+
+    /// Exchanges the averaged and the live weights: the live store then holds the
+    /// average, until the next swap.
+    pub fn swap(&mut self) {
+        tch::no_grad(|| {
+            for (average, live) in &mut self.pairs {
+                let kept = live.detach().copy();
+                live.copy_(average);
+                average.copy_(&kept);
+            }
+        });
     }
 }

@@ -1,67 +1,53 @@
-//! Behaviour cloning: Laplace NLL on action chunks from recorded episodes, Adam,
-//! minibatches, a held-out validation split by episode, seeded.
+//! Behaviour cloning: Laplace NLL on action chunks from recorded episodes, AdamW with
+//! warmup and cosine decay, an EMA of the weights, a held-out validation split by
+//! episode, and the checkpoint chosen by rollouts from held-out start states. Seeded.
+//!
+//! The recipe (defaults in [`TrainConfig`]) follows the anchors in
+//! `../shared/LEARNING-ANCHORS.md`:
+//! - AdamW with decoupled weight decay 1e-4: ACT (`detr/main.py`).
+//! - Linear warmup (500 steps) then cosine decay, stepped per batch, and an EMA with
+//!   diffusion_policy's decay `1 - (1 + step)^-0.75` capped at 0.9999, whose weights
+//!   are the ones evaluated and saved: diffusion_policy (`ema_model.py`, its workspace).
+//! - A softplus scale with an additive floor (`min_scale`): robomimic's GMM head and
+//!   beta-NLL. The earlier hard clamp of the log scale at -7 passed no gradient below
+//!   it and weighted location errors up to 1100x.
+//! - Every `select_every` epochs the EMA weights are rolled out from `select_trials`
+//!   held-out start states, and the checkpoint with the most successes is kept
+//!   (robomimic `save.on_best_rollout_success_rate`, diffusion_policy
+//!   `checkpoint.topk` on `test_mean_score`). The start states come from their own seed
+//!   stream ([`SELECT_STREAM`]), never an experiment's trial seeds. The validation NLL
+//!   is logged and breaks ties; it does not see what the task sees (issue 12: four
+//!   seeds with validation losses within 0.7 nats had 0% to 39.5% success).
 
 use std::path::Path;
 use std::time::Instant;
 
 use flywheel_core::dataset::{Normalizer, Samples, Trajectory, chunk_samples, filter_small_actions};
 use flywheel_core::episode::Episode;
-use flywheel_core::rng::Rng;
+use flywheel_core::optim::{Checkpoint, best_checkpoint, evaluates_after, warmup_cosine};
+use flywheel_core::rng::{Rng, derive_seed};
 use serde::Serialize;
 use tch::nn::{self, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
 
-use super::artifact::{self, PolicyMeta, Source};
-use super::model::Mlp;
-use crate::task::TaskSpec;
+use super::artifact::{self, Policy, PolicyMeta, Source};
+use super::model::{Average, Mlp, MlpShape, ScaleHead, Snapshot};
+use crate::kernels::Kernels;
+use crate::rollout::{RolloutConfig, rollout};
+use crate::task::Task;
 use crate::{Error, Result};
 
-/// The BC recipe.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct BcConfig {
-    /// Actions predicted per query (paper: 50).
-    pub chunk: usize,
-    pub hidden: Vec<usize>,
-    pub epochs: usize,
-    pub batch: usize,
-    pub lr: f64,
-    /// Share of episodes held out for validation (at least one when there are two or more).
-    pub val_fraction: f64,
-    pub seed: u64,
-    /// The pause-filtered baseline: drop steps whose action moved less than this (l2)
-    /// from the previous kept one (paper: 0.0015).
-    pub filter_small_actions: Option<f64>,
-}
+pub use flywheel_core::job::TrainConfig;
 
-impl BcConfig {
-    /// The settings of a pipeline's training job (validation split: the default).
-    pub fn of(config: &flywheel_core::job::TrainConfig) -> BcConfig {
-        BcConfig {
-            chunk: config.chunk as usize,
-            hidden: config.hidden.iter().map(|&h| h as usize).collect(),
-            epochs: config.epochs as usize,
-            batch: config.batch as usize,
-            lr: config.lr,
-            seed: config.seed,
-            filter_small_actions: config.filter_small_actions,
-            ..BcConfig::default()
-        }
-    }
-}
+/// The seed family of the checkpoint-selection start states: selection trial `i` starts
+/// from episode seed `derive_seed(SELECT_STREAM, i)`, whatever the training seed, so
+/// every replicate is judged on the same states. Experiments draw their trials from
+/// their own seed (`trial_seed(seed, i)`), so these are never evaluation trials.
+pub const SELECT_STREAM: u64 = 0x5e1e_c7ed_c4ec_6b00;
 
-impl Default for BcConfig {
-    fn default() -> BcConfig {
-        BcConfig {
-            chunk: 50,
-            hidden: vec![256, 256],
-            epochs: 30,
-            batch: 256,
-            lr: 1e-3,
-            val_fraction: 0.1,
-            seed: 0,
-            filter_small_actions: None,
-        }
-    }
+/// The episode seed of selection trial `i`.
+pub fn select_seed(i: u32) -> u64 {
+    derive_seed(SELECT_STREAM, u64::from(i))
 }
 
 /// Losses after one epoch (mean Laplace NLL per executed action, nats).
@@ -69,8 +55,13 @@ impl Default for BcConfig {
 pub struct EpochLog {
     pub epoch: usize,
     pub train_loss: f64,
-    /// `None` when there was nothing to hold out.
+    /// Of the weights that would be saved (the EMA's); `None` when there was nothing to
+    /// hold out.
     pub val_loss: Option<f64>,
+    /// The learning rate at the epoch's last step.
+    pub lr: f64,
+    /// Successes out of trials of the selection rollouts, on the epochs that ran them.
+    pub select: Option<(u32, u32)>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -83,7 +74,13 @@ pub struct TrainReport {
     pub val_episodes: usize,
     /// Steps removed by `filter_small_actions`.
     pub filtered_steps: usize,
+    /// The evaluated checkpoints and the one kept (`None`: the final weights, when
+    /// `select_trials` is 0).
+    pub checkpoints: Vec<Checkpoint>,
+    pub selected: Option<Checkpoint>,
     pub seconds: f64,
+    /// Of which selection rollouts.
+    pub select_seconds: f64,
 }
 
 /// The masked Laplace NLL of `target` `[B, chunk, act]` under `out` `[B, 2, chunk, act]`:
@@ -151,24 +148,25 @@ pub(crate) fn to_split(samples: &Samples, obs_norm: &Normalizer, act_norm: &Norm
 }
 
 /// Trains a fresh [`Mlp`] by behaviour cloning on `episodes` (named for the policy's
-/// metadata) and writes the artifact to `out`. `progress` sees every epoch.
+/// metadata) and writes the artifact to `out`. Checkpoints are rolled out on `task`
+/// with `select` (the execution the policy will be evaluated with). `progress` sees
+/// every epoch.
 pub fn train_bc(
-    spec: &TaskSpec,
+    task: &mut dyn Task,
     episodes: &[(String, Episode)],
-    config: &BcConfig,
+    config: &TrainConfig,
+    select: &RolloutConfig,
     out: &Path,
     progress: &mut dyn FnMut(&EpochLog),
 ) -> Result<TrainReport> {
     let started = Instant::now();
+    config.validate().map_err(Error::Training)?;
+    let spec = task.spec().clone();
     if episodes.is_empty() {
         return Err(Error::Training("no episodes to train on".into()));
     }
-    if config.chunk == 0 || config.batch == 0 {
-        return Err(Error::Training(format!(
-            "chunk {} and batch {} must be positive",
-            config.chunk, config.batch
-        )));
-    }
+    let chunk = config.chunk as usize;
+    let batch_size = config.batch as usize;
     let mut trajectories = Vec::with_capacity(episodes.len());
     let mut names = Vec::with_capacity(episodes.len());
     let mut filtered_steps = 0;
@@ -209,7 +207,7 @@ pub fn train_bc(
     let mut rng = Rng::new(config.seed);
     let mut order: Vec<usize> = (0..trajectories.len()).collect();
     shuffle(&mut order, &mut rng);
-    let n_val = if trajectories.len() >= 2 {
+    let n_val = if trajectories.len() >= 2 && config.val_fraction > 0.0 {
         ((trajectories.len() as f64 * config.val_fraction).ceil() as usize).clamp(1, trajectories.len() - 1)
     } else {
         0
@@ -222,23 +220,54 @@ pub fn train_bc(
 
     let obs_norm = Normalizer::fit(train.iter().flat_map(|t| t.obs.iter().map(Vec::as_slice)));
     let act_norm = Normalizer::fit(train.iter().flat_map(|t| t.actions.iter().map(Vec::as_slice)));
-    let train_split = to_split(&chunk_samples(&train, config.chunk), &obs_norm, &act_norm);
-    let val_split = to_split(&chunk_samples(&val, config.chunk), &obs_norm, &act_norm);
+    let train_split = to_split(&chunk_samples(&train, chunk), &obs_norm, &act_norm);
+    let val_split = to_split(&chunk_samples(&val, chunk), &obs_norm, &act_norm);
 
     // Training uses CUDA when libtorch sees a GPU; the artifact is always saved for CPU.
     let device = Device::cuda_if_available();
     let (train_split, val_split) = (train_split.into_device(device), val_split.into_device(device));
     tch::manual_seed(config.seed as i64);
-    let mut vs = nn::VarStore::new(device);
-    let net = Mlp::new(&vs.root(), spec.obs_dim, &config.hidden, config.chunk, spec.act_dim);
-    let mut opt = nn::Adam::default().build(&vs, config.lr).map_err(|e| Error::Training(e.to_string()))?;
+    let shape = MlpShape {
+        obs_dim: spec.obs_dim,
+        hidden: config.hidden.iter().map(|&h| h as usize).collect(),
+        chunk,
+        act_dim: spec.act_dim,
+        head: ScaleHead::Softplus { min_scale: config.min_scale },
+    };
+    let vs = nn::VarStore::new(device);
+    let net = Mlp::new(&vs.root(), &shape);
+    let mut opt = nn::AdamW { wd: config.weight_decay, ..nn::AdamW::default() }
+        .build(&vs, config.lr)
+        .map_err(|e| Error::Training(e.to_string()))?;
+    let mut ema = Ema::new(&vs, &shape, config.ema_power, config.ema_max)?;
 
-    let mut logs = Vec::with_capacity(config.epochs);
+    let meta = PolicyMeta {
+        task: spec.name.to_owned(),
+        obs_dim: spec.obs_dim,
+        act_dim: spec.act_dim,
+        chunk,
+        obs_norm,
+        act_norm,
+        source: Source::Mlp { hidden: shape.hidden, min_scale: Some(config.min_scale) },
+        parent: None,
+        recipe: serde_json::Value::Null,
+        data: train_names,
+    };
+    std::fs::create_dir_all(out).map_err(|source| Error::Io { path: out.to_path_buf(), source })?;
+    let mut selector = Selector::new(out, config.select_trials);
+
+    let steps_per_epoch = train_split.n.div_ceil(batch_size).max(1) as u64;
+    let total_steps = steps_per_epoch * u64::from(config.epochs);
+    let mut step = 0u64;
+    let mut lr = config.lr;
+    let mut logs = Vec::with_capacity(config.epochs as usize);
     let mut index: Vec<i64> = (0..train_split.n as i64).collect();
     for epoch in 1..=config.epochs {
         shuffle(&mut index, &mut rng);
         let (mut total, mut batches) = (0.0, 0usize);
-        for batch in index.chunks(config.batch) {
+        for batch in index.chunks(batch_size) {
+            lr = warmup_cosine(step, u64::from(config.warmup_steps), total_steps, config.lr);
+            opt.set_lr(lr);
             let idx = Tensor::from_slice(batch).to_device(device);
             let out = net.forward(&train_split.obs.index_select(0, &idx));
             let loss = laplace_nll(
@@ -247,6 +276,8 @@ pub fn train_bc(
                 &train_split.mask.index_select(0, &idx),
             );
             opt.backward_step(&loss);
+            step += 1;
+            ema.update(step);
             total += loss.double_value(&[]);
             batches += 1;
         }
@@ -254,30 +285,38 @@ pub fn train_bc(
         if !train_loss.is_finite() {
             return Err(Error::Training(format!("epoch {epoch}: the loss became {train_loss}")));
         }
+        let saved = ema.net();
         let val_loss = (val_split.n > 0).then(|| {
-            tch::no_grad(|| laplace_nll(&net.forward(&val_split.obs), &val_split.actions, &val_split.mask))
+            tch::no_grad(|| laplace_nll(&saved.forward(&val_split.obs), &val_split.actions, &val_split.mask))
                 .double_value(&[])
         });
-        let log = EpochLog { epoch, train_loss, val_loss };
+        let select_result = if config.select_trials > 0
+            && evaluates_after(epoch, config.epochs, config.select_every)
+        {
+            let checkpoint = selector.evaluate(task, &meta, saved, ema.store(), epoch, val_loss, select)?;
+            Some((checkpoint.successes, checkpoint.trials))
+        } else {
+            None
+        };
+        let log = EpochLog { epoch: epoch as usize, train_loss, val_loss, lr, select: select_result };
         progress(&log);
         logs.push(log);
     }
 
-    std::fs::create_dir_all(out).map_err(|source| Error::Io { path: out.to_path_buf(), source })?;
-    net.save(&mut vs, spec.obs_dim, out)?;
-    let meta = PolicyMeta {
-        task: spec.name.to_owned(),
-        obs_dim: spec.obs_dim,
-        act_dim: spec.act_dim,
-        chunk: config.chunk,
-        obs_norm,
-        act_norm,
-        source: Source::Mlp { hidden: config.hidden.clone() },
-        parent: None,
-        recipe: serde_json::json!({ "bc": config, "validation": val_names }),
-        data: train_names,
-    };
-    artifact::write_meta(out, &meta)?;
+    let selected = selector.finish(ema.net(), ema.store(), out)?;
+    let recipe = serde_json::json!({
+        "bc": config,
+        "validation": val_names,
+        "selection": {
+            "trials": config.select_trials,
+            "seeds": format!("derive_seed({SELECT_STREAM:#x}, i) for i < {}", config.select_trials),
+            "rollout": select.params_json(select.max_steps.unwrap_or(spec.max_steps)),
+            "checkpoints": selector.checkpoints,
+            "selected": selected,
+        },
+        "kernels": Kernels::record(),
+    });
+    artifact::write_meta(out, &PolicyMeta { recipe, ..meta })?;
     Ok(TrainReport {
         id: artifact::artifact_id(out)?,
         epochs: logs,
@@ -286,11 +325,119 @@ pub fn train_bc(
         train_episodes: train.len(),
         val_episodes: val.len(),
         filtered_steps,
+        checkpoints: selector.checkpoints,
+        selected,
         seconds: started.elapsed().as_secs_f64(),
+        select_seconds: selector.seconds,
     })
 }
 
-/// The (observation, action) rows of an episode; a NaN or infinite value is an error
+/// An exponential moving average of a network's weights, in a store and network of
+/// its own (the one evaluated and saved).
+struct Ema {
+    store: nn::VarStore,
+    net: Mlp,
+    average: Average,
+}
+
+impl Ema {
+    fn new(live: &nn::VarStore, shape: &MlpShape, power: f64, max: f64) -> Result<Ema> {
+        let mut store = nn::VarStore::new(live.device());
+        let net = Mlp::new(&store.root(), shape);
+        let average = Average::into_store(&mut store, live, power, max)?;
+        Ok(Ema { store, net, average })
+    }
+
+    /// After optimiser step `step` (1-based).
+    fn update(&mut self, step: u64) {
+        self.average.update(step);
+    }
+
+    /// The averaged network (the live one when the power is 0: its decay is 0).
+    fn net(&self) -> &Mlp {
+        &self.net
+    }
+
+    fn store(&self) -> &nn::VarStore {
+        &self.store
+    }
+}
+
+/// Rolls checkpoints out from the held-out start states and keeps the best one's
+/// weights, in memory, until the end.
+struct Selector {
+    /// Where candidate artifacts are written to be loaded as policies.
+    scratch: std::path::PathBuf,
+    trials: u32,
+    checkpoints: Vec<Checkpoint>,
+    best: Option<(usize, Snapshot)>,
+    seconds: f64,
+}
+
+impl Selector {
+    fn new(out: &Path, trials: u32) -> Selector {
+        Selector {
+            scratch: out.join(".candidate"),
+            trials,
+            checkpoints: Vec::new(),
+            best: None,
+            seconds: 0.0,
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn evaluate(
+        &mut self,
+        task: &mut dyn Task,
+        meta: &PolicyMeta,
+        net: &Mlp,
+        weights: &nn::VarStore,
+        epoch: u32,
+        val_loss: Option<f64>,
+        config: &RolloutConfig,
+    ) -> Result<Checkpoint> {
+        let started = Instant::now();
+        let io = |source| Error::Io { path: self.scratch.clone(), source };
+        let _ = std::fs::remove_dir_all(&self.scratch);
+        std::fs::create_dir_all(&self.scratch).map_err(io)?;
+        net.save(weights, &self.scratch)?;
+        artifact::write_meta(&self.scratch, meta)?;
+        let policy = Policy::load(&self.scratch)?;
+        let mut successes = 0;
+        for i in 0..self.trials {
+            if rollout(task, &policy, select_seed(i), config)?.meta.success {
+                successes += 1;
+            }
+        }
+        drop(policy);
+        std::fs::remove_dir_all(&self.scratch).map_err(io)?;
+        let checkpoint = Checkpoint { epoch, successes, trials: self.trials, val_loss };
+        self.checkpoints.push(checkpoint);
+        let best = best_checkpoint(&self.checkpoints).expect("one checkpoint at least");
+        if self.best.as_ref().is_none_or(|(b, _)| *b != best) {
+            self.best = Some((best, Snapshot::of(weights)));
+        }
+        self.seconds += started.elapsed().as_secs_f64();
+        Ok(checkpoint)
+    }
+
+    /// Writes the kept weights (the final ones when nothing was evaluated) into `out`,
+    /// through `store`, the store they were taken from.
+    fn finish(&mut self, net: &Mlp, store: &nn::VarStore, out: &Path) -> Result<Option<Checkpoint>> {
+        let kept = match &self.best {
+            Some((index, weights)) => {
+                weights.restore(store)?;
+                Some(self.checkpoints[*index])
+            }
+            None => None,
+        };
+        net.save(store, out)?;
+        Ok(kept)
+    }
+}
+
+/// The (observation, action) rows of an episode, its perturbed steps marked as not
+/// imitated; a NaN or infinite value is an error
 /// that names the episode and the step.
 pub(crate) fn trajectory_of(name: &str, episode: &Episode) -> Result<Trajectory> {
     if let Some(step) =
@@ -301,6 +448,7 @@ pub(crate) fn trajectory_of(name: &str, episode: &Episode) -> Result<Trajectory>
     Ok(Trajectory {
         obs: episode.steps.iter().map(|s| s.observation.clone()).collect(),
         actions: episode.steps.iter().map(|s| s.action.clone()).collect(),
+        imitate: episode.steps.iter().map(|s| !s.perturbed).collect(),
     })
 }
 
