@@ -23,6 +23,12 @@ fn rates(results: &Results) -> Vec<Rate> {
             episodes: r.summary.episodes,
             lo: r.interval.lo,
             hi: r.interval.hi,
+            vs_previous: r.vs_previous.as_ref().map(|p| flywheel_report::Change {
+                difference: p.difference,
+                lo: p.interval.lo,
+                hi: p.interval.hi,
+                p: p.p_value,
+            }),
         })
         .collect()
 }

@@ -222,8 +222,9 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
         confidence: args.confidence,
         interval: IntervalKind::Wilson,
         trials_per_arm: args.episodes as u32,
-        rows: rows(args.confidence, IntervalKind::Wilson, &arms, &episodes),
+        rows: rows(args.confidence, IntervalKind::Wilson, &arms, &episodes, &|_| 0),
         policies: Vec::new(),
+        pooled: Vec::new(),
     };
     eprintln!(
         "{}: {} episodes per strategy on shared seeds from {}; idle: {:?} measure, epsilon {}, T {}{}",

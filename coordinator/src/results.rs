@@ -22,6 +22,11 @@ pub struct Row {
     pub interval: Interval,
     /// Paired with the first arm on the trials both recorded.
     pub vs_first: Option<Paired>,
+    /// From round 1 on: paired with this arm's own previous round on the trials both
+    /// recorded (the same evaluation trials), so that what a round did to the arm is
+    /// read off directly.
+    #[serde(default)]
+    pub vs_previous: Option<Paired>,
     /// Episodes per second of worker time (sum of episode wall times).
     pub episodes_per_worker_second: Option<f64>,
     /// Evaluation trials the spec plans for this row.
@@ -41,6 +46,41 @@ pub struct Paired {
     pub p_value: f64,
 }
 
+/// One replicate's rate in a pooled row.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ReplicateRate {
+    pub replicate: u32,
+    pub successes: u64,
+    pub episodes: u64,
+    /// Its paired difference to the first arm of its own replicate.
+    pub vs_first: Option<f64>,
+}
+
+/// An arm and round pooled over the replicates of a spec with `replicates`: the pooled
+/// rate, each replicate's, their spread, and paired differences computed within each
+/// replicate and pooled (the pairs of every replicate together).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PooledRow {
+    /// The arm as written.
+    pub name: String,
+    pub round: u32,
+    pub successes: u64,
+    pub episodes: u64,
+    pub success_rate: f64,
+    /// Wilson (or Clopper-Pearson) on the pooled counts: the spread between
+    /// replicates is not in it, which is why `spread` is reported beside it.
+    pub interval: Interval,
+    pub replicates: Vec<ReplicateRate>,
+    /// Largest minus smallest replicate rate.
+    pub spread: f64,
+    pub vs_first: Option<Paired>,
+    /// Replicates whose own paired interval against the first arm lies above 0, and
+    /// below 0: a conclusion that holds for one draw only shows here.
+    pub replicates_above: u32,
+    pub replicates_below: u32,
+    pub vs_previous: Option<Paired>,
+}
+
 /// The results of one experiment.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Results {
@@ -55,6 +95,9 @@ pub struct Results {
     /// The policies the pipeline made: (stage, artifact hash).
     #[serde(default)]
     pub policies: Vec<(String, String)>,
+    /// With `replicates`: each written arm and round pooled over its replicates.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub pooled: Vec<PooledRow>,
 }
 
 /// A recorded episode, as listed for reports.
@@ -94,7 +137,17 @@ pub fn compute(id: &str, state: &str, spec: &Spec, arms: &[ArmRow], episodes: &[
     let eval: Vec<EpisodeRow> =
         episodes.iter().filter(|e| e.trial < spec.eval_trials(e.round)).cloned().collect();
     let collected: Vec<&EpisodeRow> = episodes.iter().filter(|e| e.trial >= spec.trials).collect();
-    let mut rows = rows(spec.confidence, spec.interval, arms, &eval);
+    // Each arm is compared with the first arm of its own replicate.
+    let replicate =
+        |arm: u32| spec.arms.get(arm as usize).and_then(|a| a.replicate.as_ref()).map(|r| r.index);
+    let baseline = |arm: u32| {
+        let first = arms.first().map_or(0, |a| a.arm);
+        match replicate(arm) {
+            None => first,
+            Some(r) => arms.iter().map(|a| a.arm).find(|&a| replicate(a) == Some(r)).unwrap_or(first),
+        }
+    };
+    let mut rows = rows(spec.confidence, spec.interval, arms, &eval, &baseline);
     rows.retain(|r| r.round == 0 || spec.arms.get(r.arm as usize).is_some_and(|a| a.improve.is_some()));
     for row in &mut rows {
         row.planned = Some(spec.eval_trials(row.round));
@@ -102,6 +155,7 @@ pub fn compute(id: &str, state: &str, spec: &Spec, arms: &[ArmRow], episodes: &[
         let (n, s) = mine.fold((0, 0), |(n, s), e| (n + 1, s + u64::from(e.metrics.success)));
         row.collected = (n > 0).then_some((n, s));
     }
+    let pooled = pooled(spec, &rows, &eval, &baseline);
     Results {
         experiment_id: id.to_owned(),
         name: spec.name.clone(),
@@ -112,15 +166,86 @@ pub fn compute(id: &str, state: &str, spec: &Spec, arms: &[ArmRow], episodes: &[
         trials_per_arm: spec.trials,
         rows,
         policies: Vec::new(),
+        pooled,
     }
 }
 
-/// One row per arm and round (rounds in order, arms in order).
+/// The rows of replicated arms pooled per written arm and round.
+fn pooled(spec: &Spec, rows: &[Row], eval: &[EpisodeRow], baseline: &dyn Fn(u32) -> u32) -> Vec<PooledRow> {
+    let of = |arm: u32, round: u32| -> Vec<&EpisodeRow> {
+        let mut rows: Vec<&EpisodeRow> = eval.iter().filter(|e| e.arm == arm && e.round == round).collect();
+        rows.sort_by_key(|e| e.trial);
+        rows
+    };
+    /// A written arm, a round, and its replicates' rows with their indices.
+    type Group<'a> = (String, u32, Vec<(u32, &'a Row)>);
+    let mut groups: Vec<Group<'_>> = Vec::new();
+    for row in rows {
+        let Some(r) = spec.arms.get(row.arm as usize).and_then(|a| a.replicate.as_ref()) else { continue };
+        match groups.iter_mut().find(|(name, round, _)| *name == r.arm && *round == row.round) {
+            Some((_, _, members)) => members.push((r.index, row)),
+            None => groups.push((r.arm.clone(), row.round, vec![(r.index, row)])),
+        }
+    }
+    let mut pooled = Vec::new();
+    for (name, round, members) in groups {
+        let successes: u64 = members.iter().map(|(_, r)| r.summary.successes).sum();
+        let episodes: u64 = members.iter().map(|(_, r)| r.summary.episodes).sum();
+        let rate = |s: u64, n: u64| if n == 0 { 0.0 } else { s as f64 / n as f64 };
+        let interval = match spec.interval {
+            IntervalKind::Wilson => flywheel_core::stats::wilson(successes, episodes, spec.confidence),
+            IntervalKind::ClopperPearson => clopper_pearson(successes, episodes, spec.confidence),
+        };
+        let rates: Vec<f64> = members.iter().map(|(_, r)| r.summary.success_rate).collect();
+        let spread = rates.iter().copied().fold(f64::NEG_INFINITY, f64::max)
+            - rates.iter().copied().fold(f64::INFINITY, f64::min);
+        let against_first: Vec<(Vec<&EpisodeRow>, Vec<&EpisodeRow>)> = members
+            .iter()
+            .filter(|(_, r)| baseline(r.arm) != r.arm)
+            .map(|(_, r)| (of(baseline(r.arm), round), of(r.arm, round)))
+            .collect();
+        let against_previous: Vec<(Vec<&EpisodeRow>, Vec<&EpisodeRow>)> = match round.checked_sub(1) {
+            Some(previous) => members.iter().map(|(_, r)| (of(r.arm, previous), of(r.arm, round))).collect(),
+            None => Vec::new(),
+        };
+        let above =
+            members.iter().filter(|(_, r)| r.vs_first.as_ref().is_some_and(|p| p.interval.lo > 0.0)).count();
+        let below =
+            members.iter().filter(|(_, r)| r.vs_first.as_ref().is_some_and(|p| p.interval.hi < 0.0)).count();
+        pooled.push(PooledRow {
+            name,
+            round,
+            successes,
+            episodes,
+            success_rate: rate(successes, episodes),
+            interval,
+            replicates: members
+                .iter()
+                .map(|(index, r)| ReplicateRate {
+                    replicate: *index,
+                    successes: r.summary.successes,
+                    episodes: r.summary.episodes,
+                    vs_first: r.vs_first.as_ref().map(|p| p.difference),
+                })
+                .collect(),
+            spread: if rates.is_empty() { 0.0 } else { spread },
+            vs_first: pair_all(&against_first, spec.confidence),
+            replicates_above: above as u32,
+            replicates_below: below as u32,
+            vs_previous: pair_all(&against_previous, spec.confidence),
+        });
+    }
+    pooled
+}
+
+/// One row per arm and round (rounds in order, arms in order); each arm is paired with
+/// `baseline(arm)` (an arm that is its own baseline has no `vs_first`).
 pub fn rows(
     confidence: f64,
     interval_kind: IntervalKind,
     arms: &[ArmRow],
     episodes: &[EpisodeRow],
+    baseline: &dyn Fn(u32) -> u32,
 ) -> Vec<Row> {
     let mut rounds: Vec<u32> = episodes.iter().map(|e| e.round).collect();
     rounds.sort_unstable();
@@ -136,12 +261,11 @@ pub fn rows(
     };
     let mut rows = Vec::new();
     for &round in &rounds {
-        // The first arm in the same round, else in its latest round before (a base arm
-        // that does not improve is compared on the same trials).
-        let first = arms
-            .first()
-            .and_then(|a| (0..=round).rev().map(|r| of(a.arm, r)).find(|rows| !rows.is_empty()))
-            .unwrap_or_default();
+        // The baseline arm in the same round, else in its latest round before (a base
+        // arm that does not improve is compared on the same trials).
+        let latest = |arm: u32| {
+            (0..=round).rev().map(|r| of(arm, r)).find(|rows| !rows.is_empty()).unwrap_or_default()
+        };
         for arm in arms {
             let mine = of(arm.arm, round);
             if mine.is_empty() && round > 0 {
@@ -155,24 +279,9 @@ pub fn rows(
                     clopper_pearson(summary.successes, summary.episodes, confidence)
                 }
             };
-            let vs_first = (arm.arm != arms[0].arm).then(|| {
-                // Pair on the trials both arms recorded.
-                let common: Vec<(EpisodeMetrics, EpisodeMetrics)> = first
-                    .iter()
-                    .filter_map(|b| {
-                        mine.iter()
-                            .find(|m| m.trial == b.trial)
-                            .map(|m| (b.metrics.clone(), m.metrics.clone()))
-                    })
-                    .collect();
-                let (base, other): (Vec<EpisodeMetrics>, Vec<EpisodeMetrics>) = common.into_iter().unzip();
-                paired(&base, &other).map(|p| Paired {
-                    trials: p.n,
-                    difference: p.difference(),
-                    interval: p.difference_interval(confidence),
-                    p_value: p.mcnemar_p(),
-                })
-            });
+            let base = baseline(arm.arm);
+            let vs_first = (base != arm.arm).then(|| pair(&latest(base), &mine, confidence)).flatten();
+            let vs_previous = round.checked_sub(1).and_then(|r| pair(&of(arm.arm, r), &mine, confidence));
             let wall: u64 = mine.iter().map(|e| e.wall_ms).sum();
             rows.push(Row {
                 arm: arm.arm,
@@ -181,7 +290,8 @@ pub fn rows(
                 round,
                 summary,
                 interval,
-                vs_first: vs_first.flatten(),
+                vs_first,
+                vs_previous,
                 episodes_per_worker_second: (wall > 0).then(|| mine.len() as f64 / (wall as f64 / 1000.0)),
                 planned: None,
                 collected: None,
@@ -189,6 +299,129 @@ pub fn rows(
         }
     }
     rows
+}
+
+/// `other` against `base`, paired on the trials both recorded; `None` when they share none.
+fn pair(base: &[&EpisodeRow], other: &[&EpisodeRow], confidence: f64) -> Option<Paired> {
+    pair_all(&[(base.to_vec(), other.to_vec())], confidence)
+}
+
+/// Several (base, other) comparisons pooled: the pairs of each, on the trials both of
+/// its sides recorded, together.
+fn pair_all(comparisons: &[(Vec<&EpisodeRow>, Vec<&EpisodeRow>)], confidence: f64) -> Option<Paired> {
+    let common: Vec<(EpisodeMetrics, EpisodeMetrics)> = comparisons
+        .iter()
+        .flat_map(|(base, other)| {
+            base.iter().filter_map(|b| {
+                other.iter().find(|m| m.trial == b.trial).map(|m| (b.metrics.clone(), m.metrics.clone()))
+            })
+        })
+        .collect();
+    if comparisons.is_empty() {
+        return None;
+    }
+    let (base, other): (Vec<EpisodeMetrics>, Vec<EpisodeMetrics>) = common.into_iter().unzip();
+    paired(&base, &other).map(|p| Paired {
+        trials: p.n,
+        difference: p.difference(),
+        interval: p.difference_interval(confidence),
+        p_value: p.mcnemar_p(),
+    })
+}
+
+/// The difference, its interval bounds and p as CSV fields (empty without a pairing).
+fn csv_paired(p: Option<&Paired>) -> [String; 4] {
+    match p {
+        Some(p) => [
+            format!("{}", p.difference),
+            format!("{}", p.interval.lo),
+            format!("{}", p.interval.hi),
+            format!("{}", p.p_value),
+        ],
+        None => Default::default(),
+    }
+}
+
+/// The difference with its interval, in points, and p, for the text table.
+fn table_paired(p: Option<&Paired>) -> (String, String) {
+    match p {
+        Some(p) => (
+            format!(
+                "{:+.1} [{:+.1}, {:+.1}]",
+                100.0 * p.difference,
+                100.0 * p.interval.lo,
+                100.0 * p.interval.hi
+            ),
+            format!("{:.3}", p.p_value),
+        ),
+        None => ("-".into(), "-".into()),
+    }
+}
+
+/// Rows of cells as left-aligned columns.
+fn aligned(rows: &[Vec<String>]) -> String {
+    let columns = rows.first().map_or(0, Vec::len);
+    let widths: Vec<usize> =
+        (0..columns).map(|c| rows.iter().map(|r| r[c].len()).max().unwrap_or(0)).collect();
+    let mut out = String::new();
+    for row in rows {
+        let cells: Vec<String> = row.iter().zip(&widths).map(|(c, w)| format!("{c:<w$}")).collect();
+        out += cells.join("  ").trim_end();
+        out.push('\n');
+    }
+    out
+}
+
+/// The rows pooled over replicates: rate, interval, each replicate's rate and the
+/// spread, the pooled paired differences, and in how many replicates the difference to
+/// the first arm was significant each way.
+fn pooled_table(results: &Results) -> String {
+    let n = results.pooled.iter().map(|p| p.replicates.len()).max().unwrap_or(0);
+    let ci = format!("{:.0}% CI", 100.0 * results.confidence);
+    let header = [
+        "arm",
+        "round",
+        "trials",
+        "pooled success",
+        ci.as_str(),
+        "per replicate",
+        "spread",
+        "vs first (within replicates)",
+        "p",
+        "replicates +/-",
+        "vs previous round",
+        "p ",
+    ];
+    let mut rows: Vec<Vec<String>> = vec![header.iter().map(|h| h.to_string()).collect()];
+    for r in &results.pooled {
+        let (d, p) = table_paired(r.vs_first.as_ref());
+        let (pd, pp) = table_paired(r.vs_previous.as_ref());
+        let each: Vec<String> = r
+            .replicates
+            .iter()
+            .map(|x| pct(if x.episodes == 0 { 0.0 } else { x.successes as f64 / x.episodes as f64 }))
+            .collect();
+        rows.push(vec![
+            r.name.clone(),
+            r.round.to_string(),
+            r.episodes.to_string(),
+            format!("{}% ({})", pct(r.success_rate), r.successes),
+            format!("[{}, {}]", pct(r.interval.lo), pct(r.interval.hi)),
+            each.join(" / "),
+            format!("{} pts", pct(r.spread)),
+            d,
+            p,
+            if r.vs_first.is_some() {
+                format!("{}+ {}-", r.replicates_above, r.replicates_below)
+            } else {
+                "-".into()
+            },
+            pd,
+            pp,
+        ]);
+    }
+    format!("pooled over {n} replicates (paired differences within each replicate, pooled)\n")
+        + &aligned(&rows)
 }
 
 /// A CSV field, quoted when it holds a comma, a quote or a newline.
@@ -211,23 +444,17 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
         "csv" => {
             let mut out = String::from(
                 "task,arm,round,trials,successes,success_rate,ci_lo,ci_hi,diff_vs_first,diff_lo,diff_hi,p_value,\
+                 diff_vs_previous,previous_lo,previous_hi,previous_p_value,\
                  failures_idle_share,variance_idle,variance_active,mean_steps,mean_perturbations,unstable,\
                  collected,collected_successes\n",
             );
             for r in &results.rows {
                 let s = &r.summary;
                 let opt = |x: Option<f64>| x.map_or(String::new(), |v| format!("{v}"));
-                let (d, lo, hi, p) = match &r.vs_first {
-                    Some(p) => (
-                        format!("{}", p.difference),
-                        format!("{}", p.interval.lo),
-                        format!("{}", p.interval.hi),
-                        format!("{}", p.p_value),
-                    ),
-                    None => Default::default(),
-                };
+                let [d, lo, hi, p] = csv_paired(r.vs_first.as_ref());
+                let [pd, plo, phi, pp] = csv_paired(r.vs_previous.as_ref());
                 out += &format!(
-                    "{},{},{},{},{},{},{},{},{d},{lo},{hi},{p},{},{},{},{},{},{},{},{}\n",
+                    "{},{},{},{},{},{},{},{},{d},{lo},{hi},{p},{pd},{plo},{phi},{pp},{},{},{},{},{},{},{},{}\n",
                     csv_field(&results.task),
                     csv_field(&r.name),
                     r.round,
@@ -258,6 +485,8 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
                 &ci,
                 "vs first",
                 "p",
+                "vs previous round",
+                "p ",
                 "fail idle",
                 "var idle",
                 "var non-idle",
@@ -269,18 +498,8 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
             let mut rows: Vec<Vec<String>> = vec![header.iter().map(|h| h.to_string()).collect()];
             for r in &results.rows {
                 let s = &r.summary;
-                let (d, p) = match &r.vs_first {
-                    Some(p) => (
-                        format!(
-                            "{:+.1} [{:+.1}, {:+.1}]",
-                            100.0 * p.difference,
-                            100.0 * p.interval.lo,
-                            100.0 * p.interval.hi
-                        ),
-                        format!("{:.3}", p.p_value),
-                    ),
-                    None => ("-".into(), "-".into()),
-                };
+                let (d, p) = table_paired(r.vs_first.as_ref());
+                let (pd, pp) = table_paired(r.vs_previous.as_ref());
                 rows.push(vec![
                     r.name.clone(),
                     r.round.to_string(),
@@ -289,6 +508,8 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
                     format!("[{}, {}]", pct(r.interval.lo), pct(r.interval.hi)),
                     d,
                     p,
+                    pd,
+                    pp,
                     s.failures_idle_share
                         .map_or("-".into(), |x| format!("{}% ({}/{})", pct(x), s.failures_idle, s.failures)),
                     s.variance_idle.map_or("-".into(), |v| format!("{v:.2e}")),
@@ -299,8 +520,6 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
                     r.collected.map_or("-".into(), |(n, k)| format!("{k}/{n} ok")),
                 ]);
             }
-            let widths: Vec<usize> =
-                (0..header.len()).map(|c| rows.iter().map(|r| r[c].len()).max().unwrap_or(0)).collect();
             let mut out = format!(
                 "{} ({}), {}, {} trials per arm, {} intervals\n",
                 results.name,
@@ -312,10 +531,9 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
                     IntervalKind::ClopperPearson => "Clopper-Pearson",
                 }
             );
-            for row in rows {
-                let cells: Vec<String> = row.iter().zip(&widths).map(|(c, w)| format!("{c:<w$}")).collect();
-                out += cells.join("  ").trim_end();
-                out.push('\n');
+            out += &aligned(&rows);
+            if !results.pooled.is_empty() {
+                out += &pooled_table(results);
             }
             for (stage, hash) in &results.policies {
                 out += &format!("policy {stage}: sha256:{}\n", &hash[..16.min(hash.len())]);

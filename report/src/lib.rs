@@ -41,6 +41,31 @@ pub struct Rate {
     /// The interval on the rate, in 0..1.
     pub lo: f64,
     pub hi: f64,
+    /// From round 1 on: the arm's paired difference to its own previous round.
+    #[serde(default)]
+    pub vs_previous: Option<Change>,
+}
+
+/// A paired difference in success rate (0..1 units) with its interval and McNemar p.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Change {
+    pub difference: f64,
+    pub lo: f64,
+    pub hi: f64,
+    pub p: f64,
+}
+
+impl Change {
+    /// `+5.0 [-1.2, +11.2] p 0.031`, in points.
+    pub fn label(&self) -> String {
+        format!(
+            "{:+.1} [{:+.1}, {:+.1}] p {:.3}",
+            100.0 * self.difference,
+            100.0 * self.lo,
+            100.0 * self.hi,
+            self.p
+        )
+    }
 }
 
 impl Rate {

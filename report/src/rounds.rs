@@ -4,13 +4,15 @@ use std::path::{Path, PathBuf};
 
 use plotters::coord::Shift;
 use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, VPos};
 
 use crate::render::{self, Entry, Figure, Swatch};
 use crate::style;
 use crate::{Error, Rate, Result};
 
 /// Paper Figs. 5-6: one line with markers and interval whiskers per arm over the
-/// rounds, arms in order of first appearance. Only arms with rates in two or more
+/// rounds, arms in order of first appearance; each point of round 1 on is labelled
+/// with the arm's paired difference to its previous round (points, interval, p). Only arms with rates in two or more
 /// rounds are drawn, or every arm when none has. Arms sharing a round are spread a
 /// little sideways so their whiskers do not overlap; the x axis has a tick per round.
 /// Writes `out_stem.svg` and `out_stem.png`.
@@ -96,6 +98,11 @@ impl Figure for Lines<'_> {
             }
             chart.draw_series(LineSeries::new(xy.iter().copied(), color.stroke_width(3)))?;
             chart.draw_series(xy.iter().map(|&p| Circle::new(p, 7, color.filled())))?;
+            let style = render::anchored(style::LABEL_SIZE - 4, HPos::Left, VPos::Center).color(&color);
+            let labels = points.iter().zip(&xy).filter_map(|(r, &(x, y))| {
+                r.vs_previous.map(|c| Text::new(c.label(), (x + 0.04, y), style.clone()))
+            });
+            chart.draw_series(labels)?;
         }
         Ok(())
     }

@@ -10,7 +10,15 @@ use crate::{Error, Rate, Trace, joint_motion, markdown, rounds_lines, success_ba
 
 fn rate(arm: &str, round: u32, successes: u64, episodes: u64) -> Rate {
     let p = successes as f64 / episodes as f64;
-    Rate { arm: arm.to_string(), round, successes, episodes, lo: (p - 0.1).max(0.0), hi: (p + 0.1).min(1.0) }
+    Rate {
+        arm: arm.to_string(),
+        round,
+        successes,
+        episodes,
+        lo: (p - 0.1).max(0.0),
+        hi: (p + 0.1).min(1.0),
+        vs_previous: None,
+    }
 }
 
 fn step(i: u32, q: f64, perturbed: bool) -> Step {
@@ -149,11 +157,15 @@ fn rounds_lines_draw_the_arms_that_span_rounds() {
         rate("pip", 2, 9, 10),
         rate("pip", 1, 6, 10),
         rate("noise", 0, 2, 10),
-        rate("noise", 1, 5, 10),
+        Rate {
+            vs_previous: Some(crate::Change { difference: 0.3, lo: 0.05, hi: 0.55, p: 0.07 }),
+            ..rate("noise", 1, 5, 10)
+        },
     ];
     let files = rounds_lines(&rates, "Improvement rounds", 0.9, &stem).unwrap();
     let texts = texts(&assert_written(&files, &stem));
-    for want in ["Improvement rounds", "pip", "noise", "0", "1", "2", "round"] {
+    for want in ["Improvement rounds", "pip", "noise", "0", "1", "2", "round", "+30.0 [+5.0, +55.0] p 0.070"]
+    {
         assert_has(&texts, want);
     }
     assert!(!texts.iter().any(|t| t == "base"), "base has one round and was drawn: {texts:?}");

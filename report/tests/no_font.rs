@@ -17,7 +17,15 @@ fn without_a_font_the_svg_is_written_and_the_png_fails() {
     let stem = dir.path().join("fig3");
     let (svg, png) = (dir.path().join("fig3.svg"), dir.path().join("fig3.png"));
     std::fs::write(&png, b"a PNG from an earlier run").unwrap();
-    let rate = Rate { arm: "base".to_string(), round: 0, successes: 1, episodes: 2, lo: 0.1, hi: 0.9 };
+    let rate = Rate {
+        arm: "base".to_string(),
+        round: 0,
+        successes: 1,
+        episodes: 2,
+        lo: 0.1,
+        hi: 0.9,
+        vs_previous: None,
+    };
     let err = success_bars(&[rate], "no font", 0.95, &stem).unwrap_err();
 
     let Error::Font { path, svg: written, problem } = &err else { panic!("{err:?}") };
