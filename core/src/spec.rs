@@ -246,7 +246,7 @@ fn default_ft_batch() -> u32 {
     256
 }
 fn default_ft_lr() -> f64 {
-    3e-4
+    1e-5
 }
 
 /// How an arm's policy improves from round to round.
@@ -517,6 +517,15 @@ impl Spec {
                 ));
             }
             config.validate().map_err(|e| (field(), format!("[train.{name}]: {e}")))?;
+            if self.execution.ensemble.is_none() && self.execution.open_loop > config.chunk {
+                return Err((
+                    field(),
+                    format!(
+                        "[train.{name}]: chunk = {} is shorter than execution.open_loop = {}: its rollouts (checkpoint selection, evaluation) execute that many actions of each chunk",
+                        config.chunk, self.execution.open_loop
+                    ),
+                ));
+            }
         }
         if !(1..=MAX_REPLICATES).contains(&self.replicates) {
             return Err((

@@ -63,3 +63,63 @@ fn shipped_specs_parse() {
     }
     assert!(n >= 1, "no specs in {}", dir.display());
 }
+
+/// A policy's bits do not depend on the CPU's kernels: `flywheel train` under the
+/// environment that emulates an AVX2-only machine (`MKL_ENABLE_INSTRUCTIONS=AVX2
+/// ATEN_CPU_CAPABILITY=avx2`) gives the same policy id as without it, and the policy
+/// records the kernel mode. An unknown mode is refused by name.
+#[test]
+fn trainings_give_the_same_policy_whatever_the_cpu_kernels() {
+    let dir = tempfile::tempdir().unwrap();
+    let demos = dir.path().join("demos");
+    let out = Command::new(flywheel_bin())
+        .args(["demos", "--task", "peg-slot", "--episodes", "6", "--seed", "3", "--no-pauses", "--out"])
+        .arg(&demos)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let train = |name: &str, env: &[(&str, &str)]| {
+        let policy = dir.path().join(name);
+        let mut command = Command::new(flywheel_bin());
+        command
+            .args(["train", "--epochs", "2", "--hidden", "64,64", "--chunk", "10", "--batch", "64"])
+            .args(["--select-trials", "2", "--open-loop", "5", "--threads", "1", "--demos"])
+            .arg(&demos)
+            .arg("--out")
+            .arg(&policy);
+        for (key, value) in env {
+            command.env(key, value);
+        }
+        let out = command.output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let meta: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(policy.join("policy.json")).unwrap()).unwrap();
+        (worker::policy::Policy::load(&policy).unwrap().id().to_owned(), meta)
+    };
+    let (plain, meta) = train("plain", &[]);
+    // Selection rollouts must fit the chunk: refused before training, by name.
+    let out = Command::new(flywheel_bin())
+        .args(["train", "--chunk", "10", "--open-loop", "20", "--demos"])
+        .arg(&demos)
+        .arg("--out")
+        .arg(dir.path().join("refused"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("checkpoint selection rollouts: open loop 20 is outside 1..=10"), "{stderr}");
+    let (emulated, _) =
+        train("avx2", &[("MKL_ENABLE_INSTRUCTIONS", "AVX2"), ("ATEN_CPU_CAPABILITY", "avx2")]);
+    assert_eq!(plain, emulated, "the emulated AVX2 machine trained another policy");
+    assert_eq!(meta["recipe"]["kernels"]["mode"], "avx2");
+    assert_eq!(meta["recipe"]["kernels"]["settings"]["MKL_CBWR"], "AVX2,STRICT");
+
+    let out = Command::new(flywheel_bin()).env("FLYWHEEL_KERNELS", "fastest").arg("doctor").output().unwrap();
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr)
+            .contains("FLYWHEEL_KERNELS=fastest: expected avx2 (the default), compatible or native"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}

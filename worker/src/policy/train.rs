@@ -22,6 +22,7 @@
 use std::path::Path;
 use std::time::Instant;
 
+use flywheel_core::chunking::ChunkExecutor;
 use flywheel_core::dataset::{Normalizer, Samples, Trajectory, chunk_samples, filter_small_actions};
 use flywheel_core::episode::Episode;
 use flywheel_core::optim::{Checkpoint, best_checkpoint, evaluates_after, warmup_cosine};
@@ -167,6 +168,14 @@ pub fn train_bc(
     }
     let chunk = config.chunk as usize;
     let batch_size = config.batch as usize;
+    if config.select_trials > 0 {
+        // Refused now, not after the first epochs, when the selection rollouts would.
+        ChunkExecutor::new(select.effective_execution(), chunk, spec.act_dim).map_err(|e| {
+            Error::Training(format!(
+                "checkpoint selection rollouts: {e}: use an open loop of at most the chunk"
+            ))
+        })?;
+    }
     let mut trajectories = Vec::with_capacity(episodes.len());
     let mut names = Vec::with_capacity(episodes.len());
     let mut filtered_steps = 0;
