@@ -142,6 +142,19 @@ async fn a_tiny_pipeline_runs_and_its_table_matches_the_database() {
         for e in &mine {
             assert_eq!(e.metrics.seed, flywheel_core::job::trial_seed(41, e.trial), "paired seeds");
         }
+        // Round 1 is paired with the arm's own round 0 on the same trials.
+        match row.round.checked_sub(1) {
+            None => assert!(row.vs_previous.is_none()),
+            Some(previous) => {
+                let before = rows
+                    .iter()
+                    .filter(|e| e.arm == row.arm && e.round == previous && e.trial < 4 && e.metrics.success)
+                    .count() as f64;
+                let p = row.vs_previous.as_ref().unwrap();
+                assert_eq!(p.trials, 4);
+                assert!((p.difference - (k as f64 - before) / 4.0).abs() < 1e-12, "{p:?}");
+            }
+        }
         // Collection: trials 4..8 of the improving arms with their round-0 policy.
         let collected: Vec<&EpisodeRow> =
             rows.iter().filter(|e| e.arm == row.arm && e.round == row.round && e.trial >= 4).collect();
@@ -189,6 +202,58 @@ async fn a_tiny_pipeline_runs_and_its_table_matches_the_database() {
         .unwrap();
     let again = results_of(&out);
     assert_eq!(again.rows, results.rows);
+}
+
+/// `replicates = 2`: each training runs twice from independent seeds, every arm runs
+/// with each draw, the rows are paired within their replicate, and the pooled rows
+/// add up the replicates' rows.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn replicates_train_independent_draws_and_pool_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = TINY.replace("keep = \"failures\"\n", "keep = \"failures\"\nreplicates = 2\n");
+    let spec = write_spec(dir.path(), &text);
+    let results = results_of(&run(&dir.path().join("data"), &spec, &[]));
+    assert_eq!(results.state, "done");
+    let names: Vec<(&str, u32)> = results.rows.iter().map(|r| (r.name.as_str(), r.round)).collect();
+    let want = [
+        ("base/r0", 0),
+        ("pip/r0", 0),
+        ("pause-filtered/r0", 0),
+        ("base/r1", 0),
+        ("pip/r1", 0),
+        ("pause-filtered/r1", 0),
+        ("base/r0", 1),
+        ("pip/r0", 1),
+        ("base/r1", 1),
+        ("pip/r1", 1),
+    ];
+    assert_eq!(names, want);
+    let hash = |stage: &str| results.policies.iter().find(|(s, _)| s == stage).unwrap().1.clone();
+    assert_ne!(hash("train base/r0"), hash("train base/r1"), "independent draws");
+    // pip/r1 is compared with base/r1, not with base/r0.
+    let row =
+        |name: &str, round: u32| results.rows.iter().find(|r| r.name == name && r.round == round).unwrap();
+    let (pip, base) = (row("pip/r1", 0), row("base/r1", 0));
+    let difference = pip.summary.success_rate - base.summary.success_rate;
+    assert!((pip.vs_first.as_ref().unwrap().difference - difference).abs() < 1e-12);
+    assert!(base.vs_first.is_none(), "each replicate's first arm is its baseline");
+    let pooled: Vec<(&str, u32)> = results.pooled.iter().map(|p| (p.name.as_str(), p.round)).collect();
+    assert_eq!(pooled, [("base", 0), ("pip", 0), ("pause-filtered", 0), ("base", 1), ("pip", 1)]);
+    for p in &results.pooled {
+        let parts: Vec<&coordinator::results::Row> =
+            (0..2).map(|r| row(&format!("{}/r{r}", p.name), p.round)).collect();
+        assert_eq!(p.successes, parts.iter().map(|r| r.summary.successes).sum::<u64>());
+        assert_eq!(p.episodes, 8);
+        let rates: Vec<f64> = parts.iter().map(|r| r.summary.success_rate).collect();
+        assert!((p.spread - (rates[0] - rates[1]).abs()).abs() < 1e-12);
+        if p.name == "pip" {
+            let pooled = p.vs_first.as_ref().unwrap();
+            assert_eq!(pooled.trials, 8);
+            let mean = parts.iter().map(|r| r.vs_first.as_ref().unwrap().difference).sum::<f64>() / 2.0;
+            assert!((pooled.difference - mean).abs() < 1e-12, "pooled pairs: {pooled:?}");
+        }
+        assert_eq!(p.vs_previous.is_some(), p.round == 1);
+    }
 }
 
 /// What must not depend on being interrupted: the table and every recorded episode.
