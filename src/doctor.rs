@@ -67,6 +67,15 @@ pub fn run(args: &Args, data_dir: &Path, assets: Option<&Path>) -> anyhow::Resul
 
     let cores = crate::default_threads();
     println!("threads   {cores} CPU threads available, libtorch uses {}", native::libtorch_threads());
+    let kernels = worker::kernels::Kernels::record();
+    let settings: Vec<String> = kernels["settings"]
+        .as_object()
+        .map(|m| m.iter().map(|(k, v)| format!("{k}={}", v.as_str().unwrap_or("?"))).collect())
+        .unwrap_or_default();
+    println!("kernels   {} ({})", kernels["mode"].as_str().unwrap_or("?"), settings.join(" "));
+    if let Some(caveat) = worker::kernels::Kernels::from_env().ok().and_then(|k| k.caveat()) {
+        println!("          warning: {caveat}");
+    }
 
     if let Some(assets) = assets.filter(|_| args.smoke_steps > 0) {
         match smoke(&assets, args.smoke_steps) {

@@ -278,9 +278,12 @@ pub fn fine_tune(
         }
     }
     // An epoch is a pass over the accepted rollouts (the other sources cycle within it),
-    // or over the first source there is: so that with alpha = 1, beta = 0 and no demos
-    // the updates are exactly those of BC on the successes.
-    let lead = &sources[0];
+    // else over the rejected ones, else over the demos: so that with alpha = 1, beta = 0
+    // and no demos the updates are exactly those of BC on the successes.
+    let lead = [&ds, &df, &dd]
+        .into_iter()
+        .find_map(|split| sources.iter().find(|s| std::ptr::eq(s.split, split)))
+        .expect("something to learn from");
     let batches_per_epoch = lead.split.n.div_ceil(lead.rows).max(1);
     let total_steps = (batches_per_epoch * config.epochs) as u64;
     let mut step = 0u64;
