@@ -285,16 +285,26 @@ async fn a_killed_run_resumes_to_the_same_results() {
         .stderr(Stdio::null())
         .spawn()
         .unwrap();
-    // Kill it once the first evaluation episodes are in (demos and training done).
+    // Kill it once the first evaluation episodes are in (demos and training done). The
+    // run is looked at while it is stopped (SIGSTOP), so that it cannot race past the
+    // kill point however slowly a loaded machine lets the check run: it makes progress
+    // only between two looks, 50 ms at a time.
+    let pid = child.id().to_string();
+    let signal = |name: &str| {
+        let status = Command::new("kill").args([name, &pid]).status().unwrap();
+        assert!(status.success(), "kill {name}");
+    };
     loop {
         // A progress condition, not a deadline: the run is alive until it has done all.
         assert!(child.try_wait().unwrap().is_none(), "the run ended before 3 episodes were recorded");
+        signal("-STOP");
         if let Ok(n) = recorded(&data).await
             && n >= 3
         {
             break;
         }
-        tokio::time::sleep(Duration::from_millis(20)).await;
+        signal("-CONT");
+        tokio::time::sleep(Duration::from_millis(50)).await;
     }
     child.kill().unwrap();
     child.wait().unwrap();
