@@ -96,21 +96,26 @@ pub fn chunk_samples_where(
 }
 
 /// Per-dimension mean and standard deviation, for normalising observations and
-/// actions. A dimension that barely varies in the data (standard deviation under
-/// [`STD_FLOOR`]) is only centred, with scale 1, as diffusion_policy's and robomimic's
-/// Gaussian normalisers do for constant dimensions: it carries nothing to learn from,
-/// and scaling it up would turn any motion at run time into an input far outside the
-/// data. (peg-slot's peg quaternion is exactly constant in the demos; with the earlier
-/// floor of 1e-2 a tumbling peg read as 30-100 standard deviations and the policy
-/// answered with gripper targets 16x past their range.)
+/// actions. A dimension that is constant in the data (standard deviation under
+/// [`CONSTANT_STD`]) is only centred, with scale 1, as diffusion_policy's and
+/// robomimic's normalisers do: it carries nothing to learn from, and scaling it up
+/// would turn any motion at run time into an input far outside the data (peg-slot's
+/// peg quaternion is exactly constant in the demos; floored to 1e-2, a tumbling peg
+/// read as 30-100 standard deviations and the policy answered with gripper targets 16x
+/// past their range). A dimension that varies a little keeps ACT's floor
+/// ([`STD_FLOOR`]): ALOHA's barely moving joints (std 0.004 rad) carry signal, and
+/// centring them only took transfer cube's base policy from 20.7% to 3.0% (300 trials).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Normalizer {
     pub mean: Vec<f64>,
     pub std: Vec<f64>,
 }
 
-/// Dimensions whose standard deviation is below this are centred only (scale 1).
+/// Standard deviations below this (but not constant) are treated as this (ACT's clip).
 pub const STD_FLOOR: f64 = 1e-2;
+
+/// Dimensions whose standard deviation is below this are constant: centred only.
+pub const CONSTANT_STD: f64 = 1e-4;
 
 impl Normalizer {
     /// Fits to `rows` (each of the same length); an empty input gives an empty normalizer.
@@ -136,7 +141,7 @@ impl Normalizer {
             .zip(&mean)
             .map(|(q, m)| {
                 let std = (q / n - m * m).max(0.0).sqrt();
-                if std < STD_FLOOR { 1.0 } else { std }
+                if std < CONSTANT_STD { 1.0 } else { std.max(STD_FLOOR) }
             })
             .collect();
         Normalizer { mean, std }
@@ -232,7 +237,9 @@ mod tests {
         assert_eq!(n.mean, [2.0, 5.0]);
         assert_eq!(n.std, [1.0, 1.0], "the constant dimension is centred only");
         let small = Normalizer::fit([[0.0], [0.01]].iter().map(|r| r.as_slice()));
-        assert_eq!((small.mean[0], small.std[0]), (0.005, 1.0), "std 0.005 < the floor: centred only");
+        assert_eq!((small.mean[0], small.std[0]), (0.005, STD_FLOOR), "std 0.005 varies: floored");
+        let tiny = Normalizer::fit([[0.0], [1e-5]].iter().map(|r| r.as_slice()));
+        assert_eq!(tiny.std[0], 1.0, "std 5e-6 is constant: centred only");
         let mut out = [0.0f32; 2];
         n.normalize(&[3.0, 5.0], &mut out);
         assert_eq!(out, [1.0, 0.0]);
