@@ -5,7 +5,7 @@
 
 use flywheel_core::metrics::{EpisodeMetrics, Summary, paired};
 use flywheel_core::spec::{IntervalKind, Spec};
-use flywheel_core::stats::{Interval, clopper_pearson};
+use flywheel_core::stats::{Interval, clopper_pearson, wilson};
 use serde::{Deserialize, Serialize};
 
 use crate::db::{ArmRow, EpisodeRow};
@@ -172,11 +172,7 @@ pub fn compute(id: &str, state: &str, spec: &Spec, arms: &[ArmRow], episodes: &[
 
 /// The rows of replicated arms pooled per written arm and round.
 fn pooled(spec: &Spec, rows: &[Row], eval: &[EpisodeRow], baseline: &dyn Fn(u32) -> u32) -> Vec<PooledRow> {
-    let of = |arm: u32, round: u32| -> Vec<&EpisodeRow> {
-        let mut rows: Vec<&EpisodeRow> = eval.iter().filter(|e| e.arm == arm && e.round == round).collect();
-        rows.sort_by_key(|e| e.trial);
-        rows
-    };
+    let of = |arm: u32, round: u32| episodes_of(eval, arm, round);
     /// A written arm, a round, and its replicates' rows with their indices.
     type Group<'a> = (String, u32, Vec<(u32, &'a Row)>);
     let mut groups: Vec<Group<'_>> = Vec::new();
@@ -192,10 +188,7 @@ fn pooled(spec: &Spec, rows: &[Row], eval: &[EpisodeRow], baseline: &dyn Fn(u32)
         let successes: u64 = members.iter().map(|(_, r)| r.summary.successes).sum();
         let episodes: u64 = members.iter().map(|(_, r)| r.summary.episodes).sum();
         let rate = |s: u64, n: u64| if n == 0 { 0.0 } else { s as f64 / n as f64 };
-        let interval = match spec.interval {
-            IntervalKind::Wilson => flywheel_core::stats::wilson(successes, episodes, spec.confidence),
-            IntervalKind::ClopperPearson => clopper_pearson(successes, episodes, spec.confidence),
-        };
+        let interval = interval_of(spec.interval, successes, episodes, spec.confidence);
         let rates: Vec<f64> = members.iter().map(|(_, r)| r.summary.success_rate).collect();
         let spread = rates.iter().copied().fold(f64::NEG_INFINITY, f64::max)
             - rates.iter().copied().fold(f64::INFINITY, f64::min);
@@ -253,12 +246,7 @@ pub fn rows(
     if rounds.is_empty() {
         rounds.push(0);
     }
-    let of = |arm: u32, round: u32| {
-        let mut rows: Vec<&EpisodeRow> =
-            episodes.iter().filter(|e| e.arm == arm && e.round == round).collect();
-        rows.sort_by_key(|e| e.trial);
-        rows
-    };
+    let of = |arm: u32, round: u32| episodes_of(episodes, arm, round);
     let mut rows = Vec::new();
     for &round in &rounds {
         // The baseline arm in the same round, else in its latest round before (a base
@@ -273,12 +261,7 @@ pub fn rows(
             }
             let metrics: Vec<EpisodeMetrics> = mine.iter().map(|e| e.metrics.clone()).collect();
             let summary = Summary::of(&metrics, confidence);
-            let interval = match interval_kind {
-                IntervalKind::Wilson => summary.interval,
-                IntervalKind::ClopperPearson => {
-                    clopper_pearson(summary.successes, summary.episodes, confidence)
-                }
-            };
+            let interval = interval_of(interval_kind, summary.successes, summary.episodes, confidence);
             let base = baseline(arm.arm);
             let vs_first = (base != arm.arm).then(|| pair(&latest(base), &mine, confidence)).flatten();
             let vs_previous = round.checked_sub(1).and_then(|r| pair(&of(arm.arm, r), &mine, confidence));
@@ -299,6 +282,21 @@ pub fn rows(
         }
     }
     rows
+}
+
+/// The episodes of one arm and round, in trial order.
+fn episodes_of(episodes: &[EpisodeRow], arm: u32, round: u32) -> Vec<&EpisodeRow> {
+    let mut rows: Vec<&EpisodeRow> = episodes.iter().filter(|e| e.arm == arm && e.round == round).collect();
+    rows.sort_by_key(|e| e.trial);
+    rows
+}
+
+/// The interval the spec asked for on `successes` of `n`.
+fn interval_of(kind: IntervalKind, successes: u64, n: u64, confidence: f64) -> Interval {
+    match kind {
+        IntervalKind::Wilson => wilson(successes, n, confidence),
+        IntervalKind::ClopperPearson => clopper_pearson(successes, n, confidence),
+    }
 }
 
 /// `other` against `base`, paired on the trials both recorded; `None` when they share none.

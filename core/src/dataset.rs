@@ -48,6 +48,13 @@ pub fn l2(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f64>().sqrt()
 }
 
+/// How many of `n` episodes a validation split holds out for a `fraction`: the share
+/// rounded up, at least one when there are two or more episodes and the share is
+/// positive, and never all of them.
+pub fn held_out_count(n: usize, fraction: f64) -> usize {
+    if n >= 2 && fraction > 0.0 { ((n as f64 * fraction).ceil() as usize).clamp(1, n - 1) } else { 0 }
+}
+
 /// Flat, row-major training arrays.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Samples {
@@ -228,6 +235,15 @@ mod tests {
         assert_eq!(actions, [0.0, 0.0016, 0.01]);
         assert_eq!(kept.obs.len(), 3);
         assert_eq!(filter_small_actions(&t, 0.0).actions.len(), 6);
+    }
+
+    #[test]
+    fn held_out_counts_by_hand() {
+        assert_eq!(held_out_count(100, 0.1), 10);
+        assert_eq!(held_out_count(12, 0.1), 2, "1.2 rounds up");
+        assert_eq!(held_out_count(2, 0.9), 1, "never all");
+        assert_eq!(held_out_count(1, 0.5), 0, "one episode trains");
+        assert_eq!(held_out_count(50, 0.0), 0);
     }
 
     #[test]

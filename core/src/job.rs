@@ -292,10 +292,12 @@ fn default_weight_decay() -> f64 {
 fn default_warmup_steps() -> u32 {
     500
 }
-fn default_ema_power() -> f64 {
+/// diffusion_policy's EMA power (also what fine-tunes average with).
+pub fn default_ema_power() -> f64 {
     0.75
 }
-fn default_ema_max() -> f64 {
+/// diffusion_policy's largest EMA decay.
+pub fn default_ema_max() -> f64 {
     0.9999
 }
 fn default_min_scale() -> f64 {

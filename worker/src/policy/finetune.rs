@@ -38,7 +38,7 @@
 use std::path::Path;
 use std::time::Instant;
 
-use flywheel_core::dataset::{Samples, Trajectory, chunk_samples, chunk_samples_where};
+use flywheel_core::dataset::{Samples, Trajectory, chunk_samples, chunk_samples_where, held_out_count};
 use flywheel_core::episode::Episode;
 use flywheel_core::idle::{Segment, idle_segments};
 use flywheel_core::optim::warmup_cosine;
@@ -53,6 +53,7 @@ use crate::kernels::Kernels;
 use crate::{Error, Result};
 
 pub use flywheel_core::job::{FineTuneConfig, Init, Recipe, Redetect, RoundData};
+use flywheel_core::job::{default_ema_max, default_ema_power};
 
 /// What a fine-tune did; serialised as a fine-tune job's report (`id` as `policy`).
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
@@ -129,14 +130,9 @@ fn rejected_samples(rejected: &[Rejected], window: u32, chunk: usize) -> Samples
 }
 
 /// Splits named trajectories into (train, held out) by episode: a seeded share
-/// `fraction` held out, at least one when there are two or more and the share is
-/// positive.
+/// `fraction` held out ([`held_out_count`]), both sides in their original order.
 fn split_episodes(items: Named, fraction: f64, rng: &mut Rng) -> (Named, Named) {
-    let n_val = if items.len() >= 2 && fraction > 0.0 {
-        ((items.len() as f64 * fraction).ceil() as usize).clamp(1, items.len() - 1)
-    } else {
-        0
-    };
+    let n_val = held_out_count(items.len(), fraction);
     let mut order: Vec<usize> = (0..items.len()).collect();
     shuffle(&mut order, rng);
     let held: std::collections::BTreeSet<usize> = order[..n_val].iter().copied().collect();
@@ -293,8 +289,7 @@ pub fn fine_tune(
     // recipe ends on one too): a fresh optimiser's first steps move every weight by
     // about the learning rate whatever its gradient, and on their own those steps
     // undid the parent's fit (see the module docs).
-    let defaults = flywheel_core::job::TrainConfig::default();
-    let mut average = Average::detached(&vs, defaults.ema_power, defaults.ema_max);
+    let mut average = Average::detached(&vs, default_ema_power(), default_ema_max());
     let mut best: Option<(usize, f64, Snapshot)> = None;
     let keep_best = |epoch: usize, loss: f64, best: &mut Option<(usize, f64, Snapshot)>| {
         if best.as_ref().is_none_or(|(_, b, _)| loss < *b) {

@@ -98,16 +98,21 @@ impl Mlp {
     }
 }
 
+/// A store's variables (sharing its storage), in name order: one fixed order for
+/// every copy and average of them.
+fn by_name(vs: &nn::VarStore) -> Vec<(String, Tensor)> {
+    let mut named: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+    named.sort_by(|a, b| a.0.cmp(&b.0));
+    named
+}
+
 /// A deep copy of a store's weights, by name: to keep a checkpoint while training goes on.
 #[derive(Debug)]
 pub struct Snapshot(Vec<(String, Tensor)>);
 
 impl Snapshot {
     pub fn of(vs: &nn::VarStore) -> Snapshot {
-        let mut weights: Vec<(String, Tensor)> =
-            vs.variables().into_iter().map(|(name, t)| (name, t.detach().copy())).collect();
-        weights.sort_by(|a, b| a.0.cmp(&b.0));
-        Snapshot(weights)
+        Snapshot(by_name(vs).into_iter().map(|(name, t)| (name, t.detach().copy())).collect())
     }
 
     /// Writes the weights back into `vs` (the store they were taken from, or one with
@@ -148,17 +153,14 @@ impl Average {
         average.copy(live).map_err(|e| Error::Training(format!("starting the average: {e}")))?;
         average.freeze();
         let averages = average.variables();
-        let mut names: Vec<(String, Tensor)> = live.variables().into_iter().collect();
-        names.sort_by(|a, b| a.0.cmp(&b.0));
-        let pairs = names.into_iter().map(|(name, live)| (averages[&name].shallow_clone(), live)).collect();
+        let pairs =
+            by_name(live).into_iter().map(|(name, live)| (averages[&name].shallow_clone(), live)).collect();
         Ok(Average { pairs, power, max })
     }
 
     /// Averages `live`'s weights into copies of their own.
     pub fn detached(live: &nn::VarStore, power: f64, max: f64) -> Average {
-        let mut names: Vec<(String, Tensor)> = live.variables().into_iter().collect();
-        names.sort_by(|a, b| a.0.cmp(&b.0));
-        let pairs = names.into_iter().map(|(_, live)| (live.detach().copy(), live)).collect();
+        let pairs = by_name(live).into_iter().map(|(_, live)| (live.detach().copy(), live)).collect();
         Average { pairs, power, max }
     }
 

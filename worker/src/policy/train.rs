@@ -23,7 +23,9 @@ use std::path::Path;
 use std::time::Instant;
 
 use flywheel_core::chunking::ChunkExecutor;
-use flywheel_core::dataset::{Normalizer, Samples, Trajectory, chunk_samples, filter_small_actions};
+use flywheel_core::dataset::{
+    Normalizer, Samples, Trajectory, chunk_samples, filter_small_actions, held_out_count,
+};
 use flywheel_core::episode::Episode;
 use flywheel_core::optim::{Checkpoint, best_checkpoint, evaluates_after, warmup_cosine};
 use flywheel_core::rng::{Rng, derive_seed};
@@ -216,11 +218,7 @@ pub fn train_bc(
     let mut rng = Rng::new(config.seed);
     let mut order: Vec<usize> = (0..trajectories.len()).collect();
     shuffle(&mut order, &mut rng);
-    let n_val = if trajectories.len() >= 2 && config.val_fraction > 0.0 {
-        ((trajectories.len() as f64 * config.val_fraction).ceil() as usize).clamp(1, trajectories.len() - 1)
-    } else {
-        0
-    };
+    let n_val = held_out_count(trajectories.len(), config.val_fraction);
     let (val_idx, train_idx) = order.split_at(n_val);
     let pick = |idx: &[usize]| idx.iter().map(|&i| trajectories[i].clone()).collect::<Vec<_>>();
     let (train, val) = (pick(train_idx), pick(val_idx));
