@@ -926,49 +926,65 @@ impl pb::worker_server::Worker for Coordinator {
         if !req.episode_artifact.is_empty() && !is_hash(&req.episode_artifact) {
             return Err(Status::invalid_argument("episode_artifact is not a hex SHA-256"));
         }
-        let (recorded, change, job) = {
-            let mut scheduler = self.inner.scheduler.lock().expect("scheduler lock");
+        // Checked, committed, then recorded: the scheduler counts the trial only once
+        // the row is durable, so a failed write (disk full, a locked file) leaves it
+        // pending and the worker's retry records it.
+        let (checked, change, job) = {
+            let scheduler = self.inner.scheduler.lock().expect("scheduler lock");
             let experiments = self.inner.experiments.lock().expect("experiments lock");
             let stage = scheduler
                 .job(req.job_id)
-                .and_then(|j| experiments.get(&j.experiment))
-                .and_then(|r| Some((r.stages.get(&req.job_id)?, &r.spec)));
+                .and_then(|j| Some((j, experiments.get(&j.experiment)?)))
+                .and_then(|(j, r)| Some((j, r.stages.get(&req.job_id)?, &r.spec)));
             match stage {
-                Some((stage, spec)) if stage.kind() == JobKind::Rollout => {
+                Some((job, stage, spec)) if stage.kind() == JobKind::Rollout => {
                     let (arm, round) = stage.columns(spec);
-                    let (recorded, change) = scheduler.record(req.job_id, req.trial);
-                    (recorded, change, scheduler.job(req.job_id).map(|j| (j.experiment.clone(), arm, round)))
+                    let (checked, change) = scheduler.check(req.job_id, req.trial);
+                    (checked, change, Some((job.experiment.clone(), arm, round)))
                 }
                 _ => (Recorded::Unknown, None, None),
             }
         };
-        match (recorded, job) {
+        let (experiment_id, arm, round) = match (checked, job) {
             (Recorded::Unknown, _) | (_, None) => {
-                Err(Status::not_found(format!("job {} has no trial {}", req.job_id, req.trial)))
+                return Err(Status::not_found(format!("job {} has no trial {}", req.job_id, req.trial)));
             }
-            (Recorded::Duplicate, _) => Ok(Response::new(pb::ReportReply { recorded: false })),
-            (Recorded::New { job_done }, Some((experiment_id, arm, round))) => {
-                let row = EpisodeRow {
-                    experiment_id: experiment_id.clone(),
-                    arm,
-                    round,
-                    trial: req.trial,
-                    metrics,
-                    job_id: req.job_id,
-                    attempt: req.attempt,
-                    worker_id: req.worker_id,
-                    wall_ms: req.wall_ms,
-                    episode_artifact: (!req.episode_artifact.is_empty()).then_some(req.episode_artifact),
-                };
-                self.commit(Some(row), change.iter().map(|c| job_update(c, None)).collect()).await?;
-                self.inner.progress.send_modify(|p| *p += 1);
-                if job_done {
-                    self.inner.payloads.lock().expect("payloads lock").remove(&req.job_id);
-                    self.settle(&experiment_id).await;
-                }
-                Ok(Response::new(pb::ReportReply { recorded: true }))
-            }
+            (Recorded::Duplicate, _) => return Ok(Response::new(pb::ReportReply { recorded: false })),
+            (Recorded::New { .. }, Some(job)) => job,
+        };
+        let row = EpisodeRow {
+            experiment_id: experiment_id.clone(),
+            arm,
+            round,
+            trial: req.trial,
+            metrics,
+            job_id: req.job_id,
+            attempt: req.attempt,
+            worker_id: req.worker_id,
+            wall_ms: req.wall_ms,
+            episode_artifact: (!req.episode_artifact.is_empty()).then_some(req.episode_artifact),
+        };
+        let committed: Vec<JobUpdate> = change.iter().map(|c| job_update(c, None)).collect();
+        self.commit(Some(row), committed).await?;
+        let (recorded, done) =
+            self.inner.scheduler.lock().expect("scheduler lock").record(req.job_id, req.trial);
+        // Two reports of one trial can pass the check together: the row was written
+        // once (INSERT OR IGNORE) and the later one is a duplicate.
+        let Recorded::New { job_done } = recorded else {
+            return Ok(Response::new(pb::ReportReply { recorded: false }));
+        };
+        if let Some(done) = done.filter(|d| change.as_ref() != Some(d)) {
+            // Another trial of the job was committed in the meantime, so this one ended
+            // it after all. Were this write lost, the restart would end the job anyway
+            // (every trial of it is recorded).
+            self.commit(None, vec![job_update(&done, None)]).await?;
         }
+        self.inner.progress.send_modify(|p| *p += 1);
+        if job_done {
+            self.inner.payloads.lock().expect("payloads lock").remove(&req.job_id);
+            self.settle(&experiment_id).await;
+        }
+        Ok(Response::new(pb::ReportReply { recorded: true }))
     }
 
     async fn complete(
@@ -1001,37 +1017,43 @@ impl pb::worker_server::Worker for Coordinator {
                 return Err(Status::not_found(format!("job {} has no output to complete", req.job_id)));
             }
         }
-        let (recorded, change) = self.inner.scheduler.lock().expect("scheduler lock").record(req.job_id, 0);
-        match (recorded, change) {
-            (Recorded::New { .. }, Some(change)) => {
-                let mut update = job_update(&change, None);
-                update.output = Some((req.output_artifact.clone(), req.report_json.clone()));
-                self.commit(None, vec![update]).await?;
-                let work = self.inner.payloads.lock().expect("payloads lock").remove(&req.job_id);
-                if let Some(work) = work {
-                    let (kind, payload) = unpack(&work);
-                    let key = stage_key(kind, payload);
-                    let _ = self
-                        .inner
-                        .db
-                        .put_stage_output(&key, kind.name(), &req.output_artifact, &req.report_json)
-                        .await;
-                }
-                let Some(experiment_id) = self.experiment_of(req.job_id) else {
-                    return Ok(Response::new(pb::ReportReply { recorded: true }));
-                };
-                if let Some(running) =
-                    self.inner.experiments.lock().expect("experiments lock").get_mut(&experiment_id)
-                    && let Some(stage) = running.stages.get(&req.job_id).cloned()
-                {
-                    running.outputs.insert(stage, req.output_artifact);
-                }
-                self.settle(&experiment_id).await;
-                Ok(Response::new(pb::ReportReply { recorded: true }))
-            }
-            (Recorded::Duplicate, _) => Ok(Response::new(pb::ReportReply { recorded: false })),
-            _ => Err(Status::not_found(format!("job {} cannot be completed", req.job_id))),
+        // As for reports: the output is committed before the scheduler counts the job done.
+        let (checked, change) = self.inner.scheduler.lock().expect("scheduler lock").check(req.job_id, 0);
+        let change = match (checked, change) {
+            (Recorded::New { .. }, Some(change)) => change,
+            (Recorded::Duplicate, _) => return Ok(Response::new(pb::ReportReply { recorded: false })),
+            _ => return Err(Status::not_found(format!("job {} cannot be completed", req.job_id))),
+        };
+        let mut update = job_update(&change, None);
+        update.output = Some((req.output_artifact.clone(), req.report_json.clone()));
+        self.commit(None, vec![update]).await?;
+        if !matches!(
+            self.inner.scheduler.lock().expect("scheduler lock").record(req.job_id, 0).0,
+            Recorded::New { .. }
+        ) {
+            return Ok(Response::new(pb::ReportReply { recorded: false }));
         }
+        let work = self.inner.payloads.lock().expect("payloads lock").remove(&req.job_id);
+        if let Some(work) = work {
+            let (kind, payload) = unpack(&work);
+            let key = stage_key(kind, payload);
+            let _ = self
+                .inner
+                .db
+                .put_stage_output(&key, kind.name(), &req.output_artifact, &req.report_json)
+                .await;
+        }
+        let Some(experiment_id) = self.experiment_of(req.job_id) else {
+            return Ok(Response::new(pb::ReportReply { recorded: true }));
+        };
+        if let Some(running) =
+            self.inner.experiments.lock().expect("experiments lock").get_mut(&experiment_id)
+            && let Some(stage) = running.stages.get(&req.job_id).cloned()
+        {
+            running.outputs.insert(stage, req.output_artifact);
+        }
+        self.settle(&experiment_id).await;
+        Ok(Response::new(pb::ReportReply { recorded: true }))
     }
 
     async fn release(

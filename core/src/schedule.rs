@@ -278,17 +278,36 @@ impl Scheduler {
         change
     }
 
-    /// Records trial `trial` of job `id`, from any attempt.
-    pub fn record(&mut self, id: u64, trial: u32) -> (Recorded, Option<Change>) {
-        let Some(job) = self.jobs.get_mut(&id) else { return (Recorded::Unknown, None) };
+    /// What [`Scheduler::record`] would do, changing nothing: the coordinator commits a
+    /// trial (and the job's end, when it is the last) first, and records it here only
+    /// once the commit succeeded, so that a failed write leaves the trial pending.
+    pub fn check(&self, id: u64, trial: u32) -> (Recorded, Option<Change>) {
+        let Some(job) = self.jobs.get(&id) else { return (Recorded::Unknown, None) };
         if !job.trials().contains(&trial) {
             return (Recorded::Unknown, None);
         }
-        if !job.recorded.insert(trial) {
+        if job.recorded.contains(&trial) {
             return (Recorded::Duplicate, None);
         }
-        if !job.complete() || !matches!(job.state, JobState::Queued | JobState::Leased { .. }) {
+        let last = job.recorded.len() as u32 + 1 == job.trial_end - job.order.trial_start;
+        if !last || !matches!(job.state, JobState::Queued | JobState::Leased { .. }) {
             return (Recorded::New { job_done: false }, None);
+        }
+        (
+            Recorded::New { job_done: true },
+            Some(Change { job: id, attempt: job.attempt, state: JobState::Done }),
+        )
+    }
+
+    /// Records trial `trial` of job `id`, from any attempt (see [`Scheduler::check`]).
+    pub fn record(&mut self, id: u64, trial: u32) -> (Recorded, Option<Change>) {
+        let (recorded, change) = self.check(id, trial);
+        let Some(job) = self.jobs.get_mut(&id) else { return (recorded, change) };
+        if matches!(recorded, Recorded::New { .. }) {
+            job.recorded.insert(trial);
+        }
+        if change.is_none() {
+            return (recorded, None);
         }
         if let JobState::Leased { worker, .. } = &job.state
             && let Some(set) = self.leases.get_mut(worker)
@@ -297,10 +316,9 @@ impl Scheduler {
         }
         self.queue.remove(&job.order);
         job.state = JobState::Done;
-        let change = Change { job: id, attempt: job.attempt, state: JobState::Done };
         let experiment = job.experiment.clone();
         self.ended(&experiment, false);
-        (Recorded::New { job_done: true }, Some(change))
+        (recorded, change)
     }
 
     /// A worker gives a job back: with an error it counts as a failed attempt,
@@ -442,6 +460,23 @@ mod tests {
         assert_eq!(s.record(0, 7).0, Recorded::Unknown);
         assert_eq!(s.record(99, 0).0, Recorded::Unknown);
         assert_eq!(s.heartbeat("w2", &[(0, 1)], 120), [(0, 1)], "a done job is revoked");
+    }
+
+    /// `check` says what `record` would do and changes nothing: after it (as after a
+    /// failed commit) the trial is still pending and the job still leased.
+    #[test]
+    fn check_changes_nothing() {
+        let mut s = scheduler();
+        s.lease("w1", 1, 0);
+        assert_eq!(s.record(0, 0).0, Recorded::New { job_done: false });
+        let (r, change) = s.check(0, 1);
+        assert_eq!(r, Recorded::New { job_done: true });
+        assert_eq!(change, Some(Change { job: 0, attempt: 0, state: JobState::Done }));
+        assert_eq!(s.job(0).unwrap().pending(), [1]);
+        assert!(matches!(s.job(0).unwrap().state, JobState::Leased { .. }));
+        assert_eq!(s.check(0, 0).0, Recorded::Duplicate);
+        assert_eq!(s.check(0, 2).0, Recorded::Unknown);
+        assert_eq!(s.record(0, 1), (r, change));
     }
 
     /// Progress is counted as jobs end: running while any is open, then done, or

@@ -22,14 +22,14 @@ use worker::remote::{Auth, WorkerConfig, WorkerStats};
 
 use crate::support::flywheel_bin;
 
-const ADMIN: &str = "admin-secret";
-const WORKER: &str = "worker-secret";
+pub(crate) const ADMIN: &str = "admin-secret";
+pub(crate) const WORKER: &str = "worker-secret";
 
 fn fixture() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/scripted-policy")
 }
 
-fn spec_text(trials: u32, batch: u32, policy: &str) -> String {
+pub(crate) fn spec_text(trials: u32, batch: u32, policy: &str) -> String {
     format!(
         r#"
 name = "cluster-test"
@@ -58,25 +58,44 @@ strategy = {{ name = "pip", sigma = 0.9 }}
     )
 }
 
-struct Running {
-    coordinator: Coordinator,
+/// The metrics of a made-up episode of trial `trial` of [`spec_text`]'s experiment.
+pub(crate) fn metrics_json(trial: u32) -> String {
+    let m = EpisodeMetrics {
+        seed: flywheel_core::job::trial_seed(11, trial),
+        success: trial == 0,
+        steps: 40,
+        max_reward: 1,
+        end: flywheel_core::episode::EndReason::MaxSteps,
+        idle_segments: 0,
+        idle_steps: 0,
+        first_idle: None,
+        perturbations: 0,
+        perturbed_steps: 0,
+        variance_idle: Default::default(),
+        variance_active: Default::default(),
+    };
+    serde_json::to_string(&m).unwrap()
+}
+
+pub(crate) struct Running {
+    pub(crate) coordinator: Coordinator,
     addr: SocketAddr,
     stop: Option<oneshot::Sender<()>>,
     server: tokio::task::JoinHandle<Result<(), coordinator::server::ServeError>>,
 }
 
 impl Running {
-    fn url(&self) -> String {
+    pub(crate) fn url(&self) -> String {
         format!("http://{}", self.addr)
     }
 
-    async fn shutdown(mut self) {
+    pub(crate) async fn shutdown(mut self) {
         let _ = self.stop.take().unwrap().send(());
         self.server.await.unwrap().unwrap();
     }
 }
 
-async fn start(db: &Path, ttl: Duration) -> Running {
+pub(crate) async fn start(db: &Path, ttl: Duration) -> Running {
     start_with(db, ttl, None).await
 }
 
@@ -94,7 +113,7 @@ async fn start_with(db: &Path, ttl: Duration, tls: Option<(PathBuf, PathBuf)>) -
     Running { coordinator, addr, stop: Some(stop), server }
 }
 
-async fn control(
+pub(crate) async fn control(
     url: &str,
     token: &str,
 ) -> ControlClient<tonic::service::interceptor::InterceptedService<tonic::transport::Channel, Auth>> {
@@ -102,13 +121,13 @@ async fn control(
     ControlClient::with_interceptor(channel, Auth::new(token).unwrap())
 }
 
-async fn workers_client(url: &str, token: &str) -> worker::remote::Client {
+pub(crate) async fn workers_client(url: &str, token: &str) -> worker::remote::Client {
     worker::remote::client(worker::remote::connect(url, None, Duration::from_secs(5)).await.unwrap(), token)
         .unwrap()
 }
 
 /// Uploads the fixture policy and submits the spec; returns the experiment id.
-async fn submit(url: &str, trials: u32, batch: u32) -> (String, Spec) {
+pub(crate) async fn submit(url: &str, trials: u32, batch: u32) -> (String, Spec) {
     let mut w = workers_client(url, ADMIN).await;
     let hash = worker::remote::upload(&mut w, worker::policy::bundle(&fixture()).unwrap()).await.unwrap();
     let mut spec = flywheel_core::spec::parse("test.toml", &spec_text(trials, batch, "unused")).unwrap();
@@ -257,29 +276,12 @@ async fn duplicates_late_reports_and_expiry() {
     assert_eq!(job.len(), 1);
     let job = job[0].clone();
     assert_eq!((job.arm, job.trial_start, job.trial_end, job.attempt), (0, 0, 2, 0));
-    let metrics = |trial: u32| {
-        let m = EpisodeMetrics {
-            seed: flywheel_core::job::trial_seed(11, trial),
-            success: trial == 0,
-            steps: 40,
-            max_reward: 1,
-            end: flywheel_core::episode::EndReason::MaxSteps,
-            idle_segments: 0,
-            idle_steps: 0,
-            first_idle: None,
-            perturbations: 0,
-            perturbed_steps: 0,
-            variance_idle: Default::default(),
-            variance_active: Default::default(),
-        };
-        serde_json::to_string(&m).unwrap()
-    };
     let report = |worker: &str, attempt: u32, trial: u32| pb::ReportRequest {
         worker_id: worker.into(),
         job_id: job.job_id,
         attempt,
         trial,
-        metrics_json: metrics(trial),
+        metrics_json: metrics_json(trial),
         episode_artifact: String::new(),
         wall_ms: 5,
     };

@@ -4,6 +4,7 @@
 mod cli;
 mod cluster;
 mod demos;
+mod faults;
 mod libtorch;
 mod mujoco;
 mod pipeline;
