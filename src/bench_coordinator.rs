@@ -277,6 +277,7 @@ async fn insert_baseline_experiment(db: &Db) -> anyhow::Result<()> {
         state: "running".into(),
         created_unix_ms: 0,
         finished_unix_ms: None,
+        error: None,
     };
     db.insert_experiment(&row, &[]).await?;
     Ok(())

@@ -419,12 +419,13 @@ pub fn status(args: &StatusArgs, data_dir: &Path) -> anyhow::Result<()> {
                     .into_inner();
                 for e in list.experiments {
                     println!(
-                        "{}  {:<9}  {}/{} episodes  {}",
+                        "{}  {:<9}  {}/{} episodes  {}{}",
                         &e.experiment_id[..12],
                         e.state,
                         e.trials_done,
                         e.trials_total,
-                        e.name
+                        e.name,
+                        if e.error.is_empty() { String::new() } else { format!("  ({})", e.error) }
                     );
                 }
             }

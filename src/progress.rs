@@ -59,6 +59,9 @@ pub fn summary(status: &pb::StatusReply) -> String {
     for stage in status.stages.iter().filter(|s| s.state == "failed") {
         out += &format!("\n  failed: {}: {}", stage.name, stage.error);
     }
+    if !e.error.is_empty() {
+        out += &format!("\n  failed: {}", e.error);
+    }
     out
 }
 

@@ -98,6 +98,8 @@ pub struct ExperimentRow {
     pub state: String,
     pub created_unix_ms: i64,
     pub finished_unix_ms: Option<i64>,
+    /// Why it failed, when no job's error says it (see [`Db::fail_experiment`]).
+    pub error: Option<String>,
 }
 
 /// An arm row.
@@ -192,7 +194,7 @@ impl Db {
 
     pub async fn experiment(&self, id: &str) -> Result<Option<ExperimentRow>> {
         let row = sqlx::query(
-            "SELECT id, seq, name, spec_json, state, created_unix_ms, finished_unix_ms FROM experiments WHERE id = ?",
+            "SELECT id, seq, name, spec_json, state, created_unix_ms, finished_unix_ms, error FROM experiments WHERE id = ?",
         )
         .bind(id)
         .fetch_optional(&self.pool)
@@ -202,7 +204,7 @@ impl Db {
 
     pub async fn experiments(&self) -> Result<Vec<ExperimentRow>> {
         let rows = sqlx::query(
-            "SELECT id, seq, name, spec_json, state, created_unix_ms, finished_unix_ms FROM experiments ORDER BY seq",
+            "SELECT id, seq, name, spec_json, state, created_unix_ms, finished_unix_ms, error FROM experiments ORDER BY seq",
         )
         .fetch_all(&self.pool)
         .await?;
@@ -553,6 +555,17 @@ impl Db {
         Ok(())
     }
 
+    /// Ends an experiment as failed with `reason`: one the coordinator cannot run.
+    pub async fn fail_experiment(&self, id: &str, reason: &str) -> Result<()> {
+        sqlx::query("UPDATE experiments SET state = 'failed', error = ?, finished_unix_ms = ? WHERE id = ?")
+            .bind(reason)
+            .bind(now_unix_ms())
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
     pub async fn upsert_worker(
         &self,
         id: &str,
@@ -610,6 +623,7 @@ fn experiment_row(r: &sqlx::sqlite::SqliteRow) -> Result<ExperimentRow> {
         state: r.try_get(4)?,
         created_unix_ms: r.try_get(5)?,
         finished_unix_ms: r.try_get(6)?,
+        error: r.try_get(7)?,
     })
 }
 

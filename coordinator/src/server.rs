@@ -205,6 +205,76 @@ fn order(seq: u64, stage: &Stage, spec: &Spec, trial_start: u32) -> Order {
     Order { experiment: seq, round, phase, trial_start, arm: stage.columns(spec).0 }
 }
 
+/// An experiment's stored spec, checked again: bounds may have come since it was
+/// stored, and planning a spec that breaks them could exhaust memory.
+fn stored_spec(row: &ExperimentRow) -> Result<Spec, String> {
+    let spec: Spec = serde_json::from_str(&row.spec_json).map_err(|e| format!("stored spec: {e}"))?;
+    spec.check().map_err(|(_, message)| format!("stored spec: {message}"))?;
+    Ok(spec)
+}
+
+/// A running experiment as stored: its spec (checked again, since bounds may have come
+/// since it was stored), its jobs for the scheduler, and the work of those still queued.
+#[allow(clippy::type_complexity)]
+fn load(
+    row: &ExperimentRow,
+    rows: Vec<crate::db::JobRow>,
+    recorded: &[(u32, u32, u32)],
+) -> Result<(Running, Vec<Job>, Vec<(u64, pb::job::Work)>), String> {
+    let spec = stored_spec(row)?;
+    let mut running = Running { spec, seq: row.seq as u64, stages: HashMap::new(), outputs: BTreeMap::new() };
+    let (mut jobs, mut work) = (Vec::new(), Vec::new());
+    for j in rows {
+        let corrupt = || format!("job {}: kind {:?} fits no stage", j.id, j.kind);
+        let kind = JobKind::parse(&j.kind).ok_or_else(corrupt)?;
+        let stage = Stage::of_job(&running.spec, kind, j.arm, j.round, j.trial_start).ok_or_else(corrupt)?;
+        let mut job = Job {
+            id: j.id,
+            experiment: row.id.clone(),
+            order: order(running.seq, &stage, &running.spec, j.trial_start),
+            trial_end: j.trial_end,
+            attempt: j.attempt,
+            state: match j.state.as_str() {
+                "done" => JobState::Done,
+                "failed" => JobState::Failed { reason: j.last_error.clone().unwrap_or_default() },
+                "cancelled" => JobState::Cancelled,
+                _ => JobState::Queued,
+            },
+            recorded: Default::default(),
+        };
+        if kind == JobKind::Rollout {
+            job.recorded = recorded
+                .iter()
+                .filter(|(a, r, t)| *a == j.arm && *r == j.round && job.trials().contains(t))
+                .map(|(_, _, t)| *t)
+                .collect();
+        }
+        match (&j.output_artifact, &job.state) {
+            (Some(output), JobState::Done) => {
+                running.outputs.insert(stage.clone(), output.clone());
+            }
+            _ if job.state == JobState::Queued => {
+                let payload = match &j.payload_json {
+                    Some(p) => p.clone(),
+                    // A rollout stored before jobs carried payloads: its spec names
+                    // artifacts only, so planning it needs no facts.
+                    None => match pipeline::work(&running.spec, &Facts::default(), &stage) {
+                        Some(Work::Rollouts { job, .. }) => {
+                            serde_json::to_string(&job).expect("jobs serialise")
+                        }
+                        _ => return Err(corrupt()),
+                    },
+                };
+                work.push((j.id, work_of(kind, payload)));
+            }
+            _ => {}
+        }
+        running.stages.insert(j.id, stage);
+        jobs.push(job);
+    }
+    Ok((running, jobs, work))
+}
+
 impl Coordinator {
     /// Opens the database, rebuilds the scheduler from it and starts the writer and
     /// the lease-expiry tasks (on the current tokio runtime).
@@ -227,62 +297,24 @@ impl Coordinator {
         }
         for row in db.experiments().await?.into_iter().filter(|r| r.state == "running") {
             let jobs = by_experiment.remove(&row.id).unwrap_or_default();
-            let spec: Spec =
-                serde_json::from_str(&row.spec_json).map_err(|e| crate::Error::Corrupt(e.to_string()))?;
             let recorded = db.recorded_trials(&row.id).await?;
-            let mut running =
-                Running { spec, seq: row.seq as u64, stages: HashMap::new(), outputs: BTreeMap::new() };
-            for j in jobs {
-                let corrupt =
-                    || crate::Error::Corrupt(format!("job {}: kind {:?} fits no stage", j.id, j.kind));
-                let kind = JobKind::parse(&j.kind).ok_or_else(corrupt)?;
-                let stage =
-                    Stage::of_job(&running.spec, kind, j.arm, j.round, j.trial_start).ok_or_else(corrupt)?;
-                let mut job = Job {
-                    id: j.id,
-                    experiment: row.id.clone(),
-                    order: order(running.seq, &stage, &running.spec, j.trial_start),
-                    trial_end: j.trial_end,
-                    attempt: j.attempt,
-                    state: match j.state.as_str() {
-                        "done" => JobState::Done,
-                        "failed" => JobState::Failed { reason: j.last_error.clone().unwrap_or_default() },
-                        "cancelled" => JobState::Cancelled,
-                        _ => JobState::Queued,
-                    },
-                    recorded: Default::default(),
-                };
-                if kind == JobKind::Rollout {
-                    job.recorded = recorded
-                        .iter()
-                        .filter(|(a, r, t)| *a == j.arm && *r == j.round && job.trials().contains(t))
-                        .map(|(_, _, t)| *t)
-                        .collect();
-                }
-                match (&j.output_artifact, &job.state) {
-                    (Some(output), JobState::Done) => {
-                        running.outputs.insert(stage.clone(), output.clone());
+            match load(&row, jobs, &recorded) {
+                Ok((running, jobs, work)) => {
+                    for job in jobs {
+                        scheduler.insert(job);
                     }
-                    _ if job.state == JobState::Queued => {
-                        let payload = match &j.payload_json {
-                            Some(p) => p.clone(),
-                            // A rollout stored before jobs carried payloads: its spec names
-                            // artifacts only, so planning it needs no facts.
-                            None => match pipeline::work(&running.spec, &Facts::default(), &stage) {
-                                Some(Work::Rollouts { job, .. }) => {
-                                    serde_json::to_string(&job).expect("jobs serialise")
-                                }
-                                _ => return Err(corrupt()),
-                            },
-                        };
-                        payloads.insert(j.id, work_of(kind, payload));
-                    }
-                    _ => {}
+                    payloads.extend(work);
+                    experiments.insert(row.id.clone(), running);
                 }
-                running.stages.insert(j.id, stage);
-                scheduler.insert(job);
+                // One experiment this version cannot run (a spec stored before a bound
+                // existed, a corrupt row) fails with its reason; the others are served.
+                Err(reason) if !config.read_only => {
+                    db.fail_experiment(&row.id, &reason).await?;
+                    db.record_event("experiment", &format!("{} failed at start-up: {reason}", row.id))
+                        .await?;
+                }
+                Err(_) => {}
             }
-            experiments.insert(row.id.clone(), running);
         }
         let (writer, rx) = mpsc::channel(8192);
         let (progress, _) = watch::channel(0);
@@ -614,6 +646,7 @@ impl Coordinator {
             state: "running".to_owned(),
             created_unix_ms: now_unix_ms(),
             finished_unix_ms: None,
+            error: None,
         };
         self.inner.db.insert_experiment(&row, &arms).await.map_err(internal)?;
         self.inner.experiments.lock().expect("experiments lock").insert(
@@ -632,7 +665,10 @@ impl Coordinator {
 
     async fn status_of(&self, id: &str) -> Result<pb::StatusReply, Status> {
         let row = self.experiment_row(id).await?;
-        let spec: Spec = serde_json::from_str(&row.spec_json).map_err(internal)?;
+        let Ok(spec) = stored_spec(&row) else {
+            // Failed at start-up (its reason is in the row): nothing of it can be planned.
+            return Ok(pb::StatusReply { experiment: Some(info(&row, &[])), ..Default::default() });
+        };
         let jobs = self.inner.db.jobs(&row.id).await.map_err(internal)?;
         let progress = self.inner.db.progress(&row.id, spec.trials).await.map_err(internal)?;
         let staged = stage_progress(&spec, &jobs, &progress);
@@ -688,7 +724,8 @@ impl Coordinator {
     /// The results of an experiment (by id, id prefix or name).
     pub async fn results(&self, id: &str) -> Result<results::Results, Status> {
         let row = self.experiment_row(id).await?;
-        let spec: Spec = serde_json::from_str(&row.spec_json).map_err(internal)?;
+        let spec = stored_spec(&row)
+            .map_err(|reason| Status::failed_precondition(format!("experiment {}: {reason}", row.id)))?;
         let arms = self.inner.db.arms(&row.id).await.map_err(internal)?;
         let episodes = self.inner.db.episodes(&row.id).await.map_err(internal)?;
         let jobs = self.inner.db.jobs(&row.id).await.map_err(internal)?;
@@ -794,6 +831,7 @@ fn info(row: &ExperimentRow, stages: &[pb::StageProgress]) -> pb::ExperimentInfo
         trials_done: done,
         trials_total: total,
         created_unix_ms: row.created_unix_ms as u64,
+        error: row.error.clone().unwrap_or_default(),
     }
 }
 

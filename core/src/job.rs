@@ -3,6 +3,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::limits;
 use crate::rng::derive_seed;
 use crate::script::PauseConfig;
 use crate::spec::{ExecutionSpec, Keep};
@@ -81,17 +82,16 @@ impl Recipe {
             if !(beta.is_finite() && beta >= 0.0) {
                 return Err(format!("pmpo: beta = {beta}: expected a weight >= 0"));
             }
-            if window == 0 {
-                return Err("pmpo: window = 0: expected at least 1 step before each idle onset".into());
-            }
+            limits::count("pmpo: window", window.into(), 1, limits::STEPS.into())?;
             if !(reject_cap.is_finite() && reject_cap > 0.0) {
                 return Err(format!("pmpo: reject_cap = {reject_cap}: expected a positive number of nats"));
             }
             if let Some(Redetect { epsilon, t }) = redetect
-                && !(epsilon.is_finite() && epsilon > 0.0 && t > 0)
+                && !(epsilon.is_finite() && epsilon > 0.0 && (1..=limits::STEPS).contains(&t))
             {
                 return Err(format!(
-                    "pmpo: redetect = {{ epsilon = {epsilon}, t = {t} }}: expected epsilon > 0 and t >= 1"
+                    "pmpo: redetect = {{ epsilon = {epsilon}, t = {t} }}: expected epsilon > 0 and t from 1 to {}",
+                    limits::STEPS
                 ));
             }
         }
@@ -186,6 +186,9 @@ impl FineTuneConfig {
     /// Range checks, with the field and value named.
     pub fn validate(&self) -> Result<(), String> {
         self.recipe.validate()?;
+        limits::count("epochs", self.epochs as u64, 1, limits::EPOCHS.into())?;
+        limits::count("batch", self.batch as u64, 1, limits::TRAIN_BATCH.into())?;
+        limits::count("patience", self.patience.into(), 0, limits::ROUNDS.into())?;
         if !(0.0..=1.0).contains(&self.demo_share) {
             return Err(format!("demo_share = {}: expected a share in [0, 1]", self.demo_share));
         }
@@ -337,19 +340,17 @@ impl Default for TrainConfig {
 
 impl TrainConfig {
     pub fn validate(&self) -> Result<(), String> {
-        for (key, value) in [
-            ("chunk", self.chunk),
-            ("epochs", self.epochs),
-            ("batch", self.batch),
-            ("select_every", self.select_every),
+        for (key, value, max) in [
+            ("chunk", self.chunk, limits::CHUNK),
+            ("epochs", self.epochs, limits::EPOCHS),
+            ("batch", self.batch, limits::TRAIN_BATCH),
+            ("select_every", self.select_every, limits::EPOCHS),
         ] {
-            if value == 0 {
-                return Err(format!("{key} = 0: expected at least 1"));
-            }
+            limits::count(key, value.into(), 1, max.into())?;
         }
-        if self.hidden.is_empty() || self.hidden.contains(&0) {
-            return Err(format!("hidden = {:?}: expected one or more positive layer widths", self.hidden));
-        }
+        limits::count("select_trials", self.select_trials.into(), 0, limits::TRIALS.into())?;
+        limits::count("warmup_steps", self.warmup_steps.into(), 0, limits::WARMUP_STEPS.into())?;
+        check_widths(&self.hidden)?;
         if !(self.lr.is_finite() && self.lr > 0.0) {
             return Err(format!("lr = {}: expected a positive learning rate", self.lr));
         }
@@ -378,6 +379,20 @@ impl TrainConfig {
         }
         Ok(())
     }
+}
+
+/// Hidden layer widths: 1 to [`limits::LAYERS`] layers of 1 to [`limits::WIDTH`] units.
+pub fn check_widths(hidden: &[u32]) -> Result<(), String> {
+    let fits = (1..=limits::LAYERS).contains(&hidden.len())
+        && hidden.iter().all(|w| (1..=limits::WIDTH).contains(w));
+    if !fits {
+        return Err(format!(
+            "hidden = {hidden:?}: expected 1 to {} layers of 1 to {} units",
+            limits::LAYERS,
+            limits::WIDTH
+        ));
+    }
+    Ok(())
 }
 
 /// Scripted demonstrations a worker records: episodes `first..end`, episode `i` with

@@ -140,6 +140,7 @@ impl PauseConfig {
         if !(0.0..=1.0).contains(&self.probability) {
             return Err(format!("probability = {}: expected a chance in [0, 1]", self.probability));
         }
+        crate::limits::count("max_steps", self.max_steps.into(), 0, crate::limits::STEPS.into())?;
         if self.min_steps > self.max_steps {
             return Err(format!(
                 "min_steps = {} > max_steps = {}: expected min_steps <= max_steps",

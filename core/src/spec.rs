@@ -38,6 +38,7 @@ use crate::job::{
     Init, Recipe, Redetect, RoundData, TrainConfig, default_demo_share, default_ft_val_fraction,
     default_patience,
 };
+use crate::limits;
 use crate::script::PauseConfig;
 use crate::strategy::{IdleConfig, Strategy};
 
@@ -459,24 +460,23 @@ impl Spec {
         if self.name.trim().is_empty() {
             return Err((Field::Name, "name is empty".to_owned()));
         }
-        if self.trials == 0 {
-            return Err((Field::Trials, "trials = 0: expected at least 1".to_owned()));
-        }
+        limits::count("trials", self.trials.into(), 1, limits::TRIALS.into())
+            .map_err(|e| (Field::Trials, e))?;
         if !(self.confidence > 0.0 && self.confidence < 1.0) {
             return Err((
                 Field::Confidence,
                 format!("confidence = {}: expected 0 < confidence < 1", self.confidence),
             ));
         }
-        if self.batch == 0 {
-            return Err((Field::Batch, "batch = 0: expected at least 1 trial per job".to_owned()));
+        limits::count("batch", self.batch.into(), 1, limits::TRIALS.into())
+            .and_then(|()| limits::jobs("trials", self.trials, self.batch))
+            .map_err(|e| (Field::Batch, e))?;
+        if let Some(steps) = self.max_steps {
+            limits::count("max_steps", steps.into(), 1, limits::STEPS.into())
+                .map_err(|e| (Field::MaxSteps, e))?;
         }
-        if self.max_steps == Some(0) {
-            return Err((Field::MaxSteps, "max_steps = 0: expected at least 1".to_owned()));
-        }
-        if self.execution.open_loop == 0 {
-            return Err((Field::Execution, "execution.open_loop = 0: expected at least 1".to_owned()));
-        }
+        limits::count("execution.open_loop", self.execution.open_loop.into(), 1, limits::CHUNK.into())
+            .map_err(|e| (Field::Execution, e))?;
         if let Some(m) = self.execution.ensemble
             && !(m.is_finite() && m >= 0.0)
         {
@@ -492,11 +492,10 @@ impl Spec {
             ));
         }
         if let Some(demos) = &self.demos {
-            for (key, value) in [("episodes", demos.episodes), ("batch", demos.batch)] {
-                if value == 0 {
-                    return Err((Field::Demos, format!("[demos]: {key} = 0: expected at least 1")));
-                }
-            }
+            limits::count("episodes", demos.episodes.into(), 1, limits::DEMOS.into())
+                .and_then(|()| limits::count("batch", demos.batch.into(), 1, limits::DEMOS.into()))
+                .and_then(|()| limits::jobs("episodes", demos.episodes, demos.batch))
+                .map_err(|e| (Field::Demos, format!("[demos]: {e}")))?;
             demos.pauses.validate().map_err(|e| (Field::Demos, format!("[demos.pauses]: {e}")))?;
             if self.train.is_empty() {
                 return Err((
@@ -558,6 +557,12 @@ impl Spec {
         if self.arms.is_empty() {
             return Err((Field::Arms, "arms is empty: define at least one [[arms]]".to_owned()));
         }
+        if self.arms.len() > limits::ARMS {
+            return Err((
+                Field::Arms,
+                format!("{} arms: expected at most {}", self.arms.len(), limits::ARMS),
+            ));
+        }
         for (i, arm) in self.arms.iter().enumerate() {
             if arm.name.trim().is_empty() {
                 return Err((Field::ArmName(i), "arm name is empty".to_owned()));
@@ -613,15 +618,18 @@ impl Spec {
         }
         if let Some(rounds) = &self.rounds {
             let bad = |m: String| Err((Field::Rounds, format!("[rounds]: {m}")));
-            for (key, value) in [
-                ("count", rounds.count),
-                ("rollouts", rounds.rollouts),
-                ("epochs", rounds.epochs),
-                ("batch", rounds.batch),
+            for (key, value, max) in [
+                ("count", rounds.count, limits::ROUNDS),
+                ("rollouts", rounds.rollouts, limits::TRIALS),
+                ("epochs", rounds.epochs, limits::EPOCHS),
+                ("batch", rounds.batch, limits::TRAIN_BATCH),
             ] {
-                if value == 0 {
-                    return bad(format!("{key} = 0: expected at least 1"));
+                if let Err(e) = limits::count(key, value.into(), 1, max.into()) {
+                    return bad(e);
                 }
+            }
+            if let Err(e) = limits::jobs("rollouts", rounds.rollouts, self.batch) {
+                return bad(e);
             }
             if let Some(t) = rounds.trials
                 && !(1..=self.trials).contains(&t)

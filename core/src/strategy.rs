@@ -9,6 +9,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::idle::{IdleDetector, Measure};
+use crate::limits;
 
 /// The strategy names, in the order summaries list them.
 pub const NAMES: [&str; 5] = ["base", "pip", "noise", "rnd", "pause-filtered"];
@@ -123,7 +124,7 @@ pub struct InvalidParameter {
     pub strategy: &'static str,
     pub field: &'static str,
     pub value: String,
-    pub allowed: &'static str,
+    pub allowed: String,
 }
 
 impl std::fmt::Display for InvalidParameter {
@@ -140,9 +141,24 @@ fn check(
     strategy: &'static str,
     field: &'static str,
     value: impl std::fmt::Debug,
-    allowed: &'static str,
+    allowed: &str,
 ) -> Result<(), InvalidParameter> {
-    if ok { Ok(()) } else { Err(InvalidParameter { strategy, field, value: format!("{value:?}"), allowed }) }
+    if ok {
+        Ok(())
+    } else {
+        Err(InvalidParameter { strategy, field, value: format!("{value:?}"), allowed: allowed.to_owned() })
+    }
+}
+
+/// A count within `min..=max` (see [`crate::limits`]).
+fn check_count(
+    strategy: &'static str,
+    field: &'static str,
+    value: u32,
+    min: u32,
+    max: u32,
+) -> Result<(), InvalidParameter> {
+    check((min..=max).contains(&value), strategy, field, value, &format!("{min} to {max}"))
 }
 
 impl Strategy {
@@ -163,7 +179,7 @@ impl Strategy {
             Strategy::Base => Ok(()),
             Strategy::Pip { sigma, steps, offset, .. } => {
                 check((0.0..=1.0).contains(sigma), name, "sigma", sigma, "0 <= sigma <= 1 (paper: 0.6)")?;
-                check(*steps >= 1, name, "steps", steps, "at least 1")?;
+                check_count(name, "steps", *steps, 1, limits::STEPS)?;
                 check(offset.iter().all(|x| x.is_finite()), name, "offset", offset, "finite metres")
             }
             Strategy::Noise { probability, std } => {
@@ -171,13 +187,13 @@ impl Strategy {
                 check(std.is_finite() && *std > 0.0, name, "std", std, "a positive number")
             }
             Strategy::Rnd { samples, hidden, features, lr } => {
-                check(*samples >= 2, name, "samples", samples, "at least 2")?;
-                check(*hidden >= 1, name, "hidden", hidden, "at least 1")?;
-                check(*features >= 1, name, "features", features, "at least 1")?;
+                check_count(name, "samples", *samples, 2, limits::RND_SAMPLES)?;
+                check_count(name, "hidden", *hidden, 1, limits::WIDTH)?;
+                check_count(name, "features", *features, 1, limits::WIDTH)?;
                 check(lr.is_finite() && *lr > 0.0, name, "lr", lr, "a positive number")
             }
             Strategy::PauseFiltered { open_loop } => {
-                check(*open_loop >= 1, name, "open_loop", open_loop, "at least 1 (paper: 40)")
+                check_count(name, "open_loop", *open_loop, 1, limits::CHUNK)
             }
         }
     }
@@ -259,7 +275,8 @@ impl IdleConfig {
             self.epsilon,
             "a positive number",
         )?;
-        check(self.chunk >= 1, s, "chunk", self.chunk, "at least 1")
+        check_count(s, "chunk", self.chunk, 1, limits::CHUNK)?;
+        check_count(s, "t", self.t, 0, limits::STEPS)
     }
 
     pub fn measure(&self) -> Measure {
@@ -416,7 +433,9 @@ mod tests {
         let err = parse("greedy").unwrap_err().to_string();
         assert!(err.contains("unknown variant `greedy`") && err.contains("base, pip, noise, rnd"), "{err}");
         let err = parse("rnd:samples=1").unwrap_err().to_string();
-        assert!(err.ends_with("rnd: samples = 1 is invalid: expected at least 2"), "{err}");
+        assert!(err.ends_with("rnd: samples = 1 is invalid: expected 2 to 1024"), "{err}");
+        let err = parse("rnd:hidden=4000000000").unwrap_err().to_string();
+        assert!(err.ends_with("rnd: hidden = 4000000000 is invalid: expected 1 to 8192"), "{err}");
         assert!(matches!(parse("noise:std").unwrap_err(), ParseError::NotKeyValue { .. }));
         let err = parse("noise:std=high").unwrap_err().to_string();
         assert!(err.contains("invalid type"), "{err}");

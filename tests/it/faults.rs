@@ -152,3 +152,58 @@ name = "base"
 policy = "base"
 strategy = { name = "base" }
 "#;
+
+/// A stored experiment whose spec this version refuses (here `trials = 4294967295,
+/// batch = 1`, which an older version accepted and then aborted on planning, on every
+/// start-up) fails alone at start-up with the reason; the other experiments run, and
+/// status and the listing answer.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stored_spec_beyond_the_bounds_fails_alone() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("flywheel.db");
+    let c = start(&db, Duration::from_secs(60)).await;
+    let (bad, _) = submit(&c.url(), 2, 2).await;
+    let (good, _) = submit(&c.url(), 4, 2).await;
+    c.shutdown().await;
+
+    let mut conn = SqliteConnection::connect(&format!("sqlite://{}", db.display())).await.unwrap();
+    let json: String = sqlx::query_scalar("SELECT spec_json FROM experiments WHERE id = ?")
+        .bind(&bad)
+        .fetch_one(&mut conn)
+        .await
+        .unwrap();
+    let mut spec: serde_json::Value = serde_json::from_str(&json).unwrap();
+    spec["trials"] = 4_294_967_295u32.into();
+    spec["batch"] = 1.into();
+    sqlx::query("UPDATE experiments SET spec_json = ? WHERE id = ?")
+        .bind(spec.to_string())
+        .bind(&bad)
+        .execute(&mut conn)
+        .await
+        .unwrap();
+    conn.close().await.unwrap();
+
+    let c = start(&db, Duration::from_secs(60)).await;
+    let list = control(&c.url(), WORKER).await.list_experiments(pb::ListRequest {}).await.unwrap();
+    let of = |id: &str| list.get_ref().experiments.iter().find(|e| e.experiment_id == id).cloned().unwrap();
+    let failed = of(&bad);
+    assert_eq!(failed.state, "failed");
+    assert!(failed.error.contains("trials = 4294967295: expected 1 to 1000000"), "{}", failed.error);
+    assert_eq!(of(&good).state, "running");
+    let mut w = workers_client(&c.url(), WORKER).await;
+    let worker_id = w
+        .register(pb::RegisterRequest { name: "one".into(), capabilities: None })
+        .await
+        .unwrap()
+        .into_inner()
+        .worker_id;
+    let jobs = w.lease(pb::LeaseRequest { worker_id, max_jobs: 64 }).await.unwrap().into_inner().jobs;
+    assert!(!jobs.is_empty() && jobs.iter().all(|j| j.experiment_id == good), "{jobs:?}");
+    let results = control(&c.url(), WORKER)
+        .await
+        .results(pb::ResultsRequest { experiment_id: bad.clone() })
+        .await
+        .unwrap_err();
+    assert_eq!(results.code(), Code::FailedPrecondition);
+    c.shutdown().await;
+}
