@@ -25,7 +25,7 @@ use crate::support::flywheel_bin;
 pub(crate) const ADMIN: &str = "admin-secret";
 pub(crate) const WORKER: &str = "worker-secret";
 
-fn fixture() -> PathBuf {
+pub(crate) fn fixture() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/scripted-policy")
 }
 
@@ -155,7 +155,7 @@ fn worker_config(url: &str, cache: &Path, slots: usize) -> WorkerConfig {
     }
 }
 
-fn spawn_worker(
+pub(crate) fn spawn_worker(
     url: &str,
     cache: &Path,
     slots: usize,
@@ -168,7 +168,7 @@ fn spawn_worker(
 /// Waits for the experiment to end while `workers` can still make progress: a test
 /// fails when every worker has exited with the experiment still running, not after a
 /// wall-clock limit that a busy machine could miss.
-async fn wait_done<T>(url: &str, id: &str, workers: &[&tokio::task::JoinHandle<T>]) -> String {
+pub(crate) async fn wait_done<T>(url: &str, id: &str, workers: &[&tokio::task::JoinHandle<T>]) -> String {
     loop {
         let list =
             control(url, WORKER).await.list_experiments(pb::ListRequest {}).await.unwrap().into_inner();
@@ -186,7 +186,7 @@ async fn wait_done<T>(url: &str, id: &str, workers: &[&tokio::task::JoinHandle<T
 
 /// Every (arm, trial) is recorded exactly once, and the results table equals the
 /// summaries recomputed from the episode rows.
-async fn check_complete(coordinator: &Coordinator, id: &str, spec: &Spec) {
+pub(crate) async fn check_complete(coordinator: &Coordinator, id: &str, spec: &Spec) {
     let episodes = coordinator.db().episodes(id).await.unwrap();
     let mut keys: Vec<(u32, u32)> = episodes.iter().map(|e| (e.arm, e.trial)).collect();
     keys.sort_unstable();
@@ -474,11 +474,17 @@ async fn a_restarted_coordinator_resumes() {
 
 /// Reads `listening on ADDR` from a coordinator process's stderr.
 fn coordinator_process(db: &Path) -> (Child, String) {
+    coordinator_process_at(db, "127.0.0.1:0")
+}
+
+/// A coordinator process listening on `listen` (a fixed port, to restart it where its
+/// workers look for it); returns it and its URL.
+pub(crate) fn coordinator_process_at(db: &Path, listen: &str) -> (Child, String) {
     let mut child = Command::new(flywheel_bin())
         .args([
             "coordinator",
             "--listen",
-            "127.0.0.1:0",
+            listen,
             "--lease-ttl",
             "2",
             "--admin-token",

@@ -2,15 +2,23 @@
 //! defect that an outside fault-injection run found (issue 13) and checks that
 //! nothing recorded is lost and nothing bad is accepted.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command};
+use std::sync::atomic::Ordering;
 use std::time::Duration;
+
+use coordinator::server::{Config, Coordinator, Tokens};
 
 use proto::v1 as pb;
 use sqlx::Connection;
 use sqlx::sqlite::SqliteConnection;
 use tonic::Code;
 
-use crate::cluster::{ADMIN, WORKER, control, metrics_json, start, submit, workers_client};
+use crate::cluster::{
+    ADMIN, WORKER, control, coordinator_process_at, fixture, metrics_json, spawn_worker, spec_text, start,
+    submit, wait_done, workers_client,
+};
+use crate::support::flywheel_bin;
 
 /// Another connection holding SQLite's write lock: every write of the coordinator fails
 /// with "database is locked" once its busy timeout passes, as it would with the disk
@@ -206,4 +214,171 @@ async fn a_stored_spec_beyond_the_bounds_fails_alone() {
         .unwrap_err();
     assert_eq!(results.code(), Code::FailedPrecondition);
     c.shutdown().await;
+}
+
+/// Where the chaos test's processes are.
+struct Chaos {
+    db: PathBuf,
+    dir: PathBuf,
+    listen: String,
+    coordinator: Child,
+    workers: Vec<Child>,
+    started_workers: usize,
+}
+
+impl Chaos {
+    fn worker(&mut self, url: &str) -> Child {
+        self.started_workers += 1;
+        let n = self.started_workers;
+        let log = std::fs::File::create(self.dir.join(format!("worker-{n}.log"))).unwrap();
+        Command::new(flywheel_bin())
+            .args(["worker", "--slots", "1", "--coordinator", url, "--token", WORKER])
+            .arg("--cache")
+            .arg(self.dir.join(format!("cache-{n}")))
+            .stderr(log)
+            .spawn()
+            .unwrap()
+    }
+
+    fn restart_coordinator(&mut self) {
+        kill(&mut self.coordinator);
+        self.coordinator = coordinator_process_at(&self.db, &self.listen).0;
+    }
+}
+
+/// A failing assertion must not leave processes behind (they hold the test's pipes).
+impl Drop for Chaos {
+    fn drop(&mut self) {
+        kill(&mut self.coordinator);
+        self.workers.iter_mut().for_each(kill);
+    }
+}
+
+fn kill(child: &mut Child) {
+    let _ = child.kill();
+    let _ = child.wait();
+}
+
+/// What the results tables of two runs must share: everything but wall time.
+fn table(results: &coordinator::results::Results) -> Vec<serde_json::Value> {
+    results
+        .rows
+        .iter()
+        .map(|r| serde_json::json!([r.name, r.round, r.summary, r.interval, r.vs_first, r.vs_previous]))
+        .collect()
+}
+
+/// The bounded chaos test: a coordinator process and two worker processes run an
+/// experiment that keeps every episode (an upload per trial), while the coordinator is
+/// SIGKILLed and restarted three times and a worker twice, at points drawn from a
+/// seeded generator. Every trial is recorded exactly once, the table equals an
+/// uninterrupted run's, and no worker exits by itself (before, a coordinator restart
+/// during an upload made workers exit: the upload was not retried).
+#[test]
+fn chaos_kills_lose_nothing_and_no_worker_exits() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("flywheel.db");
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let listen = format!("127.0.0.1:{port}");
+    let (coordinator, url) = coordinator_process_at(&db, &listen);
+    let mut chaos = Chaos {
+        db: db.clone(),
+        dir: dir.path().to_owned(),
+        listen,
+        coordinator,
+        workers: vec![],
+        started_workers: 0,
+    };
+    let (trials, batch) = (16, 2);
+    let text = spec_text(trials, batch, &fixture().display().to_string())
+        .replace("max_steps = 40", "max_steps = 40\nkeep = \"all\"");
+    let spec_path = dir.path().join("chaos.toml");
+    std::fs::write(&spec_path, &text).unwrap();
+    let out = Command::new(flywheel_bin())
+        .args(["submit", "--coordinator", &url, "--token", ADMIN])
+        .arg(&spec_path)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let id = String::from_utf8(out.stdout).unwrap().trim().to_owned();
+    for _ in 0..2 {
+        let w = chaos.worker(&url);
+        chaos.workers.push(w);
+    }
+
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let reader = rt.block_on(coordinator::db::Db::open(&db)).unwrap();
+    let recorded = || rt.block_on(reader.episodes(&id)).unwrap().len();
+    // Kill points: the coordinator (None) or worker i, once `at` episodes are in.
+    let mut rng = flywheel_core::rng::Rng::new(13);
+    let total = 2 * trials as usize;
+    let mut at = 0;
+    let mut plan = Vec::new();
+    for target in [None, Some(0), None, Some(1), None] {
+        at += 1 + (rng.next_u64() % (total as u64 / 6)) as usize;
+        plan.push((at.min(total - 1), target));
+    }
+    eprintln!("chaos plan (episodes recorded, target): {plan:?}");
+    let mut survived = (0, 0);
+    for (at, target) in plan {
+        while recorded() < at {
+            assert!(chaos.coordinator.try_wait().unwrap().is_none(), "the coordinator exited");
+            for (i, w) in chaos.workers.iter_mut().enumerate() {
+                assert!(w.try_wait().unwrap().is_none(), "worker {i} exited by itself");
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        match target {
+            None => {
+                chaos.restart_coordinator();
+                survived.0 += 1;
+            }
+            Some(i) => {
+                kill(&mut chaos.workers[i]);
+                chaos.workers[i] = chaos.worker(&url);
+                survived.1 += 1;
+            }
+        }
+    }
+    let state = || rt.block_on(reader.experiment(&id)).unwrap().unwrap().state;
+    while state() == "running" {
+        for (i, w) in chaos.workers.iter_mut().enumerate() {
+            assert!(w.try_wait().unwrap().is_none(), "worker {i} exited by itself");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert_eq!(state(), "done");
+    for (i, w) in chaos.workers.iter_mut().enumerate() {
+        assert!(w.try_wait().unwrap().is_none(), "worker {i} exited by itself");
+        kill(w);
+    }
+    kill(&mut chaos.coordinator);
+    eprintln!("survived {} coordinator and {} worker SIGKILLs", survived.0, survived.1);
+
+    let episodes = rt.block_on(reader.episodes(&id)).unwrap();
+    let mut keys: Vec<(u32, u32)> = episodes.iter().map(|e| (e.arm, e.trial)).collect();
+    keys.sort_unstable();
+    let want: Vec<(u32, u32)> = (0..2).flat_map(|a| (0..trials).map(move |t| (a, t))).collect();
+    assert_eq!(keys, want, "every trial exactly once");
+    assert!(episodes.iter().all(|e| e.episode_artifact.is_some()), "every episode kept (keep = \"all\")");
+
+    let chaotic = rt.block_on(async {
+        let mut config = Config::new(&db, Tokens::default());
+        config.read_only = true;
+        Coordinator::open(config).await.unwrap().results(&id).await.unwrap()
+    });
+    // The same experiment, uninterrupted, in process.
+    let calm = rt.block_on(async {
+        let db = dir.path().join("calm.db");
+        let c = start(&db, Duration::from_secs(30)).await;
+        let (calm_id, _) = submit(&c.url(), trials, batch).await;
+        let (stop, handle) = spawn_worker(&c.url(), &dir.path().join("calm-cache"), 2);
+        assert_eq!(wait_done(&c.url(), &calm_id, &[&handle]).await, "done");
+        stop.store(true, Ordering::Relaxed);
+        handle.await.unwrap().unwrap();
+        let results = c.coordinator.results(&calm_id).await.unwrap();
+        c.shutdown().await;
+        results
+    });
+    assert_eq!(table(&chaotic), table(&calm), "the table of the interrupted run");
 }

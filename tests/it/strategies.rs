@@ -276,3 +276,45 @@ fn bad_strategies_are_refused_with_the_allowed_values() {
         assert!(stderr.contains(want), "{arg}: missing {want:?} in {stderr}");
     }
 }
+
+/// A policy whose scale head outputs NaN (its location is finite) ends each episode at
+/// its first query as a failure that says why, and the episode's metrics survive JSON,
+/// which is how a worker reports them (before, the NaN variance became `null`, the
+/// coordinator refused the report and the worker exited).
+#[test]
+fn a_policy_predicting_nan_fails_its_episode_with_the_reason() {
+    use tch::nn;
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("nan-policy");
+    std::fs::create_dir_all(&out).unwrap();
+    let meta = std::fs::read_to_string(fixture().join("policy.json")).unwrap();
+    std::fs::write(out.join("policy.json"), &meta).unwrap();
+    let meta: serde_json::Value = serde_json::from_str(&meta).unwrap();
+    let dim = |key: &str| meta[key].as_u64().unwrap() as usize;
+    let shape = worker::policy::MlpShape {
+        obs_dim: dim("obs_dim"),
+        hidden: vec![8],
+        chunk: dim("chunk"),
+        act_dim: dim("act_dim"),
+        head: worker::policy::ScaleHead::Softplus { min_scale: 0.01 },
+    };
+    let store = nn::VarStore::new(tch::Device::Cpu);
+    let net = worker::policy::Mlp::new(&store.root(), &shape);
+    let locations = (shape.chunk * shape.act_dim) as i64;
+    tch::no_grad(|| {
+        let mut bias = store.variables().remove("head.bias").unwrap();
+        let _ = bias.narrow(0, locations, locations).fill_(f64::NAN);
+    });
+    net.save(&store, &out).unwrap();
+    let policy = Policy::load(&out).unwrap();
+    let episode = run("peg-slot", &policy, 3, &config("base", IdleConfig::default(), 100));
+    assert!(!episode.meta.success);
+    assert!(
+        matches!(&episode.meta.end, EndReason::BadAction(why) if why.contains("non-finite chunk at step 0")),
+        "{:?}",
+        episode.meta.end
+    );
+    let metrics = EpisodeMetrics::of(&episode);
+    let json = serde_json::to_string(&metrics).unwrap();
+    assert_eq!(serde_json::from_str::<EpisodeMetrics>(&json).unwrap(), metrics);
+}

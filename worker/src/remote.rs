@@ -120,21 +120,33 @@ pub async fn connect(url: &str, tls_ca: Option<&Path>, patience: Duration) -> Re
     }
 }
 
-/// Retries `call` with backoff (100 ms doubling to 5 s, 12 tries) on transient
-/// failures: unavailable, cancelled, deadline exceeded, and `Unknown`, which is what a
-/// connection dropped mid-call reports. Other statuses (refused tokens, bad requests)
-/// are returned at once.
-pub async fn retry<T, F, Fut>(mut call: F) -> Result<T, tonic::Status>
+/// How long a worker keeps retrying a call that fails transiently (the coordinator
+/// restarting, a dropped connection) before it gives up and exits.
+pub const RETRY_PATIENCE: Duration = Duration::from_secs(600);
+
+/// Retries `call` with backoff (100 ms doubling to 5 s) on transient failures for up
+/// to [`RETRY_PATIENCE`]: unavailable, cancelled, deadline exceeded, and `Unknown`,
+/// which is what a connection dropped mid-call reports. Other statuses (refused
+/// tokens, bad requests) are returned at once.
+pub async fn retry<T, F, Fut>(call: F) -> Result<T, tonic::Status>
 where
     F: FnMut() -> Fut,
     Fut: Future<Output = Result<T, tonic::Status>>,
 {
+    retry_for(RETRY_PATIENCE, call).await
+}
+
+/// [`retry`] with its patience given.
+pub async fn retry_for<T, F, Fut>(patience: Duration, mut call: F) -> Result<T, tonic::Status>
+where
+    F: FnMut() -> Fut,
+    Fut: Future<Output = Result<T, tonic::Status>>,
+{
+    let started = Instant::now();
     let mut delay = Duration::from_millis(100);
-    let mut tries = 0;
     loop {
         match call().await {
-            Err(s) if transient(s.code()) && tries < 12 => {
-                tries += 1;
+            Err(s) if transient(s.code()) && started.elapsed() < patience => {
                 tokio::time::sleep(delay).await;
                 delay = (delay * 2).min(Duration::from_secs(5));
             }
@@ -230,7 +242,9 @@ fn slot_thread(
     let mut policies: HashMap<PathBuf, Policy> = HashMap::new();
     while let Ok(slot) = jobs.recv() {
         let (id, attempt) = (slot.job.job_id, slot.job.attempt);
-        let result = match &slot.work {
+        // A panic (libtorch refusing an allocation, a bug) fails this job with its
+        // message; the slot, the worker and its other jobs go on.
+        let run = || match &slot.work {
             Work::Rollout { rollout, policy_dir } => {
                 run_job(&slot, rollout, policy_dir, &mut tasks, &mut policies, assets, stop, events)
             }
@@ -242,6 +256,12 @@ fn slot_thread(
                 output(&slot.job, events, || run_train(job, demos, out, assets))
             }
         };
+        let result = caught(id, run);
+        if result.as_ref().is_err_and(|e| e.contains(PANICKED)) {
+            // What the panic left half-built is not reused.
+            tasks.clear();
+            policies.clear();
+        }
         let (error, completed) = match result {
             Ok(completed) => (None, completed),
             Err(e) => (Some(e), false),
@@ -250,6 +270,20 @@ fn slot_thread(
             break;
         }
     }
+}
+
+const PANICKED: &str = "panicked: ";
+
+/// Runs job `id`'s work; a panic in it becomes the job's error, with its message.
+fn caught(id: u64, run: impl FnOnce() -> Result<bool, String>) -> Result<bool, String> {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(run)).unwrap_or_else(|panic| {
+        let message = match (panic.downcast_ref::<&str>(), panic.downcast_ref::<String>()) {
+            (Some(s), _) => s,
+            (_, Some(s)) => s.as_str(),
+            _ => "(no message)",
+        };
+        Err(format!("job {id} {PANICKED}{message}"))
+    })
 }
 
 /// Runs a job whose result is one artifact and sends it back.
@@ -431,18 +465,25 @@ pub async fn fetch(client: &mut Client, hash: &str) -> Result<Vec<u8>, String> {
     Ok(bytes)
 }
 
-/// Uploads an artifact in chunks; returns its hash.
+/// Uploads an artifact in chunks, retried as [`retry`] does; returns its hash.
 pub async fn upload(client: &mut Client, bytes: Vec<u8>) -> Result<String, tonic::Status> {
     let hash = sha256_hex(&bytes);
-    let size = bytes.len() as u64;
-    let mut chunks: Vec<pb::ArtifactChunk> =
-        bytes.chunks(1 << 20).map(|c| pb::ArtifactChunk { artifact: None, data: c.to_vec() }).collect();
-    if chunks.is_empty() {
-        chunks.push(pb::ArtifactChunk { artifact: None, data: vec![] });
-    }
-    chunks[0].artifact = Some(pb::ArtifactRef { hash: hash.clone(), size });
-    let reply = client.upload_artifact(tokio_stream::iter(chunks)).await?.into_inner();
-    Ok(reply.hash)
+    let chunks = || {
+        let mut chunks: Vec<pb::ArtifactChunk> =
+            bytes.chunks(1 << 20).map(|c| pb::ArtifactChunk { artifact: None, data: c.to_vec() }).collect();
+        if chunks.is_empty() {
+            chunks.push(pb::ArtifactChunk { artifact: None, data: vec![] });
+        }
+        chunks[0].artifact = Some(pb::ArtifactRef { hash: hash.clone(), size: bytes.len() as u64 });
+        chunks
+    };
+    let reply = retry(|| {
+        let mut client = client.clone();
+        let chunks = chunks();
+        async move { client.upload_artifact(tokio_stream::iter(chunks)).await }
+    })
+    .await?;
+    Ok(reply.into_inner().hash)
 }
 
 /// A client with the bearer token on every call.
@@ -495,7 +536,9 @@ pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerSt
     drop(events_tx);
 
     // Held jobs: id -> (attempt, slot, revoked flag).
-    let mut held: HashMap<u64, (u32, usize, Arc<AtomicBool>)> = HashMap::new();
+    let mut held: Held = HashMap::new();
+    // Jobs whose result the coordinator refused, with its reason: given back failed.
+    let mut failed: HashMap<u64, String> = HashMap::new();
     let mut stats = WorkerStats::default();
     let mut next_heartbeat = Instant::now() + heartbeat;
     let mut poll = Duration::from_millis(50);
@@ -565,48 +608,63 @@ pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerSt
         for event in pending {
             match event {
                 Event::Episode { job, attempt, trial, metrics, episode, wall_ms } => {
-                    let episode_artifact = match episode {
-                        Some(bytes) => upload(&mut client, bytes)
+                    let reported = async {
+                        let episode_artifact = match episode {
+                            Some(bytes) => {
+                                upload(&mut client, bytes).await.map_err(|s| refused("upload", &s))?
+                            }
+                            None => String::new(),
+                        };
+                        let req = pb::ReportRequest {
+                            worker_id: worker_id.clone(),
+                            job_id: job,
+                            attempt,
+                            trial,
+                            metrics_json: serde_json::to_string(&metrics).expect("metrics serialise"),
+                            episode_artifact,
+                            wall_ms,
+                        };
+                        call(&client, &req, |mut c, r| async move { c.report(r).await })
                             .await
-                            .map_err(|s| format!("upload: {}", s.message()))?,
-                        None => String::new(),
+                            .map(|reply| reply.get_ref().recorded)
+                            .map_err(|s| refused("report", &s))
                     };
-                    let req = pb::ReportRequest {
-                        worker_id: worker_id.clone(),
-                        job_id: job,
-                        attempt,
-                        trial,
-                        metrics_json: serde_json::to_string(&metrics).expect("metrics serialise"),
-                        episode_artifact,
-                        wall_ms,
-                    };
-                    match call(&client, &req, |mut c, r| async move { c.report(r).await }).await {
-                        Ok(reply) if reply.get_ref().recorded => stats.episodes += 1,
-                        Ok(_) => stats.duplicates += 1,
-                        Err(s) => return Err(format!("report: {}", s.message())),
+                    match reported.await {
+                        Ok(true) => stats.episodes += 1,
+                        Ok(false) => stats.duplicates += 1,
+                        Err(Refused::Unreachable(e)) => return Err(e),
+                        Err(Refused::Job(e)) => fail_held(&mut held, &mut failed, job, e),
                     }
                 }
                 Event::Output { job, attempt, bundle, report_json, wall_ms } => {
-                    let output_artifact =
-                        upload(&mut client, bundle).await.map_err(|s| format!("upload: {}", s.message()))?;
-                    let req = pb::CompleteRequest {
-                        worker_id: worker_id.clone(),
-                        job_id: job,
-                        attempt,
-                        output_artifact,
-                        report_json,
-                        wall_ms,
+                    let completed = async {
+                        let output_artifact =
+                            upload(&mut client, bundle).await.map_err(|s| refused("upload", &s))?;
+                        let req = pb::CompleteRequest {
+                            worker_id: worker_id.clone(),
+                            job_id: job,
+                            attempt,
+                            output_artifact,
+                            report_json,
+                            wall_ms,
+                        };
+                        call(&client, &req, |mut c, r| async move { c.complete(r).await })
+                            .await
+                            .map(|reply| reply.get_ref().recorded)
+                            .map_err(|s| refused("complete", &s))
                     };
-                    match call(&client, &req, |mut c, r| async move { c.complete(r).await }).await {
-                        Ok(reply) if reply.get_ref().recorded => stats.outputs += 1,
-                        Ok(_) => stats.duplicates += 1,
-                        Err(s) => return Err(format!("complete: {}", s.message())),
+                    match completed.await {
+                        Ok(true) => stats.outputs += 1,
+                        Ok(false) => stats.duplicates += 1,
+                        Err(Refused::Unreachable(e)) => return Err(e),
+                        Err(Refused::Job(e)) => fail_held(&mut held, &mut failed, job, e),
                     }
                 }
                 Event::Finished { job, attempt, error, completed } => {
                     if let Some((_, slot, _)) = held.remove(&job) {
                         idle_slots.push(slot);
                     }
+                    let error = failed.remove(&job).or(error);
                     if error.is_some() || !completed {
                         give_back(&client, &worker_id, job, attempt, error, &mut stats).await;
                     }
@@ -617,18 +675,45 @@ pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerSt
     Ok(stats)
 }
 
+type Held = HashMap<u64, (u32, usize, Arc<AtomicBool>)>;
+
+/// Why a result did not reach the coordinator.
+enum Refused {
+    /// Still failing after [`RETRY_PATIENCE`]: the worker stops.
+    Unreachable(String),
+    /// The coordinator refused it (a bad artifact, metrics it cannot store): that job
+    /// fails with the reason, and the worker goes on with the others.
+    Job(String),
+}
+
+fn refused(what: &str, status: &tonic::Status) -> Refused {
+    let message = format!("{what}: {}", status.message());
+    if transient(status.code()) { Refused::Unreachable(message) } else { Refused::Job(message) }
+}
+
+/// Stops a held job whose result was refused; it is given back with `error` when its
+/// slot finishes.
+fn fail_held(held: &mut Held, failed: &mut HashMap<u64, String>, job: u64, error: String) {
+    if let Some((_, _, revoked)) = held.get(&job) {
+        revoked.store(true, Ordering::Relaxed);
+    }
+    failed.entry(job).or_insert(error);
+}
+
 /// Fetches what a leased job needs (policies, episodes) and says what to run.
 async fn prepare(client: &mut Client, cache: &Path, job: &pb::Job, slot: usize) -> Result<Work, String> {
     match &job.work {
         Some(pb::job::Work::RolloutJson(json)) => {
             let rollout: RolloutJob =
                 serde_json::from_str(json).map_err(|e| format!("job {}: rollout_json: {e}", job.job_id))?;
+            rollout.strategy.validate().map_err(|e| format!("job {}: {e}", job.job_id))?;
             let policy_dir = ensure_policy(client, cache, &rollout.policy).await?;
             Ok(Work::Rollout { rollout, policy_dir })
         }
         Some(pb::job::Work::FinetuneJson(json)) => {
             let ft: FineTuneJob =
                 serde_json::from_str(json).map_err(|e| format!("job {}: finetune_json: {e}", job.job_id))?;
+            ft.config.validate().map_err(|e| format!("job {}: {e}", job.job_id))?;
             let parent_dir = ensure_policy(client, cache, &ft.parent).await?;
             let mut episodes = Vec::with_capacity(ft.episodes.len());
             for hash in &ft.episodes {
@@ -649,6 +734,7 @@ async fn prepare(client: &mut Client, cache: &Path, job: &pb::Job, slot: usize) 
         Some(pb::job::Work::TrainJson(json)) => {
             let train: TrainJob =
                 serde_json::from_str(json).map_err(|e| format!("job {}: train_json: {e}", job.job_id))?;
+            train.config.validate().map_err(|e| format!("job {}: {e}", job.job_id))?;
             let mut demos = Vec::with_capacity(train.demos.len());
             for hash in &train.demos {
                 demos.push(fetch(client, hash).await?);
@@ -675,4 +761,20 @@ async fn give_back(
         error: error.unwrap_or_default(),
     };
     let _ = call(client, &req, |mut c, r| async move { c.release(r).await }).await;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A panic in a job's work (libtorch refusing an allocation, a bug) is that job's
+    /// failure, with the panic's message; the slot thread goes on.
+    #[test]
+    fn a_panicking_job_fails_with_its_message() {
+        assert_eq!(caught(7, || Ok(true)), Ok(true));
+        assert_eq!(caught(7, || Err("no".into())), Err("no".into()));
+        let got = caught(7, || panic!("cannot allocate {} bytes", 1u64 << 40));
+        assert_eq!(got, Err("job 7 panicked: cannot allocate 1099511627776 bytes".into()));
+        assert_eq!(caught(8, || std::panic::panic_any(3u8)), Err("job 8 panicked: (no message)".into()));
+    }
 }

@@ -259,6 +259,13 @@ pub fn rollout(task: &mut dyn Task, policy: &Policy, seed: u64, config: &Rollout
         if policy_ran {
             if executor.needs_query(k) {
                 let prediction = policy.predict(&observation)?;
+                // A non-finite prediction ends the episode as a failure with the reason:
+                // its variance would be no number, and its action would blow up the sim.
+                if !prediction.loc.iter().chain(&prediction.scale).all(|x| x.is_finite()) {
+                    end =
+                        EndReason::BadAction(format!("the policy predicted a non-finite chunk at step {k}"));
+                    break;
+                }
                 flags.action_variance = Some(action_variance(&prediction, d));
                 let chunk = match &mut novelty {
                     Some(n) => {

@@ -25,4 +25,4 @@ mod model;
 pub mod train;
 
 pub use artifact::{META_FILE, Policy, PolicyMeta, Prediction, Source, bundle, unbundle};
-pub use model::Mlp;
+pub use model::{Mlp, MlpShape, ScaleHead};
