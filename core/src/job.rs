@@ -280,8 +280,10 @@ fn default_chunk() -> u32 {
 fn default_hidden() -> Vec<u32> {
     vec![256, 256]
 }
+/// 60: on peg-slot's 1000 demos, three training seeds gave 24.5, 85.0 and 82.0% after
+/// 30 epochs and 72.0, 100.0 and 85.5% after 60 (README, "The BC recipe").
 fn default_epochs() -> u32 {
-    30
+    60
 }
 fn default_train_batch() -> u32 {
     256
@@ -310,7 +312,7 @@ fn default_select_trials() -> u32 {
     50
 }
 fn default_select_every() -> u32 {
-    5
+    10
 }
 fn default_val_fraction() -> f64 {
     0.1
