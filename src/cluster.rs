@@ -54,18 +54,20 @@ pub struct CoordinatorArgs {
     /// Database file; default: DATA_DIR/flywheel.db (artifacts go next to it).
     #[arg(long)]
     db: Option<PathBuf>,
-    /// Tokens that may submit and cancel (repeatable, or comma separated).
-    #[arg(
-        long,
-        env = "FLYWHEEL_ADMIN_TOKENS",
-        value_delimiter = ',',
-        hide_env_values = true,
-        required = true
-    )]
+    /// Tokens that may submit and cancel (repeatable, or comma separated); at least 16
+    /// bytes each. Prefer --admin-token-file: a command line is visible to every user
+    /// of the machine (/proc/PID/cmdline).
+    #[arg(long, env = "FLYWHEEL_ADMIN_TOKENS", value_delimiter = ',', hide_env_values = true)]
     admin_token: Vec<String>,
+    /// A file of admin tokens, one per line (blank lines and `#` comments skipped).
+    #[arg(long)]
+    admin_token_file: Option<PathBuf>,
     /// Tokens that may lease and report.
     #[arg(long, env = "FLYWHEEL_WORKER_TOKENS", value_delimiter = ',', hide_env_values = true)]
     worker_token: Vec<String>,
+    /// A file of worker tokens, one per line.
+    #[arg(long)]
+    worker_token_file: Option<PathBuf>,
     /// Seconds a lease lives after the last heartbeat.
     #[arg(long, default_value_t = 30)]
     lease_ttl: u64,
@@ -330,7 +332,20 @@ pub(crate) async fn watch(control: &mut Control, id: &str, quiet: bool) -> anyho
 
 pub fn coordinator(args: &CoordinatorArgs, data_dir: &Path) -> anyhow::Result<()> {
     let db = args.db.clone().unwrap_or_else(|| data_dir.join(coordinator::DB_FILE_NAME));
-    let tokens = Tokens { worker: args.worker_token.clone(), admin: args.admin_token.clone() };
+    let with_file = |given: &[String], file: &Option<PathBuf>| -> anyhow::Result<Vec<String>> {
+        let mut tokens = given.to_vec();
+        if let Some(path) = file {
+            let text =
+                std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+            tokens.extend(token_lines(&text));
+        }
+        Ok(tokens)
+    };
+    let tokens = Tokens {
+        worker: with_file(&args.worker_token, &args.worker_token_file)?,
+        admin: with_file(&args.admin_token, &args.admin_token_file)?,
+    };
+    tokens.validate().map_err(|e| anyhow::anyhow!("coordinator: {e}"))?;
     let mut config = Config::new(&db, tokens);
     config.lease_ttl = Duration::from_secs(args.lease_ttl.max(1));
     config.heartbeat = config.lease_ttl / 6;
@@ -347,6 +362,12 @@ pub fn coordinator(args: &CoordinatorArgs, data_dir: &Path) -> anyhow::Result<()
         coordinator.serve(listener, shutdown).await?;
         anyhow::Ok(())
     })
+}
+
+/// The tokens of a token file: one per line, surrounding whitespace trimmed, blank lines
+/// and `#` comments skipped.
+fn token_lines(text: &str) -> impl Iterator<Item = String> + '_ {
+    text.lines().map(str::trim).filter(|l| !l.is_empty() && !l.starts_with('#')).map(str::to_owned)
 }
 
 fn versions() -> (String, String, String) {

@@ -15,6 +15,8 @@ pub enum Error {
         "{path}: another coordinator (a `flywheel coordinator` or `flywheel run`) is using this database; stop it, or read it through that one with --coordinator"
     )]
     InUse { path: PathBuf },
+    #[error("{0}")]
+    Tokens(String),
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;

@@ -485,6 +485,18 @@ impl Spec {
         if let Some(idle) = &self.idle {
             idle.validate().map_err(|e| (Field::Idle, format!("[idle]: {e}")))?;
         }
+        // Over the wire a spec arrives as JSON, which names artifacts without the parser's
+        // check: only content ids may name one (a path would probe the coordinator's disk).
+        if let Some((key, PolicyRef::Artifact(id))) = self
+            .policies
+            .iter()
+            .find(|(_, p)| matches!(p, PolicyRef::Artifact(id) if !crate::bundle::is_hash(id)))
+        {
+            return Err((
+                Field::Policies,
+                format!("policies.{key}: artifact {id:?} is not a 64-digit hex SHA-256"),
+            ));
+        }
         if self.policies.is_empty() && self.train.is_empty() {
             return Err((
                 Field::Policies,

@@ -22,8 +22,8 @@ use worker::remote::{Auth, WorkerConfig, WorkerStats};
 
 use crate::support::flywheel_bin;
 
-pub(crate) const ADMIN: &str = "admin-secret";
-pub(crate) const WORKER: &str = "worker-secret";
+pub(crate) const ADMIN: &str = "admin-secret-0123456789";
+pub(crate) const WORKER: &str = "worker-secret-0123456789";
 
 pub(crate) fn fixture() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/scripted-policy")

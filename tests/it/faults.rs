@@ -363,7 +363,7 @@ fn chaos_kills_lose_nothing_and_no_worker_exits() {
     assert!(episodes.iter().all(|e| e.episode_artifact.is_some()), "every episode kept (keep = \"all\")");
 
     let chaotic = rt.block_on(async {
-        let mut config = Config::new(&db, Tokens::default());
+        let mut config = Config::new(&db, Tokens { worker: vec![], admin: vec![ADMIN.into()] });
         config.read_only = true;
         Coordinator::open(config).await.unwrap().results(&id).await.unwrap()
     });
@@ -381,4 +381,87 @@ fn chaos_kills_lose_nothing_and_no_worker_exits() {
         results
     });
     assert_eq!(table(&chaotic), table(&calm), "the table of the interrupted run");
+}
+
+/// Tokens: an empty admin token (an unset `$ADMIN`) or an empty worker token (a
+/// trailing comma) stops the coordinator at start-up with the reason; token files
+/// work, so that tokens need not sit on the command line.
+#[test]
+fn empty_tokens_are_refused_and_token_files_work() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("flywheel.db");
+    let start = |args: &[&str], env: &[(&str, &str)]| {
+        Command::new(flywheel_bin())
+            .args(["coordinator", "--listen", "127.0.0.1:0", "--db"])
+            .arg(&db)
+            .args(args)
+            .envs(env.iter().copied())
+            .output()
+            .unwrap()
+    };
+    let out = start(&["--admin-token", ""], &[]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("admin token 1 of 1 is empty"), "{stderr}");
+    let out = start(&["--admin-token", ADMIN], &[("FLYWHEEL_WORKER_TOKENS", &format!("{WORKER},"))]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("worker token 2 of 2 is empty"), "{stderr}");
+    let out = start(&["--admin-token", "short"], &[]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("is 5 bytes: expected at least 16"));
+    assert!(!db.exists(), "a refused start-up creates no database");
+
+    let admin_file = dir.path().join("admin.tokens");
+    std::fs::write(&admin_file, format!("# admins\n{ADMIN}\n\n")).unwrap();
+    let worker_file = dir.path().join("worker.tokens");
+    std::fs::write(&worker_file, format!("{WORKER}\n")).unwrap();
+    let mut child = Command::new(flywheel_bin())
+        .args(["coordinator", "--listen", "127.0.0.1:0", "--db"])
+        .arg(&db)
+        .arg("--admin-token-file")
+        .arg(&admin_file)
+        .arg("--worker-token-file")
+        .arg(&worker_file)
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    std::io::BufRead::read_line(&mut std::io::BufReader::new(child.stderr.take().unwrap()), &mut line)
+        .unwrap();
+    let url = format!("http://{}", line.split("listening on ").nth(1).unwrap().split(',').next().unwrap());
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        let mut c = control(&url, ADMIN).await;
+        assert!(c.list_experiments(pb::ListRequest {}).await.is_ok(), "the admin token from the file");
+        let mut w = workers_client(&url, WORKER).await;
+        assert!(w.register(pb::RegisterRequest { name: "w".into(), capabilities: None }).await.is_ok());
+        let mut empty = control(&url, "").await;
+        assert_eq!(
+            empty.list_experiments(pb::ListRequest {}).await.unwrap_err().code(),
+            Code::Unauthenticated
+        );
+    });
+    kill(&mut child);
+}
+
+/// Over the wire, a policy may only be named by its content id: `/etc/passwd` or
+/// `../flywheel.db` as an artifact is refused (it was accepted, which told an admin
+/// whether a file exists on the coordinator, and the experiment could never run).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn artifacts_over_the_wire_are_content_ids_only() {
+    let dir = tempfile::tempdir().unwrap();
+    let c = start(&dir.path().join("flywheel.db"), Duration::from_secs(30)).await;
+    for path in ["/etc/passwd", "../flywheel.db", "../../../../etc/hostname"] {
+        let mut spec = flywheel_core::spec::parse("t.toml", &spec_text(2, 2, "unused")).unwrap();
+        spec.policies.insert("base".into(), flywheel_core::spec::PolicyRef::Artifact(path.into()));
+        let status = control(&c.url(), ADMIN)
+            .await
+            .submit(pb::SubmitRequest {
+                spec_json: serde_json::to_string(&spec).unwrap(),
+                origin: "t".into(),
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(status.code(), Code::InvalidArgument, "{path}");
+        assert!(status.message().contains("is not a 64-digit hex SHA-256"), "{}", status.message());
+    }
+    c.shutdown().await;
 }
