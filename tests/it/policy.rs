@@ -327,3 +327,47 @@ fn python_scripted_policy_runs_and_fine_tunes() {
     let obs = &demos[0].1.steps[0].observation;
     assert_ne!(tuned.predict(obs).unwrap(), policy.predict(obs).unwrap());
 }
+
+/// Crafted episodes are errors that name the file, not aborts: metadata claiming
+/// 4294967295 steps (the count was an allocation size, and aborted `train`,
+/// `finetune` and `report`), and a fine-tune on episodes whose observations have
+/// other dimensions than the policy's (it panicked; training checked, fine-tuning not).
+#[test]
+fn crafted_episodes_are_errors_not_aborts() {
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/scripted-policy");
+    let policy = Policy::load(&fixture).unwrap();
+    let mut task = make_task("peg-slot", None).unwrap();
+    let rollout_config = RolloutConfig { max_steps: Some(20), ..RolloutConfig::open_loop(5) };
+    let mut episode = rollout(task.as_mut(), &policy, 1, &rollout_config).unwrap();
+
+    let mut lying = episode.clone();
+    lying.meta.steps = u32::MAX;
+    let mut bytes = std::io::Cursor::new(Vec::new());
+    worker::record::write_to(&mut bytes, Path::new("lying.mcap"), &lying).unwrap();
+    let err =
+        worker::record::read_from(&bytes.into_inner(), Path::new("lying.mcap")).unwrap_err().to_string();
+    assert!(
+        err.contains("lying.mcap") && err.contains("metadata says 4294967295 steps, the file has 20"),
+        "{err}"
+    );
+
+    episode.meta.success = true;
+    for step in &mut episode.steps {
+        step.observation.truncate(3);
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let err = fine_tune(
+        &fixture,
+        &[("short.mcap".into(), episode)],
+        &[],
+        &config(Recipe::Bc),
+        &dir.path().join("out"),
+        &mut |_, _| {},
+    )
+    .unwrap_err()
+    .to_string();
+    assert_eq!(
+        err,
+        "training: short.mcap: step 0 has observation [3] and action [4], the policy has [17] and [4]"
+    );
+}

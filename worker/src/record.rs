@@ -211,7 +211,10 @@ pub fn read_from(bytes: &[u8], path: &Path) -> Result<Episode, RecordError> {
     }
     let meta = meta.ok_or_else(|| malformed(format!("no {METADATA_NAME} metadata record")))?;
 
-    let mut steps: Vec<Step> = Vec::with_capacity(meta.steps as usize);
+    // The metadata's count is not trusted as an allocation size (a crafted file said
+    // 4294967295): no step message is shorter than MIN_STEP_BYTES.
+    const MIN_STEP_BYTES: usize = 64;
+    let mut steps: Vec<Step> = Vec::with_capacity((meta.steps as usize).min(bytes.len() / MIN_STEP_BYTES));
     let mut frames = Vec::new();
     let period_ns = (1e9 / meta.control_hz).round() as u64;
     for message in mcap::MessageStream::new(bytes).map_err(mcap_err)? {

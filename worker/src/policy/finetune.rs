@@ -48,7 +48,7 @@ use tch::{Device, Kind, Tensor, TrainableCModule};
 
 use super::artifact::{self, MODULE_FILE, Policy, PolicyMeta, Source, WEIGHTS_FILE};
 use super::model::{Average, Mlp, Snapshot};
-use super::train::{Split, laplace_nll, laplace_nll_capped, shuffle, to_split, trajectory_of};
+use super::train::{Split, check_episode, laplace_nll, laplace_nll_capped, shuffle, to_split, trajectory_of};
 use crate::kernels::Kernels;
 use crate::{Error, Result};
 
@@ -174,6 +174,9 @@ pub fn fine_tune(
     config.validate().map_err(Error::Training)?;
     let reference = Policy::load(parent)?;
     let meta = reference.meta.clone();
+    for (name, episode) in episodes.iter().chain(demos) {
+        check_episode(name, episode, &meta.task, meta.obs_dim, meta.act_dim)?;
+    }
     let (accepted, rejected) = preference_data(episodes, &config.recipe)?;
     let (alpha, beta, window, cap) = match config.recipe {
         Recipe::Bc => (1.0, config.kl, 0, None),

@@ -182,26 +182,7 @@ pub fn train_bc(
     let mut names = Vec::with_capacity(episodes.len());
     let mut filtered_steps = 0;
     for (name, episode) in episodes {
-        if episode.meta.task != spec.name {
-            return Err(Error::Training(format!(
-                "{name}: an episode of {}, not {}",
-                episode.meta.task, spec.name
-            )));
-        }
-        let bad = episode
-            .steps
-            .iter()
-            .find(|s| s.observation.len() != spec.obs_dim || s.action.len() != spec.act_dim);
-        if let Some(step) = bad {
-            return Err(Error::Training(format!(
-                "{name}: step {} has observation [{}] and action [{}], the task has [{}] and [{}]",
-                step.step,
-                step.observation.len(),
-                step.action.len(),
-                spec.obs_dim,
-                spec.act_dim
-            )));
-        }
+        check_episode(name, episode, spec.name, spec.obs_dim, spec.act_dim)?;
         let mut trajectory = trajectory_of(name, episode)?;
         if let Some(eps) = config.filter_small_actions {
             let before = trajectory.actions.len();
@@ -446,6 +427,31 @@ impl Selector {
 /// The (observation, action) rows of an episode, its perturbed steps marked as not
 /// imitated; a NaN or infinite value is an error
 /// that names the episode and the step.
+/// Refuses an episode of another task, or one whose steps have other dimensions than
+/// `obs_dim` and `act_dim`, naming the episode, the step and both shapes: every reader
+/// of recorded episodes checks this before it indexes a step.
+pub(crate) fn check_episode(
+    name: &str,
+    episode: &Episode,
+    task: &str,
+    obs_dim: usize,
+    act_dim: usize,
+) -> Result<()> {
+    if episode.meta.task != task {
+        return Err(Error::Training(format!("{name}: an episode of {}, not {task}", episode.meta.task)));
+    }
+    let bad = episode.steps.iter().find(|s| s.observation.len() != obs_dim || s.action.len() != act_dim);
+    if let Some(step) = bad {
+        return Err(Error::Training(format!(
+            "{name}: step {} has observation [{}] and action [{}], the policy has [{obs_dim}] and [{act_dim}]",
+            step.step,
+            step.observation.len(),
+            step.action.len(),
+        )));
+    }
+    Ok(())
+}
+
 pub(crate) fn trajectory_of(name: &str, episode: &Episode) -> Result<Trajectory> {
     if let Some(step) =
         episode.steps.iter().find(|s| s.observation.iter().chain(&s.action).any(|x| !x.is_finite()))
