@@ -41,7 +41,8 @@ pub struct Args {
     /// every strategy, as trial i of an experiment with this seed does.
     #[arg(long, default_value_t = 1_000_000)]
     seed: u64,
-    /// Write one MCAP file per episode here.
+    /// Write one MCAP file per episode here, named TASK-ARM-STRATEGY-EPISODE.mcap (ARM: the
+    /// --strategy's index).
     #[arg(long)]
     out: Option<PathBuf>,
     /// Write the table (every summary, the paired comparisons) as JSON here.
@@ -168,7 +169,9 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
             };
             let episode = rollout(task.as_mut(), policy, trial_seed(args.seed, i as u32), config)?;
             if let Some(out) = &args.out {
-                let name = format!("{}-{}-{i:05}.mcap", args.task, config.strategy.name());
+                // By arm index: two arms of one strategy (pip, pip:sigma=0.9) must not
+                // share a file, nor two threads write one.
+                let name = format!("{}-{s}-{}-{i:05}.mcap", args.task, config.strategy.name());
                 write_episode(&out.join(name), &episode)?;
             }
             Ok(EpisodeMetrics::of(&episode))

@@ -205,6 +205,7 @@ fn rollout_command_summarises_strategies_and_survives_bad_episodes() {
         .args(["--open-loop", "5"])
         .args(["--strategy", "base", "--strategy", "pip:sigma=0.8", "--strategy", "noise"])
         .args(["--idle-measure", "step", "--idle-epsilon", "0.002", "--idle-t", "5"])
+        .args(["--strategy", "pip:sigma=0.6"])
         .arg("--policy")
         .arg(fixture())
         .arg("--out")
@@ -222,15 +223,21 @@ fn rollout_command_summarises_strategies_and_survives_bad_episodes() {
         serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
     for (s, name) in ["base", "pip", "noise"].iter().enumerate() {
         let episodes: Vec<Episode> = (0..4)
-            .map(|i| read_episode(&out.join(format!("peg-slot-{name}-{i:05}.mcap"))).unwrap())
+            .map(|i| read_episode(&out.join(format!("peg-slot-{s}-{name}-{i:05}.mcap"))).unwrap())
             .collect();
         let metrics: Vec<EpisodeMetrics> = episodes.iter().map(EpisodeMetrics::of).collect();
         let recomputed = serde_json::to_value(Summary::of(&metrics, 0.9)).unwrap();
         assert_eq!(results["rows"][s]["summary"], recomputed, "{name}");
         // Shared seeds: episode i starts from the same state in every strategy.
-        let first = read_episode(&out.join(format!("peg-slot-base-{:05}.mcap", 2))).unwrap();
+        let first = read_episode(&out.join(format!("peg-slot-0-base-{:05}.mcap", 2))).unwrap();
         assert_eq!(episodes[2].meta.initial_objects, first.meta.initial_objects);
     }
+    // Two arms of one strategy keep their own files (they overwrote each other's).
+    let files = std::fs::read_dir(&out).unwrap().count();
+    assert_eq!(files, 4 * 4, "one file per arm and episode");
+    assert!(
+        out.join("peg-slot-1-pip-00000.mcap").is_file() && out.join("peg-slot-3-pip-00000.mcap").is_file()
+    );
     assert!(results["rows"][1]["vs_first"]["p_value"].is_number());
 
     let broken = broken_policy(dir.path());
@@ -249,7 +256,7 @@ fn rollout_command_summarises_strategies_and_survives_bad_episodes() {
     let results: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
     assert_eq!(results["rows"][0]["summary"]["bad_action"], 3);
-    let end = read_episode(&dir.path().join("broken-episodes/peg-slot-pip-00000.mcap")).unwrap().meta.end;
+    let end = read_episode(&dir.path().join("broken-episodes/peg-slot-0-pip-00000.mcap")).unwrap().meta.end;
     assert!(matches!(&end, EndReason::BadAction(m) if m.contains("step 0")), "{end:?}");
 }
 

@@ -296,7 +296,9 @@ impl Aloha {
             action_high,
             control_hz: 50.0,
             substeps: 10,
-            max_steps: 400,
+            // 500, as the specs: 9 of 20 paused insertion demos first succeed after
+            // step 400 (the latest at 442).
+            max_steps: 500,
             max_reward: 4,
             camera: "top",
             idle_epsilon: 0.06,
