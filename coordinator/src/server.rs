@@ -168,6 +168,8 @@ struct Inner {
     writer: mpsc::Sender<Write>,
     /// Bumped on every recorded trial or state change; status streams watch it.
     progress: watch::Sender<u64>,
+    /// Set when the database file under the open handle is gone: serving stops.
+    gone: watch::Sender<Option<String>>,
     started: Instant,
 }
 
@@ -362,6 +364,7 @@ impl Coordinator {
             advancing: tokio::sync::Mutex::new(()),
             writer,
             progress,
+            gone: watch::channel(None).0,
             started: Instant::now(),
         });
         tokio::spawn(write_loop(inner.db.clone(), rx));
@@ -375,6 +378,12 @@ impl Coordinator {
             loop {
                 tick.tick().await;
                 let Some(inner) = weak.upgrade() else { break };
+                if let Some(reason) =
+                    inner._lock.as_ref().and_then(|f| database_gone(&inner.config.db_path, f))
+                {
+                    let _ = inner.gone.send(Some(reason));
+                    break;
+                }
                 Coordinator { inner }.expire_leases().await;
             }
         });
@@ -403,6 +412,8 @@ impl Coordinator {
                 .tls_config(tonic::transport::ServerTlsConfig::new().identity(identity))
                 .map_err(|e| ServeError::Tls(format!("{} / {}: {e}", cert.display(), key.display())))?;
         }
+        let mut gone = self.inner.gone.subscribe();
+        let ended = self.inner.gone.subscribe();
         let worker = pb::worker_server::WorkerServer::new(self.clone())
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES);
@@ -410,12 +421,17 @@ impl Coordinator {
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES);
         let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
-        builder
-            .add_service(worker)
-            .add_service(control)
-            .serve_with_incoming_shutdown(incoming, shutdown)
-            .await?;
-        Ok(())
+        let stop = async move {
+            tokio::select! {
+                () = shutdown => {}
+                _ = gone.wait_for(Option::is_some) => {}
+            }
+        };
+        builder.add_service(worker).add_service(control).serve_with_incoming_shutdown(incoming, stop).await?;
+        match ended.borrow().clone() {
+            Some(reason) => Err(ServeError::DatabaseGone(reason)),
+            None => Ok(()),
+        }
     }
 
     /// Refuses a call that would change the database of a read-only coordinator.
@@ -1350,27 +1366,48 @@ impl pb::control_server::Control for Coordinator {
 pub enum ServeError {
     #[error("TLS: {0}")]
     Tls(String),
+    #[error("stopped: {0}")]
+    DatabaseGone(String),
     #[error("serving: {0}")]
     Transport(#[from] tonic::transport::Error),
 }
 
-/// Takes the exclusive lock of a database (`DB.lock` beside it) for this process.
+/// Takes the exclusive lock of a database for this process: an OS lock (`flock`) on
+/// the database file itself, so that a symlink, a hard link or a deleted side file
+/// cannot let a second coordinator in (SQLite's own locks are `fcntl` locks, which
+/// `flock` does not touch on local file systems).
 fn lock(db: &Path) -> crate::Result<std::fs::File> {
-    let path = db.with_extension("db.lock");
-    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent)
-            .map_err(|e| crate::Error::Open { path: db.to_path_buf(), source: sqlx::Error::Io(e) })?;
+    let open_err =
+        |path: &Path, e| crate::Error::Open { path: path.to_path_buf(), source: sqlx::Error::Io(e) };
+    if let Some(parent) = db.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).map_err(|e| open_err(db, e))?;
     }
     let file = std::fs::OpenOptions::new()
         .create(true)
         .truncate(false)
+        .read(true)
         .write(true)
-        .open(&path)
-        .map_err(|e| crate::Error::Open { path: path.clone(), source: sqlx::Error::Io(e) })?;
+        .open(db)
+        .map_err(|e| open_err(db, e))?;
     match file.try_lock() {
         Ok(()) => Ok(file),
         Err(std::fs::TryLockError::WouldBlock) => Err(crate::Error::InUse { path: db.to_path_buf() }),
-        Err(std::fs::TryLockError::Error(e)) => Err(crate::Error::Open { path, source: sqlx::Error::Io(e) }),
+        Err(std::fs::TryLockError::Error(e)) => Err(open_err(db, e)),
+    }
+}
+
+/// Why the database under a running coordinator is no longer the one it opened (its
+/// file deleted, or replaced by another), if it is not.
+fn database_gone(db: &Path, locked: &std::fs::File) -> Option<String> {
+    use std::os::unix::fs::MetadataExt;
+    let open = locked.metadata().ok()?;
+    if open.nlink() == 0 {
+        return Some(format!("{}: the database file was deleted under the coordinator", db.display()));
+    }
+    match std::fs::metadata(db) {
+        Ok(now) if (now.dev(), now.ino()) == (open.dev(), open.ino()) => None,
+        Ok(_) => Some(format!("{}: the database file was replaced under the coordinator", db.display())),
+        Err(e) => Some(format!("{}: the database file is gone ({e})", db.display())),
     }
 }
 

@@ -89,6 +89,11 @@ impl Running {
         format!("http://{}", self.addr)
     }
 
+    /// Waits until the server stops by itself (without being told to).
+    pub(crate) async fn stopped(self) -> Result<(), coordinator::server::ServeError> {
+        self.server.await.unwrap()
+    }
+
     pub(crate) async fn shutdown(mut self) {
         let _ = self.stop.take().unwrap().send(());
         self.server.await.unwrap().unwrap();

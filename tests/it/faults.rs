@@ -465,3 +465,33 @@ async fn artifacts_over_the_wire_are_content_ids_only() {
     }
     c.shutdown().await;
 }
+
+/// One writing coordinator per database file, however it is named: a second one on
+/// the same path, through a symlink or through a hard link is refused (before, the
+/// lock was a side file, `DB.lock`, which none of these share). Deleting the database
+/// file under a running coordinator stops it with the reason (before, it went on
+/// acknowledging reports that were lost).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn one_coordinator_per_database_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("flywheel.db");
+    // A short lease TTL: the file is checked every TTL / 4.
+    let c = start(&db, Duration::from_millis(400)).await;
+    let link = dir.path().join("link.db");
+    std::os::unix::fs::symlink(&db, &link).unwrap();
+    let hard = dir.path().join("hard.db");
+    std::fs::hard_link(&db, &hard).unwrap();
+    for path in [&db, &link, &hard] {
+        let tokens = Tokens { worker: vec![], admin: vec![ADMIN.into()] };
+        let second = Coordinator::open(Config::new(path, tokens)).await;
+        assert!(matches!(second, Err(coordinator::Error::InUse { .. })), "{}: {second:?}", path.display());
+    }
+    std::fs::remove_file(&db).unwrap();
+    let stopped = tokio::time::timeout(Duration::from_secs(120), c.stopped()).await.expect("it stops");
+    match stopped {
+        Err(coordinator::server::ServeError::DatabaseGone(reason)) => {
+            assert!(reason.contains("flywheel.db: the database file"), "{reason}")
+        }
+        other => panic!("{other:?}"),
+    }
+}
