@@ -398,12 +398,20 @@ pub fn worker(args: &WorkerArgs, data_dir: &Path, assets: Option<&Path>) -> anyh
         let flag = Arc::clone(&stop);
         tokio::spawn(async move {
             let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
-            tokio::select! {
-                _ = tokio::signal::ctrl_c() => {}
-                _ = async { match term.as_mut() { Some(t) => { t.recv().await; } None => std::future::pending().await } } => {}
-            }
-            eprintln!("worker: stopping: finishing the episodes under way, giving back the rest");
+            let mut signalled = async || {
+                tokio::select! {
+                    _ = tokio::signal::ctrl_c() => {}
+                    _ = async { match term.as_mut() { Some(t) => { t.recv().await; } None => std::future::pending().await } } => {}
+                }
+            };
+            signalled().await;
+            eprintln!(
+                "worker: stopping: finishing the episodes under way (trainings stop at the next epoch), giving back the rest; a second signal stops now"
+            );
             flag.store(true, Ordering::Relaxed);
+            signalled().await;
+            eprintln!("worker: stopping now: the leases of unfinished jobs expire");
+            std::process::exit(130);
         });
         eprintln!("worker: {} slots, coordinator {}", config.slots, config.url);
         let stats = worker::remote::run(config, stop).await.map_err(anyhow::Error::msg)?;

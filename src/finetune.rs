@@ -111,6 +111,7 @@ pub fn run(args: &Args, _assets: Option<&Path>) -> anyhow::Result<()> {
     config.validate().map_err(anyhow::Error::msg)?;
     let report = fine_tune(&args.policy, &episodes, &demos, &config, &args.out, &mut |epoch, loss| {
         eprintln!("epoch {epoch:>3}/{}  objective {loss:.4}", config.epochs);
+        std::ops::ControlFlow::Continue(())
     })?;
     let rejected = report
         .rejected_nll

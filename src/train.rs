@@ -142,6 +142,7 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
         } else {
             eprintln!("{line}");
         }
+        std::ops::ControlFlow::Continue(())
     })?;
     if tty {
         eprintln!();

@@ -495,3 +495,45 @@ async fn one_coordinator_per_database_file() {
         other => panic!("{other:?}"),
     }
 }
+
+/// A worker told to stop during a training gives the job back at the next epoch,
+/// queued again as it was (before, drain waited for the whole training: 101 s past
+/// SIGTERM, beyond the usual grace periods).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_draining_worker_gives_back_its_training_at_the_next_epoch() {
+    let dir = tempfile::tempdir().unwrap();
+    let c = start(&dir.path().join("flywheel.db"), Duration::from_secs(60)).await;
+    // A training far longer than any test: only the drain can end it.
+    let text = DEMOS_THEN_TRAIN.replace("epochs = 1", "epochs = 10000");
+    let spec = flywheel_core::spec::parse("drain.toml", &text).unwrap();
+    let reply = control(&c.url(), ADMIN)
+        .await
+        .submit(pb::SubmitRequest { spec_json: serde_json::to_string(&spec).unwrap(), origin: "test".into() })
+        .await
+        .unwrap()
+        .into_inner();
+    let (stop, handle) = spawn_worker(&c.url(), &dir.path().join("cache"), 1);
+    let train_state = || async {
+        let jobs = c.coordinator.db().jobs(&reply.experiment_id).await.unwrap();
+        jobs.iter().find(|j| j.kind == "train").map(|j| (j.state.clone(), j.attempt))
+    };
+    while train_state().await.is_none_or(|(state, _)| state != "leased") {
+        assert!(!handle.is_finished(), "the worker exited before leasing the training");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    stop.store(true, Ordering::Relaxed);
+    let stats = tokio::time::timeout(Duration::from_secs(120), handle)
+        .await
+        .expect("the worker stops at the next epoch, not after 10000")
+        .unwrap()
+        .unwrap();
+    assert_eq!(stats.released, 1, "{stats:?}");
+    // Given back without an error: queued again, the attempt not counted.
+    let mut state = train_state().await;
+    while state.as_ref().is_some_and(|(s, _)| s == "leased") {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        state = train_state().await;
+    }
+    assert_eq!(state, Some(("queued".to_owned(), 0)));
+    c.shutdown().await;
+}

@@ -1,6 +1,7 @@
 //! Policies end to end: behaviour cloning on real demos, the artifact on disk, and
 //! chunked rollouts in the real simulator.
 
+use std::ops::ControlFlow;
 use std::path::Path;
 
 use flywheel_core::episode::Episode;
@@ -41,8 +42,10 @@ fn demos_and_policy(
         .collect();
     let mut task = make_task("peg-slot", None).unwrap();
     let select = RolloutConfig::open_loop(5);
-    let report =
-        train_bc(task.as_mut(), &episodes, config, &select, &dir.join("policy"), &mut |_| {}).unwrap();
+    let report = train_bc(task.as_mut(), &episodes, config, &select, &dir.join("policy"), &mut |_| {
+        ControlFlow::Continue(())
+    })
+    .unwrap();
     (episodes, report)
 }
 
@@ -182,8 +185,10 @@ fn bad_training_data_is_refused() {
     let dir = tempfile::tempdir().unwrap();
     let mut task = make_task("peg-slot", None).unwrap();
     let select = RolloutConfig::open_loop(20);
-    let err =
-        train_bc(task.as_mut(), &[], &TrainConfig::default(), &select, dir.path(), &mut |_| {}).unwrap_err();
+    let err = train_bc(task.as_mut(), &[], &TrainConfig::default(), &select, dir.path(), &mut |_| {
+        ControlFlow::Continue(())
+    })
+    .unwrap_err();
     assert_eq!(err.to_string(), "training: no episodes to train on");
 }
 
@@ -245,11 +250,15 @@ fn pmpo_with_alpha_one_and_beta_zero_is_bc_on_successes() {
     let (good, failed) = preference_fixture(dir.path());
     let data: Vec<(String, Episode)> = good.into_iter().chain(failed).collect();
     let parent = dir.path().join("policy");
-    let bc =
-        fine_tune(&parent, &data, &[], &config(Recipe::Bc), &dir.path().join("bc"), &mut |_, _| {}).unwrap();
+    let bc = fine_tune(&parent, &data, &[], &config(Recipe::Bc), &dir.path().join("bc"), &mut |_, _| {
+        ControlFlow::Continue(())
+    })
+    .unwrap();
     let pm =
-        fine_tune(&parent, &data, &[], &config(pmpo(1.0, 0.0)), &dir.path().join("pmpo"), &mut |_, _| {})
-            .unwrap();
+        fine_tune(&parent, &data, &[], &config(pmpo(1.0, 0.0)), &dir.path().join("pmpo"), &mut |_, _| {
+            ControlFlow::Continue(())
+        })
+        .unwrap();
     assert!(pm.rejected > 0, "the failed episodes should contain idling");
     assert_eq!(bc.accepted, pm.accepted);
     let weights = |d: &str| std::fs::read(dir.path().join(d).join("weights.safetensors")).unwrap();
@@ -266,14 +275,18 @@ fn pmpo_pushes_rejected_samples_down_and_beta_holds_it_back() {
     let (_, data) = preference_fixture(dir.path());
     let parent = dir.path().join("policy");
     let free =
-        fine_tune(&parent, &data, &[], &config(pmpo(0.9, 0.0)), &dir.path().join("free"), &mut |_, _| {})
-            .unwrap();
+        fine_tune(&parent, &data, &[], &config(pmpo(0.9, 0.0)), &dir.path().join("free"), &mut |_, _| {
+            ControlFlow::Continue(())
+        })
+        .unwrap();
     assert_eq!(free.accepted, 0);
     let (before, after) = free.rejected_nll.unwrap();
     assert!(after > before, "rejected NLL {before} -> {after}: their likelihood should fall");
     let held =
-        fine_tune(&parent, &data, &[], &config(pmpo(0.9, 3.0)), &dir.path().join("held"), &mut |_, _| {})
-            .unwrap();
+        fine_tune(&parent, &data, &[], &config(pmpo(0.9, 3.0)), &dir.path().join("held"), &mut |_, _| {
+            ControlFlow::Continue(())
+        })
+        .unwrap();
     assert!(
         held.kl_to_reference < free.kl_to_reference,
         "KL to the reference: beta 3 {} vs beta 0 {}",
@@ -288,15 +301,19 @@ fn fine_tuning_refuses_empty_and_nan_data() {
     let dir = tempfile::tempdir().unwrap();
     let (mut data, _) = preference_fixture(dir.path());
     let parent = dir.path().join("policy");
-    let err = fine_tune(&parent, &[], &[], &config(pmpo(0.9, 0.3)), &dir.path().join("x"), &mut |_, _| {})
-        .unwrap_err();
+    let err = fine_tune(&parent, &[], &[], &config(pmpo(0.9, 0.3)), &dir.path().join("x"), &mut |_, _| {
+        ControlFlow::Continue(())
+    })
+    .unwrap_err();
     assert_eq!(
         err.to_string(),
         "training: nothing to fine-tune on: 0 episodes, none successful and no idle segment in the failed ones"
     );
     data[0].1.steps[3].observation[0] = f64::NAN;
-    let err = fine_tune(&parent, &data, &[], &config(Recipe::Bc), &dir.path().join("y"), &mut |_, _| {})
-        .unwrap_err();
+    let err = fine_tune(&parent, &data, &[], &config(Recipe::Bc), &dir.path().join("y"), &mut |_, _| {
+        ControlFlow::Continue(())
+    })
+    .unwrap_err();
     let name = data[0].0.clone();
     assert_eq!(err.to_string(), format!("training: {name}: step 3 has a NaN or infinite value"));
 }
@@ -320,7 +337,8 @@ fn python_scripted_policy_runs_and_fine_tunes() {
         demos_and_policy(dir.path(), 4, &PauseConfig::off(), &TrainConfig { epochs: 1, ..small_config() });
     let out = dir.path().join("tuned");
     let config = FineTuneConfig { epochs: 3, seed: 0, ..config(Recipe::Bc) };
-    let report = fine_tune(&fixture, &demos, &[], &config, &out, &mut |_, _| {}).unwrap();
+    let report =
+        fine_tune(&fixture, &demos, &[], &config, &out, &mut |_, _| ControlFlow::Continue(())).unwrap();
     assert!(report.losses.last().unwrap() < report.losses.first().unwrap(), "{:?}", report.losses);
     let tuned = Policy::load(&out).unwrap();
     assert_eq!(tuned.meta.parent.as_deref(), Some(policy.id()));
@@ -362,7 +380,7 @@ fn crafted_episodes_are_errors_not_aborts() {
         &[],
         &config(Recipe::Bc),
         &dir.path().join("out"),
-        &mut |_, _| {},
+        &mut |_, _| ControlFlow::Continue(()),
     )
     .unwrap_err()
     .to_string();

@@ -309,7 +309,7 @@ fn a_policy_predicting_nan_fails_its_episode_with_the_reason() {
     let net = worker::policy::Mlp::new(&store.root(), &shape);
     let locations = (shape.chunk * shape.act_dim) as i64;
     tch::no_grad(|| {
-        let mut bias = store.variables().remove("head.bias").unwrap();
+        let bias = store.variables().remove("head.bias").unwrap();
         let _ = bias.narrow(0, locations, locations).fill_(f64::NAN);
     });
     net.save(&store, &out).unwrap();

@@ -34,6 +34,9 @@ pub enum Error {
     NothingToLearn(String),
     #[error("libtorch: {0}")]
     Libtorch(String),
+    /// The progress callback asked to stop (a draining worker): nothing was saved.
+    #[error("training stopped before its last epoch")]
+    Stopped,
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;

@@ -7,6 +7,7 @@
 //! This is the worker's one place that speaks protobuf.
 
 use std::collections::HashMap;
+use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -242,6 +243,15 @@ fn slot_thread(
     let mut policies: HashMap<PathBuf, Policy> = HashMap::new();
     while let Ok(slot) = jobs.recv() {
         let (id, attempt) = (slot.job.job_id, slot.job.attempt);
+        // Trainings look between epochs: a draining worker gives the job back at once
+        // (it is queued again as it was; nothing of it is checkpointed).
+        let go_on = || {
+            if stop.load(Ordering::Relaxed) || slot.revoked.load(Ordering::Relaxed) {
+                ControlFlow::Break(())
+            } else {
+                ControlFlow::Continue(())
+            }
+        };
         // A panic (libtorch refusing an allocation, a bug) fails this job with its
         // message; the slot, the worker and its other jobs go on.
         let run = || match &slot.work {
@@ -249,11 +259,11 @@ fn slot_thread(
                 run_job(&slot, rollout, policy_dir, &mut tasks, &mut policies, assets, stop, events)
             }
             Work::FineTune { config, parent_dir, episodes, demos, out } => {
-                output(&slot.job, events, || run_finetune(config, parent_dir, episodes, demos, out))
+                output(&slot, stop, events, || run_finetune(config, parent_dir, episodes, demos, out, &go_on))
             }
-            Work::Demos(job) => output(&slot.job, events, || run_demos(job, assets)),
+            Work::Demos(job) => output(&slot, stop, events, || run_demos(job, assets)),
             Work::Train { job, demos, out } => {
-                output(&slot.job, events, || run_train(job, demos, out, assets))
+                output(&slot, stop, events, || run_train(job, demos, out, assets, &go_on))
             }
         };
         let result = caught(id, run);
@@ -286,14 +296,21 @@ fn caught(id: u64, run: impl FnOnce() -> Result<bool, String>) -> Result<bool, S
     })
 }
 
-/// Runs a job whose result is one artifact and sends it back.
+/// Runs a job whose result is one artifact and sends it back; `Ok(false)` when it
+/// stopped early (revoked, or the worker is stopping).
 fn output(
-    job: &pb::Job,
+    slot: &SlotJob,
+    stop: &AtomicBool,
     events: &mpsc::UnboundedSender<Event>,
     run: impl FnOnce() -> Result<(Vec<u8>, String), String>,
 ) -> Result<bool, String> {
+    let job = &slot.job;
     let started = Instant::now();
-    let (bundle, report_json) = run()?;
+    let (bundle, report_json) = match run() {
+        Ok(done) => done,
+        Err(_) if stop.load(Ordering::Relaxed) || slot.revoked.load(Ordering::Relaxed) => return Ok(false),
+        Err(e) => return Err(e),
+    };
     let event = Event::Output {
         job: job.job_id,
         attempt: job.attempt,
@@ -311,6 +328,7 @@ fn run_finetune(
     episodes: &[(String, Vec<u8>)],
     demos: &[Vec<u8>],
     out: &Path,
+    go_on: &dyn Fn() -> ControlFlow<()>,
 ) -> Result<(Vec<u8>, String), String> {
     let episodes: Vec<(String, Episode)> = episodes
         .iter()
@@ -320,7 +338,7 @@ fn run_finetune(
         .collect::<Result<_, String>>()?;
     let demos = successful_demos(demos)?;
     let _ = std::fs::remove_dir_all(out);
-    let report = match fine_tune(parent, &episodes, &demos, config, out, &mut |_, _| {}) {
+    let report = match fine_tune(parent, &episodes, &demos, config, out, &mut |_, _| go_on()) {
         Ok(report) => report,
         // A round whose rollouts teach the recipe nothing leaves the policy as it was.
         Err(crate::Error::NothingToLearn(reason)) => {
@@ -364,13 +382,14 @@ fn run_train(
     demos: &[Vec<u8>],
     out: &Path,
     assets: Option<&AssetsDir>,
+    go_on: &dyn Fn() -> ControlFlow<()>,
 ) -> Result<(Vec<u8>, String), String> {
     let episodes = successful_demos(demos)?;
     let mut task = make_task(&job.task, assets).map_err(|e| e.to_string())?;
     let _ = std::fs::remove_dir_all(out);
     let select = RolloutConfig::base(&job.execution, job.max_steps, task.spec().idle_epsilon);
     let report =
-        crate::policy::train::train_bc(task.as_mut(), &episodes, &job.config, &select, out, &mut |_| {})
+        crate::policy::train::train_bc(task.as_mut(), &episodes, &job.config, &select, out, &mut |_| go_on())
             .map_err(|e| e.to_string())?;
     let bundle = crate::policy::bundle(out).map_err(|e| e.to_string())?;
     let _ = std::fs::remove_dir_all(out);

@@ -35,6 +35,7 @@
 //! - AdamW (weight decay 1e-4, as ACT) with a cosine decay over the most epochs, and
 //!   the weights kept are an EMA of the trajectory, as in the BC recipe.
 
+use std::ops::ControlFlow;
 use std::path::Path;
 use std::time::Instant;
 
@@ -168,7 +169,7 @@ pub fn fine_tune(
     demos: &[(String, Episode)],
     config: &FineTuneConfig,
     out: &Path,
-    progress: &mut dyn FnMut(usize, f64),
+    progress: &mut dyn FnMut(usize, f64) -> ControlFlow<()>,
 ) -> Result<FineTuneReport> {
     let started = Instant::now();
     config.validate().map_err(Error::Training)?;
@@ -342,7 +343,9 @@ pub fn fine_tune(
         if !mean.is_finite() {
             return Err(Error::Training(format!("epoch {epoch}: the objective became {mean}")));
         }
-        progress(epoch, mean);
+        if progress(epoch, mean).is_break() {
+            return Err(Error::Stopped);
+        }
         losses.push(mean);
         average.swap();
         let held_out = nll_of(&dv)?;

@@ -19,6 +19,7 @@
 //!   is logged and breaks ties; it does not see what the task sees (issue 12: four
 //!   seeds with validation losses within 0.7 nats had 0% to 39.5% success).
 
+use std::ops::ControlFlow;
 use std::path::Path;
 use std::time::Instant;
 
@@ -153,14 +154,14 @@ pub(crate) fn to_split(samples: &Samples, obs_norm: &Normalizer, act_norm: &Norm
 /// Trains a fresh [`Mlp`] by behaviour cloning on `episodes` (named for the policy's
 /// metadata) and writes the artifact to `out`. Checkpoints are rolled out on `task`
 /// with `select` (the execution the policy will be evaluated with). `progress` sees
-/// every epoch.
+/// every epoch; `Break` stops training there with [`Error::Stopped`].
 pub fn train_bc(
     task: &mut dyn Task,
     episodes: &[(String, Episode)],
     config: &TrainConfig,
     select: &RolloutConfig,
     out: &Path,
-    progress: &mut dyn FnMut(&EpochLog),
+    progress: &mut dyn FnMut(&EpochLog) -> ControlFlow<()>,
 ) -> Result<TrainReport> {
     let started = Instant::now();
     config.validate().map_err(Error::Training)?;
@@ -287,7 +288,9 @@ pub fn train_bc(
             None
         };
         let log = EpochLog { epoch: epoch as usize, train_loss, val_loss, lr, select: select_result };
-        progress(&log);
+        if progress(&log).is_break() {
+            return Err(Error::Stopped);
+        }
         logs.push(log);
     }
 
