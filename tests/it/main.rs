@@ -7,6 +7,7 @@ mod demos;
 mod faults;
 mod libtorch;
 mod mujoco;
+mod mutations;
 mod pipeline;
 mod policy;
 mod specs;

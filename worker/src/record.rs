@@ -11,7 +11,6 @@
 //! JSON value per field. Message times are simulated time from the episode start, so
 //! the same episode gives the same bytes.
 
-use std::borrow::Cow;
 use std::collections::BTreeMap;
 use std::io::{Seek, Write};
 use std::path::{Path, PathBuf};
@@ -192,55 +191,90 @@ pub fn read_episode(path: &Path) -> Result<Episode, RecordError> {
     read_from(&bytes, path)
 }
 
+/// The longest MCAP record (a step, a camera frame, a decompressed chunk's record) a
+/// reader accepts. The `mcap` crate's own readers size buffers from lengths in the file
+/// (a flipped bit in a chunk asked for exabytes, and aborted the process), so records
+/// are read through its sans-io reader with this limit.
+pub const RECORD_LIMIT: usize = 64 << 20;
+
+/// Every record of an MCAP file, in order, with chunks decompressed.
+fn for_each_record(
+    bytes: &[u8],
+    mut each: impl FnMut(mcap::records::Record<'_>) -> Result<(), RecordError>,
+    mcap_err: impl Fn(mcap::McapError) -> RecordError,
+) -> Result<(), RecordError> {
+    use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
+    let mut reader =
+        LinearReader::new_with_options(LinearReaderOptions::default().with_record_length_limit(RECORD_LIMIT));
+    let mut at = 0;
+    while let Some(event) = reader.next_event() {
+        match event.map_err(&mcap_err)? {
+            LinearReadEvent::ReadRequest(n) => {
+                let len = n.min(bytes.len() - at);
+                reader.insert(len).copy_from_slice(&bytes[at..at + len]);
+                reader.notify_read(len);
+                at += len;
+            }
+            LinearReadEvent::Record { data, opcode } => {
+                each(mcap::parse_record(opcode, data).map_err(&mcap_err)?)?
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Reads an episode from MCAP bytes; `path` only names it in errors.
 pub fn read_from(bytes: &[u8], path: &Path) -> Result<Episode, RecordError> {
     let mcap_err = |source| RecordError::Mcap { path: path.to_path_buf(), source };
     let malformed = |what: String| RecordError::Malformed { path: path.to_path_buf(), what };
+    let json_err = |what: String| move |source| RecordError::Json { path: path.to_path_buf(), what, source };
     let mut meta = None;
-    for record in mcap::read::LinearReader::new(bytes).map_err(mcap_err)? {
-        if let mcap::records::Record::Metadata(m) = record.map_err(mcap_err)?
-            && m.name == METADATA_NAME
-        {
-            let parsed = meta_from_map(&m.metadata).map_err(|source| RecordError::Json {
-                path: path.to_path_buf(),
-                what: "metadata".into(),
-                source,
-            })?;
-            meta = Some(parsed);
-        }
-    }
+    let mut topics: BTreeMap<u16, String> = BTreeMap::new();
+    let mut steps: Vec<Step> = Vec::new();
+    // (log time, image): frames are numbered by step once the control rate is known.
+    let mut images: Vec<(u64, CompressedImage, Vec<u8>)> = Vec::new();
+    for_each_record(
+        bytes,
+        |record| {
+            match record {
+                mcap::records::Record::Metadata(m) if m.name == METADATA_NAME => {
+                    meta = Some(meta_from_map(&m.metadata).map_err(json_err("metadata".into()))?);
+                }
+                mcap::records::Record::Channel(c) => {
+                    topics.insert(c.id, c.topic);
+                }
+                mcap::records::Record::Message { header, data } => {
+                    let topic = topics.get(&header.channel_id).map(String::as_str);
+                    if topic == Some(STEP_TOPIC) {
+                        let step: Step = serde_json::from_slice(&data)
+                            .map_err(json_err(format!("step message {}", header.sequence)))?;
+                        steps.push(step);
+                    } else if topic == Some(CAMERA_TOPIC) {
+                        let image: CompressedImage = serde_json::from_slice(&data)
+                            .map_err(json_err(format!("camera message {}", header.sequence)))?;
+                        let data = BASE64
+                            .decode(image.data.as_bytes())
+                            .map_err(|err| malformed(format!("camera message {}: {err}", header.sequence)))?;
+                        images.push((header.log_time, image, data));
+                    }
+                }
+                _ => {}
+            }
+            Ok(())
+        },
+        mcap_err,
+    )?;
     let meta = meta.ok_or_else(|| malformed(format!("no {METADATA_NAME} metadata record")))?;
-
-    // The metadata's count is not trusted as an allocation size (a crafted file said
-    // 4294967295): no step message is shorter than MIN_STEP_BYTES.
-    const MIN_STEP_BYTES: usize = 64;
-    let mut steps: Vec<Step> = Vec::with_capacity((meta.steps as usize).min(bytes.len() / MIN_STEP_BYTES));
-    let mut frames = Vec::new();
     let period_ns = (1e9 / meta.control_hz).round() as u64;
-    for message in mcap::MessageStream::new(bytes).map_err(mcap_err)? {
-        let message = message.map_err(mcap_err)?;
-        if message.channel.topic == STEP_TOPIC {
-            let data: Cow<'_, [u8]> = message.data;
-            let step: Step = serde_json::from_slice(&data).map_err(|source| RecordError::Json {
-                path: path.to_path_buf(),
-                what: format!("step message {}", message.sequence),
-                source,
-            })?;
-            steps.push(step);
-        } else if message.channel.topic == CAMERA_TOPIC {
-            let image: CompressedImage =
-                serde_json::from_slice(&message.data).map_err(|source| RecordError::Json {
-                    path: path.to_path_buf(),
-                    what: format!("camera message {}", message.sequence),
-                    source,
-                })?;
-            let data = BASE64
-                .decode(image.data.as_bytes())
-                .map_err(|err| malformed(format!("camera message {}: {err}", message.sequence)))?;
-            let step = (message.log_time / period_ns.max(1)) as u32;
-            frames.push(Frame { step, camera: image.frame_id, format: image.format, data });
-        }
-    }
+    let frames = images
+        .into_iter()
+        .map(|(time, image, data)| Frame {
+            step: (time / period_ns.max(1)) as u32,
+            camera: image.frame_id,
+            format: image.format,
+            data,
+        })
+        .collect();
     if steps.len() != meta.steps as usize {
         return Err(malformed(format!("metadata says {} steps, the file has {}", meta.steps, steps.len())));
     }
