@@ -71,6 +71,13 @@ pub struct CoordinatorArgs {
     /// Seconds a lease lives after the last heartbeat.
     #[arg(long, default_value_t = 30)]
     lease_ttl: u64,
+    /// Uploads in progress at once (each is streamed to disk); more are refused and
+    /// retried by the workers.
+    #[arg(long, default_value_t = 16)]
+    max_uploads: usize,
+    /// Largest artifact an upload may announce, in bytes.
+    #[arg(long, default_value_t = 4 << 30)]
+    max_upload_bytes: u64,
     /// Serve TLS with this certificate chain (PEM); needs --tls-key.
     #[arg(long, requires = "tls_key")]
     tls_cert: Option<PathBuf>,
@@ -350,6 +357,8 @@ pub fn coordinator(args: &CoordinatorArgs, data_dir: &Path) -> anyhow::Result<()
     config.lease_ttl = Duration::from_secs(args.lease_ttl.max(1));
     config.heartbeat = config.lease_ttl / 6;
     config.tls = args.tls_cert.clone().zip(args.tls_key.clone());
+    config.max_uploads = args.max_uploads.max(1);
+    config.max_upload_bytes = args.max_upload_bytes;
     runtime()?.block_on(async {
         let coordinator = Coordinator::open(config).await?;
         let (listener, addr) =

@@ -24,6 +24,7 @@ use flywheel_core::schedule::{
 };
 use flywheel_core::spec::{PolicyRef, Spec};
 use proto::v1 as pb;
+use sha2::Digest;
 use tokio::sync::{mpsc, oneshot, watch};
 use tokio_stream::Stream;
 use tonic::{Request, Response, Status};
@@ -35,6 +36,8 @@ use crate::results;
 
 /// Largest message either side accepts (artifacts travel in chunks below this).
 pub const MAX_MESSAGE_BYTES: usize = 4 << 20;
+/// The trailer that marks a refusal as worth retrying after that many milliseconds.
+pub const RETRY_PUSHBACK: &str = "grpc-retry-pushback-ms";
 /// Artifact chunk size.
 pub const CHUNK_BYTES: usize = 1 << 20;
 
@@ -99,6 +102,10 @@ pub struct Config {
     /// Serve the database for reading only (status, results, episodes, artifacts),
     /// without taking the writer's lock: every call that would change it is refused.
     pub read_only: bool,
+    /// Uploads in progress at once; more are refused with RESOURCE_EXHAUSTED.
+    pub max_uploads: usize,
+    /// Largest artifact an upload may announce, in bytes.
+    pub max_upload_bytes: u64,
 }
 
 impl Config {
@@ -115,6 +122,8 @@ impl Config {
             max_attempts: 3,
             tls: None,
             read_only: false,
+            max_uploads: 16,
+            max_upload_bytes: 4 << 30,
         }
     }
 }
@@ -170,6 +179,8 @@ struct Inner {
     progress: watch::Sender<u64>,
     /// Set when the database file under the open handle is gone: serving stops.
     gone: watch::Sender<Option<String>>,
+    /// One permit per upload in progress.
+    uploads: Arc<tokio::sync::Semaphore>,
     started: Instant,
 }
 
@@ -354,6 +365,7 @@ impl Coordinator {
         let (writer, rx) = mpsc::channel(8192);
         let (progress, _) = watch::channel(0);
         let read_only = config.read_only;
+        let uploads = Arc::new(tokio::sync::Semaphore::new(config.max_uploads.max(1)));
         let inner = Arc::new(Inner {
             db,
             config,
@@ -365,6 +377,7 @@ impl Coordinator {
             writer,
             progress,
             gone: watch::channel(None).0,
+            uploads,
             started: Instant::now(),
         });
         tokio::spawn(write_loop(inner.db.clone(), rx));
@@ -1211,18 +1224,34 @@ impl pb::worker_server::Worker for Coordinator {
     ) -> Result<Response<pb::ArtifactRef>, Status> {
         self.authorize(&request, Role::Worker)?;
         self.writable()?;
+        let Ok(_permit) = Arc::clone(&self.inner.uploads).try_acquire_owned() else {
+            let mut status = Status::resource_exhausted(format!(
+                "{} uploads are in progress, the most this coordinator takes at once (--max-uploads): retry later",
+                self.inner.config.max_uploads
+            ));
+            // gRPC's retry pushback: this refusal passes, a size over the limit does not.
+            status.metadata_mut().insert(RETRY_PUSHBACK, "200".parse().expect("ascii"));
+            return Err(status);
+        };
         let mut stream = request.into_inner();
         let mut announced: Option<pb::ArtifactRef> = None;
-        let mut bytes = Vec::new();
+        // Streamed to a file beside the artifacts, hashed as it arrives: an upload costs
+        // the coordinator one chunk of memory, whatever its size.
+        let partial =
+            Partial(self.inner.config.artifacts_dir.join(format!(".upload-{}.partial", random_hex(8))));
+        let io = |e: std::io::Error| Status::internal(format!("{}: {e}", partial.0.display()));
+        let mut file = tokio::fs::File::create(&partial.0).await.map_err(io)?;
+        let mut hasher = sha2::Sha256::new();
+        let mut received = 0u64;
         while let Some(chunk) = stream.message().await? {
             if let Some(a) = chunk.artifact {
                 if announced.is_some() {
                     return Err(Status::invalid_argument("artifact announced twice in one upload"));
                 }
-                if a.size > 1 << 32 {
+                if a.size > self.inner.config.max_upload_bytes {
                     return Err(Status::resource_exhausted(format!(
-                        "artifact of {} bytes is over 4 GiB",
-                        a.size
+                        "artifact of {} bytes is over this coordinator's limit of {} bytes (--max-upload-bytes)",
+                        a.size, self.inner.config.max_upload_bytes
                     )));
                 }
                 announced = Some(a);
@@ -1230,23 +1259,38 @@ impl pb::worker_server::Worker for Coordinator {
             let Some(a) = &announced else {
                 return Err(Status::invalid_argument("the first chunk must announce the hash and size"));
             };
-            bytes.extend(chunk.data);
-            if bytes.len() as u64 > a.size {
+            received += chunk.data.len() as u64;
+            if received > a.size {
                 return Err(Status::invalid_argument(format!("more than the announced {} bytes", a.size)));
             }
+            hasher.update(&chunk.data);
+            tokio::io::AsyncWriteExt::write_all(&mut file, &chunk.data).await.map_err(io)?;
         }
         let a = announced.ok_or_else(|| Status::invalid_argument("empty upload"))?;
-        let hash = sha256_hex(&bytes);
-        if bytes.len() as u64 != a.size || hash != a.hash {
+        let hash = format!("{:x}", hasher.finalize());
+        if received != a.size || hash != a.hash {
             return Err(Status::data_loss(format!(
-                "upload does not match its announcement: {} bytes with hash {hash}, announced {} bytes {}",
-                bytes.len(),
-                a.size,
-                a.hash
+                "upload does not match its announcement: {received} bytes with hash {hash}, announced {} bytes {}",
+                a.size, a.hash
             )));
         }
-        self.put_artifact(&bytes).await.map_err(internal)?;
+        file.sync_all().await.map_err(io)?;
+        drop(file);
+        let path = self.artifact_path(&hash);
+        if !path.exists() {
+            tokio::fs::rename(&partial.0, &path).await.map_err(io)?;
+        }
+        self.inner.db.insert_artifact(&hash, received).await.map_err(internal)?;
         Ok(Response::new(pb::ArtifactRef { hash, size: a.size }))
+    }
+}
+
+/// An upload's temporary file, removed unless it was renamed into place.
+struct Partial(PathBuf);
+
+impl Drop for Partial {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.0);
     }
 }
 

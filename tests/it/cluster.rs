@@ -109,6 +109,11 @@ async fn start_with(db: &Path, ttl: Duration, tls: Option<(PathBuf, PathBuf)>) -
     config.tls = tls;
     config.lease_ttl = ttl;
     config.heartbeat = ttl / 5;
+    start_config(config).await
+}
+
+/// A coordinator with `config` on 127.0.0.1:0.
+pub(crate) async fn start_config(config: Config) -> Running {
     let coordinator = Coordinator::open(config).await.unwrap();
     let (listener, addr) = bind("127.0.0.1:0").await.unwrap();
     let (stop, stopped) = oneshot::channel::<()>();

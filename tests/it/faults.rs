@@ -16,7 +16,7 @@ use tonic::Code;
 
 use crate::cluster::{
     ADMIN, WORKER, control, coordinator_process_at, fixture, metrics_json, spawn_worker, spec_text, start,
-    submit, wait_done, workers_client,
+    start_config, submit, wait_done, workers_client,
 };
 use crate::support::flywheel_bin;
 
@@ -535,5 +535,73 @@ async fn a_draining_worker_gives_back_its_training_at_the_next_epoch() {
         state = train_state().await;
     }
     assert_eq!(state, Some(("queued".to_owned(), 0)));
+    c.shutdown().await;
+}
+
+/// Uploads are streamed to a file as they arrive (three unfinished uploads had taken
+/// the coordinator from 140 MiB to 911 MiB), at most `max_uploads` at once, none
+/// over `max_upload_bytes`; the excess is refused with RESOURCE_EXHAUSTED, and an
+/// abandoned upload leaves no file behind.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn uploads_stream_to_disk_and_are_capped() {
+    let dir = tempfile::tempdir().unwrap();
+    let tokens = Tokens { worker: vec![WORKER.into()], admin: vec![ADMIN.into()] };
+    let mut config = Config::new(&dir.path().join("flywheel.db"), tokens);
+    config.max_uploads = 1;
+    config.max_upload_bytes = 1 << 20;
+    let c = start_config(config).await;
+    let artifacts = dir.path().join("artifacts");
+    let partials = || {
+        std::fs::read_dir(&artifacts)
+            .unwrap()
+            .filter_map(|e| e.ok())
+            .filter(|e| e.file_name().to_string_lossy().ends_with(".partial"))
+            .map(|e| e.metadata().unwrap().len())
+            .collect::<Vec<u64>>()
+    };
+    // An upload left open after its first 1000 of 4000 bytes.
+    let (tx, rx) = tokio::sync::mpsc::channel::<pb::ArtifactChunk>(4);
+    let first = pb::ArtifactChunk {
+        artifact: Some(pb::ArtifactRef { hash: "0".repeat(64), size: 4000 }),
+        data: vec![7; 1000],
+    };
+    tx.send(first).await.unwrap();
+    let mut open = workers_client(&c.url(), WORKER).await;
+    let pending =
+        tokio::spawn(
+            async move { open.upload_artifact(tokio_stream::wrappers::ReceiverStream::new(rx)).await },
+        );
+    while partials() != [1000] {
+        assert!(!pending.is_finished(), "the open upload ended early");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    // A second upload meanwhile is refused: one at a time here.
+    let mut w = workers_client(&c.url(), WORKER).await;
+    let small = |size: u64| pb::ArtifactChunk {
+        artifact: Some(pb::ArtifactRef { hash: "0".repeat(64), size }),
+        data: vec![],
+    };
+    let refused = w.upload_artifact(tokio_stream::iter(vec![small(0)])).await.unwrap_err();
+    assert_eq!(refused.code(), Code::ResourceExhausted, "{refused:?}");
+    // A worker's upload retries that refusal (it carries a retry pushback) until the
+    // slot frees.
+    let mut later = workers_client(&c.url(), WORKER).await;
+    let retried = tokio::spawn(async move { worker::remote::upload(&mut later, b"later".to_vec()).await });
+    // Abandoned: its file goes, and the next upload is taken.
+    drop(tx);
+    let status = pending.await.unwrap().unwrap_err();
+    assert_eq!(status.code(), Code::DataLoss, "{status:?}");
+    let hash = retried.await.unwrap().expect("the retried upload goes through");
+    assert_eq!(std::fs::read(artifacts.join(&hash)).unwrap(), b"later");
+    assert!(partials().is_empty(), "an abandoned upload leaves no file");
+    let too_big = w.upload_artifact(tokio_stream::iter(vec![small(2 << 20)])).await.unwrap_err();
+    assert_eq!(too_big.code(), Code::ResourceExhausted);
+    assert!(
+        too_big.message().contains("over this coordinator's limit of 1048576 bytes"),
+        "{}",
+        too_big.message()
+    );
+    let hash = worker::remote::upload(&mut w, b"fits".to_vec()).await.unwrap();
+    assert_eq!(std::fs::read(artifacts.join(&hash)).unwrap(), b"fits");
     c.shutdown().await;
 }

@@ -126,9 +126,9 @@ pub async fn connect(url: &str, tls_ca: Option<&Path>, patience: Duration) -> Re
 pub const RETRY_PATIENCE: Duration = Duration::from_secs(600);
 
 /// Retries `call` with backoff (100 ms doubling to 5 s) on transient failures for up
-/// to [`RETRY_PATIENCE`]: unavailable, cancelled, deadline exceeded, and `Unknown`,
-/// which is what a connection dropped mid-call reports. Other statuses (refused
-/// tokens, bad requests) are returned at once.
+/// to [`RETRY_PATIENCE`]: unavailable, cancelled, deadline exceeded, `Unknown` (what a
+/// connection dropped mid-call reports) and refusals with a retry pushback. Other
+/// statuses (refused tokens, bad requests) are returned at once.
 pub async fn retry<T, F, Fut>(call: F) -> Result<T, tonic::Status>
 where
     F: FnMut() -> Fut,
@@ -147,7 +147,7 @@ where
     let mut delay = Duration::from_millis(100);
     loop {
         match call().await {
-            Err(s) if transient(s.code()) && started.elapsed() < patience => {
+            Err(s) if transient(&s) && started.elapsed() < patience => {
                 tokio::time::sleep(delay).await;
                 delay = (delay * 2).min(Duration::from_secs(5));
             }
@@ -156,9 +156,13 @@ where
     }
 }
 
-fn transient(code: tonic::Code) -> bool {
+/// Whether a failed call is worth retrying: the connection or the coordinator is down,
+/// or the coordinator asked to retry later (gRPC's retry pushback, e.g. too many
+/// uploads at once).
+fn transient(status: &tonic::Status) -> bool {
     use tonic::Code::*;
-    matches!(code, Unavailable | Cancelled | DeadlineExceeded | Unknown)
+    matches!(status.code(), Unavailable | Cancelled | DeadlineExceeded | Unknown)
+        || status.metadata().contains_key("grpc-retry-pushback-ms")
 }
 
 /// Calls `method` on a clone of `client` with a clone of `request`, retried as
@@ -707,7 +711,7 @@ enum Refused {
 
 fn refused(what: &str, status: &tonic::Status) -> Refused {
     let message = format!("{what}: {}", status.message());
-    if transient(status.code()) { Refused::Unreachable(message) } else { Refused::Job(message) }
+    if transient(status) { Refused::Unreachable(message) } else { Refused::Job(message) }
 }
 
 /// Stops a held job whose result was refused; it is given back with `error` when its
