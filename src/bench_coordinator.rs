@@ -37,7 +37,9 @@ pub struct Args {
 
 fn metrics(trial: u32) -> EpisodeMetrics {
     EpisodeMetrics {
-        seed: u64::from(trial),
+        // The bench experiment's seed is 0; the coordinator checks that a report's seed
+        // is its trial's.
+        seed: flywheel_core::job::trial_seed(0, trial),
         success: trial.is_multiple_of(3),
         steps: 400,
         max_reward: 3,
@@ -85,8 +87,6 @@ async fn simulated_worker(
         i.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         i
     });
-    let json: Vec<String> =
-        (0..3).map(|t| serde_json::to_string(&metrics(t)).expect("metrics serialise")).collect();
     while Instant::now() < deadline {
         // Retried on transport errors as real workers do.
         let lease = pb::LeaseRequest { worker_id: id.clone(), max_jobs: 1 };
@@ -107,7 +107,7 @@ async fn simulated_worker(
                 job_id: job.job_id,
                 attempt: job.attempt,
                 trial,
-                metrics_json: json[trial as usize % 3].clone(),
+                metrics_json: serde_json::to_string(&metrics(trial)).expect("metrics serialise"),
                 episode_artifact: String::new(),
                 wall_ms: 1,
             };

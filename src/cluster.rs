@@ -265,9 +265,25 @@ fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
 /// Reads and validates a spec file, uploads its policies (bundles, by hash) and
 /// returns the spec as the coordinator takes it.
 async fn prepare_spec(path: &Path, workers: &mut worker::remote::Client) -> anyhow::Result<Spec> {
+    let mut spec = read_spec(path)?;
+    upload_policies(&mut spec, path, workers).await?;
+    Ok(spec)
+}
+
+/// Reads and checks the spec at `path`.
+fn read_spec(path: &Path) -> anyhow::Result<Spec> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("{}: cannot read the spec", path.display()))?;
-    let mut spec = flywheel_core::spec::parse(&path.display().to_string(), &text)?;
+    Ok(flywheel_core::spec::parse(&path.display().to_string(), &text)?)
+}
+
+/// Uploads the policies `spec` (read from `path`) names by local path, and names them
+/// by their artifact ids instead.
+async fn upload_policies(
+    spec: &mut Spec,
+    path: &Path,
+    workers: &mut worker::remote::Client,
+) -> anyhow::Result<()> {
     let base = path.parent().unwrap_or(Path::new("."));
     for (key, policy) in spec.policies.iter_mut() {
         if let PolicyRef::Path(p) = policy {
@@ -289,7 +305,7 @@ async fn prepare_spec(path: &Path, workers: &mut worker::remote::Client) -> anyh
             *policy = PolicyRef::Artifact(hash);
         }
     }
-    Ok(spec)
+    Ok(())
 }
 
 pub(crate) async fn submit(
@@ -529,10 +545,12 @@ pub fn report_cmd(args: &ReportArgs, data_dir: &Path) -> anyhow::Result<()> {
 pub fn run(args: &RunArgs, data_dir: &Path, assets: Option<&Path>) -> anyhow::Result<()> {
     let slots = args.slots.unwrap_or_else(crate::default_threads);
     let assets = crate::explicit_assets(assets)?;
+    // A spec that does not parse touches no database.
+    let mut spec = read_spec(&args.spec)?;
     runtime()?.block_on(async {
         let embedded = Embedded::start(data_dir, false).await?;
         let (mut control, mut workers) = control(&embedded.remote).await?;
-        let spec = prepare_spec(&args.spec, &mut workers).await?;
+        upload_policies(&mut spec, &args.spec, &mut workers).await?;
         let started = Instant::now();
         let (id, created) = submit(&mut control, &spec, &args.spec).await?;
         let stages = spec.stages();

@@ -1043,6 +1043,17 @@ impl pb::worker_server::Worker for Coordinator {
                 .and_then(|j| Some((j, experiments.get(&j.experiment)?)))
                 .and_then(|(j, r)| Some((j, r.stages.get(&req.job_id)?, &r.spec)));
             match stage {
+                Some((_, stage, spec))
+                    if stage.kind() == JobKind::Rollout
+                        && metrics.seed != flywheel_core::job::trial_seed(spec.seed, req.trial) =>
+                {
+                    return Err(Status::invalid_argument(format!(
+                        "metrics.seed {} is not trial {}'s episode seed {}",
+                        metrics.seed,
+                        req.trial,
+                        flywheel_core::job::trial_seed(spec.seed, req.trial)
+                    )));
+                }
                 Some((job, stage, spec)) if stage.kind() == JobKind::Rollout => {
                     let (arm, round) = stage.columns(spec);
                     let (checked, change) = scheduler.check(req.job_id, req.trial);

@@ -420,7 +420,8 @@ fn line_col(text: &str, offset: usize) -> (usize, usize) {
     let offset = offset.min(text.len());
     let before = &text[..offset];
     let line = before.matches('\n').count() + 1;
-    let column = before.rfind('\n').map_or(offset, |nl| offset - nl - 1) + 1;
+    // In characters, as editors count them, not bytes.
+    let column = before[before.rfind('\n').map_or(0, |nl| nl + 1)..].chars().count() + 1;
     (line, column)
 }
 
@@ -916,6 +917,8 @@ strategy = { name = "pip", sigma = 0.9 }
     fn line_and_column_are_one_based() {
         assert_eq!(line_col("ab\ncd", 0), (1, 1));
         assert_eq!(line_col("ab\ncd", 4), (2, 2));
+        // Columns count characters: `x` is the 6th character but the 7th byte.
+        assert_eq!(line_col("né = x", "né = ".len()), (1, 6));
     }
 
     #[test]

@@ -123,3 +123,16 @@ fn trainings_give_the_same_policy_whatever_the_cpu_kernels() {
         String::from_utf8_lossy(&out.stderr)
     );
 }
+
+/// `flywheel run` on a spec that does not parse says where, and creates no database
+/// (it created and locked `flywheel.db` before reading the spec).
+#[test]
+fn run_refuses_a_bad_spec_before_touching_the_database() {
+    let dir = tempfile::tempdir().unwrap();
+    let spec = dir.path().join("bad.toml");
+    std::fs::write(&spec, "name = \"bad\"\ntask = \"peg-slot\"\ntrials = 0\n").unwrap();
+    let out = Command::new(flywheel_bin()).current_dir(dir.path()).arg("run").arg(&spec).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("bad.toml:"), "{stderr}");
+    assert!(!dir.path().join("flywheel-data").exists(), "no database for a bad spec");
+}

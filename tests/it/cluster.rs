@@ -300,6 +300,11 @@ async fn duplicates_late_reports_and_expiry() {
     let bad =
         w.report(pb::ReportRequest { metrics_json: "{".into(), ..report(&w1, 0, 1) }).await.unwrap_err();
     assert_eq!(bad.code(), Code::InvalidArgument);
+    // A report whose episode seed is not its trial's is refused.
+    let wrong_seed =
+        w.report(pb::ReportRequest { metrics_json: metrics_json(0), ..report(&w1, 0, 1) }).await.unwrap_err();
+    assert_eq!(wrong_seed.code(), Code::InvalidArgument);
+    assert!(wrong_seed.message().contains("is not trial 1's episode seed"), "{}", wrong_seed.message());
     // No heartbeat: after the TTL the job is leased again, trial 1 still pending.
     tokio::time::sleep(Duration::from_millis(700)).await;
     let again =

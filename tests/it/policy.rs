@@ -389,3 +389,16 @@ fn crafted_episodes_are_errors_not_aborts() {
         "training: short.mcap: step 0 has observation [3] and action [4], the policy has [17] and [4]"
     );
 }
+
+/// A module libtorch cannot load is an error of one line that names the file (it
+/// carried libtorch's ~20-line C++ backtrace).
+#[test]
+fn an_unloadable_module_is_a_one_line_error() {
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/scripted-policy");
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::copy(fixture.join("policy.json"), dir.path().join("policy.json")).unwrap();
+    std::fs::write(dir.path().join("policy.pt"), b"not a TorchScript archive").unwrap();
+    let err = Policy::load(dir.path()).unwrap_err().to_string();
+    assert_eq!(err.lines().count(), 1, "{err}");
+    assert!(err.starts_with(&format!("{}: ", dir.path().join("policy.pt").display())), "{err}");
+}

@@ -119,6 +119,13 @@ fn policy_err(path: &Path, message: impl std::fmt::Display) -> Error {
     Error::Policy { path: path.to_path_buf(), message: message.to_string() }
 }
 
+/// libtorch's error without the C++ backtrace it appends (some 20 lines of frames):
+/// its first line says what went wrong.
+pub(crate) fn torch_message(e: &tch::TchError) -> String {
+    let text = e.to_string();
+    text.lines().next().unwrap_or_default().trim_end().to_owned()
+}
+
 impl Policy {
     /// Loads the artifact in `dir` and checks its module against its metadata.
     pub fn load(dir: &Path) -> Result<Policy> {
@@ -138,7 +145,8 @@ impl Policy {
             ));
         }
         let module_path = dir.join(MODULE_FILE);
-        let mut module = CModule::load(&module_path).map_err(|e| policy_err(&module_path, e))?;
+        let mut module =
+            CModule::load(&module_path).map_err(|e| policy_err(&module_path, torch_message(&e)))?;
         module.set_eval();
         let id = artifact_id(dir)?;
         let policy = Policy { meta, module, id, dir: dir.to_path_buf() };

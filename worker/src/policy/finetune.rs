@@ -427,8 +427,10 @@ impl Net {
             }
             Source::Scripted => {
                 let path = dir.join(MODULE_FILE);
-                let mut module = TrainableCModule::load(&path, vs.root())
-                    .map_err(|e| Error::Policy { path: path.clone(), message: e.to_string() })?;
+                let mut module = TrainableCModule::load(&path, vs.root()).map_err(|e| Error::Policy {
+                    path: path.clone(),
+                    message: artifact::torch_message(&e),
+                })?;
                 module.set_train();
                 Ok(Net::Scripted(module))
             }
