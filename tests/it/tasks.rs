@@ -119,3 +119,33 @@ fn same_seed_and_actions_give_identical_observations() {
         assert_ne!(a, run(12), "{name}: different seeds, same observations");
     }
 }
+
+/// The reward stage a step returns is the one of the state it reached: recomputing
+/// every derived quantity (contacts included) on that state changes nothing. Before,
+/// stages came from the contacts `mj_step` leaves, one substep stale: on scripted
+/// ALOHA demos some steps disagreed (1.6% of 4,558 steps in an outside replay, most
+/// of them around grasps and insertions).
+#[test]
+fn reward_stages_use_the_contacts_of_the_current_state() {
+    for name in ["aloha-transfer-cube", "aloha-insertion", "peg-slot"] {
+        let mut task = make_task(name, Some(&assets())).unwrap();
+        let mut expert = expert_for(task.as_ref(), Some(&assets())).unwrap();
+        let mut stale = 0;
+        for seed in [3, 4] {
+            let demo = expert.demo(task.as_mut(), seed, &PauseConfig::off()).unwrap();
+            task.reset(reset_seed(seed));
+            for (k, action) in demo.actions.iter().enumerate() {
+                let stage = task.step(action).unwrap();
+                task.scene_mut().forward();
+                if task.reward_stage() != stage {
+                    stale += 1;
+                    eprintln!(
+                        "{name} seed {seed} step {k}: stage {stage}, {} on the current state",
+                        task.reward_stage()
+                    );
+                }
+            }
+        }
+        assert_eq!(stale, 0, "{name}: steps whose stage was not the current state's");
+    }
+}
