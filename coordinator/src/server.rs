@@ -391,6 +391,8 @@ impl Coordinator {
             loop {
                 tick.tick().await;
                 let Some(inner) = weak.upgrade() else { break };
+                let coordinator = Coordinator { inner: Arc::clone(&inner) };
+                coordinator.settle_ended().await;
                 if let Some(reason) =
                     inner._lock.as_ref().and_then(|f| database_gone(&inner.config.db_path, f))
                 {
@@ -596,6 +598,19 @@ impl Coordinator {
         }
     }
 
+    /// Settles the experiments all of whose jobs have ended: normally they were settled
+    /// when their last job ended, unless marking them failed (a write error).
+    async fn settle_ended(&self) {
+        let ended: Vec<String> = {
+            let scheduler = self.inner.scheduler.lock().expect("scheduler lock");
+            let experiments = self.inner.experiments.lock().expect("experiments lock");
+            experiments.keys().filter(|id| scheduler.progress(id) != Progress::Running).cloned().collect()
+        };
+        for id in ended {
+            self.settle(&id).await;
+        }
+    }
+
     /// Settles every running experiment (after a restart, or lease expiries).
     async fn settle_all(&self) {
         let ids: Vec<String> =
@@ -628,9 +643,14 @@ impl Coordinator {
         if let Some(state) = ended {
             // Wait for the writer to commit what came before.
             let _ = self.commit(None, vec![]).await;
-            if self.inner.db.set_experiment_state(experiment_id, state).await.is_ok() {
-                self.inner.experiments.lock().expect("experiments lock").remove(experiment_id);
-                let _ = self.inner.db.record_event("experiment", &format!("{experiment_id} {state}")).await;
+            match self.inner.db.set_experiment_state(experiment_id, state).await {
+                Ok(()) => {
+                    self.inner.experiments.lock().expect("experiments lock").remove(experiment_id);
+                    let _ =
+                        self.inner.db.record_event("experiment", &format!("{experiment_id} {state}")).await;
+                }
+                // It stays running in memory; the lease-expiry tick settles it again.
+                Err(e) => eprintln!("coordinator: marking {experiment_id} {state} failed (retried): {e}"),
             }
         }
         self.inner.progress.send_modify(|p| *p += 1);
@@ -919,6 +939,16 @@ async fn write_loop(db: Db, mut rx: mpsc::Receiver<Write>) {
         let episodes: Vec<EpisodeRow> = batch.iter_mut().filter_map(|w| w.episode.take()).collect();
         let jobs: Vec<JobUpdate> = batch.iter_mut().flat_map(|w| std::mem::take(&mut w.jobs)).collect();
         let result = db.write_batch(&episodes, &jobs).await.map_err(|e| e.to_string());
+        if let Err(e) = &result {
+            // Reports and outputs get the error back and are retried; lease, expiry and
+            // release writes have no caller waiting, so the failure is said here (the
+            // scheduler's state is rebuilt from the database at the next start).
+            eprintln!(
+                "coordinator: a group commit of {} episodes and {} job updates failed: {e}",
+                episodes.len(),
+                jobs.len()
+            );
+        }
         for w in batch.drain(..) {
             if let Some(done) = w.done {
                 let _ = done.send(result.clone());
@@ -970,19 +1000,17 @@ impl pb::worker_server::Worker for Coordinator {
         if req.worker_id.is_empty() {
             return Err(Status::invalid_argument("worker_id is empty: register first"));
         }
-        let (grants, changes, jobs) = {
+        let (mut changes, jobs) = {
             let mut scheduler = self.inner.scheduler.lock().expect("scheduler lock");
             let (grants, changes) =
                 scheduler.lease(&req.worker_id, req.max_jobs.min(256) as usize, now_ms(&self.inner));
             let experiments = self.inner.experiments.lock().expect("experiments lock");
             let payloads = self.inner.payloads.lock().expect("payloads lock");
-            let jobs: Vec<pb::Job> = grants
-                .iter()
-                .filter_map(|g| {
-                    let job = scheduler.job(g.job)?;
+            let (mut jobs, mut lost) = (Vec::new(), Vec::new());
+            for g in &grants {
+                let job = scheduler.job(g.job).and_then(|job| {
                     let running = experiments.get(&job.experiment)?;
                     let (arm, round) = running.stages.get(&g.job)?.columns(&running.spec);
-                    let work = payloads.get(&g.job)?.clone();
                     Some(pb::Job {
                         job_id: g.job,
                         attempt: g.attempt,
@@ -991,15 +1019,26 @@ impl pb::worker_server::Worker for Coordinator {
                         round,
                         trial_start: job.order.trial_start,
                         trial_end: job.trial_end,
-                        work: Some(work),
+                        work: Some(payloads.get(&g.job)?.clone()),
                         pending_trials: g.pending.clone(),
                     })
-                })
-                .collect();
-            (grants, changes, jobs)
+                });
+                match job {
+                    Some(job) => jobs.push(job),
+                    None => lost.push(g),
+                }
+            }
+            // A job leased without its work (a bug) fails with that reason instead of
+            // staying leased to a worker that never heard of it.
+            let mut changes = changes;
+            for g in lost {
+                let reason = "the coordinator has no work for this job (a bug: please report it)";
+                changes.extend(scheduler.release(&req.worker_id, g.job, g.attempt, Some(reason.to_owned())));
+            }
+            (changes, jobs)
         };
-        debug_assert_eq!(grants.len(), jobs.len());
-        self.write(changes.iter().map(|c| job_update(c, None)).collect()).await;
+        let updates = changes.drain(..).map(|c| job_update(&c, None)).collect();
+        self.write(updates).await;
         Ok(Response::new(pb::LeaseReply { jobs }))
     }
 

@@ -605,3 +605,79 @@ async fn uploads_stream_to_disk_and_are_capped() {
     assert_eq!(std::fs::read(artifacts.join(&hash)).unwrap(), b"fits");
     c.shutdown().await;
 }
+
+/// Heartbeats go on while a worker's upload waits (here, for the coordinator's one
+/// upload slot, held by someone else for several lease TTLs): its lease does not
+/// lapse and no job is re-run (heartbeats were sent from the loop that uploads).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn heartbeats_go_on_during_a_long_upload() {
+    let dir = tempfile::tempdir().unwrap();
+    let tokens = Tokens { worker: vec![WORKER.into()], admin: vec![ADMIN.into()] };
+    let mut config = Config::new(&dir.path().join("flywheel.db"), tokens);
+    let ttl = Duration::from_millis(600);
+    (config.lease_ttl, config.heartbeat, config.max_uploads) = (ttl, ttl / 5, 1);
+    let c = start_config(config).await;
+    // Hold the only upload slot.
+    let (tx, rx) = tokio::sync::mpsc::channel::<pb::ArtifactChunk>(1);
+    tx.send(pb::ArtifactChunk {
+        artifact: Some(pb::ArtifactRef { hash: "0".repeat(64), size: 10 }),
+        data: vec![],
+    })
+    .await
+    .unwrap();
+    let mut blocker = workers_client(&c.url(), WORKER).await;
+    let held = tokio::spawn(async move {
+        blocker.upload_artifact(tokio_stream::wrappers::ReceiverStream::new(rx)).await
+    });
+    let mut w = workers_client(&c.url(), WORKER).await;
+    let hash = worker::remote::upload(&mut w, worker::policy::bundle(&fixture()).unwrap());
+    // That upload waits too: release the slot for it, then take it again.
+    drop(tx);
+    let _ = held.await;
+    let hash = hash.await.unwrap();
+    let (tx, rx) = tokio::sync::mpsc::channel::<pb::ArtifactChunk>(1);
+    tx.send(pb::ArtifactChunk {
+        artifact: Some(pb::ArtifactRef { hash: "0".repeat(64), size: 10 }),
+        data: vec![],
+    })
+    .await
+    .unwrap();
+    let mut blocker = workers_client(&c.url(), WORKER).await;
+    let held = tokio::spawn(async move {
+        blocker.upload_artifact(tokio_stream::wrappers::ReceiverStream::new(rx)).await
+    });
+
+    let text = spec_text(2, 2, "unused").replace("max_steps = 40", "max_steps = 40\nkeep = \"all\"");
+    let mut spec = flywheel_core::spec::parse("t.toml", &text).unwrap();
+    spec.policies.insert("base".into(), flywheel_core::spec::PolicyRef::Artifact(hash));
+    let id = control(&c.url(), ADMIN)
+        .await
+        .submit(pb::SubmitRequest { spec_json: serde_json::to_string(&spec).unwrap(), origin: "t".into() })
+        .await
+        .unwrap()
+        .into_inner()
+        .experiment_id;
+    let (stop, handle) = spawn_worker(&c.url(), &dir.path().join("cache"), 1);
+    // The worker leases a job, runs its first episode and waits to upload it.
+    let leased = || async {
+        let jobs = c.coordinator.db().jobs(&id).await.unwrap();
+        jobs.iter().filter(|j| j.state == "leased").map(|j| (j.id, j.attempt)).collect::<Vec<_>>()
+    };
+    while leased().await.is_empty() {
+        assert!(!handle.is_finished());
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let first = leased().await;
+    // Five lease TTLs: without heartbeats the lease would have expired (attempt 1).
+    tokio::time::sleep(5 * ttl).await;
+    assert_eq!(leased().await, first, "the lease is renewed while the upload waits");
+    assert!(c.coordinator.db().episodes(&id).await.unwrap().is_empty(), "nothing uploaded yet");
+    drop(tx);
+    let _ = held.await;
+    assert_eq!(wait_done(&c.url(), &id, &[&handle]).await, "done");
+    stop.store(true, Ordering::Relaxed);
+    handle.await.unwrap().unwrap();
+    let jobs = c.coordinator.db().jobs(&id).await.unwrap();
+    assert!(jobs.iter().all(|j| j.attempt == 0), "no job was run twice: {jobs:?}");
+    c.shutdown().await;
+}

@@ -559,15 +559,24 @@ pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerSt
     drop(events_tx);
 
     // Held jobs: id -> (attempt, slot, revoked flag).
-    let mut held: Held = HashMap::new();
+    let held: Arc<std::sync::Mutex<Held>> = Arc::default();
+    // Heartbeats run on their own task, so that an upload or a fetch in the loop below
+    // (which can take long, and retries while the coordinator is away) never lets the
+    // leases it holds lapse.
+    let _beats = AbortOnDrop(tokio::spawn(heartbeats(
+        client.clone(),
+        worker_id.clone(),
+        Arc::clone(&held),
+        heartbeat,
+    )));
+    let held_now = || held.lock().expect("held lock");
     // Jobs whose result the coordinator refused, with its reason: given back failed.
     let mut failed: HashMap<u64, String> = HashMap::new();
     let mut stats = WorkerStats::default();
-    let mut next_heartbeat = Instant::now() + heartbeat;
     let mut poll = Duration::from_millis(50);
     loop {
         let stopping = stop.load(Ordering::Relaxed);
-        if stopping && held.is_empty() {
+        if stopping && held_now().is_empty() {
             break;
         }
         if !stopping && !idle_slots.is_empty() {
@@ -586,14 +595,14 @@ pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerSt
                 stats.jobs += 1;
                 let slot = idle_slots.pop().expect("leased no more than the idle slots");
                 let revoked = Arc::new(AtomicBool::new(false));
-                held.insert(job.job_id, (job.attempt, slot, Arc::clone(&revoked)));
+                held_now().insert(job.job_id, (job.attempt, slot, Arc::clone(&revoked)));
                 let prepared = prepare(&mut client, &config.cache_dir, &job, slot).await;
                 match prepared {
                     Ok(work) => {
                         let _ = slots[slot].send(SlotJob { job, work, revoked });
                     }
                     Err(error) => {
-                        held.remove(&job.job_id);
+                        held_now().remove(&job.job_id);
                         idle_slots.push(slot);
                         give_back(&client, &worker_id, job.job_id, job.attempt, Some(error), &mut stats)
                             .await;
@@ -601,24 +610,7 @@ pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerSt
                 }
             }
         }
-        if Instant::now() >= next_heartbeat && !held.is_empty() {
-            let req = pb::HeartbeatRequest {
-                worker_id: worker_id.clone(),
-                held: held
-                    .iter()
-                    .map(|(&job_id, (attempt, ..))| pb::JobAttempt { job_id, attempt: *attempt })
-                    .collect(),
-            };
-            if let Ok(reply) = call(&client, &req, |mut c, r| async move { c.heartbeat(r).await }).await {
-                for r in reply.into_inner().revoked {
-                    if let Some((_, _, flag)) = held.get(&r.job_id) {
-                        flag.store(true, Ordering::Relaxed);
-                    }
-                }
-            }
-            next_heartbeat = Instant::now() + heartbeat;
-        }
-        let wait = if held.is_empty() { poll } else { heartbeat.min(Duration::from_millis(200)) };
+        let wait = if held_now().is_empty() { poll } else { Duration::from_millis(200) };
         let event = tokio::time::timeout(wait, events.recv()).await;
         let mut pending: Vec<Event> = match event {
             Ok(Some(e)) => vec![e],
@@ -656,7 +648,7 @@ pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerSt
                         Ok(true) => stats.episodes += 1,
                         Ok(false) => stats.duplicates += 1,
                         Err(Refused::Unreachable(e)) => return Err(e),
-                        Err(Refused::Job(e)) => fail_held(&mut held, &mut failed, job, e),
+                        Err(Refused::Job(e)) => fail_held(&mut held_now(), &mut failed, job, e),
                     }
                 }
                 Event::Output { job, attempt, bundle, report_json, wall_ms } => {
@@ -680,11 +672,12 @@ pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerSt
                         Ok(true) => stats.outputs += 1,
                         Ok(false) => stats.duplicates += 1,
                         Err(Refused::Unreachable(e)) => return Err(e),
-                        Err(Refused::Job(e)) => fail_held(&mut held, &mut failed, job, e),
+                        Err(Refused::Job(e)) => fail_held(&mut held_now(), &mut failed, job, e),
                     }
                 }
                 Event::Finished { job, attempt, error, completed } => {
-                    if let Some((_, slot, _)) = held.remove(&job) {
+                    let slot = held_now().remove(&job).map(|(_, slot, _)| slot);
+                    if let Some(slot) = slot {
                         idle_slots.push(slot);
                     }
                     let error = failed.remove(&job).or(error);
@@ -696,6 +689,15 @@ pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerSt
         }
     }
     Ok(stats)
+}
+
+/// A task that ends with its owner.
+struct AbortOnDrop(tokio::task::JoinHandle<()>);
+
+impl Drop for AbortOnDrop {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
 }
 
 type Held = HashMap<u64, (u32, usize, Arc<AtomicBool>)>;
@@ -712,6 +714,36 @@ enum Refused {
 fn refused(what: &str, status: &tonic::Status) -> Refused {
     let message = format!("{what}: {}", status.message());
     if transient(status) { Refused::Unreachable(message) } else { Refused::Job(message) }
+}
+
+/// Renews the leases in `held` every `period` until the worker ends, and raises the
+/// revoked flag of each job the coordinator says this worker no longer holds. A failed
+/// heartbeat is not retried: the next one is due soon.
+async fn heartbeats(client: Client, worker_id: String, held: Arc<std::sync::Mutex<Held>>, period: Duration) {
+    let mut tick = tokio::time::interval(period);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tick.tick().await;
+        let jobs: Vec<pb::JobAttempt> = held
+            .lock()
+            .expect("held lock")
+            .iter()
+            .map(|(&job_id, (attempt, ..))| pb::JobAttempt { job_id, attempt: *attempt })
+            .collect();
+        if jobs.is_empty() {
+            continue;
+        }
+        let req = pb::HeartbeatRequest { worker_id: worker_id.clone(), held: jobs };
+        if let Ok(reply) = client.clone().heartbeat(req).await {
+            let held = held.lock().expect("held lock");
+            for r in reply.into_inner().revoked {
+                if let Some((_, _, flag)) = held.get(&r.job_id).filter(|(attempt, ..)| *attempt == r.attempt)
+                {
+                    flag.store(true, Ordering::Relaxed);
+                }
+            }
+        }
+    }
 }
 
 /// Stops a held job whose result was refused; it is given back with `error` when its
