@@ -272,9 +272,11 @@ async fn prepare_spec(path: &Path, workers: &mut worker::remote::Client) -> anyh
 
 /// Reads and checks the spec at `path`.
 fn read_spec(path: &Path) -> anyhow::Result<Spec> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("{}: cannot read the spec", path.display()))?;
-    Ok(flywheel_core::spec::parse(&path.display().to_string(), &text)?)
+    Ok(flywheel_core::spec::parse(&path.display().to_string(), &spec_text(path)?)?)
+}
+
+fn spec_text(path: &Path) -> anyhow::Result<String> {
+    std::fs::read_to_string(path).with_context(|| format!("{}: cannot read the spec", path.display()))
 }
 
 /// Uploads the policies `spec` (read from `path`) names by local path, and names them
@@ -285,20 +287,17 @@ async fn upload_policies(
     workers: &mut worker::remote::Client,
 ) -> anyhow::Result<()> {
     let base = path.parent().unwrap_or(Path::new("."));
+    let text = spec_text(path)?;
     for (key, policy) in spec.policies.iter_mut() {
         if let PolicyRef::Path(p) = policy {
             let dir = base.join(&*p);
-            let bundle = worker::policy::bundle(&dir)
-                .with_context(|| format!("{}: policies.{key} = {p:?}", path.display()))?;
+            let (line, col) = flywheel_core::spec::policy_position(&text, key).unwrap_or((1, 1));
+            let at = format!("{}:{line}:{col}: policies.{key} = {p:?}", path.display());
+            let bundle = worker::policy::bundle(&dir).with_context(|| at.clone())?;
             // Check it loads and fits the task before anyone runs it.
-            let loaded = worker::policy::Policy::load(&dir)?;
+            let loaded = worker::policy::Policy::load(&dir).with_context(|| at.clone())?;
             if loaded.meta.task != spec.task {
-                bail!(
-                    "{}: policies.{key} = {p:?} is a policy for {}, the spec's task is {}",
-                    path.display(),
-                    loaded.meta.task,
-                    spec.task
-                );
+                bail!("{at} is a policy for {}, the spec's task is {}", loaded.meta.task, spec.task);
             }
             let hash =
                 worker::remote::upload(workers, bundle).await.map_err(status_err("uploading a policy"))?;

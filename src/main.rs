@@ -116,8 +116,22 @@ fn main() -> ExitCode {
     match result {
         Ok(code) => code,
         Err(err) => {
-            eprintln!("flywheel: error: {err:#}");
+            eprintln!("flywheel: error: {}", chain(&err));
             ExitCode::FAILURE
         }
     }
+}
+
+/// An error and its causes, `: `-separated, each cause said once: errors that name a
+/// file print their IO source as part of their own message, and that source is also
+/// the next cause in the chain.
+fn chain(err: &anyhow::Error) -> String {
+    let mut out = err.to_string();
+    for cause in err.chain().skip(1) {
+        let cause = cause.to_string();
+        if !out.ends_with(&cause) {
+            out = format!("{out}: {cause}");
+        }
+    }
+    out
 }

@@ -739,7 +739,10 @@ pub fn parse(origin: &str, text: &str) -> Result<Spec, SpecError> {
     };
     let raw: RawSpec = toml::from_str(text).map_err(|e| {
         let span = e.span().unwrap_or(0..0);
-        at(span.clone(), with_key(text, span.start, e.message()))
+        match inline_field(text, span.clone(), e.message()) {
+            Some((field_at, message)) => at(field_at..field_at, message),
+            None => at(span.clone(), with_key(text, span.start, e.message())),
+        }
     })?;
     let mut policies = BTreeMap::new();
     let no_policies = BTreeMap::new();
@@ -829,6 +832,12 @@ pub fn parse(origin: &str, text: &str) -> Result<Spec, SpecError> {
 /// Prefixes a value error (wrong type, value or variant) with the key written on its
 /// line, which the TOML parser's message leaves out.
 fn with_key(text: &str, offset: usize, message: &str) -> String {
+    if message == "duplicate key" {
+        // toml says which line, not which key: the key (or table header) starts there.
+        let line = text[offset.min(text.len())..].lines().next().unwrap_or("");
+        let key = line.split_once('=').map_or(line, |(key, _)| key).trim();
+        return format!("duplicate key `{key}`: each key may appear once per table");
+    }
     let value_error = ["invalid type", "invalid value", "unknown variant", "invalid length"];
     if !value_error.iter().any(|p| message.starts_with(p)) {
         return message.to_owned();
@@ -841,6 +850,55 @@ fn with_key(text: &str, offset: usize, message: &str) -> String {
         }
         _ => message.to_owned(),
     }
+}
+
+/// For a value error that toml reports on a whole inline table (the strategy tables,
+/// read through serde's buffered enums, lose their inner spans): the offset of the
+/// field whose value it is about, and the message naming `table.field`.
+fn inline_field(text: &str, span: std::ops::Range<usize>, message: &str) -> Option<(usize, String)> {
+    let table_text = text.get(span.clone())?;
+    if !table_text.starts_with('{') || !message.starts_with("invalid type: ") {
+        return None;
+    }
+    // "invalid type: string \"0.9\", expected f64": the offending value as TOML.
+    let (found, _) = message["invalid type: ".len()..].split_once(", expected")?;
+    let (_, literal) = found.split_once(' ')?;
+    let literal = literal.trim_matches('`');
+    let table: toml::Table = format!("t = {table_text}").parse().ok()?;
+    let inner = table.get("t")?.as_table()?;
+    let (field, _) = inner.iter().find(|(_, v)| {
+        let shown = match v {
+            toml::Value::String(s) => format!("{s:?}"),
+            other => other.to_string(),
+        };
+        shown == literal
+    })?;
+    let in_table = table_text.find(&format!("{field} ")).or_else(|| table_text.find(&format!("{field}=")))?;
+    let line_start = text[..span.start].rfind('\n').map_or(0, |i| i + 1);
+    let key = text[line_start..span.start].split_once('=').map(|(k, _)| k.trim()).unwrap_or("table");
+    Some((span.start + in_table, format!("{key}.{field}: {message}")))
+}
+
+/// The line and column of `[policies]`'s `key = ...` value in `text`, for errors found
+/// after parsing (a policy directory that does not load).
+pub fn policy_position(text: &str, key: &str) -> Option<(usize, usize)> {
+    let table = text.find("[policies]")?;
+    let mut offset = table;
+    for line in text[table..].split_inclusive('\n').skip(1) {
+        offset += text[offset..].find(line)?;
+        let trimmed = line.trim_start();
+        if trimmed.starts_with('[') {
+            return None;
+        }
+        if let Some((k, _)) = trimmed.split_once('=')
+            && k.trim().trim_matches('"') == key
+        {
+            let value = offset + line.find('=')? + 1;
+            let value = value + text[value..].len() - text[value..].trim_start().len();
+            return Some(line_col(text, value));
+        }
+    }
+    None
 }
 
 /// Where a table header starts (for errors about a whole table).
@@ -917,6 +975,9 @@ strategy = { name = "pip", sigma = 0.9 }
     fn line_and_column_are_one_based() {
         assert_eq!(line_col("ab\ncd", 0), (1, 1));
         assert_eq!(line_col("ab\ncd", 4), (2, 2));
+        let spec = "name = \"x\"\n[policies]\nother = \"a\"\nbase = \"dir/p\"\n[[arms]]\nbase = 1\n";
+        assert_eq!(policy_position(spec, "base"), Some((4, 8)));
+        assert_eq!(policy_position(spec, "missing"), None);
         // Columns count characters: `x` is the 6th character but the 7th byte.
         assert_eq!(line_col("né = x", "né = ".len()), (1, 6));
     }

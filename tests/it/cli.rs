@@ -136,3 +136,21 @@ fn run_refuses_a_bad_spec_before_touching_the_database() {
     assert!(!out.status.success() && stderr.contains("bad.toml:"), "{stderr}");
     assert!(!dir.path().join("flywheel-data").exists(), "no database for a bad spec");
 }
+
+/// A policy directory that does not load is an error at its line and column in the
+/// spec, with the file it missed said once.
+#[test]
+fn a_missing_policy_directory_is_named_at_its_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let spec = dir.path().join("spec.toml");
+    std::fs::write(
+        &spec,
+        "name = \"x\"\ntask = \"peg-slot\"\ntrials = 5\n[policies]\nbase = \"nowhere\"\n[[arms]]\nname = \"a\"\npolicy = \"base\"\nstrategy = { name = \"base\" }\n",
+    )
+    .unwrap();
+    let out = Command::new(flywheel_bin()).current_dir(dir.path()).arg("run").arg(&spec).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(stderr.contains("spec.toml:5:8: policies.base = \"nowhere\": "), "{stderr}");
+    assert_eq!(stderr.matches("No such file or directory").count(), 1, "{stderr}");
+}
