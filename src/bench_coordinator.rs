@@ -1,7 +1,10 @@
-//! `flywheel bench coordinator`: one in-process coordinator on loopback with a temp
-//! database, driven by many simulated workers that lease and report as fast as they
-//! can. The baseline, measured in the same run, is the database alone: the same rows
-//! written straight through `Db::write_batch` in batches, without gRPC or scheduling.
+//! `flywheel bench coordinator`: one coordinator on loopback with a temp database,
+//! driven by many simulated workers that lease and report as fast as they can. The
+//! coordinator runs in this process by default, as its own `flywheel coordinator`
+//! process with `--separate` (so that the simulated workers do not share its cores'
+//! scheduler), or is any running one with `--connect URL --token ADMIN`. The
+//! baseline, measured in the same run, is the database alone: the same rows written
+//! straight through `Db::write_batch` in batches, without gRPC or scheduling.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -33,6 +36,22 @@ pub struct Args {
     /// second (each worker 1/N of it), to measure latency at a given load; 0 skips it.
     #[arg(long, default_value_t = 5000.0)]
     rate: f64,
+    /// Run the coordinator as a separate `flywheel coordinator` process.
+    #[arg(long, conflicts_with = "connect")]
+    separate: bool,
+    /// Drive this running coordinator instead (each phase submits its own experiment).
+    #[arg(long, requires = "token")]
+    connect: Option<String>,
+    /// Admin token of --connect's coordinator.
+    #[arg(long, env = "FLYWHEEL_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+}
+
+/// Where a phase's coordinator is.
+enum Target {
+    InProcess,
+    Separate,
+    Connect { url: String, token: String },
 }
 
 fn metrics(trial: u32) -> EpisodeMetrics {
@@ -163,10 +182,21 @@ async fn bench(args: &Args, dir: &std::path::Path) -> anyhow::Result<()> {
     db.close().await;
 
     println!("baseline (database alone, batches of 500): {baseline:.0} rows/s");
-    let closed = phase(args, &dir.join("closed"), None).await?;
+    let target = match (&args.connect, &args.token, args.separate) {
+        (Some(url), Some(token), _) => Target::Connect { url: url.clone(), token: token.clone() },
+        (_, _, true) => Target::Separate,
+        _ => Target::InProcess,
+    };
+    let where_ = match &target {
+        Target::InProcess => "coordinator in this process".to_owned(),
+        Target::Separate => "coordinator in its own process".to_owned(),
+        Target::Connect { url, .. } => format!("coordinator at {url}"),
+    };
+    println!("{where_}, {} simulated workers in this process", args.workers);
+    let closed = phase(args, &target, &dir.join("closed"), None).await?;
     println!(
         "closed loop ({} workers reporting as fast as they can): {:.0} reports/s ({:.3} of the baseline), {:.0} leases/s, \
-         report latency p50 {:.2} ms, p99 {:.2} ms; {} recorded; database {:.2} MiB per 10k episodes",
+         report latency p50 {:.2} ms, p99 {:.2} ms; {} recorded{}",
         args.workers,
         closed.reports_per_s,
         closed.reports_per_s / baseline,
@@ -174,11 +204,11 @@ async fn bench(args: &Args, dir: &std::path::Path) -> anyhow::Result<()> {
         closed.p50,
         closed.p99,
         closed.recorded,
-        closed.mib_per_10k
+        closed.mib_per_10k.map(|m| format!("; database {m:.2} MiB per 10k episodes")).unwrap_or_default()
     );
     if args.rate > 0.0 {
         let period = Duration::from_secs_f64(args.workers as f64 / args.rate);
-        let paced = phase(args, &dir.join("paced"), Some(period)).await?;
+        let paced = phase(args, &target, &dir.join("paced"), Some(period)).await?;
         println!(
             "paced ({} workers offering {:.0} reports/s together): {:.0} reports/s, report latency p50 {:.2} ms, p99 {:.2} ms",
             args.workers, args.rate, paced.reports_per_s, paced.p50, paced.p99
@@ -193,25 +223,20 @@ struct Phase {
     p50: f64,
     p99: f64,
     recorded: u64,
-    mib_per_10k: f64,
+    /// Database size (in-process coordinators only).
+    mib_per_10k: Option<f64>,
 }
 
-/// One coordinator on a fresh database under `args.workers` simulated workers.
-async fn phase(args: &Args, dir: &std::path::Path, period: Option<Duration>) -> anyhow::Result<Phase> {
-    let token = random_hex(16);
-    let db_path = dir.join("flywheel.db");
-    let coordinator =
-        Coordinator::open(Config::new(&db_path, Tokens { worker: vec![], admin: vec![token.clone()] }))
-            .await?;
-    let policy = coordinator.put_artifact(b"bench: no policy runs").await?;
-    let spec = Spec {
-        name: "bench".into(),
+/// The bench experiment: one arm, `trials` trials, a policy that never runs.
+fn bench_spec(trials: u32, batch: u32, policy: String, name: &str) -> Spec {
+    Spec {
+        name: name.into(),
         task: "peg-slot".into(),
         seed: 0,
-        trials: args.reports,
+        trials,
         confidence: 0.9,
         interval: IntervalKind::Wilson,
-        batch: args.batch,
+        batch,
         max_steps: None,
         keep: Keep::None,
         policies: [("p".to_owned(), PolicyRef::Artifact(policy))].into(),
@@ -228,14 +253,90 @@ async fn phase(args: &Args, dir: &std::path::Path, period: Option<Duration>) -> 
             improve: None,
             replicate: None,
         }],
+    }
+}
+
+/// A `flywheel coordinator` child on 127.0.0.1:0; killed on drop.
+struct Child(std::process::Child);
+
+impl Drop for Child {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn spawn_coordinator(dir: &std::path::Path, token: &str) -> anyhow::Result<(Child, String)> {
+    use std::io::BufRead;
+    std::fs::create_dir_all(dir)?;
+    let tokens = dir.join("admin.tokens");
+    std::fs::write(&tokens, token)?;
+    let mut child = std::process::Command::new(std::env::current_exe()?)
+        .args(["coordinator", "--listen", "127.0.0.1:0", "--db"])
+        .arg(dir.join("flywheel.db"))
+        .arg("--admin-token-file")
+        .arg(&tokens)
+        .stderr(std::process::Stdio::piped())
+        .spawn()?;
+    let mut line = String::new();
+    std::io::BufReader::new(child.stderr.take().expect("piped")).read_line(&mut line)?;
+    let addr = line
+        .split("listening on ")
+        .nth(1)
+        .and_then(|s| s.split(',').next())
+        .ok_or_else(|| anyhow::anyhow!("the coordinator did not start: {line}"))?;
+    Ok((Child(child), format!("http://{addr}")))
+}
+
+/// One coordinator on a fresh experiment under `args.workers` simulated workers.
+async fn phase(
+    args: &Args,
+    target: &Target,
+    dir: &std::path::Path,
+    period: Option<Duration>,
+) -> anyhow::Result<Phase> {
+    let token = random_hex(16);
+    let name = format!("bench-{}", random_hex(4));
+    let mut in_process = None;
+    let mut _child = None;
+    let (url, token) = match target {
+        Target::InProcess => {
+            let db_path = dir.join("flywheel.db");
+            let coordinator = Coordinator::open(Config::new(
+                &db_path,
+                Tokens { worker: vec![], admin: vec![token.clone()] },
+            ))
+            .await?;
+            let (listener, addr) = bind("127.0.0.1:0").await?;
+            let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+            let server = tokio::spawn(coordinator.clone().serve(listener, async {
+                let _ = stopped.await;
+            }));
+            in_process = Some((coordinator, stop, server));
+            (format!("http://{addr}"), token)
+        }
+        Target::Separate => {
+            let (child, url) = spawn_coordinator(dir, &token)?;
+            _child = Some(child);
+            (url, token)
+        }
+        Target::Connect { url, token } => (url.clone(), token.clone()),
     };
-    let (id, _) = coordinator.submit_spec(spec).await.map_err(|s| anyhow::anyhow!("{}", s.message()))?;
-    let (listener, addr) = bind("127.0.0.1:0").await?;
-    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(coordinator.clone().serve(listener, async {
-        let _ = stopped.await;
-    }));
-    let url = Arc::new(format!("http://{addr}"));
+    let channel =
+        worker::remote::connect(&url, None, Duration::from_secs(30)).await.map_err(anyhow::Error::msg)?;
+    let mut client = worker::remote::client(channel.clone(), &token).map_err(anyhow::Error::msg)?;
+    let policy = worker::remote::upload(&mut client, b"bench: no policy runs".to_vec()).await?;
+    let spec = bench_spec(args.reports, args.batch, policy, &name);
+    let mut control = pb::control_client::ControlClient::with_interceptor(
+        channel,
+        worker::remote::Auth::new(&token).map_err(anyhow::Error::msg)?,
+    );
+    let id = control
+        .submit(pb::SubmitRequest { spec_json: serde_json::to_string(&spec)?, origin: "bench".into() })
+        .await?
+        .into_inner()
+        .experiment_id;
+    let url = Arc::new(url);
     let deadline = Instant::now() + Duration::from_secs(args.limit);
     let started = Instant::now();
     let tasks: Vec<_> = (0..args.workers)
@@ -252,10 +353,16 @@ async fn phase(args: &Args, dir: &std::path::Path, period: Option<Duration>) -> 
         total.latencies_us.extend(load.latencies_us);
     }
     let seconds = started.elapsed().as_secs_f64();
-    let _ = stop.send(());
-    server.await??;
-    let recorded = coordinator.db().episodes(&id).await?.len() as u64;
-    let size = coordinator.db().size_bytes();
+    let mut status =
+        control.status(pb::StatusRequest { experiment_id: id.clone(), follow: false }).await?.into_inner();
+    let recorded = status.message().await?.and_then(|s| s.experiment).map_or(0, |e| e.trials_done);
+    let mut mib_per_10k = None;
+    if let Some((coordinator, stop, server)) = in_process {
+        let _ = stop.send(());
+        server.await??;
+        let size = coordinator.db().size_bytes();
+        mib_per_10k = Some(size as f64 / 1048576.0 / (recorded.max(1) as f64 / 10_000.0));
+    }
     total.latencies_us.sort_unstable();
     Ok(Phase {
         reports_per_s: total.reports as f64 / seconds,
@@ -263,7 +370,7 @@ async fn phase(args: &Args, dir: &std::path::Path, period: Option<Duration>) -> 
         p50: percentile(&total.latencies_us, 0.5),
         p99: percentile(&total.latencies_us, 0.99),
         recorded,
-        mib_per_10k: size as f64 / 1048576.0 / (recorded.max(1) as f64 / 10_000.0),
+        mib_per_10k,
     })
 }
 
