@@ -546,23 +546,25 @@ impl Db {
     }
 
     pub async fn set_experiment_state(&self, id: &str, state: &str) -> Result<()> {
-        sqlx::query("UPDATE experiments SET state = ?, finished_unix_ms = ? WHERE id = ?")
-            .bind(state)
-            .bind(now_unix_ms())
-            .bind(id)
-            .execute(&self.pool)
-            .await?;
-        Ok(())
+        self.end_experiment(id, state, None).await
     }
 
     /// Ends an experiment as failed with `reason`: one the coordinator cannot run.
     pub async fn fail_experiment(&self, id: &str, reason: &str) -> Result<()> {
-        sqlx::query("UPDATE experiments SET state = 'failed', error = ?, finished_unix_ms = ? WHERE id = ?")
-            .bind(reason)
-            .bind(now_unix_ms())
-            .bind(id)
-            .execute(&self.pool)
-            .await?;
+        self.end_experiment(id, "failed", Some(reason)).await
+    }
+
+    /// Sets an experiment's state and end time, and its error when one is given.
+    async fn end_experiment(&self, id: &str, state: &str, error: Option<&str>) -> Result<()> {
+        sqlx::query(
+            "UPDATE experiments SET state = ?, finished_unix_ms = ?, error = COALESCE(?, error) WHERE id = ?",
+        )
+        .bind(state)
+        .bind(now_unix_ms())
+        .bind(error)
+        .bind(id)
+        .execute(&self.pool)
+        .await?;
         Ok(())
     }
 

@@ -105,7 +105,7 @@ pub(crate) async fn start(db: &Path, ttl: Duration) -> Running {
 }
 
 async fn start_with(db: &Path, ttl: Duration, tls: Option<(PathBuf, PathBuf)>) -> Running {
-    let mut config = Config::new(db, Tokens { worker: vec![WORKER.into()], admin: vec![ADMIN.into()] });
+    let mut config = Config::new(db, test_tokens());
     config.tls = tls;
     config.lease_ttl = ttl;
     config.heartbeat = ttl / 5;
@@ -136,18 +136,31 @@ pub(crate) async fn workers_client(url: &str, token: &str) -> worker::remote::Cl
         .unwrap()
 }
 
+/// The tokens the test coordinators accept.
+pub(crate) fn test_tokens() -> Tokens {
+    Tokens { worker: vec![WORKER.into()], admin: vec![ADMIN.into()] }
+}
+
+/// Submits `spec` as an admin.
+pub(crate) async fn submit_spec(url: &str, spec: &Spec) -> Result<pb::SubmitReply, tonic::Status> {
+    let request =
+        pb::SubmitRequest { spec_json: serde_json::to_string(spec).unwrap(), origin: "test".into() };
+    Ok(control(url, ADMIN).await.submit(request).await?.into_inner())
+}
+
+/// Registers a worker called `name`; returns its id.
+pub(crate) async fn register(w: &mut worker::remote::Client, name: &str) -> String {
+    let request = pb::RegisterRequest { name: name.into(), capabilities: None };
+    w.register(request).await.unwrap().into_inner().worker_id
+}
+
 /// Uploads the fixture policy and submits the spec; returns the experiment id.
 pub(crate) async fn submit(url: &str, trials: u32, batch: u32) -> (String, Spec) {
     let mut w = workers_client(url, ADMIN).await;
     let hash = worker::remote::upload(&mut w, worker::policy::bundle(&fixture()).unwrap()).await.unwrap();
     let mut spec = flywheel_core::spec::parse("test.toml", &spec_text(trials, batch, "unused")).unwrap();
     spec.policies.insert("base".into(), PolicyRef::Artifact(hash));
-    let reply = control(url, ADMIN)
-        .await
-        .submit(pb::SubmitRequest { spec_json: serde_json::to_string(&spec).unwrap(), origin: "test".into() })
-        .await
-        .unwrap()
-        .into_inner();
+    let reply = submit_spec(url, &spec).await.unwrap();
     assert!(reply.created);
     (reply.experiment_id, spec)
 }
@@ -233,12 +246,7 @@ async fn two_workers_complete_an_experiment() {
     assert_eq!(a.episodes + b.episodes, 12, "{a:?} {b:?}");
     check_complete(&c.coordinator, &id, &spec).await;
     // The same spec again: no new experiment.
-    let reply = control(&c.url(), ADMIN)
-        .await
-        .submit(pb::SubmitRequest { spec_json: serde_json::to_string(&spec).unwrap(), origin: "test".into() })
-        .await
-        .unwrap()
-        .into_inner();
+    let reply = submit_spec(&c.url(), &spec).await.unwrap();
     assert_eq!((reply.experiment_id.as_str(), reply.created), (id.as_str(), false));
     c.shutdown().await;
 }

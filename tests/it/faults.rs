@@ -15,8 +15,8 @@ use sqlx::sqlite::SqliteConnection;
 use tonic::Code;
 
 use crate::cluster::{
-    ADMIN, WORKER, control, coordinator_process_at, fixture, metrics_json, spawn_worker, spec_text, start,
-    start_config, submit, wait_done, workers_client,
+    ADMIN, WORKER, control, coordinator_process_at, fixture, metrics_json, register, spawn_worker, spec_text,
+    start, start_config, submit, submit_spec, test_tokens, wait_done, workers_client,
 };
 use crate::support::flywheel_bin;
 
@@ -38,6 +38,28 @@ impl WriteLock {
     }
 }
 
+/// An upload that announces `size` bytes and sends `first`, then waits (holding an
+/// upload slot) until the sender is dropped.
+async fn open_upload(
+    url: &str,
+    size: u64,
+    first: Vec<u8>,
+) -> (
+    tokio::sync::mpsc::Sender<pb::ArtifactChunk>,
+    tokio::task::JoinHandle<Result<tonic::Response<pb::ArtifactRef>, tonic::Status>>,
+) {
+    let (tx, rx) = tokio::sync::mpsc::channel::<pb::ArtifactChunk>(4);
+    let chunk =
+        pb::ArtifactChunk { artifact: Some(pb::ArtifactRef { hash: "0".repeat(64), size }), data: first };
+    tx.send(chunk).await.unwrap();
+    let mut client = workers_client(url, WORKER).await;
+    let upload =
+        tokio::spawn(
+            async move { client.upload_artifact(tokio_stream::wrappers::ReceiverStream::new(rx)).await },
+        );
+    (tx, upload)
+}
+
 /// A report whose commit fails is not counted: its retry after the disk recovers
 /// records the trial (before, the retry was answered `recorded = false` and the
 /// experiment ended with the trial missing, for good).
@@ -48,12 +70,7 @@ async fn a_failed_write_leaves_the_trial_pending() {
     let c = start(&db, Duration::from_secs(60)).await;
     let (id, _) = submit(&c.url(), 2, 2).await;
     let mut w = workers_client(&c.url(), WORKER).await;
-    let worker_id = w
-        .register(pb::RegisterRequest { name: "one".into(), capabilities: None })
-        .await
-        .unwrap()
-        .into_inner()
-        .worker_id;
+    let worker_id = register(&mut w, "one").await;
     let jobs = w.lease(pb::LeaseRequest { worker_id: worker_id.clone(), max_jobs: 1 }).await.unwrap();
     let job = jobs.into_inner().jobs.remove(0);
     let report = |trial: u32| pb::ReportRequest {
@@ -95,19 +112,9 @@ async fn a_failed_write_leaves_the_job_output_pending() {
     let db = dir.path().join("flywheel.db");
     let c = start(&db, Duration::from_secs(60)).await;
     let spec = flywheel_core::spec::parse("faults.toml", DEMOS_THEN_TRAIN).unwrap();
-    let reply = control(&c.url(), ADMIN)
-        .await
-        .submit(pb::SubmitRequest { spec_json: serde_json::to_string(&spec).unwrap(), origin: "test".into() })
-        .await
-        .unwrap()
-        .into_inner();
+    let reply = submit_spec(&c.url(), &spec).await.unwrap();
     let mut w = workers_client(&c.url(), WORKER).await;
-    let worker_id = w
-        .register(pb::RegisterRequest { name: "one".into(), capabilities: None })
-        .await
-        .unwrap()
-        .into_inner()
-        .worker_id;
+    let worker_id = register(&mut w, "one").await;
     let lease = |worker_id: String| pb::LeaseRequest { worker_id, max_jobs: 8 };
     let jobs = w.lease(lease(worker_id.clone())).await.unwrap().into_inner().jobs;
     assert_eq!(jobs.len(), 1, "only the demos job can run first");
@@ -199,12 +206,7 @@ async fn a_stored_spec_beyond_the_bounds_fails_alone() {
     assert!(failed.error.contains("trials = 4294967295: expected 1 to 1000000"), "{}", failed.error);
     assert_eq!(of(&good).state, "running");
     let mut w = workers_client(&c.url(), WORKER).await;
-    let worker_id = w
-        .register(pb::RegisterRequest { name: "one".into(), capabilities: None })
-        .await
-        .unwrap()
-        .into_inner()
-        .worker_id;
+    let worker_id = register(&mut w, "one").await;
     let jobs = w.lease(pb::LeaseRequest { worker_id, max_jobs: 64 }).await.unwrap().into_inner().jobs;
     assert!(!jobs.is_empty() && jobs.iter().all(|j| j.experiment_id == good), "{jobs:?}");
     let results = control(&c.url(), WORKER)
@@ -452,14 +454,7 @@ async fn artifacts_over_the_wire_are_content_ids_only() {
     for path in ["/etc/passwd", "../flywheel.db", "../../../../etc/hostname"] {
         let mut spec = flywheel_core::spec::parse("t.toml", &spec_text(2, 2, "unused")).unwrap();
         spec.policies.insert("base".into(), flywheel_core::spec::PolicyRef::Artifact(path.into()));
-        let status = control(&c.url(), ADMIN)
-            .await
-            .submit(pb::SubmitRequest {
-                spec_json: serde_json::to_string(&spec).unwrap(),
-                origin: "t".into(),
-            })
-            .await
-            .unwrap_err();
+        let status = submit_spec(&c.url(), &spec).await.unwrap_err();
         assert_eq!(status.code(), Code::InvalidArgument, "{path}");
         assert!(status.message().contains("is not a 64-digit hex SHA-256"), "{}", status.message());
     }
@@ -506,12 +501,7 @@ async fn a_draining_worker_gives_back_its_training_at_the_next_epoch() {
     // A training far longer than any test: only the drain can end it.
     let text = DEMOS_THEN_TRAIN.replace("epochs = 1", "epochs = 10000");
     let spec = flywheel_core::spec::parse("drain.toml", &text).unwrap();
-    let reply = control(&c.url(), ADMIN)
-        .await
-        .submit(pb::SubmitRequest { spec_json: serde_json::to_string(&spec).unwrap(), origin: "test".into() })
-        .await
-        .unwrap()
-        .into_inner();
+    let reply = submit_spec(&c.url(), &spec).await.unwrap();
     let (stop, handle) = spawn_worker(&c.url(), &dir.path().join("cache"), 1);
     let train_state = || async {
         let jobs = c.coordinator.db().jobs(&reply.experiment_id).await.unwrap();
@@ -545,7 +535,7 @@ async fn a_draining_worker_gives_back_its_training_at_the_next_epoch() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn uploads_stream_to_disk_and_are_capped() {
     let dir = tempfile::tempdir().unwrap();
-    let tokens = Tokens { worker: vec![WORKER.into()], admin: vec![ADMIN.into()] };
+    let tokens = test_tokens();
     let mut config = Config::new(&dir.path().join("flywheel.db"), tokens);
     config.max_uploads = 1;
     config.max_upload_bytes = 1 << 20;
@@ -560,17 +550,7 @@ async fn uploads_stream_to_disk_and_are_capped() {
             .collect::<Vec<u64>>()
     };
     // An upload left open after its first 1000 of 4000 bytes.
-    let (tx, rx) = tokio::sync::mpsc::channel::<pb::ArtifactChunk>(4);
-    let first = pb::ArtifactChunk {
-        artifact: Some(pb::ArtifactRef { hash: "0".repeat(64), size: 4000 }),
-        data: vec![7; 1000],
-    };
-    tx.send(first).await.unwrap();
-    let mut open = workers_client(&c.url(), WORKER).await;
-    let pending =
-        tokio::spawn(
-            async move { open.upload_artifact(tokio_stream::wrappers::ReceiverStream::new(rx)).await },
-        );
+    let (tx, pending) = open_upload(&c.url(), 4000, vec![7; 1000]).await;
     while partials() != [1000] {
         assert!(!pending.is_finished(), "the open upload ended early");
         tokio::time::sleep(Duration::from_millis(10)).await;
@@ -612,51 +592,25 @@ async fn uploads_stream_to_disk_and_are_capped() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn heartbeats_go_on_during_a_long_upload() {
     let dir = tempfile::tempdir().unwrap();
-    let tokens = Tokens { worker: vec![WORKER.into()], admin: vec![ADMIN.into()] };
+    let tokens = test_tokens();
     let mut config = Config::new(&dir.path().join("flywheel.db"), tokens);
     let ttl = Duration::from_millis(600);
     (config.lease_ttl, config.heartbeat, config.max_uploads) = (ttl, ttl / 5, 1);
     let c = start_config(config).await;
     // Hold the only upload slot.
-    let (tx, rx) = tokio::sync::mpsc::channel::<pb::ArtifactChunk>(1);
-    tx.send(pb::ArtifactChunk {
-        artifact: Some(pb::ArtifactRef { hash: "0".repeat(64), size: 10 }),
-        data: vec![],
-    })
-    .await
-    .unwrap();
-    let mut blocker = workers_client(&c.url(), WORKER).await;
-    let held = tokio::spawn(async move {
-        blocker.upload_artifact(tokio_stream::wrappers::ReceiverStream::new(rx)).await
-    });
+    let (tx, held) = open_upload(&c.url(), 10, vec![]).await;
     let mut w = workers_client(&c.url(), WORKER).await;
     let hash = worker::remote::upload(&mut w, worker::policy::bundle(&fixture()).unwrap());
     // That upload waits too: release the slot for it, then take it again.
     drop(tx);
     let _ = held.await;
     let hash = hash.await.unwrap();
-    let (tx, rx) = tokio::sync::mpsc::channel::<pb::ArtifactChunk>(1);
-    tx.send(pb::ArtifactChunk {
-        artifact: Some(pb::ArtifactRef { hash: "0".repeat(64), size: 10 }),
-        data: vec![],
-    })
-    .await
-    .unwrap();
-    let mut blocker = workers_client(&c.url(), WORKER).await;
-    let held = tokio::spawn(async move {
-        blocker.upload_artifact(tokio_stream::wrappers::ReceiverStream::new(rx)).await
-    });
+    let (tx, held) = open_upload(&c.url(), 10, vec![]).await;
 
     let text = spec_text(2, 2, "unused").replace("max_steps = 40", "max_steps = 40\nkeep = \"all\"");
     let mut spec = flywheel_core::spec::parse("t.toml", &text).unwrap();
     spec.policies.insert("base".into(), flywheel_core::spec::PolicyRef::Artifact(hash));
-    let id = control(&c.url(), ADMIN)
-        .await
-        .submit(pb::SubmitRequest { spec_json: serde_json::to_string(&spec).unwrap(), origin: "t".into() })
-        .await
-        .unwrap()
-        .into_inner()
-        .experiment_id;
+    let id = submit_spec(&c.url(), &spec).await.unwrap().experiment_id;
     let (stop, handle) = spawn_worker(&c.url(), &dir.path().join("cache"), 1);
     // The worker leases a job, runs its first episode and waits to upload it.
     let leased = || async {

@@ -644,12 +644,9 @@ pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerSt
                             .map(|reply| reply.get_ref().recorded)
                             .map_err(|s| refused("report", &s))
                     };
-                    match reported.await {
-                        Ok(true) => stats.episodes += 1,
-                        Ok(false) => stats.duplicates += 1,
-                        Err(Refused::Unreachable(e)) => return Err(e),
-                        Err(Refused::Job(e)) => fail_held(&mut held_now(), &mut failed, job, e),
-                    }
+                    let done = reported.await;
+                    let counter = &mut stats.episodes;
+                    settle_result(done, counter, &mut stats.duplicates, &mut held_now(), &mut failed, job)?;
                 }
                 Event::Output { job, attempt, bundle, report_json, wall_ms } => {
                     let completed = async {
@@ -668,12 +665,9 @@ pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerSt
                             .map(|reply| reply.get_ref().recorded)
                             .map_err(|s| refused("complete", &s))
                     };
-                    match completed.await {
-                        Ok(true) => stats.outputs += 1,
-                        Ok(false) => stats.duplicates += 1,
-                        Err(Refused::Unreachable(e)) => return Err(e),
-                        Err(Refused::Job(e)) => fail_held(&mut held_now(), &mut failed, job, e),
-                    }
+                    let done = completed.await;
+                    let counter = &mut stats.outputs;
+                    settle_result(done, counter, &mut stats.duplicates, &mut held_now(), &mut failed, job)?;
                 }
                 Event::Finished { job, attempt, error, completed } => {
                     let slot = held_now().remove(&job).map(|(_, slot, _)| slot);
@@ -744,6 +738,26 @@ async fn heartbeats(client: Client, worker_id: String, held: Arc<std::sync::Mute
             }
         }
     }
+}
+
+/// Counts a result the coordinator took (`recorded` when new, `duplicates` when it
+/// had it already); a refused one fails its job; an unreachable coordinator stops the
+/// worker.
+fn settle_result(
+    result: Result<bool, Refused>,
+    recorded: &mut u64,
+    duplicates: &mut u64,
+    held: &mut Held,
+    failed: &mut HashMap<u64, String>,
+    job: u64,
+) -> Result<(), String> {
+    match result {
+        Ok(true) => *recorded += 1,
+        Ok(false) => *duplicates += 1,
+        Err(Refused::Unreachable(e)) => return Err(e),
+        Err(Refused::Job(e)) => fail_held(held, failed, job, e),
+    }
+    Ok(())
 }
 
 /// Stops a held job whose result was refused; it is given back with `error` when its
