@@ -402,3 +402,43 @@ fn an_unloadable_module_is_a_one_line_error() {
     assert_eq!(err.lines().count(), 1, "{err}");
     assert!(err.starts_with(&format!("{}: ", dir.path().join("policy.pt").display())), "{err}");
 }
+
+/// Trainings running side by side in one process (a worker's slots) give the same
+/// policies as each alone: libtorch's initialisers share one global generator, and a
+/// training's seeding and first draws used to interleave with the other's (a resumed
+/// pipeline then trained a different pause-filtered policy than the uninterrupted one).
+#[test]
+fn concurrent_trainings_give_the_same_policies_as_alone() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = TrainConfig { epochs: 1, hidden: vec![32], ..small_config() };
+    let (episodes, _) = demos_and_policy(dir.path(), 6, &PauseConfig::off(), &config);
+    let train = |seed: u64, out: &Path, start: Option<&std::sync::Barrier>| {
+        let mut task = make_task("peg-slot", None).unwrap();
+        let config = TrainConfig { seed, ..config.clone() };
+        let select = RolloutConfig::open_loop(5);
+        // Released together, so that the trainings' first steps (seeding, the network
+        // and its average built) overlap, as two jobs leased at once do.
+        if let Some(start) = start {
+            start.wait();
+        }
+        train_bc(task.as_mut(), &episodes, &config, &select, out, &mut |_| ControlFlow::Continue(()))
+            .unwrap()
+            .id
+    };
+    let n = 4;
+    let alone: Vec<String> = (0..n).map(|s| train(s, &dir.path().join(format!("alone-{s}")), None)).collect();
+    for round in 0..5 {
+        let start = std::sync::Barrier::new(n as usize);
+        let together: Vec<String> = std::thread::scope(|scope| {
+            let handles: Vec<_> = (0..n)
+                .map(|s| {
+                    let out = dir.path().join(format!("together-{round}-{s}"));
+                    let (train, start) = (&train, &start);
+                    scope.spawn(move || train(s, &out, Some(start)))
+                })
+                .collect();
+            handles.into_iter().map(|h| h.join().unwrap()).collect()
+        });
+        assert_eq!(together, alone, "round {round}");
+    }
+}

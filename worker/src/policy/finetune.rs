@@ -232,9 +232,8 @@ pub fn fine_tune(
         let Net::Mlp(_) = &net else {
             return Err(Error::Training("init = scratch needs a flywheel-built MLP policy".into()));
         };
-        tch::manual_seed(config.seed as i64);
         let mut fresh = nn::VarStore::new(device);
-        let _ = Mlp::new(&fresh.root(), &meta.mlp_shape().expect("an MLP"));
+        let _ = Mlp::seeded(&fresh.root(), &meta.mlp_shape().expect("an MLP"), config.seed as i64);
         fresh.freeze();
         vs.copy(&fresh).map_err(|e| Error::Training(format!("fresh weights: {e}")))?;
     }

@@ -47,8 +47,29 @@ pub struct Mlp {
     shape: MlpShape,
 }
 
+/// libtorch's initialisers draw from its one process-wide generator, so two trainings
+/// on two slots of one worker would interleave their draws, and a policy's bits would
+/// depend on timing. Every [`Mlp`] is built holding this lock, and a seeded one is
+/// seeded inside it.
+static GLOBAL_GENERATOR: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 impl Mlp {
+    /// A network with libtorch's default initialisation, seeded with `seed` (the same
+    /// weights for the same seed and shape, whatever else runs in the process).
+    pub fn seeded(vs: &nn::Path<'_>, shape: &MlpShape, seed: i64) -> Mlp {
+        let _generator = GLOBAL_GENERATOR.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        tch::manual_seed(seed);
+        Mlp::build(vs, shape)
+    }
+
+    /// A network whose weights are overwritten next (loaded, copied): its initial draws
+    /// still take the lock, so as not to disturb a seeded one's.
     pub fn new(vs: &nn::Path<'_>, shape: &MlpShape) -> Mlp {
+        let _generator = GLOBAL_GENERATOR.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        Mlp::build(vs, shape)
+    }
+
+    fn build(vs: &nn::Path<'_>, shape: &MlpShape) -> Mlp {
         let mut net = nn::seq();
         let mut width = shape.obs_dim as i64;
         for (i, &h) in shape.hidden.iter().enumerate() {

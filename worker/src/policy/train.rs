@@ -215,7 +215,6 @@ pub fn train_bc(
     // Training uses CUDA when libtorch sees a GPU; the artifact is always saved for CPU.
     let device = Device::cuda_if_available();
     let (train_split, val_split) = (train_split.into_device(device), val_split.into_device(device));
-    tch::manual_seed(config.seed as i64);
     let shape = MlpShape {
         obs_dim: spec.obs_dim,
         hidden: config.hidden.iter().map(|&h| h as usize).collect(),
@@ -224,7 +223,7 @@ pub fn train_bc(
         head: ScaleHead::Softplus { min_scale: config.min_scale },
     };
     let vs = nn::VarStore::new(device);
-    let net = Mlp::new(&vs.root(), &shape);
+    let net = Mlp::seeded(&vs.root(), &shape, config.seed as i64);
     let mut opt = nn::AdamW { wd: config.weight_decay, ..nn::AdamW::default() }
         .build(&vs, config.lr)
         .map_err(|e| Error::Training(e.to_string()))?;
