@@ -265,33 +265,32 @@ fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
 /// Reads and validates a spec file, uploads its policies (bundles, by hash) and
 /// returns the spec as the coordinator takes it.
 async fn prepare_spec(path: &Path, workers: &mut worker::remote::Client) -> anyhow::Result<Spec> {
-    let mut spec = read_spec(path)?;
-    upload_policies(&mut spec, path, workers).await?;
+    let (mut spec, text) = read_spec(path)?;
+    upload_policies(&mut spec, &text, path, workers).await?;
     Ok(spec)
 }
 
-/// Reads and checks the spec at `path`.
-fn read_spec(path: &Path) -> anyhow::Result<Spec> {
-    Ok(flywheel_core::spec::parse(&path.display().to_string(), &spec_text(path)?)?)
+/// Reads and checks the spec at `path`; returns it and its text (which later errors
+/// point into).
+fn read_spec(path: &Path) -> anyhow::Result<(Spec, String)> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("{}: cannot read the spec", path.display()))?;
+    Ok((flywheel_core::spec::parse(&path.display().to_string(), &text)?, text))
 }
 
-fn spec_text(path: &Path) -> anyhow::Result<String> {
-    std::fs::read_to_string(path).with_context(|| format!("{}: cannot read the spec", path.display()))
-}
-
-/// Uploads the policies `spec` (read from `path`) names by local path, and names them
-/// by their artifact ids instead.
+/// Uploads the policies `spec` (`text`, read from `path`) names by local path, and
+/// names them by their artifact ids instead.
 async fn upload_policies(
     spec: &mut Spec,
+    text: &str,
     path: &Path,
     workers: &mut worker::remote::Client,
 ) -> anyhow::Result<()> {
     let base = path.parent().unwrap_or(Path::new("."));
-    let text = spec_text(path)?;
     for (key, policy) in spec.policies.iter_mut() {
         if let PolicyRef::Path(p) = policy {
             let dir = base.join(&*p);
-            let (line, col) = flywheel_core::spec::policy_position(&text, key).unwrap_or((1, 1));
+            let (line, col) = flywheel_core::spec::policy_position(text, key).unwrap_or((1, 1));
             let at = format!("{}:{line}:{col}: policies.{key} = {p:?}", path.display());
             let bundle = worker::policy::bundle(&dir).with_context(|| at.clone())?;
             // Check it loads and fits the task before anyone runs it.
@@ -367,7 +366,6 @@ pub fn coordinator(args: &CoordinatorArgs, data_dir: &Path) -> anyhow::Result<()
         worker: with_file(&args.worker_token, &args.worker_token_file)?,
         admin: with_file(&args.admin_token, &args.admin_token_file)?,
     };
-    tokens.validate().map_err(|e| anyhow::anyhow!("coordinator: {e}"))?;
     let mut config = Config::new(&db, tokens);
     config.lease_ttl = Duration::from_secs(args.lease_ttl.max(1));
     config.heartbeat = config.lease_ttl / 6;
@@ -545,11 +543,11 @@ pub fn run(args: &RunArgs, data_dir: &Path, assets: Option<&Path>) -> anyhow::Re
     let slots = args.slots.unwrap_or_else(crate::default_threads);
     let assets = crate::explicit_assets(assets)?;
     // A spec that does not parse touches no database.
-    let mut spec = read_spec(&args.spec)?;
+    let (mut spec, text) = read_spec(&args.spec)?;
     runtime()?.block_on(async {
         let embedded = Embedded::start(data_dir, false).await?;
         let (mut control, mut workers) = control(&embedded.remote).await?;
-        upload_policies(&mut spec, &args.spec, &mut workers).await?;
+        upload_policies(&mut spec, &text, &args.spec, &mut workers).await?;
         let started = Instant::now();
         let (id, created) = submit(&mut control, &spec, &args.spec).await?;
         let stages = spec.stages();

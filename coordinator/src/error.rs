@@ -7,8 +7,6 @@ pub enum Error {
     Open { path: PathBuf, source: sqlx::Error },
     #[error("{path}: cannot apply migrations: {source}")]
     Migrate { path: PathBuf, source: sqlx::migrate::MigrateError },
-    #[error("database holds data this version cannot read: {0}")]
-    Corrupt(String),
     #[error("database: {0}")]
     Sqlx(#[from] sqlx::Error),
     #[error(

@@ -36,8 +36,6 @@ use crate::results;
 
 /// Largest message either side accepts (artifacts travel in chunks below this).
 pub const MAX_MESSAGE_BYTES: usize = 4 << 20;
-/// The trailer that marks a refusal as worth retrying after that many milliseconds.
-pub const RETRY_PUSHBACK: &str = "grpc-retry-pushback-ms";
 /// Artifact chunk size.
 pub const CHUNK_BYTES: usize = 1 << 20;
 
@@ -391,15 +389,15 @@ impl Coordinator {
             loop {
                 tick.tick().await;
                 let Some(inner) = weak.upgrade() else { break };
-                let coordinator = Coordinator { inner: Arc::clone(&inner) };
-                coordinator.settle_ended().await;
                 if let Some(reason) =
                     inner._lock.as_ref().and_then(|f| database_gone(&inner.config.db_path, f))
                 {
                     let _ = inner.gone.send(Some(reason));
                     break;
                 }
-                Coordinator { inner }.expire_leases().await;
+                let coordinator = Coordinator { inner };
+                coordinator.settle_ended().await;
+                coordinator.expire_leases().await;
             }
         });
         let coordinator = Coordinator { inner };
@@ -668,15 +666,25 @@ impl Coordinator {
     /// Stores an artifact given whole (for `flywheel run` and tests); returns its hash.
     pub async fn put_artifact(&self, bytes: &[u8]) -> crate::Result<String> {
         let hash = sha256_hex(bytes);
-        let path = self.artifact_path(&hash);
-        if !path.exists() {
-            let tmp = path.with_extension("partial");
+        let tmp = self.artifact_path(&hash).with_extension("partial");
+        if !self.artifact_path(&hash).exists() {
             std::fs::write(&tmp, bytes)
-                .and_then(|()| std::fs::rename(&tmp, &path))
+                .map_err(|e| crate::Error::Open { path: tmp.clone(), source: sqlx::Error::Io(e) })?;
+        }
+        self.place_artifact(&tmp, &hash, bytes.len() as u64).await?;
+        Ok(hash)
+    }
+
+    /// Moves the complete file `tmp` (content `hash`, `size` bytes) into the store,
+    /// unless the artifact is there already, and records it.
+    async fn place_artifact(&self, tmp: &Path, hash: &str, size: u64) -> crate::Result<()> {
+        let path = self.artifact_path(hash);
+        if !path.exists() {
+            std::fs::rename(tmp, &path)
                 .map_err(|e| crate::Error::Open { path: path.clone(), source: sqlx::Error::Io(e) })?;
         }
-        self.inner.db.insert_artifact(&hash, bytes.len() as u64).await?;
-        Ok(hash)
+        self.inner.db.insert_artifact(hash, size).await?;
+        Ok(())
     }
 
     /// Submits a validated spec whose given policies are artifacts already stored; its
@@ -1000,7 +1008,7 @@ impl pb::worker_server::Worker for Coordinator {
         if req.worker_id.is_empty() {
             return Err(Status::invalid_argument("worker_id is empty: register first"));
         }
-        let (mut changes, jobs) = {
+        let (changes, jobs) = {
             let mut scheduler = self.inner.scheduler.lock().expect("scheduler lock");
             let (grants, changes) =
                 scheduler.lease(&req.worker_id, req.max_jobs.min(256) as usize, now_ms(&self.inner));
@@ -1037,8 +1045,7 @@ impl pb::worker_server::Worker for Coordinator {
             }
             (changes, jobs)
         };
-        let updates = changes.drain(..).map(|c| job_update(&c, None)).collect();
-        self.write(updates).await;
+        self.write(changes.iter().map(|c| job_update(c, None)).collect()).await;
         Ok(Response::new(pb::LeaseReply { jobs }))
     }
 
@@ -1280,7 +1287,7 @@ impl pb::worker_server::Worker for Coordinator {
                 self.inner.config.max_uploads
             ));
             // gRPC's retry pushback: this refusal passes, a size over the limit does not.
-            status.metadata_mut().insert(RETRY_PUSHBACK, "200".parse().expect("ascii"));
+            status.metadata_mut().insert(proto::RETRY_PUSHBACK, "200".parse().expect("ascii"));
             return Err(status);
         };
         let mut stream = request.into_inner();
@@ -1326,11 +1333,7 @@ impl pb::worker_server::Worker for Coordinator {
         }
         file.sync_all().await.map_err(io)?;
         drop(file);
-        let path = self.artifact_path(&hash);
-        if !path.exists() {
-            tokio::fs::rename(&partial.0, &path).await.map_err(io)?;
-        }
-        self.inner.db.insert_artifact(&hash, received).await.map_err(internal)?;
+        self.place_artifact(&partial.0, &hash, received).await.map_err(internal)?;
         Ok(Response::new(pb::ArtifactRef { hash, size: a.size }))
     }
 }

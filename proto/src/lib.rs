@@ -8,6 +8,11 @@ pub mod v1 {
     tonic::include_proto!("flywheel.v1");
 }
 
+/// The trailer with which a server marks a refusal as worth retrying after that many
+/// milliseconds (gRPC's retry pushback): the coordinator sets it when too many uploads
+/// are in progress, and workers retry such refusals.
+pub const RETRY_PUSHBACK: &str = "grpc-retry-pushback-ms";
+
 #[cfg(test)]
 mod tests {
     use prost::Message;

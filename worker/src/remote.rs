@@ -129,16 +129,7 @@ pub const RETRY_PATIENCE: Duration = Duration::from_secs(600);
 /// to [`RETRY_PATIENCE`]: unavailable, cancelled, deadline exceeded, `Unknown` (what a
 /// connection dropped mid-call reports) and refusals with a retry pushback. Other
 /// statuses (refused tokens, bad requests) are returned at once.
-pub async fn retry<T, F, Fut>(call: F) -> Result<T, tonic::Status>
-where
-    F: FnMut() -> Fut,
-    Fut: Future<Output = Result<T, tonic::Status>>,
-{
-    retry_for(RETRY_PATIENCE, call).await
-}
-
-/// [`retry`] with its patience given.
-pub async fn retry_for<T, F, Fut>(patience: Duration, mut call: F) -> Result<T, tonic::Status>
+pub async fn retry<T, F, Fut>(mut call: F) -> Result<T, tonic::Status>
 where
     F: FnMut() -> Fut,
     Fut: Future<Output = Result<T, tonic::Status>>,
@@ -147,7 +138,7 @@ where
     let mut delay = Duration::from_millis(100);
     loop {
         match call().await {
-            Err(s) if transient(&s) && started.elapsed() < patience => {
+            Err(s) if transient(&s) && started.elapsed() < RETRY_PATIENCE => {
                 tokio::time::sleep(delay).await;
                 delay = (delay * 2).min(Duration::from_secs(5));
             }
@@ -162,7 +153,7 @@ where
 fn transient(status: &tonic::Status) -> bool {
     use tonic::Code::*;
     matches!(status.code(), Unavailable | Cancelled | DeadlineExceeded | Unknown)
-        || status.metadata().contains_key("grpc-retry-pushback-ms")
+        || status.metadata().contains_key(proto::RETRY_PUSHBACK)
 }
 
 /// Calls `method` on a clone of `client` with a clone of `request`, retried as
@@ -185,6 +176,14 @@ struct SlotJob {
     job: pb::Job,
     work: Work,
     revoked: Arc<AtomicBool>,
+}
+
+impl SlotJob {
+    /// Whether this job should stop now: revoked by the coordinator, or the worker is
+    /// stopping.
+    fn stopped(&self, stop: &AtomicBool) -> bool {
+        self.revoked.load(Ordering::Relaxed) || stop.load(Ordering::Relaxed)
+    }
 }
 
 enum Work {
@@ -250,11 +249,7 @@ fn slot_thread(
         // Trainings look between epochs: a draining worker gives the job back at once
         // (it is queued again as it was; nothing of it is checkpointed).
         let go_on = || {
-            if stop.load(Ordering::Relaxed) || slot.revoked.load(Ordering::Relaxed) {
-                ControlFlow::Break(())
-            } else {
-                ControlFlow::Continue(())
-            }
+            if slot.stopped(stop) { ControlFlow::Break(()) } else { ControlFlow::Continue(()) }
         };
         // A panic (libtorch refusing an allocation, a bug) fails this job with its
         // message; the slot, the worker and its other jobs go on.
@@ -312,7 +307,7 @@ fn output(
     let started = Instant::now();
     let (bundle, report_json) = match run() {
         Ok(done) => done,
-        Err(_) if stop.load(Ordering::Relaxed) || slot.revoked.load(Ordering::Relaxed) => return Ok(false),
+        Err(_) if slot.stopped(stop) => return Ok(false),
         Err(e) => return Err(e),
     };
     let event = Event::Output {
@@ -422,7 +417,7 @@ fn run_job(
     let policy = &policies[policy_dir];
     let config = RolloutConfig::for_job(r, task.spec().idle_epsilon);
     for &trial in &slot.job.pending_trials {
-        if slot.revoked.load(Ordering::Relaxed) || stop.load(Ordering::Relaxed) {
+        if slot.stopped(stop) {
             return Ok(false);
         }
         let started = Instant::now();
