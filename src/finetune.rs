@@ -2,7 +2,12 @@
 
 use std::path::{Path, PathBuf};
 
+use flywheel_core::spec::{self, ExecutionSpec};
+use flywheel_core::strategy::Strategy;
+use worker::policy::Policy;
 use worker::policy::finetune::{FineTuneConfig, Init, Recipe, Redetect, RoundData, fine_tune};
+use worker::rollout::RolloutConfig;
+use worker::task::{Task, make_task};
 
 use crate::train::load_episodes;
 
@@ -46,11 +51,13 @@ pub struct Args {
     /// Rejected-sample NLL per action dimension above which PMPO stops pushing it down.
     #[arg(long, default_value_t = 5.0)]
     reject_cap: f64,
-    #[arg(long, default_value_t = 10)]
+    /// The most epochs (selection or early stopping may end it sooner).
+    #[arg(long, default_value_t = spec::default_ft_epochs() as usize)]
     epochs: usize,
-    #[arg(long, default_value_t = 256)]
+    #[arg(long, default_value_t = spec::default_ft_batch() as usize)]
     batch: usize,
-    #[arg(long, default_value_t = 3e-4)]
+    /// Peak learning rate (cosine-decayed to 0); the rounds' default.
+    #[arg(long, default_value_t = spec::default_ft_lr())]
     lr: f64,
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -70,12 +77,36 @@ pub struct Args {
     /// Share of the accepted episodes held out for early stopping (0: none).
     #[arg(long, default_value_t = flywheel_core::job::default_ft_val_fraction())]
     val_fraction: f64,
-    /// Epochs without a lower held-out NLL before stopping.
+    /// Epochs without a lower held-out NLL before stopping (with --select-trials:
+    /// evaluations without a better checkpoint).
     #[arg(long, default_value_t = flywheel_core::job::default_patience())]
     patience: u32,
+    /// Held-out start states the parent and each checkpoint are rolled out from; the
+    /// parent is replaced only by a checkpoint with strictly more successes (0: the
+    /// held-out NLL chooses).
+    #[arg(long, default_value_t = spec::default_round_select_trials())]
+    select_trials: u32,
+    /// Epochs between selection rollouts (the last is always evaluated).
+    #[arg(long, default_value_t = flywheel_core::job::default_ft_select_every())]
+    select_every: u32,
+    /// Strategy of the selection rollouts: how the policy will be evaluated.
+    #[arg(long, default_value = "base", value_parser = crate::rollout::parse_strategy)]
+    strategy: Strategy,
+    /// Open-loop steps of the selection rollouts.
+    #[arg(long, default_value_t = ExecutionSpec::default().open_loop)]
+    open_loop: u32,
+    /// Step budget of the selection rollouts; default: the task's.
+    #[arg(long)]
+    max_steps: Option<u32>,
+    /// libtorch threads; default: libtorch's choice.
+    #[arg(long)]
+    threads: Option<i32>,
 }
 
-pub fn run(args: &Args, _assets: Option<&Path>) -> anyhow::Result<()> {
+pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
+    if let Some(threads) = args.threads {
+        tch::set_num_threads(threads);
+    }
     let episodes = load_episodes(&args.episodes)?;
     let recipe = match args.recipe {
         RecipeName::Bc => Recipe::Bc,
@@ -107,22 +138,49 @@ pub fn run(args: &Args, _assets: Option<&Path>) -> anyhow::Result<()> {
         kl: args.kl,
         val_fraction: args.val_fraction,
         patience: args.patience,
+        select_trials: args.select_trials,
+        select_every: args.select_every,
     };
     config.validate().map_err(anyhow::Error::msg)?;
-    let report = fine_tune(&args.policy, &episodes, &demos, &config, &args.out, &mut |epoch, loss| {
-        eprintln!("epoch {epoch:>3}/{}  objective {loss:.4}", config.epochs);
-        std::ops::ControlFlow::Continue(())
-    })?;
+    let mut task = match args.select_trials {
+        0 => None,
+        _ => {
+            let task_name = Policy::load(&args.policy)?.meta.task;
+            Some(make_task(&task_name, crate::explicit_assets(assets)?.as_ref())?)
+        }
+    };
+    let rollout = task.as_ref().map(|task| {
+        let execution = ExecutionSpec { open_loop: args.open_loop, ..ExecutionSpec::default() };
+        RolloutConfig {
+            strategy: args.strategy.clone(),
+            ..RolloutConfig::base(&execution, args.max_steps, task.spec().idle_epsilon)
+        }
+    });
+    let select =
+        task.as_mut().zip(rollout.as_ref()).map(|(task, rollout)| (task.as_mut() as &mut dyn Task, rollout));
+    let report =
+        fine_tune(&args.policy, &episodes, &demos, &config, select, &args.out, &mut |epoch, loss| {
+            eprintln!("epoch {epoch:>3}/{}  objective {loss:.4}", config.epochs);
+            std::ops::ControlFlow::Continue(())
+        })?;
     let rejected = report
         .rejected_nll
         .map(|(before, after)| format!(", rejected NLL {before:.3} -> {after:.3}"))
         .unwrap_or_default();
-    let held_out = match report.val_losses.as_slice() {
-        [] => String::new(),
-        losses => format!(
+    let held_out = match (report.checkpoints.as_slice(), report.val_losses.as_slice()) {
+        ([], []) => String::new(),
+        ([], losses) => format!(
             ", held-out NLL {}, epoch {} kept",
             losses.iter().map(|l| format!("{l:.3}")).collect::<Vec<_>>().join(" "),
             report.kept_epoch
+        ),
+        (checkpoints, _) => format!(
+            ", held-out successes {} of {} (epochs {}), epoch {} kept, {:.1} s of selection rollouts",
+            checkpoints.iter().map(|c| c.successes.to_string()).collect::<Vec<_>>().join(" "),
+            config.select_trials,
+            checkpoints.iter().map(|c| c.epoch.to_string()).collect::<Vec<_>>().join(" "),
+            report.kept_epoch,
+            report.select_seconds
         ),
     };
     println!(

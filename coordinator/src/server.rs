@@ -536,7 +536,7 @@ impl Coordinator {
                     Work::Train(t) => {
                         jobs.push((p.stage, single(serde_json::to_string(&t).expect("jobs serialise"))))
                     }
-                    Work::FineTune { parent, config, episodes_of, demos } => {
+                    Work::FineTune { parent, config, episodes_of, demos, select } => {
                         let mut episodes = Vec::new();
                         for (arm, round, trials) in episodes_of {
                             let artifacts = self
@@ -553,7 +553,7 @@ impl Coordinator {
                                 ))
                             })?);
                         }
-                        let job = FineTuneJob { parent, episodes, demos, config };
+                        let job = FineTuneJob { parent, episodes, demos, config, select };
                         jobs.push((p.stage, single(serde_json::to_string(&job).expect("jobs serialise"))));
                     }
                 }

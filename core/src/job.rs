@@ -167,9 +167,18 @@ pub struct FineTuneConfig {
     #[serde(default = "default_ft_val_fraction")]
     pub val_fraction: f64,
     /// Epochs without a lower held-out NLL before stopping; the best epoch's weights
-    /// are kept.
+    /// are kept. With selection rollouts: evaluations without a better checkpoint.
     #[serde(default = "default_patience")]
     pub patience: u32,
+    /// Held-out start states the parent (as epoch 0) and the checkpoints are rolled
+    /// out from, with the arm's own strategy and execution; a checkpoint replaces the
+    /// parent only with a significant paired gain there ([`crate::optim::kept_over_parent`]).
+    /// 0: no rollouts, the held-out NLL chooses.
+    #[serde(default)]
+    pub select_trials: u32,
+    /// Epochs between selection rollouts (the last epoch is always evaluated).
+    #[serde(default = "default_ft_select_every")]
+    pub select_every: u32,
 }
 
 pub fn default_demo_share() -> f64 {
@@ -181,6 +190,9 @@ pub fn default_ft_val_fraction() -> f64 {
 pub fn default_patience() -> u32 {
     2
 }
+pub fn default_ft_select_every() -> u32 {
+    1
+}
 
 impl FineTuneConfig {
     /// Range checks, with the field and value named.
@@ -189,6 +201,8 @@ impl FineTuneConfig {
         limits::count("epochs", self.epochs as u64, 1, limits::EPOCHS.into())?;
         limits::count("batch", self.batch as u64, 1, limits::TRAIN_BATCH.into())?;
         limits::count("patience", self.patience.into(), 0, limits::ROUNDS.into())?;
+        limits::count("select_trials", self.select_trials.into(), 0, limits::TRIALS.into())?;
+        limits::count("select_every", self.select_every.into(), 1, limits::EPOCHS.into())?;
         if !(0.0..=1.0).contains(&self.demo_share) {
             return Err(format!("demo_share = {}: expected a share in [0, 1]", self.demo_share));
         }
@@ -214,6 +228,11 @@ pub struct FineTuneJob {
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub demos: Vec<String>,
     pub config: FineTuneConfig,
+    /// How the arm is evaluated (its `policy` is the parent's): the selection rollouts
+    /// run it, from the held-out start states rather than its trials. Present when
+    /// `config.select_trials > 0`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub select: Option<RolloutJob>,
 }
 
 /// Behaviour cloning settings: a spec's `[train.NAME]`, `flywheel train`'s flags, and

@@ -67,6 +67,33 @@ pub fn best_checkpoint(candidates: &[Checkpoint]) -> Option<usize> {
     best
 }
 
+/// How sure a fine-tune must be that a checkpoint beats its parent before it replaces
+/// it: a one-sided 95% normal bound on the paired gain (McNemar's statistic,
+/// `gain / sqrt(discordant)`). The most successful of several candidates is an
+/// optimistic pick: on peg-slot's quickstart a round kept a checkpoint with 29 held-out
+/// successes against its parent's 27 and lost 7 points on the evaluation trials.
+pub const REPLACE_Z: f64 = 1.645;
+
+/// The index of the checkpoint a fine-tune keeps, given each one's outcomes on the same
+/// held-out start states, the parent's first: among the checkpoints whose paired gain
+/// over the parent is at least `z * sqrt(discordant pairs)`, the one with the most
+/// successes (the earliest of equals); the parent when none is. `None` for no
+/// candidates.
+pub fn kept_over_parent(outcomes: &[Vec<bool>], z: f64) -> Option<usize> {
+    let parent = outcomes.first()?;
+    let successes = |o: &[bool]| o.iter().filter(|&&s| s).count();
+    let mut kept = 0;
+    for (i, candidate) in outcomes.iter().enumerate().skip(1) {
+        let won = candidate.iter().zip(parent).filter(|&(&c, &p)| c && !p).count() as f64;
+        let lost = candidate.iter().zip(parent).filter(|&(&c, &p)| !c && p).count() as f64;
+        let significant = won - lost > 0.0 && won - lost >= z * (won + lost).sqrt();
+        if significant && successes(candidate) > successes(&outcomes[kept]) {
+            kept = i;
+        }
+    }
+    Some(kept)
+}
+
 /// Whether checkpoints are evaluated after `epoch` (1-based) of `epochs`: every `every`
 /// epochs and always after the last.
 pub fn evaluates_after(epoch: u32, epochs: u32, every: u32) -> bool {
@@ -122,6 +149,33 @@ mod tests {
         assert_eq!(best_checkpoint(&tie), Some(1));
         let equal = [c(5, 7, None), c(10, 7, None)];
         assert_eq!(best_checkpoint(&equal), Some(1), "the latest of equals");
+    }
+
+    fn outcomes(successes: &[usize]) -> Vec<bool> {
+        (0..10).map(|i| successes.contains(&i)).collect()
+    }
+
+    #[test]
+    fn a_fine_tune_replaces_its_parent_only_with_a_significantly_better_checkpoint() {
+        assert_eq!(kept_over_parent(&[], REPLACE_Z), None);
+        let parent = outcomes(&[0, 1, 2]);
+        // +2 with no loss: 2 >= 1.645 * sqrt(2) = 2.33 fails; +3 with no loss: 3 >= 2.85.
+        let plus_two = outcomes(&[0, 1, 2, 3, 4]);
+        let plus_three = outcomes(&[0, 1, 2, 3, 4, 5]);
+        assert_eq!(kept_over_parent(&[parent.clone(), plus_two.clone()], REPLACE_Z), Some(0));
+        assert_eq!(
+            kept_over_parent(&[parent.clone(), plus_two.clone(), plus_three.clone()], REPLACE_Z),
+            Some(2)
+        );
+        // +3 net from 4 won and 1 lost: 3 >= 1.645 * sqrt(5) = 3.68 fails.
+        let churned = outcomes(&[1, 2, 3, 4, 5, 6]);
+        assert_eq!(kept_over_parent(&[parent.clone(), churned], REPLACE_Z), Some(0));
+        // Among significant ones, the most successes; the earliest of equals.
+        let plus_four = outcomes(&[0, 1, 2, 3, 4, 5, 6]);
+        let again = plus_four.clone();
+        assert_eq!(kept_over_parent(&[parent.clone(), plus_three, plus_four, again], REPLACE_Z), Some(2));
+        assert_eq!(kept_over_parent(&[parent.clone(), parent.clone()], 0.0), Some(0), "ties keep the parent");
+        assert_eq!(kept_over_parent(&[parent, plus_two], 0.0), Some(1), "z 0: any gain");
     }
 
     #[test]

@@ -212,6 +212,8 @@ impl Spec {
             kl: rounds.kl,
             val_fraction: rounds.val_fraction,
             patience: rounds.patience,
+            select_trials: rounds.select_trials,
+            select_every: rounds.select_every,
         })
     }
 
@@ -278,6 +280,8 @@ pub enum Work {
         config: FineTuneConfig,
         episodes_of: Vec<(u32, u32, Range<u32>)>,
         demos: Vec<String>,
+        /// The arm's evaluation, which the selection rollouts run.
+        select: Option<RolloutJob>,
     },
 }
 
@@ -393,7 +397,9 @@ pub fn work(spec: &Spec, facts: &Facts, stage: &Stage) -> Option<Work> {
             } else {
                 Vec::new()
             };
-            Some(Work::FineTune { parent, config, episodes_of, demos })
+            let select =
+                (config.select_trials > 0).then(|| rollout(spec, parent.clone(), *arm as usize, Keep::None));
+            Some(Work::FineTune { parent, config, episodes_of, demos, select })
         }
     }
 }
@@ -525,8 +531,13 @@ strategy = { name = "base" }
         finish(&mut facts, &Stage::Collect { arm: 1, round: 0 });
         let ft = next(&spec, &facts);
         assert_eq!(stages(&ft), vec![Stage::FineTune { arm: 1, round: 1 }]);
-        let Work::FineTune { parent, config, episodes_of, demos } = &ft[0].work else { panic!("fine-tune") };
+        let Work::FineTune { parent, config, episodes_of, demos, select } = &ft[0].work else {
+            panic!("fine-tune")
+        };
         assert_eq!(parent, &format!("out-{:?}", Stage::Train { policy: "base".into() }));
+        let select = select.as_ref().expect("selection rollouts by default");
+        assert_eq!((&select.policy, select.strategy.name(), select.keep), (parent, "pip", Keep::None));
+        assert_eq!(config.select_trials, 100);
         assert_eq!(episodes_of, &[(1, 0, 10..14)]);
         assert_eq!(config.recipe, Recipe::pmpo_paper());
         assert_eq!(config.data, RoundData::DemosAndRollouts, "the default with [demos]");

@@ -35,8 +35,8 @@ use toml::Spanned;
 
 use crate::chunking::Execution;
 use crate::job::{
-    Init, Recipe, Redetect, RoundData, TrainConfig, default_demo_share, default_ft_val_fraction,
-    default_patience,
+    Init, Recipe, Redetect, RoundData, TrainConfig, default_demo_share, default_ft_select_every,
+    default_ft_val_fraction, default_patience,
 };
 use crate::limits;
 use crate::script::PauseConfig;
@@ -235,19 +235,34 @@ pub struct RoundsSpec {
     /// Held-out share of the accepted episodes, for early stopping.
     #[serde(default = "default_ft_val_fraction")]
     pub val_fraction: f64,
-    /// Epochs without a lower held-out NLL before a round stops.
+    /// Epochs without a lower held-out NLL before a round stops (with selection
+    /// rollouts: evaluations without a better checkpoint).
     #[serde(default = "default_patience")]
     pub patience: u32,
+    /// Held-out start states each round's parent and checkpoints are rolled out from
+    /// (with the arm's strategy); 0 lets the held-out NLL choose.
+    #[serde(default = "default_round_select_trials")]
+    pub select_trials: u32,
+    /// Epochs between a round's selection rollouts.
+    #[serde(default = "default_ft_select_every")]
+    pub select_every: u32,
 }
 
-fn default_ft_epochs() -> u32 {
+pub fn default_ft_epochs() -> u32 {
     10
 }
-fn default_ft_batch() -> u32 {
+pub fn default_ft_batch() -> u32 {
     256
 }
-fn default_ft_lr() -> f64 {
-    1e-5
+/// 1e-6: on peg-slot (a 72% parent, 200 collected PIP rollouts, the demos replayed,
+/// selection on 100 held-out states) rounds at 1e-6 gained +6.5 (PMPO) and +7.0 (BC)
+/// points on 200 paired trials, at 3e-6 +2.0, and at 1e-4 every round fell by 26 to
+/// 42 points (README, "Rounds").
+pub fn default_ft_lr() -> f64 {
+    1e-6
+}
+pub fn default_round_select_trials() -> u32 {
+    100
 }
 
 /// How an arm's policy improves from round to round.
@@ -510,10 +525,12 @@ impl Spec {
                 .and_then(|()| limits::jobs("episodes", demos.episodes, demos.batch))
                 .map_err(|e| (Field::Demos, format!("[demos]: {e}")))?;
             demos.pauses.validate().map_err(|e| (Field::Demos, format!("[demos.pauses]: {e}")))?;
-            if self.train.is_empty() {
+            // A given policy's rounds may replay flywheel's demonstrations.
+            if self.train.is_empty() && !self.round_data().is_some_and(RoundData::uses_demos) {
                 return Err((
                     Field::Demos,
-                    "[demos] are collected but no [train.NAME] trains on them".to_owned(),
+                    "[demos] are collected but neither a [train.NAME] nor the rounds' data uses them"
+                        .to_owned(),
                 ));
             }
         }
@@ -943,6 +960,25 @@ strategy = { name = "pip", sigma = 0.9 }
 
     fn error(text: &str) -> String {
         parse("bad.toml", text).unwrap_err().to_string()
+    }
+
+    /// A given policy's rounds may replay flywheel's demonstrations; demonstrations
+    /// that nothing uses are refused.
+    #[test]
+    fn demos_are_for_a_training_or_for_rounds_that_replay_them() {
+        let improving = GOOD.replace(
+            "strategy = { name = \"pip\", sigma = 0.9 }",
+            "strategy = { name = \"pip\", sigma = 0.9 }\nimprove = { recipe = \"bc\" }",
+        );
+        let text = format!("{improving}\n[demos]\nepisodes = 10\n\n[rounds]\ncount = 1\nrollouts = 4\n");
+        let spec = parse("good.toml", &text).unwrap();
+        assert_eq!(spec.round_data(), Some(RoundData::DemosAndRollouts));
+        assert!(spec.train.is_empty());
+        let e = error(&text.replace("rollouts = 4", "rollouts = 4\ndata = \"rollouts\""));
+        assert!(
+            e.ends_with("[demos] are collected but neither a [train.NAME] nor the rounds' data uses them"),
+            "{e}"
+        );
     }
 
     #[test]

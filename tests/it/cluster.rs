@@ -402,7 +402,7 @@ async fn improvement_rounds_fine_tune_over_the_wire() {
     let pip = r#"strategy = { name = "pip", sigma = 0.9 }"#;
     let improve = r#"improve = { recipe = "pmpo", redetect = { epsilon = 10.0, t = 3 } }"#;
     let text = spec_text(1, 1, "unused").replace(pip, &format!("{pip}\n{improve}"))
-        + "\n[rounds]\ncount = 1\nrollouts = 2\nepochs = 2\nbatch = 64\n";
+        + "\n[rounds]\ncount = 1\nrollouts = 2\nepochs = 2\nbatch = 64\nselect_trials = 2\n";
     let mut spec = flywheel_core::spec::parse("test.toml", &text).unwrap();
     spec.policies.insert("base".into(), PolicyRef::Artifact(parent.clone()));
     let (id, created) = c.coordinator.submit_spec(spec).await.unwrap();
@@ -426,6 +426,15 @@ async fn improvement_rounds_fine_tune_over_the_wire() {
     let tuned = worker::policy::Policy::load(&out).unwrap();
     assert_eq!(tuned.id(), policy, "the policy id is its bundle's hash");
     assert_eq!(tuned.meta.parent.as_deref(), Some(parent.as_str()));
+    // The parent and both epochs were rolled out, from the held-out start states, with
+    // the arm's own strategy.
+    let checkpoints = report["checkpoints"].as_array().unwrap();
+    let epochs: Vec<u64> = checkpoints.iter().map(|c| c["epoch"].as_u64().unwrap()).collect();
+    assert_eq!(epochs, [0, 1, 2], "{report}");
+    assert!(checkpoints.iter().all(|c| c["trials"] == 2), "{report}");
+    let selection = &tuned.meta.recipe["selection"];
+    assert_eq!(selection["rollout"]["strategy"]["name"], "pip", "{selection}");
+    assert_eq!(selection["selected"]["epoch"], report["kept_epoch"], "{selection}");
     // Round 1 ran the new policy on the evaluation trial; collection kept its episodes.
     let episodes = c.coordinator.db().episodes(&id).await.unwrap();
     let of = |arm, round| episodes.iter().filter(|e| e.arm == arm && e.round == round).count();

@@ -44,6 +44,7 @@ count = 1
 rollouts = 4
 epochs = 1
 batch = 64
+select_trials = 2
 
 [[arms]]
 name = "base"

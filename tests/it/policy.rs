@@ -8,7 +8,9 @@ use flywheel_core::episode::Episode;
 use flywheel_core::script::PauseConfig;
 use worker::demos::{DemoJob, generate};
 use worker::policy::Policy;
-use worker::policy::finetune::{FineTuneConfig, Init, Recipe, Redetect, RoundData, fine_tune};
+use worker::policy::finetune::{
+    FineTuneConfig, FineTuneReport, Init, Recipe, Redetect, RoundData, fine_tune,
+};
 use worker::policy::train::{TrainConfig, TrainReport, train_bc};
 use worker::record::read_episode;
 use worker::rollout::{RolloutConfig, rollout};
@@ -239,7 +241,19 @@ fn config(recipe: Recipe) -> FineTuneConfig {
         kl: 0.0,
         val_fraction: 0.0,
         patience: 2,
+        select_trials: 0,
+        select_every: 1,
     }
+}
+
+/// A fine-tune of `parent` on `data` alone (no demos, no selection rollouts) into `out`.
+fn tune(
+    parent: &Path,
+    data: &[(String, Episode)],
+    config: &FineTuneConfig,
+    out: &Path,
+) -> worker::Result<FineTuneReport> {
+    fine_tune(parent, data, &[], config, None, out, &mut |_, _| ControlFlow::Continue(()))
 }
 
 /// PMPO with alpha = 1 and beta = 0 is BC on the successes: the same weights, bit for
@@ -250,15 +264,8 @@ fn pmpo_with_alpha_one_and_beta_zero_is_bc_on_successes() {
     let (good, failed) = preference_fixture(dir.path());
     let data: Vec<(String, Episode)> = good.into_iter().chain(failed).collect();
     let parent = dir.path().join("policy");
-    let bc = fine_tune(&parent, &data, &[], &config(Recipe::Bc), &dir.path().join("bc"), &mut |_, _| {
-        ControlFlow::Continue(())
-    })
-    .unwrap();
-    let pm =
-        fine_tune(&parent, &data, &[], &config(pmpo(1.0, 0.0)), &dir.path().join("pmpo"), &mut |_, _| {
-            ControlFlow::Continue(())
-        })
-        .unwrap();
+    let bc = tune(&parent, &data, &config(Recipe::Bc), &dir.path().join("bc")).unwrap();
+    let pm = tune(&parent, &data, &config(pmpo(1.0, 0.0)), &dir.path().join("pmpo")).unwrap();
     assert!(pm.rejected > 0, "the failed episodes should contain idling");
     assert_eq!(bc.accepted, pm.accepted);
     let weights = |d: &str| std::fs::read(dir.path().join(d).join("weights.safetensors")).unwrap();
@@ -274,19 +281,11 @@ fn pmpo_pushes_rejected_samples_down_and_beta_holds_it_back() {
     let dir = tempfile::tempdir().unwrap();
     let (_, data) = preference_fixture(dir.path());
     let parent = dir.path().join("policy");
-    let free =
-        fine_tune(&parent, &data, &[], &config(pmpo(0.9, 0.0)), &dir.path().join("free"), &mut |_, _| {
-            ControlFlow::Continue(())
-        })
-        .unwrap();
+    let free = tune(&parent, &data, &config(pmpo(0.9, 0.0)), &dir.path().join("free")).unwrap();
     assert_eq!(free.accepted, 0);
     let (before, after) = free.rejected_nll.unwrap();
     assert!(after > before, "rejected NLL {before} -> {after}: their likelihood should fall");
-    let held =
-        fine_tune(&parent, &data, &[], &config(pmpo(0.9, 3.0)), &dir.path().join("held"), &mut |_, _| {
-            ControlFlow::Continue(())
-        })
-        .unwrap();
+    let held = tune(&parent, &data, &config(pmpo(0.9, 3.0)), &dir.path().join("held")).unwrap();
     assert!(
         held.kl_to_reference < free.kl_to_reference,
         "KL to the reference: beta 3 {} vs beta 0 {}",
@@ -295,25 +294,75 @@ fn pmpo_pushes_rejected_samples_down_and_beta_holds_it_back() {
     );
 }
 
+/// With selection rollouts a fine-tune rolls the parent out first (epoch 0), then each
+/// epoch's weights, from the same held-out start states; it keeps the parent unless a
+/// checkpoint did significantly better (the rule is unit-tested in core), and the
+/// saved policy, rolled out again from
+/// those states, has exactly the successes recorded for it. It stops after `patience`
+/// evaluations without a better one. Nothing here depends on how good the policy is.
+#[test]
+fn a_fine_tune_keeps_what_its_selection_rollouts_measured() {
+    let dir = tempfile::tempdir().unwrap();
+    let (good, _) = preference_fixture(dir.path());
+    let parent = dir.path().join("policy");
+    let mut task = make_task("peg-slot", None).unwrap();
+    let rollout_config = RolloutConfig { max_steps: Some(80), ..RolloutConfig::open_loop(5) };
+    for patience in [0, 1] {
+        let config = FineTuneConfig { epochs: 3, select_trials: 5, patience, ..config(Recipe::Bc) };
+        let out = dir.path().join(format!("tuned-{patience}"));
+        let report = fine_tune(
+            &parent,
+            &good,
+            &[],
+            &config,
+            Some((task.as_mut(), &rollout_config)),
+            &out,
+            &mut |_, _| ControlFlow::Continue(()),
+        )
+        .unwrap();
+        let epochs: Vec<u32> = report.checkpoints.iter().map(|c| c.epoch).collect();
+        let kept = epochs.iter().position(|&e| e as usize == report.kept_epoch).unwrap();
+        assert_eq!(report.kept_epoch, epochs[kept] as usize, "{:?}", report.checkpoints);
+        match patience {
+            0 => assert_eq!(epochs, [0, 1, 2, 3], "patience 0 runs every epoch"),
+            _ => assert!(
+                epochs.len() == 4 || epochs.len() - 1 - kept == 1,
+                "stops one evaluation after the best: {:?}",
+                report.checkpoints
+            ),
+        }
+        assert_eq!(report.losses.len(), epochs.len() - 1);
+        let tuned = Policy::load(&out).unwrap();
+        let again = (0..5)
+            .filter(|&i| {
+                let seed = worker::policy::select::select_seed(i);
+                rollout(task.as_mut(), &tuned, seed, &rollout_config).unwrap().meta.success
+            })
+            .count();
+        assert_eq!(
+            again as u32, report.checkpoints[kept].successes,
+            "the kept weights are the measured ones"
+        );
+        let selection = &tuned.meta.recipe["selection"];
+        assert_eq!(selection["selected"]["epoch"], epochs[kept], "{selection}");
+        assert_eq!(selection["checkpoints"].as_array().unwrap().len(), epochs.len());
+        assert!(!out.join(".candidate").exists(), "the candidate scratch is removed");
+    }
+}
+
 /// Fine-tuning on nothing usable, or on data with NaN, is a clear error.
 #[test]
 fn fine_tuning_refuses_empty_and_nan_data() {
     let dir = tempfile::tempdir().unwrap();
     let (mut data, _) = preference_fixture(dir.path());
     let parent = dir.path().join("policy");
-    let err = fine_tune(&parent, &[], &[], &config(pmpo(0.9, 0.3)), &dir.path().join("x"), &mut |_, _| {
-        ControlFlow::Continue(())
-    })
-    .unwrap_err();
+    let err = tune(&parent, &[], &config(pmpo(0.9, 0.3)), &dir.path().join("x")).unwrap_err();
     assert_eq!(
         err.to_string(),
         "training: nothing to fine-tune on: 0 episodes, none successful and no idle segment in the failed ones"
     );
     data[0].1.steps[3].observation[0] = f64::NAN;
-    let err = fine_tune(&parent, &data, &[], &config(Recipe::Bc), &dir.path().join("y"), &mut |_, _| {
-        ControlFlow::Continue(())
-    })
-    .unwrap_err();
+    let err = tune(&parent, &data, &config(Recipe::Bc), &dir.path().join("y")).unwrap_err();
     let name = data[0].0.clone();
     assert_eq!(err.to_string(), format!("training: {name}: step 3 has a NaN or infinite value"));
 }
@@ -337,8 +386,7 @@ fn python_scripted_policy_runs_and_fine_tunes() {
         demos_and_policy(dir.path(), 4, &PauseConfig::off(), &TrainConfig { epochs: 1, ..small_config() });
     let out = dir.path().join("tuned");
     let config = FineTuneConfig { epochs: 3, seed: 0, ..config(Recipe::Bc) };
-    let report =
-        fine_tune(&fixture, &demos, &[], &config, &out, &mut |_, _| ControlFlow::Continue(())).unwrap();
+    let report = tune(&fixture, &demos, &config, &out).unwrap();
     assert!(report.losses.last().unwrap() < report.losses.first().unwrap(), "{:?}", report.losses);
     let tuned = Policy::load(&out).unwrap();
     assert_eq!(tuned.meta.parent.as_deref(), Some(policy.id()));
@@ -374,16 +422,9 @@ fn crafted_episodes_are_errors_not_aborts() {
         step.observation.truncate(3);
     }
     let dir = tempfile::tempdir().unwrap();
-    let err = fine_tune(
-        &fixture,
-        &[("short.mcap".into(), episode)],
-        &[],
-        &config(Recipe::Bc),
-        &dir.path().join("out"),
-        &mut |_, _| ControlFlow::Continue(()),
-    )
-    .unwrap_err()
-    .to_string();
+    let err = tune(&fixture, &[("short.mcap".into(), episode)], &config(Recipe::Bc), &dir.path().join("out"))
+        .unwrap_err()
+        .to_string();
     assert_eq!(
         err,
         "training: short.mcap: step 0 has observation [3] and action [4], the policy has [17] and [4]"

@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 
 use flywheel_core::bundle::sha256_hex;
 use flywheel_core::episode::Episode;
-use flywheel_core::job::{DemosJob, FineTuneConfig, FineTuneJob, RolloutJob, TrainJob, trial_seed};
+use flywheel_core::job::{DemosJob, FineTuneJob, RolloutJob, TrainJob, trial_seed};
 use flywheel_core::metrics::EpisodeMetrics;
 use proto::v1 as pb;
 use proto::v1::worker_client::WorkerClient;
@@ -193,7 +193,7 @@ enum Work {
     },
     /// The parent policy's directory and the episodes (artifact hash, MCAP bytes).
     FineTune {
-        config: FineTuneConfig,
+        job: Box<FineTuneJob>,
         parent_dir: PathBuf,
         episodes: Vec<(String, Vec<u8>)>,
         /// The demo bundles, fetched (empty unless the round replays them).
@@ -257,9 +257,9 @@ fn slot_thread(
             Work::Rollout { rollout, policy_dir } => {
                 run_job(&slot, rollout, policy_dir, &mut tasks, &mut policies, assets, stop, events)
             }
-            Work::FineTune { config, parent_dir, episodes, demos, out } => {
-                output(&slot, stop, events, || run_finetune(config, parent_dir, episodes, demos, out, &go_on))
-            }
+            Work::FineTune { job, parent_dir, episodes, demos, out } => output(&slot, stop, events, || {
+                run_finetune(job, parent_dir, episodes, demos, out, assets, &go_on)
+            }),
             Work::Demos(job) => output(&slot, stop, events, || run_demos(job, assets)),
             Work::Train { job, demos, out } => {
                 output(&slot, stop, events, || run_train(job, demos, out, assets, &go_on))
@@ -322,13 +322,28 @@ fn output(
 
 /// Fine-tunes; returns the new policy's bundle and the report.
 fn run_finetune(
-    config: &FineTuneConfig,
+    job: &FineTuneJob,
     parent: &Path,
     episodes: &[(String, Vec<u8>)],
     demos: &[Vec<u8>],
     out: &Path,
+    assets: Option<&AssetsDir>,
     go_on: &dyn Fn() -> ControlFlow<()>,
 ) -> Result<(Vec<u8>, String), String> {
+    let config = &job.config;
+    // The selection rollouts run the arm's evaluation, on a task of their own.
+    let mut selection = match (&job.select, config.select_trials) {
+        (Some(rollout), 1..) => {
+            let task = make_task(&rollout.task, assets).map_err(|e| e.to_string())?;
+            let config = RolloutConfig::for_job(rollout, task.spec().idle_epsilon);
+            Some((task, config))
+        }
+        (None, 1..) => {
+            return Err(format!("select_trials = {}: the job names no rollout", config.select_trials));
+        }
+        _ => None,
+    };
+    let select = selection.as_mut().map(|(task, config)| (task.as_mut() as &mut dyn Task, &*config));
     let episodes: Vec<(String, Episode)> = episodes
         .iter()
         .map(|(hash, bytes)| {
@@ -337,7 +352,7 @@ fn run_finetune(
         .collect::<Result<_, String>>()?;
     let demos = successful_demos(demos)?;
     let _ = std::fs::remove_dir_all(out);
-    let report = match fine_tune(parent, &episodes, &demos, config, out, &mut |_, _| go_on()) {
+    let report = match fine_tune(parent, &episodes, &demos, config, select, out, &mut |_, _| go_on()) {
         Ok(report) => report,
         // A round whose rollouts teach the recipe nothing leaves the policy as it was.
         Err(crate::Error::NothingToLearn(reason)) => {
@@ -778,6 +793,9 @@ async fn prepare(client: &mut Client, cache: &Path, job: &pb::Job, slot: usize) 
             let ft: FineTuneJob =
                 serde_json::from_str(json).map_err(|e| format!("job {}: finetune_json: {e}", job.job_id))?;
             ft.config.validate().map_err(|e| format!("job {}: {e}", job.job_id))?;
+            if let Some(select) = &ft.select {
+                select.strategy.validate().map_err(|e| format!("job {}: select: {e}", job.job_id))?;
+            }
             let parent_dir = ensure_policy(client, cache, &ft.parent).await?;
             let mut episodes = Vec::with_capacity(ft.episodes.len());
             for hash in &ft.episodes {
@@ -788,7 +806,7 @@ async fn prepare(client: &mut Client, cache: &Path, job: &pb::Job, slot: usize) 
                 demos.push(fetch(client, hash).await?);
             }
             let out = cache.join(format!("finetune-{slot}"));
-            Ok(Work::FineTune { config: ft.config, parent_dir, episodes, demos, out })
+            Ok(Work::FineTune { job: Box::new(ft), parent_dir, episodes, demos, out })
         }
         Some(pb::job::Work::DemosJson(json)) => {
             let demos: DemosJob =

@@ -26,10 +26,19 @@
 //! - **Init** ([`Init`]): the parent's weights, or fresh ones of its shape.
 //! - **KL for BC too**: `kl` weights KL(parent || policy) in the BC recipe, as beta
 //!   does in PMPO.
-//! - **Early stopping**: `val_fraction` of the accepted episodes are held out by
-//!   episode; after every epoch their NLL is measured, the weights with the lowest one
-//!   (the parent's included, as epoch 0) are kept, and training stops after `patience`
-//!   epochs without a new low.
+//! - **Selection by rollouts** (`select_trials > 0`, the rounds' default): the parent
+//!   (as epoch 0) and every `select_every` epochs the EMA weights are rolled out from
+//!   held-out start states with the arm's own strategy ([`super::select`]); a
+//!   checkpoint replaces the parent only when its paired gain there is significant
+//!   ([`kept_over_parent`]), and the round stops after `patience` evaluations without
+//!   a better one. On peg-slot the held-out
+//!   NLL rose from the first epoch of every round while success moved either way (a
+//!   72% parent: 80% after one epoch at lr 1e-6, 34% after five at 1e-4), so the NLL
+//!   cannot choose.
+//! - **Early stopping** without rollouts: `val_fraction` of the accepted episodes are
+//!   held out by episode; after every epoch their NLL is measured, the weights with the
+//!   lowest one (the parent's included, as epoch 0) are kept, and training stops after
+//!   `patience` epochs without a new low.
 //! - **Perturbed steps are never targets**: the actions a perturbation executed are
 //!   masked in every chunk that reaches them ([`Trajectory::imitate`]).
 //! - AdamW (weight decay 1e-4, as ACT) with a cosine decay over the most epochs, and
@@ -42,15 +51,18 @@ use std::time::Instant;
 use flywheel_core::dataset::{Samples, Trajectory, chunk_samples, chunk_samples_where, held_out_count};
 use flywheel_core::episode::Episode;
 use flywheel_core::idle::{Segment, idle_segments};
-use flywheel_core::optim::warmup_cosine;
+use flywheel_core::optim::{Checkpoint, REPLACE_Z, evaluates_after, kept_over_parent, warmup_cosine};
 use flywheel_core::rng::{Rng, derive_seed};
 use tch::nn::{self, OptimizerConfig};
 use tch::{Device, Kind, Tensor, TrainableCModule};
 
 use super::artifact::{self, MODULE_FILE, Policy, PolicyMeta, Source, WEIGHTS_FILE};
 use super::model::{Average, Mlp, Snapshot};
+use super::select::Selector;
 use super::train::{Split, check_episode, laplace_nll, laplace_nll_capped, shuffle, to_split, trajectory_of};
 use crate::kernels::Kernels;
+use crate::rollout::RolloutConfig;
+use crate::task::Task;
 use crate::{Error, Result};
 
 pub use flywheel_core::job::{FineTuneConfig, Init, Recipe, Redetect, RoundData};
@@ -72,11 +84,15 @@ pub struct FineTuneReport {
     pub val_losses: Vec<f64>,
     /// The epoch whose weights were kept (0: the starting weights).
     pub kept_epoch: usize,
+    /// The selection rollouts' checkpoints, the parent first (empty without them).
+    pub checkpoints: Vec<Checkpoint>,
     /// Mean KL(pi_ref || pi) over the states of both sets after training.
     pub kl_to_reference: f64,
     /// Mean NLL of the rejected samples before and after (None without rejected samples).
     pub rejected_nll: Option<(f64, f64)>,
     pub seconds: f64,
+    /// Of which selection rollouts.
+    pub select_seconds: f64,
 }
 
 /// Closed-form KL(p || q) of Laplace heads `[B, 2, C, A]`, summed over the action
@@ -162,12 +178,15 @@ struct Rows<'a> {
 
 /// Fine-tunes the policy in `parent` on the rollouts `episodes` (and the
 /// demonstrations `demos`, when the round's data replays them) and writes the new
-/// artifact to `out` (same architecture and normalisers, `parent` recorded).
+/// artifact to `out` (same architecture and normalisers, `parent` recorded). With
+/// `config.select_trials > 0`, `select` is the task and the execution the selection
+/// rollouts run (the arm's own strategy).
 pub fn fine_tune(
     parent: &Path,
     episodes: &[(String, Episode)],
     demos: &[(String, Episode)],
     config: &FineTuneConfig,
+    mut select: Option<(&mut dyn Task, &RolloutConfig)>,
     out: &Path,
     progress: &mut dyn FnMut(usize, f64) -> ControlFlow<()>,
 ) -> Result<FineTuneReport> {
@@ -175,6 +194,17 @@ pub fn fine_tune(
     config.validate().map_err(Error::Training)?;
     let reference = Policy::load(parent)?;
     let meta = reference.meta.clone();
+    if config.select_trials > 0 {
+        let Some((task, rollout)) = &select else {
+            return Err(Error::Training(format!(
+                "select_trials = {}: selection rollouts need a task and an execution",
+                config.select_trials
+            )));
+        };
+        crate::rollout::check(&**task, &reference, rollout)?;
+    } else {
+        select = None;
+    }
     for (name, episode) in episodes.iter().chain(demos) {
         check_episode(name, episode, &meta.task, meta.obs_dim, meta.act_dim)?;
     }
@@ -299,10 +329,26 @@ pub fn fine_tune(
             *best = Some((epoch, loss, Snapshot::of(&vs)));
         }
     };
-    if let Some(v) = nll_of(&dv)? {
+    // With selection rollouts they choose, the parent first (epoch 0); else the
+    // held-out NLL does.
+    let mut selector = select.as_ref().map(|_| {
+        Selector::new(out, config.select_trials, |_, outcomes| kept_over_parent(outcomes, REPLACE_Z))
+    });
+    let save = |dir: &Path| net.save(&vs, dir);
+    let mut evaluate = |selector: &mut Option<Selector>, epoch: usize, val_loss: Option<f64>| -> Result<()> {
+        if let (Some(selector), Some((task, rollout))) = (selector.as_mut(), select.as_mut()) {
+            selector.evaluate(&mut **task, &meta, &save, &vs, epoch as u32, val_loss, rollout)?;
+        }
+        Ok(())
+    };
+    let first = nll_of(&dv)?;
+    if let Some(v) = first {
         val_losses.push(v);
-        keep_best(0, v, &mut best);
+        if selector.is_none() {
+            keep_best(0, v, &mut best);
+        }
     }
+    evaluate(&mut selector, 0, first)?;
     for epoch in 1..=config.epochs {
         for source in &mut sources {
             shuffle(&mut source.order, &mut source.rng);
@@ -350,20 +396,30 @@ pub fn fine_tune(
         let held_out = nll_of(&dv)?;
         if let Some(v) = held_out {
             val_losses.push(v);
-            keep_best(epoch, v, &mut best);
+            if selector.is_none() {
+                keep_best(epoch, v, &mut best);
+            }
+        }
+        if evaluates_after(epoch as u32, config.epochs as u32, config.select_every) {
+            evaluate(&mut selector, epoch, held_out)?;
         }
         average.swap();
-        let best_epoch = best.as_ref().map_or(epoch, |(e, _, _)| *e);
-        if held_out.is_some() && config.patience > 0 && epoch - best_epoch >= config.patience as usize {
+        let stale = match &selector {
+            Some(selector) => selector.since_best(),
+            None if held_out.is_some() => epoch - best.as_ref().map_or(epoch, |(e, _, _)| *e),
+            None => 0,
+        };
+        if config.patience > 0 && stale >= config.patience as usize {
             break;
         }
     }
-    let kept_epoch = match best {
-        Some((epoch, _, weights)) => {
+    let kept_epoch = match (&selector, best) {
+        (Some(selector), _) => selector.restore(&vs)?.expect("the parent was evaluated").epoch as usize,
+        (None, Some((epoch, _, weights))) => {
             weights.restore(&vs)?;
             epoch
         }
-        None => {
+        (None, None) => {
             average.swap();
             losses.len()
         }
@@ -386,6 +442,7 @@ pub fn fine_tune(
             "fine_tune": config,
             "validation": names(&val_accepted).into_iter().chain(names(&val_demos)).collect::<Vec<_>>(),
             "kept_epoch": kept_epoch,
+            "selection": selector.as_ref().zip(select.as_ref()).map(|(s, (task, rollout))| s.record(rollout, task.spec().max_steps)),
             "kernels": Kernels::record(),
         }),
         data: episodes.iter().map(|(name, _)| name.clone()).chain(names(&demos)).collect(),
@@ -400,9 +457,11 @@ pub fn fine_tune(
         losses,
         val_losses,
         kept_epoch,
+        checkpoints: selector.as_ref().map(|s| s.checkpoints.clone()).unwrap_or_default(),
         kl_to_reference,
         rejected_nll,
         seconds: started.elapsed().as_secs_f64(),
+        select_seconds: selector.as_ref().map_or(0.0, |s| s.seconds),
     })
 }
 

@@ -22,6 +22,7 @@
 mod artifact;
 pub mod finetune;
 mod model;
+pub mod select;
 pub mod train;
 
 pub use artifact::{META_FILE, Policy, PolicyMeta, Prediction, Source, bundle, unbundle};

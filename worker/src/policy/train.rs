@@ -14,8 +14,8 @@
 //! - Every `select_every` epochs the EMA weights are rolled out from `select_trials`
 //!   held-out start states, and the checkpoint with the most successes is kept
 //!   (robomimic `save.on_best_rollout_success_rate`, diffusion_policy
-//!   `checkpoint.topk` on `test_mean_score`). The start states come from their own seed
-//!   stream ([`SELECT_STREAM`]), never an experiment's trial seeds. The validation NLL
+//!   `checkpoint.topk` on `test_mean_score`; [`super::select`]). The start states come
+//!   from their own seed stream, never an experiment's trial seeds. The validation NLL
 //!   is logged and breaks ties; it does not see what the task sees (issue 12: four
 //!   seeds with validation losses within 0.7 nats had 0% to 39.5% success).
 
@@ -29,30 +29,20 @@ use flywheel_core::dataset::{
 };
 use flywheel_core::episode::Episode;
 use flywheel_core::optim::{Checkpoint, best_checkpoint, evaluates_after, warmup_cosine};
-use flywheel_core::rng::{Rng, derive_seed};
+use flywheel_core::rng::Rng;
 use serde::Serialize;
 use tch::nn::{self, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
 
-use super::artifact::{self, Policy, PolicyMeta, Source};
-use super::model::{Average, Mlp, MlpShape, ScaleHead, Snapshot};
+use super::artifact::{self, PolicyMeta, Source};
+use super::model::{Average, Mlp, MlpShape, ScaleHead};
+use super::select::Selector;
 use crate::kernels::Kernels;
-use crate::rollout::{RolloutConfig, rollout};
+use crate::rollout::RolloutConfig;
 use crate::task::Task;
 use crate::{Error, Result};
 
 pub use flywheel_core::job::TrainConfig;
-
-/// The seed family of the checkpoint-selection start states: selection trial `i` starts
-/// from episode seed `derive_seed(SELECT_STREAM, i)`, whatever the training seed, so
-/// every replicate is judged on the same states. Experiments draw their trials from
-/// their own seed (`trial_seed(seed, i)`), so these are never evaluation trials.
-pub const SELECT_STREAM: u64 = 0x5e1e_c7ed_c4ec_6b00;
-
-/// The episode seed of selection trial `i`.
-pub fn select_seed(i: u32) -> u64 {
-    derive_seed(SELECT_STREAM, u64::from(i))
-}
 
 /// Losses after one epoch (mean Laplace NLL per executed action, nats).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -242,7 +232,8 @@ pub fn train_bc(
         data: train_names,
     };
     std::fs::create_dir_all(out).map_err(|source| Error::Io { path: out.to_path_buf(), source })?;
-    let mut selector = Selector::new(out, config.select_trials);
+    let mut selector =
+        Selector::new(out, config.select_trials, |checkpoints, _| best_checkpoint(checkpoints));
 
     let steps_per_epoch = train_split.n.div_ceil(batch_size).max(1) as u64;
     let total_steps = steps_per_epoch * u64::from(config.epochs);
@@ -281,7 +272,8 @@ pub fn train_bc(
         let select_result = if config.select_trials > 0
             && evaluates_after(epoch, config.epochs, config.select_every)
         {
-            let checkpoint = selector.evaluate(task, &meta, saved, ema.store(), epoch, val_loss, select)?;
+            let save = |dir: &Path| saved.save(ema.store(), dir);
+            let checkpoint = selector.evaluate(task, &meta, &save, ema.store(), epoch, val_loss, select)?;
             Some((checkpoint.successes, checkpoint.trials))
         } else {
             None
@@ -293,17 +285,12 @@ pub fn train_bc(
         logs.push(log);
     }
 
-    let selected = selector.finish(ema.net(), ema.store(), out)?;
+    let selected = selector.restore(ema.store())?;
+    ema.net().save(ema.store(), out)?;
     let recipe = serde_json::json!({
         "bc": config,
         "validation": val_names,
-        "selection": {
-            "trials": config.select_trials,
-            "seeds": format!("derive_seed({SELECT_STREAM:#x}, i) for i < {}", config.select_trials),
-            "rollout": select.params_json(select.max_steps.unwrap_or(spec.max_steps)),
-            "checkpoints": selector.checkpoints,
-            "selected": selected,
-        },
+        "selection": selector.record(select, spec.max_steps),
         "kernels": Kernels::record(),
     });
     artifact::write_meta(out, &PolicyMeta { recipe, ..meta })?;
@@ -350,79 +337,6 @@ impl Ema {
 
     fn store(&self) -> &nn::VarStore {
         &self.store
-    }
-}
-
-/// Rolls checkpoints out from the held-out start states and keeps the best one's
-/// weights, in memory, until the end.
-struct Selector {
-    /// Where candidate artifacts are written to be loaded as policies.
-    scratch: std::path::PathBuf,
-    trials: u32,
-    checkpoints: Vec<Checkpoint>,
-    best: Option<(usize, Snapshot)>,
-    seconds: f64,
-}
-
-impl Selector {
-    fn new(out: &Path, trials: u32) -> Selector {
-        Selector {
-            scratch: out.join(".candidate"),
-            trials,
-            checkpoints: Vec::new(),
-            best: None,
-            seconds: 0.0,
-        }
-    }
-
-    #[allow(clippy::too_many_arguments)]
-    fn evaluate(
-        &mut self,
-        task: &mut dyn Task,
-        meta: &PolicyMeta,
-        net: &Mlp,
-        weights: &nn::VarStore,
-        epoch: u32,
-        val_loss: Option<f64>,
-        config: &RolloutConfig,
-    ) -> Result<Checkpoint> {
-        let started = Instant::now();
-        let io = |source| Error::Io { path: self.scratch.clone(), source };
-        let _ = std::fs::remove_dir_all(&self.scratch);
-        std::fs::create_dir_all(&self.scratch).map_err(io)?;
-        net.save(weights, &self.scratch)?;
-        artifact::write_meta(&self.scratch, meta)?;
-        let policy = Policy::load(&self.scratch)?;
-        let mut successes = 0;
-        for i in 0..self.trials {
-            if rollout(task, &policy, select_seed(i), config)?.meta.success {
-                successes += 1;
-            }
-        }
-        drop(policy);
-        std::fs::remove_dir_all(&self.scratch).map_err(io)?;
-        let checkpoint = Checkpoint { epoch, successes, trials: self.trials, val_loss };
-        self.checkpoints.push(checkpoint);
-        let best = best_checkpoint(&self.checkpoints).expect("one checkpoint at least");
-        if self.best.as_ref().is_none_or(|(b, _)| *b != best) {
-            self.best = Some((best, Snapshot::of(weights)));
-        }
-        self.seconds += started.elapsed().as_secs_f64();
-        Ok(checkpoint)
-    }
-
-    /// Writes the kept weights (the final ones when nothing was evaluated) into `out`,
-    /// through `store`, the store they were taken from.
-    fn finish(&mut self, net: &Mlp, store: &nn::VarStore, out: &Path) -> Result<Option<Checkpoint>> {
-        let kept = match &self.best {
-            Some((index, weights)) => {
-                weights.restore(store)?;
-                Some(self.checkpoints[*index])
-            }
-            None => None,
-        };
-        net.save(store, out)?;
-        Ok(kept)
     }
 }
 
