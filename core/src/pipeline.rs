@@ -159,7 +159,9 @@ impl Stage {
             Stage::Demos { part } => demo_range(spec, *part).map_or(0, |r| u64::from(r.end - r.start)),
             Stage::Train { .. } | Stage::FineTune { .. } => 1,
             Stage::Eval { round, .. } => u64::from(spec.eval_trials(*round)),
-            Stage::Collect { .. } => spec.collect_trials().map_or(0, |r| u64::from(r.end - r.start)),
+            Stage::Collect { round, .. } => {
+                spec.collect_trials(*round).map_or(0, |r| u64::from(r.end - r.start))
+            }
         }
     }
 }
@@ -217,9 +219,14 @@ impl Spec {
         })
     }
 
-    /// The trials collection runs (after every evaluation trial).
-    pub fn collect_trials(&self) -> Option<Range<u32>> {
-        self.rounds.as_ref().map(|r| self.trials..self.trials + r.rollouts)
+    /// The trials round `round`'s collection runs: after every evaluation trial, and
+    /// new start states in every round (round r: `trials + r * rollouts ..`), so that
+    /// an unchanged policy does not collect the same episodes again.
+    pub fn collect_trials(&self, round: u32) -> Option<Range<u32>> {
+        self.rounds.as_ref().map(|r| {
+            let start = self.trials + round * r.rollouts;
+            start..start + r.rollouts
+        })
     }
 
     /// The demo parts (one job each; empty without `[demos]`).
@@ -377,7 +384,7 @@ pub fn work(spec: &Spec, facts: &Facts, stage: &Stage) -> Option<Work> {
             };
             // Every collected episode is kept: the fine-tune reads them.
             let job = rollout(spec, policy, by, Keep::All);
-            Some(Work::Rollouts { job, trials: spec.collect_trials()? })
+            Some(Work::Rollouts { job, trials: spec.collect_trials(*round)? })
         }
         Stage::FineTune { arm, round } => {
             let previous = round.checked_sub(1)?;
@@ -387,9 +394,9 @@ pub fn work(spec: &Spec, facts: &Facts, stage: &Stage) -> Option<Work> {
             let parent = policy_of(spec, facts, *arm, previous)?;
             let improve = spec.arms[*arm as usize].improve.as_ref()?;
             let config = spec.fine_tune_config(improve.recipe, *round)?;
-            let trials = spec.collect_trials()?;
             let from = if config.data == RoundData::Accumulate { 0 } else { previous };
-            let episodes_of = (from..=previous).map(|r| (*arm, r, trials.clone())).collect();
+            let episodes_of =
+                (from..=previous).map(|r| Some((*arm, r, spec.collect_trials(r)?))).collect::<Option<_>>()?;
             let demos = if config.data.uses_demos() {
                 spec.demo_parts()
                     .map(|part| facts.outputs.get(&Stage::Demos { part }).cloned())
@@ -537,7 +544,7 @@ strategy = { name = "base" }
         assert_eq!(parent, &format!("out-{:?}", Stage::Train { policy: "base".into() }));
         let select = select.as_ref().expect("selection rollouts by default");
         assert_eq!((&select.policy, select.strategy.name(), select.keep), (parent, "pip", Keep::None));
-        assert_eq!(config.select_trials, 100);
+        assert_eq!(config.select_trials, 200);
         assert_eq!(episodes_of, &[(1, 0, 10..14)]);
         assert_eq!(config.recipe, Recipe::pmpo_paper());
         assert_eq!(config.data, RoundData::DemosAndRollouts, "the default with [demos]");
@@ -595,9 +602,10 @@ strategy = { name = "base" }
             (episodes_of, demos.len(), config.data)
         };
         let (of, demos, data) = fine_tune_of("accumulate");
-        assert_eq!((of, demos, data), (vec![(0, 0, 10..14), (0, 1, 10..14)], 3, RoundData::Accumulate));
+        // Each round collects on start states of its own, after the evaluation trials.
+        assert_eq!((of, demos, data), (vec![(0, 0, 10..14), (0, 1, 14..18)], 3, RoundData::Accumulate));
         let (of, demos, data) = fine_tune_of("rollouts");
-        assert_eq!((of, demos, data), (vec![(0, 1, 10..14)], 0, RoundData::Rollouts));
+        assert_eq!((of, demos, data), (vec![(0, 1, 14..18)], 0, RoundData::Rollouts));
     }
 
     #[test]

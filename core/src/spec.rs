@@ -261,8 +261,11 @@ pub fn default_ft_batch() -> u32 {
 pub fn default_ft_lr() -> f64 {
     1e-6
 }
+/// 200: at 100 held-out states a peg-slot round that gained 4 points there (76 to 80)
+/// was not distinguishable from noise; one that "gained" 2 (27 to 29) lost 7 points on
+/// the evaluation trials.
 pub fn default_round_select_trials() -> u32 {
-    100
+    200
 }
 
 /// How an arm's policy improves from round to round.
