@@ -15,6 +15,10 @@ pub enum Error {
     InUse { path: PathBuf },
     #[error("{0}")]
     Tokens(String),
+    /// A file-system error outside the database (the artifact store), with the path
+    /// and what was being done to it.
+    #[error("{path}: {action}: {source}")]
+    Io { path: PathBuf, action: &'static str, source: std::io::Error },
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;

@@ -1,0 +1,305 @@
+//! The `Control` service (submit, list, status, results, episodes, cancel) and the
+//! status it computes from the jobs and recorded trials.
+
+use std::collections::HashMap;
+use std::time::Duration;
+
+use flywheel_core::pipeline::JobKind;
+use flywheel_core::pipeline::Stage;
+use flywheel_core::spec::Spec;
+use proto::v1 as pb;
+use tokio::sync::mpsc;
+use tonic::Request;
+use tonic::Response;
+use tonic::Status;
+
+use crate::db::ExperimentRow;
+use crate::db::Progress as DbProgress;
+use crate::db::now_unix_ms;
+use crate::results;
+
+use super::{Coordinator, Role, StatusStream, internal, job_update, stored_spec};
+
+/// Where each stage of `spec` stands, from its jobs and recorded trials.
+pub(super) fn stage_progress(
+    spec: &Spec,
+    jobs: &[crate::db::JobRow],
+    progress: &[DbProgress],
+) -> Vec<(Stage, pb::StageProgress)> {
+    let mut of_stage: HashMap<Stage, Vec<&crate::db::JobRow>> = HashMap::new();
+    for j in jobs {
+        let stage =
+            JobKind::parse(&j.kind).and_then(|k| Stage::of_job(spec, k, j.arm, j.round, j.trial_start));
+        if let Some(stage) = stage {
+            of_stage.entry(stage).or_default().push(j);
+        }
+    }
+    spec.stages()
+        .into_iter()
+        .map(|stage| {
+            let jobs = of_stage.get(&stage).map(Vec::as_slice).unwrap_or_default();
+            let any = |state: &str| jobs.iter().any(|j| j.state == state);
+            let state = if jobs.is_empty() {
+                "waiting"
+            } else if any("failed") {
+                "failed"
+            } else if any("cancelled") {
+                "cancelled"
+            } else if jobs.iter().all(|j| j.state == "done") {
+                "done"
+            } else if any("leased") {
+                "running"
+            } else {
+                "queued"
+            };
+            let total = stage.units(spec);
+            let (done, successes) = match &stage {
+                Stage::Eval { arm, round } | Stage::Collect { arm, round } => {
+                    let collect = matches!(stage, Stage::Collect { .. });
+                    progress
+                        .iter()
+                        .find(|p| p.arm == *arm && p.round == *round && p.collect == collect)
+                        .map_or((0, 0), |p| (p.done, p.successes))
+                }
+                _ => (u64::from(state == "done") * total, 0),
+            };
+            let reply = pb::StageProgress {
+                name: stage.label(spec),
+                kind: stage.kind_name().to_owned(),
+                round: stage.round(),
+                state: state.to_owned(),
+                done,
+                total,
+                successes,
+                error: jobs
+                    .iter()
+                    .find_map(|j| j.last_error.clone().filter(|_| j.state == "failed"))
+                    .unwrap_or_default(),
+            };
+            (stage, reply)
+        })
+        .collect()
+}
+
+/// The listing entry of an experiment: trials count every rollout stage.
+pub(super) fn info(row: &ExperimentRow, stages: &[pb::StageProgress]) -> pb::ExperimentInfo {
+    let rollouts = stages.iter().filter(|s| s.kind == "eval" || s.kind == "collect");
+    let (done, total) = rollouts.fold((0, 0), |(d, t), s| (d + s.done, t + s.total));
+    pb::ExperimentInfo {
+        experiment_id: row.id.clone(),
+        name: row.name.clone(),
+        state: row.state.clone(),
+        trials_done: done,
+        trials_total: total,
+        created_unix_ms: row.created_unix_ms as u64,
+        error: row.error.clone().unwrap_or_default(),
+    }
+}
+
+#[tonic::async_trait]
+impl pb::control_server::Control for Coordinator {
+    async fn submit(&self, request: Request<pb::SubmitRequest>) -> Result<Response<pb::SubmitReply>, Status> {
+        self.authorize(&request, Role::Admin)?;
+        let req = request.into_inner();
+        let spec: Spec = serde_json::from_str(&req.spec_json)
+            .map_err(|e| Status::invalid_argument(format!("{}: not a spec: {e}", req.origin)))?;
+        let (experiment_id, created) = self.submit_spec(spec).await?;
+        Ok(Response::new(pb::SubmitReply { experiment_id, created }))
+    }
+
+    async fn list_experiments(
+        &self,
+        request: Request<pb::ListRequest>,
+    ) -> Result<Response<pb::ListReply>, Status> {
+        self.authorize(&request, Role::Worker)?;
+        let mut experiments = Vec::new();
+        for row in self.inner.db.experiments().await.map_err(internal)? {
+            experiments.push(self.status_of(&row.id).await?.experiment.unwrap_or_default());
+        }
+        Ok(Response::new(pb::ListReply { experiments }))
+    }
+
+    type StatusStream = StatusStream;
+
+    async fn status(&self, request: Request<pb::StatusRequest>) -> Result<Response<StatusStream>, Status> {
+        self.authorize(&request, Role::Worker)?;
+        let req = request.into_inner();
+        let first = self.status_of(&req.experiment_id).await?;
+        let id = first.experiment.as_ref().map(|e| e.experiment_id.clone()).unwrap_or_default();
+        let (tx, rx) = mpsc::channel(4);
+        let this = self.clone();
+        let mut progress = self.inner.progress.subscribe();
+        tokio::spawn(async move {
+            let mut last = first.clone();
+            if tx.send(Ok(first)).await.is_err() || !req.follow {
+                return;
+            }
+            loop {
+                let ended = last.experiment.as_ref().is_some_and(|e| e.state != "running");
+                if ended {
+                    break;
+                }
+                // At most ten updates a second.
+                tokio::time::sleep(Duration::from_millis(100)).await;
+                if progress.changed().await.is_err() {
+                    break;
+                }
+                match this.status_of(&id).await {
+                    Ok(s) if s != last => {
+                        last = s.clone();
+                        if tx.send(Ok(s)).await.is_err() {
+                            break;
+                        }
+                    }
+                    Ok(_) => {}
+                    Err(e) => {
+                        let _ = tx.send(Err(e)).await;
+                        break;
+                    }
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))))
+    }
+
+    async fn results(
+        &self,
+        request: Request<pb::ResultsRequest>,
+    ) -> Result<Response<pb::ResultsReply>, Status> {
+        self.authorize(&request, Role::Worker)?;
+        let results = Coordinator::results(self, &request.into_inner().experiment_id).await?;
+        Ok(Response::new(pb::ResultsReply {
+            results_json: serde_json::to_string(&results).map_err(internal)?,
+        }))
+    }
+
+    async fn episodes(
+        &self,
+        request: Request<pb::EpisodesRequest>,
+    ) -> Result<Response<pb::EpisodesReply>, Status> {
+        self.authorize(&request, Role::Worker)?;
+        let req = request.into_inner();
+        let episodes = Coordinator::episodes(self, &req.experiment_id, req.kept_only).await?;
+        Ok(Response::new(pb::EpisodesReply {
+            episodes_json: serde_json::to_string(&episodes).map_err(internal)?,
+        }))
+    }
+
+    async fn cancel(&self, request: Request<pb::CancelRequest>) -> Result<Response<pb::CancelReply>, Status> {
+        self.authorize(&request, Role::Admin)?;
+        self.writable()?;
+        let row = self.experiment_row(&request.into_inner().experiment_id).await?;
+        if row.state != "running" {
+            return Ok(Response::new(pb::CancelReply { cancelled: false }));
+        }
+        let changes = self.inner.scheduler.lock().expect("scheduler lock").cancel(&row.id);
+        let _ = self.commit(None, changes.iter().map(|c| job_update(c, None)).collect()).await;
+        self.inner.db.set_experiment_state(&row.id, "cancelled").await.map_err(internal)?;
+        let running = self.inner.experiments.lock().expect("experiments lock").remove(&row.id);
+        if let Some(running) = running {
+            let mut payloads = self.inner.payloads.lock().expect("payloads lock");
+            for id in running.stages.keys() {
+                payloads.remove(id);
+            }
+        }
+        self.inner.progress.send_modify(|p| *p += 1);
+        Ok(Response::new(pb::CancelReply { cancelled: true }))
+    }
+}
+
+impl Coordinator {
+    pub(super) async fn status_of(&self, id: &str) -> Result<pb::StatusReply, Status> {
+        let row = self.experiment_row(id).await?;
+        let Ok(spec) = stored_spec(&row) else {
+            // Failed at start-up (its reason is in the row): nothing of it can be planned.
+            return Ok(pb::StatusReply { experiment: Some(info(&row, &[])), ..Default::default() });
+        };
+        let jobs = self.inner.db.jobs(&row.id).await.map_err(internal)?;
+        let progress = self.inner.db.progress(&row.id, spec.trials).await.map_err(internal)?;
+        let staged = stage_progress(&spec, &jobs, &progress);
+        let arms = staged
+            .iter()
+            .filter_map(|(stage, p)| match stage {
+                Stage::Eval { arm, round } => Some(pb::ArmProgress {
+                    arm: *arm,
+                    name: spec.arms[*arm as usize].name.clone(),
+                    round: *round,
+                    done: p.done,
+                    total: p.total,
+                    successes: p.successes,
+                }),
+                _ => None,
+            })
+            .collect();
+        let stages: Vec<pb::StageProgress> = staged.into_iter().map(|(_, p)| p).collect();
+        let info = info(&row, &stages);
+        let first = self.inner.db.first_episode_unix_ms(&row.id).await.map_err(internal)?;
+        let last = if row.state == "running" {
+            now_unix_ms()
+        } else {
+            row.finished_unix_ms.unwrap_or(now_unix_ms())
+        };
+        let seconds = first.map_or(0.0, |f| (last - f) as f64 / 1e3);
+        Ok(pb::StatusReply {
+            episodes_per_second: if seconds > 0.0 { info.trials_done as f64 / seconds } else { 0.0 },
+            experiment: Some(info),
+            arms,
+            workers: self.inner.scheduler.lock().expect("scheduler lock").active_workers() as u32,
+            stages,
+        })
+    }
+
+    pub(super) async fn experiment_row(&self, id: &str) -> Result<ExperimentRow, Status> {
+        // A full id (what status streams poll with) is one indexed lookup.
+        if let Some(row) = self.inner.db.experiment(id).await.map_err(internal)? {
+            return Ok(row);
+        }
+        let rows = self.inner.db.experiments().await.map_err(internal)?;
+        let matches: Vec<ExperimentRow> =
+            rows.into_iter().filter(|r| r.id == id || r.id.starts_with(id) || r.name == id).collect();
+        match matches.len() {
+            1 => Ok(matches.into_iter().next().expect("one")),
+            0 => Err(Status::not_found(format!("no experiment {id:?}"))),
+            n => {
+                Err(Status::invalid_argument(format!("{id:?} matches {n} experiments: give more of the id")))
+            }
+        }
+    }
+
+    /// The results of an experiment (by id, id prefix or name).
+    pub async fn results(&self, id: &str) -> Result<results::Results, Status> {
+        let row = self.experiment_row(id).await?;
+        let spec = stored_spec(&row)
+            .map_err(|reason| Status::failed_precondition(format!("experiment {}: {reason}", row.id)))?;
+        let arms = self.inner.db.arms(&row.id).await.map_err(internal)?;
+        let episodes = self.inner.db.episodes(&row.id).await.map_err(internal)?;
+        let jobs = self.inner.db.jobs(&row.id).await.map_err(internal)?;
+        // In pipeline order, whatever order the jobs ended in.
+        let order = spec.stages();
+        let mut made: Vec<(usize, String, String)> = jobs
+            .iter()
+            .filter(|j| j.kind == JobKind::Train.name() || j.kind == JobKind::FineTune.name())
+            .filter_map(|j| {
+                let stage = Stage::of_job(&spec, JobKind::parse(&j.kind)?, j.arm, j.round, j.trial_start)?;
+                let at = order.iter().position(|s| *s == stage).unwrap_or(usize::MAX);
+                Some((at, stage.label(&spec), j.output_artifact.clone()?))
+            })
+            .collect();
+        made.sort();
+        let policies = made.into_iter().map(|(_, stage, hash)| (stage, hash)).collect();
+        let mut results = results::compute(&row.id, &row.state, &spec, &arms, &episodes);
+        results.policies = policies;
+        Ok(results)
+    }
+
+    /// The recorded episodes of an experiment (by id, id prefix or name).
+    pub async fn episodes(&self, id: &str, kept_only: bool) -> Result<Vec<results::EpisodeRef>, Status> {
+        let row = self.experiment_row(id).await?;
+        let episodes = self.inner.db.episodes(&row.id).await.map_err(internal)?;
+        Ok(episodes
+            .iter()
+            .filter(|e| !kept_only || e.episode_artifact.is_some())
+            .map(results::EpisodeRef::of)
+            .collect())
+    }
+}

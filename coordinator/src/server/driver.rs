@@ -1,0 +1,362 @@
+//! Driving experiments through their pipelines: submit a spec, plan the stages its
+//! finished jobs unlock (`advance`), and end what has ended (`settle`); and rebuilding a
+//! running experiment from its stored jobs at start-up (`load`).
+
+use std::collections::BTreeMap;
+use std::collections::HashMap;
+
+use flywheel_core::bundle::sha256_hex;
+use flywheel_core::job::FineTuneJob;
+use flywheel_core::pipeline;
+use flywheel_core::pipeline::Facts;
+use flywheel_core::pipeline::JobKind;
+use flywheel_core::pipeline::Stage;
+use flywheel_core::pipeline::Work;
+use flywheel_core::schedule::Change;
+use flywheel_core::schedule::Job;
+use flywheel_core::schedule::JobState;
+use flywheel_core::schedule::Order;
+use flywheel_core::schedule::Progress;
+use flywheel_core::schedule::plan_batches;
+use flywheel_core::spec::PolicyRef;
+use flywheel_core::spec::Spec;
+use proto::v1 as pb;
+use tonic::Status;
+
+use crate::db::ArmRow;
+use crate::db::ExperimentRow;
+use crate::db::JobUpdate;
+use crate::db::NewJob;
+use crate::db::now_unix_ms;
+
+use super::{Coordinator, Running, internal, work_of};
+
+pub(super) fn job_update(change: &Change, error: Option<String>) -> JobUpdate {
+    let worker_id = match &change.state {
+        JobState::Leased { worker, .. } => Some(worker.clone()),
+        _ => None,
+    };
+    let last_error = match &change.state {
+        JobState::Failed { reason } => Some(reason.clone()),
+        _ => error,
+    };
+    JobUpdate {
+        job: change.job,
+        state: change.state.name(),
+        attempt: change.attempt,
+        worker_id,
+        last_error,
+        output: None,
+    }
+}
+
+/// The key a stage's output is cached under: its kind and whole input.
+pub(super) fn stage_key(kind: JobKind, payload: &str) -> String {
+    sha256_hex(format!("{}\n{payload}", kind.name()).as_bytes())
+}
+
+/// The scheduler's hand-out order of a job of `stage`.
+pub(super) fn order(seq: u64, stage: &Stage, spec: &Spec, trial_start: u32) -> Order {
+    let (round, phase) = stage.priority();
+    Order { experiment: seq, round, phase, trial_start, arm: stage.columns(spec).0 }
+}
+
+/// An experiment's stored spec, checked again: bounds may have come since it was
+/// stored, and planning a spec that breaks them could exhaust memory.
+pub(super) fn stored_spec(row: &ExperimentRow) -> Result<Spec, String> {
+    let spec: Spec = serde_json::from_str(&row.spec_json).map_err(|e| format!("stored spec: {e}"))?;
+    spec.check().map_err(|(_, message)| format!("stored spec: {message}"))?;
+    Ok(spec)
+}
+
+/// A running experiment as stored: its spec (checked again, since bounds may have come
+/// since it was stored), its jobs for the scheduler, and the work of those still queued.
+#[allow(clippy::type_complexity)]
+pub(super) fn load(
+    row: &ExperimentRow,
+    rows: Vec<crate::db::JobRow>,
+    recorded: &[(u32, u32, u32)],
+) -> Result<(Running, Vec<Job>, Vec<(u64, pb::job::Work)>), String> {
+    let spec = stored_spec(row)?;
+    let mut running = Running { spec, seq: row.seq as u64, stages: HashMap::new(), outputs: BTreeMap::new() };
+    let (mut jobs, mut work) = (Vec::new(), Vec::new());
+    for j in rows {
+        let corrupt = || format!("job {}: kind {:?} fits no stage", j.id, j.kind);
+        let kind = JobKind::parse(&j.kind).ok_or_else(corrupt)?;
+        let stage = Stage::of_job(&running.spec, kind, j.arm, j.round, j.trial_start).ok_or_else(corrupt)?;
+        let mut job = Job {
+            id: j.id,
+            experiment: row.id.clone(),
+            order: order(running.seq, &stage, &running.spec, j.trial_start),
+            trial_end: j.trial_end,
+            attempt: j.attempt,
+            state: match j.state.as_str() {
+                "done" => JobState::Done,
+                "failed" => JobState::Failed { reason: j.last_error.clone().unwrap_or_default() },
+                "cancelled" => JobState::Cancelled,
+                _ => JobState::Queued,
+            },
+            recorded: Default::default(),
+        };
+        if kind == JobKind::Rollout {
+            job.recorded = recorded
+                .iter()
+                .filter(|(a, r, t)| *a == j.arm && *r == j.round && job.trials().contains(t))
+                .map(|(_, _, t)| *t)
+                .collect();
+        }
+        match (&j.output_artifact, &job.state) {
+            (Some(output), JobState::Done) => {
+                running.outputs.insert(stage.clone(), output.clone());
+            }
+            _ if job.state == JobState::Queued => {
+                let payload = match &j.payload_json {
+                    Some(p) => p.clone(),
+                    // A rollout stored before jobs carried payloads: its spec names
+                    // artifacts only, so planning it needs no facts.
+                    None => match pipeline::work(&running.spec, &Facts::default(), &stage) {
+                        Some(Work::Rollouts { job, .. }) => {
+                            serde_json::to_string(&job).expect("jobs serialise")
+                        }
+                        _ => return Err(corrupt()),
+                    },
+                };
+                work.push((j.id, work_of(kind, payload)));
+            }
+            _ => {}
+        }
+        running.stages.insert(j.id, stage);
+        jobs.push(job);
+    }
+    Ok((running, jobs, work))
+}
+
+impl Coordinator {
+    /// Creates the jobs of every stage of `experiment_id` whose inputs are now done
+    /// (outputs already cached from identical work are reused at once), until nothing
+    /// more can start.
+    pub(super) async fn advance(&self, experiment_id: &str) -> Result<(), Status> {
+        let _guard = self.inner.advancing.lock().await;
+        loop {
+            let (spec, planned) = {
+                let scheduler = self.inner.scheduler.lock().expect("scheduler lock");
+                let experiments = self.inner.experiments.lock().expect("experiments lock");
+                let Some(running) = experiments.get(experiment_id) else { return Ok(()) };
+                (running.spec.clone(), pipeline::next(&running.spec, &running.facts(&scheduler)))
+            };
+            if planned.is_empty() {
+                return Ok(());
+            }
+            let mut jobs: Vec<(Stage, NewJob)> = Vec::new();
+            for p in planned {
+                let (arm, round) = p.stage.columns(&spec);
+                let kind = p.stage.kind();
+                let single = |payload: String| NewJob {
+                    kind: kind.name(),
+                    arm,
+                    round,
+                    trials: 0..1,
+                    payload_json: payload,
+                    output: None,
+                };
+                match p.work {
+                    Work::Rollouts { job, trials } => {
+                        let payload = serde_json::to_string(&job).expect("jobs serialise");
+                        for batch in plan_batches(trials, spec.batch) {
+                            jobs.push((p.stage.clone(), NewJob { trials: batch, ..single(payload.clone()) }));
+                        }
+                    }
+                    Work::Demos(d) => {
+                        jobs.push((p.stage, single(serde_json::to_string(&d).expect("jobs serialise"))))
+                    }
+                    Work::Train(t) => {
+                        jobs.push((p.stage, single(serde_json::to_string(&t).expect("jobs serialise"))))
+                    }
+                    Work::FineTune { parent, config, episodes_of, demos, select } => {
+                        let mut episodes = Vec::new();
+                        for (arm, round, trials) in episodes_of {
+                            let artifacts = self
+                                .inner
+                                .db
+                                .episode_artifacts(experiment_id, arm, round, trials)
+                                .await
+                                .map_err(internal)?;
+                            let kept: Option<Vec<String>> = artifacts.into_iter().collect();
+                            episodes.extend(kept.ok_or_else(|| {
+                                Status::internal(format!(
+                                    "{}: a collected episode was not kept",
+                                    p.stage.label(&spec)
+                                ))
+                            })?);
+                        }
+                        let job = FineTuneJob { parent, episodes, demos, config, select };
+                        jobs.push((p.stage, single(serde_json::to_string(&job).expect("jobs serialise"))));
+                    }
+                }
+            }
+            for (stage, job) in &mut jobs {
+                if stage.kind().has_output() {
+                    let key = stage_key(stage.kind(), &job.payload_json);
+                    if let Some((artifact, report)) =
+                        self.inner.db.stage_output(&key).await.map_err(internal)?
+                        && self.artifact_path(&artifact).is_file()
+                    {
+                        job.output = Some((artifact, report));
+                    }
+                }
+            }
+            let new: Vec<NewJob> = jobs.iter().map(|(_, j)| j.clone()).collect();
+            let ids = self.inner.db.insert_jobs(experiment_id, &new).await.map_err(internal)?;
+            let mut scheduler = self.inner.scheduler.lock().expect("scheduler lock");
+            let mut experiments = self.inner.experiments.lock().expect("experiments lock");
+            let mut payloads = self.inner.payloads.lock().expect("payloads lock");
+            let Some(running) = experiments.get_mut(experiment_id) else { return Ok(()) };
+            for (id, (stage, job)) in ids.into_iter().zip(jobs) {
+                let done = job.output.is_some();
+                if let Some((artifact, _)) = job.output {
+                    running.outputs.insert(stage.clone(), artifact);
+                } else {
+                    payloads.insert(id, work_of(stage.kind(), job.payload_json));
+                }
+                scheduler.insert(Job {
+                    id,
+                    experiment: experiment_id.to_owned(),
+                    order: order(running.seq, &stage, &spec, job.trials.start),
+                    trial_end: job.trials.end,
+                    attempt: 0,
+                    state: if done { JobState::Done } else { JobState::Queued },
+                    recorded: Default::default(),
+                });
+                running.stages.insert(id, stage);
+            }
+        }
+    }
+
+    /// Settles the experiments all of whose jobs have ended: normally they were settled
+    /// when their last job ended, unless marking them failed (a write error).
+    pub(super) async fn settle_ended(&self) {
+        let ended: Vec<String> = {
+            let scheduler = self.inner.scheduler.lock().expect("scheduler lock");
+            let experiments = self.inner.experiments.lock().expect("experiments lock");
+            experiments.keys().filter(|id| scheduler.progress(id) != Progress::Running).cloned().collect()
+        };
+        for id in ended {
+            self.settle(&id).await;
+        }
+    }
+
+    /// Settles every running experiment (after a restart, or lease expiries).
+    pub(super) async fn settle_all(&self) {
+        let ids: Vec<String> =
+            self.inner.experiments.lock().expect("experiments lock").keys().cloned().collect();
+        for id in ids {
+            self.settle(&id).await;
+        }
+    }
+
+    /// Plans what the ended jobs of `experiment_id` unlock, then marks it done when
+    /// every stage is done, or failed when a job failed and nothing is left running.
+    pub(super) async fn settle(&self, experiment_id: &str) {
+        if let Err(e) = self.advance(experiment_id).await {
+            let _ =
+                self.inner.db.record_event("pipeline", &format!("{experiment_id}: {}", e.message())).await;
+        }
+        let ended = {
+            let scheduler = self.inner.scheduler.lock().expect("scheduler lock");
+            let experiments = self.inner.experiments.lock().expect("experiments lock");
+            experiments.get(experiment_id).and_then(|running| match scheduler.progress(experiment_id) {
+                Progress::Running => None,
+                Progress::Failed => Some("failed"),
+                Progress::Done if pipeline::complete(&running.spec, &running.facts(&scheduler)) => {
+                    Some("done")
+                }
+                // Every job ended yet stages are missing: a stage could not be planned.
+                Progress::Done => Some("failed"),
+            })
+        };
+        if let Some(state) = ended {
+            // Wait for the writer to commit what came before.
+            let _ = self.commit(None, vec![]).await;
+            match self.inner.db.set_experiment_state(experiment_id, state).await {
+                Ok(()) => {
+                    self.inner.experiments.lock().expect("experiments lock").remove(experiment_id);
+                    let _ =
+                        self.inner.db.record_event("experiment", &format!("{experiment_id} {state}")).await;
+                }
+                // It stays running in memory; the lease-expiry tick settles it again.
+                Err(e) => eprintln!("coordinator: marking {experiment_id} {state} failed (retried): {e}"),
+            }
+        }
+        self.inner.progress.send_modify(|p| *p += 1);
+    }
+
+    /// The experiment a job belongs to.
+    pub(super) fn experiment_of(&self, job: u64) -> Option<String> {
+        self.inner.scheduler.lock().expect("scheduler lock").job(job).map(|j| j.experiment.clone())
+    }
+
+    /// Submits a validated spec whose given policies are artifacts already stored; its
+    /// first stages are queued at once. The same spec again is the same experiment.
+    pub async fn submit_spec(&self, spec: Spec) -> Result<(String, bool), Status> {
+        self.writable()?;
+        spec.check().map_err(|(_, message)| Status::invalid_argument(message))?;
+        for (key, policy) in &spec.policies {
+            match policy {
+                PolicyRef::Artifact(hash) if self.artifact_path(hash).is_file() => {}
+                PolicyRef::Artifact(hash) => {
+                    return Err(Status::failed_precondition(format!(
+                        "policies.{key}: artifact {hash} is not on the coordinator: upload it first"
+                    )));
+                }
+                PolicyRef::Path(path) => {
+                    return Err(Status::invalid_argument(format!(
+                        "policies.{key} = {path:?} is a local path: submit uploads it and sends its hash"
+                    )));
+                }
+            }
+        }
+        let id = spec.id();
+        if self.inner.db.experiment(&id).await.map_err(internal)?.is_some() {
+            return Ok((id, false));
+        }
+        let seq = self.inner.db.next_experiment_seq().await.map_err(internal)?;
+        let arms: Vec<ArmRow> = spec
+            .arms
+            .iter()
+            .enumerate()
+            .map(|(i, arm)| ArmRow {
+                arm: i as u32,
+                name: arm.name.clone(),
+                strategy_json: serde_json::to_string(&arm.strategy).expect("strategies serialise"),
+                policy_artifact: match &spec.policies.get(&arm.policy) {
+                    Some(PolicyRef::Artifact(h)) => h.clone(),
+                    Some(PolicyRef::Path(p)) => p.clone(),
+                    None => format!("train:{}", arm.policy),
+                },
+            })
+            .collect();
+        let row = ExperimentRow {
+            id: id.clone(),
+            seq,
+            name: spec.name.clone(),
+            spec_json: serde_json::to_string(&spec).expect("specs serialise"),
+            state: "running".to_owned(),
+            created_unix_ms: now_unix_ms(),
+            finished_unix_ms: None,
+            error: None,
+        };
+        self.inner.db.insert_experiment(&row, &arms).await.map_err(internal)?;
+        self.inner.experiments.lock().expect("experiments lock").insert(
+            id.clone(),
+            Running { spec, seq: seq as u64, stages: HashMap::new(), outputs: BTreeMap::new() },
+        );
+        let _ = self.inner.db.record_event("submitted", &id).await;
+        self.settle(&id).await;
+        Ok((id, true))
+    }
+
+    /// A completed job's output artifact and report.
+    pub async fn job_output(&self, job: u64) -> crate::Result<Option<(String, String)>> {
+        self.inner.db.job_output(job).await
+    }
+}

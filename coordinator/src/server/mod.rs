@@ -1,0 +1,377 @@
+//! The coordinator service: the `Worker` and `Control` gRPC services over one
+//! in-memory [`Scheduler`] (the pure state machine of `flywheel_core::schedule`) and
+//! the database, which a single writer task updates in group commits.
+//!
+//! Ordering that keeps accounting exactly once: a report is checked against the
+//! scheduler (duplicates are acknowledged and dropped), written in the next group
+//! commit (`INSERT OR IGNORE` on the trial's primary key), and acknowledged only once
+//! committed. A coordinator restarted on the same database rebuilds the scheduler from
+//! the jobs and recorded trials of every running experiment.
+
+use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::pin::Pin;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use flywheel_core::pipeline::{Facts, Stage};
+use flywheel_core::schedule::{JobState, Policy, Scheduler};
+use flywheel_core::spec::Spec;
+use proto::v1 as pb;
+use tokio::sync::{mpsc, oneshot, watch};
+use tokio_stream::Stream;
+use tonic::Status;
+
+use crate::db::{Db, EpisodeRow, JobUpdate};
+
+mod artifacts;
+mod auth;
+mod control_api;
+mod driver;
+mod wire;
+mod worker_api;
+
+use artifacts::{Partial, database_gone, lock};
+use auth::Role;
+pub use auth::{MIN_TOKEN_BYTES, Tokens};
+use driver::{job_update, load, stage_key, stored_spec};
+use wire::{internal, unpack, work_of};
+
+/// Largest message either side accepts (artifacts travel in chunks below this).
+pub const MAX_MESSAGE_BYTES: usize = 4 << 20;
+/// Artifact chunk size.
+pub const CHUNK_BYTES: usize = 1 << 20;
+
+/// Coordinator settings.
+#[derive(Debug, Clone)]
+pub struct Config {
+    pub db_path: PathBuf,
+    pub artifacts_dir: PathBuf,
+    pub tokens: Tokens,
+    pub lease_ttl: Duration,
+    pub heartbeat: Duration,
+    pub max_attempts: u32,
+    /// Serve TLS with this certificate chain and private key (PEM files).
+    pub tls: Option<(PathBuf, PathBuf)>,
+    /// Serve the database for reading only (status, results, episodes, artifacts),
+    /// without taking the writer's lock: every call that would change it is refused.
+    pub read_only: bool,
+    /// Uploads in progress at once; more are refused with RESOURCE_EXHAUSTED.
+    pub max_uploads: usize,
+    /// Largest artifact an upload may announce, in bytes.
+    pub max_upload_bytes: u64,
+}
+
+impl Config {
+    /// Defaults: artifacts next to the database, 30 s leases, heartbeats every 5 s,
+    /// 3 attempts.
+    pub fn new(db_path: &Path, tokens: Tokens) -> Config {
+        let dir = db_path.parent().unwrap_or(Path::new(".")).join("artifacts");
+        Config {
+            db_path: db_path.to_path_buf(),
+            artifacts_dir: dir,
+            tokens,
+            lease_ttl: Duration::from_secs(30),
+            heartbeat: Duration::from_secs(5),
+            max_attempts: 3,
+            tls: None,
+            read_only: false,
+            max_uploads: 16,
+            max_upload_bytes: 4 << 30,
+        }
+    }
+}
+
+/// A write for the group-commit task.
+struct Write {
+    episode: Option<EpisodeRow>,
+    jobs: Vec<JobUpdate>,
+    done: Option<oneshot::Sender<Result<(), String>>>,
+}
+
+/// What the coordinator keeps about a running experiment.
+#[derive(Debug, Clone)]
+struct Running {
+    spec: Spec,
+    seq: u64,
+    /// The stage of each of its jobs.
+    stages: HashMap<u64, Stage>,
+    /// The output of each done demos, train and fine-tune stage.
+    outputs: BTreeMap<Stage, String>,
+}
+
+impl Running {
+    /// What the pipeline planner needs: stages created, done, and their outputs.
+    fn facts(&self, scheduler: &Scheduler) -> Facts {
+        let mut facts = Facts { outputs: self.outputs.clone(), ..Facts::default() };
+        let mut open = BTreeSet::new();
+        for (id, stage) in &self.stages {
+            facts.created.insert(stage.clone());
+            if scheduler.job(*id).is_none_or(|j| j.state != JobState::Done) {
+                open.insert(stage.clone());
+            }
+        }
+        facts.done = facts.created.difference(&open).cloned().collect();
+        facts
+    }
+}
+
+struct Inner {
+    db: Db,
+    config: Config,
+    /// The exclusive lock on `DB.lock` a writing coordinator holds while it runs.
+    _lock: Option<std::fs::File>,
+    scheduler: Mutex<Scheduler>,
+    experiments: Mutex<HashMap<String, Running>>,
+    /// What each unfinished job runs, as handed to workers.
+    payloads: Mutex<HashMap<u64, pb::job::Work>>,
+    /// Held while planning new stages, so that two finishing jobs do not both create
+    /// the stage they unlock.
+    advancing: tokio::sync::Mutex<()>,
+    writer: mpsc::Sender<Write>,
+    /// Bumped on every recorded trial or state change; status streams watch it.
+    progress: watch::Sender<u64>,
+    /// Set when the database file under the open handle is gone: serving stops.
+    gone: watch::Sender<Option<String>>,
+    /// One permit per upload in progress.
+    uploads: Arc<tokio::sync::Semaphore>,
+    started: Instant,
+}
+
+/// A handle to a running coordinator; cheap to clone.
+#[derive(Clone)]
+pub struct Coordinator {
+    inner: Arc<Inner>,
+}
+
+impl std::fmt::Debug for Coordinator {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Coordinator").field("db", &self.inner.config.db_path).finish()
+    }
+}
+
+fn now_ms(inner: &Inner) -> u64 {
+    inner.started.elapsed().as_millis() as u64
+}
+
+/// The group-commit writer: drains what is queued, writes it in one transaction,
+/// then acknowledges every write in it.
+async fn write_loop(db: Db, mut rx: mpsc::Receiver<Write>) {
+    let mut batch = Vec::new();
+    while rx.recv_many(&mut batch, 1024).await > 0 {
+        let episodes: Vec<EpisodeRow> = batch.iter_mut().filter_map(|w| w.episode.take()).collect();
+        let jobs: Vec<JobUpdate> = batch.iter_mut().flat_map(|w| std::mem::take(&mut w.jobs)).collect();
+        let result = db.write_batch(&episodes, &jobs).await.map_err(|e| e.to_string());
+        if let Err(e) = &result {
+            // Reports and outputs get the error back and are retried; lease, expiry and
+            // release writes have no caller waiting, so the failure is said here (the
+            // scheduler's state is rebuilt from the database at the next start).
+            eprintln!(
+                "coordinator: a group commit of {} episodes and {} job updates failed: {e}",
+                episodes.len(),
+                jobs.len()
+            );
+        }
+        for w in batch.drain(..) {
+            if let Some(done) = w.done {
+                let _ = done.send(result.clone());
+            }
+        }
+    }
+}
+
+type ChunkStream = Pin<Box<dyn Stream<Item = Result<pb::ArtifactChunk, Status>> + Send>>;
+type StatusStream = Pin<Box<dyn Stream<Item = Result<pb::StatusReply, Status>> + Send>>;
+
+/// Why serving stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    #[error("TLS: {0}")]
+    Tls(String),
+    #[error("stopped: {0}")]
+    DatabaseGone(String),
+    #[error("serving: {0}")]
+    Transport(#[from] tonic::transport::Error),
+}
+
+/// `n` random bytes as hex, from the kernel.
+pub fn random_hex(n: usize) -> String {
+    use std::io::Read;
+    let mut bytes = vec![0u8; n];
+    if let Ok(mut f) = std::fs::File::open("/dev/urandom") {
+        let _ = f.read_exact(&mut bytes);
+    }
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// Binds `addr` and returns the listener with its actual address (port 0 picks one).
+pub async fn bind(addr: &str) -> std::io::Result<(tokio::net::TcpListener, SocketAddr)> {
+    let listener = tokio::net::TcpListener::bind(addr).await?;
+    let local = listener.local_addr()?;
+    Ok((listener, local))
+}
+
+impl Coordinator {
+    /// Opens the database, rebuilds the scheduler from it and starts the writer and
+    /// the lease-expiry tasks (on the current tokio runtime).
+    pub async fn open(config: Config) -> crate::Result<Coordinator> {
+        config.tokens.validate().map_err(crate::Error::Tokens)?;
+        let lock = if config.read_only { None } else { Some(lock(&config.db_path)?) };
+        let db = Db::open(&config.db_path).await?;
+        std::fs::create_dir_all(&config.artifacts_dir).map_err(|source| crate::Error::Io {
+            path: config.artifacts_dir.clone(),
+            action: "cannot create the artifact store",
+            source,
+        })?;
+        let policy =
+            Policy { lease_ttl_ms: config.lease_ttl.as_millis() as u64, max_attempts: config.max_attempts };
+        let mut scheduler = Scheduler::new(policy);
+        let mut experiments = HashMap::new();
+        let mut payloads = HashMap::new();
+        let jobs = db.running_jobs().await?;
+        let mut by_experiment: BTreeMap<String, Vec<crate::db::JobRow>> = BTreeMap::new();
+        for job in jobs {
+            by_experiment.entry(job.experiment_id.clone()).or_default().push(job);
+        }
+        for row in db.experiments().await?.into_iter().filter(|r| r.state == "running") {
+            let jobs = by_experiment.remove(&row.id).unwrap_or_default();
+            let recorded = db.recorded_trials(&row.id).await?;
+            match load(&row, jobs, &recorded) {
+                Ok((running, jobs, work)) => {
+                    for job in jobs {
+                        scheduler.insert(job);
+                    }
+                    payloads.extend(work);
+                    experiments.insert(row.id.clone(), running);
+                }
+                // One experiment this version cannot run (a spec stored before a bound
+                // existed, a corrupt row) fails with its reason; the others are served.
+                Err(reason) if !config.read_only => {
+                    db.fail_experiment(&row.id, &reason).await?;
+                    db.record_event("experiment", &format!("{} failed at start-up: {reason}", row.id))
+                        .await?;
+                }
+                Err(_) => {}
+            }
+        }
+        let (writer, rx) = mpsc::channel(8192);
+        let (progress, _) = watch::channel(0);
+        let read_only = config.read_only;
+        let uploads = Arc::new(tokio::sync::Semaphore::new(config.max_uploads.max(1)));
+        let inner = Arc::new(Inner {
+            db,
+            config,
+            _lock: lock,
+            scheduler: Mutex::new(scheduler),
+            experiments: Mutex::new(experiments),
+            payloads: Mutex::new(payloads),
+            advancing: tokio::sync::Mutex::new(()),
+            writer,
+            progress,
+            gone: watch::channel(None).0,
+            uploads,
+            started: Instant::now(),
+        });
+        tokio::spawn(write_loop(inner.db.clone(), rx));
+        if read_only {
+            return Ok(Coordinator { inner });
+        }
+        let weak = Arc::downgrade(&inner);
+        tokio::spawn(async move {
+            let period = weak.upgrade().map(|i| i.config.lease_ttl / 4).unwrap_or(Duration::from_secs(1));
+            let mut tick = tokio::time::interval(period.max(Duration::from_millis(10)));
+            loop {
+                tick.tick().await;
+                let Some(inner) = weak.upgrade() else { break };
+                if let Some(reason) =
+                    inner._lock.as_ref().and_then(|f| database_gone(&inner.config.db_path, f))
+                {
+                    let _ = inner.gone.send(Some(reason));
+                    break;
+                }
+                let coordinator = Coordinator { inner };
+                coordinator.settle_ended().await;
+                coordinator.expire_leases().await;
+            }
+        });
+        let coordinator = Coordinator { inner };
+        // Plan what the jobs done before the restart unlock, and end what has ended.
+        coordinator.settle_all().await;
+        Ok(coordinator)
+    }
+
+    pub fn db(&self) -> &Db {
+        &self.inner.db
+    }
+
+    /// Serves both services on `listener` until `shutdown` resolves.
+    pub async fn serve(
+        self,
+        listener: tokio::net::TcpListener,
+        shutdown: impl Future<Output = ()> + Send,
+    ) -> Result<(), ServeError> {
+        let mut builder = tonic::transport::Server::builder();
+        if let Some((cert, key)) = &self.inner.config.tls {
+            let read =
+                |p: &PathBuf| std::fs::read(p).map_err(|e| ServeError::Tls(format!("{}: {e}", p.display())));
+            let identity = tonic::transport::Identity::from_pem(read(cert)?, read(key)?);
+            builder = builder
+                .tls_config(tonic::transport::ServerTlsConfig::new().identity(identity))
+                .map_err(|e| ServeError::Tls(format!("{} / {}: {e}", cert.display(), key.display())))?;
+        }
+        let mut gone = self.inner.gone.subscribe();
+        let ended = self.inner.gone.subscribe();
+        let worker = pb::worker_server::WorkerServer::new(self.clone())
+            .max_decoding_message_size(MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(MAX_MESSAGE_BYTES);
+        let control = pb::control_server::ControlServer::new(self)
+            .max_decoding_message_size(MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(MAX_MESSAGE_BYTES);
+        let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
+        let stop = async move {
+            tokio::select! {
+                () = shutdown => {}
+                _ = gone.wait_for(Option::is_some) => {}
+            }
+        };
+        builder.add_service(worker).add_service(control).serve_with_incoming_shutdown(incoming, stop).await?;
+        match ended.borrow().clone() {
+            Some(reason) => Err(ServeError::DatabaseGone(reason)),
+            None => Ok(()),
+        }
+    }
+
+    /// Refuses a call that would change the database of a read-only coordinator.
+    fn writable(&self) -> Result<(), Status> {
+        if self.inner.config.read_only {
+            return Err(Status::failed_precondition(
+                "this coordinator serves its database read-only: submit and run workers against the one that owns it",
+            ));
+        }
+        Ok(())
+    }
+
+    /// Queues a write and waits until the group commit holding it is done (with no
+    /// episode and no jobs: until everything queued before it is committed).
+    async fn commit(&self, episode: Option<EpisodeRow>, jobs: Vec<JobUpdate>) -> Result<(), Status> {
+        let gone = || Status::unavailable("the coordinator is shutting down");
+        let (tx, rx) = oneshot::channel();
+        self.inner.writer.send(Write { episode, jobs, done: Some(tx) }).await.map_err(|_| gone())?;
+        rx.await.map_err(|_| gone())?.map_err(internal)
+    }
+
+    async fn write(&self, jobs: Vec<JobUpdate>) {
+        if !jobs.is_empty() {
+            let _ = self.inner.writer.send(Write { episode: None, jobs, done: None }).await;
+        }
+    }
+
+    async fn expire_leases(&self) {
+        let changes = self.inner.scheduler.lock().expect("scheduler lock").expire(now_ms(&self.inner));
+        if !changes.is_empty() {
+            self.write(changes.iter().map(|c| job_update(c, None)).collect()).await;
+            self.settle_all().await;
+        }
+    }
+}

@@ -1,0 +1,393 @@
+//! The `Worker` service: register, lease, heartbeat, report, complete, release, and
+//! artifacts in chunks both ways. Every handler authorises first; those that change
+//! the database check that this coordinator may write it.
+
+use std::sync::Arc;
+
+use flywheel_core::bundle::is_hash;
+use flywheel_core::metrics::EpisodeMetrics;
+use flywheel_core::pipeline::JobKind;
+use flywheel_core::schedule::Recorded;
+use proto::v1 as pb;
+use sha2::Digest;
+use tonic::Request;
+use tonic::Response;
+use tonic::Status;
+
+use crate::db::EpisodeRow;
+use crate::db::JobUpdate;
+
+use super::{
+    CHUNK_BYTES, ChunkStream, Coordinator, Partial, Role, internal, job_update, now_ms, random_hex,
+    stage_key, unpack,
+};
+
+#[tonic::async_trait]
+impl pb::worker_server::Worker for Coordinator {
+    async fn register(
+        &self,
+        request: Request<pb::RegisterRequest>,
+    ) -> Result<Response<pb::RegisterReply>, Status> {
+        self.authorize(&request, Role::Worker)?;
+        self.writable()?;
+        let req = request.into_inner();
+        let caps = req.capabilities.unwrap_or_default();
+        let id = format!("{}-{}", if req.name.is_empty() { "worker" } else { &req.name }, random_hex(6));
+        let versions = caps
+            .versions
+            .map(|v| format!("flywheel {} mujoco {} libtorch {}", v.flywheel, v.mujoco, v.libtorch));
+        self.inner
+            .db
+            .upsert_worker(
+                &id,
+                &req.name,
+                caps.slots,
+                caps.can_train,
+                caps.has_gpu,
+                &versions.unwrap_or_default(),
+            )
+            .await
+            .map_err(internal)?;
+        Ok(Response::new(pb::RegisterReply {
+            worker_id: id,
+            lease_ttl_ms: self.inner.config.lease_ttl.as_millis() as u64,
+            heartbeat_ms: self.inner.config.heartbeat.as_millis() as u64,
+        }))
+    }
+
+    async fn lease(&self, request: Request<pb::LeaseRequest>) -> Result<Response<pb::LeaseReply>, Status> {
+        self.authorize(&request, Role::Worker)?;
+        self.writable()?;
+        let req = request.into_inner();
+        if req.worker_id.is_empty() {
+            return Err(Status::invalid_argument("worker_id is empty: register first"));
+        }
+        let (changes, jobs) = {
+            let mut scheduler = self.inner.scheduler.lock().expect("scheduler lock");
+            let (grants, changes) =
+                scheduler.lease(&req.worker_id, req.max_jobs.min(256) as usize, now_ms(&self.inner));
+            let experiments = self.inner.experiments.lock().expect("experiments lock");
+            let payloads = self.inner.payloads.lock().expect("payloads lock");
+            let (mut jobs, mut lost) = (Vec::new(), Vec::new());
+            for g in &grants {
+                let job = scheduler.job(g.job).and_then(|job| {
+                    let running = experiments.get(&job.experiment)?;
+                    let (arm, round) = running.stages.get(&g.job)?.columns(&running.spec);
+                    Some(pb::Job {
+                        job_id: g.job,
+                        attempt: g.attempt,
+                        experiment_id: job.experiment.clone(),
+                        arm,
+                        round,
+                        trial_start: job.order.trial_start,
+                        trial_end: job.trial_end,
+                        work: Some(payloads.get(&g.job)?.clone()),
+                        pending_trials: g.pending.clone(),
+                    })
+                });
+                match job {
+                    Some(job) => jobs.push(job),
+                    None => lost.push(g),
+                }
+            }
+            // A job leased without its work (a bug) fails with that reason instead of
+            // staying leased to a worker that never heard of it.
+            let mut changes = changes;
+            for g in lost {
+                let reason = "the coordinator has no work for this job (a bug: please report it)";
+                changes.extend(scheduler.release(&req.worker_id, g.job, g.attempt, Some(reason.to_owned())));
+            }
+            (changes, jobs)
+        };
+        self.write(changes.iter().map(|c| job_update(c, None)).collect()).await;
+        Ok(Response::new(pb::LeaseReply { jobs }))
+    }
+
+    async fn heartbeat(
+        &self,
+        request: Request<pb::HeartbeatRequest>,
+    ) -> Result<Response<pb::HeartbeatReply>, Status> {
+        self.authorize(&request, Role::Worker)?;
+        let req = request.into_inner();
+        let held: Vec<(u64, u32)> = req.held.iter().map(|h| (h.job_id, h.attempt)).collect();
+        let revoked = self.inner.scheduler.lock().expect("scheduler lock").heartbeat(
+            &req.worker_id,
+            &held,
+            now_ms(&self.inner),
+        );
+        Ok(Response::new(pb::HeartbeatReply {
+            revoked: revoked
+                .into_iter()
+                .map(|(job_id, attempt)| pb::JobAttempt { job_id, attempt })
+                .collect(),
+        }))
+    }
+
+    async fn report(&self, request: Request<pb::ReportRequest>) -> Result<Response<pb::ReportReply>, Status> {
+        self.authorize(&request, Role::Worker)?;
+        self.writable()?;
+        let req = request.into_inner();
+        let metrics: EpisodeMetrics = serde_json::from_str(&req.metrics_json)
+            .map_err(|e| Status::invalid_argument(format!("metrics_json: {e}")))?;
+        if !req.episode_artifact.is_empty() && !is_hash(&req.episode_artifact) {
+            return Err(Status::invalid_argument("episode_artifact is not a hex SHA-256"));
+        }
+        // Checked, committed, then recorded: the scheduler counts the trial only once
+        // the row is durable, so a failed write (disk full, a locked file) leaves it
+        // pending and the worker's retry records it.
+        let (checked, change, job) = {
+            let scheduler = self.inner.scheduler.lock().expect("scheduler lock");
+            let experiments = self.inner.experiments.lock().expect("experiments lock");
+            let stage = scheduler
+                .job(req.job_id)
+                .and_then(|j| Some((j, experiments.get(&j.experiment)?)))
+                .and_then(|(j, r)| Some((j, r.stages.get(&req.job_id)?, &r.spec)));
+            match stage {
+                Some((_, stage, spec))
+                    if stage.kind() == JobKind::Rollout
+                        && metrics.seed != flywheel_core::job::trial_seed(spec.seed, req.trial) =>
+                {
+                    return Err(Status::invalid_argument(format!(
+                        "metrics.seed {} is not trial {}'s episode seed {}",
+                        metrics.seed,
+                        req.trial,
+                        flywheel_core::job::trial_seed(spec.seed, req.trial)
+                    )));
+                }
+                Some((job, stage, spec)) if stage.kind() == JobKind::Rollout => {
+                    let (arm, round) = stage.columns(spec);
+                    let (checked, change) = scheduler.check(req.job_id, req.trial);
+                    (checked, change, Some((job.experiment.clone(), arm, round)))
+                }
+                _ => (Recorded::Unknown, None, None),
+            }
+        };
+        let (experiment_id, arm, round) = match (checked, job) {
+            (Recorded::Unknown, _) | (_, None) => {
+                return Err(Status::not_found(format!("job {} has no trial {}", req.job_id, req.trial)));
+            }
+            (Recorded::Duplicate, _) => return Ok(Response::new(pb::ReportReply { recorded: false })),
+            (Recorded::New { .. }, Some(job)) => job,
+        };
+        let row = EpisodeRow {
+            experiment_id: experiment_id.clone(),
+            arm,
+            round,
+            trial: req.trial,
+            metrics,
+            job_id: req.job_id,
+            attempt: req.attempt,
+            worker_id: req.worker_id,
+            wall_ms: req.wall_ms,
+            episode_artifact: (!req.episode_artifact.is_empty()).then_some(req.episode_artifact),
+        };
+        let committed: Vec<JobUpdate> = change.iter().map(|c| job_update(c, None)).collect();
+        self.commit(Some(row), committed).await?;
+        let (recorded, done) =
+            self.inner.scheduler.lock().expect("scheduler lock").record(req.job_id, req.trial);
+        // Two reports of one trial can pass the check together: the row was written
+        // once (INSERT OR IGNORE) and the later one is a duplicate.
+        let Recorded::New { job_done } = recorded else {
+            return Ok(Response::new(pb::ReportReply { recorded: false }));
+        };
+        if let Some(done) = done.filter(|d| change.as_ref() != Some(d)) {
+            // Another trial of the job was committed in the meantime, so this one ended
+            // it after all. Were this write lost, the restart would end the job anyway
+            // (every trial of it is recorded).
+            self.commit(None, vec![job_update(&done, None)]).await?;
+        }
+        self.inner.progress.send_modify(|p| *p += 1);
+        if job_done {
+            self.inner.payloads.lock().expect("payloads lock").remove(&req.job_id);
+            self.settle(&experiment_id).await;
+        }
+        Ok(Response::new(pb::ReportReply { recorded: true }))
+    }
+
+    async fn complete(
+        &self,
+        request: Request<pb::CompleteRequest>,
+    ) -> Result<Response<pb::ReportReply>, Status> {
+        self.authorize(&request, Role::Worker)?;
+        self.writable()?;
+        let req = request.into_inner();
+        if !is_hash(&req.output_artifact) || !self.artifact_path(&req.output_artifact).is_file() {
+            return Err(Status::failed_precondition(format!(
+                "output artifact {:?} is not on the coordinator: upload it first",
+                req.output_artifact
+            )));
+        }
+        let kind = self.inner.payloads.lock().expect("payloads lock").get(&req.job_id).map(|w| unpack(w).0);
+        match kind {
+            Some(JobKind::Rollout) => {
+                return Err(Status::invalid_argument(format!(
+                    "job {} is a rollout: report its trials instead",
+                    req.job_id
+                )));
+            }
+            Some(_) => {}
+            None => {
+                let done = self.inner.db.job_output(req.job_id).await.map_err(internal)?.is_some();
+                if done {
+                    return Ok(Response::new(pb::ReportReply { recorded: false }));
+                }
+                return Err(Status::not_found(format!("job {} has no output to complete", req.job_id)));
+            }
+        }
+        // As for reports: the output is committed before the scheduler counts the job done.
+        let (checked, change) = self.inner.scheduler.lock().expect("scheduler lock").check(req.job_id, 0);
+        let change = match (checked, change) {
+            (Recorded::New { .. }, Some(change)) => change,
+            (Recorded::Duplicate, _) => return Ok(Response::new(pb::ReportReply { recorded: false })),
+            _ => return Err(Status::not_found(format!("job {} cannot be completed", req.job_id))),
+        };
+        let mut update = job_update(&change, None);
+        update.output = Some((req.output_artifact.clone(), req.report_json.clone()));
+        self.commit(None, vec![update]).await?;
+        if !matches!(
+            self.inner.scheduler.lock().expect("scheduler lock").record(req.job_id, 0).0,
+            Recorded::New { .. }
+        ) {
+            return Ok(Response::new(pb::ReportReply { recorded: false }));
+        }
+        let work = self.inner.payloads.lock().expect("payloads lock").remove(&req.job_id);
+        if let Some(work) = work {
+            let (kind, payload) = unpack(&work);
+            let key = stage_key(kind, payload);
+            let _ = self
+                .inner
+                .db
+                .put_stage_output(&key, kind.name(), &req.output_artifact, &req.report_json)
+                .await;
+        }
+        let Some(experiment_id) = self.experiment_of(req.job_id) else {
+            return Ok(Response::new(pb::ReportReply { recorded: true }));
+        };
+        if let Some(running) =
+            self.inner.experiments.lock().expect("experiments lock").get_mut(&experiment_id)
+            && let Some(stage) = running.stages.get(&req.job_id).cloned()
+        {
+            running.outputs.insert(stage, req.output_artifact);
+        }
+        self.settle(&experiment_id).await;
+        Ok(Response::new(pb::ReportReply { recorded: true }))
+    }
+
+    async fn release(
+        &self,
+        request: Request<pb::ReleaseRequest>,
+    ) -> Result<Response<pb::ReleaseReply>, Status> {
+        self.authorize(&request, Role::Worker)?;
+        self.writable()?;
+        let req = request.into_inner();
+        let error = (!req.error.is_empty()).then_some(req.error);
+        let change = self.inner.scheduler.lock().expect("scheduler lock").release(
+            &req.worker_id,
+            req.job_id,
+            req.attempt,
+            error.clone(),
+        );
+        if let Some(change) = change {
+            self.write(vec![job_update(&change, error)]).await;
+            if let Some(experiment_id) = self.experiment_of(req.job_id) {
+                self.settle(&experiment_id).await;
+            }
+        }
+        Ok(Response::new(pb::ReleaseReply {}))
+    }
+
+    type FetchArtifactStream = ChunkStream;
+
+    async fn fetch_artifact(
+        &self,
+        request: Request<pb::ArtifactRef>,
+    ) -> Result<Response<ChunkStream>, Status> {
+        self.authorize(&request, Role::Worker)?;
+        let hash = request.into_inner().hash;
+        if !is_hash(&hash) {
+            return Err(Status::invalid_argument(format!("{hash:?} is not a hex SHA-256")));
+        }
+        let bytes = tokio::fs::read(self.artifact_path(&hash))
+            .await
+            .map_err(|_| Status::not_found(format!("no artifact {hash}")))?;
+        let size = bytes.len() as u64;
+        let chunks: Vec<Result<pb::ArtifactChunk, Status>> = bytes
+            .chunks(CHUNK_BYTES)
+            .enumerate()
+            .map(|(i, c)| {
+                Ok(pb::ArtifactChunk {
+                    artifact: (i == 0).then(|| pb::ArtifactRef { hash: hash.clone(), size }),
+                    data: c.to_vec(),
+                })
+            })
+            .collect();
+        let chunks = if chunks.is_empty() {
+            vec![Ok(pb::ArtifactChunk { artifact: Some(pb::ArtifactRef { hash, size: 0 }), data: vec![] })]
+        } else {
+            chunks
+        };
+        Ok(Response::new(Box::pin(tokio_stream::iter(chunks))))
+    }
+
+    async fn upload_artifact(
+        &self,
+        request: Request<tonic::Streaming<pb::ArtifactChunk>>,
+    ) -> Result<Response<pb::ArtifactRef>, Status> {
+        self.authorize(&request, Role::Worker)?;
+        self.writable()?;
+        let Ok(_permit) = Arc::clone(&self.inner.uploads).try_acquire_owned() else {
+            let mut status = Status::resource_exhausted(format!(
+                "{} uploads are in progress, the most this coordinator takes at once (--max-uploads): retry later",
+                self.inner.config.max_uploads
+            ));
+            // gRPC's retry pushback: this refusal passes, a size over the limit does not.
+            status.metadata_mut().insert(proto::RETRY_PUSHBACK, "200".parse().expect("ascii"));
+            return Err(status);
+        };
+        let mut stream = request.into_inner();
+        let mut announced: Option<pb::ArtifactRef> = None;
+        // Streamed to a file beside the artifacts, hashed as it arrives: an upload costs
+        // the coordinator one chunk of memory, whatever its size.
+        let partial =
+            Partial(self.inner.config.artifacts_dir.join(format!(".upload-{}.partial", random_hex(8))));
+        let io = |e: std::io::Error| Status::internal(format!("{}: {e}", partial.0.display()));
+        let mut file = tokio::fs::File::create(&partial.0).await.map_err(io)?;
+        let mut hasher = sha2::Sha256::new();
+        let mut received = 0u64;
+        while let Some(chunk) = stream.message().await? {
+            if let Some(a) = chunk.artifact {
+                if announced.is_some() {
+                    return Err(Status::invalid_argument("artifact announced twice in one upload"));
+                }
+                if a.size > self.inner.config.max_upload_bytes {
+                    return Err(Status::resource_exhausted(format!(
+                        "artifact of {} bytes is over this coordinator's limit of {} bytes (--max-upload-bytes)",
+                        a.size, self.inner.config.max_upload_bytes
+                    )));
+                }
+                announced = Some(a);
+            }
+            let Some(a) = &announced else {
+                return Err(Status::invalid_argument("the first chunk must announce the hash and size"));
+            };
+            received += chunk.data.len() as u64;
+            if received > a.size {
+                return Err(Status::invalid_argument(format!("more than the announced {} bytes", a.size)));
+            }
+            hasher.update(&chunk.data);
+            tokio::io::AsyncWriteExt::write_all(&mut file, &chunk.data).await.map_err(io)?;
+        }
+        let a = announced.ok_or_else(|| Status::invalid_argument("empty upload"))?;
+        let hash = format!("{:x}", hasher.finalize());
+        if received != a.size || hash != a.hash {
+            return Err(Status::data_loss(format!(
+                "upload does not match its announcement: {received} bytes with hash {hash}, announced {} bytes {}",
+                a.size, a.hash
+            )));
+        }
+        file.sync_all().await.map_err(io)?;
+        drop(file);
+        self.place_artifact(&partial.0, &hash, received).await.map_err(internal)?;
+        Ok(Response::new(pb::ArtifactRef { hash, size: a.size }))
+    }
+}
