@@ -148,7 +148,7 @@ fn percentile(sorted: &[u64], p: f64) -> f64 {
 }
 
 pub fn run(args: &Args) -> anyhow::Result<()> {
-    let dir = std::env::temp_dir().join(format!("flywheel-bench-{}", random_hex(6)));
+    let dir = std::env::temp_dir().join(format!("flywheel-bench-{}", random_hex(6)?));
     let result =
         tokio::runtime::Builder::new_multi_thread().enable_all().build()?.block_on(bench(args, &dir));
     let _ = std::fs::remove_dir_all(&dir);
@@ -295,8 +295,8 @@ async fn phase(
     dir: &std::path::Path,
     period: Option<Duration>,
 ) -> anyhow::Result<Phase> {
-    let token = random_hex(16);
-    let name = format!("bench-{}", random_hex(4));
+    let token = random_hex(16)?;
+    let name = format!("bench-{}", random_hex(4)?);
     let mut in_process = None;
     let mut _child = None;
     let (url, token) = match target {

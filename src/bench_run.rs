@@ -153,7 +153,7 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
     for i in 0..args.repeats.max(1) {
         let b = in_process(args, slots, assets.as_ref())?;
         let dir =
-            std::env::temp_dir().join(format!("flywheel-bench-run-{}", coordinator::server::random_hex(6)));
+            std::env::temp_dir().join(format!("flywheel-bench-run-{}", coordinator::server::random_hex(6)?));
         let o = runtime.block_on(orchestrated(args, slots, assets.clone(), &dir));
         let _ = std::fs::remove_dir_all(&dir);
         let o = o?;

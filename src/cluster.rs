@@ -184,7 +184,7 @@ impl Embedded {
     /// Opens DATA_DIR's database (to run experiments, or only to read it) and serves
     /// it on `127.0.0.1:0`.
     pub(crate) async fn start(data_dir: &Path, read_only: bool) -> anyhow::Result<Embedded> {
-        let token = random_hex(16);
+        let token = random_hex(16).context("an admin token for the embedded coordinator")?;
         let db = data_dir.join(coordinator::DB_FILE_NAME);
         let mut config = Config::new(&db, Tokens { worker: vec![], admin: vec![token.clone()] });
         config.read_only = read_only;

@@ -195,14 +195,15 @@ pub enum ServeError {
     Transport(#[from] tonic::transport::Error),
 }
 
-/// `n` random bytes as hex, from the kernel.
-pub fn random_hex(n: usize) -> String {
+/// `n` random bytes as hex, from the kernel (`/dev/urandom`): for tokens, worker ids
+/// and temporary names, which must be unpredictable and unique, so never from a
+/// seeded stream (`flywheel_core::rng` is for episodes). An error when the kernel
+/// cannot give them; never zeros.
+pub fn random_hex(n: usize) -> std::io::Result<String> {
     use std::io::Read;
     let mut bytes = vec![0u8; n];
-    if let Ok(mut f) = std::fs::File::open("/dev/urandom") {
-        let _ = f.read_exact(&mut bytes);
-    }
-    bytes.iter().map(|b| format!("{b:02x}")).collect()
+    std::fs::File::open("/dev/urandom")?.read_exact(&mut bytes)?;
+    Ok(bytes.iter().map(|b| format!("{b:02x}")).collect())
 }
 
 /// Binds `addr` and returns the listener with its actual address (port 0 picks one).

@@ -32,7 +32,11 @@ impl pb::worker_server::Worker for Coordinator {
         self.writable()?;
         let req = request.into_inner();
         let caps = req.capabilities.unwrap_or_default();
-        let id = format!("{}-{}", if req.name.is_empty() { "worker" } else { &req.name }, random_hex(6));
+        let id = format!(
+            "{}-{}",
+            if req.name.is_empty() { "worker" } else { &req.name },
+            random_hex(6).map_err(internal)?
+        );
         let versions = caps
             .versions
             .map(|v| format!("flywheel {} mujoco {} libtorch {}", v.flywheel, v.mujoco, v.libtorch));
@@ -348,8 +352,12 @@ impl pb::worker_server::Worker for Coordinator {
         let mut announced: Option<pb::ArtifactRef> = None;
         // Streamed to a file beside the artifacts, hashed as it arrives: an upload costs
         // the coordinator one chunk of memory, whatever its size.
-        let partial =
-            Partial(self.inner.config.artifacts_dir.join(format!(".upload-{}.partial", random_hex(8))));
+        let partial = Partial(
+            self.inner
+                .config
+                .artifacts_dir
+                .join(format!(".upload-{}.partial", random_hex(8).map_err(internal)?)),
+        );
         let io = |e: std::io::Error| Status::internal(format!("{}: {e}", partial.0.display()));
         let mut file = tokio::fs::File::create(&partial.0).await.map_err(io)?;
         let mut hasher = sha2::Sha256::new();
