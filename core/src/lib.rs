@@ -2,7 +2,7 @@
 //!
 //! Nothing in this crate touches the filesystem, the network, a clock, MuJoCo or
 //! libtorch. Idle detection, perturbations, statistics, scheduling decisions and spec
-//! validation live here (or will, as their issues land) so that each is unit-tested
+//! validation live here, so that each is unit-tested
 //! against hand-computed cases without a runtime.
 
 pub mod bundle;

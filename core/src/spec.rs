@@ -42,8 +42,9 @@ use crate::limits;
 use crate::script::PauseConfig;
 use crate::strategy::{IdleConfig, Strategy};
 
-/// The known task names (the worker's `TASK_NAMES`, repeated here so that validation
-/// stays pure; a test in the worker checks they agree).
+/// The known task names, the one list: specs are validated against it here (purely),
+/// and the worker's `make_task` accepts exactly these (`worker::task::TASK_NAMES`; a
+/// test there checks each task module's name against it).
 pub const TASKS: [&str; 3] = ["peg-slot", "aloha-insertion", "aloha-transfer-cube"];
 
 /// Which episodes are kept as artifacts.

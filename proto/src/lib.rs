@@ -8,6 +8,11 @@ pub mod v1 {
     tonic::include_proto!("flywheel.v1");
 }
 
+/// Largest message either side accepts; artifacts travel in chunks below it.
+pub const MAX_MESSAGE_BYTES: usize = 4 << 20;
+/// The size of an artifact chunk, both ways.
+pub const CHUNK_BYTES: usize = 1 << 20;
+
 /// The trailer with which a server marks a refusal as worth retrying after that many
 /// milliseconds (gRPC's retry pushback): the coordinator sets it when too many uploads
 /// are in progress, and workers retry such refusals.

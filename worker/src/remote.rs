@@ -502,8 +502,10 @@ pub async fn fetch(client: &mut Client, hash: &str) -> Result<Vec<u8>, String> {
 pub async fn upload(client: &mut Client, bytes: Vec<u8>) -> Result<String, tonic::Status> {
     let hash = sha256_hex(&bytes);
     let chunks = || {
-        let mut chunks: Vec<pb::ArtifactChunk> =
-            bytes.chunks(1 << 20).map(|c| pb::ArtifactChunk { artifact: None, data: c.to_vec() }).collect();
+        let mut chunks: Vec<pb::ArtifactChunk> = bytes
+            .chunks(proto::CHUNK_BYTES)
+            .map(|c| pb::ArtifactChunk { artifact: None, data: c.to_vec() })
+            .collect();
         if chunks.is_empty() {
             chunks.push(pb::ArtifactChunk { artifact: None, data: vec![] });
         }
@@ -522,8 +524,8 @@ pub async fn upload(client: &mut Client, bytes: Vec<u8>) -> Result<String, tonic
 /// A client with the bearer token on every call.
 pub fn client(channel: Channel, token: &str) -> Result<Client, String> {
     Ok(WorkerClient::with_interceptor(channel, Auth::new(token)?)
-        .max_decoding_message_size(4 << 20)
-        .max_encoding_message_size(4 << 20))
+        .max_decoding_message_size(proto::MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(proto::MAX_MESSAGE_BYTES))
 }
 
 /// Runs a worker until `stop` is set (then drains) or the coordinator refuses it.

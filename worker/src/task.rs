@@ -6,8 +6,9 @@ use crate::sim::{Scene, Unstable};
 use crate::tasks::{aloha, peg_slot};
 use crate::{Error, Result};
 
-/// The names `make_task` accepts, the built-in default first.
-pub const TASK_NAMES: [&str; 3] = [peg_slot::NAME, aloha::INSERTION, aloha::TRANSFER_CUBE];
+/// The names `make_task` accepts, the built-in default first: the core's one list, which
+/// specs are validated against (a test checks that each task module's name is in it).
+pub const TASK_NAMES: [&str; 3] = flywheel_core::spec::TASKS;
 
 /// What a policy or a scheduler needs to know about a task without running it.
 #[derive(Debug, Clone, PartialEq)]
@@ -124,5 +125,22 @@ pub fn make_task(name: &str, assets: Option<&AssetsDir>) -> Result<Box<dyn Task>
             Ok(Box::new(aloha::Aloha::new(name, &AssetsDir::given_or_resolved(assets)?)?))
         }
         _ => Err(Error::UnknownTask { name: name.to_owned() }),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Each task module names itself with an entry of the one list, in its order, and
+    /// an unknown name is refused with the list.
+    #[test]
+    fn the_task_modules_are_the_listed_tasks() {
+        assert_eq!([peg_slot::NAME, aloha::INSERTION, aloha::TRANSFER_CUBE], TASK_NAMES);
+        let err = make_task("peg", None).err().expect("an unknown task").to_string();
+        assert_eq!(
+            err,
+            "unknown task \"peg\" (expected one of peg-slot, aloha-insertion, aloha-transfer-cube)"
+        );
     }
 }

@@ -38,10 +38,7 @@ pub use auth::{MIN_TOKEN_BYTES, Tokens};
 use driver::{job_update, load, stage_key, stored_spec};
 use wire::{internal, unpack, work_of};
 
-/// Largest message either side accepts (artifacts travel in chunks below this).
-pub const MAX_MESSAGE_BYTES: usize = 4 << 20;
-/// Artifact chunk size.
-pub const CHUNK_BYTES: usize = 1 << 20;
+pub use proto::{CHUNK_BYTES, MAX_MESSAGE_BYTES};
 
 /// Coordinator settings.
 #[derive(Debug, Clone)]
