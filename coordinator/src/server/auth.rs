@@ -66,6 +66,24 @@ pub(super) fn matches_any(tokens: &[String], token: &str) -> bool {
     })
 }
 
+impl Coordinator {
+    pub(super) fn authorize<T>(&self, request: &Request<T>, role: Role) -> Result<(), Status> {
+        let header = request.metadata().get("authorization").and_then(|v| v.to_str().ok());
+        let Some(token) = header.and_then(|h| h.strip_prefix("Bearer ")) else {
+            return Err(Status::unauthenticated("missing bearer token (authorization: Bearer <token>)"));
+        };
+        let tokens = &self.inner.config.tokens;
+        let admin = matches_any(&tokens.admin, token);
+        let worker = matches_any(&tokens.worker, token);
+        match role {
+            Role::Admin if admin => Ok(()),
+            Role::Admin if worker => Err(Status::permission_denied("this call needs an admin token")),
+            Role::Worker if admin || worker => Ok(()),
+            _ => Err(Status::unauthenticated("unknown token")),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -103,23 +121,5 @@ mod tests {
         assert!(!matches_any(&set, "fedcba98765432100"));
         assert!(!matches_any(&set, ""));
         assert!(!matches_any(&[], "0123456789abcdef"));
-    }
-}
-
-impl Coordinator {
-    pub(super) fn authorize<T>(&self, request: &Request<T>, role: Role) -> Result<(), Status> {
-        let header = request.metadata().get("authorization").and_then(|v| v.to_str().ok());
-        let Some(token) = header.and_then(|h| h.strip_prefix("Bearer ")) else {
-            return Err(Status::unauthenticated("missing bearer token (authorization: Bearer <token>)"));
-        };
-        let tokens = &self.inner.config.tokens;
-        let admin = matches_any(&tokens.admin, token);
-        let worker = matches_any(&tokens.worker, token);
-        match role {
-            Role::Admin if admin => Ok(()),
-            Role::Admin if worker => Err(Status::permission_denied("this call needs an admin token")),
-            Role::Worker if admin || worker => Ok(()),
-            _ => Err(Status::unauthenticated("unknown token")),
-        }
     }
 }
