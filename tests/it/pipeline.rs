@@ -283,9 +283,10 @@ async fn a_killed_run_resumes_to_the_same_results() {
         .arg(&spec)
         .args(["--slots", "2"])
         .stdout(Stdio::null())
-        .stderr(Stdio::null())
+        .stderr(std::fs::File::create(dir.path().join("killed.log")).unwrap())
         .spawn()
         .unwrap();
+    let log = || std::fs::read_to_string(dir.path().join("killed.log")).unwrap_or_default();
     // Kill it once the first evaluation episodes are in (demos and training done). The
     // run is looked at while it is stopped (SIGSTOP), so that it cannot race past the
     // kill point however slowly a loaded machine lets the check run: it makes progress
@@ -297,7 +298,11 @@ async fn a_killed_run_resumes_to_the_same_results() {
     };
     loop {
         // A progress condition, not a deadline: the run is alive until it has done all.
-        assert!(child.try_wait().unwrap().is_none(), "the run ended before 3 episodes were recorded");
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the run ended before 3 episodes were recorded:\n{}",
+            log()
+        );
         signal("-STOP");
         if let Ok(n) = recorded(&data).await
             && n >= 3
@@ -326,17 +331,23 @@ async fn a_killed_run_resumes_to_the_same_results() {
     assert!(a == b, "the resumed run's episodes differ from the uninterrupted run's");
 }
 
+/// Episodes recorded so far in the run's database, read through a read-only
+/// connection: opening it with `Db::open` would apply migrations, and while the run is
+/// stopped between reading and applying its own, that made the run fail with a
+/// migration already applied ("the run ended before 3 episodes were recorded", once,
+/// under CI load).
 async fn recorded(data: &Path) -> Result<usize, Box<dyn std::error::Error>> {
-    if !data.join("flywheel.db").is_file() {
+    use sqlx::Connection;
+    let path = data.join("flywheel.db");
+    if !path.is_file() {
         return Ok(0);
     }
-    let db = Db::open(&data.join("flywheel.db")).await?;
-    let mut n = 0;
-    for e in db.experiments().await? {
-        n += db.episodes(&e.id).await?.len();
-    }
-    db.close().await;
-    Ok(n)
+    let options = sqlx::sqlite::SqliteConnectOptions::new().filename(&path).read_only(true);
+    let mut conn = sqlx::SqliteConnection::connect_with(&options).await?;
+    // Before the run's migrations the table is not there: an error, that is, not yet.
+    let n: i64 = sqlx::query_scalar("SELECT count(*) FROM episodes").fetch_one(&mut conn).await?;
+    conn.close().await?;
+    Ok(n as usize)
 }
 
 /// A changed spec is a new experiment, but its demos and trainings are the same work

@@ -137,9 +137,9 @@ mod tests {
     #[test]
     fn the_task_modules_are_the_listed_tasks() {
         assert_eq!([peg_slot::NAME, aloha::INSERTION, aloha::TRANSFER_CUBE], TASK_NAMES);
-        let err = make_task("peg", None).err().expect("an unknown task").to_string();
+        let Err(err) = make_task("peg", None) else { panic!("an unknown task") };
         assert_eq!(
-            err,
+            err.to_string(),
             "unknown task \"peg\" (expected one of peg-slot, aloha-insertion, aloha-transfer-cube)"
         );
     }
