@@ -67,6 +67,20 @@ pub(super) fn matches_any(tokens: &[String], token: &str) -> bool {
 }
 
 impl Coordinator {
+    /// Authorises `request` for `role` and unwraps its message.
+    pub(super) fn admit<T>(&self, request: Request<T>, role: Role) -> Result<T, Status> {
+        self.authorize(&request, role)?;
+        Ok(request.into_inner())
+    }
+
+    /// [`Coordinator::admit`] for a call that changes the database: a read-only
+    /// coordinator refuses it (after the token check).
+    pub(super) fn admit_write<T>(&self, request: Request<T>, role: Role) -> Result<T, Status> {
+        let message = self.admit(request, role)?;
+        self.writable()?;
+        Ok(message)
+    }
+
     pub(super) fn authorize<T>(&self, request: &Request<T>, role: Role) -> Result<(), Status> {
         let header = request.metadata().get("authorization").and_then(|v| v.to_str().ok());
         let Some(token) = header.and_then(|h| h.strip_prefix("Bearer ")) else {

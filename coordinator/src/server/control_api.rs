@@ -99,8 +99,7 @@ pub(super) fn info(row: &ExperimentRow, stages: &[pb::StageProgress]) -> pb::Exp
 #[tonic::async_trait]
 impl pb::control_server::Control for Coordinator {
     async fn submit(&self, request: Request<pb::SubmitRequest>) -> Result<Response<pb::SubmitReply>, Status> {
-        self.authorize(&request, Role::Admin)?;
-        let req = request.into_inner();
+        let req = self.admit(request, Role::Admin)?;
         let spec: Spec = serde_json::from_str(&req.spec_json)
             .map_err(|e| Status::invalid_argument(format!("{}: not a spec: {e}", req.origin)))?;
         let (experiment_id, created) = self.submit_spec(spec).await?;
@@ -122,8 +121,7 @@ impl pb::control_server::Control for Coordinator {
     type StatusStream = StatusStream;
 
     async fn status(&self, request: Request<pb::StatusRequest>) -> Result<Response<StatusStream>, Status> {
-        self.authorize(&request, Role::Worker)?;
-        let req = request.into_inner();
+        let req = self.admit(request, Role::Worker)?;
         let first = self.status_of(&req.experiment_id).await?;
         let id = first.experiment.as_ref().map(|e| e.experiment_id.clone()).unwrap_or_default();
         let (tx, rx) = mpsc::channel(4);
@@ -166,8 +164,8 @@ impl pb::control_server::Control for Coordinator {
         &self,
         request: Request<pb::ResultsRequest>,
     ) -> Result<Response<pb::ResultsReply>, Status> {
-        self.authorize(&request, Role::Worker)?;
-        let results = Coordinator::results(self, &request.into_inner().experiment_id).await?;
+        let experiment_id = self.admit(request, Role::Worker)?.experiment_id;
+        let results = Coordinator::results(self, &experiment_id).await?;
         Ok(Response::new(pb::ResultsReply {
             results_json: serde_json::to_string(&results).map_err(internal)?,
         }))
@@ -177,8 +175,7 @@ impl pb::control_server::Control for Coordinator {
         &self,
         request: Request<pb::EpisodesRequest>,
     ) -> Result<Response<pb::EpisodesReply>, Status> {
-        self.authorize(&request, Role::Worker)?;
-        let req = request.into_inner();
+        let req = self.admit(request, Role::Worker)?;
         let episodes = Coordinator::episodes(self, &req.experiment_id, req.kept_only).await?;
         Ok(Response::new(pb::EpisodesReply {
             episodes_json: serde_json::to_string(&episodes).map_err(internal)?,
@@ -186,9 +183,8 @@ impl pb::control_server::Control for Coordinator {
     }
 
     async fn cancel(&self, request: Request<pb::CancelRequest>) -> Result<Response<pb::CancelReply>, Status> {
-        self.authorize(&request, Role::Admin)?;
-        self.writable()?;
-        let row = self.experiment_row(&request.into_inner().experiment_id).await?;
+        let experiment_id = self.admit_write(request, Role::Admin)?.experiment_id;
+        let row = self.experiment_row(&experiment_id).await?;
         if row.state != "running" {
             return Ok(Response::new(pb::CancelReply { cancelled: false }));
         }

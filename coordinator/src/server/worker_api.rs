@@ -28,9 +28,7 @@ impl pb::worker_server::Worker for Coordinator {
         &self,
         request: Request<pb::RegisterRequest>,
     ) -> Result<Response<pb::RegisterReply>, Status> {
-        self.authorize(&request, Role::Worker)?;
-        self.writable()?;
-        let req = request.into_inner();
+        let req = self.admit_write(request, Role::Worker)?;
         let caps = req.capabilities.unwrap_or_default();
         let id = format!(
             "{}-{}",
@@ -60,9 +58,7 @@ impl pb::worker_server::Worker for Coordinator {
     }
 
     async fn lease(&self, request: Request<pb::LeaseRequest>) -> Result<Response<pb::LeaseReply>, Status> {
-        self.authorize(&request, Role::Worker)?;
-        self.writable()?;
-        let req = request.into_inner();
+        let req = self.admit_write(request, Role::Worker)?;
         if req.worker_id.is_empty() {
             return Err(Status::invalid_argument("worker_id is empty: register first"));
         }
@@ -111,8 +107,7 @@ impl pb::worker_server::Worker for Coordinator {
         &self,
         request: Request<pb::HeartbeatRequest>,
     ) -> Result<Response<pb::HeartbeatReply>, Status> {
-        self.authorize(&request, Role::Worker)?;
-        let req = request.into_inner();
+        let req = self.admit(request, Role::Worker)?;
         let held: Vec<(u64, u32)> = req.held.iter().map(|h| (h.job_id, h.attempt)).collect();
         let revoked = self.inner.scheduler.lock().expect("scheduler lock").heartbeat(
             &req.worker_id,
@@ -128,9 +123,7 @@ impl pb::worker_server::Worker for Coordinator {
     }
 
     async fn report(&self, request: Request<pb::ReportRequest>) -> Result<Response<pb::ReportReply>, Status> {
-        self.authorize(&request, Role::Worker)?;
-        self.writable()?;
-        let req = request.into_inner();
+        let req = self.admit_write(request, Role::Worker)?;
         let metrics: EpisodeMetrics = serde_json::from_str(&req.metrics_json)
             .map_err(|e| Status::invalid_argument(format!("metrics_json: {e}")))?;
         if !req.episode_artifact.is_empty() && !is_hash(&req.episode_artifact) {
@@ -212,9 +205,7 @@ impl pb::worker_server::Worker for Coordinator {
         &self,
         request: Request<pb::CompleteRequest>,
     ) -> Result<Response<pb::ReportReply>, Status> {
-        self.authorize(&request, Role::Worker)?;
-        self.writable()?;
-        let req = request.into_inner();
+        let req = self.admit_write(request, Role::Worker)?;
         if !is_hash(&req.output_artifact) || !self.artifact_path(&req.output_artifact).is_file() {
             return Err(Status::failed_precondition(format!(
                 "output artifact {:?} is not on the coordinator: upload it first",
@@ -281,9 +272,7 @@ impl pb::worker_server::Worker for Coordinator {
         &self,
         request: Request<pb::ReleaseRequest>,
     ) -> Result<Response<pb::ReleaseReply>, Status> {
-        self.authorize(&request, Role::Worker)?;
-        self.writable()?;
-        let req = request.into_inner();
+        let req = self.admit_write(request, Role::Worker)?;
         let error = (!req.error.is_empty()).then_some(req.error);
         let change = self.inner.scheduler.lock().expect("scheduler lock").release(
             &req.worker_id,
@@ -306,8 +295,7 @@ impl pb::worker_server::Worker for Coordinator {
         &self,
         request: Request<pb::ArtifactRef>,
     ) -> Result<Response<ChunkStream>, Status> {
-        self.authorize(&request, Role::Worker)?;
-        let hash = request.into_inner().hash;
+        let hash = self.admit(request, Role::Worker)?.hash;
         if !is_hash(&hash) {
             return Err(Status::invalid_argument(format!("{hash:?} is not a hex SHA-256")));
         }
@@ -337,8 +325,7 @@ impl pb::worker_server::Worker for Coordinator {
         &self,
         request: Request<tonic::Streaming<pb::ArtifactChunk>>,
     ) -> Result<Response<pb::ArtifactRef>, Status> {
-        self.authorize(&request, Role::Worker)?;
-        self.writable()?;
+        let mut stream = self.admit_write(request, Role::Worker)?;
         let Ok(_permit) = Arc::clone(&self.inner.uploads).try_acquire_owned() else {
             let mut status = Status::resource_exhausted(format!(
                 "{} uploads are in progress, the most this coordinator takes at once (--max-uploads): retry later",
@@ -348,7 +335,6 @@ impl pb::worker_server::Worker for Coordinator {
             status.metadata_mut().insert(proto::RETRY_PUSHBACK, "200".parse().expect("ascii"));
             return Err(status);
         };
-        let mut stream = request.into_inner();
         let mut announced: Option<pb::ArtifactRef> = None;
         // Streamed to a file beside the artifacts, hashed as it arrives: an upload costs
         // the coordinator one chunk of memory, whatever its size.
