@@ -82,8 +82,8 @@ pub struct Args {
     #[arg(long, default_value_t = flywheel_core::job::default_patience())]
     patience: u32,
     /// Held-out start states the parent and each checkpoint are rolled out from; the
-    /// parent is replaced only by a checkpoint with strictly more successes (0: the
-    /// held-out NLL chooses).
+    /// parent is replaced only by a checkpoint with a significant paired gain there
+    /// (0: the held-out NLL chooses).
     #[arg(long, default_value_t = spec::default_round_select_trials())]
     select_trials: u32,
     /// Epochs between selection rollouts (the last is always evaluated).

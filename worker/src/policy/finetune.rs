@@ -186,7 +186,7 @@ pub fn fine_tune(
     episodes: &[(String, Episode)],
     demos: &[(String, Episode)],
     config: &FineTuneConfig,
-    mut select: Option<(&mut dyn Task, &RolloutConfig)>,
+    select: Option<(&mut dyn Task, &RolloutConfig)>,
     out: &Path,
     progress: &mut dyn FnMut(usize, f64) -> ControlFlow<()>,
 ) -> Result<FineTuneReport> {
@@ -194,16 +194,19 @@ pub fn fine_tune(
     config.validate().map_err(Error::Training)?;
     let reference = Policy::load(parent)?;
     let meta = reference.meta.clone();
+    // With selection rollouts they choose, the parent first (epoch 0); else the
+    // held-out NLL does.
+    let mut selection = None;
     if config.select_trials > 0 {
-        let Some((task, rollout)) = &select else {
+        let Some((task, rollout)) = select else {
             return Err(Error::Training(format!(
                 "select_trials = {}: selection rollouts need a task and an execution",
                 config.select_trials
             )));
         };
-        crate::rollout::check(&**task, &reference, rollout)?;
-    } else {
-        select = None;
+        crate::rollout::check(&*task, &reference, rollout)?;
+        let rule: super::select::Rule = |_, outcomes| kept_over_parent(outcomes, REPLACE_Z);
+        selection = Some((Selector::new(out, config.select_trials, rule), task, rollout));
     }
     for (name, episode) in episodes.iter().chain(demos) {
         check_episode(name, episode, &meta.task, meta.obs_dim, meta.act_dim)?;
@@ -329,26 +332,17 @@ pub fn fine_tune(
             *best = Some((epoch, loss, Snapshot::of(&vs)));
         }
     };
-    // With selection rollouts they choose, the parent first (epoch 0); else the
-    // held-out NLL does.
-    let mut selector = select.as_ref().map(|_| {
-        Selector::new(out, config.select_trials, |_, outcomes| kept_over_parent(outcomes, REPLACE_Z))
-    });
     let save = |dir: &Path| net.save(&vs, dir);
-    let mut evaluate = |selector: &mut Option<Selector>, epoch: usize, val_loss: Option<f64>| -> Result<()> {
-        if let (Some(selector), Some((task, rollout))) = (selector.as_mut(), select.as_mut()) {
-            selector.evaluate(&mut **task, &meta, &save, &vs, epoch as u32, val_loss, rollout)?;
-        }
-        Ok(())
-    };
     let first = nll_of(&dv)?;
     if let Some(v) = first {
         val_losses.push(v);
-        if selector.is_none() {
+        if selection.is_none() {
             keep_best(0, v, &mut best);
         }
     }
-    evaluate(&mut selector, 0, first)?;
+    if let Some((selector, task, rollout)) = &mut selection {
+        selector.evaluate(&mut **task, &meta, &save, &vs, 0, first, rollout)?;
+    }
     for epoch in 1..=config.epochs {
         for source in &mut sources {
             shuffle(&mut source.order, &mut source.rng);
@@ -396,16 +390,18 @@ pub fn fine_tune(
         let held_out = nll_of(&dv)?;
         if let Some(v) = held_out {
             val_losses.push(v);
-            if selector.is_none() {
+            if selection.is_none() {
                 keep_best(epoch, v, &mut best);
             }
         }
-        if evaluates_after(epoch as u32, config.epochs as u32, config.select_every) {
-            evaluate(&mut selector, epoch, held_out)?;
+        if let Some((selector, task, rollout)) = &mut selection
+            && evaluates_after(epoch as u32, config.epochs as u32, config.select_every)
+        {
+            selector.evaluate(&mut **task, &meta, &save, &vs, epoch as u32, held_out, rollout)?;
         }
         average.swap();
-        let stale = match &selector {
-            Some(selector) => selector.since_best(),
+        let stale = match &selection {
+            Some((selector, ..)) => selector.since_best(),
             None if held_out.is_some() => epoch - best.as_ref().map_or(epoch, |(e, _, _)| *e),
             None => 0,
         };
@@ -413,8 +409,8 @@ pub fn fine_tune(
             break;
         }
     }
-    let kept_epoch = match (&selector, best) {
-        (Some(selector), _) => selector.restore(&vs)?.expect("the parent was evaluated").epoch as usize,
+    let kept_epoch = match (&selection, best) {
+        (Some((selector, ..)), _) => selector.restore(&vs)?.expect("the parent was evaluated").epoch as usize,
         (None, Some((epoch, _, weights))) => {
             weights.restore(&vs)?;
             epoch
@@ -442,7 +438,7 @@ pub fn fine_tune(
             "fine_tune": config,
             "validation": names(&val_accepted).into_iter().chain(names(&val_demos)).collect::<Vec<_>>(),
             "kept_epoch": kept_epoch,
-            "selection": selector.as_ref().zip(select.as_ref()).map(|(s, (task, rollout))| s.record(rollout, task.spec().max_steps)),
+            "selection": selection.as_ref().map(|(s, task, rollout)| s.record(rollout, task.spec().max_steps)),
             "kernels": Kernels::record(),
         }),
         data: episodes.iter().map(|(name, _)| name.clone()).chain(names(&demos)).collect(),
@@ -457,11 +453,11 @@ pub fn fine_tune(
         losses,
         val_losses,
         kept_epoch,
-        checkpoints: selector.as_ref().map(|s| s.checkpoints.clone()).unwrap_or_default(),
+        checkpoints: selection.as_ref().map(|(s, ..)| s.checkpoints.clone()).unwrap_or_default(),
         kl_to_reference,
         rejected_nll,
         seconds: started.elapsed().as_secs_f64(),
-        select_seconds: selector.as_ref().map_or(0.0, |s| s.seconds),
+        select_seconds: selection.as_ref().map_or(0.0, |(s, ..)| s.seconds),
     })
 }
 
