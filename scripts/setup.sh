@@ -51,7 +51,11 @@ if [ ! -x "$deps/venv/bin/python" ]; then
     "$python" -m venv "$deps/venv" ||
         die "'$python -m venv' failed: install the venv module (Debian: apt-get install python3-venv)"
 fi
-pip=("$deps/venv/bin/python" -m pip --disable-pip-version-check --no-input)
+# No wheel cache (the torch wheel alone is 526 MB, kept again in ~/.cache/pip otherwise),
+# and pip's temporary files on the same disk as .deps, not on a small /tmp.
+pip=("$deps/venv/bin/python" -m pip --disable-pip-version-check --no-input --no-cache-dir)
+mkdir -p "$deps/tmp"
+export TMPDIR="$deps/tmp"
 
 # One package at a time so that a failure names the package that failed.
 installed="$("${pip[@]}" list --format=freeze 2>/dev/null | tr '[:upper:]_' '[:lower:]-')"
@@ -61,6 +65,13 @@ grep -Ev '^\s*(#|$)' "$requirements" | while read -r spec; do
     norm="$(printf '%s' "$name" | tr '[:upper:]_' '[:lower:]-')"
     if printf '%s\n' "$installed" | grep -qx "$norm==${version//\*/.*}"; then
         continue
+    fi
+    # torch needs its 526 MB wheel and 1.2 GB unpacked at once: say so before pip fails
+    # halfway with ENOSPC ("No space left on device") deep in a traceback.
+    if [ "$norm" = torch ]; then
+        free_mb="$(df -Pm "$deps" | awk 'NR == 2 { print $4 }')"
+        [ "${free_mb:-0}" -ge 2048 ] ||
+            die "installing $spec needs about 2 GB free on the disk holding $deps; df reports ${free_mb:-?} MB free there"
     fi
     say "installing $spec"
     "${pip[@]}" install --quiet --no-deps "$spec" ||
@@ -82,5 +93,6 @@ ln -sfn "$site/torch" "$deps/libtorch"
 ln -sfn "$site/gym_aloha/assets" "$deps/assets"
 links_ok || die "the links in $deps are broken: remove $deps and run scripts/setup.sh again"
 
+rm -rf "$deps/tmp"
 printf '%s\n' "$want_stamp" >"$stamp"
 say "native dependencies ready in $deps"
