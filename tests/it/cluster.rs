@@ -11,7 +11,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use coordinator::server::{Config, Coordinator, Tokens, bind};
+use coordinator::server::{Clock, Config, Coordinator, Tokens, bind};
 use flywheel_core::metrics::{EpisodeMetrics, Summary};
 use flywheel_core::spec::{PolicyRef, Spec};
 use proto::v1 as pb;
@@ -283,7 +283,13 @@ async fn tokens_are_checked() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn duplicates_late_reports_and_expiry() {
     let dir = tempfile::tempdir().unwrap();
-    let c = start(&dir.path().join("flywheel.db"), Duration::from_millis(300)).await;
+    // A long TTL on a manual clock: the lease cannot expire under a slow machine, and
+    // expires exactly when the test moves the clock past it.
+    let ttl = Duration::from_secs(60);
+    let clock = Clock::manual();
+    let mut config = Config::new(&dir.path().join("flywheel.db"), test_tokens());
+    (config.lease_ttl, config.heartbeat, config.clock) = (ttl, ttl / 5, clock.clone());
+    let c = start_config(config).await;
     let (id, _) = submit(&c.url(), 2, 2).await;
     let mut w = workers_client(&c.url(), WORKER).await;
     let register = |name: &str| pb::RegisterRequest { name: name.into(), capabilities: None };
@@ -314,7 +320,7 @@ async fn duplicates_late_reports_and_expiry() {
     assert_eq!(wrong_seed.code(), Code::InvalidArgument);
     assert!(wrong_seed.message().contains("is not trial 1's episode seed"), "{}", wrong_seed.message());
     // No heartbeat: after the TTL the job is leased again, trial 1 still pending.
-    tokio::time::sleep(Duration::from_millis(700)).await;
+    clock.advance(ttl);
     let again =
         w.lease(pb::LeaseRequest { worker_id: w2.clone(), max_jobs: 4 }).await.unwrap().into_inner().jobs;
     let again = again.iter().find(|j| j.job_id == job.job_id).expect("the expired job goes out again");

@@ -13,7 +13,7 @@ use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::pin::Pin;
 use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use flywheel_core::pipeline::{Facts, Stage};
 use flywheel_core::schedule::{JobState, Policy, Scheduler};
@@ -27,6 +27,7 @@ use crate::db::{Db, EpisodeRow, JobUpdate};
 
 mod artifacts;
 mod auth;
+mod clock;
 mod control_api;
 mod driver;
 mod wire;
@@ -35,6 +36,7 @@ mod worker_api;
 use artifacts::{Partial, database_gone, lock};
 use auth::Role;
 pub use auth::{MIN_TOKEN_BYTES, Tokens};
+pub use clock::Clock;
 use driver::{job_update, load, stage_key, stored_spec};
 use wire::{internal, unpack, work_of};
 
@@ -58,6 +60,8 @@ pub struct Config {
     pub max_uploads: usize,
     /// Largest artifact an upload may announce, in bytes.
     pub max_upload_bytes: u64,
+    /// Lease deadlines are measured on it: the real clock, or a manual one in tests.
+    pub clock: Clock,
 }
 
 impl Config {
@@ -76,6 +80,7 @@ impl Config {
             read_only: false,
             max_uploads: 16,
             max_upload_bytes: 4 << 30,
+            clock: Clock::monotonic(),
         }
     }
 }
@@ -133,7 +138,6 @@ struct Inner {
     gone: watch::Sender<Option<String>>,
     /// One permit per upload in progress.
     uploads: Arc<tokio::sync::Semaphore>,
-    started: Instant,
 }
 
 /// A handle to a running coordinator; cheap to clone.
@@ -149,7 +153,7 @@ impl std::fmt::Debug for Coordinator {
 }
 
 fn now_ms(inner: &Inner) -> u64 {
-    inner.started.elapsed().as_millis() as u64
+    inner.config.clock.now_ms()
 }
 
 /// The group-commit writer: drains what is queued, writes it in one transaction,
@@ -269,7 +273,6 @@ impl Coordinator {
             progress,
             gone: watch::channel(None).0,
             uploads,
-            started: Instant::now(),
         });
         tokio::spawn(write_loop(inner.db.clone(), rx));
         if read_only {

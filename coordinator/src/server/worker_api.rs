@@ -62,6 +62,9 @@ impl pb::worker_server::Worker for Coordinator {
         if req.worker_id.is_empty() {
             return Err(Status::invalid_argument("worker_id is empty: register first"));
         }
+        // Leases past their deadline go back to the queue first, so that what this call
+        // hands out does not wait for the next expiry tick.
+        self.expire_leases().await;
         let (changes, jobs) = {
             let mut scheduler = self.inner.scheduler.lock().expect("scheduler lock");
             let (grants, changes) =
