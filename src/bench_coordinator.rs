@@ -9,6 +9,7 @@
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use client::call;
 use coordinator::db::{Db, EpisodeRow};
 use coordinator::server::{Config, Coordinator, Tokens, bind, random_hex};
 use flywheel_core::episode::EndReason;
@@ -16,7 +17,6 @@ use flywheel_core::metrics::{EpisodeMetrics, Mean};
 use flywheel_core::spec::{Arm, ExecutionSpec, IntervalKind, Keep, PolicyRef, Spec};
 use flywheel_core::strategy::Strategy;
 use proto::v1 as pb;
-use worker::remote::call;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -89,8 +89,8 @@ async fn simulated_worker(
     period: Option<Duration>,
     phase: f64,
 ) -> Result<Load, String> {
-    let channel = worker::remote::connect(&url, None, Duration::from_secs(30)).await?;
-    let client = worker::remote::client(channel, &token)?;
+    let channel = client::connect(&url, None, Duration::from_secs(30)).await?;
+    let client = client::worker(channel, &token)?;
     let register = pb::RegisterRequest { name: "bench".into(), capabilities: None };
     let id = call(&client, &register, |mut c, r| async move { c.register(r).await })
         .await
@@ -322,15 +322,11 @@ async fn phase(
         }
         Target::Connect { url, token } => (url.clone(), token.clone()),
     };
-    let channel =
-        worker::remote::connect(&url, None, Duration::from_secs(30)).await.map_err(anyhow::Error::msg)?;
-    let mut client = worker::remote::client(channel.clone(), &token).map_err(anyhow::Error::msg)?;
-    let policy = worker::remote::upload(&mut client, b"bench: no policy runs".to_vec()).await?;
+    let channel = client::connect(&url, None, Duration::from_secs(30)).await.map_err(anyhow::Error::msg)?;
+    let mut client = client::worker(channel.clone(), &token).map_err(anyhow::Error::msg)?;
+    let policy = client::upload(&mut client, b"bench: no policy runs".to_vec()).await?;
     let spec = bench_spec(args.reports, args.batch, policy, &name);
-    let mut control = pb::control_client::ControlClient::with_interceptor(
-        channel,
-        worker::remote::Auth::new(&token).map_err(anyhow::Error::msg)?,
-    );
+    let mut control = client::control(channel, &token).map_err(anyhow::Error::msg)?;
     let id = control
         .submit(pb::SubmitRequest { spec_json: serde_json::to_string(&spec)?, origin: "bench".into() })
         .await?

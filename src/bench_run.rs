@@ -93,8 +93,7 @@ async fn orchestrated(
     let embedded = crate::cluster::Embedded::start(dir, false).await?;
     let (mut control, mut workers) = crate::cluster::control(&embedded.remote).await?;
     let bundle = worker::policy::bundle(&args.policy)?;
-    let hash =
-        worker::remote::upload(&mut workers, bundle).await.map_err(crate::cluster::status_err("upload"))?;
+    let hash = client::upload(&mut workers, bundle).await.map_err(crate::cluster::status_err("upload"))?;
     let job = job(args, hash.clone());
     let spec = Spec {
         name: "bench-run".into(),

@@ -13,10 +13,7 @@ use coordinator::results::{Results, render};
 use coordinator::server::{Config, Coordinator, Tokens, bind, random_hex};
 use flywheel_core::spec::{PolicyRef, Spec};
 use proto::v1 as pb;
-use proto::v1::control_client::ControlClient;
-use tonic::service::interceptor::InterceptedService;
-use tonic::transport::Channel;
-use worker::remote::{Auth, WorkerConfig};
+use worker::remote::WorkerConfig;
 
 /// Where to reach a coordinator, and with which token.
 #[derive(Debug, clap::Args)]
@@ -158,17 +155,12 @@ pub struct RunArgs {
     report: Option<PathBuf>,
 }
 
-pub(crate) type Control = ControlClient<InterceptedService<Channel, Auth>>;
-pub(crate) type Client = worker::remote::Client;
-
-pub(crate) async fn control(remote: &Remote) -> anyhow::Result<(Control, worker::remote::Client)> {
-    let channel =
-        worker::remote::connect(&remote.coordinator, remote.tls_ca.as_deref(), Duration::from_secs(10))
-            .await
-            .map_err(anyhow::Error::msg)?;
-    let auth = Auth::new(&remote.token).map_err(anyhow::Error::msg)?;
-    let control = ControlClient::with_interceptor(channel.clone(), auth);
-    let workers = worker::remote::client(channel, &remote.token).map_err(anyhow::Error::msg)?;
+pub(crate) async fn control(remote: &Remote) -> anyhow::Result<(client::Control, client::Worker)> {
+    let channel = client::connect(&remote.coordinator, remote.tls_ca.as_deref(), Duration::from_secs(10))
+        .await
+        .map_err(anyhow::Error::msg)?;
+    let control = client::control(channel.clone(), &remote.token).map_err(anyhow::Error::msg)?;
+    let workers = client::worker(channel, &remote.token).map_err(anyhow::Error::msg)?;
     Ok((control, workers))
 }
 
@@ -229,7 +221,7 @@ impl Embedded {
 async fn open_source(
     source: &Source,
     data_dir: &Path,
-) -> anyhow::Result<(Control, Client, Option<Embedded>)> {
+) -> anyhow::Result<(client::Control, client::Worker, Option<Embedded>)> {
     match &source.coordinator {
         Some(url) => {
             let Some(token) = source.token.clone() else {
@@ -264,7 +256,7 @@ fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
 
 /// Reads and validates a spec file, uploads its policies (bundles, by hash) and
 /// returns the spec as the coordinator takes it.
-async fn prepare_spec(path: &Path, workers: &mut worker::remote::Client) -> anyhow::Result<Spec> {
+async fn prepare_spec(path: &Path, workers: &mut client::Worker) -> anyhow::Result<Spec> {
     let (mut spec, text) = read_spec(path)?;
     upload_policies(&mut spec, &text, path, workers).await?;
     Ok(spec)
@@ -284,7 +276,7 @@ async fn upload_policies(
     spec: &mut Spec,
     text: &str,
     path: &Path,
-    workers: &mut worker::remote::Client,
+    workers: &mut client::Worker,
 ) -> anyhow::Result<()> {
     let base = path.parent().unwrap_or(Path::new("."));
     for (key, policy) in spec.policies.iter_mut() {
@@ -298,8 +290,7 @@ async fn upload_policies(
             if loaded.meta.task != spec.task {
                 bail!("{at} is a policy for {}, the spec's task is {}", loaded.meta.task, spec.task);
             }
-            let hash =
-                worker::remote::upload(workers, bundle).await.map_err(status_err("uploading a policy"))?;
+            let hash = client::upload(workers, bundle).await.map_err(status_err("uploading a policy"))?;
             *policy = PolicyRef::Artifact(hash);
         }
     }
@@ -307,7 +298,7 @@ async fn upload_policies(
 }
 
 pub(crate) async fn submit(
-    control: &mut Control,
+    control: &mut client::Control,
     spec: &Spec,
     origin: &Path,
 ) -> anyhow::Result<(String, bool)> {
@@ -322,7 +313,7 @@ pub(crate) async fn submit(
     Ok((reply.experiment_id, reply.created))
 }
 
-pub(crate) async fn results(control: &mut Control, id: &str) -> anyhow::Result<Results> {
+pub(crate) async fn results(control: &mut client::Control, id: &str) -> anyhow::Result<Results> {
     let reply = control
         .results(pb::ResultsRequest { experiment_id: id.to_owned() })
         .await
@@ -331,7 +322,7 @@ pub(crate) async fn results(control: &mut Control, id: &str) -> anyhow::Result<R
 }
 
 /// Follows an experiment's status stream, drawing progress, until it ends.
-pub(crate) async fn watch(control: &mut Control, id: &str, quiet: bool) -> anyhow::Result<String> {
+pub(crate) async fn watch(control: &mut client::Control, id: &str, quiet: bool) -> anyhow::Result<String> {
     let mut stream = control
         .status(pb::StatusRequest { experiment_id: id.to_owned(), follow: true })
         .await

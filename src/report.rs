@@ -9,7 +9,7 @@ use coordinator::results::{EpisodeRef, Results, render};
 use flywheel_report::{Rate, Trace};
 use proto::v1 as pb;
 
-use crate::cluster::{Client, Control, results, status_err};
+use crate::cluster::{results, status_err};
 
 /// The figures' data: one rate per result row.
 fn rates(results: &Results) -> Vec<Rate> {
@@ -64,8 +64,8 @@ fn kept(figure: flywheel_report::Result<Vec<PathBuf>>, warned: &mut bool) -> any
 
 /// Writes the report of `experiment` into `out`; returns the files written.
 pub async fn write(
-    control: &mut Control,
-    workers: &mut Client,
+    control: &mut client::Control,
+    workers: &mut client::Worker,
     experiment: &str,
     out: &Path,
     per_arm: usize,
@@ -106,7 +106,7 @@ pub async fn write(
     let arms: Vec<String> = results.rows.iter().filter(|r| r.round == 0).map(|r| r.name.clone()).collect();
     for e in chosen(&episodes, arms.len(), per_arm) {
         let hash = e.artifact.as_deref().expect("chosen episodes are kept");
-        let bytes = worker::remote::fetch(workers, hash).await.map_err(anyhow::Error::msg)?;
+        let bytes = client::fetch(workers, hash).await.map_err(anyhow::Error::msg)?;
         let episode = worker::record::read_from(&bytes, Path::new(hash))?;
         let arm = &arms[e.arm as usize];
         // Trials past the evaluation's were collected for a fine-tune (all kept).

@@ -18,7 +18,7 @@ use proto::v1 as pb;
 use proto::v1::control_client::ControlClient;
 use tokio::sync::oneshot;
 use tonic::Code;
-use worker::remote::{Auth, WorkerConfig, WorkerStats};
+use worker::remote::{WorkerConfig, WorkerStats};
 
 use crate::support::flywheel_bin;
 
@@ -123,17 +123,12 @@ pub(crate) async fn start_config(config: Config) -> Running {
     Running { coordinator, addr, stop: Some(stop), server }
 }
 
-pub(crate) async fn control(
-    url: &str,
-    token: &str,
-) -> ControlClient<tonic::service::interceptor::InterceptedService<tonic::transport::Channel, Auth>> {
-    let channel = worker::remote::connect(url, None, Duration::from_secs(5)).await.unwrap();
-    ControlClient::with_interceptor(channel, Auth::new(token).unwrap())
+pub(crate) async fn control(url: &str, token: &str) -> client::Control {
+    client::control(client::connect(url, None, Duration::from_secs(5)).await.unwrap(), token).unwrap()
 }
 
-pub(crate) async fn workers_client(url: &str, token: &str) -> worker::remote::Client {
-    worker::remote::client(worker::remote::connect(url, None, Duration::from_secs(5)).await.unwrap(), token)
-        .unwrap()
+pub(crate) async fn workers_client(url: &str, token: &str) -> client::Worker {
+    client::worker(client::connect(url, None, Duration::from_secs(5)).await.unwrap(), token).unwrap()
 }
 
 /// The tokens the test coordinators accept.
@@ -149,7 +144,7 @@ pub(crate) async fn submit_spec(url: &str, spec: &Spec) -> Result<pb::SubmitRepl
 }
 
 /// Registers a worker called `name`; returns its id.
-pub(crate) async fn register(w: &mut worker::remote::Client, name: &str) -> String {
+pub(crate) async fn register(w: &mut client::Worker, name: &str) -> String {
     let request = pb::RegisterRequest { name: name.into(), capabilities: None };
     w.register(request).await.unwrap().into_inner().worker_id
 }
@@ -157,7 +152,7 @@ pub(crate) async fn register(w: &mut worker::remote::Client, name: &str) -> Stri
 /// Uploads the fixture policy and submits the spec; returns the experiment id.
 pub(crate) async fn submit(url: &str, trials: u32, batch: u32) -> (String, Spec) {
     let mut w = workers_client(url, ADMIN).await;
-    let hash = worker::remote::upload(&mut w, worker::policy::bundle(&fixture()).unwrap()).await.unwrap();
+    let hash = client::upload(&mut w, worker::policy::bundle(&fixture()).unwrap()).await.unwrap();
     let mut spec = flywheel_core::spec::parse("test.toml", &spec_text(trials, batch, "unused")).unwrap();
     spec.policies.insert("base".into(), PolicyRef::Artifact(hash));
     let reply = submit_spec(url, &spec).await.unwrap();
@@ -259,7 +254,7 @@ async fn tokens_are_checked() {
     let spec = flywheel_core::spec::parse("t.toml", &spec_text(2, 1, "x")).unwrap();
     let request =
         || pb::SubmitRequest { spec_json: serde_json::to_string(&spec).unwrap(), origin: "t".into() };
-    let channel = worker::remote::connect(&c.url(), None, Duration::from_secs(5)).await.unwrap();
+    let channel = client::connect(&c.url(), None, Duration::from_secs(5)).await.unwrap();
     let status = ControlClient::new(channel.clone()).submit(request()).await.unwrap_err();
     assert_eq!(status.code(), Code::Unauthenticated, "{status:?}");
     let status = control(&c.url(), "wrong").await.submit(request()).await.unwrap_err();
@@ -404,7 +399,7 @@ async fn improvement_rounds_fine_tune_over_the_wire() {
     let dir = tempfile::tempdir().unwrap();
     let c = start(&dir.path().join("flywheel.db"), Duration::from_secs(30)).await;
     let mut w = workers_client(&c.url(), ADMIN).await;
-    let parent = worker::remote::upload(&mut w, worker::policy::bundle(&fixture()).unwrap()).await.unwrap();
+    let parent = client::upload(&mut w, worker::policy::bundle(&fixture()).unwrap()).await.unwrap();
     let pip = r#"strategy = { name = "pip", sigma = 0.9 }"#;
     let improve = r#"improve = { recipe = "pmpo", redetect = { epsilon = 10.0, t = 3 } }"#;
     let text = spec_text(1, 1, "unused").replace(pip, &format!("{pip}\n{improve}"))
@@ -426,7 +421,7 @@ async fn improvement_rounds_fine_tune_over_the_wire() {
     let report: serde_json::Value = serde_json::from_str(&report).unwrap();
     assert_eq!(report["losses"].as_array().unwrap().len(), 2, "{report}");
     assert!(report["rejected"].as_u64().unwrap() > 0, "{report}");
-    let bytes = worker::remote::fetch(&mut w, &policy).await.unwrap();
+    let bytes = client::fetch(&mut w, &policy).await.unwrap();
     let out = dir.path().join("tuned");
     worker::policy::unbundle(&bytes, &out).unwrap();
     let tuned = worker::policy::Policy::load(&out).unwrap();
@@ -463,19 +458,18 @@ async fn tls_with_certificate_files() {
     )
     .await;
     let url = format!("https://localhost:{}", c.addr.port());
-    let channel =
-        worker::remote::connect(&url, Some(&tls.join("ca.pem")), Duration::from_secs(5)).await.unwrap();
-    let mut client = ControlClient::with_interceptor(channel, Auth::new(WORKER).unwrap());
-    assert!(client.list_experiments(pb::ListRequest {}).await.unwrap().into_inner().experiments.is_empty());
-    let plain = worker::remote::connect(&c.url(), None, Duration::from_millis(300)).await;
+    let channel = client::connect(&url, Some(&tls.join("ca.pem")), Duration::from_secs(5)).await.unwrap();
+    let mut control = client::control(channel, WORKER).unwrap();
+    assert!(control.list_experiments(pb::ListRequest {}).await.unwrap().into_inner().experiments.is_empty());
+    let plain = client::connect(&c.url(), None, Duration::from_millis(300)).await;
     if let Ok(channel) = plain {
-        let mut client = ControlClient::with_interceptor(channel, Auth::new(WORKER).unwrap());
+        let mut control = client::control(channel, WORKER).unwrap();
         assert!(
-            client.list_experiments(pb::ListRequest {}).await.is_err(),
+            control.list_experiments(pb::ListRequest {}).await.is_err(),
             "plain text must not get through"
         );
     }
-    let err = worker::remote::connect(&url, None, Duration::from_secs(1)).await.unwrap_err();
+    let err = client::connect(&url, None, Duration::from_secs(1)).await.unwrap_err();
     assert!(err.contains("--tls-ca"), "{err}");
     c.shutdown().await;
 }

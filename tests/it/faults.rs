@@ -121,7 +121,7 @@ async fn a_failed_write_leaves_the_job_output_pending() {
     let job = &jobs[0];
     assert!(matches!(job.work, Some(pb::job::Work::DemosJson(_))));
     // Any bytes will do as the output: nothing reads them before the train job runs.
-    let output = worker::remote::upload(&mut w, b"demos".to_vec()).await.unwrap();
+    let output = client::upload(&mut w, b"demos".to_vec()).await.unwrap();
     let complete = || pb::CompleteRequest {
         worker_id: worker_id.clone(),
         job_id: job.job_id,
@@ -566,7 +566,7 @@ async fn uploads_stream_to_disk_and_are_capped() {
     // A worker's upload retries that refusal (it carries a retry pushback) until the
     // slot frees.
     let mut later = workers_client(&c.url(), WORKER).await;
-    let retried = tokio::spawn(async move { worker::remote::upload(&mut later, b"later".to_vec()).await });
+    let retried = tokio::spawn(async move { client::upload(&mut later, b"later".to_vec()).await });
     // Abandoned: its file goes, and the next upload is taken.
     drop(tx);
     let status = pending.await.unwrap().unwrap_err();
@@ -581,7 +581,7 @@ async fn uploads_stream_to_disk_and_are_capped() {
         "{}",
         too_big.message()
     );
-    let hash = worker::remote::upload(&mut w, b"fits".to_vec()).await.unwrap();
+    let hash = client::upload(&mut w, b"fits".to_vec()).await.unwrap();
     assert_eq!(std::fs::read(artifacts.join(&hash)).unwrap(), b"fits");
     c.shutdown().await;
 }
@@ -600,7 +600,7 @@ async fn heartbeats_go_on_during_a_long_upload() {
     // Hold the only upload slot.
     let (tx, held) = open_upload(&c.url(), 10, vec![]).await;
     let mut w = workers_client(&c.url(), WORKER).await;
-    let hash = worker::remote::upload(&mut w, worker::policy::bundle(&fixture()).unwrap());
+    let hash = client::upload(&mut w, worker::policy::bundle(&fixture()).unwrap());
     // That upload waits too: release the slot for it, then take it again.
     drop(tx);
     let _ = held.await;

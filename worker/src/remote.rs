@@ -4,7 +4,8 @@
 //! When told to stop it leases nothing more, lets each slot finish its episode, and
 //! gives back the jobs it did not finish.
 //!
-//! This is the worker's one place that speaks protobuf.
+//! This is the worker's one place that speaks protobuf; the connection, the token,
+//! retries and artifact transfer are the `client` crate's.
 
 use std::collections::HashMap;
 use std::ops::ControlFlow;
@@ -13,15 +14,12 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use flywheel_core::bundle::sha256_hex;
+use client::{Worker, call, connect, fetch, transient, upload};
 use flywheel_core::episode::Episode;
 use flywheel_core::job::{DemosJob, FineTuneJob, RolloutJob, TrainJob, trial_seed};
 use flywheel_core::metrics::EpisodeMetrics;
 use proto::v1 as pb;
-use proto::v1::worker_client::WorkerClient;
 use tokio::sync::mpsc;
-use tonic::service::interceptor::InterceptedService;
-use tonic::transport::Channel;
 
 use crate::native::AssetsDir;
 use crate::policy::finetune::fine_tune;
@@ -55,120 +53,6 @@ pub struct WorkerStats {
     pub outputs: u64,
     pub duplicates: u64,
     pub released: u64,
-}
-
-/// A `Worker` service client carrying a bearer token.
-pub type Client = WorkerClient<InterceptedService<Channel, Auth>>;
-
-/// Adds the bearer token to every call.
-#[derive(Clone)]
-pub struct Auth(tonic::metadata::MetadataValue<tonic::metadata::Ascii>);
-
-impl tonic::service::Interceptor for Auth {
-    fn call(&mut self, mut request: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
-        request.metadata_mut().insert("authorization", self.0.clone());
-        Ok(request)
-    }
-}
-
-impl std::fmt::Debug for Auth {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str("Auth(Bearer <redacted>)")
-    }
-}
-
-impl Auth {
-    pub fn new(token: &str) -> Result<Auth, String> {
-        format!("Bearer {token}")
-            .parse()
-            .map(Auth)
-            .map_err(|_| "the token has characters a header cannot carry".into())
-    }
-}
-
-/// Connects to `url`, retrying with exponential backoff (100 ms doubling to 5 s) for
-/// at most `patience`. An `https://` URL needs `tls_ca`, the CA that signed the
-/// coordinator's certificate.
-pub async fn connect(url: &str, tls_ca: Option<&Path>, patience: Duration) -> Result<Channel, String> {
-    let mut endpoint = Channel::from_shared(url.to_owned())
-        .map_err(|e| format!("coordinator url {url:?}: {e}"))?
-        .connect_timeout(Duration::from_secs(5))
-        .tcp_nodelay(true);
-    match (url.starts_with("https://"), tls_ca) {
-        (true, Some(ca)) => {
-            let pem = std::fs::read(ca).map_err(|e| format!("{}: {e}", ca.display()))?;
-            let tls = tonic::transport::ClientTlsConfig::new()
-                .ca_certificate(tonic::transport::Certificate::from_pem(pem));
-            endpoint = endpoint.tls_config(tls).map_err(|e| format!("{}: {e}", ca.display()))?;
-        }
-        (true, None) => return Err(format!("{url} is https: give the CA certificate (--tls-ca)")),
-        (false, Some(_)) => return Err(format!("--tls-ca given but {url} is not https://")),
-        (false, None) => {}
-    }
-    let started = Instant::now();
-    let mut delay = Duration::from_millis(100);
-    loop {
-        match endpoint.connect().await {
-            Ok(channel) => return Ok(channel),
-            Err(e) if started.elapsed() >= patience => {
-                return Err(format!("cannot reach the coordinator at {url}: {e}"));
-            }
-            Err(_) => {
-                tokio::time::sleep(delay).await;
-                delay = (delay * 2).min(Duration::from_secs(5));
-            }
-        }
-    }
-}
-
-/// How long a worker keeps retrying a call that fails transiently (the coordinator
-/// restarting, a dropped connection) before it gives up and exits.
-pub const RETRY_PATIENCE: Duration = Duration::from_secs(600);
-
-/// Retries `call` with backoff (100 ms doubling to 5 s) on transient failures for up
-/// to [`RETRY_PATIENCE`]: unavailable, cancelled, deadline exceeded, `Unknown` (what a
-/// connection dropped mid-call reports) and refusals with a retry pushback. Other
-/// statuses (refused tokens, bad requests) are returned at once.
-pub async fn retry<T, F, Fut>(mut call: F) -> Result<T, tonic::Status>
-where
-    F: FnMut() -> Fut,
-    Fut: Future<Output = Result<T, tonic::Status>>,
-{
-    let started = Instant::now();
-    let mut delay = Duration::from_millis(100);
-    loop {
-        match call().await {
-            Err(s) if transient(&s) && started.elapsed() < RETRY_PATIENCE => {
-                tokio::time::sleep(delay).await;
-                delay = (delay * 2).min(Duration::from_secs(5));
-            }
-            other => return other,
-        }
-    }
-}
-
-/// Whether a failed call is worth retrying: the connection or the coordinator is down,
-/// or the coordinator asked to retry later (gRPC's retry pushback, e.g. too many
-/// uploads at once).
-fn transient(status: &tonic::Status) -> bool {
-    use tonic::Code::*;
-    matches!(status.code(), Unavailable | Cancelled | DeadlineExceeded | Unknown)
-        || status.metadata().contains_key(proto::RETRY_PUSHBACK)
-}
-
-/// Calls `method` on a clone of `client` with a clone of `request`, retried as
-/// [`retry`] does.
-pub async fn call<Req, T, F, Fut>(
-    client: &Client,
-    request: &Req,
-    method: F,
-) -> Result<tonic::Response<T>, tonic::Status>
-where
-    Req: Clone,
-    F: Fn(Client, Req) -> Fut,
-    Fut: Future<Output = Result<tonic::Response<T>, tonic::Status>>,
-{
-    retry(|| method(client.clone(), request.clone())).await
 }
 
 /// A job on a slot thread.
@@ -463,7 +347,7 @@ fn run_job(
 }
 
 /// Fetches a policy bundle into the cache unless it is there; returns its directory.
-async fn ensure_policy(client: &mut Client, cache: &Path, hash: &str) -> Result<PathBuf, String> {
+async fn ensure_policy(client: &mut Worker, cache: &Path, hash: &str) -> Result<PathBuf, String> {
     let dir = cache.join("policies").join(hash);
     if dir.join(crate::policy::META_FILE).is_file() {
         return Ok(dir);
@@ -478,61 +362,11 @@ async fn ensure_policy(client: &mut Client, cache: &Path, hash: &str) -> Result<
     Ok(dir)
 }
 
-/// Downloads an artifact and checks its hash.
-pub async fn fetch(client: &mut Client, hash: &str) -> Result<Vec<u8>, String> {
-    let request = pb::ArtifactRef { hash: hash.to_owned(), size: 0 };
-    let mut stream = call(client, &request, |mut c, r| async move { c.fetch_artifact(r).await })
-        .await
-        .map_err(|s| format!("fetching artifact {hash}: {}", s.message()))?
-        .into_inner();
-    let mut bytes = Vec::new();
-    while let Some(chunk) =
-        stream.message().await.map_err(|s| format!("fetching artifact {hash}: {}", s.message()))?
-    {
-        bytes.extend(chunk.data);
-    }
-    let got = sha256_hex(&bytes);
-    if got != hash {
-        return Err(format!("artifact {hash} arrived with hash {got}: refusing it"));
-    }
-    Ok(bytes)
-}
-
-/// Uploads an artifact in chunks, retried as [`retry`] does; returns its hash.
-pub async fn upload(client: &mut Client, bytes: Vec<u8>) -> Result<String, tonic::Status> {
-    let hash = sha256_hex(&bytes);
-    let chunks = || {
-        let mut chunks: Vec<pb::ArtifactChunk> = bytes
-            .chunks(proto::CHUNK_BYTES)
-            .map(|c| pb::ArtifactChunk { artifact: None, data: c.to_vec() })
-            .collect();
-        if chunks.is_empty() {
-            chunks.push(pb::ArtifactChunk { artifact: None, data: vec![] });
-        }
-        chunks[0].artifact = Some(pb::ArtifactRef { hash: hash.clone(), size: bytes.len() as u64 });
-        chunks
-    };
-    let reply = retry(|| {
-        let mut client = client.clone();
-        let chunks = chunks();
-        async move { client.upload_artifact(tokio_stream::iter(chunks)).await }
-    })
-    .await?;
-    Ok(reply.into_inner().hash)
-}
-
-/// A client with the bearer token on every call.
-pub fn client(channel: Channel, token: &str) -> Result<Client, String> {
-    Ok(WorkerClient::with_interceptor(channel, Auth::new(token)?)
-        .max_decoding_message_size(proto::MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(proto::MAX_MESSAGE_BYTES))
-}
-
 /// Runs a worker until `stop` is set (then drains) or the coordinator refuses it.
 pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerStats, String> {
     tch::set_num_threads(1);
     let channel = connect(&config.url, config.tls_ca.as_deref(), Duration::from_secs(60)).await?;
-    let mut client = client(channel, &config.token)?;
+    let mut client = client::worker(channel, &config.token)?;
     let register = pb::RegisterRequest {
         name: config.name.clone(),
         capabilities: Some(pb::Capabilities {
@@ -725,7 +559,7 @@ fn refused(what: &str, status: &tonic::Status) -> Refused {
 /// Renews the leases in `held` every `period` until the worker ends, and raises the
 /// revoked flag of each job the coordinator says this worker no longer holds. A failed
 /// heartbeat is not retried: the next one is due soon.
-async fn heartbeats(client: Client, worker_id: String, held: Arc<std::sync::Mutex<Held>>, period: Duration) {
+async fn heartbeats(client: Worker, worker_id: String, held: Arc<std::sync::Mutex<Held>>, period: Duration) {
     let mut tick = tokio::time::interval(period);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     loop {
@@ -782,7 +616,7 @@ fn fail_held(held: &mut Held, failed: &mut HashMap<u64, String>, job: u64, error
 }
 
 /// Fetches what a leased job needs (policies, episodes) and says what to run.
-async fn prepare(client: &mut Client, cache: &Path, job: &pb::Job, slot: usize) -> Result<Work, String> {
+async fn prepare(client: &mut Worker, cache: &Path, job: &pb::Job, slot: usize) -> Result<Work, String> {
     match &job.work {
         Some(pb::job::Work::RolloutJson(json)) => {
             let rollout: RolloutJob =
@@ -830,7 +664,7 @@ async fn prepare(client: &mut Client, cache: &Path, job: &pb::Job, slot: usize) 
 }
 
 async fn give_back(
-    client: &Client,
+    client: &Worker,
     worker_id: &str,
     job_id: u64,
     attempt: u32,
