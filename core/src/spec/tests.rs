@@ -1,0 +1,191 @@
+//! The spec parser's and checks' tests: the good spec, each error with its position,
+//! and replicate expansion.
+
+mod parse {
+    use super::super::*;
+
+    const GOOD: &str = r#"
+name = "strategies"
+task = "peg-slot"
+seed = 7
+trials = 20
+
+[policies]
+base = "policies/base"
+other = "sha256:00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff"
+
+[[arms]]
+name = "base"
+policy = "base"
+strategy = { name = "base" }
+
+[[arms]]
+name = "pip"
+policy = "other"
+strategy = { name = "pip", sigma = 0.9 }
+"#;
+
+    #[test]
+    fn a_good_spec_with_defaults() {
+        let spec = parse("good.toml", GOOD).unwrap();
+        assert_eq!((spec.trials, spec.batch, spec.confidence, spec.keep), (20, 10, 0.9, Keep::None));
+        assert_eq!(spec.policies["base"], PolicyRef::Path("policies/base".into()));
+        assert!(matches!(spec.policies["other"], PolicyRef::Artifact(ref h) if h.len() == 64));
+        assert_eq!(spec.arms[1].strategy.name(), "pip");
+        assert_eq!(spec.execution, ExecutionSpec::default());
+    }
+
+    fn error(text: &str) -> String {
+        parse("bad.toml", text).unwrap_err().to_string()
+    }
+
+    /// A given policy's rounds may replay flywheel's demonstrations; demonstrations
+    /// that nothing uses are refused.
+    #[test]
+    fn demos_are_for_a_training_or_for_rounds_that_replay_them() {
+        let improving = GOOD.replace(
+            "strategy = { name = \"pip\", sigma = 0.9 }",
+            "strategy = { name = \"pip\", sigma = 0.9 }\nimprove = { recipe = \"bc\" }",
+        );
+        let text = format!("{improving}\n[demos]\nepisodes = 10\n\n[rounds]\ncount = 1\nrollouts = 4\n");
+        let spec = parse("good.toml", &text).unwrap();
+        assert_eq!(spec.round_data(), Some(RoundData::DemosAndRollouts));
+        assert!(spec.train.is_empty());
+        let e = error(&text.replace("rollouts = 4", "rollouts = 4\ndata = \"rollouts\""));
+        assert!(
+            e.ends_with("[demos] are collected but neither a [train.NAME] nor the rounds' data uses them"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn errors_name_file_line_key_and_allowed_values() {
+        assert_eq!(
+            error(&GOOD.replace("task = \"peg-slot\"", "task = \"peg\"")),
+            "bad.toml:3:8: task = \"peg\" is unknown: expected one of peg-slot, aloha-insertion, aloha-transfer-cube"
+        );
+        let e = error(&GOOD.replace("seed = 7", "sede = 7"));
+        assert!(e.starts_with("bad.toml:4:1: unknown field `sede`, expected one of"), "{e}");
+        let e = error(&GOOD.replace("policy = \"other\"", "policy = \"missing\""));
+        assert_eq!(
+            e,
+            "bad.toml:18:10: arm \"pip\": policy = \"missing\" is not in [policies] or [train] (base, other)"
+        );
+        let e = error(&GOOD.replace("sigma = 0.9", "sigma = 1.9"));
+        assert!(e.starts_with("bad.toml:19:12: arm \"pip\": pip: sigma = 1.9 is invalid"), "{e}");
+        let e = error(&GOOD.replace("name = \"pip\"", "name = \"base\""));
+        assert!(e.contains("arm \"base\" is defined twice"), "{e}");
+        let e = error(&GOOD.replace("trials = 20", "trials = -1"));
+        assert!(e.starts_with("bad.toml:5:10:"), "{e}");
+        let e = error(&GOOD.replace("sha256:00", "sha256:zz"));
+        assert!(
+            e.contains("policies.other: `sha256:zz") && e.contains("expected a path or sha256:<hex>"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn line_and_column_are_one_based() {
+        assert_eq!(line_col("ab\ncd", 0), (1, 1));
+        assert_eq!(line_col("ab\ncd", 4), (2, 2));
+        let spec = "name = \"x\"\n[policies]\nother = \"a\"\nbase = \"dir/p\"\n[[arms]]\nbase = 1\n";
+        assert_eq!(policy_position(spec, "base"), Some((4, 8)));
+        assert_eq!(policy_position(spec, "missing"), None);
+        // Columns count characters: `x` is the 6th character but the 7th byte.
+        assert_eq!(line_col("né = x", "né = ".len()), (1, 6));
+    }
+
+    #[test]
+    fn keep_policies() {
+        assert!(Keep::All.keeps(true) && Keep::Failures.keeps(false) && !Keep::Failures.keeps(true));
+        assert!(!Keep::None.keeps(false));
+    }
+}
+
+mod replicates {
+    use super::super::*;
+
+    const SPEC: &str = r#"
+name = "replicated"
+task = "peg-slot"
+trials = 10
+replicates = 3
+
+[demos]
+episodes = 20
+
+[train.base]
+seed = 4
+
+[policies]
+given = "sha256:00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff"
+
+[rounds]
+count = 1
+rollouts = 4
+
+[[arms]]
+name = "base"
+policy = "base"
+strategy = { name = "base" }
+improve = { recipe = "bc" }
+
+[[arms]]
+name = "pip"
+policy = "base"
+strategy = { name = "pip" }
+improve = { recipe = "pmpo", collect = "pip" }
+
+[[arms]]
+name = "given"
+policy = "given"
+strategy = { name = "base" }
+"#;
+
+    /// Each replicate trains its own draw of every trained policy, from the written seed
+    /// and then derived ones; every arm on a trained policy runs once per replicate, in
+    /// replicate order, collecting within its replicate; arms on given policies once.
+    #[test]
+    fn replicates_expand_trainings_and_arms() {
+        let spec = parse("r.toml", SPEC).unwrap();
+        let seeds: Vec<(&str, u64)> = spec.train.iter().map(|(k, c)| (k.as_str(), c.seed)).collect();
+        assert_eq!(
+            seeds,
+            [
+                ("base/r0", 4),
+                ("base/r1", crate::rng::derive_seed(4, 1)),
+                ("base/r2", crate::rng::derive_seed(4, 2))
+            ]
+        );
+        let arms: Vec<(&str, &str)> =
+            spec.arms.iter().map(|a| (a.name.as_str(), a.policy.as_str())).collect();
+        assert_eq!(
+            arms,
+            [
+                ("base/r0", "base/r0"),
+                ("pip/r0", "base/r0"),
+                ("given", "given"),
+                ("base/r1", "base/r1"),
+                ("pip/r1", "base/r1"),
+                ("base/r2", "base/r2"),
+                ("pip/r2", "base/r2"),
+            ]
+        );
+        assert_eq!(spec.arms[4].improve.as_ref().unwrap().collect.as_deref(), Some("pip/r1"));
+        assert_eq!(spec.arms[4].replicate, Some(Replicate { arm: "pip".into(), index: 1 }));
+        assert_eq!(spec.arms[2].replicate, None);
+        assert_eq!(spec.clone().expanded(), spec, "expanding twice changes nothing");
+        spec.check().unwrap();
+    }
+
+    #[test]
+    fn one_replicate_is_the_spec_as_written_and_bounds_are_checked() {
+        let one = parse("r.toml", &SPEC.replace("replicates = 3", "replicates = 1")).unwrap();
+        let none = parse("r.toml", &SPEC.replace("replicates = 3\n", "")).unwrap();
+        assert_eq!(one, none);
+        assert_eq!(one.id(), none.id());
+        assert!(one.train.contains_key("base") && one.arms.iter().all(|a| a.replicate.is_none()));
+        let err = parse("r.toml", &SPEC.replace("replicates = 3", "replicates = 11")).unwrap_err();
+        assert_eq!(err.to_string(), "r.toml:5:14: replicates = 11: expected 1 to 10");
+    }
+}
