@@ -377,7 +377,7 @@ async fn insert_baseline_experiment(db: &Db) -> anyhow::Result<()> {
         seq: 1,
         name: "baseline".into(),
         spec_json: "{}".into(),
-        state: "running".into(),
+        state: flywheel_core::schedule::ExperimentState::Running,
         created_unix_ms: 0,
         finished_unix_ms: None,
         error: None,

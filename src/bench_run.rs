@@ -12,6 +12,7 @@ use std::time::Instant;
 use anyhow::Context;
 use flywheel_core::job::{RolloutJob, trial_seed};
 use flywheel_core::metrics::EpisodeMetrics;
+use flywheel_core::schedule::ExperimentState;
 use flywheel_core::spec::{Arm, ExecutionSpec, IntervalKind, Keep, PolicyRef, Spec};
 use flywheel_core::strategy::Strategy;
 use proto::v1 as pb;
@@ -135,7 +136,7 @@ async fn orchestrated(
     let recorded = list.experiments.iter().find(|e| e.experiment_id == id).map_or(0, |e| e.trials_done);
     embedded.close().await?;
     anyhow::ensure!(
-        state == "done" && recorded == u64::from(args.episodes),
+        state == ExperimentState::Done.as_str() && recorded == u64::from(args.episodes),
         "ended {state}, {recorded} recorded"
     );
     anyhow::ensure!(stats.episodes == u64::from(args.episodes), "the worker ran {} episodes", stats.episodes);

@@ -11,6 +11,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use coordinator::results::{Results, render};
 use coordinator::server::{Config, Coordinator, Tokens, bind, random_hex};
+use flywheel_core::schedule::ExperimentState;
 use flywheel_core::spec::{PolicyRef, Spec};
 use proto::v1 as pb;
 use worker::remote::WorkerConfig;
@@ -577,7 +578,7 @@ pub fn run(args: &RunArgs, data_dir: &Path, assets: Option<&Path>) -> anyhow::Re
             stats.outputs,
             stats.episodes as f64 / seconds
         );
-        if state != "done" {
+        if state != ExperimentState::Done.as_str() {
             bail!("experiment {id} ended {state}: `flywheel status {}` shows which stage failed", &id[..12]);
         }
         anyhow::Ok(())

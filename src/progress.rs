@@ -6,6 +6,7 @@
 use std::collections::BTreeMap;
 use std::time::Instant;
 
+use flywheel_core::schedule::StageState;
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 use proto::v1 as pb;
 
@@ -40,8 +41,8 @@ fn groups(status: &pb::StatusReply) -> Vec<(String, Tally)> {
         t.done += stage.done;
         t.total += stage.total;
         t.successes += stage.successes;
-        t.finished &= stage.state == "done";
-        t.failed |= stage.state == "failed";
+        t.finished &= stage.state == StageState::Done.as_str();
+        t.failed |= stage.state == StageState::Failed.as_str();
     }
     groups
 }
@@ -56,7 +57,7 @@ pub fn summary(status: &pb::StatusReply) -> String {
     for (name, t) in groups(status) {
         out += &format!("\n  {name:<14} {:>6}/{:<6} {}", t.done, t.total, note(&name, &t));
     }
-    for stage in status.stages.iter().filter(|s| s.state == "failed") {
+    for stage in status.stages.iter().filter(|s| s.state == StageState::Failed.as_str()) {
         out += &format!("\n  failed: {}: {}", stage.name, stage.error);
     }
     if !e.error.is_empty() {

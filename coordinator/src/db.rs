@@ -8,6 +8,7 @@ use sqlx::{Row, SqlitePool};
 
 use flywheel_core::episode::EndReason;
 use flywheel_core::metrics::{EpisodeMetrics, Mean};
+use flywheel_core::schedule::{ExperimentState, JobStatus};
 
 use crate::{Error, Result};
 
@@ -95,7 +96,7 @@ pub struct ExperimentRow {
     pub seq: i64,
     pub name: String,
     pub spec_json: String,
-    pub state: String,
+    pub state: ExperimentState,
     pub created_unix_ms: i64,
     pub finished_unix_ms: Option<i64>,
     /// Why it failed, when no job's error says it (see [`Db::fail_experiment`]).
@@ -121,7 +122,7 @@ pub struct JobRow {
     pub round: u32,
     pub trial_start: u32,
     pub trial_end: u32,
-    pub state: String,
+    pub state: JobStatus,
     pub attempt: u32,
     pub last_error: Option<String>,
     pub kind: String,
@@ -172,7 +173,7 @@ pub struct Progress {
 #[derive(Debug, Clone, PartialEq)]
 pub struct JobUpdate {
     pub job: u64,
-    pub state: &'static str,
+    pub state: JobStatus,
     pub attempt: u32,
     pub worker_id: Option<String>,
     pub last_error: Option<String>,
@@ -221,7 +222,7 @@ impl Db {
         .bind(experiment.seq)
         .bind(&experiment.name)
         .bind(&experiment.spec_json)
-        .bind(&experiment.state)
+        .bind(experiment.state.as_str())
         .bind(experiment.created_unix_ms)
         .execute(&mut *tx)
         .await?;
@@ -256,7 +257,7 @@ impl Db {
             .bind(job.round)
             .bind(job.trials.start)
             .bind(job.trials.end)
-            .bind(if output.is_some() { "done" } else { "queued" })
+            .bind(if output.is_some() { JobStatus::Done } else { JobStatus::Queued }.as_str())
             .bind(job.kind)
             .bind(&job.payload_json)
             .bind(output)
@@ -373,7 +374,7 @@ impl Db {
                     round: r.try_get(4)?,
                     trial_start: r.try_get(5)?,
                     trial_end: r.try_get(6)?,
-                    state: r.try_get(7)?,
+                    state: named(r, 7)?,
                     attempt: r.try_get(8)?,
                     last_error: r.try_get(9)?,
                     kind: r.try_get(10)?,
@@ -437,7 +438,7 @@ impl Db {
         }
         for j in jobs {
             sqlx::query("UPDATE jobs SET state = ?, attempt = ?, worker_id = COALESCE(?, worker_id), last_error = ? WHERE id = ?")
-                .bind(j.state)
+                .bind(j.state.as_str())
                 .bind(j.attempt)
                 .bind(&j.worker_id)
                 .bind(&j.last_error)
@@ -545,21 +546,21 @@ impl Db {
             .await?)
     }
 
-    pub async fn set_experiment_state(&self, id: &str, state: &str) -> Result<()> {
+    pub async fn set_experiment_state(&self, id: &str, state: ExperimentState) -> Result<()> {
         self.end_experiment(id, state, None).await
     }
 
     /// Ends an experiment as failed with `reason`: one the coordinator cannot run.
     pub async fn fail_experiment(&self, id: &str, reason: &str) -> Result<()> {
-        self.end_experiment(id, "failed", Some(reason)).await
+        self.end_experiment(id, ExperimentState::Failed, Some(reason)).await
     }
 
     /// Sets an experiment's state and end time, and its error when one is given.
-    async fn end_experiment(&self, id: &str, state: &str, error: Option<&str>) -> Result<()> {
+    async fn end_experiment(&self, id: &str, state: ExperimentState, error: Option<&str>) -> Result<()> {
         sqlx::query(
             "UPDATE experiments SET state = ?, finished_unix_ms = ?, error = COALESCE(?, error) WHERE id = ?",
         )
-        .bind(state)
+        .bind(state.as_str())
         .bind(now_unix_ms())
         .bind(error)
         .bind(id)
@@ -616,13 +617,22 @@ impl Db {
     }
 }
 
+/// A state stored by name (see `flywheel_core::schedule`); an unknown name is a
+/// decoding error of its column.
+fn named<T: std::str::FromStr<Err = String>>(r: &sqlx::sqlite::SqliteRow, index: usize) -> Result<T> {
+    let text: String = r.try_get(index)?;
+    text.parse().map_err(|e: String| {
+        Error::from(sqlx::Error::ColumnDecode { index: index.to_string(), source: e.into() })
+    })
+}
+
 fn experiment_row(r: &sqlx::sqlite::SqliteRow) -> Result<ExperimentRow> {
     Ok(ExperimentRow {
         id: r.try_get(0)?,
         seq: r.try_get(1)?,
         name: r.try_get(2)?,
         spec_json: r.try_get(3)?,
-        state: r.try_get(4)?,
+        state: named(r, 4)?,
         created_unix_ms: r.try_get(5)?,
         finished_unix_ms: r.try_get(6)?,
         error: r.try_get(7)?,

@@ -4,6 +4,7 @@
 //! from the recorded episodes with the pure `flywheel_core` statistics.
 
 use flywheel_core::metrics::{EpisodeMetrics, Summary, paired};
+use flywheel_core::schedule::ExperimentState;
 use flywheel_core::spec::{IntervalKind, Spec};
 use flywheel_core::stats::{Interval, clopper_pearson, wilson};
 use serde::{Deserialize, Serialize};
@@ -132,7 +133,13 @@ impl EpisodeRef {
 /// Builds the table of an experiment from its arms and recorded episodes (any order):
 /// one row per evaluation stage, on its evaluation trials; collected episodes are
 /// counted beside the row of the policy that collected them.
-pub fn compute(id: &str, state: &str, spec: &Spec, arms: &[ArmRow], episodes: &[EpisodeRow]) -> Results {
+pub fn compute(
+    id: &str,
+    state: ExperimentState,
+    spec: &Spec,
+    arms: &[ArmRow],
+    episodes: &[EpisodeRow],
+) -> Results {
     // eval_trials(r) <= trials (the spec checks it): evaluation and collection never overlap.
     let eval: Vec<EpisodeRow> =
         episodes.iter().filter(|e| e.trial < spec.eval_trials(e.round)).cloned().collect();
@@ -160,7 +167,7 @@ pub fn compute(id: &str, state: &str, spec: &Spec, arms: &[ArmRow], episodes: &[
         experiment_id: id.to_owned(),
         name: spec.name.clone(),
         task: spec.task.clone(),
-        state: state.to_owned(),
+        state: state.to_string(),
         confidence: spec.confidence,
         interval: spec.interval,
         trials_per_arm: spec.trials,

@@ -25,16 +25,105 @@ pub enum JobState {
 }
 
 impl JobState {
-    /// The name stored in the database.
-    pub fn name(&self) -> &'static str {
+    /// The state without its details: what the database stores.
+    pub fn status(&self) -> JobStatus {
         match self {
-            JobState::Queued => "queued",
-            JobState::Leased { .. } => "leased",
-            JobState::Done => "done",
-            JobState::Failed { .. } => "failed",
-            JobState::Cancelled => "cancelled",
+            JobState::Queued => JobStatus::Queued,
+            JobState::Leased { .. } => JobStatus::Leased,
+            JobState::Done => JobStatus::Done,
+            JobState::Failed { .. } => JobStatus::Failed,
+            JobState::Cancelled => JobStatus::Cancelled,
         }
     }
+}
+
+/// Declares a state enum whose variants are stored and shown by name: `as_str`,
+/// `Display` and `FromStr` (an unknown name is an error naming it and the known ones).
+macro_rules! named_states {
+    ($(#[$meta:meta])* $name:ident { $($variant:ident => $text:literal),+ $(,)? }) => {
+        $(#[$meta])*
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+        pub enum $name {
+            $($variant),+
+        }
+
+        impl $name {
+            /// Every state, in declaration order.
+            pub const ALL: &[$name] = &[$($name::$variant),+];
+
+            /// The name stored in the database and shown in status.
+            pub fn as_str(self) -> &'static str {
+                match self {
+                    $($name::$variant => $text),+
+                }
+            }
+        }
+
+        impl std::fmt::Display for $name {
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str(self.as_str())
+            }
+        }
+
+        impl std::str::FromStr for $name {
+            type Err = String;
+
+            fn from_str(text: &str) -> Result<$name, String> {
+                $name::ALL.iter().copied().find(|s| s.as_str() == text).ok_or_else(|| {
+                    let known: Vec<&str> = $name::ALL.iter().map(|s| s.as_str()).collect();
+                    format!(
+                        concat!(stringify!($name), " {:?} is unknown: expected one of {}"),
+                        text,
+                        known.join(", ")
+                    )
+                })
+            }
+        }
+    };
+}
+
+named_states! {
+    /// A job's state as stored: [`JobState`] without the lease holder or the reason.
+    JobStatus { Queued => "queued", Leased => "leased", Done => "done", Failed => "failed", Cancelled => "cancelled" }
+}
+
+named_states! {
+    /// Where a pipeline stage stands, from the states of its jobs (see [`StageState::of`]).
+    StageState {
+        Waiting => "waiting",
+        Queued => "queued",
+        Running => "running",
+        Done => "done",
+        Failed => "failed",
+        Cancelled => "cancelled",
+    }
+}
+
+impl StageState {
+    /// A stage with no jobs yet waits; one failed job fails it, then one cancelled job
+    /// cancels it; all done is done; one leased job runs it; otherwise it is queued.
+    pub fn of(jobs: &[JobStatus]) -> StageState {
+        let any = |s: JobStatus| jobs.contains(&s);
+        if jobs.is_empty() {
+            StageState::Waiting
+        } else if any(JobStatus::Failed) {
+            StageState::Failed
+        } else if any(JobStatus::Cancelled) {
+            StageState::Cancelled
+        } else if jobs.iter().all(|&s| s == JobStatus::Done) {
+            StageState::Done
+        } else if any(JobStatus::Leased) {
+            StageState::Running
+        } else {
+            StageState::Queued
+        }
+    }
+}
+
+named_states! {
+    /// Where an experiment stands: running until every stage is done (done), a job
+    /// failed past its attempts (failed), or an admin cancelled it (cancelled).
+    ExperimentState { Running => "running", Done => "done", Failed => "failed", Cancelled => "cancelled" }
 }
 
 /// The hand-out order: experiment (submission order), round, phase (the pipeline
@@ -377,6 +466,33 @@ pub fn plan_batches(trials: std::ops::Range<u32>, batch: u32) -> Vec<std::ops::R
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn states_are_stored_by_name_and_read_back() {
+        for &s in JobStatus::ALL {
+            assert_eq!(s.as_str().parse::<JobStatus>(), Ok(s));
+        }
+        for &s in ExperimentState::ALL {
+            assert_eq!(s.to_string().parse::<ExperimentState>(), Ok(s));
+        }
+        assert_eq!(JobState::Leased { worker: "w".into(), expires_ms: 3 }.status(), JobStatus::Leased);
+        use JobStatus as J;
+        for (jobs, stage) in [
+            (&[][..], StageState::Waiting),
+            (&[J::Done, J::Failed, J::Leased], StageState::Failed),
+            (&[J::Cancelled, J::Done], StageState::Cancelled),
+            (&[J::Done, J::Done], StageState::Done),
+            (&[J::Done, J::Leased, J::Queued], StageState::Running),
+            (&[J::Done, J::Queued], StageState::Queued),
+        ] {
+            assert_eq!(StageState::of(jobs), stage, "{jobs:?}");
+        }
+        assert_eq!(
+            "paused".parse::<ExperimentState>(),
+            Err("ExperimentState \"paused\" is unknown: expected one of running, done, failed, cancelled"
+                .into())
+        );
+    }
 
     fn job(id: u64, arm: u32, trials: std::ops::Range<u32>) -> Job {
         Job {

@@ -13,6 +13,7 @@ use std::time::Duration;
 
 use coordinator::server::{Clock, Config, Coordinator, Tokens, bind};
 use flywheel_core::metrics::{EpisodeMetrics, Summary};
+use flywheel_core::schedule::ExperimentState;
 use flywheel_core::spec::{PolicyRef, Spec};
 use proto::v1 as pb;
 use proto::v1::control_client::ControlClient;
@@ -385,7 +386,7 @@ async fn cancel_stops_an_experiment() {
     let revoked =
         w.heartbeat(pb::HeartbeatRequest { worker_id: me, held }).await.unwrap().into_inner().revoked;
     assert_eq!(revoked.len(), 1);
-    assert_eq!(c.coordinator.db().experiment(&id).await.unwrap().unwrap().state, "cancelled");
+    assert_eq!(c.coordinator.db().experiment(&id).await.unwrap().unwrap().state, ExperimentState::Cancelled);
     c.shutdown().await;
 }
 

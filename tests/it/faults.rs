@@ -8,6 +8,7 @@ use std::sync::atomic::Ordering;
 use std::time::Duration;
 
 use coordinator::server::{Config, Coordinator, Tokens};
+use flywheel_core::schedule::{ExperimentState, JobStatus};
 
 use proto::v1 as pb;
 use sqlx::Connection;
@@ -99,8 +100,8 @@ async fn a_failed_write_leaves_the_trial_pending() {
     let episodes = c.coordinator.db().episodes(&id).await.unwrap();
     assert_eq!(episodes.iter().map(|e| (e.arm, e.trial)).collect::<Vec<_>>(), [(0, 0), (0, 1)]);
     let jobs = c.coordinator.db().jobs(&id).await.unwrap();
-    let state = jobs.iter().find(|j| j.id == job.job_id).map(|j| j.state.clone());
-    assert_eq!(state.as_deref(), Some("done"));
+    let state = jobs.iter().find(|j| j.id == job.job_id).map(|j| j.state);
+    assert_eq!(state, Some(JobStatus::Done));
     c.shutdown().await;
 }
 
@@ -343,13 +344,13 @@ fn chaos_kills_lose_nothing_and_no_worker_exits() {
         }
     }
     let state = || rt.block_on(reader.experiment(&id)).unwrap().unwrap().state;
-    while state() == "running" {
+    while state() == ExperimentState::Running {
         for (i, w) in chaos.workers.iter_mut().enumerate() {
             assert!(w.try_wait().unwrap().is_none(), "worker {i} exited by itself");
         }
         std::thread::sleep(Duration::from_millis(50));
     }
-    assert_eq!(state(), "done");
+    assert_eq!(state(), ExperimentState::Done);
     for (i, w) in chaos.workers.iter_mut().enumerate() {
         assert!(w.try_wait().unwrap().is_none(), "worker {i} exited by itself");
         kill(w);
@@ -505,9 +506,9 @@ async fn a_draining_worker_gives_back_its_training_at_the_next_epoch() {
     let (stop, handle) = spawn_worker(&c.url(), &dir.path().join("cache"), 1);
     let train_state = || async {
         let jobs = c.coordinator.db().jobs(&reply.experiment_id).await.unwrap();
-        jobs.iter().find(|j| j.kind == "train").map(|j| (j.state.clone(), j.attempt))
+        jobs.iter().find(|j| j.kind == "train").map(|j| (j.state, j.attempt))
     };
-    while train_state().await.is_none_or(|(state, _)| state != "leased") {
+    while train_state().await.is_none_or(|(state, _)| state != JobStatus::Leased) {
         assert!(!handle.is_finished(), "the worker exited before leasing the training");
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
@@ -520,11 +521,11 @@ async fn a_draining_worker_gives_back_its_training_at_the_next_epoch() {
     assert_eq!(stats.released, 1, "{stats:?}");
     // Given back without an error: queued again, the attempt not counted.
     let mut state = train_state().await;
-    while state.as_ref().is_some_and(|(s, _)| s == "leased") {
+    while state.as_ref().is_some_and(|(s, _)| *s == JobStatus::Leased) {
         tokio::time::sleep(Duration::from_millis(20)).await;
         state = train_state().await;
     }
-    assert_eq!(state, Some(("queued".to_owned(), 0)));
+    assert_eq!(state, Some((JobStatus::Queued, 0)));
     c.shutdown().await;
 }
 
@@ -615,7 +616,7 @@ async fn heartbeats_go_on_during_a_long_upload() {
     // The worker leases a job, runs its first episode and waits to upload it.
     let leased = || async {
         let jobs = c.coordinator.db().jobs(&id).await.unwrap();
-        jobs.iter().filter(|j| j.state == "leased").map(|j| (j.id, j.attempt)).collect::<Vec<_>>()
+        jobs.iter().filter(|j| j.state == JobStatus::Leased).map(|j| (j.id, j.attempt)).collect::<Vec<_>>()
     };
     while leased().await.is_empty() {
         assert!(!handle.is_finished());

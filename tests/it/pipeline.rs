@@ -9,6 +9,7 @@ use std::time::{Duration, Instant};
 
 use coordinator::db::{Db, EpisodeRow};
 use coordinator::results::Results;
+use flywheel_core::schedule::{ExperimentState, JobStatus};
 
 use crate::support::flywheel_bin;
 
@@ -179,7 +180,7 @@ async fn a_tiny_pipeline_runs_and_its_table_matches_the_database() {
     let count = |kind: &str| jobs.iter().filter(|j| j.kind == kind).count();
     assert_eq!((count("demos"), count("train"), count("finetune")), (2, 2, 2));
     assert_eq!(count("rollout"), 2 * 3 + 2 * 2 + 2 * 2, "2-trial batches: 3 evals, 2 collections, 2 evals");
-    assert!(jobs.iter().all(|j| j.state == "done" && j.worker_id.is_some()), "{jobs:?}");
+    assert!(jobs.iter().all(|j| j.state == JobStatus::Done && j.worker_id.is_some()), "{jobs:?}");
     db.close().await;
     // The PMPO fine-tune trained on rejected samples; the round-1 policies are new.
     let policies: Vec<&str> = results.policies.iter().map(|(s, _)| s.as_str()).collect();
@@ -315,10 +316,10 @@ async fn a_killed_run_resumes_to_the_same_results() {
     child.kill().unwrap();
     child.wait().unwrap();
     let db = Db::open(&data.join("flywheel.db")).await.unwrap();
-    let state = db.experiments().await.unwrap()[0].state.clone();
+    let state = db.experiments().await.unwrap()[0].state;
     let partial = db.episodes(&whole.experiment_id).await.unwrap().len();
     db.close().await;
-    assert_eq!(state, "running", "the kill came after the end: the test proves nothing");
+    assert_eq!(state, ExperimentState::Running, "the kill came after the end: the test proves nothing");
     assert!(partial < 28, "{partial} of 28 episodes were in before the kill");
 
     let resumed = results_of(&run(&data, &spec, &[]));

@@ -6,6 +6,7 @@ use std::time::Duration;
 
 use flywheel_core::pipeline::JobKind;
 use flywheel_core::pipeline::Stage;
+use flywheel_core::schedule::{ExperimentState, JobStatus, StageState};
 use flywheel_core::spec::Spec;
 use proto::v1 as pb;
 use tokio::sync::mpsc;
@@ -38,20 +39,7 @@ pub(super) fn stage_progress(
         .into_iter()
         .map(|stage| {
             let jobs = of_stage.get(&stage).map(Vec::as_slice).unwrap_or_default();
-            let any = |state: &str| jobs.iter().any(|j| j.state == state);
-            let state = if jobs.is_empty() {
-                "waiting"
-            } else if any("failed") {
-                "failed"
-            } else if any("cancelled") {
-                "cancelled"
-            } else if jobs.iter().all(|j| j.state == "done") {
-                "done"
-            } else if any("leased") {
-                "running"
-            } else {
-                "queued"
-            };
+            let state = StageState::of(&jobs.iter().map(|j| j.state).collect::<Vec<_>>());
             let total = stage.units(spec);
             let (done, successes) = match &stage {
                 Stage::Eval { arm, round } | Stage::Collect { arm, round } => {
@@ -61,19 +49,19 @@ pub(super) fn stage_progress(
                         .find(|p| p.arm == *arm && p.round == *round && p.collect == collect)
                         .map_or((0, 0), |p| (p.done, p.successes))
                 }
-                _ => (u64::from(state == "done") * total, 0),
+                _ => (u64::from(state == StageState::Done) * total, 0),
             };
             let reply = pb::StageProgress {
                 name: stage.label(spec),
                 kind: stage.kind_name().to_owned(),
                 round: stage.round(),
-                state: state.to_owned(),
+                state: state.to_string(),
                 done,
                 total,
                 successes,
                 error: jobs
                     .iter()
-                    .find_map(|j| j.last_error.clone().filter(|_| j.state == "failed"))
+                    .find_map(|j| j.last_error.clone().filter(|_| j.state == JobStatus::Failed))
                     .unwrap_or_default(),
             };
             (stage, reply)
@@ -88,7 +76,7 @@ pub(super) fn info(row: &ExperimentRow, stages: &[pb::StageProgress]) -> pb::Exp
     pb::ExperimentInfo {
         experiment_id: row.id.clone(),
         name: row.name.clone(),
-        state: row.state.clone(),
+        state: row.state.to_string(),
         trials_done: done,
         trials_total: total,
         created_unix_ms: row.created_unix_ms as u64,
@@ -133,7 +121,8 @@ impl pb::control_server::Control for Coordinator {
                 return;
             }
             loop {
-                let ended = last.experiment.as_ref().is_some_and(|e| e.state != "running");
+                let ended =
+                    last.experiment.as_ref().is_some_and(|e| e.state != ExperimentState::Running.as_str());
                 if ended {
                     break;
                 }
@@ -185,12 +174,12 @@ impl pb::control_server::Control for Coordinator {
     async fn cancel(&self, request: Request<pb::CancelRequest>) -> Result<Response<pb::CancelReply>, Status> {
         let experiment_id = self.admit_write(request, Role::Admin)?.experiment_id;
         let row = self.experiment_row(&experiment_id).await?;
-        if row.state != "running" {
+        if row.state != ExperimentState::Running {
             return Ok(Response::new(pb::CancelReply { cancelled: false }));
         }
         let changes = self.inner.scheduler.lock().expect("scheduler lock").cancel(&row.id);
         let _ = self.commit(None, changes.iter().map(|c| job_update(c, None)).collect()).await;
-        self.inner.db.set_experiment_state(&row.id, "cancelled").await.map_err(internal)?;
+        self.inner.db.set_experiment_state(&row.id, ExperimentState::Cancelled).await.map_err(internal)?;
         let running = self.inner.experiments.lock().expect("experiments lock").remove(&row.id);
         if let Some(running) = running {
             let mut payloads = self.inner.payloads.lock().expect("payloads lock");
@@ -230,7 +219,7 @@ impl Coordinator {
         let stages: Vec<pb::StageProgress> = staged.into_iter().map(|(_, p)| p).collect();
         let info = info(&row, &stages);
         let first = self.inner.db.first_episode_unix_ms(&row.id).await.map_err(internal)?;
-        let last = if row.state == "running" {
+        let last = if row.state == ExperimentState::Running {
             now_unix_ms()
         } else {
             row.finished_unix_ms.unwrap_or(now_unix_ms())
@@ -283,7 +272,7 @@ impl Coordinator {
             .collect();
         made.sort();
         let policies = made.into_iter().map(|(_, stage, hash)| (stage, hash)).collect();
-        let mut results = results::compute(&row.id, &row.state, &spec, &arms, &episodes);
+        let mut results = results::compute(&row.id, row.state, &spec, &arms, &episodes);
         results.policies = policies;
         Ok(results)
     }

@@ -18,6 +18,7 @@ use flywheel_core::schedule::JobState;
 use flywheel_core::schedule::Order;
 use flywheel_core::schedule::Progress;
 use flywheel_core::schedule::plan_batches;
+use flywheel_core::schedule::{ExperimentState, JobStatus};
 use flywheel_core::spec::PolicyRef;
 use flywheel_core::spec::Spec;
 use proto::v1 as pb;
@@ -42,7 +43,7 @@ pub(super) fn job_update(change: &Change, error: Option<String>) -> JobUpdate {
     };
     JobUpdate {
         job: change.job,
-        state: change.state.name(),
+        state: change.state.status(),
         attempt: change.attempt,
         worker_id,
         last_error,
@@ -90,11 +91,12 @@ pub(super) fn load(
             order: order(running.seq, &stage, &running.spec, j.trial_start),
             trial_end: j.trial_end,
             attempt: j.attempt,
-            state: match j.state.as_str() {
-                "done" => JobState::Done,
-                "failed" => JobState::Failed { reason: j.last_error.clone().unwrap_or_default() },
-                "cancelled" => JobState::Cancelled,
-                _ => JobState::Queued,
+            // A lease does not outlive the coordinator that granted it: queued again.
+            state: match j.state {
+                JobStatus::Done => JobState::Done,
+                JobStatus::Failed => JobState::Failed { reason: j.last_error.clone().unwrap_or_default() },
+                JobStatus::Cancelled => JobState::Cancelled,
+                JobStatus::Queued | JobStatus::Leased => JobState::Queued,
             },
             recorded: Default::default(),
         };
@@ -266,12 +268,12 @@ impl Coordinator {
             let experiments = self.inner.experiments.lock().expect("experiments lock");
             experiments.get(experiment_id).and_then(|running| match scheduler.progress(experiment_id) {
                 Progress::Running => None,
-                Progress::Failed => Some("failed"),
+                Progress::Failed => Some(ExperimentState::Failed),
                 Progress::Done if pipeline::complete(&running.spec, &running.facts(&scheduler)) => {
-                    Some("done")
+                    Some(ExperimentState::Done)
                 }
                 // Every job ended yet stages are missing: a stage could not be planned.
-                Progress::Done => Some("failed"),
+                Progress::Done => Some(ExperimentState::Failed),
             })
         };
         if let Some(state) = ended {
@@ -340,7 +342,7 @@ impl Coordinator {
             seq,
             name: spec.name.clone(),
             spec_json: serde_json::to_string(&spec).expect("specs serialise"),
-            state: "running".to_owned(),
+            state: ExperimentState::Running,
             created_unix_ms: now_unix_ms(),
             finished_unix_ms: None,
             error: None,

@@ -16,7 +16,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use flywheel_core::pipeline::{Facts, Stage};
-use flywheel_core::schedule::{JobState, Policy, Scheduler};
+use flywheel_core::schedule::{ExperimentState, JobState, Policy, Scheduler};
 use flywheel_core::spec::Spec;
 use proto::v1 as pb;
 use tokio::sync::{mpsc, oneshot, watch};
@@ -236,7 +236,7 @@ impl Coordinator {
         for job in jobs {
             by_experiment.entry(job.experiment_id.clone()).or_default().push(job);
         }
-        for row in db.experiments().await?.into_iter().filter(|r| r.state == "running") {
+        for row in db.experiments().await?.into_iter().filter(|r| r.state == ExperimentState::Running) {
             let jobs = by_experiment.remove(&row.id).unwrap_or_default();
             let recorded = db.recorded_trials(&row.id).await?;
             match load(&row, jobs, &recorded) {
