@@ -143,7 +143,7 @@ pub fn compute(
     // eval_trials(r) <= trials (the spec checks it): evaluation and collection never overlap.
     let eval: Vec<EpisodeRow> =
         episodes.iter().filter(|e| e.trial < spec.eval_trials(e.round)).cloned().collect();
-    let collected: Vec<&EpisodeRow> = episodes.iter().filter(|e| e.trial >= spec.trials).collect();
+    let collected: Vec<&EpisodeRow> = episodes.iter().filter(|e| spec.is_collection_trial(e.trial)).collect();
     // Each arm is compared with the first arm of its own replicate.
     let replicate =
         |arm: u32| spec.arms.get(arm as usize).and_then(|a| a.replicate.as_ref()).map(|r| r.index);

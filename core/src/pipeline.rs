@@ -100,7 +100,7 @@ impl Stage {
         let stage = match kind {
             JobKind::Demos => Stage::Demos { part: arm },
             JobKind::Train => Stage::Train { policy: spec.train.keys().nth(arm as usize)?.clone() },
-            JobKind::Rollout if trial_start >= spec.trials => Stage::Collect { arm, round },
+            JobKind::Rollout if spec.is_collection_trial(trial_start) => Stage::Collect { arm, round },
             JobKind::Rollout => Stage::Eval { arm, round },
             JobKind::FineTune => Stage::FineTune { arm, round },
         };
@@ -224,9 +224,20 @@ impl Spec {
     /// an unchanged policy does not collect the same episodes again.
     pub fn collect_trials(&self, round: u32) -> Option<Range<u32>> {
         self.rounds.as_ref().map(|r| {
-            let start = self.trials + round * r.rollouts;
+            let start = self.first_collection_trial() + round * r.rollouts;
             start..start + r.rollouts
         })
+    }
+
+    /// Evaluation trials are `0..trials` in every round; collection trials start after
+    /// them, at `trials`. This is the one place that says so.
+    pub fn first_collection_trial(&self) -> u32 {
+        self.trials
+    }
+
+    /// Whether `trial` is a collection trial (see [`Spec::first_collection_trial`]).
+    pub fn is_collection_trial(&self, trial: u32) -> bool {
+        trial >= self.first_collection_trial()
     }
 
     /// The demo parts (one job each; empty without `[demos]`).

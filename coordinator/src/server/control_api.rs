@@ -200,7 +200,8 @@ impl Coordinator {
             return Ok(pb::StatusReply { experiment: Some(info(&row, &[])), ..Default::default() });
         };
         let jobs = self.inner.db.jobs(&row.id).await.map_err(internal)?;
-        let progress = self.inner.db.progress(&row.id, spec.trials).await.map_err(internal)?;
+        let progress =
+            self.inner.db.progress(&row.id, spec.first_collection_trial()).await.map_err(internal)?;
         let staged = stage_progress(&spec, &jobs, &progress);
         let arms = staged
             .iter()
