@@ -9,8 +9,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
-use coordinator::results::{Results, render};
 use coordinator::server::{Config, Coordinator, Tokens, bind, random_hex};
+use flywheel_core::results::{Results, render};
 use flywheel_core::schedule::ExperimentState;
 use flywheel_core::spec::{PolicyRef, Spec};
 use proto::v1 as pb;

@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use coordinator::results::{EpisodeRef, Results, render};
+use flywheel_core::results::{EpisodeRef, Results, render};
 use flywheel_report::{Rate, Trace};
 use proto::v1 as pb;
 

@@ -6,10 +6,10 @@ use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use coordinator::db::{ArmRow, EpisodeRow};
-use coordinator::results::{Results, render, rows};
 use flywheel_core::job::trial_seed;
 use flywheel_core::metrics::EpisodeMetrics;
+use flywheel_core::results::{Arm, Results, Trial, render, rows};
+use flywheel_core::schedule::ExperimentState;
 use flywheel_core::spec::{ExecutionSpec, IntervalKind};
 use flywheel_core::strategy::{self, IdleConfig, MeasureName, Strategy};
 use worker::policy::Policy;
@@ -131,12 +131,10 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
         _ => &args.policy,
     };
     // Check every strategy against its policy and the task once, before starting threads.
-    let mut policy_ids = Vec::new();
     for config in &configs {
         let policy = Policy::load(policy_of(config))?;
         check(probe_task.as_ref(), &policy, config)
             .map_err(|e| anyhow::anyhow!("--strategy {}: {e}", config.strategy.name()))?;
-        policy_ids.push(policy.id().to_owned());
     }
     drop(probe_task);
     if let Some(out) = &args.out {
@@ -190,42 +188,36 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
     let seconds = started.elapsed().as_secs_f64();
     let steps: u64 = results.iter().map(|m| u64::from(m.steps)).sum();
     // The same table as an experiment's: one arm per strategy, trials paired by seed.
-    let arms: Vec<ArmRow> = configs
+    let arms: Vec<Arm> = configs
         .iter()
-        .zip(&policy_ids)
         .enumerate()
-        .map(|(s, (config, policy))| ArmRow {
+        .map(|(s, config)| Arm {
             arm: s as u32,
             name: config.strategy.label(),
-            strategy_json: serde_json::to_string(&config.strategy).expect("strategies serialise"),
-            policy_artifact: policy.clone(),
+            strategy: serde_json::to_string(&config.strategy).expect("strategies serialise"),
         })
         .collect();
-    let episodes: Vec<EpisodeRow> = results
+    let trials: Vec<Trial> = results
         .into_iter()
         .enumerate()
-        .map(|(j, metrics)| EpisodeRow {
-            experiment_id: "local".into(),
+        .map(|(j, metrics)| Trial {
             arm: (j % n_strategies) as u32,
             round: 0,
             trial: (j / n_strategies) as u32,
             metrics,
-            job_id: 0,
-            attempt: 0,
-            worker_id: "local".into(),
             wall_ms: 0,
-            episode_artifact: None,
         })
         .collect();
     let table = Results {
+        // Not an experiment: a local run has no id, and is done when it prints.
         experiment_id: "local".into(),
         name: "rollout".into(),
         task: args.task.clone(),
-        state: "done".into(),
+        state: ExperimentState::Done.to_string(),
         confidence: args.confidence,
         interval: IntervalKind::Wilson,
         trials_per_arm: args.episodes as u32,
-        rows: rows(args.confidence, IntervalKind::Wilson, &arms, &episodes, &|_| 0),
+        rows: rows(args.confidence, IntervalKind::Wilson, &arms, &trials, &|_| 0),
         policies: Vec::new(),
         pooled: Vec::new(),
     };

@@ -8,6 +8,7 @@ use sqlx::{Row, SqlitePool};
 
 use flywheel_core::episode::EndReason;
 use flywheel_core::metrics::{EpisodeMetrics, Mean};
+use flywheel_core::results;
 use flywheel_core::schedule::{ExperimentState, JobStatus};
 
 use crate::{Error, Result};
@@ -144,6 +145,13 @@ pub struct NewJob {
     pub output: Option<(String, String)>,
 }
 
+impl ArmRow {
+    /// The arm as the result tables name it.
+    pub fn to_arm(&self) -> results::Arm {
+        results::Arm { arm: self.arm, name: self.name.clone(), strategy: self.strategy_json.clone() }
+    }
+}
+
 /// One recorded trial.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EpisodeRow {
@@ -157,6 +165,24 @@ pub struct EpisodeRow {
     pub worker_id: String,
     pub wall_ms: u64,
     pub episode_artifact: Option<String>,
+}
+
+impl EpisodeRow {
+    /// The trial as the result tables count it.
+    pub fn to_trial(&self) -> results::Trial {
+        results::Trial {
+            arm: self.arm,
+            round: self.round,
+            trial: self.trial,
+            metrics: self.metrics.clone(),
+            wall_ms: self.wall_ms,
+        }
+    }
+
+    /// The trial as episode listings show it, with its kept episode.
+    pub fn to_ref(&self) -> results::EpisodeRef {
+        results::EpisodeRef::of(&self.to_trial(), self.episode_artifact.clone())
+    }
 }
 
 /// Recorded trials of an (arm, round), evaluation or collection.

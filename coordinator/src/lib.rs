@@ -3,11 +3,11 @@
 //! - [`db`] opens (or creates) the SQLite file, applies `migrations/` and runs the
 //!   queries;
 //! - [`server`] is the gRPC service: the scheduler in memory, the database behind a
-//!   group-commit writer, bearer-token checks;
-//! - [`results`] computes and renders the result tables.
+//!   group-commit writer, bearer-token checks.
+//!
+//! The result tables are `flywheel_core::results`, over rows this crate reads.
 
 pub mod db;
-pub mod results;
 pub mod server;
 
 mod error;

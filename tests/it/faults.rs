@@ -263,7 +263,7 @@ fn kill(child: &mut Child) {
 }
 
 /// What the results tables of two runs must share: everything but wall time.
-fn table(results: &coordinator::results::Results) -> Vec<serde_json::Value> {
+fn table(results: &flywheel_core::results::Results) -> Vec<serde_json::Value> {
     results
         .rows
         .iter()

@@ -8,7 +8,7 @@ use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 use coordinator::db::{Db, EpisodeRow};
-use coordinator::results::Results;
+use flywheel_core::results::Results;
 use flywheel_core::schedule::{ExperimentState, JobStatus};
 
 use crate::support::flywheel_bin;
@@ -242,7 +242,7 @@ async fn replicates_train_independent_draws_and_pool_them() {
     let pooled: Vec<(&str, u32)> = results.pooled.iter().map(|p| (p.name.as_str(), p.round)).collect();
     assert_eq!(pooled, [("base", 0), ("pip", 0), ("pause-filtered", 0), ("base", 1), ("pip", 1)]);
     for p in &results.pooled {
-        let parts: Vec<&coordinator::results::Row> =
+        let parts: Vec<&flywheel_core::results::Row> =
             (0..2).map(|r| row(&format!("{}/r{r}", p.name), p.round)).collect();
         assert_eq!(p.successes, parts.iter().map(|r| r.summary.successes).sum::<u64>());
         assert_eq!(p.episodes, 8);

@@ -6,6 +6,7 @@ use std::time::Duration;
 
 use flywheel_core::pipeline::JobKind;
 use flywheel_core::pipeline::Stage;
+use flywheel_core::results;
 use flywheel_core::schedule::{ExperimentState, JobStatus, StageState};
 use flywheel_core::spec::Spec;
 use proto::v1 as pb;
@@ -14,10 +15,9 @@ use tonic::Request;
 use tonic::Response;
 use tonic::Status;
 
-use crate::db::ExperimentRow;
 use crate::db::Progress as DbProgress;
 use crate::db::now_unix_ms;
-use crate::results;
+use crate::db::{ArmRow, EpisodeRow, ExperimentRow};
 
 use super::{Coordinator, Role, StatusStream, internal, job_update, stored_spec};
 
@@ -273,7 +273,9 @@ impl Coordinator {
             .collect();
         made.sort();
         let policies = made.into_iter().map(|(_, stage, hash)| (stage, hash)).collect();
-        let mut results = results::compute(&row.id, row.state, &spec, &arms, &episodes);
+        let arms: Vec<results::Arm> = arms.iter().map(ArmRow::to_arm).collect();
+        let trials: Vec<results::Trial> = episodes.iter().map(EpisodeRow::to_trial).collect();
+        let mut results = results::compute(&row.id, row.state, &spec, &arms, &trials);
         results.policies = policies;
         Ok(results)
     }
@@ -285,7 +287,7 @@ impl Coordinator {
         Ok(episodes
             .iter()
             .filter(|e| !kept_only || e.episode_artifact.is_some())
-            .map(results::EpisodeRef::of)
+            .map(EpisodeRow::to_ref)
             .collect())
     }
 }

@@ -1,15 +1,35 @@
 //! Result tables: per arm and round, the trials, successes, success rate with its
 //! interval, the paired difference to the first arm (McNemar), the share of failures
 //! that idle, action variance idle / non-idle, mean length and throughput. Computed
-//! from the recorded episodes with the pure `flywheel_core` statistics.
+//! from plain data: the arms and the recorded trials (arm, round, trial, metrics),
+//! whether they come from the coordinator's database or a local `flywheel rollout`.
 
-use flywheel_core::metrics::{EpisodeMetrics, Summary, paired};
-use flywheel_core::schedule::ExperimentState;
-use flywheel_core::spec::{IntervalKind, Spec};
-use flywheel_core::stats::{Interval, clopper_pearson, wilson};
 use serde::{Deserialize, Serialize};
 
-use crate::db::{ArmRow, EpisodeRow};
+use crate::metrics::{EpisodeMetrics, Summary, paired};
+use crate::schedule::ExperimentState;
+use crate::spec::{IntervalKind, Spec};
+use crate::stats::{Interval, clopper_pearson, wilson};
+
+/// An arm as the tables name it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Arm {
+    pub arm: u32,
+    pub name: String,
+    /// The strategy, as the serde JSON of `flywheel_core::strategy::Strategy`.
+    pub strategy: String,
+}
+
+/// One recorded trial.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Trial {
+    pub arm: u32,
+    pub round: u32,
+    pub trial: u32,
+    pub metrics: EpisodeMetrics,
+    /// The episode's wall time on its worker (0 when not measured).
+    pub wall_ms: u64,
+}
 
 /// One row of the table.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -116,16 +136,17 @@ pub struct EpisodeRef {
 }
 
 impl EpisodeRef {
-    pub fn of(row: &EpisodeRow) -> EpisodeRef {
+    /// A trial and the artifact of its kept episode, if any.
+    pub fn of(trial: &Trial, artifact: Option<String>) -> EpisodeRef {
         EpisodeRef {
-            arm: row.arm,
-            round: row.round,
-            trial: row.trial,
-            success: row.metrics.success,
-            steps: row.metrics.steps,
-            idle_segments: row.metrics.idle_segments,
-            perturbations: row.metrics.perturbations,
-            artifact: row.episode_artifact.clone(),
+            arm: trial.arm,
+            round: trial.round,
+            trial: trial.trial,
+            success: trial.metrics.success,
+            steps: trial.metrics.steps,
+            idle_segments: trial.metrics.idle_segments,
+            perturbations: trial.metrics.perturbations,
+            artifact,
         }
     }
 }
@@ -133,17 +154,10 @@ impl EpisodeRef {
 /// Builds the table of an experiment from its arms and recorded episodes (any order):
 /// one row per evaluation stage, on its evaluation trials; collected episodes are
 /// counted beside the row of the policy that collected them.
-pub fn compute(
-    id: &str,
-    state: ExperimentState,
-    spec: &Spec,
-    arms: &[ArmRow],
-    episodes: &[EpisodeRow],
-) -> Results {
+pub fn compute(id: &str, state: ExperimentState, spec: &Spec, arms: &[Arm], episodes: &[Trial]) -> Results {
     // eval_trials(r) <= trials (the spec checks it): evaluation and collection never overlap.
-    let eval: Vec<EpisodeRow> =
-        episodes.iter().filter(|e| e.trial < spec.eval_trials(e.round)).cloned().collect();
-    let collected: Vec<&EpisodeRow> = episodes.iter().filter(|e| spec.is_collection_trial(e.trial)).collect();
+    let eval: Vec<Trial> = episodes.iter().filter(|e| e.trial < spec.eval_trials(e.round)).cloned().collect();
+    let collected: Vec<&Trial> = episodes.iter().filter(|e| spec.is_collection_trial(e.trial)).collect();
     // Each arm is compared with the first arm of its own replicate.
     let replicate =
         |arm: u32| spec.arms.get(arm as usize).and_then(|a| a.replicate.as_ref()).map(|r| r.index);
@@ -178,7 +192,7 @@ pub fn compute(
 }
 
 /// The rows of replicated arms pooled per written arm and round.
-fn pooled(spec: &Spec, rows: &[Row], eval: &[EpisodeRow], baseline: &dyn Fn(u32) -> u32) -> Vec<PooledRow> {
+fn pooled(spec: &Spec, rows: &[Row], eval: &[Trial], baseline: &dyn Fn(u32) -> u32) -> Vec<PooledRow> {
     let of = |arm: u32, round: u32| episodes_of(eval, arm, round);
     /// A written arm, a round, and its replicates' rows with their indices.
     type Group<'a> = (String, u32, Vec<(u32, &'a Row)>);
@@ -199,12 +213,12 @@ fn pooled(spec: &Spec, rows: &[Row], eval: &[EpisodeRow], baseline: &dyn Fn(u32)
         let rates: Vec<f64> = members.iter().map(|(_, r)| r.summary.success_rate).collect();
         let spread = rates.iter().copied().fold(f64::NEG_INFINITY, f64::max)
             - rates.iter().copied().fold(f64::INFINITY, f64::min);
-        let against_first: Vec<(Vec<&EpisodeRow>, Vec<&EpisodeRow>)> = members
+        let against_first: Vec<(Vec<&Trial>, Vec<&Trial>)> = members
             .iter()
             .filter(|(_, r)| baseline(r.arm) != r.arm)
             .map(|(_, r)| (of(baseline(r.arm), round), of(r.arm, round)))
             .collect();
-        let against_previous: Vec<(Vec<&EpisodeRow>, Vec<&EpisodeRow>)> = match round.checked_sub(1) {
+        let against_previous: Vec<(Vec<&Trial>, Vec<&Trial>)> = match round.checked_sub(1) {
             Some(previous) => members.iter().map(|(_, r)| (of(r.arm, previous), of(r.arm, round))).collect(),
             None => Vec::new(),
         };
@@ -243,8 +257,8 @@ fn pooled(spec: &Spec, rows: &[Row], eval: &[EpisodeRow], baseline: &dyn Fn(u32)
 pub fn rows(
     confidence: f64,
     interval_kind: IntervalKind,
-    arms: &[ArmRow],
-    episodes: &[EpisodeRow],
+    arms: &[Arm],
+    episodes: &[Trial],
     baseline: &dyn Fn(u32) -> u32,
 ) -> Vec<Row> {
     let mut rounds: Vec<u32> = episodes.iter().map(|e| e.round).collect();
@@ -276,7 +290,7 @@ pub fn rows(
             rows.push(Row {
                 arm: arm.arm,
                 name: arm.name.clone(),
-                strategy: arm.strategy_json.clone(),
+                strategy: arm.strategy.clone(),
                 round,
                 summary,
                 interval,
@@ -292,8 +306,8 @@ pub fn rows(
 }
 
 /// The episodes of one arm and round, in trial order.
-fn episodes_of(episodes: &[EpisodeRow], arm: u32, round: u32) -> Vec<&EpisodeRow> {
-    let mut rows: Vec<&EpisodeRow> = episodes.iter().filter(|e| e.arm == arm && e.round == round).collect();
+fn episodes_of(episodes: &[Trial], arm: u32, round: u32) -> Vec<&Trial> {
+    let mut rows: Vec<&Trial> = episodes.iter().filter(|e| e.arm == arm && e.round == round).collect();
     rows.sort_by_key(|e| e.trial);
     rows
 }
@@ -307,13 +321,13 @@ fn interval_of(kind: IntervalKind, successes: u64, n: u64, confidence: f64) -> I
 }
 
 /// `other` against `base`, paired on the trials both recorded; `None` when they share none.
-fn pair(base: &[&EpisodeRow], other: &[&EpisodeRow], confidence: f64) -> Option<Paired> {
+fn pair(base: &[&Trial], other: &[&Trial], confidence: f64) -> Option<Paired> {
     pair_all(&[(base.to_vec(), other.to_vec())], confidence)
 }
 
 /// Several (base, other) comparisons pooled: the pairs of each, on the trials both of
 /// its sides recorded, together.
-fn pair_all(comparisons: &[(Vec<&EpisodeRow>, Vec<&EpisodeRow>)], confidence: f64) -> Option<Paired> {
+fn pair_all(comparisons: &[(Vec<&Trial>, Vec<&Trial>)], confidence: f64) -> Option<Paired> {
     let common: Vec<(EpisodeMetrics, EpisodeMetrics)> = comparisons
         .iter()
         .flat_map(|(base, other)| {
@@ -546,5 +560,81 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
             Ok(out)
         }
         other => Err(format!("unknown format {other:?} (expected table, csv or json)")),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::episode::EndReason;
+    use crate::metrics::Mean;
+
+    fn trial(arm: u32, trial: u32, success: bool) -> Trial {
+        let metrics = EpisodeMetrics {
+            seed: u64::from(trial),
+            success,
+            steps: 10,
+            max_reward: u8::from(success),
+            end: if success { EndReason::Success } else { EndReason::MaxSteps },
+            idle_segments: 0,
+            idle_steps: 0,
+            first_idle: None,
+            perturbations: 0,
+            perturbed_steps: 0,
+            variance_idle: Mean::default(),
+            variance_active: Mean::default(),
+        };
+        Trial { arm, round: 0, trial, metrics, wall_ms: 500 }
+    }
+
+    /// Two arms on four evaluation trials, by hand: base 2/4, pip 3/4, and one trial
+    /// (trial 1) where only pip succeeded, so pip - base = +1/4 on 4 pairs and the exact
+    /// McNemar p with one discordant pair is min(1, 2 * 1/2) = 1. Trial 4 is past the
+    /// evaluation trials: counted as collected, not in the rates.
+    #[test]
+    fn rates_pairs_and_collection_by_hand() {
+        let text = r#"
+name = "t"
+task = "peg-slot"
+trials = 4
+
+[policies]
+p = "sha256:00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff"
+
+[[arms]]
+name = "base"
+policy = "p"
+strategy = { name = "base" }
+
+[[arms]]
+name = "pip"
+policy = "p"
+strategy = { name = "pip" }
+"#;
+        let spec = crate::spec::parse("t.toml", text).unwrap();
+        let arms: Vec<Arm> = (0..2)
+            .map(|a| Arm { arm: a, name: spec.arms[a as usize].name.clone(), strategy: String::new() })
+            .collect();
+        let mut trials = Vec::new();
+        for (k, (base, pip)) in
+            [(true, true), (false, true), (true, true), (false, false)].into_iter().enumerate()
+        {
+            trials.push(trial(0, k as u32, base));
+            trials.push(trial(1, k as u32, pip));
+        }
+        trials.push(trial(1, 4, true));
+        trials.reverse(); // any order
+        let results = compute("id", ExperimentState::Done, &spec, &arms, &trials);
+        let [base, pip] = &results.rows[..] else { panic!("{:?}", results.rows) };
+        assert_eq!((base.summary.successes, base.summary.episodes, base.vs_first.clone()), (2, 4, None));
+        assert_eq!((pip.summary.successes, pip.summary.episodes), (3, 4));
+        let paired = pip.vs_first.as_ref().unwrap();
+        assert_eq!((paired.trials, paired.difference, paired.p_value), (4, 0.25, 1.0));
+        assert_eq!((pip.planned, pip.collected, base.collected), (Some(4), Some((1, 1)), None));
+        // 4 evaluation episodes of 0.5 s each: 2 episodes per worker second.
+        assert_eq!(pip.episodes_per_worker_second, Some(2.0));
+        let csv = render(&results, "csv").unwrap();
+        assert_eq!(csv.lines().count(), 3, "{csv}");
+        assert!(csv.lines().nth(2).unwrap().starts_with("peg-slot,pip,0,4,3,0.75,"), "{csv}");
     }
 }
