@@ -100,7 +100,7 @@ impl pb::control_server::Control for Coordinator {
     ) -> Result<Response<pb::ListReply>, Status> {
         self.authorize(&request, Role::Worker)?;
         let mut experiments = Vec::new();
-        for row in self.inner.db.experiments().await.map_err(internal)? {
+        for row in self.inner.db.experiments().await? {
             experiments.push(self.status_of(&row.id).await?.experiment.unwrap_or_default());
         }
         Ok(Response::new(pb::ListReply { experiments }))
@@ -179,7 +179,7 @@ impl pb::control_server::Control for Coordinator {
         }
         let changes = self.inner.scheduler.lock().expect("scheduler lock").cancel(&row.id);
         let _ = self.commit(None, changes.iter().map(|c| job_update(c, None)).collect()).await;
-        self.inner.db.set_experiment_state(&row.id, ExperimentState::Cancelled).await.map_err(internal)?;
+        self.inner.db.set_experiment_state(&row.id, ExperimentState::Cancelled).await?;
         let running = self.inner.experiments.lock().expect("experiments lock").remove(&row.id);
         if let Some(running) = running {
             let mut payloads = self.inner.payloads.lock().expect("payloads lock");
@@ -199,9 +199,8 @@ impl Coordinator {
             // Failed at start-up (its reason is in the row): nothing of it can be planned.
             return Ok(pb::StatusReply { experiment: Some(info(&row, &[])), ..Default::default() });
         };
-        let jobs = self.inner.db.jobs(&row.id).await.map_err(internal)?;
-        let progress =
-            self.inner.db.progress(&row.id, spec.first_collection_trial()).await.map_err(internal)?;
+        let jobs = self.inner.db.jobs(&row.id).await?;
+        let progress = self.inner.db.progress(&row.id, spec.first_collection_trial()).await?;
         let staged = stage_progress(&spec, &jobs, &progress);
         let arms = staged
             .iter()
@@ -219,7 +218,7 @@ impl Coordinator {
             .collect();
         let stages: Vec<pb::StageProgress> = staged.into_iter().map(|(_, p)| p).collect();
         let info = info(&row, &stages);
-        let first = self.inner.db.first_episode_unix_ms(&row.id).await.map_err(internal)?;
+        let first = self.inner.db.first_episode_unix_ms(&row.id).await?;
         let last = if row.state == ExperimentState::Running {
             now_unix_ms()
         } else {
@@ -237,10 +236,10 @@ impl Coordinator {
 
     pub(super) async fn experiment_row(&self, id: &str) -> Result<ExperimentRow, Status> {
         // A full id (what status streams poll with) is one indexed lookup.
-        if let Some(row) = self.inner.db.experiment(id).await.map_err(internal)? {
+        if let Some(row) = self.inner.db.experiment(id).await? {
             return Ok(row);
         }
-        let rows = self.inner.db.experiments().await.map_err(internal)?;
+        let rows = self.inner.db.experiments().await?;
         let matches: Vec<ExperimentRow> =
             rows.into_iter().filter(|r| r.id == id || r.id.starts_with(id) || r.name == id).collect();
         match matches.len() {
@@ -257,9 +256,9 @@ impl Coordinator {
         let row = self.experiment_row(id).await?;
         let spec = stored_spec(&row)
             .map_err(|reason| Status::failed_precondition(format!("experiment {}: {reason}", row.id)))?;
-        let arms = self.inner.db.arms(&row.id).await.map_err(internal)?;
-        let episodes = self.inner.db.episodes(&row.id).await.map_err(internal)?;
-        let jobs = self.inner.db.jobs(&row.id).await.map_err(internal)?;
+        let arms = self.inner.db.arms(&row.id).await?;
+        let episodes = self.inner.db.episodes(&row.id).await?;
+        let jobs = self.inner.db.jobs(&row.id).await?;
         // In pipeline order, whatever order the jobs ended in.
         let order = spec.stages();
         let mut made: Vec<(usize, String, String)> = jobs
@@ -283,7 +282,7 @@ impl Coordinator {
     /// The recorded episodes of an experiment (by id, id prefix or name).
     pub async fn episodes(&self, id: &str, kept_only: bool) -> Result<Vec<results::EpisodeRef>, Status> {
         let row = self.experiment_row(id).await?;
-        let episodes = self.inner.db.episodes(&row.id).await.map_err(internal)?;
+        let episodes = self.inner.db.episodes(&row.id).await?;
         Ok(episodes
             .iter()
             .filter(|e| !kept_only || e.episode_artifact.is_some())

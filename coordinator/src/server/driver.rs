@@ -21,7 +21,6 @@ use flywheel_core::schedule::plan_batches;
 use flywheel_core::schedule::{ExperimentState, JobStatus};
 use flywheel_core::spec::PolicyRef;
 use flywheel_core::spec::Spec;
-use proto::v1 as pb;
 use tonic::Status;
 
 use crate::db::ArmRow;
@@ -30,7 +29,7 @@ use crate::db::JobUpdate;
 use crate::db::NewJob;
 use crate::db::now_unix_ms;
 
-use super::{Coordinator, Running, internal, work_of};
+use super::{Coordinator, Payload, Running};
 
 pub(super) fn job_update(change: &Change, error: Option<String>) -> JobUpdate {
     let worker_id = match &change.state {
@@ -77,7 +76,7 @@ pub(super) fn load(
     row: &ExperimentRow,
     rows: Vec<crate::db::JobRow>,
     recorded: &[(u32, u32, u32)],
-) -> Result<(Running, Vec<Job>, Vec<(u64, pb::job::Work)>), String> {
+) -> Result<(Running, Vec<Job>, Vec<(u64, Payload)>), String> {
     let spec = stored_spec(row)?;
     let mut running = Running { spec, seq: row.seq as u64, stages: HashMap::new(), outputs: BTreeMap::new() };
     let (mut jobs, mut work) = (Vec::new(), Vec::new());
@@ -123,7 +122,7 @@ pub(super) fn load(
                         _ => return Err(corrupt()),
                     },
                 };
-                work.push((j.id, work_of(kind, payload)));
+                work.push((j.id, Payload { kind, json: payload }));
             }
             _ => {}
         }
@@ -177,12 +176,8 @@ impl Coordinator {
                     Work::FineTune { parent, config, episodes_of, demos, select } => {
                         let mut episodes = Vec::new();
                         for (arm, round, trials) in episodes_of {
-                            let artifacts = self
-                                .inner
-                                .db
-                                .episode_artifacts(experiment_id, arm, round, trials)
-                                .await
-                                .map_err(internal)?;
+                            let artifacts =
+                                self.inner.db.episode_artifacts(experiment_id, arm, round, trials).await?;
                             let kept: Option<Vec<String>> = artifacts.into_iter().collect();
                             episodes.extend(kept.ok_or_else(|| {
                                 Status::internal(format!(
@@ -199,8 +194,7 @@ impl Coordinator {
             for (stage, job) in &mut jobs {
                 if stage.kind().has_output() {
                     let key = stage_key(stage.kind(), &job.payload_json);
-                    if let Some((artifact, report)) =
-                        self.inner.db.stage_output(&key).await.map_err(internal)?
+                    if let Some((artifact, report)) = self.inner.db.stage_output(&key).await?
                         && self.artifact_path(&artifact).is_file()
                     {
                         job.output = Some((artifact, report));
@@ -208,7 +202,7 @@ impl Coordinator {
                 }
             }
             let new: Vec<NewJob> = jobs.iter().map(|(_, j)| j.clone()).collect();
-            let ids = self.inner.db.insert_jobs(experiment_id, &new).await.map_err(internal)?;
+            let ids = self.inner.db.insert_jobs(experiment_id, &new).await?;
             let mut scheduler = self.inner.scheduler.lock().expect("scheduler lock");
             let mut experiments = self.inner.experiments.lock().expect("experiments lock");
             let mut payloads = self.inner.payloads.lock().expect("payloads lock");
@@ -218,7 +212,7 @@ impl Coordinator {
                 if let Some((artifact, _)) = job.output {
                     running.outputs.insert(stage.clone(), artifact);
                 } else {
-                    payloads.insert(id, work_of(stage.kind(), job.payload_json));
+                    payloads.insert(id, Payload { kind: stage.kind(), json: job.payload_json });
                 }
                 scheduler.insert(Job {
                     id,
@@ -318,10 +312,10 @@ impl Coordinator {
             }
         }
         let id = spec.id();
-        if self.inner.db.experiment(&id).await.map_err(internal)?.is_some() {
+        if self.inner.db.experiment(&id).await?.is_some() {
             return Ok((id, false));
         }
-        let seq = self.inner.db.next_experiment_seq().await.map_err(internal)?;
+        let seq = self.inner.db.next_experiment_seq().await?;
         let arms: Vec<ArmRow> = spec
             .arms
             .iter()
@@ -347,7 +341,7 @@ impl Coordinator {
             finished_unix_ms: None,
             error: None,
         };
-        self.inner.db.insert_experiment(&row, &arms).await.map_err(internal)?;
+        self.inner.db.insert_experiment(&row, &arms).await?;
         self.inner.experiments.lock().expect("experiments lock").insert(
             id.clone(),
             Running { spec, seq: seq as u64, stages: HashMap::new(), outputs: BTreeMap::new() },

@@ -38,7 +38,7 @@ use auth::Role;
 pub use auth::{MIN_TOKEN_BYTES, Tokens};
 pub use clock::Clock;
 use driver::{job_update, load, stage_key, stored_spec};
-use wire::{internal, unpack, work_of};
+use wire::{internal, work_of};
 
 pub use proto::{CHUNK_BYTES, MAX_MESSAGE_BYTES};
 
@@ -119,6 +119,14 @@ impl Running {
     }
 }
 
+/// What a job runs: its kind and the core's serde JSON of its job (`RolloutJob`,
+/// `DemosJob`, ...), which the stage cache keys on and `wire::work_of` hands out.
+#[derive(Debug, Clone)]
+struct Payload {
+    kind: flywheel_core::pipeline::JobKind,
+    json: String,
+}
+
 struct Inner {
     db: Db,
     config: Config,
@@ -126,8 +134,8 @@ struct Inner {
     _lock: Option<std::fs::File>,
     scheduler: Mutex<Scheduler>,
     experiments: Mutex<HashMap<String, Running>>,
-    /// What each unfinished job runs, as handed to workers.
-    payloads: Mutex<HashMap<u64, pb::job::Work>>,
+    /// What each unfinished job runs.
+    payloads: Mutex<HashMap<u64, Payload>>,
     /// Held while planning new stages, so that two finishing jobs do not both create
     /// the stage they unlock.
     advancing: tokio::sync::Mutex<()>,

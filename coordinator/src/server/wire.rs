@@ -5,8 +5,26 @@ use flywheel_core::pipeline::JobKind;
 use proto::v1 as pb;
 use tonic::Status;
 
+/// An error of the coordinator's own making (serialising, the kernel's randomness),
+/// not the caller's: INTERNAL with its message.
 pub(super) fn internal(e: impl std::fmt::Display) -> Status {
     Status::internal(e.to_string())
+}
+
+/// The coordinator's errors as statuses: the database and the artifact store failing
+/// is the server's fault (INTERNAL, with the message that names the file); another
+/// coordinator holding the database is UNAVAILABLE.
+impl From<crate::Error> for Status {
+    fn from(e: crate::Error) -> Status {
+        match e {
+            crate::Error::InUse { .. } => Status::unavailable(e.to_string()),
+            crate::Error::Open { .. }
+            | crate::Error::Migrate { .. }
+            | crate::Error::Sqlx(_)
+            | crate::Error::Tokens(_)
+            | crate::Error::Io { .. } => internal(e),
+        }
+    }
 }
 
 /// The work a job carries, from its kind and payload.
@@ -16,15 +34,5 @@ pub(super) fn work_of(kind: JobKind, payload: String) -> pb::job::Work {
         JobKind::Demos => pb::job::Work::DemosJson(payload),
         JobKind::Train => pb::job::Work::TrainJson(payload),
         JobKind::FineTune => pb::job::Work::FinetuneJson(payload),
-    }
-}
-
-/// The kind and payload of a job's work (the inverse of [`work_of`]).
-pub(super) fn unpack(work: &pb::job::Work) -> (JobKind, &str) {
-    match work {
-        pb::job::Work::RolloutJson(p) => (JobKind::Rollout, p),
-        pb::job::Work::DemosJson(p) => (JobKind::Demos, p),
-        pb::job::Work::TrainJson(p) => (JobKind::Train, p),
-        pb::job::Work::FinetuneJson(p) => (JobKind::FineTune, p),
     }
 }

@@ -18,8 +18,8 @@ use crate::db::EpisodeRow;
 use crate::db::JobUpdate;
 
 use super::{
-    CHUNK_BYTES, ChunkStream, Coordinator, Partial, Role, internal, job_update, now_ms, random_hex,
-    stage_key, unpack,
+    CHUNK_BYTES, ChunkStream, Coordinator, Partial, Payload, Role, internal, job_update, now_ms, random_hex,
+    stage_key, work_of,
 };
 
 #[tonic::async_trait]
@@ -48,8 +48,7 @@ impl pb::worker_server::Worker for Coordinator {
                 caps.has_gpu,
                 &versions.unwrap_or_default(),
             )
-            .await
-            .map_err(internal)?;
+            .await?;
         Ok(Response::new(pb::RegisterReply {
             worker_id: id,
             lease_ttl_ms: self.inner.config.lease_ttl.as_millis() as u64,
@@ -84,7 +83,7 @@ impl pb::worker_server::Worker for Coordinator {
                         round,
                         trial_start: job.order.trial_start,
                         trial_end: job.trial_end,
-                        work: Some(payloads.get(&g.job)?.clone()),
+                        work: payloads.get(&g.job).map(|p| work_of(p.kind, p.json.clone())),
                         pending_trials: g.pending.clone(),
                     })
                 });
@@ -215,7 +214,7 @@ impl pb::worker_server::Worker for Coordinator {
                 req.output_artifact
             )));
         }
-        let kind = self.inner.payloads.lock().expect("payloads lock").get(&req.job_id).map(|w| unpack(w).0);
+        let kind = self.inner.payloads.lock().expect("payloads lock").get(&req.job_id).map(|p| p.kind);
         match kind {
             Some(JobKind::Rollout) => {
                 return Err(Status::invalid_argument(format!(
@@ -225,7 +224,7 @@ impl pb::worker_server::Worker for Coordinator {
             }
             Some(_) => {}
             None => {
-                let done = self.inner.db.job_output(req.job_id).await.map_err(internal)?.is_some();
+                let done = self.inner.db.job_output(req.job_id).await?.is_some();
                 if done {
                     return Ok(Response::new(pb::ReportReply { recorded: false }));
                 }
@@ -248,10 +247,9 @@ impl pb::worker_server::Worker for Coordinator {
         ) {
             return Ok(Response::new(pb::ReportReply { recorded: false }));
         }
-        let work = self.inner.payloads.lock().expect("payloads lock").remove(&req.job_id);
-        if let Some(work) = work {
-            let (kind, payload) = unpack(&work);
-            let key = stage_key(kind, payload);
+        let payload = self.inner.payloads.lock().expect("payloads lock").remove(&req.job_id);
+        if let Some(Payload { kind, json }) = payload {
+            let key = stage_key(kind, &json);
             let _ = self
                 .inner
                 .db
@@ -384,7 +382,7 @@ impl pb::worker_server::Worker for Coordinator {
         }
         file.sync_all().await.map_err(io)?;
         drop(file);
-        self.place_artifact(&partial.0, &hash, received).await.map_err(internal)?;
+        self.place_artifact(&partial.0, &hash, received).await?;
         Ok(Response::new(pb::ArtifactRef { hash, size: a.size }))
     }
 }
