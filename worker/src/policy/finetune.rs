@@ -196,80 +196,11 @@ pub fn fine_tune(
     let meta = reference.meta.clone();
     // With selection rollouts they choose, the parent first (epoch 0); else the
     // held-out NLL does.
-    let mut selection = None;
-    if config.select_trials > 0 {
-        let Some((task, rollout)) = select else {
-            return Err(Error::Training(format!(
-                "select_trials = {}: selection rollouts need a task and an execution",
-                config.select_trials
-            )));
-        };
-        crate::rollout::check(&*task, &reference, rollout)?;
-        let rule: super::select::Rule = |_, outcomes| kept_over_parent(outcomes, REPLACE_Z);
-        selection = Some((Selector::new(out, config.select_trials, rule), task, rollout));
-    }
-    for (name, episode) in episodes.iter().chain(demos) {
-        check_episode(name, episode, &meta.task, meta.obs_dim, meta.act_dim)?;
-    }
-    let (accepted, rejected) = preference_data(episodes, &config.recipe)?;
-    let (alpha, beta, window, cap) = match config.recipe {
-        Recipe::Bc => (1.0, config.kl, 0, None),
-        Recipe::Pmpo { alpha, beta, window, reject_cap, .. } => (alpha, beta, window, Some(reject_cap)),
-    };
-    let demos: Named = if config.data.uses_demos() && config.demo_share > 0.0 {
-        demos.iter().map(|(name, e)| Ok((name.clone(), trajectory_of(name, e)?))).collect::<Result<_>>()?
-    } else {
-        Vec::new()
-    };
-    if accepted.is_empty() && rejected.is_empty() {
-        return Err(Error::NothingToLearn(format!(
-            "{} episodes, none successful{}",
-            episodes.len(),
-            if matches!(config.recipe, Recipe::Pmpo { .. }) {
-                " and no idle segment in the failed ones"
-            } else {
-                ""
-            }
-        )));
-    }
-    let mut split_rng = Rng::new(derive_seed(config.seed, 2));
-    let (accepted, val_accepted) = split_episodes(accepted, config.val_fraction, &mut split_rng);
-    let (demos, val_demos) = split_episodes(demos, config.val_fraction, &mut split_rng);
-    let held_out: Vec<Trajectory> =
-        trajectories(&val_accepted).into_iter().chain(trajectories(&val_demos)).collect();
+    let mut selection = selection(config, select, &reference, out)?;
+    let data = Data::prepare(episodes, demos, config, &meta)?;
+    let device = data.device;
 
-    // Flywheel's MLPs train on CUDA when libtorch sees a GPU; scripted modules stay on
-    // the CPU they were loaded on. Artifacts are always saved for the CPU.
-    let device = match meta.source {
-        Source::Mlp { .. } => Device::cuda_if_available(),
-        Source::Scripted => Device::Cpu,
-    };
-    let split = |t: &[Trajectory], keep: Option<(&[Rejected], u32)>| {
-        let samples = match keep {
-            None => chunk_samples(t, meta.chunk),
-            Some((rejected, window)) => rejected_samples(rejected, window, meta.chunk),
-        };
-        to_split(&samples, &meta.obs_norm, &meta.act_norm).into_device(device)
-    };
-    let ds = split(&trajectories(&accepted), None);
-    let dd = split(&trajectories(&demos), None);
-    let df = split(&[], Some((&rejected, window)));
-    let dv = split(&held_out, None);
-
-    let mut ref_vs = nn::VarStore::new(device);
-    let ref_net = Net::load(parent, &meta, &mut ref_vs)?;
-    ref_vs.freeze();
-    let mut vs = nn::VarStore::new(device);
-    let net = Net::load(parent, &meta, &mut vs)?;
-    if config.init == Init::Scratch {
-        let Net::Mlp(_) = &net else {
-            return Err(Error::Training("init = scratch needs a flywheel-built MLP policy".into()));
-        };
-        let mut fresh = nn::VarStore::new(device);
-        let _ = Mlp::seeded(&fresh.root(), &meta.mlp_shape().expect("an MLP"), config.seed as i64);
-        fresh.freeze();
-        vs.copy(&fresh).map_err(|e| Error::Training(format!("fresh weights: {e}")))?;
-    }
+    let Nets { reference: ref_net, _reference_vs, net, vs } = Nets::load(parent, &meta, config, device)?;
     let mut opt = nn::AdamW { wd: 1e-4, ..nn::AdamW::default() }
         .build(&vs, config.lr)
         .map_err(|e| Error::Training(e.to_string()))?;
@@ -281,42 +212,8 @@ pub fn fine_tune(
         let out = tch::no_grad(|| net.forward(&split.obs))?;
         Ok(Some(laplace_nll(&out, &split.actions, &split.mask).double_value(&[])))
     };
-    let rejected_before = nll_of(&df)?;
-
-    // Each batch: `demo_share` of its rows from the demonstrations (when there are
-    // any and there are accepted rollouts to mix them with), the rest from the accepted
-    // rollouts, and as many rejected rows.
-    let demo_rows = if dd.n > 0 {
-        if ds.n > 0 {
-            ((config.batch as f64 * config.demo_share).round() as usize).min(config.batch)
-        } else {
-            config.batch
-        }
-    } else {
-        0
-    };
-    let mut sources: Vec<Rows<'_>> = Vec::new();
-    for (i, (split, rows, sign, weight, cap)) in [
-        (&ds, config.batch - demo_rows, 1.0, alpha, None),
-        (&dd, demo_rows, 1.0, alpha, None),
-        (&df, config.batch, -1.0, 1.0 - alpha, cap),
-    ]
-    .into_iter()
-    .enumerate()
-    {
-        if split.n > 0 && rows > 0 {
-            let rng = Rng::new(derive_seed(config.seed, [0, 3, 1][i]));
-            sources.push(Rows { split, rows, sign, weight, cap, order: (0..split.n as i64).collect(), rng });
-        }
-    }
-    // An epoch is a pass over the accepted rollouts (the other sources cycle within it),
-    // else over the rejected ones, else over the demos: so that with alpha = 1, beta = 0
-    // and no demos the updates are exactly those of BC on the successes.
-    let lead = [&ds, &df, &dd]
-        .into_iter()
-        .find_map(|split| sources.iter().find(|s| std::ptr::eq(s.split, split)))
-        .expect("something to learn from");
-    let batches_per_epoch = lead.split.n.div_ceil(lead.rows).max(1);
+    let rejected_before = nll_of(&data.rejected)?;
+    let (mut sources, batches_per_epoch) = batch_sources(&data, config);
     let total_steps = (batches_per_epoch * config.epochs) as u64;
     let mut step = 0u64;
     let mut losses = Vec::with_capacity(config.epochs);
@@ -333,7 +230,7 @@ pub fn fine_tune(
         }
     };
     let save = |dir: &Path| net.save(&vs, dir);
-    let first = nll_of(&dv)?;
+    let first = nll_of(&data.held_out)?;
     if let Some(v) = first {
         val_losses.push(v);
         if selection.is_none() {
@@ -350,29 +247,7 @@ pub fn fine_tune(
         let mut total = 0.0;
         for b in 0..batches_per_epoch {
             opt.set_lr(warmup_cosine(step, 0, total_steps, config.lr));
-            let mut loss = Tensor::zeros([], (Kind::Float, device));
-            let mut kl_terms = Vec::new();
-            for source in &sources {
-                let rows: Vec<i64> =
-                    (0..source.rows).map(|i| source.order[(b * source.rows + i) % source.split.n]).collect();
-                let rows = Tensor::from_slice(&rows).to_device(device);
-                let split = source.split;
-                let obs = split.obs.index_select(0, &rows);
-                let mask = split.mask.index_select(0, &rows);
-                let out = net.forward(&obs)?;
-                let nll = laplace_nll_capped(&out, &split.actions.index_select(0, &rows), &mask, source.cap);
-                loss += nll * (source.sign * source.weight);
-                if beta > 0.0 {
-                    let reference = tch::no_grad(|| ref_net.forward(&obs))?;
-                    kl_terms.push(laplace_kl(&reference, &out, &mask));
-                }
-            }
-            if !kl_terms.is_empty() {
-                let n = kl_terms.len() as f64;
-                let kl =
-                    kl_terms.into_iter().fold(Tensor::zeros([], (Kind::Float, device)), |a, k| a + k) / n;
-                loss += kl * beta;
-            }
+            let loss = batch_loss(&net, &ref_net, &sources, b, data.beta, device)?;
             opt.backward_step(&loss);
             step += 1;
             average.update(step);
@@ -387,7 +262,7 @@ pub fn fine_tune(
         }
         losses.push(mean);
         average.swap();
-        let held_out = nll_of(&dv)?;
+        let held_out = nll_of(&data.held_out)?;
         if let Some(v) = held_out {
             val_losses.push(v);
             if selection.is_none() {
@@ -420,36 +295,29 @@ pub fn fine_tune(
             losses.len()
         }
     };
-    let rejected_nll = rejected_before.zip(nll_of(&df)?);
-    let mut kls = Vec::new();
-    for split in [&ds, &dd, &df].into_iter().filter(|s| s.n > 0) {
-        let (p, q) =
-            tch::no_grad(|| Ok::<_, Error>((ref_net.forward(&split.obs)?, net.forward(&split.obs)?)))?;
-        kls.push(laplace_kl(&p, &q, &split.mask).double_value(&[]));
-    }
-    let kl_to_reference = kls.iter().sum::<f64>() / kls.len().max(1) as f64;
+    let rejected_nll = rejected_before.zip(nll_of(&data.rejected)?);
+    let kl_to_reference = kl_to_reference(&ref_net, &net, &[&data.accepted, &data.demos, &data.rejected])?;
 
     std::fs::create_dir_all(out).map_err(|source| Error::Io { path: out.to_path_buf(), source })?;
     net.save(&vs, out)?;
-    let names = |items: &[(String, Trajectory)]| items.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>();
     let new_meta = PolicyMeta {
         parent: Some(reference.id().to_owned()),
         recipe: serde_json::json!({
             "fine_tune": config,
-            "validation": names(&val_accepted).into_iter().chain(names(&val_demos)).collect::<Vec<_>>(),
+            "validation": data.validation,
             "kept_epoch": kept_epoch,
             "selection": selection.as_ref().map(|(s, task, rollout)| s.record(rollout, task.spec().max_steps)),
             "kernels": Kernels::record(),
         }),
-        data: episodes.iter().map(|(name, _)| name.clone()).chain(names(&demos)).collect(),
+        data: episodes.iter().map(|(name, _)| name.clone()).chain(data.demo_names).collect(),
         ..meta
     };
     artifact::write_meta(out, &new_meta)?;
     Ok(FineTuneReport {
         id: artifact::artifact_id(out)?,
-        accepted: ds.n,
-        demo_samples: dd.n,
-        rejected: df.n,
+        accepted: data.accepted.n,
+        demo_samples: data.demos.n,
+        rejected: data.rejected.n,
         losses,
         val_losses,
         kept_epoch,
@@ -459,6 +327,236 @@ pub fn fine_tune(
         seconds: started.elapsed().as_secs_f64(),
         select_seconds: selection.as_ref().map_or(0.0, |(s, ..)| s.seconds),
     })
+}
+
+/// The frozen reference (the parent) and the network trained, with their variables.
+struct Nets {
+    reference: Net,
+    _reference_vs: nn::VarStore,
+    net: Net,
+    vs: nn::VarStore,
+}
+
+impl Nets {
+    /// Both from the parent; with `init = scratch` the trained one gets fresh weights
+    /// of the parent's shape.
+    fn load(parent: &Path, meta: &PolicyMeta, config: &FineTuneConfig, device: Device) -> Result<Nets> {
+        let mut ref_vs = nn::VarStore::new(device);
+        let reference = Net::load(parent, meta, &mut ref_vs)?;
+        ref_vs.freeze();
+        let mut vs = nn::VarStore::new(device);
+        let net = Net::load(parent, meta, &mut vs)?;
+        if config.init == Init::Scratch {
+            let Net::Mlp(_) = &net else {
+                return Err(Error::Training("init = scratch needs a flywheel-built MLP policy".into()));
+            };
+            let mut fresh = nn::VarStore::new(device);
+            let _ = Mlp::seeded(&fresh.root(), &meta.mlp_shape().expect("an MLP"), config.seed as i64);
+            fresh.freeze();
+            vs.copy(&fresh).map_err(|e| Error::Training(format!("fresh weights: {e}")))?;
+        }
+        Ok(Nets { reference, _reference_vs: ref_vs, net, vs })
+    }
+}
+
+/// A selector with the task and the execution its rollouts run.
+type Selection<'a, 'b, 't> = (Selector, &'a mut (dyn Task + 't), &'b RolloutConfig);
+
+/// The selection rollouts' selector with the task and execution they run, when
+/// `select_trials > 0` (checked against the parent before any training).
+fn selection<'a, 'b, 't>(
+    config: &FineTuneConfig,
+    select: Option<(&'a mut (dyn Task + 't), &'b RolloutConfig)>,
+    reference: &Policy,
+    out: &Path,
+) -> Result<Option<Selection<'a, 'b, 't>>> {
+    if config.select_trials == 0 {
+        return Ok(None);
+    }
+    let Some((task, rollout)) = select else {
+        return Err(Error::Training(format!(
+            "select_trials = {}: selection rollouts need a task and an execution",
+            config.select_trials
+        )));
+    };
+    crate::rollout::check(&*task, reference, rollout)?;
+    let rule: super::select::Rule = |_, outcomes| kept_over_parent(outcomes, REPLACE_Z);
+    Ok(Some((Selector::new(out, config.select_trials, rule), task, rollout)))
+}
+
+/// A fine-tune's data, as samples on its device: the accepted rollouts, the
+/// demonstrations, the rejected windows and the held-out trajectories, with the
+/// objective's weights and the names the artifact records.
+struct Data {
+    device: Device,
+    accepted: Split,
+    demos: Split,
+    rejected: Split,
+    held_out: Split,
+    /// Weight of the accepted NLL (1 - alpha weights the rejected one), of the KL, and
+    /// the rejected NLL's cap.
+    alpha: f64,
+    beta: f64,
+    cap: Option<f64>,
+    /// The held-out episodes, accepted then demonstrations.
+    validation: Vec<String>,
+    /// The demonstrations trained on.
+    demo_names: Vec<String>,
+}
+
+impl Data {
+    fn prepare(
+        episodes: &[(String, Episode)],
+        demos: &[(String, Episode)],
+        config: &FineTuneConfig,
+        meta: &PolicyMeta,
+    ) -> Result<Data> {
+        for (name, episode) in episodes.iter().chain(demos) {
+            check_episode(name, episode, &meta.task, meta.obs_dim, meta.act_dim)?;
+        }
+        let (accepted, rejected) = preference_data(episodes, &config.recipe)?;
+        let (alpha, beta, window, cap) = match config.recipe {
+            Recipe::Bc => (1.0, config.kl, 0, None),
+            Recipe::Pmpo { alpha, beta, window, reject_cap, .. } => (alpha, beta, window, Some(reject_cap)),
+        };
+        let demos: Named = if config.data.uses_demos() && config.demo_share > 0.0 {
+            demos
+                .iter()
+                .map(|(name, e)| Ok((name.clone(), trajectory_of(name, e)?)))
+                .collect::<Result<_>>()?
+        } else {
+            Vec::new()
+        };
+        if accepted.is_empty() && rejected.is_empty() {
+            return Err(Error::NothingToLearn(format!(
+                "{} episodes, none successful{}",
+                episodes.len(),
+                if matches!(config.recipe, Recipe::Pmpo { .. }) {
+                    " and no idle segment in the failed ones"
+                } else {
+                    ""
+                }
+            )));
+        }
+        let mut split_rng = Rng::new(derive_seed(config.seed, 2));
+        let (accepted, val_accepted) = split_episodes(accepted, config.val_fraction, &mut split_rng);
+        let (demos, val_demos) = split_episodes(demos, config.val_fraction, &mut split_rng);
+        let held_out: Vec<Trajectory> =
+            trajectories(&val_accepted).into_iter().chain(trajectories(&val_demos)).collect();
+
+        // Flywheel's MLPs train on CUDA when libtorch sees a GPU; scripted modules stay
+        // on the CPU they were loaded on. Artifacts are always saved for the CPU.
+        let device = match meta.source {
+            Source::Mlp { .. } => Device::cuda_if_available(),
+            Source::Scripted => Device::Cpu,
+        };
+        let split = |t: &[Trajectory], keep: Option<(&[Rejected], u32)>| {
+            let samples = match keep {
+                None => chunk_samples(t, meta.chunk),
+                Some((rejected, window)) => rejected_samples(rejected, window, meta.chunk),
+            };
+            to_split(&samples, &meta.obs_norm, &meta.act_norm).into_device(device)
+        };
+        let names = |items: &[(String, Trajectory)]| items.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>();
+        Ok(Data {
+            device,
+            accepted: split(&trajectories(&accepted), None),
+            demos: split(&trajectories(&demos), None),
+            rejected: split(&[], Some((&rejected, window))),
+            held_out: split(&held_out, None),
+            alpha,
+            beta,
+            cap,
+            validation: names(&val_accepted).into_iter().chain(names(&val_demos)).collect(),
+            demo_names: names(&demos),
+        })
+    }
+}
+
+/// The sources of every batch and the batches in an epoch. Each batch takes
+/// `demo_share` of its rows from the demonstrations (when there are any and there are
+/// accepted rollouts to mix them with), the rest from the accepted rollouts, and as
+/// many rejected rows. An epoch is a pass over the accepted rollouts (the other
+/// sources cycle within it), else over the rejected ones, else over the demos: so that
+/// with alpha = 1, beta = 0 and no demos the updates are exactly those of BC on the
+/// successes.
+fn batch_sources<'a>(data: &'a Data, config: &FineTuneConfig) -> (Vec<Rows<'a>>, usize) {
+    let (ds, dd, df) = (&data.accepted, &data.demos, &data.rejected);
+    let demo_rows = if dd.n > 0 {
+        if ds.n > 0 {
+            ((config.batch as f64 * config.demo_share).round() as usize).min(config.batch)
+        } else {
+            config.batch
+        }
+    } else {
+        0
+    };
+    let mut sources: Vec<Rows<'_>> = Vec::new();
+    for (i, (split, rows, sign, weight, cap)) in [
+        (ds, config.batch - demo_rows, 1.0, data.alpha, None),
+        (dd, demo_rows, 1.0, data.alpha, None),
+        (df, config.batch, -1.0, 1.0 - data.alpha, data.cap),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        if split.n > 0 && rows > 0 {
+            let rng = Rng::new(derive_seed(config.seed, [0, 3, 1][i]));
+            sources.push(Rows { split, rows, sign, weight, cap, order: (0..split.n as i64).collect(), rng });
+        }
+    }
+    let lead = [ds, df, dd]
+        .into_iter()
+        .find_map(|split| sources.iter().find(|s| std::ptr::eq(s.split, split)))
+        .expect("something to learn from");
+    let batches_per_epoch = lead.split.n.div_ceil(lead.rows).max(1);
+    (sources, batches_per_epoch)
+}
+
+/// Batch `b`'s objective: each source's signed, weighted (capped) NLL on its rows,
+/// plus `beta` times the KL to the reference averaged over the sources.
+fn batch_loss(
+    net: &Net,
+    ref_net: &Net,
+    sources: &[Rows<'_>],
+    b: usize,
+    beta: f64,
+    device: Device,
+) -> Result<Tensor> {
+    let mut loss = Tensor::zeros([], (Kind::Float, device));
+    let mut kl_terms = Vec::new();
+    for source in sources {
+        let rows: Vec<i64> =
+            (0..source.rows).map(|i| source.order[(b * source.rows + i) % source.split.n]).collect();
+        let rows = Tensor::from_slice(&rows).to_device(device);
+        let split = source.split;
+        let obs = split.obs.index_select(0, &rows);
+        let mask = split.mask.index_select(0, &rows);
+        let out = net.forward(&obs)?;
+        let nll = laplace_nll_capped(&out, &split.actions.index_select(0, &rows), &mask, source.cap);
+        loss += nll * (source.sign * source.weight);
+        if beta > 0.0 {
+            let reference = tch::no_grad(|| ref_net.forward(&obs))?;
+            kl_terms.push(laplace_kl(&reference, &out, &mask));
+        }
+    }
+    if !kl_terms.is_empty() {
+        let n = kl_terms.len() as f64;
+        let kl = kl_terms.into_iter().fold(Tensor::zeros([], (Kind::Float, device)), |a, k| a + k) / n;
+        loss += kl * beta;
+    }
+    Ok(loss)
+}
+
+/// Mean KL(reference || policy) over the non-empty `splits`.
+fn kl_to_reference(ref_net: &Net, net: &Net, splits: &[&Split]) -> Result<f64> {
+    let mut kls = Vec::new();
+    for split in splits.iter().filter(|s| s.n > 0) {
+        let (p, q) =
+            tch::no_grad(|| Ok::<_, Error>((ref_net.forward(&split.obs)?, net.forward(&split.obs)?)))?;
+        kls.push(laplace_kl(&p, &q, &split.mask).double_value(&[]));
+    }
+    Ok(kls.iter().sum::<f64>() / kls.len().max(1) as f64)
 }
 
 /// The trainable network behind either kind of policy.

@@ -39,7 +39,7 @@ use super::model::{Average, Mlp, MlpShape, ScaleHead};
 use super::select::Selector;
 use crate::kernels::Kernels;
 use crate::rollout::RolloutConfig;
-use crate::task::Task;
+use crate::task::{Task, TaskSpec};
 use crate::{Error, Result};
 
 pub use flywheel_core::job::TrainConfig;
@@ -141,6 +141,58 @@ pub(crate) fn to_split(samples: &Samples, obs_norm: &Normalizer, act_norm: &Norm
     }
 }
 
+/// The demonstrations as trajectories (small actions filtered when asked), split by
+/// episode into training and held-out sets, with their episodes' names.
+struct BcData {
+    train: Vec<Trajectory>,
+    val: Vec<Trajectory>,
+    train_names: Vec<String>,
+    val_names: Vec<String>,
+    /// Steps the small-action filter dropped.
+    filtered_steps: usize,
+}
+
+impl BcData {
+    /// Checks each episode against the task, then holds out `val_fraction` of them,
+    /// chosen by a shuffle from `rng`.
+    fn split(
+        episodes: &[(String, Episode)],
+        config: &TrainConfig,
+        spec: &TaskSpec,
+        rng: &mut Rng,
+    ) -> Result<BcData> {
+        let mut trajectories = Vec::with_capacity(episodes.len());
+        let mut names = Vec::with_capacity(episodes.len());
+        let mut filtered_steps = 0;
+        for (name, episode) in episodes {
+            check_episode(name, episode, spec.name, spec.obs_dim, spec.act_dim)?;
+            let mut trajectory = trajectory_of(name, episode)?;
+            if let Some(eps) = config.filter_small_actions {
+                let before = trajectory.actions.len();
+                trajectory = filter_small_actions(&trajectory, eps);
+                filtered_steps += before - trajectory.actions.len();
+            }
+            if !trajectory.actions.is_empty() {
+                trajectories.push(trajectory);
+                names.push(name.clone());
+            }
+        }
+        let mut order: Vec<usize> = (0..trajectories.len()).collect();
+        shuffle(&mut order, rng);
+        let n_val = held_out_count(trajectories.len(), config.val_fraction);
+        let (val_idx, train_idx) = order.split_at(n_val);
+        let pick = |idx: &[usize]| idx.iter().map(|&i| trajectories[i].clone()).collect::<Vec<_>>();
+        let names_of = |idx: &[usize]| idx.iter().map(|&i| names[i].clone()).collect::<Vec<_>>();
+        Ok(BcData {
+            train: pick(train_idx),
+            val: pick(val_idx),
+            train_names: names_of(train_idx),
+            val_names: names_of(val_idx),
+            filtered_steps,
+        })
+    }
+}
+
 /// Trains a fresh [`Mlp`] by behaviour cloning on `episodes` (named for the policy's
 /// metadata) and writes the artifact to `out`. Checkpoints are rolled out on `task`
 /// with `select` (the execution the policy will be evaluated with). `progress` sees
@@ -169,33 +221,10 @@ pub fn train_bc(
             ))
         })?;
     }
-    let mut trajectories = Vec::with_capacity(episodes.len());
-    let mut names = Vec::with_capacity(episodes.len());
-    let mut filtered_steps = 0;
-    for (name, episode) in episodes {
-        check_episode(name, episode, spec.name, spec.obs_dim, spec.act_dim)?;
-        let mut trajectory = trajectory_of(name, episode)?;
-        if let Some(eps) = config.filter_small_actions {
-            let before = trajectory.actions.len();
-            trajectory = filter_small_actions(&trajectory, eps);
-            filtered_steps += before - trajectory.actions.len();
-        }
-        if !trajectory.actions.is_empty() {
-            trajectories.push(trajectory);
-            names.push(name.clone());
-        }
-    }
-
-    // Split by episode, seeded.
+    // The split's shuffle and then every epoch's draw from one seeded stream.
     let mut rng = Rng::new(config.seed);
-    let mut order: Vec<usize> = (0..trajectories.len()).collect();
-    shuffle(&mut order, &mut rng);
-    let n_val = held_out_count(trajectories.len(), config.val_fraction);
-    let (val_idx, train_idx) = order.split_at(n_val);
-    let pick = |idx: &[usize]| idx.iter().map(|&i| trajectories[i].clone()).collect::<Vec<_>>();
-    let (train, val) = (pick(train_idx), pick(val_idx));
-    let train_names: Vec<String> = train_idx.iter().map(|&i| names[i].clone()).collect();
-    let val_names: Vec<String> = val_idx.iter().map(|&i| names[i].clone()).collect();
+    let BcData { train, val, train_names, val_names, filtered_steps } =
+        BcData::split(episodes, config, &spec, &mut rng)?;
 
     let obs_norm = Normalizer::fit(train.iter().flat_map(|t| t.obs.iter().map(Vec::as_slice)));
     let act_norm = Normalizer::fit(train.iter().flat_map(|t| t.actions.iter().map(Vec::as_slice)));
