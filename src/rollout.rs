@@ -187,40 +187,7 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
     }
     let seconds = started.elapsed().as_secs_f64();
     let steps: u64 = results.iter().map(|m| u64::from(m.steps)).sum();
-    // The same table as an experiment's: one arm per strategy, trials paired by seed.
-    let arms: Vec<Arm> = configs
-        .iter()
-        .enumerate()
-        .map(|(s, config)| Arm {
-            arm: s as u32,
-            name: config.strategy.label(),
-            strategy: serde_json::to_string(&config.strategy).expect("strategies serialise"),
-        })
-        .collect();
-    let trials: Vec<Trial> = results
-        .into_iter()
-        .enumerate()
-        .map(|(j, metrics)| Trial {
-            arm: (j % n_strategies) as u32,
-            round: 0,
-            trial: (j / n_strategies) as u32,
-            metrics,
-            wall_ms: 0,
-        })
-        .collect();
-    let table = Results {
-        // Not an experiment: a local run has no id, and is done when it prints.
-        experiment_id: "local".into(),
-        name: "rollout".into(),
-        task: args.task.clone(),
-        state: ExperimentState::Done.to_string(),
-        confidence: args.confidence,
-        interval: IntervalKind::Wilson,
-        trials_per_arm: args.episodes as u32,
-        rows: rows(args.confidence, IntervalKind::Wilson, &arms, &trials, &|_| 0),
-        policies: Vec::new(),
-        pooled: Vec::new(),
-    };
+    let table = table(args, &configs, results);
     eprintln!(
         "{}: {} episodes per strategy on shared seeds from {}; idle: {:?} measure, epsilon {}, T {}{}",
         args.task,
@@ -242,4 +209,43 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
         std::fs::write(path, text + "\n").map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     }
     Ok(())
+}
+
+/// The same table as an experiment's: one arm per strategy, trials paired by seed
+/// (`results` interleave the strategies: item j is strategy j % S, episode j / S).
+fn table(args: &Args, configs: &[RolloutConfig], results: Vec<EpisodeMetrics>) -> Results {
+    let n_strategies = configs.len();
+    let arms: Vec<Arm> = configs
+        .iter()
+        .enumerate()
+        .map(|(s, config)| Arm {
+            arm: s as u32,
+            name: config.strategy.label(),
+            strategy: serde_json::to_string(&config.strategy).expect("strategies serialise"),
+        })
+        .collect();
+    let trials: Vec<Trial> = results
+        .into_iter()
+        .enumerate()
+        .map(|(j, metrics)| Trial {
+            arm: (j % n_strategies) as u32,
+            round: 0,
+            trial: (j / n_strategies) as u32,
+            metrics,
+            wall_ms: 0,
+        })
+        .collect();
+    Results {
+        // Not an experiment: a local run has no id, and is done when it prints.
+        experiment_id: "local".into(),
+        name: "rollout".into(),
+        task: args.task.clone(),
+        state: ExperimentState::Done.to_string(),
+        confidence: args.confidence,
+        interval: IntervalKind::Wilson,
+        trials_per_arm: args.episodes as u32,
+        rows: rows(args.confidence, IntervalKind::Wilson, &arms, &trials, &|_| 0),
+        policies: Vec::new(),
+        pooled: Vec::new(),
+    }
 }

@@ -367,41 +367,10 @@ pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerSt
     tch::set_num_threads(1);
     let channel = connect(&config.url, config.tls_ca.as_deref(), Duration::from_secs(60)).await?;
     let mut client = client::worker(channel, &config.token)?;
-    let register = pb::RegisterRequest {
-        name: config.name.clone(),
-        capabilities: Some(pb::Capabilities {
-            slots: config.slots as u32,
-            can_train: false,
-            has_gpu: false,
-            versions: Some(pb::Versions {
-                flywheel: config.versions.0.clone(),
-                mujoco: config.versions.1.clone(),
-                libtorch: config.versions.2.clone(),
-            }),
-        }),
-    };
-    let reply = call(&client, &register, |mut c, r| async move { c.register(r).await })
-        .await
-        .map_err(|s| format!("register with {}: {}", config.url, s.message()))?
-        .into_inner();
-    let worker_id = reply.worker_id;
-    let heartbeat = Duration::from_millis(reply.heartbeat_ms.max(50));
-
+    let (worker_id, heartbeat) = register(&client, &config).await?;
     let (events_tx, mut events) = mpsc::unbounded_channel();
-    let mut slots = Vec::new();
-    let mut idle_slots: Vec<usize> = Vec::new();
-    for i in 0..config.slots.max(1) {
-        let (tx, rx) = std::sync::mpsc::channel::<SlotJob>();
-        let events_tx = events_tx.clone();
-        let assets = config.assets.clone();
-        let stop = Arc::clone(&stop);
-        std::thread::Builder::new()
-            .name(format!("slot-{i}"))
-            .spawn(move || slot_thread(&rx, &events_tx, assets.as_ref(), &stop))
-            .map_err(|e| format!("cannot start a slot thread: {e}"))?;
-        slots.push(tx);
-        idle_slots.push(i);
-    }
+    let slots = start_slots(&config, &stop, &events_tx)?;
+    let mut idle_slots: Vec<usize> = (0..slots.len()).collect();
     drop(events_tx);
 
     // Held jobs: id -> (attempt, slot, revoked flag).
@@ -426,35 +395,13 @@ pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerSt
             break;
         }
         if !stopping && !idle_slots.is_empty() {
-            let req = pb::LeaseRequest { worker_id: worker_id.clone(), max_jobs: idle_slots.len() as u32 };
-            let granted = call(&client, &req, |mut c, r| async move { c.lease(r).await })
-                .await
-                .map_err(|s| format!("lease: {}", s.message()))?
-                .into_inner()
-                .jobs;
-            if granted.is_empty() {
-                poll = (poll * 2).min(Duration::from_millis(500));
+            let leased =
+                lease(&mut client, &config.cache_dir, &worker_id, &mut idle_slots, &held, &slots, &mut stats);
+            poll = if leased.await? {
+                Duration::from_millis(50)
             } else {
-                poll = Duration::from_millis(50);
-            }
-            for job in granted {
-                stats.jobs += 1;
-                let slot = idle_slots.pop().expect("leased no more than the idle slots");
-                let revoked = Arc::new(AtomicBool::new(false));
-                held_now().insert(job.job_id, (job.attempt, slot, Arc::clone(&revoked)));
-                let prepared = prepare(&mut client, &config.cache_dir, &job, slot).await;
-                match prepared {
-                    Ok(work) => {
-                        let _ = slots[slot].send(SlotJob { job, work, revoked });
-                    }
-                    Err(error) => {
-                        held_now().remove(&job.job_id);
-                        idle_slots.push(slot);
-                        give_back(&client, &worker_id, job.job_id, job.attempt, Some(error), &mut stats)
-                            .await;
-                    }
-                }
-            }
+                (poll * 2).min(Duration::from_millis(500))
+            };
         }
         let wait = if held_now().is_empty() { poll } else { Duration::from_millis(200) };
         let event = tokio::time::timeout(wait, events.recv()).await;
@@ -469,49 +416,45 @@ pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerSt
         for event in pending {
             match event {
                 Event::Episode { job, attempt, trial, metrics, episode, wall_ms } => {
-                    let reported = async {
-                        let episode_artifact = match episode {
-                            Some(bytes) => {
-                                upload(&mut client, bytes).await.map_err(|s| refused("upload", &s))?
-                            }
-                            None => String::new(),
-                        };
-                        let req = pb::ReportRequest {
-                            worker_id: worker_id.clone(),
-                            job_id: job,
-                            attempt,
-                            trial,
-                            metrics_json: serde_json::to_string(&metrics).expect("metrics serialise"),
-                            episode_artifact,
-                            wall_ms,
-                        };
-                        call(&client, &req, |mut c, r| async move { c.report(r).await })
-                            .await
-                            .map(|reply| reply.get_ref().recorded)
-                            .map_err(|s| refused("report", &s))
+                    let episode_artifact = match episode {
+                        Some(bytes) => upload(&mut client, bytes).await.map_err(|s| refused("upload", &s)),
+                        None => Ok(String::new()),
                     };
-                    let done = reported.await;
+                    let done = match episode_artifact {
+                        Ok(episode_artifact) => {
+                            let req = pb::ReportRequest {
+                                worker_id: worker_id.clone(),
+                                job_id: job,
+                                attempt,
+                                trial,
+                                metrics_json: serde_json::to_string(&metrics).expect("metrics serialise"),
+                                episode_artifact,
+                                wall_ms,
+                            };
+                            recorded("report", &client, &req, |mut c, r| async move { c.report(r).await })
+                                .await
+                        }
+                        Err(refusal) => Err(refusal),
+                    };
                     let counter = &mut stats.episodes;
                     settle_result(done, counter, &mut stats.duplicates, &mut held_now(), &mut failed, job)?;
                 }
                 Event::Output { job, attempt, bundle, report_json, wall_ms } => {
-                    let completed = async {
-                        let output_artifact =
-                            upload(&mut client, bundle).await.map_err(|s| refused("upload", &s))?;
-                        let req = pb::CompleteRequest {
-                            worker_id: worker_id.clone(),
-                            job_id: job,
-                            attempt,
-                            output_artifact,
-                            report_json,
-                            wall_ms,
-                        };
-                        call(&client, &req, |mut c, r| async move { c.complete(r).await })
-                            .await
-                            .map(|reply| reply.get_ref().recorded)
-                            .map_err(|s| refused("complete", &s))
+                    let done = match upload(&mut client, bundle).await.map_err(|s| refused("upload", &s)) {
+                        Ok(output_artifact) => {
+                            let req = pb::CompleteRequest {
+                                worker_id: worker_id.clone(),
+                                job_id: job,
+                                attempt,
+                                output_artifact,
+                                report_json,
+                                wall_ms,
+                            };
+                            recorded("complete", &client, &req, |mut c, r| async move { c.complete(r).await })
+                                .await
+                        }
+                        Err(refusal) => Err(refusal),
                     };
-                    let done = completed.await;
                     let counter = &mut stats.outputs;
                     settle_result(done, counter, &mut stats.duplicates, &mut held_now(), &mut failed, job)?;
                 }
@@ -529,6 +472,100 @@ pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerSt
         }
     }
     Ok(stats)
+}
+
+/// Leases a job for each idle slot and sends each to its slot, prepared (its policy and
+/// inputs fetched); one that cannot be prepared is given back failed. Whether any job
+/// was granted.
+async fn lease(
+    client: &mut Worker,
+    cache: &Path,
+    worker_id: &str,
+    idle_slots: &mut Vec<usize>,
+    held: &std::sync::Mutex<Held>,
+    slots: &[std::sync::mpsc::Sender<SlotJob>],
+    stats: &mut WorkerStats,
+) -> Result<bool, String> {
+    let req = pb::LeaseRequest { worker_id: worker_id.to_owned(), max_jobs: idle_slots.len() as u32 };
+    let granted = call(client, &req, |mut c, r| async move { c.lease(r).await })
+        .await
+        .map_err(|s| format!("lease: {}", s.message()))?
+        .into_inner()
+        .jobs;
+    let any = !granted.is_empty();
+    let held_now = || held.lock().expect("held lock");
+    for job in granted {
+        stats.jobs += 1;
+        let slot = idle_slots.pop().expect("leased no more than the idle slots");
+        let revoked = Arc::new(AtomicBool::new(false));
+        held_now().insert(job.job_id, (job.attempt, slot, Arc::clone(&revoked)));
+        match prepare(client, cache, &job, slot).await {
+            Ok(work) => {
+                let _ = slots[slot].send(SlotJob { job, work, revoked });
+            }
+            Err(error) => {
+                held_now().remove(&job.job_id);
+                idle_slots.push(slot);
+                give_back(client, worker_id, job.job_id, job.attempt, Some(error), stats).await;
+            }
+        }
+    }
+    Ok(any)
+}
+
+/// Registers with the coordinator: the worker's id and the heartbeat period it asks for.
+async fn register(client: &Worker, config: &WorkerConfig) -> Result<(String, Duration), String> {
+    let register = pb::RegisterRequest {
+        name: config.name.clone(),
+        capabilities: Some(pb::Capabilities {
+            slots: config.slots as u32,
+            can_train: false,
+            has_gpu: false,
+            versions: Some(pb::Versions {
+                flywheel: config.versions.0.clone(),
+                mujoco: config.versions.1.clone(),
+                libtorch: config.versions.2.clone(),
+            }),
+        }),
+    };
+    let reply = call(client, &register, |mut c, r| async move { c.register(r).await })
+        .await
+        .map_err(|s| format!("register with {}: {}", config.url, s.message()))?
+        .into_inner();
+    Ok((reply.worker_id, Duration::from_millis(reply.heartbeat_ms.max(50))))
+}
+
+/// Starts `config.slots` (at least one) slot threads, each sending its events to
+/// `events`; returns the senders of their jobs.
+fn start_slots(
+    config: &WorkerConfig,
+    stop: &Arc<AtomicBool>,
+    events: &mpsc::UnboundedSender<Event>,
+) -> Result<Vec<std::sync::mpsc::Sender<SlotJob>>, String> {
+    let mut slots = Vec::new();
+    for i in 0..config.slots.max(1) {
+        let (tx, rx) = std::sync::mpsc::channel::<SlotJob>();
+        let events = events.clone();
+        let assets = config.assets.clone();
+        let stop = Arc::clone(stop);
+        std::thread::Builder::new()
+            .name(format!("slot-{i}"))
+            .spawn(move || slot_thread(&rx, &events, assets.as_ref(), &stop))
+            .map_err(|e| format!("cannot start a slot thread: {e}"))?;
+        slots.push(tx);
+    }
+    Ok(slots)
+}
+
+/// Sends a report or a completion (retried as [`call`] does): whether it was recorded
+/// (false: a duplicate), or why it was refused.
+async fn recorded<Req, F, Fut>(what: &str, client: &Worker, request: &Req, method: F) -> Result<bool, Refused>
+where
+    Req: Clone,
+    F: Fn(Worker, Req) -> Fut,
+    Fut: Future<Output = Result<tonic::Response<pb::ReportReply>, tonic::Status>>,
+{
+    call(client, request, method).await.map(|reply| reply.get_ref().recorded).map_err(|s| refused(what, &s))
 }
 
 /// A task that ends with its owner.

@@ -158,6 +158,36 @@ enum Perturbation {
 }
 
 impl Perturbation {
+    /// The perturbation a PIP `strategy` starts on detected idling: towards the initial
+    /// joints, or the retreat of its sites by `offset` (site Jacobians, damped least
+    /// squares) from `start`, the last executed action.
+    fn start(task: &dyn Task, policy: &Policy, strategy: &Strategy, start: &[f64]) -> Result<Perturbation> {
+        let Strategy::Pip { perturbation: kind, sigma, steps, sites, offset, .. } = strategy else {
+            unreachable!("only PIP perturbs on idling")
+        };
+        Ok(match kind {
+            PerturbationKind::Home => Perturbation::Home {
+                pip: Pip::new(*sigma, *steps).map_err(|e| Error::Policy {
+                    path: policy.dir().to_path_buf(),
+                    message: e.to_string(),
+                })?,
+                done: 0,
+            },
+            PerturbationKind::Retreat => {
+                let d = task.spec().act_dim;
+                let sites = retreat_sites(task, sites);
+                let mut jac = Vec::with_capacity(3 * sites.len() * d);
+                let mut dx = Vec::with_capacity(3 * sites.len());
+                for site in sites {
+                    jac.extend(task.site_jacobian(site)?);
+                    dx.extend(offset);
+                }
+                let dq = damped_least_squares(&jac, d, &dx, RETREAT_DAMPING).unwrap_or_else(|| vec![0.0; d]);
+                Perturbation::Retreat { retreat: Retreat::new(start.to_vec(), dq, *steps), done: 0 }
+            }
+        })
+    }
+
     /// Writes this step's action; returns whether the perturbation is over after it.
     fn action(&mut self, joints: &[f64], initial: &[f64], out: &mut [f64]) -> bool {
         match self {
@@ -192,6 +222,25 @@ impl Novelty {
         let mut input = norm(state);
         input.extend(norm(action));
         input
+    }
+
+    /// The most novel of `samples` chunks drawn from `prediction` (its location when no
+    /// score is a number).
+    fn choose(
+        &mut self,
+        prediction: Prediction,
+        joints: &[f64],
+        act_dim: usize,
+        horizon: usize,
+        sampler: &mut Rng,
+    ) -> Vec<f64> {
+        let candidates: Vec<Vec<f64>> =
+            (0..self.samples).map(|_| prediction.sample_coherent(act_dim, sampler)).collect();
+        let scores: Vec<f64> = candidates.iter().map(|c| self.score(joints, c, act_dim, horizon)).collect();
+        match argmax(&scores) {
+            Some(best) => candidates.into_iter().nth(best).expect("argmax is in range"),
+            None => prediction.loc,
+        }
     }
 
     /// The mean novelty of the planned (state, action) pairs of a chunk's first
@@ -268,16 +317,7 @@ pub fn rollout(task: &mut dyn Task, policy: &Policy, seed: u64, config: &Rollout
                 }
                 flags.action_variance = Some(action_variance(&prediction, d));
                 let chunk = match &mut novelty {
-                    Some(n) => {
-                        let candidates: Vec<Vec<f64>> =
-                            (0..n.samples).map(|_| prediction.sample_coherent(d, &mut sampler)).collect();
-                        let scores: Vec<f64> =
-                            candidates.iter().map(|c| n.score(&joints, c, d, horizon)).collect();
-                        match argmax(&scores) {
-                            Some(best) => candidates.into_iter().nth(best).expect("argmax is in range"),
-                            None => prediction.loc,
-                        }
-                    }
+                    Some(n) => n.choose(prediction, &joints, d, horizon, &mut sampler),
                     None if config.sample => prediction.sample(&mut sampler),
                     None => prediction.loc,
                 };
@@ -300,31 +340,10 @@ pub fn rollout(task: &mut dyn Task, policy: &Policy, seed: u64, config: &Rollout
         };
         if perturbation.is_none()
             && flags.idle
-            && let Strategy::Pip { perturbation: kind, sigma, steps, cooldown, sites, offset } =
-                &config.strategy
+            && let Strategy::Pip { steps, cooldown, .. } = &config.strategy
         {
-            perturbation = Some(match kind {
-                PerturbationKind::Home => Perturbation::Home {
-                    pip: Pip::new(*sigma, *steps).map_err(|e| Error::Policy {
-                        path: policy.dir().to_path_buf(),
-                        message: e.to_string(),
-                    })?,
-                    done: 0,
-                },
-                PerturbationKind::Retreat => {
-                    let sites = retreat_sites(task, sites);
-                    let mut jac = Vec::with_capacity(3 * sites.len() * d);
-                    let mut dx = Vec::with_capacity(3 * sites.len());
-                    for site in sites {
-                        jac.extend(task.site_jacobian(site)?);
-                        dx.extend(offset);
-                    }
-                    let dq =
-                        damped_least_squares(&jac, d, &dx, RETREAT_DAMPING).unwrap_or_else(|| vec![0.0; d]);
-                    let start = last_action.clone().unwrap_or_else(|| joints.clone());
-                    Perturbation::Retreat { retreat: Retreat::new(start, dq, *steps), done: 0 }
-                }
-            });
+            let start = last_action.as_ref().unwrap_or(&joints);
+            perturbation = Some(Perturbation::start(task, policy, &config.strategy, start)?);
             detector.rearm(steps + cooldown);
         }
         if let Some(p) = &mut perturbation {
