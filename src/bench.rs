@@ -5,7 +5,8 @@ use std::time::Instant;
 
 use worker::policy::Policy;
 use worker::rollout::{RolloutConfig, rollout};
-use worker::task::{TASK_NAMES, Task, make_task};
+use worker::task::Task;
+use worker::tasks::{TASK_NAMES, make_task};
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -58,7 +59,7 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
             let mut task = make_task(task, assets.as_ref())?;
             let policy = Policy::load(policy)?;
             policy.check_task(task.spec())?;
-            tch::set_num_threads(1);
+            worker::kernels::set_torch_threads(1);
             task.reset(0);
             let mut obs = vec![0.0; task.spec().obs_dim];
             task.observe(&mut obs);
@@ -83,7 +84,7 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
                 task.spec().name,
                 per_query * 1e6,
                 policy.meta.chunk,
-                tch::get_num_threads(),
+                worker::kernels::torch_threads(),
                 steps as f64 / total,
                 100.0 * query_time / total
             );

@@ -19,7 +19,7 @@ use proto::v1 as pb;
 use worker::policy::Policy;
 use worker::pool::run_indexed;
 use worker::rollout::{RolloutConfig, rollout};
-use worker::task::make_task;
+use worker::tasks::make_task;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -94,7 +94,7 @@ async fn orchestrated(
     let embedded = crate::cluster::Embedded::start(dir, false).await?;
     let (mut control, mut workers) = crate::cluster::control(&embedded.remote).await?;
     let bundle = worker::policy::bundle(&args.policy)?;
-    let hash = client::upload(&mut workers, bundle).await.map_err(crate::cluster::status_err("upload"))?;
+    let hash = client::upload(&mut workers, bundle).await.map_err(crate::rpc::status_err("upload"))?;
     let job = job(args, hash.clone());
     let spec = Spec {
         name: "bench-run".into(),
@@ -146,7 +146,7 @@ async fn orchestrated(
 pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
     let assets = crate::explicit_assets(assets)?;
     let slots = args.slots.unwrap_or_else(crate::default_threads);
-    tch::set_num_threads(1);
+    worker::kernels::set_torch_threads(1);
     Policy::load(&args.policy).with_context(|| format!("--policy {}", args.policy.display()))?;
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     let (mut base, mut orch) = (0.0f64, 0.0f64);

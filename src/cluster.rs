@@ -10,11 +10,14 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use coordinator::server::{Config, Coordinator, Tokens, bind, random_hex};
-use flywheel_core::results::{Results, render};
+use flywheel_core::results::render;
 use flywheel_core::schedule::ExperimentState;
 use flywheel_core::spec::{PolicyRef, Spec};
 use proto::v1 as pb;
 use worker::remote::WorkerConfig;
+
+use crate::rpc::results;
+use crate::rpc::status_err;
 
 /// Where to reach a coordinator, and with which token.
 #[derive(Debug, clap::Args)]
@@ -33,7 +36,7 @@ pub struct Remote {
 /// A coordinator to read from: a remote one, or (without --coordinator) the data
 /// directory's database through an embedded one, as `flywheel run` leaves it.
 #[derive(Debug, clap::Args)]
-pub struct Source {
+pub struct ReadFrom {
     /// Coordinator URL; default: the data directory's database, read locally.
     #[arg(long, env = "FLYWHEEL_COORDINATOR")]
     coordinator: Option<String>,
@@ -110,7 +113,7 @@ pub struct SubmitArgs {
 #[derive(Debug, clap::Args)]
 pub struct StatusArgs {
     #[command(flatten)]
-    source: Source,
+    source: ReadFrom,
     /// Experiment id (or a prefix, or its name); default: list all.
     experiment: Option<String>,
     /// Follow progress until the experiment ends.
@@ -121,7 +124,7 @@ pub struct StatusArgs {
 #[derive(Debug, clap::Args)]
 pub struct ResultsArgs {
     #[command(flatten)]
-    source: Source,
+    source: ReadFrom,
     /// Experiment id (or a prefix, or its name).
     experiment: String,
     #[arg(long, default_value = "table", value_parser = ["table", "csv", "json"])]
@@ -131,7 +134,7 @@ pub struct ResultsArgs {
 #[derive(Debug, clap::Args)]
 pub struct ReportArgs {
     #[command(flatten)]
-    source: Source,
+    source: ReadFrom,
     /// Experiment id (or a prefix, or its name).
     experiment: String,
     /// Directory for the figures (SVG and PNG) and the Markdown summary.
@@ -220,7 +223,7 @@ impl Embedded {
 
 /// Connects to the source's coordinator, starting the embedded one when none is named.
 async fn open_source(
-    source: &Source,
+    source: &ReadFrom,
     data_dir: &Path,
 ) -> anyhow::Result<(client::Control, client::Worker, Option<Embedded>)> {
     match &source.coordinator {
@@ -245,10 +248,6 @@ async fn open_source(
             Ok((control, workers, Some(embedded)))
         }
     }
-}
-
-pub(crate) fn status_err(what: &str) -> impl FnOnce(tonic::Status) -> anyhow::Error + '_ {
-    move |s| anyhow::anyhow!("{what}: {} ({:?})", s.message(), s.code())
 }
 
 fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
@@ -312,14 +311,6 @@ pub(crate) async fn submit(
         .map_err(status_err("submit"))?
         .into_inner();
     Ok((reply.experiment_id, reply.created))
-}
-
-pub(crate) async fn results(control: &mut client::Control, id: &str) -> anyhow::Result<Results> {
-    let reply = control
-        .results(pb::ResultsRequest { experiment_id: id.to_owned() })
-        .await
-        .map_err(status_err("results"))?;
-    Ok(serde_json::from_str(&reply.into_inner().results_json)?)
 }
 
 /// Follows an experiment's status stream, drawing progress, until it ends.

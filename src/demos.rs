@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use anyhow::Context;
 use flywheel_core::script::PauseConfig;
-use worker::demos::{DemoJob, generate};
+use worker::demos::{DemoRun, generate};
 use worker::render::RenderConfig;
 
 #[derive(Debug, clap::Args)]
@@ -96,7 +96,7 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
         every: args.render_every,
     });
     let threads = args.threads.unwrap_or_else(crate::default_threads);
-    let job = DemoJob {
+    let job = DemoRun {
         task: &args.task,
         episodes: args.episodes,
         seed: args.seed,

@@ -7,7 +7,8 @@ use flywheel_core::strategy::Strategy;
 use worker::policy::Policy;
 use worker::policy::finetune::{FineTuneConfig, Init, Recipe, Redetect, RoundData, fine_tune};
 use worker::rollout::RolloutConfig;
-use worker::task::{Task, make_task};
+use worker::task::Task;
+use worker::tasks::make_task;
 
 use crate::train::load_episodes;
 
@@ -100,12 +101,12 @@ pub struct Args {
     max_steps: Option<u32>,
     /// libtorch threads; default: libtorch's choice.
     #[arg(long)]
-    threads: Option<i32>,
+    threads: Option<usize>,
 }
 
 pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
     if let Some(threads) = args.threads {
-        tch::set_num_threads(threads);
+        worker::kernels::set_torch_threads(threads);
     }
     let episodes = load_episodes(&args.episodes)?;
     let recipe = match args.recipe {

@@ -15,6 +15,7 @@ mod finetune;
 mod progress;
 mod report;
 mod rollout;
+mod rpc;
 mod train;
 
 /// Runs robot-learning experiments at scale: rollouts, idle detection, PIP and

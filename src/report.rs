@@ -9,7 +9,7 @@ use flywheel_core::results::{EpisodeRef, Results, render};
 use flywheel_report::{Rate, Trace};
 use proto::v1 as pb;
 
-use crate::cluster::{results, status_err};
+use crate::rpc::{results, status_err};
 
 /// The figures' data: one rate per result row.
 fn rates(results: &Results) -> Vec<Rate> {

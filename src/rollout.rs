@@ -16,7 +16,7 @@ use worker::policy::Policy;
 use worker::pool::run_indexed;
 use worker::record::write_episode;
 use worker::rollout::{RolloutConfig, check, rollout};
-use worker::task::make_task;
+use worker::tasks::make_task;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -141,7 +141,7 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
         std::fs::create_dir_all(out)?;
     }
     // Batch-1 inference gains nothing from intra-op threads; the simulations use the cores.
-    tch::set_num_threads(1);
+    worker::kernels::set_torch_threads(1);
     let threads = args.threads.unwrap_or_else(crate::default_threads);
     let needs_filtered = configs.iter().any(|c| matches!(c.strategy, Strategy::PauseFiltered { .. }));
     let init = || {

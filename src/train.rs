@@ -9,7 +9,7 @@ use flywheel_core::spec::ExecutionSpec;
 use worker::policy::train::{TrainConfig, train_bc};
 use worker::record::read_episode;
 use worker::rollout::RolloutConfig;
-use worker::task::make_task;
+use worker::tasks::make_task;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -72,7 +72,7 @@ pub struct Args {
     filter_small_actions: Option<f64>,
     /// libtorch threads; default: libtorch's choice.
     #[arg(long)]
-    threads: Option<i32>,
+    threads: Option<usize>,
 }
 
 /// Reads every `*.mcap` in `dir`, sorted by name.
@@ -94,7 +94,7 @@ pub fn load_episodes(dir: &Path) -> anyhow::Result<Vec<(String, Episode)>> {
 
 pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
     if let Some(threads) = args.threads {
-        tch::set_num_threads(threads);
+        worker::kernels::set_torch_threads(threads);
     }
     let assets = crate::explicit_assets(assets)?;
     let mut task = make_task(&args.task, assets.as_ref())?;

@@ -187,7 +187,7 @@ impl EpisodeRow {
 
 /// Recorded trials of an (arm, round), evaluation or collection.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Progress {
+pub struct TrialCounts {
     pub arm: u32,
     pub round: u32,
     pub collect: bool,
@@ -541,7 +541,7 @@ impl Db {
 
     /// Recorded trials and successes per (arm, round, trial >= `split`): evaluation and
     /// collection counted apart.
-    pub async fn progress(&self, experiment_id: &str, split: u32) -> Result<Vec<Progress>> {
+    pub async fn progress(&self, experiment_id: &str, split: u32) -> Result<Vec<TrialCounts>> {
         let rows = sqlx::query(
             "SELECT arm, round, trial >= ?, COUNT(*), SUM(success) FROM episodes WHERE experiment_id = ? \
              GROUP BY arm, round, trial >= ?",
@@ -553,7 +553,7 @@ impl Db {
         .await?;
         rows.iter()
             .map(|r| {
-                Ok(Progress {
+                Ok(TrialCounts {
                     arm: r.try_get(0)?,
                     round: r.try_get(1)?,
                     collect: r.try_get(2)?,

@@ -3,11 +3,64 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::chunking::Execution;
 use crate::limits;
 use crate::rng::derive_seed;
 use crate::script::PauseConfig;
-use crate::spec::{ExecutionSpec, Keep};
 use crate::strategy::{IdleConfig, Strategy};
+
+/// Which episodes are kept as artifacts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Keep {
+    All,
+    Failures,
+    #[default]
+    None,
+}
+
+impl Keep {
+    pub fn keeps(&self, success: bool) -> bool {
+        match self {
+            Keep::All => true,
+            Keep::Failures => !success,
+            Keep::None => false,
+        }
+    }
+}
+
+/// How chunks are executed.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExecutionSpec {
+    #[serde(default = "default_open_loop")]
+    pub open_loop: u32,
+    /// ACT temporal ensembling weight; replaces the open loop when set.
+    #[serde(default)]
+    pub ensemble: Option<f64>,
+    #[serde(default)]
+    pub sample: bool,
+}
+
+fn default_open_loop() -> u32 {
+    20
+}
+
+impl Default for ExecutionSpec {
+    fn default() -> ExecutionSpec {
+        ExecutionSpec { open_loop: default_open_loop(), ensemble: None, sample: false }
+    }
+}
+
+impl ExecutionSpec {
+    /// How the chunk executor runs: ensembling when a weight is set, else open loop.
+    pub fn execution(&self) -> Execution {
+        match self.ensemble {
+            Some(m) => Execution::Ensemble { m },
+            None => Execution::OpenLoop { open_loop: self.open_loop as usize },
+        }
+    }
+}
 
 /// The rollout every trial of a job runs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -1,14 +1,14 @@
 //! Scripted demonstrations end to end: success rates, pauses, MCAP files.
 
 use flywheel_core::script::PauseConfig;
-use worker::demos::{DemoJob, generate};
+use worker::demos::{DemoRun, generate};
 use worker::record::{read_episode, write_episode};
 use worker::render::RenderConfig;
 
 use crate::support::assert_same_episode;
 
-fn job<'a>(task: &'a str, episodes: usize, pauses: &'a PauseConfig, out: &'a std::path::Path) -> DemoJob<'a> {
-    DemoJob { task, episodes, seed: 2026, pauses, out, threads: 2, assets: None, render: None }
+fn job<'a>(task: &'a str, episodes: usize, pauses: &'a PauseConfig, out: &'a std::path::Path) -> DemoRun<'a> {
+    DemoRun { task, episodes, seed: 2026, pauses, out, threads: 2, assets: None, render: None }
 }
 
 /// Without pauses the scripted experts succeed on at least 90% of seeds on
@@ -56,10 +56,10 @@ fn demos_are_byte_identical_across_runs() {
     let pauses = PauseConfig::teleop();
     let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
     let first =
-        generate(&DemoJob { threads: 1, ..job("aloha-transfer-cube", 3, &pauses, a.path()) }, &|_| {})
+        generate(&DemoRun { threads: 1, ..job("aloha-transfer-cube", 3, &pauses, a.path()) }, &|_| {})
             .unwrap();
     let second =
-        generate(&DemoJob { threads: 2, ..job("aloha-transfer-cube", 3, &pauses, b.path()) }, &|_| {})
+        generate(&DemoRun { threads: 2, ..job("aloha-transfer-cube", 3, &pauses, b.path()) }, &|_| {})
             .unwrap();
     assert_eq!(first.kept, second.kept);
     assert!(first.kept > 0);
@@ -130,7 +130,7 @@ fn rendered_demo_has_real_frames() {
     let dir = tempfile::tempdir().unwrap();
     let pauses = PauseConfig::off();
     let render = RenderConfig { camera: None, width: 160, height: 120, every: 100 };
-    let job = DemoJob { render: Some(&render), ..job("peg-slot", 1, &pauses, dir.path()) };
+    let job = DemoRun { render: Some(&render), ..job("peg-slot", 1, &pauses, dir.path()) };
     let summary = generate(&job, &|_| {}).unwrap();
     let episode = read_episode(&summary.files[0]).unwrap();
     let steps: Vec<u32> = episode.frames.iter().map(|f| f.step).collect();

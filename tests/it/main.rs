@@ -1,6 +1,7 @@
 //! flywheel's integration tests: one binary, real MuJoCo, real libtorch, and the real
 //! `flywheel` executable.
 
+mod architecture;
 mod cli;
 mod cluster;
 mod demos;

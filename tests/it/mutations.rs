@@ -10,7 +10,7 @@ use std::path::Path;
 use flywheel_core::rng::Rng;
 use worker::policy::Policy;
 use worker::rollout::{RolloutConfig, rollout};
-use worker::task::make_task;
+use worker::tasks::make_task;
 
 const EXTREMES: [&str; 10] =
     ["4294967295", "18446744073709551615", "-1", "0", "1e308", "-1e308", "nan", "inf", "\"\"", "[]"];

@@ -6,7 +6,7 @@ use std::path::Path;
 
 use flywheel_core::episode::Episode;
 use flywheel_core::script::PauseConfig;
-use worker::demos::{DemoJob, generate};
+use worker::demos::{DemoRun, generate};
 use worker::policy::Policy;
 use worker::policy::finetune::{
     FineTuneConfig, FineTuneReport, Init, Recipe, Redetect, RoundData, fine_tune,
@@ -14,7 +14,7 @@ use worker::policy::finetune::{
 use worker::policy::train::{TrainConfig, TrainReport, train_bc};
 use worker::record::read_episode;
 use worker::rollout::{RolloutConfig, rollout};
-use worker::task::make_task;
+use worker::tasks::make_task;
 
 use crate::support::assert_same_episode;
 
@@ -26,7 +26,7 @@ fn demos_and_policy(
     config: &TrainConfig,
 ) -> (Named, TrainReport) {
     let demos = dir.join("demos");
-    let job = DemoJob {
+    let job = DemoRun {
         task: "peg-slot",
         episodes,
         seed: 5,

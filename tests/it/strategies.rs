@@ -11,7 +11,7 @@ use flywheel_core::strategy::{IdleConfig, MeasureName, Strategy, parse};
 use worker::policy::Policy;
 use worker::record::read_episode;
 use worker::rollout::{RolloutConfig, rollout};
-use worker::task::make_task;
+use worker::tasks::make_task;
 
 use crate::support::{assert_close, assert_same_episode, assets, flywheel_bin};
 

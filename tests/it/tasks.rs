@@ -3,7 +3,8 @@
 use flywheel_core::script::PauseConfig;
 use worker::demos::record_demo;
 use worker::expert::{expert_for, reset_seed};
-use worker::task::{Task, make_task};
+use worker::task::Task;
+use worker::tasks::make_task;
 use worker::tasks::peg_slot::{HOME, PEG_HALF_HEIGHT, PegSlot};
 
 use crate::support::assets;

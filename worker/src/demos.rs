@@ -13,7 +13,8 @@ use crate::pool::run_indexed;
 use crate::record::{RecordError, write_episode};
 use crate::recorder::{Recorder, StepFlags};
 use crate::render::{Camera, RenderConfig};
-use crate::task::{Task, make_task};
+use crate::task::Task;
+use crate::tasks::make_task;
 use crate::{Error, Result};
 
 /// Name recorded as the policy of scripted episodes.
@@ -83,7 +84,7 @@ pub struct DemoFailure {
 
 /// What `generate` runs.
 #[derive(Debug, Clone)]
-pub struct DemoJob<'a> {
+pub struct DemoRun<'a> {
     pub task: &'a str,
     pub episodes: usize,
     pub seed: u64,
@@ -98,7 +99,7 @@ pub struct DemoJob<'a> {
 /// Runs `episodes` demonstrations (episode `i` has seed `derive_seed(seed, i)`) on
 /// `threads` threads and writes each successful one to `out/<task>-<i>.mcap`.
 /// Files depend only on the seeds, not on the thread count or scheduling.
-pub fn generate(job: &DemoJob<'_>, progress: &(dyn Fn(usize) + Sync)) -> Result<DemoSummary> {
+pub fn generate(job: &DemoRun<'_>, progress: &(dyn Fn(usize) + Sync)) -> Result<DemoSummary> {
     std::fs::create_dir_all(job.out).map_err(|source| Error::Io { path: job.out.to_path_buf(), source })?;
     let init = || -> Result<Worker> {
         let task = make_task(job.task, job.assets)?;
@@ -152,7 +153,7 @@ struct Worker {
     camera: Option<Camera>,
 }
 
-fn run_one(job: &DemoJob<'_>, i: usize, worker: &mut Worker) -> Result<EpisodeOutcome> {
+fn run_one(job: &DemoRun<'_>, i: usize, worker: &mut Worker) -> Result<EpisodeOutcome> {
     let episode = match attempt(worker, derive_seed(job.seed, i as u64), job.pauses)? {
         Ok(episode) => episode,
         Err(discarded) => return Ok(discarded),

@@ -13,7 +13,7 @@ pub enum Error {
     SceneMissing { path: PathBuf },
     #[error("the model has no {what} named {name:?}")]
     MissingElement { what: &'static str, name: String },
-    #[error("unknown task {name:?} (expected one of {})", crate::task::TASK_NAMES.join(", "))]
+    #[error("unknown task {name:?} (expected one of {})", crate::tasks::TASK_NAMES.join(", "))]
     UnknownTask { name: String },
     #[error("scripted expert, episode seed {seed}: {message}")]
     ExpertUnstable { seed: u64, message: String },

@@ -144,6 +144,18 @@ fn cpu() -> (String, bool) {
     }
 }
 
+/// Sets the intra-op threads libtorch uses in this process (for inference and
+/// training alike); slots and rollout threads set 1, as batch-1 inference gains nothing
+/// from more.
+pub fn set_torch_threads(n: usize) {
+    tch::set_num_threads(i32::try_from(n.max(1)).unwrap_or(i32::MAX));
+}
+
+/// libtorch's intra-op threads in this process.
+pub fn torch_threads() -> usize {
+    usize::try_from(tch::get_num_threads()).unwrap_or(1)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -26,7 +26,8 @@ use crate::policy::finetune::fine_tune;
 use crate::policy::{Policy, unbundle};
 use crate::record::read_from;
 use crate::rollout::{RolloutConfig, rollout};
-use crate::task::{Task, make_task};
+use crate::task::Task;
+use crate::tasks::make_task;
 
 /// What a worker needs to know.
 #[derive(Debug, Clone)]
@@ -58,7 +59,7 @@ pub struct WorkerStats {
 /// A job on a slot thread.
 struct SlotJob {
     job: pb::Job,
-    work: Work,
+    work: Prepared,
     revoked: Arc<AtomicBool>,
 }
 
@@ -70,7 +71,7 @@ impl SlotJob {
     }
 }
 
-enum Work {
+enum Prepared {
     Rollout {
         rollout: RolloutJob,
         policy_dir: PathBuf,
@@ -138,14 +139,16 @@ fn slot_thread(
         // A panic (libtorch refusing an allocation, a bug) fails this job with its
         // message; the slot, the worker and its other jobs go on.
         let run = || match &slot.work {
-            Work::Rollout { rollout, policy_dir } => {
+            Prepared::Rollout { rollout, policy_dir } => {
                 run_job(&slot, rollout, policy_dir, &mut tasks, &mut policies, assets, stop, events)
             }
-            Work::FineTune { job, parent_dir, episodes, demos, out } => output(&slot, stop, events, || {
-                run_finetune(job, parent_dir, episodes, demos, out, assets, &go_on)
-            }),
-            Work::Demos(job) => output(&slot, stop, events, || run_demos(job, assets)),
-            Work::Train { job, demos, out } => {
+            Prepared::FineTune { job, parent_dir, episodes, demos, out } => {
+                output(&slot, stop, events, || {
+                    run_finetune(job, parent_dir, episodes, demos, out, assets, &go_on)
+                })
+            }
+            Prepared::Demos(job) => output(&slot, stop, events, || run_demos(job, assets)),
+            Prepared::Train { job, demos, out } => {
                 output(&slot, stop, events, || run_train(job, demos, out, assets, &go_on))
             }
         };
@@ -364,7 +367,7 @@ async fn ensure_policy(client: &mut Worker, cache: &Path, hash: &str) -> Result<
 
 /// Runs a worker until `stop` is set (then drains) or the coordinator refuses it.
 pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerStats, String> {
-    tch::set_num_threads(1);
+    crate::kernels::set_torch_threads(1);
     let channel = connect(&config.url, config.tls_ca.as_deref(), Duration::from_secs(60)).await?;
     let mut client = client::worker(channel, &config.token)?;
     let (worker_id, heartbeat) = register(&client, &config).await?;
@@ -653,14 +656,14 @@ fn fail_held(held: &mut Held, failed: &mut HashMap<u64, String>, job: u64, error
 }
 
 /// Fetches what a leased job needs (policies, episodes) and says what to run.
-async fn prepare(client: &mut Worker, cache: &Path, job: &pb::Job, slot: usize) -> Result<Work, String> {
+async fn prepare(client: &mut Worker, cache: &Path, job: &pb::Job, slot: usize) -> Result<Prepared, String> {
     match &job.work {
         Some(pb::job::Work::RolloutJson(json)) => {
             let rollout: RolloutJob =
                 serde_json::from_str(json).map_err(|e| format!("job {}: rollout_json: {e}", job.job_id))?;
             rollout.strategy.validate().map_err(|e| format!("job {}: {e}", job.job_id))?;
             let policy_dir = ensure_policy(client, cache, &rollout.policy).await?;
-            Ok(Work::Rollout { rollout, policy_dir })
+            Ok(Prepared::Rollout { rollout, policy_dir })
         }
         Some(pb::job::Work::FinetuneJson(json)) => {
             let ft: FineTuneJob =
@@ -679,12 +682,12 @@ async fn prepare(client: &mut Worker, cache: &Path, job: &pb::Job, slot: usize) 
                 demos.push(fetch(client, hash).await?);
             }
             let out = cache.join(format!("finetune-{slot}"));
-            Ok(Work::FineTune { job: Box::new(ft), parent_dir, episodes, demos, out })
+            Ok(Prepared::FineTune { job: Box::new(ft), parent_dir, episodes, demos, out })
         }
         Some(pb::job::Work::DemosJson(json)) => {
             let demos: DemosJob =
                 serde_json::from_str(json).map_err(|e| format!("job {}: demos_json: {e}", job.job_id))?;
-            Ok(Work::Demos(demos))
+            Ok(Prepared::Demos(demos))
         }
         Some(pb::job::Work::TrainJson(json)) => {
             let train: TrainJob =
@@ -694,7 +697,7 @@ async fn prepare(client: &mut Worker, cache: &Path, job: &pb::Job, slot: usize) 
             for hash in &train.demos {
                 demos.push(fetch(client, hash).await?);
             }
-            Ok(Work::Train { job: train, demos, out: cache.join(format!("train-{slot}")) })
+            Ok(Prepared::Train { job: train, demos, out: cache.join(format!("train-{slot}")) })
         }
         None => Err(format!("job {} carries no work", job.job_id)),
     }

@@ -1,14 +1,8 @@
 //! The `Task` abstraction: a MuJoCo scene plus what makes it a task (seeded
 //! randomisation, observation, action space, reward stages, success).
 
-use crate::native::AssetsDir;
+use crate::Result;
 use crate::sim::{Scene, Unstable};
-use crate::tasks::{aloha, peg_slot};
-use crate::{Error, Result};
-
-/// The names `make_task` accepts, the built-in default first: the core's one list, which
-/// specs are validated against (a test checks that each task module's name is in it).
-pub const TASK_NAMES: [&str; 3] = flywheel_core::spec::TASKS;
 
 /// What a policy or a scheduler needs to know about a task without running it.
 #[derive(Debug, Clone, PartialEq)]
@@ -114,33 +108,5 @@ pub trait Task: Send + std::fmt::Debug {
 
     fn is_success(&self) -> bool {
         self.reward_stage() >= self.spec().max_reward
-    }
-}
-
-/// Builds a task by name. The ALOHA tasks load their scene from the assets directory.
-pub fn make_task(name: &str, assets: Option<&AssetsDir>) -> Result<Box<dyn Task>> {
-    match name {
-        peg_slot::NAME => Ok(Box::new(peg_slot::PegSlot::new()?)),
-        aloha::INSERTION | aloha::TRANSFER_CUBE => {
-            Ok(Box::new(aloha::Aloha::new(name, &AssetsDir::given_or_resolved(assets)?)?))
-        }
-        _ => Err(Error::UnknownTask { name: name.to_owned() }),
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// Each task module names itself with an entry of the one list, in its order, and
-    /// an unknown name is refused with the list.
-    #[test]
-    fn the_task_modules_are_the_listed_tasks() {
-        assert_eq!([peg_slot::NAME, aloha::INSERTION, aloha::TRANSFER_CUBE], TASK_NAMES);
-        let Err(err) = make_task("peg", None) else { panic!("an unknown task") };
-        assert_eq!(
-            err.to_string(),
-            "unknown task \"peg\" (expected one of peg-slot, aloha-insertion, aloha-transfer-cube)"
-        );
     }
 }

@@ -15,7 +15,7 @@ use tonic::Request;
 use tonic::Response;
 use tonic::Status;
 
-use crate::db::Progress as DbProgress;
+use crate::db::TrialCounts;
 use crate::db::now_unix_ms;
 use crate::db::{ArmRow, EpisodeRow, ExperimentRow};
 
@@ -25,7 +25,7 @@ use super::{Coordinator, Role, StatusStream, internal, job_update, stored_spec};
 pub(super) fn stage_progress(
     spec: &Spec,
     jobs: &[crate::db::JobRow],
-    progress: &[DbProgress],
+    progress: &[TrialCounts],
 ) -> Vec<(Stage, pb::StageProgress)> {
     let mut of_stage: HashMap<Stage, Vec<&crate::db::JobRow>> = HashMap::new();
     for j in jobs {

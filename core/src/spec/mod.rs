@@ -33,7 +33,7 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 use toml::Spanned;
 
-use crate::chunking::Execution;
+pub use crate::job::{ExecutionSpec, Keep};
 use crate::job::{
     Init, Recipe, Redetect, RoundData, TrainConfig, default_demo_share, default_ft_select_every,
     default_ft_val_fraction, default_patience,
@@ -45,29 +45,9 @@ use crate::strategy::{IdleConfig, Strategy};
 mod check;
 
 /// The known task names, the one list: specs are validated against it here (purely),
-/// and the worker's `make_task` accepts exactly these (`worker::task::TASK_NAMES`; a
+/// and the worker's `make_task` accepts exactly these (`worker::tasks::TASK_NAMES`; a
 /// test there checks each task module's name against it).
 pub const TASKS: [&str; 3] = ["peg-slot", "aloha-insertion", "aloha-transfer-cube"];
-
-/// Which episodes are kept as artifacts.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Keep {
-    All,
-    Failures,
-    #[default]
-    None,
-}
-
-impl Keep {
-    pub fn keeps(&self, success: bool) -> bool {
-        match self {
-            Keep::All => true,
-            Keep::Failures => !success,
-            Keep::None => false,
-        }
-    }
-}
 
 /// Which interval the results report.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -76,39 +56,6 @@ pub enum IntervalKind {
     #[default]
     Wilson,
     ClopperPearson,
-}
-
-/// How chunks are executed.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ExecutionSpec {
-    #[serde(default = "default_open_loop")]
-    pub open_loop: u32,
-    /// ACT temporal ensembling weight; replaces the open loop when set.
-    #[serde(default)]
-    pub ensemble: Option<f64>,
-    #[serde(default)]
-    pub sample: bool,
-}
-
-fn default_open_loop() -> u32 {
-    20
-}
-
-impl Default for ExecutionSpec {
-    fn default() -> ExecutionSpec {
-        ExecutionSpec { open_loop: default_open_loop(), ensemble: None, sample: false }
-    }
-}
-
-impl ExecutionSpec {
-    /// How the chunk executor runs: ensembling when a weight is set, else open loop.
-    pub fn execution(&self) -> Execution {
-        match self.ensemble {
-            Some(m) => Execution::Ensemble { m },
-            None => Execution::OpenLoop { open_loop: self.open_loop as usize },
-        }
-    }
 }
 
 /// One arm as written.

@@ -1,0 +1,21 @@
+//! The command line's calls on a coordinator shared by its commands (`cluster.rs` for
+//! submit, status and results, `report.rs`, the benchmarks): reading an experiment's
+//! results, and a refused call as an error that names the call.
+
+use flywheel_core::results::Results;
+use proto::v1 as pb;
+
+/// Turns a refused call into an error naming `what` was called, with the status's
+/// message and code.
+pub(crate) fn status_err(what: &str) -> impl FnOnce(tonic::Status) -> anyhow::Error + '_ {
+    move |s| anyhow::anyhow!("{what}: {} ({:?})", s.message(), s.code())
+}
+
+/// The result tables of experiment `id` (an id, id prefix or name).
+pub(crate) async fn results(control: &mut client::Control, id: &str) -> anyhow::Result<Results> {
+    let reply = control
+        .results(pb::ResultsRequest { experiment_id: id.to_owned() })
+        .await
+        .map_err(status_err("results"))?;
+    Ok(serde_json::from_str(&reply.into_inner().results_json)?)
+}
