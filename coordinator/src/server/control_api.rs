@@ -180,13 +180,7 @@ impl pb::control_server::Control for Coordinator {
         let changes = self.inner.scheduler.lock().expect("scheduler lock").cancel(&row.id);
         let _ = self.commit(None, changes.iter().map(|c| job_update(c, None)).collect()).await;
         self.inner.db.set_experiment_state(&row.id, ExperimentState::Cancelled).await?;
-        let running = self.inner.experiments.lock().expect("experiments lock").remove(&row.id);
-        if let Some(running) = running {
-            let mut payloads = self.inner.payloads.lock().expect("payloads lock");
-            for id in running.stages.keys() {
-                payloads.remove(id);
-            }
-        }
+        self.inner.experiments.lock().expect("experiments lock").remove(&row.id);
         self.inner.progress.send_modify(|p| *p += 1);
         Ok(Response::new(pb::CancelReply { cancelled: true }))
     }

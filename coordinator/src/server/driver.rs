@@ -29,7 +29,7 @@ use crate::db::JobUpdate;
 use crate::db::NewJob;
 use crate::db::now_unix_ms;
 
-use super::{Coordinator, Payload, Running};
+use super::{Coordinator, JobEntry, Payload, Running};
 
 pub(super) fn job_update(change: &Change, error: Option<String>) -> JobUpdate {
     let worker_id = match &change.state {
@@ -70,16 +70,16 @@ pub(super) fn stored_spec(row: &ExperimentRow) -> Result<Spec, String> {
 }
 
 /// A running experiment as stored: its spec (checked again, since bounds may have come
-/// since it was stored), its jobs for the scheduler, and the work of those still queued.
-#[allow(clippy::type_complexity)]
+/// since it was stored) with its jobs' stages and the work of those still queued, and
+/// its jobs for the scheduler.
 pub(super) fn load(
     row: &ExperimentRow,
     rows: Vec<crate::db::JobRow>,
     recorded: &[(u32, u32, u32)],
-) -> Result<(Running, Vec<Job>, Vec<(u64, Payload)>), String> {
+) -> Result<(Running, Vec<Job>), String> {
     let spec = stored_spec(row)?;
-    let mut running = Running { spec, seq: row.seq as u64, stages: HashMap::new(), outputs: BTreeMap::new() };
-    let (mut jobs, mut work) = (Vec::new(), Vec::new());
+    let mut running = Running { spec, seq: row.seq as u64, jobs: HashMap::new(), outputs: BTreeMap::new() };
+    let mut jobs = Vec::new();
     for j in rows {
         let corrupt = || format!("job {}: kind {:?} fits no stage", j.id, j.kind);
         let kind = JobKind::parse(&j.kind).ok_or_else(corrupt)?;
@@ -106,12 +106,13 @@ pub(super) fn load(
                 .map(|(_, _, t)| *t)
                 .collect();
         }
+        let mut payload = None;
         match (&j.output_artifact, &job.state) {
             (Some(output), JobState::Done) => {
                 running.outputs.insert(stage.clone(), output.clone());
             }
             _ if job.state == JobState::Queued => {
-                let payload = match &j.payload_json {
+                let json = match &j.payload_json {
                     Some(p) => p.clone(),
                     // A rollout stored before jobs carried payloads: its spec names
                     // artifacts only, so planning it needs no facts.
@@ -122,14 +123,14 @@ pub(super) fn load(
                         _ => return Err(corrupt()),
                     },
                 };
-                work.push((j.id, Payload { kind, json: payload }));
+                payload = Some(Payload { kind, json });
             }
             _ => {}
         }
-        running.stages.insert(j.id, stage);
+        running.jobs.insert(j.id, JobEntry { stage, payload });
         jobs.push(job);
     }
-    Ok((running, jobs, work))
+    Ok((running, jobs))
 }
 
 impl Coordinator {
@@ -205,14 +206,14 @@ impl Coordinator {
             let ids = self.inner.db.insert_jobs(experiment_id, &new).await?;
             let mut scheduler = self.inner.scheduler.lock().expect("scheduler lock");
             let mut experiments = self.inner.experiments.lock().expect("experiments lock");
-            let mut payloads = self.inner.payloads.lock().expect("payloads lock");
             let Some(running) = experiments.get_mut(experiment_id) else { return Ok(()) };
             for (id, (stage, job)) in ids.into_iter().zip(jobs) {
                 let done = job.output.is_some();
+                let mut payload = None;
                 if let Some((artifact, _)) = job.output {
                     running.outputs.insert(stage.clone(), artifact);
                 } else {
-                    payloads.insert(id, Payload { kind: stage.kind(), json: job.payload_json });
+                    payload = Some(Payload { kind: stage.kind(), json: job.payload_json });
                 }
                 scheduler.insert(Job {
                     id,
@@ -223,7 +224,7 @@ impl Coordinator {
                     state: if done { JobState::Done } else { JobState::Queued },
                     recorded: Default::default(),
                 });
-                running.stages.insert(id, stage);
+                running.jobs.insert(id, JobEntry { stage, payload });
             }
         }
     }
@@ -291,6 +292,14 @@ impl Coordinator {
         self.inner.scheduler.lock().expect("scheduler lock").job(job).map(|j| j.experiment.clone())
     }
 
+    /// Applies `f` to the entry of `job` in its running experiment (`None` when the
+    /// job is unknown or its experiment has ended).
+    pub(super) fn with_job<T>(&self, job: u64, f: impl FnOnce(&mut JobEntry) -> T) -> Option<T> {
+        let experiment = self.experiment_of(job)?;
+        let mut experiments = self.inner.experiments.lock().expect("experiments lock");
+        experiments.get_mut(&experiment)?.jobs.get_mut(&job).map(f)
+    }
+
     /// Submits a validated spec whose given policies are artifacts already stored; its
     /// first stages are queued at once. The same spec again is the same experiment.
     pub async fn submit_spec(&self, spec: Spec) -> Result<(String, bool), Status> {
@@ -344,7 +353,7 @@ impl Coordinator {
         self.inner.db.insert_experiment(&row, &arms).await?;
         self.inner.experiments.lock().expect("experiments lock").insert(
             id.clone(),
-            Running { spec, seq: seq as u64, stages: HashMap::new(), outputs: BTreeMap::new() },
+            Running { spec, seq: seq as u64, jobs: HashMap::new(), outputs: BTreeMap::new() },
         );
         let _ = self.inner.db.record_event("submitted", &id).await;
         self.settle(&id).await;

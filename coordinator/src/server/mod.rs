@@ -97,8 +97,8 @@ struct Write {
 struct Running {
     spec: Spec,
     seq: u64,
-    /// The stage of each of its jobs.
-    stages: HashMap<u64, Stage>,
+    /// Each of its jobs (their lease state is the scheduler's).
+    jobs: HashMap<u64, JobEntry>,
     /// The output of each done demos, train and fine-tune stage.
     outputs: BTreeMap<Stage, String>,
 }
@@ -108,15 +108,23 @@ impl Running {
     fn facts(&self, scheduler: &Scheduler) -> Facts {
         let mut facts = Facts { outputs: self.outputs.clone(), ..Facts::default() };
         let mut open = BTreeSet::new();
-        for (id, stage) in &self.stages {
-            facts.created.insert(stage.clone());
+        for (id, job) in &self.jobs {
+            facts.created.insert(job.stage.clone());
             if scheduler.job(*id).is_none_or(|j| j.state != JobState::Done) {
-                open.insert(stage.clone());
+                open.insert(job.stage.clone());
             }
         }
         facts.done = facts.created.difference(&open).cloned().collect();
         facts
     }
+}
+
+/// One job of a running experiment, beside its lease state in the scheduler: the
+/// stage it belongs to, and what it runs until it is done.
+#[derive(Debug, Clone)]
+struct JobEntry {
+    stage: Stage,
+    payload: Option<Payload>,
 }
 
 /// What a job runs: its kind and the core's serde JSON of its job (`RolloutJob`,
@@ -134,8 +142,6 @@ struct Inner {
     _lock: Option<std::fs::File>,
     scheduler: Mutex<Scheduler>,
     experiments: Mutex<HashMap<String, Running>>,
-    /// What each unfinished job runs.
-    payloads: Mutex<HashMap<u64, Payload>>,
     /// Held while planning new stages, so that two finishing jobs do not both create
     /// the stage they unlock.
     advancing: tokio::sync::Mutex<()>,
@@ -238,7 +244,6 @@ impl Coordinator {
             Policy { lease_ttl_ms: config.lease_ttl.as_millis() as u64, max_attempts: config.max_attempts };
         let mut scheduler = Scheduler::new(policy);
         let mut experiments = HashMap::new();
-        let mut payloads = HashMap::new();
         let jobs = db.running_jobs().await?;
         let mut by_experiment: BTreeMap<String, Vec<crate::db::JobRow>> = BTreeMap::new();
         for job in jobs {
@@ -248,11 +253,10 @@ impl Coordinator {
             let jobs = by_experiment.remove(&row.id).unwrap_or_default();
             let recorded = db.recorded_trials(&row.id).await?;
             match load(&row, jobs, &recorded) {
-                Ok((running, jobs, work)) => {
+                Ok((running, jobs)) => {
                     for job in jobs {
                         scheduler.insert(job);
                     }
-                    payloads.extend(work);
                     experiments.insert(row.id.clone(), running);
                 }
                 // One experiment this version cannot run (a spec stored before a bound
@@ -275,7 +279,6 @@ impl Coordinator {
             _lock: lock,
             scheduler: Mutex::new(scheduler),
             experiments: Mutex::new(experiments),
-            payloads: Mutex::new(payloads),
             advancing: tokio::sync::Mutex::new(()),
             writer,
             progress,

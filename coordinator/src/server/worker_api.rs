@@ -69,12 +69,13 @@ impl pb::worker_server::Worker for Coordinator {
             let (grants, changes) =
                 scheduler.lease(&req.worker_id, req.max_jobs.min(256) as usize, now_ms(&self.inner));
             let experiments = self.inner.experiments.lock().expect("experiments lock");
-            let payloads = self.inner.payloads.lock().expect("payloads lock");
             let (mut jobs, mut lost) = (Vec::new(), Vec::new());
             for g in &grants {
                 let job = scheduler.job(g.job).and_then(|job| {
                     let running = experiments.get(&job.experiment)?;
-                    let (arm, round) = running.stages.get(&g.job)?.columns(&running.spec);
+                    let entry = running.jobs.get(&g.job)?;
+                    let payload = entry.payload.as_ref()?;
+                    let (arm, round) = entry.stage.columns(&running.spec);
                     Some(pb::Job {
                         job_id: g.job,
                         attempt: g.attempt,
@@ -83,7 +84,7 @@ impl pb::worker_server::Worker for Coordinator {
                         round,
                         trial_start: job.order.trial_start,
                         trial_end: job.trial_end,
-                        work: payloads.get(&g.job).map(|p| work_of(p.kind, p.json.clone())),
+                        work: Some(work_of(payload.kind, payload.json.clone())),
                         pending_trials: g.pending.clone(),
                     })
                 });
@@ -140,7 +141,7 @@ impl pb::worker_server::Worker for Coordinator {
             let stage = scheduler
                 .job(req.job_id)
                 .and_then(|j| Some((j, experiments.get(&j.experiment)?)))
-                .and_then(|(j, r)| Some((j, r.stages.get(&req.job_id)?, &r.spec)));
+                .and_then(|(j, r)| Some((j, &r.jobs.get(&req.job_id)?.stage, &r.spec)));
             match stage {
                 Some((_, stage, spec))
                     if stage.kind() == JobKind::Rollout
@@ -197,7 +198,7 @@ impl pb::worker_server::Worker for Coordinator {
         }
         self.inner.progress.send_modify(|p| *p += 1);
         if job_done {
-            self.inner.payloads.lock().expect("payloads lock").remove(&req.job_id);
+            self.with_job(req.job_id, |job| job.payload = None);
             self.settle(&experiment_id).await;
         }
         Ok(Response::new(pb::ReportReply { recorded: true }))
@@ -214,7 +215,7 @@ impl pb::worker_server::Worker for Coordinator {
                 req.output_artifact
             )));
         }
-        let kind = self.inner.payloads.lock().expect("payloads lock").get(&req.job_id).map(|p| p.kind);
+        let kind = self.with_job(req.job_id, |job| job.payload.as_ref().map(|p| p.kind)).flatten();
         match kind {
             Some(JobKind::Rollout) => {
                 return Err(Status::invalid_argument(format!(
@@ -247,7 +248,7 @@ impl pb::worker_server::Worker for Coordinator {
         ) {
             return Ok(Response::new(pb::ReportReply { recorded: false }));
         }
-        let payload = self.inner.payloads.lock().expect("payloads lock").remove(&req.job_id);
+        let payload = self.with_job(req.job_id, |job| job.payload.take()).flatten();
         if let Some(Payload { kind, json }) = payload {
             let key = stage_key(kind, &json);
             let _ = self
@@ -261,7 +262,7 @@ impl pb::worker_server::Worker for Coordinator {
         };
         if let Some(running) =
             self.inner.experiments.lock().expect("experiments lock").get_mut(&experiment_id)
-            && let Some(stage) = running.stages.get(&req.job_id).cloned()
+            && let Some(stage) = running.jobs.get(&req.job_id).map(|job| job.stage.clone())
         {
             running.outputs.insert(stage, req.output_artifact);
         }
