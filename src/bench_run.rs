@@ -73,7 +73,7 @@ fn in_process(args: &Args, slots: usize, assets: Option<&worker::native::AssetsD
             let episode = rollout(task.as_mut(), policy, trial_seed(job.seed, i as u32), &config)?;
             if job.keep.keeps(episode.meta.success) {
                 let mut buf = std::io::Cursor::new(Vec::new());
-                worker::record::write_to(&mut buf, Path::new("episode.mcap"), &episode)?;
+                worker::episode_file::write_to(&mut buf, Path::new("episode.mcap"), &episode)?;
                 std::hint::black_box(buf);
             }
             Ok(EpisodeMetrics::of(&episode))

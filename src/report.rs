@@ -107,7 +107,7 @@ pub async fn write(
     for e in chosen(&episodes, arms.len(), per_arm) {
         let hash = e.artifact.as_deref().expect("chosen episodes are kept");
         let bytes = client::fetch(workers, hash).await.map_err(anyhow::Error::msg)?;
-        let episode = worker::record::read_from(&bytes, Path::new(hash))?;
+        let episode = worker::episode_file::read_from(&bytes, Path::new(hash))?;
         let arm = &arms[e.arm as usize];
         // Trials past the evaluation's were collected for a fine-tune (all kept).
         let phase = if e.trial >= results.trials_per_arm { "collection trial" } else { "trial" };

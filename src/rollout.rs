@@ -12,9 +12,9 @@ use flywheel_core::results::{Arm, Results, Trial, render, rows};
 use flywheel_core::schedule::ExperimentState;
 use flywheel_core::spec::{ExecutionSpec, IntervalKind};
 use flywheel_core::strategy::{self, IdleConfig, MeasureName, Strategy};
+use worker::episode_file::write_episode;
 use worker::policy::Policy;
 use worker::pool::run_indexed;
-use worker::record::write_episode;
 use worker::rollout::{RolloutConfig, check, rollout};
 use worker::tasks::make_task;
 

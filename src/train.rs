@@ -6,8 +6,8 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use flywheel_core::episode::Episode;
 use flywheel_core::spec::ExecutionSpec;
+use worker::episode_file::read_episode;
 use worker::policy::train::{TrainConfig, train_bc};
-use worker::record::read_episode;
 use worker::rollout::RolloutConfig;
 use worker::tasks::make_task;
 

@@ -2,7 +2,7 @@
 
 use flywheel_core::script::PauseConfig;
 use worker::demos::{DemoRun, generate};
-use worker::record::{read_episode, write_episode};
+use worker::episode_file::{read_episode, write_episode};
 use worker::render::RenderConfig;
 
 use crate::support::assert_same_episode;

@@ -96,12 +96,12 @@ fn mutated_episodes_never_panic_and_name_the_file() {
     let config = RolloutConfig { max_steps: Some(12), ..RolloutConfig::open_loop(5) };
     let episode = rollout(task.as_mut(), &policy, 4, &config).unwrap();
     let mut bytes = std::io::Cursor::new(Vec::new());
-    worker::record::write_to(&mut bytes, Path::new("original.mcap"), &episode).unwrap();
+    worker::episode_file::write_to(&mut bytes, Path::new("original.mcap"), &episode).unwrap();
     let original = bytes.into_inner();
     let mut read = 0;
     mutants(&original, 7, 3000, |bytes| {
         let name = Path::new("mutant.mcap");
-        match std::panic::catch_unwind(|| worker::record::read_from(bytes, name)) {
+        match std::panic::catch_unwind(|| worker::episode_file::read_from(bytes, name)) {
             Err(_) => panic!("a mutant panicked the MCAP reader ({} bytes)", bytes.len()),
             Ok(Err(e)) => assert!(e.to_string().starts_with("mutant.mcap:"), "{e}"),
             Ok(Ok(e)) => {

@@ -7,12 +7,12 @@ use std::path::Path;
 use flywheel_core::episode::Episode;
 use flywheel_core::script::PauseConfig;
 use worker::demos::{DemoRun, generate};
+use worker::episode_file::read_episode;
 use worker::policy::Policy;
 use worker::policy::finetune::{
     FineTuneConfig, FineTuneReport, Init, Recipe, Redetect, RoundData, fine_tune,
 };
 use worker::policy::train::{TrainConfig, TrainReport, train_bc};
-use worker::record::read_episode;
 use worker::rollout::{RolloutConfig, rollout};
 use worker::tasks::make_task;
 
@@ -409,9 +409,10 @@ fn crafted_episodes_are_errors_not_aborts() {
     let mut lying = episode.clone();
     lying.meta.steps = u32::MAX;
     let mut bytes = std::io::Cursor::new(Vec::new());
-    worker::record::write_to(&mut bytes, Path::new("lying.mcap"), &lying).unwrap();
-    let err =
-        worker::record::read_from(&bytes.into_inner(), Path::new("lying.mcap")).unwrap_err().to_string();
+    worker::episode_file::write_to(&mut bytes, Path::new("lying.mcap"), &lying).unwrap();
+    let err = worker::episode_file::read_from(&bytes.into_inner(), Path::new("lying.mcap"))
+        .unwrap_err()
+        .to_string();
     assert!(
         err.contains("lying.mcap") && err.contains("metadata says 4294967295 steps, the file has 20"),
         "{err}"

@@ -8,8 +8,8 @@ use std::process::Command;
 use flywheel_core::episode::{EndReason, Episode};
 use flywheel_core::metrics::{EpisodeMetrics, Summary};
 use flywheel_core::strategy::{IdleConfig, MeasureName, Strategy, parse};
+use worker::episode_file::read_episode;
 use worker::policy::Policy;
-use worker::record::read_episode;
 use worker::rollout::{RolloutConfig, rollout};
 use worker::tasks::make_task;
 

@@ -7,10 +7,10 @@ use flywheel_core::episode::{EndReason, Episode};
 use flywheel_core::rng::derive_seed;
 use flywheel_core::script::PauseConfig;
 
+use crate::episode_file::{RecordError, write_episode};
 use crate::expert::{Demo, Expert, expert_for};
 use crate::native::AssetsDir;
 use crate::pool::run_indexed;
-use crate::record::{RecordError, write_episode};
 use crate::recorder::{Recorder, StepFlags};
 use crate::render::{Camera, RenderConfig};
 use crate::task::Task;
@@ -202,7 +202,7 @@ pub fn record_job(job: &flywheel_core::job::DemosJob, assets: Option<&AssetsDir>
             Ok(episode) => {
                 let name = demo_file_name(&job.task, i as usize);
                 let mut buf = std::io::Cursor::new(Vec::new());
-                crate::record::write_to(&mut buf, Path::new(&name), &episode).map_err(Error::Record)?;
+                crate::episode_file::write_to(&mut buf, Path::new(&name), &episode).map_err(Error::Record)?;
                 out.files.push((name, buf.into_inner()));
             }
             Err(_) => out.discarded += 1,

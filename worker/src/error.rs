@@ -18,7 +18,7 @@ pub enum Error {
     #[error("scripted expert, episode seed {seed}: {message}")]
     ExpertUnstable { seed: u64, message: String },
     #[error(transparent)]
-    Record(crate::record::RecordError),
+    Record(crate::episode_file::RecordError),
     #[error("{path}: {source}")]
     Io { path: PathBuf, source: std::io::Error },
     #[error("rendering: {0} (offscreen rendering needs EGL: Debian's libegl1 and libegl-mesa0)")]

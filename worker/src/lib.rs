@@ -6,12 +6,12 @@
 //! - [`task`] is the `Task` abstraction; [`tasks`] holds `peg-slot` and the ALOHA tasks.
 
 pub mod demos;
+pub mod episode_file;
 pub mod expert;
 pub mod kernels;
 pub mod native;
 pub mod policy;
 pub mod pool;
-pub mod record;
 pub mod recorder;
 pub mod remote;
 pub mod render;

@@ -21,10 +21,10 @@ use flywheel_core::metrics::EpisodeMetrics;
 use proto::v1 as pb;
 use tokio::sync::mpsc;
 
+use crate::episode_file::read_from;
 use crate::native::AssetsDir;
 use crate::policy::finetune::fine_tune;
 use crate::policy::{Policy, unbundle};
-use crate::record::read_from;
 use crate::rollout::{RolloutConfig, rollout};
 use crate::task::Task;
 use crate::tasks::make_task;
@@ -328,7 +328,7 @@ fn run_job(
         let metrics = EpisodeMetrics::of(&episode);
         let bytes = if r.keep.keeps(episode.meta.success) {
             let mut buf = std::io::Cursor::new(Vec::new());
-            crate::record::write_to(&mut buf, Path::new("episode.mcap"), &episode)
+            crate::episode_file::write_to(&mut buf, Path::new("episode.mcap"), &episode)
                 .map_err(|e| e.to_string())?;
             Some(buf.into_inner())
         } else {
