@@ -221,7 +221,7 @@ fn table(args: &Args, configs: &[RolloutConfig], results: Vec<EpisodeMetrics>) -
         .map(|(s, config)| Arm {
             arm: s as u32,
             name: config.strategy.label(),
-            strategy: serde_json::to_string(&config.strategy).expect("strategies serialise"),
+            strategy: serde_json::to_value(&config.strategy).expect("strategies serialise"),
         })
         .collect();
     let trials: Vec<Trial> = results

@@ -148,7 +148,10 @@ pub struct NewJob {
 impl ArmRow {
     /// The arm as the result tables name it.
     pub fn to_arm(&self) -> results::Arm {
-        results::Arm { arm: self.arm, name: self.name.clone(), strategy: self.strategy_json.clone() }
+        // Stored by the coordinator from a Strategy; a row that is not JSON shows as is.
+        let strategy = serde_json::from_str(&self.strategy_json)
+            .unwrap_or_else(|_| serde_json::Value::String(self.strategy_json.clone()));
+        results::Arm { arm: self.arm, name: self.name.clone(), strategy }
     }
 }
 

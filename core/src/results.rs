@@ -16,8 +16,9 @@ use crate::stats::{Interval, clopper_pearson, wilson};
 pub struct Arm {
     pub arm: u32,
     pub name: String,
-    /// The strategy, as the serde JSON of `flywheel_core::strategy::Strategy`.
-    pub strategy: String,
+    /// The strategy as `flywheel_core::strategy::Strategy` serialises it (a JSON object
+    /// in the results' JSON, not a string holding JSON).
+    pub strategy: serde_json::Value,
 }
 
 /// One recorded trial.
@@ -36,7 +37,7 @@ pub struct Trial {
 pub struct Row {
     pub arm: u32,
     pub name: String,
-    pub strategy: String,
+    pub strategy: serde_json::Value,
     pub round: u32,
     pub summary: Summary,
     /// The interval the spec asked for (Wilson or Clopper-Pearson).
@@ -613,7 +614,11 @@ strategy = { name = "pip" }
 "#;
         let spec = crate::spec::parse("t.toml", text).unwrap();
         let arms: Vec<Arm> = (0..2)
-            .map(|a| Arm { arm: a, name: spec.arms[a as usize].name.clone(), strategy: String::new() })
+            .map(|a| Arm {
+                arm: a,
+                name: spec.arms[a as usize].name.clone(),
+                strategy: serde_json::Value::Null,
+            })
             .collect();
         let mut trials = Vec::new();
         for (k, (base, pip)) in
