@@ -212,7 +212,8 @@ pub struct Scheduler {
     policy: Policy,
     jobs: HashMap<u64, Job>,
     queue: BTreeMap<Order, u64>,
-    /// Leased job ids per worker.
+    /// Leased job ids per worker: every job in the leased state, and only those (lease
+    /// adds; retry, record, cancel remove), so that expiry looks at these alone.
     leases: HashMap<String, BTreeSet<u64>>,
     /// Per experiment: jobs not yet ended (queued or leased) and jobs failed.
     open: HashMap<String, (usize, usize)>,
@@ -327,11 +328,17 @@ impl Scheduler {
 
     /// Expires every lease whose deadline has passed.
     pub fn expire(&mut self, now_ms: u64) -> Vec<Change> {
+        // Only leased jobs can expire: look at those (every lease call expires first).
         let expired: Vec<u64> = self
-            .jobs
+            .leases
             .values()
-            .filter(|j| matches!(j.state, JobState::Leased { expires_ms, .. } if expires_ms <= now_ms))
-            .map(|j| j.id)
+            .flatten()
+            .filter(|id| {
+                self.jobs.get(id).is_some_and(
+                    |j| matches!(j.state, JobState::Leased { expires_ms, .. } if expires_ms <= now_ms),
+                )
+            })
+            .copied()
             .collect();
         let mut changes = Vec::new();
         for id in expired {

@@ -61,13 +61,13 @@ impl pb::worker_server::Worker for Coordinator {
         if req.worker_id.is_empty() {
             return Err(Status::invalid_argument("worker_id is empty: register first"));
         }
-        // Leases past their deadline go back to the queue first, so that what this call
-        // hands out does not wait for the next expiry tick.
-        self.expire_leases().await;
-        let (changes, jobs) = {
+        let (expired, changes, jobs) = {
             let mut scheduler = self.inner.scheduler.lock().expect("scheduler lock");
-            let (grants, changes) =
-                scheduler.lease(&req.worker_id, req.max_jobs.min(256) as usize, now_ms(&self.inner));
+            let now = now_ms(&self.inner);
+            // Leases past their deadline go back to the queue first (under the same lock),
+            // so that what this call hands out does not wait for the next expiry tick.
+            let expired = scheduler.expire(now);
+            let (grants, changes) = scheduler.lease(&req.worker_id, req.max_jobs.min(256) as usize, now);
             let experiments = self.inner.experiments.lock().expect("experiments lock");
             let (mut jobs, mut lost) = (Vec::new(), Vec::new());
             for g in &grants {
@@ -100,9 +100,13 @@ impl pb::worker_server::Worker for Coordinator {
                 let reason = "the coordinator has no work for this job (a bug: please report it)";
                 changes.extend(scheduler.release(&req.worker_id, g.job, g.attempt, Some(reason.to_owned())));
             }
-            (changes, jobs)
+            (expired, changes, jobs)
         };
-        self.write(changes.iter().map(|c| job_update(c, None)).collect()).await;
+        self.write(expired.iter().chain(&changes).map(|c| job_update(c, None)).collect()).await;
+        if !expired.is_empty() {
+            // A job past its attempts fails its experiment.
+            self.settle_all().await;
+        }
         Ok(Response::new(pb::LeaseReply { jobs }))
     }
 
