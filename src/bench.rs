@@ -23,6 +23,10 @@ enum What {
     /// local workers) against `flywheel rollout`'s in-process pool: the ratio is what
     /// the orchestration leaves of the simulation speed.
     Run(crate::bench_run::Args),
+    /// Episodes the anytime-valid stopping rule saves against a fixed number of trials
+    /// per arm, and how often it reaches the fixed design's conclusion, on evaluations
+    /// simulated from given rates or resampled from a finished experiment.
+    Stopping(crate::bench_stopping::Args),
     /// Microseconds per policy query at batch 1, and the share of a rollout's time that
     /// the queries take (open loop 20, one thread).
     Policy {
@@ -50,10 +54,11 @@ enum What {
     },
 }
 
-pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
+pub fn run(args: &Args, data_dir: &Path, assets: Option<&Path>) -> anyhow::Result<()> {
     match &args.what {
         What::Coordinator(args) => crate::bench_coordinator::run(args),
         What::Run(args) => crate::bench_run::run(args, assets),
+        What::Stopping(args) => crate::bench_stopping::run(args, data_dir),
         What::Policy { task, policy, queries, episodes } => {
             let assets = crate::explicit_assets(assets)?;
             let mut task = make_task(task, assets.as_ref())?;

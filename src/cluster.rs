@@ -222,7 +222,7 @@ impl Embedded {
 }
 
 /// Connects to the source's coordinator, starting the embedded one when none is named.
-async fn open_source(
+pub(crate) async fn open_source(
     source: &ReadFrom,
     data_dir: &Path,
 ) -> anyhow::Result<(client::Control, client::Worker, Option<Embedded>)> {

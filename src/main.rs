@@ -8,6 +8,7 @@ use clap::{Parser, Subcommand};
 mod bench;
 mod bench_coordinator;
 mod bench_run;
+mod bench_stopping;
 mod cluster;
 mod demos;
 mod doctor;
@@ -101,7 +102,9 @@ fn main() -> ExitCode {
         Command::Train(args) => train::run(&args, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS),
         Command::Finetune(args) => finetune::run(&args, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS),
         Command::Rollout(args) => rollout::run(&args, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS),
-        Command::Bench(args) => bench::run(&args, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS),
+        Command::Bench(args) => {
+            bench::run(&args, &cli.data_dir, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS)
+        }
         Command::Coordinator(args) => cluster::coordinator(&args, &cli.data_dir).map(|()| ExitCode::SUCCESS),
         Command::Worker(args) => {
             cluster::worker(&args, &cli.data_dir, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS)

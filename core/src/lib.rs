@@ -22,6 +22,7 @@ pub mod rnd;
 pub mod rng;
 pub mod schedule;
 pub mod script;
+pub mod sequential;
 pub mod spec;
 pub mod stats;
 pub mod strategy;
