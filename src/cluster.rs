@@ -360,11 +360,32 @@ pub fn coordinator(args: &CoordinatorArgs, data_dir: &Path) -> anyhow::Result<()
         let (listener, addr) =
             bind(&args.listen).await.with_context(|| format!("cannot listen on {}", args.listen))?;
         eprintln!("coordinator: listening on {addr}, database {}", db.display());
-        let shutdown = async {
-            let _ = tokio::signal::ctrl_c().await;
-            eprintln!("coordinator: stopping");
+        // SIGTERM (systemd stop, pod deletion, scancel) and SIGINT drain the same way:
+        // no new calls, those under way are answered for up to DRAIN (a `status
+        // --watch` stream would hold the exit forever), then every queued write is
+        // committed and the process exits 0.
+        const DRAIN: Duration = Duration::from_secs(10);
+        let (signalled, drain) = tokio::sync::oneshot::channel::<()>();
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+        let shutdown = async move {
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = term.recv() => {}
+            }
+            eprintln!("coordinator: stopping: answering the calls under way, then committing what is queued");
+            let _ = signalled.send(());
         };
-        coordinator.serve(listener, shutdown).await?;
+        let serve = coordinator.clone().serve(listener, shutdown);
+        tokio::pin!(serve);
+        tokio::select! {
+            served = &mut serve => served?,
+            () = async {
+                let _ = drain.await;
+                tokio::time::sleep(DRAIN).await;
+            } => eprintln!("coordinator: calls still open after {} s (status streams): closing them", DRAIN.as_secs()),
+        }
+        coordinator.flush().await;
+        eprintln!("coordinator: stopped; every acknowledged report is in {}", db.display());
         anyhow::Ok(())
     })
 }

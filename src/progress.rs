@@ -81,7 +81,13 @@ fn note(name: &str, t: &Tally) -> String {
     }
 }
 
-/// Live bars (or, without a terminal, a line per finished group).
+/// One group's progress as a log line: `eval r0   120/600 27.5% success at 95 s`.
+fn line(name: &str, t: &Tally, seconds: f64) -> String {
+    format!("{name:<14} {}/{} {} at {seconds:.0} s", t.done, t.total, note(name, t).trim_end())
+}
+
+/// Live bars on a terminal; elsewhere (Slurm logs, CI) a line per finished group and,
+/// every [`LINE_EVERY`], a line per group under way.
 pub struct Bars {
     multi: MultiProgress,
     style: ProgressStyle,
@@ -89,6 +95,16 @@ pub struct Bars {
     bars: BTreeMap<String, ProgressBar>,
     started: Instant,
     tty: bool,
+    /// When the last progress lines were printed (without a terminal).
+    lines_at: Option<Instant>,
+}
+
+/// How often progress lines go to a non-terminal.
+pub const LINE_EVERY: std::time::Duration = std::time::Duration::from_secs(30);
+
+/// A rate as the bars show it: one decimal, units per second ("-" before any time).
+pub fn rate(per_second: f64) -> String {
+    if per_second.is_finite() && per_second > 0.0 { format!("{per_second:.1}/s") } else { "-".to_owned() }
 }
 
 impl std::fmt::Debug for Bars {
@@ -100,10 +116,15 @@ impl std::fmt::Debug for Bars {
 impl Bars {
     pub fn new(tty: bool) -> Bars {
         let target = if tty { ProgressDrawTarget::stderr_with_hz(10) } else { ProgressDrawTarget::hidden() };
+        // indicatif's own {per_sec} prints every digit of a rate ("233,292.3775603838/s"
+        // for a stage that finished before the watch began).
         let style = ProgressStyle::with_template(
-            "{prefix:<14} [{bar:30}] {pos:>6}/{len:<6} {per_sec:>10} ETA {eta:>4} {msg}",
+            "{prefix:<14} [{bar:30}] {pos:>6}/{len:<6} {rate:>10} ETA {eta:>4} {msg}",
         )
         .expect("a valid template")
+        .with_key("rate", |state: &indicatif::ProgressState, w: &mut dyn std::fmt::Write| {
+            let _ = w.write_str(&rate(state.per_sec()));
+        })
         .progress_chars("=> ");
         Bars {
             multi: MultiProgress::with_draw_target(target),
@@ -111,6 +132,7 @@ impl Bars {
             bars: BTreeMap::new(),
             started: Instant::now(),
             tty,
+            lines_at: None,
         }
     }
 
@@ -128,14 +150,16 @@ impl Bars {
             if (t.finished || t.failed) && !bar.is_finished() {
                 bar.finish();
                 if !self.tty {
-                    eprintln!(
-                        "{name:<14} {}/{} {} at {:.0} s",
-                        t.done,
-                        t.total,
-                        note(&name, &t),
-                        self.started.elapsed().as_secs_f64()
-                    );
+                    eprintln!("{}", line(&name, &t, self.started.elapsed().as_secs_f64()));
                 }
+            }
+        }
+        let due = self.lines_at.is_none_or(|at| at.elapsed() >= LINE_EVERY);
+        if !self.tty && due {
+            self.lines_at = Some(Instant::now());
+            let seconds = self.started.elapsed().as_secs_f64();
+            for (name, t) in groups(status).iter().filter(|(_, t)| !t.finished && !t.failed) {
+                eprintln!("{}", line(name, t, seconds));
             }
         }
     }
@@ -152,6 +176,15 @@ impl Bars {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn rates_and_log_lines_are_formatted() {
+        assert_eq!(rate(233_292.377_560_383_8), "233292.4/s");
+        assert_eq!(rate(0.0), "-");
+        assert_eq!(rate(f64::INFINITY), "-");
+        let t = Tally { done: 120, total: 600, successes: 33, finished: false, failed: false };
+        assert_eq!(line("eval r0", &t, 95.2), "eval r0        120/600 27.5% success at 95 s");
+    }
 
     fn stage(
         kind: &str,

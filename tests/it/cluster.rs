@@ -613,3 +613,67 @@ fn processes_survive_a_killed_worker() {
     keys.dedup();
     assert_eq!(keys.len(), 20);
 }
+
+/// SIGTERM (systemd stop, pod deletion) drains a coordinator process: it answers what is
+/// under way, commits, says so and exits 0, even with a `status --watch` stream open;
+/// restarted on the same database it has every acknowledged report, once (before, only
+/// SIGINT was handled and SIGTERM killed it without a word).
+#[test]
+fn a_sigtermed_coordinator_exits_cleanly_and_loses_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("flywheel.db");
+    let (mut coordinator, url) = coordinator_process(&db);
+    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build().unwrap();
+    let (id, mut watcher) = rt.block_on(async {
+        let (id, _) = submit(&url, 4, 2).await;
+        let mut w = workers_client(&url, WORKER).await;
+        let worker_id = register(&mut w, "one").await;
+        let lease = pb::LeaseRequest { worker_id: worker_id.clone(), max_jobs: 1 };
+        let job = w.lease(lease).await.unwrap().into_inner().jobs.remove(0);
+        for trial in [job.trial_start, job.trial_start + 1] {
+            let report = pb::ReportRequest {
+                worker_id: worker_id.clone(),
+                job_id: job.job_id,
+                attempt: job.attempt,
+                trial,
+                metrics_json: metrics_json(trial),
+                episode_artifact: String::new(),
+                wall_ms: 5,
+            };
+            assert!(w.report(report).await.unwrap().into_inner().recorded);
+        }
+        // A follower of the unfinished experiment keeps a stream open through the stop.
+        let watcher = Command::new(flywheel_bin())
+            .args(["status", "--watch", "--coordinator", &url, "--token", WORKER, &id])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        (id, watcher)
+    });
+    let term = Command::new("kill").args(["-TERM", &coordinator.id().to_string()]).status().unwrap();
+    assert!(term.success());
+    // Bounded by the drain (10 s) and a generous margin for a loaded machine.
+    let mut status = None;
+    for _ in 0..1200 {
+        status = coordinator.try_wait().unwrap();
+        if status.is_some() {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let status = status.expect("the coordinator exits after SIGTERM");
+    assert!(status.success(), "SIGTERM: {status:?}");
+    let _ = watcher.kill();
+    let _ = watcher.wait();
+
+    let (mut again, url) = coordinator_process(&db);
+    let episodes = rt.block_on(async {
+        let request = pb::EpisodesRequest { experiment_id: id.clone(), kept_only: false };
+        let reply = control(&url, WORKER).await.episodes(request).await.unwrap().into_inner();
+        serde_json::from_str::<Vec<flywheel_core::results::EpisodeRef>>(&reply.episodes_json).unwrap()
+    });
+    assert_eq!(episodes.iter().map(|e| (e.arm, e.trial)).collect::<Vec<_>>(), [(0, 0), (0, 1)]);
+    again.kill().unwrap();
+    again.wait().unwrap();
+}

@@ -5,6 +5,7 @@ mod architecture;
 mod cli;
 mod cluster;
 mod demos;
+mod deploy;
 mod faults;
 mod libtorch;
 mod mujoco;

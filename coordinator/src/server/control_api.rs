@@ -115,6 +115,7 @@ impl pb::control_server::Control for Coordinator {
         let (tx, rx) = mpsc::channel(4);
         let this = self.clone();
         let mut progress = self.inner.progress.subscribe();
+        let mut stopping = self.inner.stopping.subscribe();
         tokio::spawn(async move {
             let mut last = first.clone();
             if tx.send(Ok(first)).await.is_err() || !req.follow {
@@ -128,7 +129,18 @@ impl pb::control_server::Control for Coordinator {
                 }
                 // At most ten updates a second.
                 tokio::time::sleep(Duration::from_millis(100)).await;
-                if progress.changed().await.is_err() {
+                let stopped = tokio::select! {
+                    changed = progress.changed() => {
+                        if changed.is_err() {
+                            break;
+                        }
+                        false
+                    }
+                    _ = stopping.wait_for(|s| *s) => true,
+                };
+                if stopped {
+                    let stopped = "the coordinator is stopping: follow the experiment again once it is back";
+                    let _ = tx.send(Err(Status::unavailable(stopped))).await;
                     break;
                 }
                 match this.status_of(&id).await {

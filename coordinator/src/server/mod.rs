@@ -150,6 +150,8 @@ struct Inner {
     progress: watch::Sender<u64>,
     /// Set when the database file under the open handle is gone: serving stops.
     gone: watch::Sender<Option<String>>,
+    /// Set when serving stops (a signal, or the database gone): status streams end.
+    stopping: watch::Sender<bool>,
     /// One permit per upload in progress.
     uploads: Arc<tokio::sync::Semaphore>,
 }
@@ -283,6 +285,7 @@ impl Coordinator {
             writer,
             progress,
             gone: watch::channel(None).0,
+            stopping: watch::channel(false).0,
             uploads,
         });
         tokio::spawn(write_loop(inner.db.clone(), rx));
@@ -334,6 +337,7 @@ impl Coordinator {
         }
         let mut gone = self.inner.gone.subscribe();
         let ended = self.inner.gone.subscribe();
+        let stopping = self.inner.stopping.clone();
         let worker = pb::worker_server::WorkerServer::new(self.clone())
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES);
@@ -346,6 +350,8 @@ impl Coordinator {
                 () = shutdown => {}
                 _ = gone.wait_for(Option::is_some) => {}
             }
+            // Status streams end now, so that graceful shutdown does not wait on them.
+            let _ = stopping.send(true);
         };
         builder.add_service(worker).add_service(control).serve_with_incoming_shutdown(incoming, stop).await?;
         match ended.borrow().clone() {
@@ -371,6 +377,13 @@ impl Coordinator {
         let (tx, rx) = oneshot::channel();
         self.inner.writer.send(Write { episode, jobs, done: Some(tx) }).await.map_err(|_| gone())?;
         rx.await.map_err(|_| gone())?.map_err(internal)
+    }
+
+    /// Waits until every write queued so far is committed (before exiting).
+    pub async fn flush(&self) {
+        if let Err(e) = self.commit(None, vec![]).await {
+            eprintln!("coordinator: the last group commit failed: {}", e.message());
+        }
     }
 
     async fn write(&self, jobs: Vec<JobUpdate>) {
