@@ -12,14 +12,12 @@
 use std::path::Path;
 
 use anyhow::{Context, bail};
-use flywheel_core::results::EpisodeRef;
 use flywheel_core::rng::{Rng, derive_seed};
 use flywheel_core::sequential::{Stop, StopRule, stop_point};
 use flywheel_core::stats::Pairs;
-use proto::v1 as pb;
 
 use crate::cluster::{ReadFrom, open_source};
-use crate::rpc::{results, status_err};
+use crate::rpc::{episodes, results};
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -111,11 +109,7 @@ async fn experiment_trials(
 ) -> anyhow::Result<(Vec<String>, Population)> {
     let (mut control, _, embedded) = open_source(&args.source, data_dir).await?;
     let table = results(&mut control, id).await?;
-    let reply = control
-        .episodes(pb::EpisodesRequest { experiment_id: table.experiment_id.clone(), kept_only: false })
-        .await
-        .map_err(status_err("episodes"))?;
-    let episodes: Vec<EpisodeRef> = serde_json::from_str(&reply.into_inner().episodes_json)?;
+    let episodes = episodes(&mut control, &table.experiment_id, false).await?;
     if let Some(e) = embedded {
         e.close().await?;
     }

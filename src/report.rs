@@ -7,9 +7,8 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use flywheel_core::results::{EpisodeRef, Results, render};
 use flywheel_report::{Rate, Trace};
-use proto::v1 as pb;
 
-use crate::rpc::{results, status_err};
+use crate::rpc::results;
 
 /// The figures' data: one rate per result row.
 fn rates(results: &Results) -> Vec<Rate> {
@@ -98,11 +97,7 @@ pub async fn write(
             &mut warned,
         )?);
     }
-    let reply = control
-        .episodes(pb::EpisodesRequest { experiment_id: results.experiment_id.clone(), kept_only: true })
-        .await
-        .map_err(status_err("episodes"))?;
-    let episodes: Vec<EpisodeRef> = serde_json::from_str(&reply.into_inner().episodes_json)?;
+    let episodes = crate::rpc::episodes(control, &results.experiment_id, true).await?;
     let arms: Vec<String> = results.rows.iter().filter(|r| r.round == 0).map(|r| r.name.clone()).collect();
     for e in chosen(&episodes, arms.len(), per_arm) {
         let hash = e.artifact.as_deref().expect("chosen episodes are kept");

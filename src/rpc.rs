@@ -1,8 +1,8 @@
 //! The command line's calls on a coordinator shared by its commands (`cluster.rs` for
 //! submit, status and results, `report.rs`, the benchmarks): reading an experiment's
-//! results, and a refused call as an error that names the call.
+//! results and episodes, and a refused call as an error that names the call.
 
-use flywheel_core::results::Results;
+use flywheel_core::results::{EpisodeRef, Results};
 use proto::v1 as pb;
 
 /// Turns a refused call into an error naming `what` was called, with the status's
@@ -18,4 +18,17 @@ pub(crate) async fn results(control: &mut client::Control, id: &str) -> anyhow::
         .await
         .map_err(status_err("results"))?;
     Ok(serde_json::from_str(&reply.into_inner().results_json)?)
+}
+
+/// The recorded episodes of experiment `id` (all, or only those kept as MCAP).
+pub(crate) async fn episodes(
+    control: &mut client::Control,
+    id: &str,
+    kept_only: bool,
+) -> anyhow::Result<Vec<EpisodeRef>> {
+    let reply = control
+        .episodes(pb::EpisodesRequest { experiment_id: id.to_owned(), kept_only })
+        .await
+        .map_err(status_err("episodes"))?;
+    Ok(serde_json::from_str(&reply.into_inner().episodes_json)?)
 }

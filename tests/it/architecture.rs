@@ -84,7 +84,6 @@ fn protobuf_types_stay_at_the_wire() {
         "worker/src/remote.rs",
         "src/cluster.rs",
         "src/progress.rs",
-        "src/report.rs",
         "src/rpc.rs",
         "src/bench_coordinator.rs",
         "src/bench_run.rs",
