@@ -63,17 +63,28 @@ pub struct AssetsDir {
 /// The environment variable that overrides the assets directory.
 pub const ASSETS_ENV: &str = "FLYWHEEL_ASSETS";
 
+/// Where a release bundle keeps the assets, relative to its root (`bin/..`).
+pub const BUNDLE_ASSETS: &str = "share/flywheel/assets";
+
 /// The assets directory that `scripts/setup.sh` made, baked in when this crate was built.
 pub const BUILT_IN_ASSETS: Option<&str> = option_env!("FLYWHEEL_BUILD_ASSETS");
 
 impl AssetsDir {
     /// Resolves the assets directory: an explicit path wins, then `FLYWHEEL_ASSETS`,
-    /// then the directory baked in at build time. Fails if it does not exist.
+    /// then a release bundle's own (`share/flywheel/assets` beside the binary's `bin/`,
+    /// see `scripts/bundle.sh`), then the directory baked in at build time. Fails if it
+    /// does not exist.
     pub fn resolve(explicit: Option<&Path>) -> Result<AssetsDir> {
+        let bundled = std::env::current_exe()
+            .ok()
+            .and_then(|exe| Some(exe.parent()?.parent()?.join(BUNDLE_ASSETS)))
+            .filter(|dir| dir.is_dir());
         let dir = if let Some(path) = explicit {
             AssetsDir { path: path.to_path_buf(), source: "--assets" }
         } else if let Some(path) = std::env::var_os(ASSETS_ENV) {
             AssetsDir { path: PathBuf::from(path), source: ASSETS_ENV }
+        } else if let Some(path) = bundled {
+            AssetsDir { path, source: "the bundle's" }
         } else {
             AssetsDir { path: PathBuf::from(BUILT_IN_ASSETS.unwrap_or(".deps/assets")), source: "built in" }
         };
