@@ -144,6 +144,20 @@ pub(crate) async fn submit_spec(url: &str, spec: &Spec) -> Result<pb::SubmitRepl
     Ok(control(url, ADMIN).await.submit(request).await?.into_inner())
 }
 
+/// `worker`'s report of `trial` of `job`, with the metrics of [`metrics_json`] and no
+/// episode file.
+pub(crate) fn trial_report(worker: &str, job: &pb::Job, trial: u32) -> pb::ReportRequest {
+    pb::ReportRequest {
+        worker_id: worker.to_owned(),
+        job_id: job.job_id,
+        attempt: job.attempt,
+        trial,
+        metrics_json: metrics_json(trial),
+        episode_artifact: String::new(),
+        wall_ms: 5,
+    }
+}
+
 /// Registers a worker called `name`; returns its id.
 pub(crate) async fn register(w: &mut client::Worker, name: &str) -> String {
     let request = pb::RegisterRequest { name: name.into(), capabilities: None };
@@ -631,16 +645,7 @@ fn a_sigtermed_coordinator_exits_cleanly_and_loses_nothing() {
         let lease = pb::LeaseRequest { worker_id: worker_id.clone(), max_jobs: 1 };
         let job = w.lease(lease).await.unwrap().into_inner().jobs.remove(0);
         for trial in [job.trial_start, job.trial_start + 1] {
-            let report = pb::ReportRequest {
-                worker_id: worker_id.clone(),
-                job_id: job.job_id,
-                attempt: job.attempt,
-                trial,
-                metrics_json: metrics_json(trial),
-                episode_artifact: String::new(),
-                wall_ms: 5,
-            };
-            assert!(w.report(report).await.unwrap().into_inner().recorded);
+            assert!(w.report(trial_report(&worker_id, &job, trial)).await.unwrap().into_inner().recorded);
         }
         // A follower of the unfinished experiment keeps a stream open through the stop.
         let watcher = Command::new(flywheel_bin())

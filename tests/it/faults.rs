@@ -16,8 +16,8 @@ use sqlx::sqlite::SqliteConnection;
 use tonic::Code;
 
 use crate::cluster::{
-    ADMIN, WORKER, control, coordinator_process_at, fixture, metrics_json, register, spawn_worker, spec_text,
-    start, start_config, submit, submit_spec, test_tokens, wait_done, workers_client,
+    ADMIN, WORKER, control, coordinator_process_at, fixture, register, spawn_worker, spec_text, start,
+    start_config, submit, submit_spec, test_tokens, trial_report, wait_done, workers_client,
 };
 use crate::support::flywheel_bin;
 
@@ -74,15 +74,7 @@ async fn a_failed_write_leaves_the_trial_pending() {
     let worker_id = register(&mut w, "one").await;
     let jobs = w.lease(pb::LeaseRequest { worker_id: worker_id.clone(), max_jobs: 1 }).await.unwrap();
     let job = jobs.into_inner().jobs.remove(0);
-    let report = |trial: u32| pb::ReportRequest {
-        worker_id: worker_id.clone(),
-        job_id: job.job_id,
-        attempt: job.attempt,
-        trial,
-        metrics_json: metrics_json(trial),
-        episode_artifact: String::new(),
-        wall_ms: 5,
-    };
+    let report = |trial: u32| trial_report(&worker_id, &job, trial);
 
     let lock = WriteLock::take(&db).await;
     let failed = w.report(report(0)).await.unwrap_err();
