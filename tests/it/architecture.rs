@@ -81,7 +81,7 @@ fn protobuf_types_stay_at_the_wire() {
         "proto/src",
         "client/src",
         "coordinator/src/server/",
-        "worker/src/remote.rs",
+        "worker/src/remote/",
         "src/cluster.rs",
         "src/progress.rs",
         "src/rpc.rs",
