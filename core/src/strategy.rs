@@ -5,8 +5,13 @@
 //! from the command line (`NAME[:KEY=VALUE,...]`, see [`parse`]); both go through serde
 //! with unknown keys refused, then [`Strategy::validate`], whose errors name the
 //! strategy, the field, the value and what is allowed.
+//!
+//! Deserialising a [`Strategy`] or an [`IdleConfig`] checks it: a job, a spec or a
+//! result read from JSON cannot hold one out of range. The spec parser and [`parse`]
+//! read them through [`Unchecked`] and check them themselves, to name the arm, the
+//! position or the command-line text in the error.
 
-use serde::{Deserialize, Serialize};
+use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
 use crate::idle::{IdleDetector, Measure};
 use crate::limits;
@@ -16,6 +21,9 @@ pub const NAMES: [&str; 5] = ["base", "pip", "noise", "rnd", "pause-filtered"];
 
 /// How the executed action is chosen at each step.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+// `remote = "Self"`: the derives become inherent functions, and the trait impls below
+// add the range checks to deserialising.
+#[serde(remote = "Self")]
 #[serde(tag = "name", rename_all = "kebab-case", deny_unknown_fields)]
 pub enum Strategy {
     /// The policy as is.
@@ -228,6 +236,7 @@ pub enum MeasureName {
 /// The idle detector's settings. Defaults: the paper's PAC setting (pose change across
 /// 20-step chunks under 0.06 for more than 8 steps).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(remote = "Self")]
 #[serde(deny_unknown_fields)]
 pub struct IdleConfig {
     #[serde(default = "default_measure")]
@@ -291,6 +300,40 @@ impl IdleConfig {
         IdleDetector::new(self.measure(), self.epsilon, self.t)
     }
 }
+
+/// Serialising and deserialising with the range checks: what every reader of these
+/// types gets, but for the two that read them [`Unchecked`].
+macro_rules! checked_serde {
+    ($ty:ident) => {
+        impl Serialize for $ty {
+            fn serialize<S: Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+                $ty::serialize(self, serializer)
+            }
+        }
+
+        impl<'de> Deserialize<'de> for $ty {
+            fn deserialize<D: Deserializer<'de>>(deserializer: D) -> Result<$ty, D::Error> {
+                let value = $ty::deserialize(deserializer)?;
+                value.validate().map_err(serde::de::Error::custom)?;
+                Ok(value)
+            }
+        }
+
+        impl<'de> Deserialize<'de> for Unchecked<$ty> {
+            fn deserialize<D: Deserializer<'de>>(deserializer: D) -> Result<Unchecked<$ty>, D::Error> {
+                $ty::deserialize(deserializer).map(Unchecked)
+            }
+        }
+    };
+}
+
+/// A value read without its range checks, by a reader that checks it next with more
+/// context for the error (the spec parser: the arm and the position).
+#[derive(Debug, Clone)]
+pub struct Unchecked<T>(pub T);
+
+checked_serde!(Strategy);
+checked_serde!(IdleConfig);
 
 /// Why a command-line strategy cannot be read.
 #[derive(Debug, Clone, PartialEq)]
@@ -386,6 +429,27 @@ pub fn parse(text: &str) -> Result<Strategy, ParseError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Read from JSON (a job, a spec over the wire), a strategy or an idle detector out
+    /// of range is refused while deserialising; in range, it round-trips unchanged.
+    #[test]
+    fn deserialising_checks_the_ranges() {
+        let pip = parse("pip:sigma=0.8").unwrap();
+        let json = serde_json::to_string(&pip).unwrap();
+        assert_eq!(
+            json,
+            r#"{"name":"pip","perturbation":"home","sigma":0.8,"steps":10,"cooldown":20,"sites":[],"offset":[0.0,0.0,0.05]}"#
+        );
+        assert_eq!(serde_json::from_str::<Strategy>(&json).unwrap(), pip);
+        let err = serde_json::from_str::<Strategy>(&json.replace("0.8", "1.8")).unwrap_err().to_string();
+        assert!(err.starts_with("pip: sigma = 1.8 is invalid: expected 0 <= sigma <= 1"), "{err}");
+        let idle = r#"{"measure":"step","chunk":20,"epsilon":0.0,"t":8}"#;
+        let err = serde_json::from_str::<IdleConfig>(idle).unwrap_err().to_string();
+        assert!(err.starts_with("idle detector: epsilon = 0.0 is invalid"), "{err}");
+        // Unchecked reads it as written, for a reader that checks it with more context.
+        let Unchecked(raw) = serde_json::from_str::<Unchecked<IdleConfig>>(idle).unwrap();
+        assert_eq!(raw.epsilon, 0.0);
+    }
 
     #[test]
     fn names_alone_give_the_paper_defaults() {

@@ -118,6 +118,8 @@ fn trained_filtered(policy: &Policy) -> bool {
 pub fn check(task: &dyn Task, policy: &Policy, config: &RolloutConfig) -> Result<()> {
     policy.check_task(task.spec())?;
     let invalid = |message: String| Error::Policy { path: policy.dir().to_path_buf(), message };
+    // A strategy read from a spec, a job or the command line is checked already; one
+    // built in code (tests, benchmarks) is checked here.
     config.strategy.validate().map_err(|e| invalid(e.to_string()))?;
     config.idle.validate().map_err(|e| invalid(e.to_string()))?;
     match &config.strategy {

@@ -40,7 +40,7 @@ use crate::job::{
 };
 use crate::limits;
 use crate::script::PauseConfig;
-use crate::strategy::{IdleConfig, Strategy};
+use crate::strategy::{IdleConfig, Strategy, Unchecked};
 
 mod check;
 
@@ -64,7 +64,8 @@ pub enum IntervalKind {
 struct RawArm {
     name: Spanned<String>,
     policy: Spanned<String>,
-    strategy: Spanned<Strategy>,
+    /// Checked by `Spec::check`, which names the arm.
+    strategy: Spanned<Unchecked<Strategy>>,
     #[serde(default)]
     improve: Option<Spanned<RawImprove>>,
 }
@@ -256,8 +257,9 @@ struct RawSpec {
     rounds: Option<Spanned<RoundsSpec>>,
     #[serde(default)]
     execution: ExecutionSpec,
+    /// Checked by `Spec::check`, which points at `[idle]`.
     #[serde(default)]
-    idle: Option<IdleConfig>,
+    idle: Option<Unchecked<IdleConfig>>,
     #[serde(default = "default_replicates")]
     replicates: Spanned<u32>,
     arms: Spanned<Vec<RawArm>>,
@@ -515,7 +517,7 @@ pub fn parse(origin: &str, text: &str) -> Result<Spec, SpecError> {
             .unwrap_or_default(),
         rounds: raw.rounds.as_ref().map(|r| r.get_ref().clone()),
         execution: raw.execution,
-        idle: raw.idle,
+        idle: raw.idle.as_ref().map(|i| i.0),
         replicates: *raw.replicates.get_ref(),
         arms: raw
             .arms
@@ -535,7 +537,7 @@ pub fn parse(origin: &str, text: &str) -> Result<Spec, SpecError> {
                 Ok(Arm {
                     name: a.name.get_ref().clone(),
                     policy: a.policy.get_ref().clone(),
-                    strategy: a.strategy.get_ref().clone(),
+                    strategy: a.strategy.get_ref().0.clone(),
                     improve,
                     replicate: None,
                 })

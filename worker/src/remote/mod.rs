@@ -370,9 +370,9 @@ fn fail_held(held: &mut Held, failed: &mut HashMap<u64, String>, job: u64, error
 async fn prepare(client: &mut Worker, cache: &Path, job: &pb::Job, slot: usize) -> Result<Prepared, String> {
     match &job.work {
         Some(pb::job::Work::RolloutJson(json)) => {
+            // Reading a job checks its strategy and idle detector (flywheel_core::strategy).
             let rollout: RolloutJob =
                 serde_json::from_str(json).map_err(|e| format!("job {}: rollout_json: {e}", job.job_id))?;
-            rollout.strategy.validate().map_err(|e| format!("job {}: {e}", job.job_id))?;
             let policy_dir = ensure_policy(client, cache, &rollout.policy).await?;
             Ok(Prepared::Rollout { rollout, policy_dir })
         }
@@ -380,9 +380,6 @@ async fn prepare(client: &mut Worker, cache: &Path, job: &pb::Job, slot: usize) 
             let ft: FineTuneJob =
                 serde_json::from_str(json).map_err(|e| format!("job {}: finetune_json: {e}", job.job_id))?;
             ft.config.validate().map_err(|e| format!("job {}: {e}", job.job_id))?;
-            if let Some(select) = &ft.select {
-                select.strategy.validate().map_err(|e| format!("job {}: select: {e}", job.job_id))?;
-            }
             let parent_dir = ensure_policy(client, cache, &ft.parent).await?;
             let mut episodes = Vec::with_capacity(ft.episodes.len());
             for hash in &ft.episodes {
