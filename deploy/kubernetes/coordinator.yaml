@@ -23,7 +23,8 @@ spec:
       terminationGracePeriodSeconds: 30
       containers:
         - name: coordinator
-          image: registry.example.com/flywheel:latest
+          # Built from deploy/container/Containerfile and pushed to your registry.
+          image: registry.example.com/flywheel:0.1.0
           args: ["coordinator", "--listen", "0.0.0.0:50051", "--db", "/data/flywheel.db"]
           env:
             - name: FLYWHEEL_ADMIN_TOKENS

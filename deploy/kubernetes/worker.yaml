@@ -15,7 +15,8 @@ spec:
       terminationGracePeriodSeconds: 120
       containers:
         - name: worker
-          image: registry.example.com/flywheel:latest
+          # Built from deploy/container/Containerfile and pushed to your registry.
+          image: registry.example.com/flywheel:0.1.0
           args: ["--data-dir", "/cache", "worker", "--slots", "8"]
           env:
             - { name: FLYWHEEL_COORDINATOR, value: "http://flywheel-coordinator:50051" }

@@ -15,6 +15,11 @@ restore() {
     rm -rf "$copy" "$root/dist"
 }
 trap restore EXIT
+# The container recipe's inputs: every COPY source is in the bundle (no image is built
+# here: this machine runs no container engine).
+grep -E '^COPY ' deploy/container/Containerfile | while read -r _ source _; do
+    [ -e "$bundle/$source" ] || { echo "bundle check: Containerfile copies $source, which the bundle lacks" >&2; exit 1; }
+done
 cp -r "$bundle" "$copy/flywheel"
 mv .deps .deps.hidden
 cd "$copy"
