@@ -130,45 +130,44 @@ pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerSt
         for event in pending {
             match event {
                 Event::Episode { job, attempt, trial, metrics, episode, wall_ms } => {
-                    let episode_artifact = match episode {
-                        Some(bytes) => upload(&mut client, bytes).await.map_err(|s| refused("upload", &s)),
-                        None => Ok(String::new()),
+                    let reported = async {
+                        let episode_artifact = match episode {
+                            Some(bytes) => {
+                                upload(&mut client, bytes).await.map_err(|s| refused("upload", &s))?
+                            }
+                            None => String::new(),
+                        };
+                        let req = pb::ReportRequest {
+                            worker_id: worker_id.clone(),
+                            job_id: job,
+                            attempt,
+                            trial,
+                            metrics_json: serde_json::to_string(&metrics).expect("metrics serialise"),
+                            episode_artifact,
+                            wall_ms,
+                        };
+                        recorded("report", &client, &req, |mut c, r| async move { c.report(r).await }).await
                     };
-                    let done = match episode_artifact {
-                        Ok(episode_artifact) => {
-                            let req = pb::ReportRequest {
-                                worker_id: worker_id.clone(),
-                                job_id: job,
-                                attempt,
-                                trial,
-                                metrics_json: serde_json::to_string(&metrics).expect("metrics serialise"),
-                                episode_artifact,
-                                wall_ms,
-                            };
-                            recorded("report", &client, &req, |mut c, r| async move { c.report(r).await })
-                                .await
-                        }
-                        Err(refusal) => Err(refusal),
-                    };
+                    let done = reported.await;
                     let counter = &mut stats.episodes;
                     settle_result(done, counter, &mut stats.duplicates, &mut held_now(), &mut failed, job)?;
                 }
                 Event::Output { job, attempt, bundle, report_json, wall_ms } => {
-                    let done = match upload(&mut client, bundle).await.map_err(|s| refused("upload", &s)) {
-                        Ok(output_artifact) => {
-                            let req = pb::CompleteRequest {
-                                worker_id: worker_id.clone(),
-                                job_id: job,
-                                attempt,
-                                output_artifact,
-                                report_json,
-                                wall_ms,
-                            };
-                            recorded("complete", &client, &req, |mut c, r| async move { c.complete(r).await })
-                                .await
-                        }
-                        Err(refusal) => Err(refusal),
+                    let completed = async {
+                        let output_artifact =
+                            upload(&mut client, bundle).await.map_err(|s| refused("upload", &s))?;
+                        let req = pb::CompleteRequest {
+                            worker_id: worker_id.clone(),
+                            job_id: job,
+                            attempt,
+                            output_artifact,
+                            report_json,
+                            wall_ms,
+                        };
+                        recorded("complete", &client, &req, |mut c, r| async move { c.complete(r).await })
+                            .await
                     };
+                    let done = completed.await;
                     let counter = &mut stats.outputs;
                     settle_result(done, counter, &mut stats.duplicates, &mut held_now(), &mut failed, job)?;
                 }
