@@ -147,11 +147,11 @@ pub struct NewJob {
 
 impl ArmRow {
     /// The arm as the result tables name it.
-    pub fn to_arm(&self) -> results::Arm {
+    pub fn into_arm(self) -> results::Arm {
         // Stored by the coordinator from a Strategy; a row that is not JSON shows as is.
         let strategy = serde_json::from_str(&self.strategy_json)
-            .unwrap_or_else(|_| serde_json::Value::String(self.strategy_json.clone()));
-        results::Arm { arm: self.arm, name: self.name.clone(), strategy }
+            .unwrap_or(serde_json::Value::String(self.strategy_json));
+        results::Arm { arm: self.arm, name: self.name, strategy }
     }
 }
 
@@ -172,19 +172,20 @@ pub struct EpisodeRow {
 
 impl EpisodeRow {
     /// The trial as the result tables count it.
-    pub fn to_trial(&self) -> results::Trial {
+    pub fn into_trial(self) -> results::Trial {
         results::Trial {
             arm: self.arm,
             round: self.round,
             trial: self.trial,
-            metrics: self.metrics.clone(),
+            metrics: self.metrics,
             wall_ms: self.wall_ms,
         }
     }
 
     /// The trial as episode listings show it, with its kept episode.
-    pub fn to_ref(&self) -> results::EpisodeRef {
-        results::EpisodeRef::of(&self.to_trial(), self.episode_artifact.clone())
+    pub fn into_ref(mut self) -> results::EpisodeRef {
+        let artifact = self.episode_artifact.take();
+        results::EpisodeRef::of(&self.into_trial(), artifact)
     }
 }
 

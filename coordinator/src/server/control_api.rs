@@ -278,8 +278,8 @@ impl Coordinator {
             .collect();
         made.sort();
         let policies = made.into_iter().map(|(_, stage, hash)| (stage, hash)).collect();
-        let arms: Vec<results::Arm> = arms.iter().map(ArmRow::to_arm).collect();
-        let trials: Vec<results::Trial> = episodes.iter().map(EpisodeRow::to_trial).collect();
+        let arms: Vec<results::Arm> = arms.into_iter().map(ArmRow::into_arm).collect();
+        let trials: Vec<results::Trial> = episodes.into_iter().map(EpisodeRow::into_trial).collect();
         let mut results = results::compute(&row.id, row.state, &spec, &arms, &trials);
         results.policies = policies;
         Ok(results)
@@ -290,9 +290,9 @@ impl Coordinator {
         let row = self.experiment_row(id).await?;
         let episodes = self.inner.db.episodes(&row.id).await?;
         Ok(episodes
-            .iter()
+            .into_iter()
             .filter(|e| !kept_only || e.episode_artifact.is_some())
-            .map(EpisodeRow::to_ref)
+            .map(EpisodeRow::into_ref)
             .collect())
     }
 }
