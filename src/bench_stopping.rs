@@ -188,25 +188,18 @@ pub fn run(args: &Args, data_dir: &Path) -> anyhow::Result<()> {
             let sign = match stop {
                 Stop::Separated { difference } => {
                     t.separated += 1;
-                    let sign = if difference.lo > 0.0 { 1.0 } else { -1.0 };
-                    t.wrong_sign += u32::from(sign * truth[a] <= 0.0);
+                    let sign = difference.side_of_zero();
+                    t.wrong_sign += u32::from(f64::from(sign) * truth[a] <= 0.0);
                     sign
                 }
                 Stop::Precise { .. } => {
                     t.precise += 1;
-                    0.0
+                    0
                 }
-                Stop::MaxTrials => 0.0,
+                Stop::MaxTrials => 0,
             };
             let whole = Pairs::of(&outcomes[0], &outcomes[a]).difference_interval(args.confidence);
-            let fixed_sign = if whole.lo > 0.0 {
-                1.0
-            } else if whole.hi < 0.0 {
-                -1.0
-            } else {
-                0.0
-            };
-            t.agreed += u32::from(sign == fixed_sign);
+            t.agreed += u32::from(sign == whole.side_of_zero());
         }
         tallies[0].trials.push(longest);
         used += tallies.iter().map(|t| u64::from(*t.trials.last().unwrap_or(&0))).sum::<u64>();

@@ -223,10 +223,14 @@ fn pooled(spec: &Spec, rows: &[Row], eval: &[Trial], baseline: &dyn Fn(u32) -> u
             Some(previous) => members.iter().map(|(_, r)| (of(r.arm, previous), of(r.arm, round))).collect(),
             None => Vec::new(),
         };
-        let above =
-            members.iter().filter(|(_, r)| r.vs_first.as_ref().is_some_and(|p| p.interval.lo > 0.0)).count();
-        let below =
-            members.iter().filter(|(_, r)| r.vs_first.as_ref().is_some_and(|p| p.interval.hi < 0.0)).count();
+        let above = members
+            .iter()
+            .filter(|(_, r)| r.vs_first.as_ref().is_some_and(|p| p.interval.side_of_zero() == 1))
+            .count();
+        let below = members
+            .iter()
+            .filter(|(_, r)| r.vs_first.as_ref().is_some_and(|p| p.interval.side_of_zero() == -1))
+            .count();
         pooled.push(PooledRow {
             name,
             round,

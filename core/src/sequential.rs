@@ -205,7 +205,7 @@ pub fn stop_point(first: &[bool], arm: &[bool], rule: &StopRule) -> Option<(u32,
         if trials < rule.min_trials {
             continue;
         }
-        if difference.lo > 0.0 || difference.hi < 0.0 {
+        if difference.side_of_zero() != 0 {
             return Some((trials, Stop::Separated { difference }));
         }
         if (difference.hi - difference.lo) / 2.0 < rule.precision {

@@ -9,6 +9,20 @@ pub struct Interval {
     pub hi: f64,
 }
 
+impl Interval {
+    /// Which side of 0 the whole interval lies on: 1 above, -1 below, 0 when it holds
+    /// 0 (a difference whose sign the interval does not settle).
+    pub fn side_of_zero(&self) -> i8 {
+        if self.lo > 0.0 {
+            1
+        } else if self.hi < 0.0 {
+            -1
+        } else {
+            0
+        }
+    }
+}
+
 /// The standard normal quantile (Acklam's rational approximation, relative error
 /// under 1.2e-9).
 pub fn normal_quantile(p: f64) -> f64 {
@@ -223,6 +237,14 @@ fn binomial_two_sided_half(n: u64, k: u64) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_side_of_zero_an_interval_settles() {
+        assert_eq!(Interval { lo: 0.01, hi: 0.2 }.side_of_zero(), 1);
+        assert_eq!(Interval { lo: -0.3, hi: -0.01 }.side_of_zero(), -1);
+        assert_eq!(Interval { lo: -0.1, hi: 0.1 }.side_of_zero(), 0);
+        assert_eq!(Interval { lo: 0.0, hi: 0.1 }.side_of_zero(), 0);
+    }
 
     fn close(a: f64, b: f64, tol: f64) {
         assert!((a - b).abs() < tol, "{a} vs {b}");
