@@ -243,6 +243,7 @@ fn bench_spec(trials: u32, batch: u32, policy: String, name: &str) -> Spec {
         demos: None,
         train: Default::default(),
         rounds: None,
+        stopping: None,
         execution: ExecutionSpec::default(),
         idle: None,
         replicates: 1,

@@ -110,6 +110,7 @@ async fn orchestrated(
         demos: None,
         train: Default::default(),
         rounds: None,
+        stopping: None,
         execution: job.execution,
         idle: None,
         replicates: 1,

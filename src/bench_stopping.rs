@@ -35,7 +35,7 @@ pub struct Args {
     #[arg(long, default_value_t = 1000)]
     trials: u32,
     /// Trials before any arm may stop.
-    #[arg(long, default_value_t = 50)]
+    #[arg(long, default_value_t = flywheel_core::spec::DEFAULT_MIN_TRIALS)]
     min_trials: u32,
     /// Also stop an arm whose paired interval is narrower than this on each side (a
     /// difference: 0.03 is 3 points; 0: only once separated).
@@ -196,7 +196,7 @@ pub fn run(args: &Args, data_dir: &Path) -> anyhow::Result<()> {
                     t.precise += 1;
                     0
                 }
-                Stop::MaxTrials => 0,
+                Stop::MaxTrials | Stop::Compared => 0,
             };
             let whole = Pairs::of(&outcomes[0], &outcomes[a]).difference_interval(args.confidence);
             t.agreed += u32::from(sign == whole.side_of_zero());

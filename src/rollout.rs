@@ -247,5 +247,6 @@ fn table(args: &Args, configs: &[RolloutConfig], results: Vec<EpisodeMetrics>) -
         rows: rows(args.confidence, IntervalKind::Wilson, &arms, &trials, &|_| 0),
         policies: Vec::new(),
         pooled: Vec::new(),
+        saving: None,
     }
 }

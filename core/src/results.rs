@@ -8,6 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::metrics::{EpisodeMetrics, Summary, paired};
 use crate::schedule::ExperimentState;
+use crate::sequential::{self, Anytime, Outcomes};
 use crate::spec::{IntervalKind, Spec};
 use crate::stats::{Interval, clopper_pearson, wilson};
 
@@ -58,6 +59,23 @@ pub struct Row {
     /// successes.
     #[serde(default)]
     pub collected: Option<(u64, u64)>,
+    /// With `[stopping] rule = "anytime"`: the trials counted, the anytime-valid
+    /// intervals (rate, and difference to the first arm) and where and why it stopped.
+    /// The row's other columns are on the counted trials only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub anytime: Option<Anytime>,
+}
+
+/// What anytime stopping saved against the fixed design.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Saving {
+    /// Evaluation episodes the rows count.
+    pub counted: u64,
+    /// Evaluation episodes the fixed design runs (every arm and round its trials).
+    pub fixed: u64,
+    /// Episodes recorded past a stopping point (jobs in flight when the rule fired),
+    /// kept in the database and left out of the rows.
+    pub past_stop: u64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -120,6 +138,9 @@ pub struct Results {
     /// With `replicates`: each written arm and round pooled over its replicates.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub pooled: Vec<PooledRow>,
+    /// With `[stopping] rule = "anytime"`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub saving: Option<Saving>,
 }
 
 /// A recorded episode, as listed for reports.
@@ -157,18 +178,19 @@ impl EpisodeRef {
 /// counted beside the row of the policy that collected them.
 pub fn compute(id: &str, state: ExperimentState, spec: &Spec, arms: &[Arm], episodes: &[Trial]) -> Results {
     // eval_trials(r) <= trials (the spec checks it): evaluation and collection never overlap.
-    let eval: Vec<Trial> = episodes.iter().filter(|e| e.trial < spec.eval_trials(e.round)).cloned().collect();
+    let recorded: Vec<&Trial> = episodes.iter().filter(|e| e.trial < spec.eval_trials(e.round)).collect();
+    let mut outcomes = Outcomes::new();
+    for e in &recorded {
+        outcomes.record(spec, e.arm, e.round, e.trial, e.metrics.success);
+    }
+    let anytime = sequential::evaluate(spec, &outcomes);
+    // A stopped evaluation counts its trials before the stopping point only.
+    let counts =
+        |e: &Trial| anytime.get(&(e.arm, e.round)).is_none_or(|a| a.stop.is_none() || e.trial < a.trials);
+    let eval: Vec<Trial> = recorded.iter().filter(|e| counts(e)).map(|&e| e.clone()).collect();
     let collected: Vec<&Trial> = episodes.iter().filter(|e| spec.is_collection_trial(e.trial)).collect();
-    // Each arm is compared with the first arm of its own replicate.
-    let replicate =
-        |arm: u32| spec.arms.get(arm as usize).and_then(|a| a.replicate.as_ref()).map(|r| r.index);
-    let baseline = |arm: u32| {
-        let first = arms.first().map_or(0, |a| a.arm);
-        match replicate(arm) {
-            None => first,
-            Some(r) => arms.iter().map(|a| a.arm).find(|&a| replicate(a) == Some(r)).unwrap_or(first),
-        }
-    };
+    // Each arm is compared with the first arm of its replicate.
+    let baseline = |arm: u32| spec.baseline(arm);
     let mut rows = rows(spec.confidence, spec.interval, arms, &eval, &baseline);
     rows.retain(|r| r.round == 0 || spec.arms.get(r.arm as usize).is_some_and(|a| a.improve.is_some()));
     for row in &mut rows {
@@ -176,7 +198,16 @@ pub fn compute(id: &str, state: ExperimentState, spec: &Spec, arms: &[Arm], epis
         let mine = collected.iter().filter(|e| e.arm == row.arm && e.round == row.round);
         let (n, s) = mine.fold((0, 0), |(n, s), e| (n + 1, s + u64::from(e.metrics.success)));
         row.collected = (n > 0).then_some((n, s));
+        row.anytime = anytime.get(&(row.arm, row.round)).copied();
     }
+    let saving = spec.stop_rule(0).map(|_| Saving {
+        counted: eval.len() as u64,
+        fixed: (0..=spec.round_count())
+            .flat_map(|r| (0..spec.arms.len() as u32).filter(move |&a| spec.evaluates(a, r)).map(move |_| r))
+            .map(|r| u64::from(spec.eval_trials(r)))
+            .sum(),
+        past_stop: (recorded.len() - eval.len()) as u64,
+    });
     let pooled = pooled(spec, &rows, &eval, &baseline);
     Results {
         experiment_id: id.to_owned(),
@@ -189,6 +220,7 @@ pub fn compute(id: &str, state: ExperimentState, spec: &Spec, arms: &[Arm], epis
         rows,
         policies: Vec::new(),
         pooled,
+        saving,
     }
 }
 
@@ -304,6 +336,7 @@ pub fn rows(
                 episodes_per_worker_second: (wall > 0).then(|| mine.len() as f64 / (wall as f64 / 1000.0)),
                 planned: None,
                 collected: None,
+                anytime: None,
             });
         }
     }
@@ -448,6 +481,23 @@ fn pooled_table(results: &Results) -> String {
         + &aligned(&rows)
 }
 
+/// Where and why a row's evaluation stopped ("" while it runs, and for a fixed design).
+fn stop_text(results: &Results, row: &Row) -> String {
+    let name = |arm: u32| results.rows.iter().find(|o| o.arm == arm).map(|o| o.name.as_str());
+    row.anytime.and_then(|a| a.stopped(name)).unwrap_or_default()
+}
+
+/// The summary line of anytime stopping: the episodes counted against the fixed design.
+pub fn saving_line(saving: &Saving) -> String {
+    let share = if saving.fixed == 0 { 0.0 } else { 1.0 - saving.counted as f64 / saving.fixed as f64 };
+    format!(
+        "anytime stopping: {} of the fixed design's {} evaluation episodes counted ({}% saved)\n",
+        saving.counted,
+        saving.fixed,
+        pct(share)
+    )
+}
+
 /// A CSV field, quoted when it holds a comma, a quote or a newline.
 fn csv_field(text: &str) -> String {
     if text.contains([',', '"', '\n']) {
@@ -470,15 +520,26 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
                 "task,arm,round,trials,successes,success_rate,ci_lo,ci_hi,diff_vs_first,diff_lo,diff_hi,p_value,\
                  diff_vs_previous,previous_lo,previous_hi,previous_p_value,\
                  failures_idle_share,variance_idle,variance_active,mean_steps,mean_perturbations,unstable,\
-                 collected,collected_successes\n",
+                 collected,collected_successes,anytime_trials,anytime_lo,anytime_hi,anytime_diff_lo,anytime_diff_hi,\
+                 stop_reason\n",
             );
             for r in &results.rows {
                 let s = &r.summary;
                 let opt = |x: Option<f64>| x.map_or(String::new(), |v| format!("{v}"));
                 let [d, lo, hi, p] = csv_paired(r.vs_first.as_ref());
                 let [pd, plo, phi, pp] = csv_paired(r.vs_previous.as_ref());
+                let a = r.anytime.as_ref();
+                let anytime = [
+                    a.map_or(String::new(), |a| a.trials.to_string()),
+                    opt(a.map(|a| a.rate.lo)),
+                    opt(a.map(|a| a.rate.hi)),
+                    opt(a.and_then(|a| a.vs_first).map(|i| i.lo)),
+                    opt(a.and_then(|a| a.vs_first).map(|i| i.hi)),
+                    csv_field(&stop_text(results, r)),
+                ]
+                .join(",");
                 out += &format!(
-                    "{},{},{},{},{},{},{},{},{d},{lo},{hi},{p},{pd},{plo},{phi},{pp},{},{},{},{},{},{},{},{}\n",
+                    "{},{},{},{},{},{},{},{},{d},{lo},{hi},{p},{pd},{plo},{phi},{pp},{},{},{},{},{},{},{},{},{anytime}\n",
                     csv_field(&results.task),
                     csv_field(&r.name),
                     r.round,
@@ -501,7 +562,7 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
         }
         "table" => {
             let ci = format!("{:.0}% CI", 100.0 * results.confidence);
-            let header = [
+            let mut header = vec![
                 "arm",
                 "round",
                 "trials",
@@ -519,6 +580,10 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
                 "unstable",
                 "collected",
             ];
+            let anytime = results.saving.is_some();
+            if anytime {
+                header.extend(["anytime CI", "vs first (anytime)", "stopped"]);
+            }
             let mut rows: Vec<Vec<String>> = vec![header.iter().map(|h| h.to_string()).collect()];
             for r in &results.rows {
                 let s = &r.summary;
@@ -543,6 +608,16 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
                     (s.unstable + s.bad_action).to_string(),
                     r.collected.map_or("-".into(), |(n, k)| format!("{k}/{n} ok")),
                 ]);
+                if anytime {
+                    let a = r.anytime.as_ref();
+                    let cell = rows.last_mut().expect("just pushed");
+                    cell.push(a.map_or("-".into(), |a| format!("[{}, {}]", pct(a.rate.lo), pct(a.rate.hi))));
+                    cell.push(
+                        a.and_then(|a| a.vs_first)
+                            .map_or("-".into(), |i| format!("[{:+.1}, {:+.1}]", 100.0 * i.lo, 100.0 * i.hi)),
+                    );
+                    cell.push(Some(stop_text(results, r)).filter(|t| !t.is_empty()).unwrap_or("-".into()));
+                }
             }
             let mut out = format!(
                 "{} ({}), {}, {} trials per arm, {} intervals\n",
@@ -556,6 +631,9 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
                 }
             );
             out += &aligned(&rows);
+            if let Some(saving) = &results.saving {
+                out += &saving_line(saving);
+            }
             if !results.pooled.is_empty() {
                 out += &pooled_table(results);
             }
@@ -592,38 +670,33 @@ mod tests {
         Trial { arm, round: 0, trial, metrics, wall_ms: 500 }
     }
 
-    /// Two arms on four evaluation trials, by hand: base 2/4, pip 3/4, and one trial
-    /// (trial 1) where only pip succeeded, so pip - base = +1/4 on 4 pairs and the exact
-    /// McNemar p with one discordant pair is min(1, 2 * 1/2) = 1. Trial 4 is past the
-    /// evaluation trials: counted as collected, not in the rates.
-    #[test]
-    fn rates_pairs_and_collection_by_hand() {
-        let text = r#"
-name = "t"
-task = "peg-slot"
-trials = 4
-
-[policies]
-p = "sha256:00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff"
-
-[[arms]]
-name = "base"
-policy = "p"
-strategy = { name = "base" }
-
-[[arms]]
-name = "pip"
-policy = "p"
-strategy = { name = "pip" }
-"#;
-        let spec = crate::spec::parse("t.toml", text).unwrap();
-        let arms: Vec<Arm> = (0..2)
+    /// A spec of `trials` with `extra` tables, arms base and `name` (strategy
+    /// `strategy`), and the arms as the tables name them.
+    fn two_arms(trials: u32, extra: &str, name: &str, strategy: &str) -> (Spec, Vec<Arm>) {
+        let text = format!(
+            "name = \"t\"\ntask = \"peg-slot\"\ntrials = {trials}\n[policies]\np = \"sha256:{}\"\n{extra}\
+             [[arms]]\nname = \"base\"\npolicy = \"p\"\nstrategy = {{ name = \"base\" }}\n\
+             [[arms]]\nname = \"{name}\"\npolicy = \"p\"\nstrategy = {{ name = \"{strategy}\" }}\n",
+            "0".repeat(64)
+        );
+        let spec = crate::spec::parse("t.toml", &text).unwrap();
+        let arms = (0..2)
             .map(|a| Arm {
                 arm: a,
                 name: spec.arms[a as usize].name.clone(),
                 strategy: serde_json::Value::Null,
             })
             .collect();
+        (spec, arms)
+    }
+
+    /// Two arms on four evaluation trials, by hand: base 2/4, pip 3/4, and one trial
+    /// (trial 1) where only pip succeeded, so pip - base = +1/4 on 4 pairs and the exact
+    /// McNemar p with one discordant pair is min(1, 2 * 1/2) = 1. Trial 4 is past the
+    /// evaluation trials: counted as collected, not in the rates.
+    #[test]
+    fn rates_pairs_and_collection_by_hand() {
+        let (spec, arms) = two_arms(4, "", "pip", "pip");
         let mut trials = Vec::new();
         for (k, (base, pip)) in
             [(true, true), (false, true), (true, true), (false, false)].into_iter().enumerate()
@@ -645,5 +718,37 @@ strategy = { name = "pip" }
         let csv = render(&results, "csv").unwrap();
         assert_eq!(csv.lines().count(), 3, "{csv}");
         assert!(csv.lines().nth(2).unwrap().starts_with("peg-slot,pip,0,4,3,0.75,"), "{csv}");
+    }
+
+    /// With anytime stopping the rows count the trials before each stopping point:
+    /// an arm that never succeeds against a base that always does stops early, and the
+    /// trials it ran past the point (in flight) are recorded but left out; the table
+    /// says where and why, and what the design saved.
+    #[test]
+    fn stopped_arms_count_their_trials_before_the_stopping_point() {
+        let stopping = "[stopping]\nrule = \"anytime\"\nmin_trials = 5\n";
+        let (spec, arms) = two_arms(100, stopping, "worse", "base");
+        let rule = spec.stop_rule(0).unwrap();
+        let (n, _) = sequential::stop_point(&[true; 100], &[false; 100], &rule).unwrap();
+        // Both ran n + 7 trials before the skip reached the workers.
+        let ran = n + 7;
+        let trials: Vec<Trial> = (0..ran).flat_map(|t| [trial(0, t, true), trial(1, t, false)]).collect();
+        let results = compute("id", ExperimentState::Done, &spec, &arms, &trials);
+        let [base, worse] = &results.rows[..] else { panic!("{:?}", results.rows) };
+        assert_eq!((base.summary.episodes, worse.summary.episodes), (u64::from(n), u64::from(n)));
+        let a = worse.anytime.unwrap();
+        assert_eq!((a.trials, a.against), (n, Some(0)));
+        assert!(a.vs_first.is_some_and(|i| i.hi < 0.0) && a.rate.hi < 0.5, "{a:?}");
+        assert_eq!(base.anytime.unwrap().stop, Some(sequential::Stop::Compared));
+        let saving = results.saving.clone().unwrap();
+        assert_eq!((saving.counted, saving.fixed, saving.past_stop), (2 * u64::from(n), 200, 14));
+        let table = render(&results, "table").unwrap();
+        assert!(table.contains(&format!("separated from base at n = {n}")), "{table}");
+        assert!(table.contains(&format!("anytime stopping: {} of the fixed design's 200", 2 * n)), "{table}");
+        let csv = render(&results, "csv").unwrap();
+        let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+        let worse_row: Vec<&str> = csv.lines().nth(2).unwrap().split(',').collect();
+        assert_eq!(header.len(), worse_row.len());
+        assert_eq!(worse_row[header.iter().position(|h| *h == "anytime_trials").unwrap()], n.to_string());
     }
 }

@@ -18,10 +18,18 @@ use std::collections::{BTreeMap, BTreeSet, HashMap};
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum JobState {
     Queued,
-    Leased { worker: String, expires_ms: u64 },
+    Leased {
+        worker: String,
+        expires_ms: u64,
+    },
     Done,
-    Failed { reason: String },
+    Failed {
+        reason: String,
+    },
     Cancelled,
+    /// Not needed any more: the stopping rule stopped its arm before its first trial.
+    /// It ended without failing; reports of its trials still count as recorded.
+    Skipped,
 }
 
 impl JobState {
@@ -33,7 +41,13 @@ impl JobState {
             JobState::Done => JobStatus::Done,
             JobState::Failed { .. } => JobStatus::Failed,
             JobState::Cancelled => JobStatus::Cancelled,
+            JobState::Skipped => JobStatus::Skipped,
         }
+    }
+
+    /// Done, or skipped: ended with nothing left to do and nothing failed.
+    pub fn finished(&self) -> bool {
+        matches!(self, JobState::Done | JobState::Skipped)
     }
 }
 
@@ -84,7 +98,14 @@ macro_rules! named_states {
 
 named_states! {
     /// A job's state as stored: [`JobState`] without the lease holder or the reason.
-    JobStatus { Queued => "queued", Leased => "leased", Done => "done", Failed => "failed", Cancelled => "cancelled" }
+    JobStatus {
+        Queued => "queued",
+        Leased => "leased",
+        Done => "done",
+        Failed => "failed",
+        Cancelled => "cancelled",
+        Skipped => "skipped",
+    }
 }
 
 named_states! {
@@ -96,12 +117,14 @@ named_states! {
         Done => "done",
         Failed => "failed",
         Cancelled => "cancelled",
+        Stopped => "stopped",
     }
 }
 
 impl StageState {
     /// A stage with no jobs yet waits; one failed job fails it, then one cancelled job
-    /// cancels it; all done is done; one leased job runs it; otherwise it is queued.
+    /// cancels it; all done is done, and all done or skipped with one skipped is
+    /// stopped (by the stopping rule); one leased job runs it; otherwise it is queued.
     pub fn of(jobs: &[JobStatus]) -> StageState {
         let any = |s: JobStatus| jobs.contains(&s);
         if jobs.is_empty() {
@@ -112,6 +135,8 @@ impl StageState {
             StageState::Cancelled
         } else if jobs.iter().all(|&s| s == JobStatus::Done) {
             StageState::Done
+        } else if jobs.iter().all(|&s| matches!(s, JobStatus::Done | JobStatus::Skipped)) {
+            StageState::Stopped
         } else if any(JobStatus::Leased) {
             StageState::Running
         } else {
@@ -453,6 +478,30 @@ impl Scheduler {
         changes
     }
 
+    /// Skips a job its experiment no longer needs (the stopping rule stopped its arm
+    /// before the job's first trial): queued or leased, it ends without failing, and a
+    /// lease on it is revoked at the holder's next heartbeat. Reports of its trials
+    /// still record them (execution is at least once; the results leave them out).
+    pub fn skip(&mut self, id: u64) -> Option<Change> {
+        let job = self.jobs.get_mut(&id)?;
+        match &job.state {
+            JobState::Queued => {
+                self.queue.remove(&job.order);
+            }
+            JobState::Leased { worker, .. } => {
+                if let Some(set) = self.leases.get_mut(worker) {
+                    set.remove(&id);
+                }
+            }
+            _ => return None,
+        }
+        job.state = JobState::Skipped;
+        let change = Change { job: id, attempt: job.attempt, state: JobState::Skipped };
+        let experiment = job.experiment.clone();
+        self.ended(&experiment, false);
+        Some(change)
+    }
+
     /// Workers holding at least one lease now.
     pub fn active_workers(&self) -> usize {
         self.leases.values().filter(|s| !s.is_empty()).count()
@@ -491,6 +540,8 @@ mod tests {
             (&[J::Done, J::Done], StageState::Done),
             (&[J::Done, J::Leased, J::Queued], StageState::Running),
             (&[J::Done, J::Queued], StageState::Queued),
+            (&[J::Done, J::Skipped], StageState::Stopped),
+            (&[J::Skipped, J::Leased], StageState::Running),
         ] {
             assert_eq!(StageState::of(jobs), stage, "{jobs:?}");
         }
@@ -661,5 +712,28 @@ mod tests {
         complete.recorded.insert(0);
         restarted.insert(complete);
         assert_eq!(restarted.job(6).unwrap().state, JobState::Done);
+    }
+
+    /// A skipped job ends without failing: out of the queue, its lease revoked at the
+    /// next heartbeat, the experiment done once nothing else is open; a late report of
+    /// one of its trials is still recorded, and it stays skipped.
+    #[test]
+    fn skipped_jobs_end_without_failing_and_still_record_late_trials() {
+        let mut s = scheduler();
+        let (grants, _) = s.lease("w1", 1, 0);
+        let leased = grants[0].job;
+        let open: Vec<u64> = s.jobs().map(|j| j.id).filter(|&id| id != leased).collect();
+        assert_eq!(s.skip(leased).map(|c| c.state), Some(JobState::Skipped));
+        assert_eq!(s.heartbeat("w1", &[(leased, 0)], 10), [(leased, 0)]);
+        assert_eq!(s.active_workers(), 0);
+        assert_eq!(s.record(leased, 0), (Recorded::New { job_done: false }, None));
+        assert_eq!(s.job(leased).unwrap().state, JobState::Skipped);
+        assert_eq!(s.skip(leased), None, "skipping twice changes nothing");
+        assert_eq!(s.progress("e"), Progress::Running);
+        for id in open {
+            assert!(s.skip(id).is_some());
+        }
+        assert_eq!((s.queued(), s.progress("e")), (0, Progress::Done));
+        assert!(s.lease("w2", 4, 20).0.is_empty());
     }
 }

@@ -17,8 +17,11 @@
 //! the mean of `other - base` in {-1, 0, 1}, mapped to {0, 1/2, 1}. The running
 //! intersection of the intervals is reported (itself a confidence sequence).
 
+use std::collections::BTreeMap;
+
 use serde::{Deserialize, Serialize};
 
+use crate::spec::{DEFAULT_MIN_TRIALS, Spec, StopRuleName};
 use crate::stats::Interval;
 
 /// A confidence sequence for the mean of outcomes in [0, 1], fed one outcome at a time.
@@ -172,9 +175,27 @@ pub enum Stop {
     /// Its paired interval against the first arm excludes 0: the sign is known.
     Separated { difference: Interval },
     /// Its paired interval is narrower than the precision on each side.
-    Precise { difference: Interval },
+    Precise { difference: Interval, precision: f64 },
     /// It ran every trial.
     MaxTrials,
+    /// The first arm: it ran as long as the arms compared with it.
+    Compared,
+}
+
+impl Stop {
+    /// Why an arm stopped at `n`, for tables: "separated from base at n = 212",
+    /// "precision 3.0 reached at n = 480", "max trials", "as long as the arms compared
+    /// with it".
+    pub fn describe(&self, n: u32, first: &str) -> String {
+        match self {
+            Stop::Separated { .. } => format!("separated from {first} at n = {n}"),
+            Stop::Precise { precision, .. } => {
+                format!("precision {:.1} reached at n = {n}", 100.0 * precision)
+            }
+            Stop::MaxTrials => "max trials".to_owned(),
+            Stop::Compared => format!("as long as the arms compared with it (n = {n})"),
+        }
+    }
 }
 
 impl std::fmt::Display for Stop {
@@ -184,10 +205,11 @@ impl std::fmt::Display for Stop {
             Stop::Separated { difference } => {
                 write!(f, "separated from the first arm {}", points(difference))
             }
-            Stop::Precise { difference } => {
+            Stop::Precise { difference, .. } => {
                 write!(f, "precise to the rule's precision {}", points(difference))
             }
             Stop::MaxTrials => f.write_str("max trials"),
+            Stop::Compared => f.write_str("as long as the arms compared with it"),
         }
     }
 }
@@ -209,10 +231,179 @@ pub fn stop_point(first: &[bool], arm: &[bool], rule: &StopRule) -> Option<(u32,
             return Some((trials, Stop::Separated { difference }));
         }
         if (difference.hi - difference.lo) / 2.0 < rule.precision {
-            return Some((trials, Stop::Precise { difference }));
+            return Some((trials, Stop::Precise { difference, precision: rule.precision }));
         }
     }
     (n as u32 >= rule.max_trials).then_some((rule.max_trials, Stop::MaxTrials))
+}
+
+/// Recorded evaluation outcomes, by (arm, round), then trial.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Outcomes(BTreeMap<(u32, u32), BTreeMap<u32, bool>>);
+
+impl Outcomes {
+    pub fn new() -> Outcomes {
+        Outcomes::default()
+    }
+
+    /// Adds a recorded trial of `spec`; one that is not an evaluation trial of its
+    /// round (a collection trial) is left out.
+    pub fn record(&mut self, spec: &Spec, arm: u32, round: u32, trial: u32, success: bool) {
+        if trial < spec.eval_trials(round) {
+            self.0.entry((arm, round)).or_default().insert(trial, success);
+        }
+    }
+}
+
+/// Where one evaluation (an arm in a round) stands under the anytime rule.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Anytime {
+    /// The trials that count: its stopping point once it stopped, else the trials
+    /// recorded without a gap from trial 0.
+    pub trials: u32,
+    /// Successes among them.
+    pub successes: u32,
+    /// The confidence sequence of its success rate after those trials.
+    pub rate: Interval,
+    /// The confidence sequence of its paired difference to the arm it is compared with
+    /// (`None` for a first arm).
+    pub vs_first: Option<Interval>,
+    /// The arm it is compared with (`None` for a first arm).
+    pub against: Option<u32>,
+    /// Where and why it stopped (`None` while it runs, and for an evaluation the rule
+    /// does not stop: see [`crate::spec::StoppingSpec`]).
+    pub stop: Option<Stop>,
+}
+
+impl Anytime {
+    /// Where and why it stopped, for people ("separated from base at n = 212"), with
+    /// `name` giving an arm's name; `None` while it runs.
+    pub fn stopped<'a>(&self, name: impl Fn(u32) -> Option<&'a str>) -> Option<String> {
+        let first = self.against.and_then(name).unwrap_or("the first arm");
+        Some(self.stop?.describe(self.trials, first))
+    }
+}
+
+impl Spec {
+    /// The anytime rule of round `round`'s evaluations (`None` with `rule = "fixed"`).
+    pub fn stop_rule(&self, round: u32) -> Option<StopRule> {
+        let stopping = self.stopping.filter(|s| s.rule == StopRuleName::Anytime)?;
+        let max_trials = self.eval_trials(round);
+        Some(StopRule {
+            confidence: self.confidence,
+            precision: stopping.precision.unwrap_or(0.0),
+            min_trials: stopping.min_trials.unwrap_or(DEFAULT_MIN_TRIALS).min(max_trials),
+            max_trials,
+        })
+    }
+
+    /// The name of arm `arm`.
+    pub fn arm_name(&self, arm: u32) -> Option<&str> {
+        self.arms.get(arm as usize).map(|a| a.name.as_str())
+    }
+
+    /// Whether arm `arm` has an evaluation in round `round` (every arm in round 0, the
+    /// improving ones after).
+    pub fn evaluates(&self, arm: u32, round: u32) -> bool {
+        self.arms
+            .get(arm as usize)
+            .is_some_and(|a| round == 0 || (a.improve.is_some() && round <= self.round_count()))
+    }
+
+    /// The arm that arm `arm` is compared with in the results and by the stopping
+    /// rule: the first arm of its replicate (the first arm when it has none). An arm
+    /// that is its own baseline is a first arm.
+    pub fn baseline(&self, arm: u32) -> u32 {
+        let replicate = |a: usize| self.arms.get(a).and_then(|a| a.replicate.as_ref()).map(|r| r.index);
+        match replicate(arm as usize) {
+            None => 0,
+            Some(r) => (0..self.arms.len()).find(|&a| replicate(a) == Some(r)).unwrap_or(0) as u32,
+        }
+    }
+
+    /// The round whose evaluation of `base` arm `arm`'s round `round` is compared with:
+    /// the same round, else the latest before it (a first arm that does not improve).
+    pub fn baseline_round(&self, base: u32, round: u32) -> u32 {
+        (0..=round).rev().find(|&r| self.evaluates(base, r)).unwrap_or(0)
+    }
+}
+
+/// The outcomes of trials 0, 1, ... while none is missing (arrival order does not
+/// matter: trial 7 counts only once trials 0 to 6 are in).
+fn prefix(outcomes: &Outcomes, arm: u32, round: u32) -> Vec<bool> {
+    let Some(trials) = outcomes.0.get(&(arm, round)) else { return Vec::new() };
+    trials.iter().enumerate().take_while(|(i, (t, _))| **t == *i as u32).map(|(_, (_, &s))| s).collect()
+}
+
+/// Where every evaluation of `spec` stands under its anytime rule, from the outcomes
+/// recorded so far (empty with `rule = "fixed"`). A pure function of the outcomes of
+/// trials 0..n in trial order, so a restarted coordinator, the results and a re-run of
+/// the same spec all stop every arm at the same n.
+///
+/// An arm stops by [`stop_point`] against its baseline's evaluation in the same round.
+/// A first arm stops once every arm compared with it stopped, at the largest of their
+/// stopping points. A first arm whose round-0 evaluation a later round is compared with
+/// (it does not improve, arms of its group do) runs every trial, and so do those later
+/// evaluations (their baseline has no trials past its own).
+pub fn evaluate(spec: &Spec, outcomes: &Outcomes) -> BTreeMap<(u32, u32), Anytime> {
+    let mut all = BTreeMap::new();
+    for round in 0..=spec.round_count() {
+        let Some(rule) = spec.stop_rule(round) else { return all };
+        let arms: Vec<u32> = (0..spec.arms.len() as u32).filter(|&a| spec.evaluates(a, round)).collect();
+        let mut stops: BTreeMap<u32, (u32, Stop)> = BTreeMap::new();
+        for &arm in &arms {
+            let base = spec.baseline(arm);
+            if base != arm && spec.evaluates(base, round) {
+                let point = stop_point(&prefix(outcomes, base, round), &prefix(outcomes, arm, round), &rule);
+                stops.extend(point.map(|p| (arm, p)));
+            }
+        }
+        for &base in arms.iter().filter(|&&a| spec.baseline(a) == a) {
+            let compared: Vec<u32> =
+                arms.iter().copied().filter(|&a| a != base && spec.baseline(a) == base).collect();
+            let later = (round + 1..=spec.round_count())
+                .any(|r| !spec.evaluates(base, r) && compared.iter().any(|&a| spec.evaluates(a, r)));
+            if later || compared.is_empty() {
+                continue;
+            }
+            let points: Option<Vec<u32>> = compared.iter().map(|a| stops.get(a).map(|s| s.0)).collect();
+            if let Some(n) = points.and_then(|p| p.into_iter().max()) {
+                stops.insert(base, (n, if n >= rule.max_trials { Stop::MaxTrials } else { Stop::Compared }));
+            }
+        }
+        for &arm in &arms {
+            let mine = prefix(outcomes, arm, round);
+            let stop = stops.get(&arm).copied();
+            let trials = stop.map_or(mine.len() as u32, |s| s.0).min(mine.len() as u32);
+            let mut rate = RateSequence::new(rule.confidence);
+            mine.iter().take(trials as usize).for_each(|&s| {
+                rate.push(s);
+            });
+            let base = spec.baseline(arm);
+            let vs_first = (base != arm).then(|| {
+                let theirs = prefix(outcomes, base, spec.baseline_round(base, round));
+                let mut d = DifferenceSequence::new(rule.confidence);
+                theirs.iter().zip(&mine).take(trials as usize).for_each(|(&b, &o)| {
+                    d.push(b, o);
+                });
+                d.interval()
+            });
+            let against = (base != arm).then_some(base);
+            let successes = mine.iter().take(trials as usize).filter(|&&s| s).count() as u32;
+            all.insert(
+                (arm, round),
+                Anytime {
+                    trials,
+                    successes,
+                    rate: rate.interval(),
+                    vs_first,
+                    against,
+                    stop: stop.map(|s| s.1),
+                },
+            );
+        }
+    }
+    all
 }
 
 #[cfg(test)]
@@ -268,6 +459,105 @@ mod tests {
         // A stop depends only on the trials before it: more outcomes change nothing.
         let short = stop_point(&[true; 40], &[false; 40], &rule);
         assert_eq!(short, stop_point(&[true; 400], &[false; 400], &rule));
+    }
+
+    /// base, better, same, worse on `trials` given policies, anytime from 10 trials;
+    /// `rounds` makes `better` improve (one round).
+    fn spec(trials: u32, rounds: bool) -> Spec {
+        let improve = if rounds { "improve = { recipe = \"bc\" }\n" } else { "" };
+        let rounds_table = if rounds { "[rounds]\ncount = 1\nrollouts = 10\n" } else { "" };
+        let arms: String = ["base", "better", "same", "worse"]
+            .iter()
+            .map(|name| {
+                let improve = if *name == "better" { improve } else { "" };
+                format!("[[arms]]\nname = \"{name}\"\npolicy = \"p\"\nstrategy = {{ name = \"base\" }}\n{improve}\n")
+            })
+            .collect();
+        let text = format!(
+            "name = \"s\"\ntask = \"peg-slot\"\ntrials = {trials}\n[policies]\np = \"sha256:{}\"\n{rounds_table}\
+             [stopping]\nrule = \"anytime\"\nmin_trials = 10\n{arms}",
+            "0".repeat(64)
+        );
+        crate::spec::parse("s.toml", &text).unwrap()
+    }
+
+    /// Outcomes of every arm on trials `0..n` of `round`: base succeeds on 60%, better
+    /// always, same as base, worse never.
+    fn outcomes(spec: &Spec, round: u32, n: u32) -> Outcomes {
+        let mut o = Outcomes::new();
+        for t in 0..n {
+            let base = t % 5 < 3;
+            for (arm, success) in [base, true, base, false].into_iter().enumerate() {
+                o.record(spec, arm as u32, round, t, success);
+            }
+        }
+        o
+    }
+
+    /// Hand-checked: better and worse separate from base early, the arm identical to
+    /// base runs to the end, and base runs as long as the longest; before the end the
+    /// same arm and base are still running. Arrival order does not matter, and a gap
+    /// counts nothing after it.
+    #[test]
+    fn each_arm_stops_against_the_first_and_the_first_runs_as_long_as_the_longest() {
+        let spec = spec(200, false);
+        let all = evaluate(&spec, &outcomes(&spec, 0, 200));
+        let at = |arm: u32| all[&(arm, 0)];
+        let rule = spec.stop_rule(0).unwrap();
+        let base: Vec<bool> = (0..200).map(|t| t % 5 < 3).collect();
+        let (better_n, _) = stop_point(&base, &[true; 200], &rule).unwrap();
+        let (worse_n, _) = stop_point(&base, &[false; 200], &rule).unwrap();
+        assert!(better_n < 200 && worse_n < 200, "{better_n} {worse_n}");
+        assert!(matches!(at(1).stop, Some(Stop::Separated { difference }) if difference.lo > 0.0));
+        assert!(matches!(at(3).stop, Some(Stop::Separated { difference }) if difference.hi < 0.0));
+        assert_eq!((at(1).trials, at(3).trials), (better_n, worse_n));
+        assert_eq!((at(2).trials, at(2).stop), (200, Some(Stop::MaxTrials)));
+        assert_eq!((at(0).trials, at(0).stop, at(0).against), (200, Some(Stop::MaxTrials), None));
+        assert_eq!(at(3).against, Some(0));
+        assert_eq!((at(3).successes, at(1).successes), (0, better_n));
+        let rate = at(3).rate;
+        assert!(rate.lo == 0.0 && rate.hi < 0.3, "{rate:?}");
+        // Half way: same and base still run.
+        let half = evaluate(&spec, &outcomes(&spec, 0, 100));
+        assert_eq!((half[&(2, 0)].stop, half[&(0, 0)].stop, half[&(0, 0)].trials), (None, None, 100));
+        assert_eq!(half[&(3, 0)], at(3), "a stop does not move as trials come in");
+        // Without the arm identical to base, base stops with the longest of the others.
+        let mut two = outcomes(&spec, 0, 200);
+        two.0.remove(&(2, 0));
+        let mut no_same = spec.clone();
+        no_same.arms.remove(2);
+        let two =
+            Outcomes(two.0.into_iter().map(|((a, r), t)| ((if a == 3 { 2 } else { a }, r), t)).collect());
+        let stopped = evaluate(&no_same, &two);
+        assert_eq!(stopped[&(0, 0)].trials, better_n.max(worse_n));
+        assert_eq!(stopped[&(0, 0)].stop, Some(Stop::Compared));
+        // A gap at trial 3: nothing after it counts, whatever arrived.
+        let mut gap = outcomes(&spec, 0, 200);
+        gap.0.get_mut(&(3, 0)).unwrap().remove(&3);
+        assert_eq!(evaluate(&spec, &gap)[&(3, 0)].trials, 3);
+        assert_eq!(evaluate(&spec, &gap)[&(3, 0)].stop, None);
+    }
+
+    /// With rounds: base does not improve while better does, so later rounds are
+    /// compared with base's round 0, which then runs every trial, and so does the
+    /// improving arm's later evaluation; the others stop as before.
+    #[test]
+    fn a_first_arm_that_later_rounds_compare_with_runs_every_trial() {
+        let spec = spec(200, true);
+        let mut o = outcomes(&spec, 0, 200);
+        for t in 0..200 {
+            o.record(&spec, 1, 1, t, true);
+        }
+        let all = evaluate(&spec, &o);
+        assert_eq!((all[&(0, 0)].trials, all[&(0, 0)].stop), (200, None));
+        assert!(all[&(3, 0)].trials < 200 && all[&(3, 0)].stop.is_some());
+        assert_eq!((all[&(1, 1)].trials, all[&(1, 1)].stop), (200, None));
+        assert!(all[&(1, 1)].vs_first.is_some_and(|i| i.lo > 0.0));
+        assert!(!all.contains_key(&(2, 1)), "arms that do not improve have no round 1");
+        // Fixed specs have nothing to evaluate.
+        let mut fixed = spec.clone();
+        fixed.stopping = None;
+        assert!(evaluate(&fixed, &o).is_empty());
     }
 
     /// Over `sequences` seeded sequences: the share for which `sequence` holds.

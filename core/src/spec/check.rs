@@ -11,7 +11,8 @@ impl Spec {
         self.check_train()?;
         self.check_replicates()?;
         self.check_arms()?;
-        self.check_rounds()
+        self.check_rounds()?;
+        self.check_stopping()
     }
 
     /// The task, name, counts, confidence, execution, idle detector and policies.
@@ -259,6 +260,51 @@ impl Spec {
             if !self.arms.iter().any(|a| a.improve.is_some()) {
                 return bad("no arm has improve = { recipe = ... }: nothing to improve".to_owned());
             }
+        }
+        Ok(())
+    }
+
+    /// `[stopping]`: the keys that go with its rule, and their ranges.
+    fn check_stopping(&self) -> Result<(), (Field, String)> {
+        let Some(stopping) = &self.stopping else { return Ok(()) };
+        let bad = |m: String| Err((Field::Stopping, format!("[stopping]: {m}")));
+        if stopping.rule == StopRuleName::Fixed {
+            let given = [
+                ("precision", stopping.precision.is_some()),
+                ("min_trials", stopping.min_trials.is_some()),
+                ("max_trials", stopping.max_trials.is_some()),
+            ];
+            if let Some((key, _)) = given.iter().find(|(_, g)| *g) {
+                return bad(format!(
+                    "{key} is a setting of rule = \"anytime\": rule = \"fixed\" runs every trial"
+                ));
+            }
+            return Ok(());
+        }
+        if self.arms.len() < 2 {
+            return bad(
+                "rule = \"anytime\" compares each arm with the first, but the spec has one arm".to_owned()
+            );
+        }
+        if let Some(p) = stopping.precision
+            && !(p.is_finite() && p > 0.0 && p < 1.0)
+        {
+            return bad(format!(
+                "precision = {p}: expected a half-width between 0 and 1 (0.03 for 3 points)"
+            ));
+        }
+        if let Some(m) = stopping.min_trials
+            && !(1..=self.trials).contains(&m)
+        {
+            return bad(format!("min_trials = {m}: expected 1 to the spec's trials ({})", self.trials));
+        }
+        if let Some(m) = stopping.max_trials
+            && m != self.trials
+        {
+            return bad(format!(
+                "max_trials = {m}: an arm runs at most the spec's trials ({}): set trials = {m} instead",
+                self.trials
+            ));
         }
         Ok(())
     }

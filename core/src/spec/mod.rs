@@ -219,6 +219,57 @@ pub fn default_round_select_trials() -> u32 {
     200
 }
 
+/// How long each arm's evaluation runs (the `[stopping]` table).
+///
+/// With `rule = "anytime"` an arm stops as soon as its paired confidence sequence
+/// against the first arm (of its replicate) excludes 0, or is narrower than `precision`
+/// on each side, never before `min_trials` and never past `trials`
+/// ([`crate::sequential`]); the first arm runs as long as the arms compared with it.
+/// Collection is unaffected. An arm whose evaluation a later round is compared with
+/// (the first arm of a group in which other arms improve, when it does not improve
+/// itself) runs every trial, and so do the arms compared with it there.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StoppingSpec {
+    pub rule: StopRuleName,
+    /// What stops an arm; "vs-first", the one rule so far.
+    #[serde(default)]
+    pub decide: Decide,
+    /// The half-width (a difference, 0.03 for 3 points) at which an arm counts as
+    /// measured even when its interval still holds 0; none: only a separation stops it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub precision: Option<f64>,
+    /// No arm stops before this many trials.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub min_trials: Option<u32>,
+    /// The most trials an arm runs: the spec's `trials`, which this may only repeat.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_trials: Option<u32>,
+}
+
+/// `[stopping] rule`: a fixed number of trials per arm (today's design), or stopping
+/// when the anytime-valid intervals settle the question.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum StopRuleName {
+    Fixed,
+    Anytime,
+}
+
+/// `[stopping] decide`: what an arm's evaluation is for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Decide {
+    /// Whether it differs from the first arm (of its replicate), and by how much.
+    #[default]
+    VsFirst,
+}
+
+/// `min_trials` when `[stopping]` leaves it out (and `flywheel bench stopping`'s
+/// default): no arm stops on fewer trials, so that a few lucky first trials never end
+/// an evaluation.
+pub const DEFAULT_MIN_TRIALS: u32 = 50;
+
 /// How an arm's policy improves from round to round.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Improvement {
@@ -255,6 +306,8 @@ struct RawSpec {
     train: Option<Spanned<BTreeMap<String, Spanned<TrainConfig>>>>,
     #[serde(default)]
     rounds: Option<Spanned<RoundsSpec>>,
+    #[serde(default)]
+    stopping: Option<Spanned<StoppingSpec>>,
     #[serde(default)]
     execution: ExecutionSpec,
     /// Checked by `Spec::check`, which points at `[idle]`.
@@ -349,6 +402,10 @@ pub struct Spec {
     pub train: BTreeMap<String, TrainConfig>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rounds: Option<RoundsSpec>,
+    /// `None`: every arm runs its `trials` (`rule = "fixed"`, which the parser stores
+    /// as `None`, so that writing it does not change the experiment's id).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stopping: Option<StoppingSpec>,
     pub execution: ExecutionSpec,
     /// `None`: the task's default threshold with the PAC measure.
     pub idle: Option<IdleConfig>,
@@ -410,6 +467,7 @@ pub enum Field {
     Demos,
     Train(String),
     Rounds,
+    Stopping,
     Replicates,
     Arms,
     ArmName(usize),
@@ -471,6 +529,15 @@ impl Spec {
         self
     }
 
+    /// `[stopping] rule = "fixed"` stored as no `[stopping]` (the default), so that
+    /// writing the default keeps the experiment's id.
+    fn fixed_as_default(mut self) -> Spec {
+        if self.stopping.is_some_and(|s| s.rule == StopRuleName::Fixed) {
+            self.stopping = None;
+        }
+        self
+    }
+
     /// The experiment's id: the SHA-256 of its canonical JSON, so that the same spec
     /// submitted twice is one experiment.
     pub fn id(&self) -> String {
@@ -516,6 +583,7 @@ pub fn parse(origin: &str, text: &str) -> Result<Spec, SpecError> {
             .map(|t| t.get_ref().iter().map(|(k, v)| (k.clone(), v.get_ref().clone())).collect())
             .unwrap_or_default(),
         rounds: raw.rounds.as_ref().map(|r| r.get_ref().clone()),
+        stopping: raw.stopping.as_ref().map(|s| *s.get_ref()),
         execution: raw.execution,
         idle: raw.idle.as_ref().map(|i| i.0),
         replicates: *raw.replicates.get_ref(),
@@ -564,6 +632,7 @@ pub fn parse(origin: &str, text: &str) -> Result<Spec, SpecError> {
                 .and_then(|t| t.get_ref().get(&name).map(Spanned::span))
                 .unwrap_or_else(|| key_span(text, &format!("[train.{name}]"))),
             Field::Rounds => raw.rounds.as_ref().map_or(0..0, Spanned::span),
+            Field::Stopping => raw.stopping.as_ref().map_or(0..0, Spanned::span),
             Field::Replicates => raw.replicates.span(),
             Field::Arms => raw.arms.span(),
             Field::ArmName(i) => arm(i).name.span(),
@@ -573,7 +642,7 @@ pub fn parse(origin: &str, text: &str) -> Result<Spec, SpecError> {
         };
         at(span, message)
     })?;
-    Ok(spec.expanded())
+    Ok(spec.fixed_as_default().expanded())
 }
 
 /// Prefixes a value error (wrong type, value or variant) with the key written on its

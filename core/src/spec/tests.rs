@@ -189,3 +189,87 @@ strategy = { name = "base" }
         assert_eq!(err.to_string(), "r.toml:5:14: replicates = 11: expected 1 to 10");
     }
 }
+
+mod stopping {
+    use super::super::*;
+
+    const SPEC: &str = r#"
+name = "stopping"
+task = "peg-slot"
+trials = 400
+
+[policies]
+base = "sha256:00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff"
+
+[[arms]]
+name = "base"
+policy = "base"
+strategy = { name = "base" }
+
+[[arms]]
+name = "noise"
+policy = "base"
+strategy = { name = "noise", std = 0.1 }
+"#;
+
+    fn with(table: &str) -> String {
+        format!("{SPEC}\n[stopping]\n{table}\n")
+    }
+
+    /// `rule = "fixed"` is the default and keeps the experiment's id; `"anytime"` reads
+    /// its settings, with defaults.
+    #[test]
+    fn fixed_is_the_default_and_anytime_reads_its_keys() {
+        let none = parse("s.toml", SPEC).unwrap();
+        let fixed = parse("s.toml", &with("rule = \"fixed\"")).unwrap();
+        assert_eq!((fixed.stopping, fixed.id()), (None, none.id()));
+        assert_eq!(none.stop_rule(0), None);
+        let spec = parse("s.toml", &with("rule = \"anytime\"\nprecision = 0.03\nmin_trials = 50")).unwrap();
+        let rule = spec.stop_rule(0).unwrap();
+        assert_eq!((rule.precision, rule.min_trials, rule.max_trials, rule.confidence), (0.03, 50, 400, 0.9));
+        let defaults =
+            parse("s.toml", &with("rule = \"anytime\"\ndecide = \"vs-first\"\nmax_trials = 400")).unwrap();
+        let rule = defaults.stop_rule(0).unwrap();
+        assert_eq!((rule.precision, rule.min_trials), (0.0, DEFAULT_MIN_TRIALS));
+        assert_ne!(defaults.id(), none.id());
+    }
+
+    #[test]
+    fn errors_name_the_table_and_the_value() {
+        let error = |table: &str| parse("s.toml", &with(table)).unwrap_err().to_string();
+        assert_eq!(
+            error("rule = \"anytime\"\nprecision = 1.5"),
+            "s.toml:19:1: [stopping]: precision = 1.5: expected a half-width between 0 and 1 (0.03 for 3 points)"
+        );
+        assert_eq!(
+            error("rule = \"anytime\"\nmin_trials = 401"),
+            "s.toml:19:1: [stopping]: min_trials = 401: expected 1 to the spec's trials (400)"
+        );
+        assert_eq!(
+            error("rule = \"anytime\"\nmax_trials = 1000"),
+            "s.toml:19:1: [stopping]: max_trials = 1000: an arm runs at most the spec's trials (400): set trials = 1000 instead"
+        );
+        assert_eq!(
+            error("rule = \"fixed\"\nmin_trials = 10"),
+            "s.toml:19:1: [stopping]: min_trials is a setting of rule = \"anytime\": rule = \"fixed\" runs every trial"
+        );
+        let e = error("rule = \"sometimes\"");
+        assert!(
+            e.starts_with("s.toml:20:8: rule: unknown variant `sometimes`, expected `fixed` or `anytime`"),
+            "{e}"
+        );
+        let e = error("rule = \"anytime\"\ndecide = \"best\"");
+        assert!(e.contains("unknown variant `best`, expected `vs-first`"), "{e}");
+        let e = error("rule = \"anytime\"\nalpha = 0.1");
+        assert!(e.contains("unknown field `alpha`"), "{e}");
+        let one_arm =
+            SPEC[..SPEC.rfind("[[arms]]").unwrap()].to_owned() + "\n[stopping]\nrule = \"anytime\"\n";
+        let e = parse("s.toml", &one_arm).unwrap_err().to_string();
+        assert!(
+            e.ends_with(
+                "[stopping]: rule = \"anytime\" compares each arm with the first, but the spec has one arm"
+            ),
+            "{e}"
+        );
+    }
+}
