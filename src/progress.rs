@@ -7,6 +7,7 @@ use std::collections::BTreeMap;
 use std::time::Instant;
 
 use flywheel_core::schedule::StageState;
+use flywheel_core::sequential::Anytime;
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 use proto::v1 as pb;
 
@@ -41,7 +42,8 @@ fn groups(status: &pb::StatusReply) -> Vec<(String, Tally)> {
         t.done += stage.done;
         t.total += stage.total;
         t.successes += stage.successes;
-        t.finished &= stage.state == StageState::Done.as_str();
+        t.finished &=
+            [StageState::Done.as_str(), StageState::Stopped.as_str()].contains(&stage.state.as_str());
         t.failed |= stage.state == StageState::Failed.as_str();
     }
     groups
@@ -57,11 +59,40 @@ pub fn summary(status: &pb::StatusReply) -> String {
     for (name, t) in groups(status) {
         out += &format!("\n  {name:<14} {:>6}/{:<6} {}", t.done, t.total, note(&name, &t));
     }
+    out += &anytime(status);
     for stage in status.stages.iter().filter(|s| s.state == StageState::Failed.as_str()) {
         out += &format!("\n  failed: {}: {}", stage.name, stage.error);
     }
     if !e.error.is_empty() {
         out += &format!("\n  failed: {}", e.error);
+    }
+    out
+}
+
+/// With anytime stopping, one line per evaluation: its live confidence sequences (the
+/// rate, and the difference to the arm it is compared with) and where it stopped.
+fn anytime(status: &pb::StatusReply) -> String {
+    let mut out = String::new();
+    for arm in &status.arms {
+        let Ok(a) = serde_json::from_str::<Anytime>(&arm.anytime_json) else { continue };
+        if out.is_empty() {
+            out += "\n  anytime-valid intervals (they hold at every n, so the rule may stop on them):";
+        }
+        let versus = match (a.vs_first, a.against.and_then(|b| status.arms.iter().find(|x| x.arm == b))) {
+            (Some(i), Some(first)) => {
+                format!("  vs {} [{:+.1}, {:+.1}]", first.name, 100.0 * i.lo, 100.0 * i.hi)
+            }
+            _ => String::new(),
+        };
+        let state =
+            if arm.stopped.is_empty() { "running".to_owned() } else { format!("stopped: {}", arm.stopped) };
+        out += &format!(
+            "\n    {:<18} n = {:<5} rate [{:.1}, {:.1}]{versus}  {state}",
+            format!("{} r{}", arm.name, arm.round),
+            a.trials,
+            100.0 * a.rate.lo,
+            100.0 * a.rate.hi
+        );
     }
     out
 }

@@ -416,13 +416,13 @@ impl Db {
             .collect()
     }
 
-    /// The recorded trials of an experiment: (arm, round, trial).
-    pub async fn recorded_trials(&self, experiment_id: &str) -> Result<Vec<(u32, u32, u32)>> {
-        let rows = sqlx::query("SELECT arm, round, trial FROM episodes WHERE experiment_id = ?")
+    /// The recorded trials of an experiment: (arm, round, trial, success).
+    pub async fn recorded_trials(&self, experiment_id: &str) -> Result<Vec<(u32, u32, u32, bool)>> {
+        let rows = sqlx::query("SELECT arm, round, trial, success FROM episodes WHERE experiment_id = ?")
             .bind(experiment_id)
             .fetch_all(&self.pool)
             .await?;
-        rows.iter().map(|r| Ok((r.try_get(0)?, r.try_get(1)?, r.try_get(2)?))).collect()
+        rows.iter().map(|r| Ok((r.try_get(0)?, r.try_get(1)?, r.try_get(2)?, r.try_get(3)?))).collect()
     }
 
     /// Writes episodes (ignoring trials already recorded) and job updates in one

@@ -13,6 +13,7 @@ mod mutations;
 mod pipeline;
 mod policy;
 mod specs;
+mod stopping;
 mod strategies;
 mod support;
 mod tasks;

@@ -71,7 +71,7 @@ fn write_spec(dir: &Path, text: &str) -> PathBuf {
     path
 }
 
-fn run(data: &Path, spec: &Path, extra: &[&str]) -> Output {
+pub(crate) fn run(data: &Path, spec: &Path, extra: &[&str]) -> Output {
     Command::new(flywheel_bin())
         .arg("--data-dir")
         .arg(data)
@@ -84,12 +84,12 @@ fn run(data: &Path, spec: &Path, extra: &[&str]) -> Output {
 }
 
 #[track_caller]
-fn results_of(out: &Output) -> Results {
+pub(crate) fn results_of(out: &Output) -> Results {
     assert!(out.status.success(), "flywheel run failed:\n{}", String::from_utf8_lossy(&out.stderr));
     serde_json::from_slice(&out.stdout).unwrap()
 }
 
-async fn episodes(data: &Path, id: &str) -> Vec<EpisodeRow> {
+pub(crate) async fn episodes(data: &Path, id: &str) -> Vec<EpisodeRow> {
     let db = Db::open(&data.join("flywheel.db")).await.unwrap();
     let rows = db.episodes(id).await.unwrap();
     db.close().await;
@@ -259,10 +259,14 @@ async fn replicates_train_independent_draws_and_pool_them() {
 }
 
 /// What must not depend on being interrupted: the table and every recorded episode.
-fn comparable(results: &Results) -> serde_json::Value {
+pub(crate) fn comparable(results: &Results) -> serde_json::Value {
     let mut value = serde_json::to_value(results).unwrap();
     for row in value["rows"].as_array_mut().unwrap() {
         row.as_object_mut().unwrap().remove("episodes_per_worker_second");
+    }
+    // Trials in flight past a stopping point depend on timing; the rows leave them out.
+    if let Some(saving) = value.get_mut("saving").and_then(|s| s.as_object_mut()) {
+        saving.remove("past_stop");
     }
     value
 }
@@ -277,44 +281,7 @@ async fn a_killed_run_resumes_to_the_same_results() {
     let whole = results_of(&run(&dir.path().join("whole"), &spec, &[]));
 
     let data = dir.path().join("killed");
-    let mut child = Command::new(flywheel_bin())
-        .arg("--data-dir")
-        .arg(&data)
-        .arg("run")
-        .arg(&spec)
-        .args(["--slots", "2"])
-        .stdout(Stdio::null())
-        .stderr(std::fs::File::create(dir.path().join("killed.log")).unwrap())
-        .spawn()
-        .unwrap();
-    let log = || std::fs::read_to_string(dir.path().join("killed.log")).unwrap_or_default();
-    // Kill it once the first evaluation episodes are in (demos and training done). The
-    // run is looked at while it is stopped (SIGSTOP), so that it cannot race past the
-    // kill point however slowly a loaded machine lets the check run: it makes progress
-    // only between two looks, 50 ms at a time.
-    let pid = child.id().to_string();
-    let signal = |name: &str| {
-        let status = Command::new("kill").args([name, &pid]).status().unwrap();
-        assert!(status.success(), "kill {name}");
-    };
-    loop {
-        // A progress condition, not a deadline: the run is alive until it has done all.
-        assert!(
-            child.try_wait().unwrap().is_none(),
-            "the run ended before 3 episodes were recorded:\n{}",
-            log()
-        );
-        signal("-STOP");
-        if let Ok(n) = recorded(&data).await
-            && n >= 3
-        {
-            break;
-        }
-        signal("-CONT");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-    child.kill().unwrap();
-    child.wait().unwrap();
+    kill_after(&data, &spec, 3, &dir.path().join("killed.log")).await;
     let db = Db::open(&data.join("flywheel.db")).await.unwrap();
     let state = db.experiments().await.unwrap()[0].state;
     let partial = db.episodes(&whole.experiment_id).await.unwrap().len();
@@ -330,6 +297,47 @@ async fn a_killed_run_resumes_to_the_same_results() {
     let b: Vec<_> = episodes(&data, &whole.experiment_id).await.iter().map(key).collect();
     assert_eq!(a.len(), 28);
     assert!(a == b, "the resumed run's episodes differ from the uninterrupted run's");
+}
+
+/// Starts `flywheel run` of `spec` on `data` and SIGKILLs it once `episodes` episodes
+/// are recorded. The run is looked at while it is stopped (SIGSTOP), so that it cannot
+/// race past the kill point however slowly a loaded machine lets the check run: it
+/// makes progress only between two looks, 50 ms at a time.
+pub(crate) async fn kill_after(data: &Path, spec: &Path, episodes: usize, log_path: &Path) {
+    let mut child = Command::new(flywheel_bin())
+        .arg("--data-dir")
+        .arg(data)
+        .arg("run")
+        .arg(spec)
+        .args(["--slots", "2"])
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(log_path).unwrap())
+        .spawn()
+        .unwrap();
+    let log = || std::fs::read_to_string(log_path).unwrap_or_default();
+    let pid = child.id().to_string();
+    let signal = |name: &str| {
+        let status = Command::new("kill").args([name, &pid]).status().unwrap();
+        assert!(status.success(), "kill {name}");
+    };
+    loop {
+        // A progress condition, not a deadline: the run is alive until it has done all.
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the run ended before {episodes} episodes were recorded:\n{}",
+            log()
+        );
+        signal("-STOP");
+        if let Ok(n) = recorded(data).await
+            && n >= episodes
+        {
+            break;
+        }
+        signal("-CONT");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
 }
 
 /// Episodes recorded so far in the run's database, read through a read-only

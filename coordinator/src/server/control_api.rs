@@ -1,13 +1,14 @@
 //! The `Control` service (submit, list, status, results, episodes, cancel) and the
 //! status it computes from the jobs and recorded trials.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::time::Duration;
 
 use flywheel_core::pipeline::JobKind;
 use flywheel_core::pipeline::Stage;
 use flywheel_core::results;
 use flywheel_core::schedule::{ExperimentState, JobStatus, StageState};
+use flywheel_core::sequential::{self, Anytime, Outcomes};
 use flywheel_core::spec::Spec;
 use proto::v1 as pb;
 use tokio::sync::mpsc;
@@ -21,11 +22,13 @@ use crate::db::{ArmRow, EpisodeRow, ExperimentRow};
 
 use super::{Coordinator, Role, StatusStream, internal, job_update, stored_spec};
 
-/// Where each stage of `spec` stands, from its jobs and recorded trials.
+/// Where each stage of `spec` stands, from its jobs and recorded trials; a stopped
+/// evaluation counts the trials before its stopping point.
 pub(super) fn stage_progress(
     spec: &Spec,
     jobs: &[crate::db::JobRow],
     progress: &[TrialCounts],
+    anytime: &BTreeMap<(u32, u32), Anytime>,
 ) -> Vec<(Stage, pb::StageProgress)> {
     let mut of_stage: HashMap<Stage, Vec<&crate::db::JobRow>> = HashMap::new();
     for j in jobs {
@@ -40,16 +43,25 @@ pub(super) fn stage_progress(
         .map(|stage| {
             let jobs = of_stage.get(&stage).map(Vec::as_slice).unwrap_or_default();
             let state = StageState::of(&jobs.iter().map(|j| j.state).collect::<Vec<_>>());
-            let total = stage.units(spec);
-            let (done, successes) = match &stage {
-                Stage::Eval { arm, round } | Stage::Collect { arm, round } => {
+            let stopped = match &stage {
+                Stage::Eval { arm, round } => anytime.get(&(*arm, *round)).filter(|a| a.stop.is_some()),
+                _ => None,
+            };
+            let (done, total, successes) = match (&stage, stopped) {
+                // Trials in flight past a stopping point are recorded but not counted.
+                (_, Some(a)) => (u64::from(a.trials), u64::from(a.trials), u64::from(a.successes)),
+                (Stage::Eval { arm, round } | Stage::Collect { arm, round }, None) => {
                     let collect = matches!(stage, Stage::Collect { .. });
-                    progress
+                    let (done, successes) = progress
                         .iter()
                         .find(|p| p.arm == *arm && p.round == *round && p.collect == collect)
-                        .map_or((0, 0), |p| (p.done, p.successes))
+                        .map_or((0, 0), |p| (p.done, p.successes));
+                    (done, stage.units(spec), successes)
                 }
-                _ => (u64::from(state == StageState::Done) * total, 0),
+                _ => {
+                    let total = stage.units(spec);
+                    (u64::from(state == StageState::Done) * total, total, 0)
+                }
             };
             let reply = pb::StageProgress {
                 name: stage.label(spec),
@@ -207,18 +219,32 @@ impl Coordinator {
         };
         let jobs = self.inner.db.jobs(&row.id).await?;
         let progress = self.inner.db.progress(&row.id, spec.first_collection_trial()).await?;
-        let staged = stage_progress(&spec, &jobs, &progress);
+        let mut outcomes = Outcomes::new();
+        if spec.stop_rule(0).is_some() {
+            for (arm, round, trial, success) in self.inner.db.recorded_trials(&row.id).await? {
+                outcomes.record(&spec, arm, round, trial, success);
+            }
+        }
+        let anytime = sequential::evaluate(&spec, &outcomes);
+        let staged = stage_progress(&spec, &jobs, &progress, &anytime);
         let arms = staged
             .iter()
             .filter_map(|(stage, p)| match stage {
-                Stage::Eval { arm, round } => Some(pb::ArmProgress {
-                    arm: *arm,
-                    name: spec.arms[*arm as usize].name.clone(),
-                    round: *round,
-                    done: p.done,
-                    total: p.total,
-                    successes: p.successes,
-                }),
+                Stage::Eval { arm, round } => {
+                    let a = anytime.get(&(*arm, *round));
+                    Some(pb::ArmProgress {
+                        arm: *arm,
+                        name: spec.arms[*arm as usize].name.clone(),
+                        round: *round,
+                        done: p.done,
+                        total: p.total,
+                        successes: p.successes,
+                        anytime_json: a
+                            .map(|a| serde_json::to_string(a).expect("serialises"))
+                            .unwrap_or_default(),
+                        stopped: a.and_then(|a| a.stopped(|b| spec.arm_name(b))).unwrap_or_default(),
+                    })
+                }
                 _ => None,
             })
             .collect();

@@ -3,7 +3,6 @@
 //! running experiment from its stored jobs at start-up (`load`).
 
 use std::collections::BTreeMap;
-use std::collections::HashMap;
 
 use flywheel_core::bundle::sha256_hex;
 use flywheel_core::job::FineTuneJob;
@@ -19,6 +18,8 @@ use flywheel_core::schedule::Order;
 use flywheel_core::schedule::Progress;
 use flywheel_core::schedule::plan_batches;
 use flywheel_core::schedule::{ExperimentState, JobStatus};
+use flywheel_core::sequential;
+use flywheel_core::sequential::Anytime;
 use flywheel_core::spec::PolicyRef;
 use flywheel_core::spec::Spec;
 use tonic::Status;
@@ -75,10 +76,13 @@ pub(super) fn stored_spec(row: &ExperimentRow) -> Result<Spec, String> {
 pub(super) fn load(
     row: &ExperimentRow,
     rows: Vec<crate::db::JobRow>,
-    recorded: &[(u32, u32, u32)],
+    recorded: &[(u32, u32, u32, bool)],
 ) -> Result<(Running, Vec<Job>), String> {
     let spec = stored_spec(row)?;
-    let mut running = Running { spec, seq: row.seq as u64, jobs: HashMap::new(), outputs: BTreeMap::new() };
+    let mut running = Running::new(spec, row.seq as u64);
+    for &(arm, round, trial, success) in recorded {
+        running.record_outcome(arm, round, trial, success);
+    }
     let mut jobs = Vec::new();
     for j in rows {
         let corrupt = || format!("job {}: kind {:?} fits no stage", j.id, j.kind);
@@ -95,6 +99,7 @@ pub(super) fn load(
                 JobStatus::Done => JobState::Done,
                 JobStatus::Failed => JobState::Failed { reason: j.last_error.clone().unwrap_or_default() },
                 JobStatus::Cancelled => JobState::Cancelled,
+                JobStatus::Skipped => JobState::Skipped,
                 JobStatus::Queued | JobStatus::Leased => JobState::Queued,
             },
             recorded: Default::default(),
@@ -102,8 +107,8 @@ pub(super) fn load(
         if kind == JobKind::Rollout {
             job.recorded = recorded
                 .iter()
-                .filter(|(a, r, t)| *a == j.arm && *r == j.round && job.trials().contains(t))
-                .map(|(_, _, t)| *t)
+                .filter(|(a, r, t, _)| *a == j.arm && *r == j.round && job.trials().contains(t))
+                .map(|(_, _, t, _)| *t)
                 .collect();
         }
         let mut payload = None;
@@ -251,9 +256,52 @@ impl Coordinator {
         }
     }
 
-    /// Plans what the ended jobs of `experiment_id` unlock, then marks it done when
-    /// every stage is done, or failed when a job failed and nothing is left running.
+    /// Skips the jobs of every evaluation that the stopping rule stopped, from their
+    /// first trial at or past its stopping point on (a job across the point runs on:
+    /// its trials before it count). Jobs in flight past it run to their end; their
+    /// trials are recorded and the results leave them out.
+    pub(super) async fn stop_evaluations(&self, experiment_id: &str) {
+        let (changes, stopped) = {
+            let mut scheduler = self.inner.scheduler.lock().expect("scheduler lock");
+            let mut experiments = self.inner.experiments.lock().expect("experiments lock");
+            let Some(running) = experiments.get_mut(experiment_id) else { return };
+            if running.spec.stop_rule(0).is_none() {
+                return;
+            }
+            let evaluations = sequential::evaluate(&running.spec, &running.outcomes);
+            let mut changes = Vec::new();
+            let mut stopped = BTreeMap::new();
+            for (id, entry) in &mut running.jobs {
+                let Stage::Eval { arm, round } = entry.stage else { continue };
+                let Some(anytime @ Anytime { trials, stop: Some(_), .. }) = evaluations.get(&(arm, round))
+                else {
+                    continue;
+                };
+                if scheduler.job(*id).is_some_and(|j| j.order.trial_start >= *trials)
+                    && let Some(change) = scheduler.skip(*id)
+                {
+                    entry.payload = None;
+                    changes.push(change);
+                    let why = anytime.stopped(|a| running.spec.arm_name(a)).unwrap_or_default();
+                    stopped.insert(entry.stage.label(&running.spec), why);
+                }
+            }
+            (changes, stopped)
+        };
+        if changes.is_empty() {
+            return;
+        }
+        self.write(changes.iter().map(|c| job_update(c, None)).collect()).await;
+        for (stage, why) in stopped {
+            let _ = self.inner.db.record_event("stopped", &format!("{experiment_id} {stage}: {why}")).await;
+        }
+    }
+
+    /// Skips what the stopping rule no longer needs, plans what the ended jobs of
+    /// `experiment_id` unlock, then marks it done when every stage is done, or failed
+    /// when a job failed and nothing is left running.
     pub(super) async fn settle(&self, experiment_id: &str) {
+        self.stop_evaluations(experiment_id).await;
         if let Err(e) = self.advance(experiment_id).await {
             let _ =
                 self.inner.db.record_event("pipeline", &format!("{experiment_id}: {}", e.message())).await;
@@ -351,10 +399,11 @@ impl Coordinator {
             error: None,
         };
         self.inner.db.insert_experiment(&row, &arms).await?;
-        self.inner.experiments.lock().expect("experiments lock").insert(
-            id.clone(),
-            Running { spec, seq: seq as u64, jobs: HashMap::new(), outputs: BTreeMap::new() },
-        );
+        self.inner
+            .experiments
+            .lock()
+            .expect("experiments lock")
+            .insert(id.clone(), Running::new(spec, seq as u64));
         let _ = self.inner.db.record_event("submitted", &id).await;
         self.settle(&id).await;
         Ok((id, true))

@@ -16,7 +16,8 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use flywheel_core::pipeline::{Facts, Stage};
-use flywheel_core::schedule::{ExperimentState, JobState, Policy, Scheduler};
+use flywheel_core::schedule::{ExperimentState, Policy, Scheduler};
+use flywheel_core::sequential::Outcomes;
 use flywheel_core::spec::Spec;
 use proto::v1 as pb;
 use tokio::sync::{mpsc, oneshot, watch};
@@ -101,16 +102,27 @@ struct Running {
     jobs: HashMap<u64, JobEntry>,
     /// The output of each done demos, train and fine-tune stage.
     outputs: BTreeMap<Stage, String>,
+    /// The recorded outcomes of its evaluation trials, for the stopping rule.
+    outcomes: Outcomes,
 }
 
 impl Running {
+    fn new(spec: Spec, seq: u64) -> Running {
+        Running { spec, seq, jobs: HashMap::new(), outputs: BTreeMap::new(), outcomes: Outcomes::new() }
+    }
+
+    /// Keeps a recorded trial's outcome when it is an evaluation trial.
+    fn record_outcome(&mut self, arm: u32, round: u32, trial: u32, success: bool) {
+        self.outcomes.record(&self.spec, arm, round, trial, success);
+    }
+
     /// What the pipeline planner needs: stages created, done, and their outputs.
     fn facts(&self, scheduler: &Scheduler) -> Facts {
         let mut facts = Facts { outputs: self.outputs.clone(), ..Facts::default() };
         let mut open = BTreeSet::new();
         for (id, job) in &self.jobs {
             facts.created.insert(job.stage.clone());
-            if scheduler.job(*id).is_none_or(|j| j.state != JobState::Done) {
+            if scheduler.job(*id).is_none_or(|j| !j.state.finished()) {
                 open.insert(job.stage.clone());
             }
         }

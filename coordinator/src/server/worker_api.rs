@@ -173,6 +173,7 @@ impl pb::worker_server::Worker for Coordinator {
             (Recorded::Duplicate, _) => return Ok(Response::new(pb::ReportReply { recorded: false })),
             (Recorded::New { .. }, Some(job)) => job,
         };
+        let success = metrics.success;
         let row = EpisodeRow {
             experiment_id: experiment_id.clone(),
             arm,
@@ -194,6 +195,11 @@ impl pb::worker_server::Worker for Coordinator {
         let Recorded::New { job_done } = recorded else {
             return Ok(Response::new(pb::ReportReply { recorded: false }));
         };
+        if let Some(running) =
+            self.inner.experiments.lock().expect("experiments lock").get_mut(&experiment_id)
+        {
+            running.record_outcome(arm, round, req.trial, success);
+        }
         if let Some(done) = done.filter(|d| change.as_ref() != Some(d)) {
             // Another trial of the job was committed in the meantime, so this one ended
             // it after all. Were this write lost, the restart would end the job anyway
