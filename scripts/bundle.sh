@@ -9,6 +9,8 @@
 #                                  rpath, $ORIGIN/../../nvidia/cu13/lib, finds them)
 #     share/flywheel/assets/       gym-aloha's scenes (found relative to the binary)
 #     share/flywheel/experiments/  the shipped specs
+#     share/flywheel/deploy/       the Slurm array script, systemd units, Kubernetes
+#                                  manifests and container recipe (deploy/README.md)
 #     LICENSES/                    the licenses of what is redistributed
 # and, unless --no-tar, dist/flywheel-VERSION-linux-x86_64.tar.gz. Copy the directory
 # (or unpack the tarball) anywhere: nothing in it points back at the build tree.
@@ -49,6 +51,7 @@ for lib in libcudart.so.13 libcupti.so.13; do
 done
 cp -rL "$site/gym_aloha/assets" "$out/share/flywheel/assets"
 cp -r experiments "$out/share/flywheel/experiments"
+cp -r deploy "$out/share/flywheel/deploy"
 for dist in mujoco-3.17.0 torch-2.13.0 nvidia_cuda_runtime-13.0.96 nvidia_cuda_cupti-13.0.85 gym_aloha-0.1.3; do
     [ -d "$site/$dist.dist-info/licenses" ] || die "$site/$dist.dist-info has no licenses/"
     cp -rL "$site/$dist.dist-info/licenses" "$out/LICENSES/$dist"

@@ -27,3 +27,5 @@ env -i "$copy/flywheel/bin/flywheel" doctor
 env -i "$copy/flywheel/bin/flywheel" --data-dir "$copy/data" rollout \
     --policy "$root/tests/fixtures/scripted-policy" --episodes 2 --open-loop 5 --strategy base --strategy pip --threads 1
 echo "bundle check: passed in $((SECONDS - started)) s; the bundle is $(du -sh "$copy/flywheel" | cut -f1)"
+# The shipped Slurm array script, from the same copy, on a real one-node Slurm.
+bash "$root/tests/deploy/slurm.sh" "$copy/flywheel"
