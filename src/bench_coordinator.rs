@@ -193,7 +193,7 @@ async fn bench(args: &Args, dir: &std::path::Path) -> anyhow::Result<()> {
         Target::Connect { url, .. } => format!("coordinator at {url}"),
     };
     println!("{where_}, {} simulated workers in this process", args.workers);
-    let closed = phase(args, &target, &dir.join("closed"), None).await?;
+    let closed = phase(args, &target, &dir.join("closed"), None, false).await?;
     println!(
         "closed loop ({} workers reporting as fast as they can): {:.0} reports/s ({:.3} of the baseline), {:.0} leases/s, \
          report latency p50 {:.2} ms, p99 {:.2} ms; {} recorded{}",
@@ -206,9 +206,28 @@ async fn bench(args: &Args, dir: &std::path::Path) -> anyhow::Result<()> {
         closed.recorded,
         closed.mib_per_10k.map(|m| format!("; database {m:.2} MiB per 10k episodes")).unwrap_or_default()
     );
+    if matches!(target, Target::InProcess) {
+        // The same closed loop with the Prometheus metrics counted (`--http`), against
+        // it without, in the order on, off, on (after the first off above): the drift
+        // of a busy machine falls on both sides alike.
+        let mut with = Vec::new();
+        let mut without = vec![closed.reports_per_s];
+        for (k, counted) in [true, false, true].into_iter().enumerate() {
+            let dir = dir.join(format!("closed-{k}"));
+            let p = phase(args, &target, &dir, None, counted).await?;
+            if counted { with.push(p.reports_per_s) } else { without.push(p.reports_per_s) }
+        }
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+        println!(
+            "closed loop with metrics counted: {:.0} reports/s against {:.0} without ({:.3}; each the mean of 2 phases, alternated)",
+            mean(&with),
+            mean(&without),
+            mean(&with) / mean(&without)
+        );
+    }
     if args.rate > 0.0 {
         let period = Duration::from_secs_f64(args.workers as f64 / args.rate);
-        let paced = phase(args, &target, &dir.join("paced"), Some(period)).await?;
+        let paced = phase(args, &target, &dir.join("paced"), Some(period), false).await?;
         println!(
             "paced ({} workers offering {:.0} reports/s together): {:.0} reports/s, report latency p50 {:.2} ms, p99 {:.2} ms",
             args.workers, args.rate, paced.reports_per_s, paced.p50, paced.p99
@@ -295,6 +314,7 @@ async fn phase(
     target: &Target,
     dir: &std::path::Path,
     period: Option<Duration>,
+    metrics: bool,
 ) -> anyhow::Result<Phase> {
     let token = random_hex(16)?;
     let name = format!("bench-{}", random_hex(4)?);
@@ -303,11 +323,9 @@ async fn phase(
     let (url, token) = match target {
         Target::InProcess => {
             let db_path = dir.join("flywheel.db");
-            let coordinator = Coordinator::open(Config::new(
-                &db_path,
-                Tokens { worker: vec![], admin: vec![token.clone()] },
-            ))
-            .await?;
+            let mut config = Config::new(&db_path, Tokens { worker: vec![], admin: vec![token.clone()] });
+            config.metrics = metrics;
+            let coordinator = Coordinator::open(config).await?;
             let (listener, addr) = bind("127.0.0.1:0").await?;
             let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
             let server = tokio::spawn(coordinator.clone().serve(listener, async {

@@ -85,6 +85,10 @@ pub struct CoordinatorArgs {
     /// The certificate's private key (PEM).
     #[arg(long, requires = "tls_cert")]
     tls_key: Option<PathBuf>,
+    /// Also serve Prometheus metrics over HTTP at ADDR/metrics (e.g. 127.0.0.1:9184);
+    /// unauthenticated, so bind it to loopback or a network only the scraper reaches.
+    #[arg(long, value_name = "ADDR")]
+    http: Option<String>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -355,11 +359,23 @@ pub fn coordinator(args: &CoordinatorArgs, data_dir: &Path) -> anyhow::Result<()
     config.tls = args.tls_cert.clone().zip(args.tls_key.clone());
     config.max_uploads = args.max_uploads.max(1);
     config.max_upload_bytes = args.max_upload_bytes;
+    config.metrics = args.http.is_some();
     runtime()?.block_on(async {
         let coordinator = Coordinator::open(config).await?;
         let (listener, addr) =
             bind(&args.listen).await.with_context(|| format!("cannot listen on {}", args.listen))?;
         eprintln!("coordinator: listening on {addr}, database {}", db.display());
+        let (stop_http, http_stopped) = tokio::sync::oneshot::channel::<()>();
+        let http = match &args.http {
+            Some(at) => {
+                let (listener, addr) = bind(at).await.with_context(|| format!("--http: cannot listen on {at}"))?;
+                eprintln!("coordinator: metrics on http://{addr}/metrics");
+                Some(tokio::spawn(coordinator.clone().serve_http(listener, async {
+                    let _ = http_stopped.await;
+                })))
+            }
+            None => None,
+        };
         // SIGTERM (systemd stop, pod deletion, scancel) and SIGINT drain the same way:
         // no new calls, those under way are answered for up to DRAIN (a `status
         // --watch` stream would hold the exit forever), then every queued write is
@@ -385,6 +401,10 @@ pub fn coordinator(args: &CoordinatorArgs, data_dir: &Path) -> anyhow::Result<()
             } => eprintln!("coordinator: calls still open after {} s (status streams): closing them", DRAIN.as_secs()),
         }
         coordinator.flush().await;
+        let _ = stop_http.send(());
+        if let Some(http) = http {
+            http.await?.context("the metrics server")?;
+        }
         eprintln!("coordinator: stopped; every acknowledged report is in {}", db.display());
         anyhow::Ok(())
     })

@@ -8,6 +8,7 @@ mod demos;
 mod deploy;
 mod faults;
 mod libtorch;
+mod metrics;
 mod mujoco;
 mod mutations;
 mod pipeline;

@@ -31,6 +31,7 @@ mod auth;
 mod clock;
 mod control_api;
 mod driver;
+mod metrics;
 mod wire;
 mod worker_api;
 
@@ -63,6 +64,8 @@ pub struct Config {
     pub max_upload_bytes: u64,
     /// Lease deadlines are measured on it: the real clock, or a manual one in tests.
     pub clock: Clock,
+    /// Count the Prometheus metrics (`serve_http`'s `/metrics`); off, they stay 0.
+    pub metrics: bool,
 }
 
 impl Config {
@@ -82,6 +85,7 @@ impl Config {
             max_uploads: 16,
             max_upload_bytes: 4 << 30,
             clock: Clock::monotonic(),
+            metrics: false,
         }
     }
 }
@@ -166,6 +170,7 @@ struct Inner {
     stopping: watch::Sender<bool>,
     /// One permit per upload in progress.
     uploads: Arc<tokio::sync::Semaphore>,
+    metrics: metrics::Metrics,
 }
 
 /// A handle to a running coordinator; cheap to clone.
@@ -286,6 +291,7 @@ impl Coordinator {
         let (writer, rx) = mpsc::channel(8192);
         let (progress, _) = watch::channel(0);
         let read_only = config.read_only;
+        let metrics = config.metrics;
         let uploads = Arc::new(tokio::sync::Semaphore::new(config.max_uploads.max(1)));
         let inner = Arc::new(Inner {
             db,
@@ -299,6 +305,7 @@ impl Coordinator {
             gone: watch::channel(None).0,
             stopping: watch::channel(false).0,
             uploads,
+            metrics: metrics::Metrics::new(metrics),
         });
         tokio::spawn(write_loop(inner.db.clone(), rx));
         if read_only {
@@ -372,6 +379,58 @@ impl Coordinator {
         }
     }
 
+    /// Serves `/metrics` (Prometheus text format) over HTTP/1 on `listener` until
+    /// `shutdown` resolves. Unauthenticated, like most exporters: bind it to loopback or
+    /// a network only the scraper reaches.
+    pub async fn serve_http(
+        self,
+        listener: tokio::net::TcpListener,
+        shutdown: impl Future<Output = ()> + Send + 'static,
+    ) -> std::io::Result<()> {
+        let app = axum::Router::new()
+            .route(
+                "/metrics",
+                axum::routing::get(
+                    |axum::extract::State(c): axum::extract::State<Coordinator>,
+                     headers: axum::http::HeaderMap| async move {
+                        // OpenMetrics for scrapers that ask for it (Prometheus does),
+                        // the classic text format otherwise.
+                        let open = headers
+                            .get(axum::http::header::ACCEPT)
+                            .and_then(|a| a.to_str().ok())
+                            .is_some_and(|a| a.contains("application/openmetrics-text"));
+                        let text = c.metrics_text();
+                        let (kind, body) = if open {
+                            ("application/openmetrics-text; version=1.0.0; charset=utf-8", text)
+                        } else {
+                            ("text/plain; version=0.0.4; charset=utf-8", metrics::classic(&text))
+                        };
+                        ([(axum::http::header::CONTENT_TYPE, kind)], body)
+                    },
+                ),
+            )
+            .with_state(self);
+        axum::serve(listener, app).with_graceful_shutdown(shutdown).await
+    }
+
+    /// The metrics as Prometheus scrapes them.
+    pub fn metrics_text(&self) -> String {
+        let queued: Vec<(String, &'static str)> = {
+            let scheduler = self.inner.scheduler.lock().expect("scheduler lock");
+            let experiments = self.inner.experiments.lock().expect("experiments lock");
+            scheduler
+                .jobs()
+                .filter(|j| j.state == flywheel_core::schedule::JobState::Queued)
+                .filter_map(|j| {
+                    let kind = experiments.get(&j.experiment)?.jobs.get(&j.id)?.stage.kind_name();
+                    Some((j.experiment[..12.min(j.experiment.len())].to_owned(), kind))
+                })
+                .collect()
+        };
+        let ttl = self.inner.config.lease_ttl.as_millis() as u64;
+        self.inner.metrics.render(&queued, now_ms(&self.inner), ttl)
+    }
+
     /// Refuses a call that would change the database of a read-only coordinator.
     fn writable(&self) -> Result<(), Status> {
         if self.inner.config.read_only {
@@ -406,6 +465,7 @@ impl Coordinator {
 
     async fn expire_leases(&self) {
         let changes = self.inner.scheduler.lock().expect("scheduler lock").expire(now_ms(&self.inner));
+        self.inner.metrics.expired(changes.len());
         if !changes.is_empty() {
             self.write(changes.iter().map(|c| job_update(c, None)).collect()).await;
             self.settle_all().await;

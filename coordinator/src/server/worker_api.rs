@@ -17,6 +17,7 @@ use tonic::Status;
 use crate::db::EpisodeRow;
 use crate::db::JobUpdate;
 
+use super::metrics::ReportOutcome;
 use super::{
     CHUNK_BYTES, ChunkStream, Coordinator, Partial, Payload, Role, internal, job_update, now_ms, random_hex,
     stage_key, work_of,
@@ -49,6 +50,7 @@ impl pb::worker_server::Worker for Coordinator {
                 &versions.unwrap_or_default(),
             )
             .await?;
+        self.inner.metrics.heard(&id, Some(caps.slots), now_ms(&self.inner));
         Ok(Response::new(pb::RegisterReply {
             worker_id: id,
             lease_ttl_ms: self.inner.config.lease_ttl.as_millis() as u64,
@@ -68,6 +70,9 @@ impl pb::worker_server::Worker for Coordinator {
             // so that what this call hands out does not wait for the next expiry tick.
             let expired = scheduler.expire(now);
             let (grants, changes) = scheduler.lease(&req.worker_id, req.max_jobs.min(256) as usize, now);
+            self.inner.metrics.expired(expired.len());
+            self.inner.metrics.leased(grants.len());
+            self.inner.metrics.heard(&req.worker_id, None, now);
             let experiments = self.inner.experiments.lock().expect("experiments lock");
             let (mut jobs, mut lost) = (Vec::new(), Vec::new());
             for g in &grants {
@@ -116,11 +121,11 @@ impl pb::worker_server::Worker for Coordinator {
     ) -> Result<Response<pb::HeartbeatReply>, Status> {
         let req = self.admit(request, Role::Worker)?;
         let held: Vec<(u64, u32)> = req.held.iter().map(|h| (h.job_id, h.attempt)).collect();
-        let revoked = self.inner.scheduler.lock().expect("scheduler lock").heartbeat(
-            &req.worker_id,
-            &held,
-            now_ms(&self.inner),
-        );
+        let now = now_ms(&self.inner);
+        let revoked =
+            self.inner.scheduler.lock().expect("scheduler lock").heartbeat(&req.worker_id, &held, now);
+        self.inner.metrics.renewed(held.len() - revoked.len());
+        self.inner.metrics.heard(&req.worker_id, None, now);
         Ok(Response::new(pb::HeartbeatReply {
             revoked: revoked
                 .into_iter()
@@ -170,10 +175,13 @@ impl pb::worker_server::Worker for Coordinator {
             (Recorded::Unknown, _) | (_, None) => {
                 return Err(Status::not_found(format!("job {} has no trial {}", req.job_id, req.trial)));
             }
-            (Recorded::Duplicate, _) => return Ok(Response::new(pb::ReportReply { recorded: false })),
+            (Recorded::Duplicate, _) => {
+                self.inner.metrics.reported(ReportOutcome::Duplicate, None);
+                return Ok(Response::new(pb::ReportReply { recorded: false }));
+            }
             (Recorded::New { .. }, Some(job)) => job,
         };
-        let success = metrics.success;
+        let (success, end) = (metrics.success, metrics.end.clone());
         let row = EpisodeRow {
             experiment_id: experiment_id.clone(),
             arm,
@@ -187,14 +195,18 @@ impl pb::worker_server::Worker for Coordinator {
             episode_artifact: (!req.episode_artifact.is_empty()).then_some(req.episode_artifact),
         };
         let committed: Vec<JobUpdate> = change.iter().map(|c| job_update(c, None)).collect();
+        let started = std::time::Instant::now();
         self.commit(Some(row), committed).await?;
+        let commit_time = started.elapsed();
         let (recorded, done) =
             self.inner.scheduler.lock().expect("scheduler lock").record(req.job_id, req.trial);
         // Two reports of one trial can pass the check together: the row was written
         // once (INSERT OR IGNORE) and the later one is a duplicate.
         let Recorded::New { job_done } = recorded else {
+            self.inner.metrics.reported(ReportOutcome::Duplicate, None);
             return Ok(Response::new(pb::ReportReply { recorded: false }));
         };
+        self.inner.metrics.reported(ReportOutcome::Recorded, Some((success, &end, commit_time)));
         if let Some(running) =
             self.inner.experiments.lock().expect("experiments lock").get_mut(&experiment_id)
         {
@@ -315,6 +327,7 @@ impl pb::worker_server::Worker for Coordinator {
             .await
             .map_err(|_| Status::not_found(format!("no artifact {hash}")))?;
         let size = bytes.len() as u64;
+        self.inner.metrics.artifact_out(size);
         let chunks: Vec<Result<pb::ArtifactChunk, Status>> = bytes
             .chunks(CHUNK_BYTES)
             .enumerate()
@@ -394,6 +407,7 @@ impl pb::worker_server::Worker for Coordinator {
         file.sync_all().await.map_err(io)?;
         drop(file);
         self.place_artifact(&partial.0, &hash, received).await?;
+        self.inner.metrics.artifact_in(received);
         Ok(Response::new(pb::ArtifactRef { hash, size: a.size }))
     }
 }
