@@ -112,7 +112,7 @@ impl Metrics {
         );
         registry.register(
             "report_commit_seconds",
-            "Time from a report's check to its group commit",
+            "Time a recorded report waited for its group commit",
             metrics.commit_seconds.clone(),
         );
         registry.register(
