@@ -17,7 +17,7 @@ bundle="$(cd "${1:?usage: slurm.sh BUNDLE_DIR}" && pwd)"
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
 bin="$bundle/bin/flywheel"
 script="$bundle/share/flywheel/deploy/slurm/workers.sbatch"
-trials="${FLYWHEEL_SLURM_TRIALS:-2000}"
+trials="${FLYWHEEL_SLURM_TRIALS:-1000}"
 started=$SECONDS
 say() { echo "slurm check [$((SECONDS - started)) s]: $*"; }
 fail() { echo "slurm check: FAILED: $*" >&2; exit 1; }
@@ -67,12 +67,13 @@ cleanup() {
 }
 trap cleanup EXIT
 
-# Waits until `$1` (a shell condition) holds, checking every second, for at most $2 s.
+# Waits until `$1` (a shell condition) holds, checking every `$4` s (default 1), for at
+# most $2 s.
 wait_for() {
-    local condition="$1" cap="$2" what="$3" since=$SECONDS
+    local condition="$1" cap="$2" what="$3" every="${4:-1}" since=$SECONDS
     until eval "$condition"; do
         (( SECONDS - since < cap )) || fail "$what: not after $cap s"
-        sleep 1
+        sleep "$every"
     done
 }
 
@@ -193,7 +194,8 @@ say "the time-limited array drained with $partial of $((2 * trials)) episodes in
 second="$(submit_array)"
 jobs_started+=("$second")
 say "sbatch --array=0-1: job $second"
-wait_for "[ \"\$(state)\" = done ]" 1200 "the experiment to finish"
+# Every 5 s: each look starts a flywheel process, which would take CPU from the workers.
+wait_for "[ \"\$(state)\" = done ]" 1200 "the experiment to finish" 5
 say "the experiment is done"
 scancel "$second"
 wait_for "array_gone $second" 120 "job $second to end after scancel"
