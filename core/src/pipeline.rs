@@ -245,6 +245,14 @@ impl Spec {
         0..self.demos.as_ref().map_or(0, |d| d.episodes.div_ceil(d.batch))
     }
 
+    /// Whether arm `arm` has an evaluation in round `round` (every arm in round 0, the
+    /// improving ones after): the one rule for which `Stage::Eval`s exist.
+    pub fn evaluates(&self, arm: u32, round: u32) -> bool {
+        self.arms
+            .get(arm as usize)
+            .is_some_and(|a| round == 0 || (a.improve.is_some() && round <= self.round_count()))
+    }
+
     /// Every stage the experiment has, in pipeline order.
     pub fn stages(&self) -> Vec<Stage> {
         let mut stages = Vec::new();
@@ -257,7 +265,7 @@ impl Spec {
                 if round > 0 && improves {
                     stages.push(Stage::FineTune { arm: arm_id, round });
                 }
-                if round == 0 || improves {
+                if self.evaluates(arm_id, round) {
                     stages.push(Stage::Eval { arm: arm_id, round });
                 }
                 if improves && round < self.round_count() {

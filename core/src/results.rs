@@ -7,6 +7,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::metrics::{EpisodeMetrics, Summary, paired};
+use crate::pipeline::Stage;
 use crate::schedule::ExperimentState;
 use crate::sequential::{self, Anytime, Outcomes};
 use crate::spec::{IntervalKind, Spec};
@@ -202,10 +203,7 @@ pub fn compute(id: &str, state: ExperimentState, spec: &Spec, arms: &[Arm], epis
     }
     let saving = spec.stop_rule(0).map(|_| Saving {
         counted: eval.len() as u64,
-        fixed: (0..=spec.round_count())
-            .flat_map(|r| (0..spec.arms.len() as u32).filter(move |&a| spec.evaluates(a, r)).map(move |_| r))
-            .map(|r| u64::from(spec.eval_trials(r)))
-            .sum(),
+        fixed: spec.stages().iter().filter(|s| matches!(s, Stage::Eval { .. })).map(|s| s.units(spec)).sum(),
         past_stop: (recorded.len() - eval.len()) as u64,
     });
     let pooled = pooled(spec, &rows, &eval, &baseline);

@@ -302,14 +302,6 @@ impl Spec {
         self.arms.get(arm as usize).map(|a| a.name.as_str())
     }
 
-    /// Whether arm `arm` has an evaluation in round `round` (every arm in round 0, the
-    /// improving ones after).
-    pub fn evaluates(&self, arm: u32, round: u32) -> bool {
-        self.arms
-            .get(arm as usize)
-            .is_some_and(|a| round == 0 || (a.improve.is_some() && round <= self.round_count()))
-    }
-
     /// The arm that arm `arm` is compared with in the results and by the stopping
     /// rule: the first arm of its replicate (the first arm when it has none). An arm
     /// that is its own baseline is a first arm.
@@ -350,11 +342,18 @@ pub fn evaluate(spec: &Spec, outcomes: &Outcomes) -> BTreeMap<(u32, u32), Anytim
     for round in 0..=spec.round_count() {
         let Some(rule) = spec.stop_rule(round) else { return all };
         let arms: Vec<u32> = (0..spec.arms.len() as u32).filter(|&a| spec.evaluates(a, round)).collect();
+        // Each evaluation's outcomes and its baseline's, as `stop_point` reads them.
+        let mine: BTreeMap<u32, Vec<bool>> = arms.iter().map(|&a| (a, prefix(outcomes, a, round))).collect();
+        let theirs: BTreeMap<u32, Vec<bool>> = arms
+            .iter()
+            .map(|&a| spec.baseline(a))
+            .map(|b| (b, prefix(outcomes, b, spec.baseline_round(b, round))))
+            .collect();
         let mut stops: BTreeMap<u32, (u32, Stop)> = BTreeMap::new();
         for &arm in &arms {
             let base = spec.baseline(arm);
             if base != arm && spec.evaluates(base, round) {
-                let point = stop_point(&prefix(outcomes, base, round), &prefix(outcomes, arm, round), &rule);
+                let point = stop_point(&theirs[&base], &mine[&arm], &rule);
                 stops.extend(point.map(|p| (arm, p)));
             }
         }
@@ -372,7 +371,7 @@ pub fn evaluate(spec: &Spec, outcomes: &Outcomes) -> BTreeMap<(u32, u32), Anytim
             }
         }
         for &arm in &arms {
-            let mine = prefix(outcomes, arm, round);
+            let mine = &mine[&arm];
             let stop = stops.get(&arm).copied();
             let trials = stop.map_or(mine.len() as u32, |s| s.0).min(mine.len() as u32);
             let mut rate = RateSequence::new(rule.confidence);
@@ -381,9 +380,8 @@ pub fn evaluate(spec: &Spec, outcomes: &Outcomes) -> BTreeMap<(u32, u32), Anytim
             });
             let base = spec.baseline(arm);
             let vs_first = (base != arm).then(|| {
-                let theirs = prefix(outcomes, base, spec.baseline_round(base, round));
                 let mut d = DifferenceSequence::new(rule.confidence);
-                theirs.iter().zip(&mine).take(trials as usize).for_each(|(&b, &o)| {
+                theirs[&base].iter().zip(mine).take(trials as usize).for_each(|(&b, &o)| {
                     d.push(b, o);
                 });
                 d.interval()
