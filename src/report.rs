@@ -5,32 +5,10 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use flywheel_core::results::{EpisodeRef, Results, render};
+use flywheel_core::results::{EpisodeRef, render};
 use flywheel_report::{Rate, Trace};
 
 use crate::rpc::results;
-
-/// The figures' data: one rate per result row.
-fn rates(results: &Results) -> Vec<Rate> {
-    results
-        .rows
-        .iter()
-        .map(|r| Rate {
-            arm: r.name.clone(),
-            round: r.round,
-            successes: r.summary.successes,
-            episodes: r.summary.episodes,
-            lo: r.interval.lo,
-            hi: r.interval.hi,
-            vs_previous: r.vs_previous.as_ref().map(|p| flywheel_report::Change {
-                difference: p.difference,
-                lo: p.interval.lo,
-                hi: p.interval.hi,
-                p: p.p_value,
-            }),
-        })
-        .collect()
-}
 
 /// The kept round-0 episodes worth drawing, `per_arm` per arm: perturbed successes
 /// first (a perturbation that got the policy unstuck; with `keep = "failures"` only
@@ -72,7 +50,7 @@ pub async fn write(
     std::fs::create_dir_all(out)
         .with_context(|| format!("{}: cannot create the report directory", out.display()))?;
     let results = results(control, experiment).await?;
-    let rates = rates(&results);
+    let rates = flywheel_report::rates(&results);
     let mut files = Vec::new();
     let mut warned = false;
     let title = format!("{}: {}", results.name, results.task);

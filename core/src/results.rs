@@ -510,6 +510,70 @@ fn pct(x: f64) -> String {
 }
 
 /// The table as text (one row per arm and round), CSV, or JSON.
+/// The result table's cells, the header first: what `render(_, "table")` aligns and
+/// the dashboard shows as HTML.
+pub fn table(results: &Results) -> Vec<Vec<String>> {
+    let ci = format!("{:.0}% CI", 100.0 * results.confidence);
+    let mut header = vec![
+        "arm",
+        "round",
+        "trials",
+        "success",
+        &ci,
+        "vs first",
+        "p",
+        "vs previous round",
+        "p ",
+        "fail idle",
+        "var idle",
+        "var non-idle",
+        "steps",
+        "perturb",
+        "unstable",
+        "collected",
+    ];
+    let anytime = results.saving.is_some();
+    if anytime {
+        header.extend(["anytime CI", "vs first (anytime)", "stopped"]);
+    }
+    let mut rows: Vec<Vec<String>> = vec![header.iter().map(|h| h.to_string()).collect()];
+    for r in &results.rows {
+        let s = &r.summary;
+        let (d, p) = table_paired(r.vs_first.as_ref());
+        let (pd, pp) = table_paired(r.vs_previous.as_ref());
+        rows.push(vec![
+            r.name.clone(),
+            r.round.to_string(),
+            format!("{}/{}", s.episodes, r.planned.unwrap_or(results.trials_per_arm)),
+            format!("{}% ({})", pct(s.success_rate), s.successes),
+            format!("[{}, {}]", pct(r.interval.lo), pct(r.interval.hi)),
+            d,
+            p,
+            pd,
+            pp,
+            s.failures_idle_share
+                .map_or("-".into(), |x| format!("{}% ({}/{})", pct(x), s.failures_idle, s.failures)),
+            s.variance_idle.map_or("-".into(), |v| format!("{v:.2e}")),
+            s.variance_active.map_or("-".into(), |v| format!("{v:.2e}")),
+            format!("{:.1}", s.mean_steps),
+            format!("{:.2}", s.mean_perturbations),
+            (s.unstable + s.bad_action).to_string(),
+            r.collected.map_or("-".into(), |(n, k)| format!("{k}/{n} ok")),
+        ]);
+        if anytime {
+            let a = r.anytime.as_ref();
+            let cell = rows.last_mut().expect("just pushed");
+            cell.push(a.map_or("-".into(), |a| format!("[{}, {}]", pct(a.rate.lo), pct(a.rate.hi))));
+            cell.push(
+                a.and_then(|a| a.vs_first)
+                    .map_or("-".into(), |i| format!("[{:+.1}, {:+.1}]", 100.0 * i.lo, 100.0 * i.hi)),
+            );
+            cell.push(Some(stop_text(results, r)).filter(|t| !t.is_empty()).unwrap_or("-".into()));
+        }
+    }
+    rows
+}
+
 pub fn render(results: &Results, format: &str) -> Result<String, String> {
     match format {
         "json" => serde_json::to_string_pretty(results).map(|s| s + "\n").map_err(|e| e.to_string()),
@@ -559,64 +623,7 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
             Ok(out)
         }
         "table" => {
-            let ci = format!("{:.0}% CI", 100.0 * results.confidence);
-            let mut header = vec![
-                "arm",
-                "round",
-                "trials",
-                "success",
-                &ci,
-                "vs first",
-                "p",
-                "vs previous round",
-                "p ",
-                "fail idle",
-                "var idle",
-                "var non-idle",
-                "steps",
-                "perturb",
-                "unstable",
-                "collected",
-            ];
-            let anytime = results.saving.is_some();
-            if anytime {
-                header.extend(["anytime CI", "vs first (anytime)", "stopped"]);
-            }
-            let mut rows: Vec<Vec<String>> = vec![header.iter().map(|h| h.to_string()).collect()];
-            for r in &results.rows {
-                let s = &r.summary;
-                let (d, p) = table_paired(r.vs_first.as_ref());
-                let (pd, pp) = table_paired(r.vs_previous.as_ref());
-                rows.push(vec![
-                    r.name.clone(),
-                    r.round.to_string(),
-                    format!("{}/{}", s.episodes, r.planned.unwrap_or(results.trials_per_arm)),
-                    format!("{}% ({})", pct(s.success_rate), s.successes),
-                    format!("[{}, {}]", pct(r.interval.lo), pct(r.interval.hi)),
-                    d,
-                    p,
-                    pd,
-                    pp,
-                    s.failures_idle_share
-                        .map_or("-".into(), |x| format!("{}% ({}/{})", pct(x), s.failures_idle, s.failures)),
-                    s.variance_idle.map_or("-".into(), |v| format!("{v:.2e}")),
-                    s.variance_active.map_or("-".into(), |v| format!("{v:.2e}")),
-                    format!("{:.1}", s.mean_steps),
-                    format!("{:.2}", s.mean_perturbations),
-                    (s.unstable + s.bad_action).to_string(),
-                    r.collected.map_or("-".into(), |(n, k)| format!("{k}/{n} ok")),
-                ]);
-                if anytime {
-                    let a = r.anytime.as_ref();
-                    let cell = rows.last_mut().expect("just pushed");
-                    cell.push(a.map_or("-".into(), |a| format!("[{}, {}]", pct(a.rate.lo), pct(a.rate.hi))));
-                    cell.push(
-                        a.and_then(|a| a.vs_first)
-                            .map_or("-".into(), |i| format!("[{:+.1}, {:+.1}]", 100.0 * i.lo, 100.0 * i.hi)),
-                    );
-                    cell.push(Some(stop_text(results, r)).filter(|t| !t.is_empty()).unwrap_or("-".into()));
-                }
-            }
+            let rows = table(results);
             let mut out = format!(
                 "{} ({}), {}, {} trials per arm, {} intervals\n",
                 results.name,

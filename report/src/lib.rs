@@ -6,6 +6,8 @@
 //!
 //! - [`success_bars`]: Fig. 3, success per arm with interval whiskers;
 //! - [`rounds_lines`]: Figs. 5-6, success across improvement rounds;
+//! - [`success_bars_svg`], [`rounds_lines_svg`]: the same as SVG text, for the
+//!   coordinator's dashboard;
 //! - [`joint_motion`]: Fig. 2, one episode's joint motion with its idle segments and
 //!   perturbed steps;
 //! - [`markdown`]: a summary page linking the files.
@@ -28,8 +30,8 @@ use std::path::{Path, PathBuf};
 
 pub use font::FontError;
 pub use motion::joint_motion;
-pub use rounds::rounds_lines;
-pub use success::success_bars;
+pub use rounds::{rounds_lines, rounds_lines_svg};
+pub use success::{success_bars, success_bars_svg};
 
 /// One bar or point: an arm's success in one round.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -73,6 +75,28 @@ impl Rate {
     pub fn rate(&self) -> f64 {
         if self.episodes == 0 { 0.0 } else { self.successes as f64 / self.episodes as f64 }
     }
+}
+
+/// The figures' data from an experiment's results: one rate per result row.
+pub fn rates(results: &flywheel_core::results::Results) -> Vec<Rate> {
+    results
+        .rows
+        .iter()
+        .map(|r| Rate {
+            arm: r.name.clone(),
+            round: r.round,
+            successes: r.summary.successes,
+            episodes: r.summary.episodes,
+            lo: r.interval.lo,
+            hi: r.interval.hi,
+            vs_previous: r.vs_previous.as_ref().map(|p| Change {
+                difference: p.difference,
+                lo: p.interval.lo,
+                hi: p.interval.hi,
+                p: p.p_value,
+            }),
+        })
+        .collect()
 }
 
 /// One episode to draw for Fig. 2.

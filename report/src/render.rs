@@ -37,12 +37,7 @@ pub(crate) fn write(figure: &impl Figure, out_stem: &Path) -> Result<Vec<PathBuf
     if let Some(dir) = out_stem.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(|source| Error::Io { path: dir.to_path_buf(), source })?;
     }
-    let mut text = String::new();
-    {
-        let root = SVGBackend::with_string(&mut text, SIZE).into_drawing_area();
-        figure.draw(&root).map_err(drawn(&svg))?;
-        root.present().map_err(drawn(&svg))?;
-    }
+    let text = svg_text(figure, &svg)?;
     std::fs::write(&svg, text).map_err(|source| Error::Io { path: svg.clone(), source })?;
 
     if let Err(problem) = crate::font::ensure() {
@@ -56,6 +51,35 @@ pub(crate) fn write(figure: &impl Figure, out_stem: &Path) -> Result<Vec<PathBuf
         root.present().map_err(drawn(&png))?;
     }
     Ok(vec![svg, png])
+}
+
+/// [`write`] for a figure that may have nothing to draw (`None`: an error naming
+/// `STEM.svg`).
+pub(crate) fn write_drawn(figure: Option<impl Figure>, out_stem: &Path) -> Result<Vec<PathBuf>> {
+    write(&figure.ok_or_else(|| no_rates(&paths(out_stem).0))?, out_stem)
+}
+
+/// A figure that may have nothing to draw as SVG text, written nowhere; errors name
+/// `name` (`fig3-success.svg`).
+pub(crate) fn svg_drawn(figure: Option<impl Figure>, name: &str) -> Result<String> {
+    let path = Path::new(name);
+    svg_text(&figure.ok_or_else(|| no_rates(path))?, path)
+}
+
+/// The figure as SVG text (which needs no font); errors name `path`.
+fn svg_text(figure: &impl Figure, path: &Path) -> Result<String> {
+    let mut text = String::new();
+    {
+        let root = SVGBackend::with_string(&mut text, SIZE).into_drawing_area();
+        figure.draw(&root).map_err(drawn(path))?;
+        root.present().map_err(drawn(path))?;
+    }
+    Ok(text)
+}
+
+/// The error of a figure asked to draw no rates.
+fn no_rates(svg: &Path) -> Error {
+    Error::NoData { path: svg.to_path_buf(), what: "no rates".to_string() }
 }
 
 /// Turns a plotters error into one that names `path`.

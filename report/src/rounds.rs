@@ -8,7 +8,7 @@ use plotters::style::text_anchor::{HPos, VPos};
 
 use crate::render::{self, Entry, Figure, Swatch};
 use crate::style;
-use crate::{Error, Rate, Result};
+use crate::{Rate, Result};
 
 /// Paper Figs. 5-6: one line with markers and interval whiskers per arm over the
 /// rounds, arms in order of first appearance; each point of round 1 on is labelled
@@ -17,12 +17,12 @@ use crate::{Error, Rate, Result};
 /// little sideways so their whiskers do not overlap; the x axis has a tick per round.
 /// Writes `out_stem.svg` and `out_stem.png`.
 pub fn rounds_lines(rates: &[Rate], title: &str, confidence: f64, out_stem: &Path) -> Result<Vec<PathBuf>> {
-    let series = arms_to_draw(rates);
-    if series.is_empty() {
-        let (svg, _) = render::paths(out_stem);
-        return Err(Error::NoData { path: svg, what: "no rates".to_string() });
-    }
-    render::write(&Lines { series, title, confidence }, out_stem)
+    render::write_drawn(Lines::of(rates, title, confidence), out_stem)
+}
+
+/// [`rounds_lines`] as SVG text, written nowhere (the dashboard serves it).
+pub fn rounds_lines_svg(rates: &[Rate], title: &str, confidence: f64) -> Result<String> {
+    render::svg_drawn(Lines::of(rates, title, confidence), "fig5-rounds.svg")
 }
 
 /// Each arm's rates sorted by round, arms in order of first appearance; only arms
@@ -53,6 +53,14 @@ struct Lines<'a> {
     series: Vec<(&'a str, Vec<&'a Rate>)>,
     title: &'a str,
     confidence: f64,
+}
+
+impl<'a> Lines<'a> {
+    /// `None` without rates.
+    fn of(rates: &'a [Rate], title: &'a str, confidence: f64) -> Option<Lines<'a>> {
+        let series = arms_to_draw(rates);
+        (!series.is_empty()).then_some(Lines { series, title, confidence })
+    }
 }
 
 impl Figure for Lines<'_> {

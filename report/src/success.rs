@@ -8,19 +8,19 @@ use plotters::style::text_anchor::{HPos, VPos};
 
 use crate::render::{self, Figure};
 use crate::style::{self, INK};
-use crate::{Error, Rate, Result};
+use crate::{Rate, Result};
 
 /// Paper Fig. 3: one bar per arm, in the order arms first appear in `rates`, showing
 /// the arm's earliest round (round 0 in the paper's protocol; a later one is named
 /// under the bar), with whiskers from `lo` to `hi` and the percentage written above.
 /// `confidence` (e.g. 0.95) labels the axis. Writes `out_stem.svg` and `out_stem.png`.
 pub fn success_bars(rates: &[Rate], title: &str, confidence: f64, out_stem: &Path) -> Result<Vec<PathBuf>> {
-    let bars = earliest_per_arm(rates);
-    if bars.is_empty() {
-        let (svg, _) = render::paths(out_stem);
-        return Err(Error::NoData { path: svg, what: "no rates".to_string() });
-    }
-    render::write(&Bars { bars, title, confidence }, out_stem)
+    render::write_drawn(Bars::of(rates, title, confidence), out_stem)
+}
+
+/// [`success_bars`] as SVG text, written nowhere (the dashboard serves it).
+pub fn success_bars_svg(rates: &[Rate], title: &str, confidence: f64) -> Result<String> {
+    render::svg_drawn(Bars::of(rates, title, confidence), "fig3-success.svg")
 }
 
 /// Each arm's rate in its earliest round, arms in order of first appearance.
@@ -40,6 +40,14 @@ struct Bars<'a> {
     bars: Vec<&'a Rate>,
     title: &'a str,
     confidence: f64,
+}
+
+impl<'a> Bars<'a> {
+    /// `None` without rates.
+    fn of(rates: &'a [Rate], title: &'a str, confidence: f64) -> Option<Bars<'a>> {
+        let bars = earliest_per_arm(rates);
+        (!bars.is_empty()).then_some(Bars { bars, title, confidence })
+    }
 }
 
 impl Figure for Bars<'_> {
