@@ -263,6 +263,7 @@ fn bench_spec(trials: u32, batch: u32, policy: String, name: &str) -> Spec {
         train: Default::default(),
         rounds: None,
         stopping: None,
+        placement: None,
         execution: ExecutionSpec::default(),
         idle: None,
         replicates: 1,

@@ -91,7 +91,7 @@ async fn orchestrated(
     assets: Option<worker::native::AssetsDir>,
     dir: &Path,
 ) -> anyhow::Result<f64> {
-    let embedded = crate::cluster::Embedded::start(dir, false).await?;
+    let embedded = crate::cluster::Embedded::start(dir, false, None).await?;
     let (mut control, mut workers) = crate::cluster::control(&embedded.remote).await?;
     let bundle = worker::policy::bundle(&args.policy)?;
     let hash = client::upload(&mut workers, bundle).await.map_err(crate::rpc::status_err("upload"))?;
@@ -111,6 +111,7 @@ async fn orchestrated(
         train: Default::default(),
         rounds: None,
         stopping: None,
+        placement: None,
         execution: job.execution,
         idle: None,
         replicates: 1,

@@ -85,8 +85,9 @@ pub struct CoordinatorArgs {
     /// The certificate's private key (PEM).
     #[arg(long, requires = "tls_cert")]
     tls_key: Option<PathBuf>,
-    /// Also serve Prometheus metrics over HTTP at ADDR/metrics (e.g. 127.0.0.1:9184);
-    /// unauthenticated, so bind it to loopback or a network only the scraper reaches.
+    /// Also serve Prometheus metrics at ADDR/metrics (unauthenticated) and the dashboard
+    /// at ADDR/ (with a token: ?token= once, or a bearer header) over plain HTTP (e.g.
+    /// 127.0.0.1:9184): bind it to loopback or a network only its readers reach.
     #[arg(long, value_name = "ADDR")]
     http: Option<String>,
 }
@@ -104,6 +105,10 @@ pub struct WorkerArgs {
     /// Policy cache; default: DATA_DIR/worker-cache.
     #[arg(long)]
     cache: Option<PathBuf>,
+    /// For tests of placement: declare N CUDA devices instead of those libtorch sees
+    /// (trainings still run on the CPU).
+    #[arg(long, value_name = "N", hide = true)]
+    declare_gpus: Option<u32>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -161,6 +166,10 @@ pub struct RunArgs {
     /// Also write the report (figures and summary) to this directory.
     #[arg(long)]
     report: Option<PathBuf>,
+    /// Also serve the metrics and the dashboard over HTTP at ADDR while the run lasts
+    /// (e.g. 127.0.0.1:9184); the address printed signs in with this run's token.
+    #[arg(long, value_name = "ADDR")]
+    http: Option<String>,
 }
 
 pub(crate) async fn control(remote: &Remote) -> anyhow::Result<(client::Control, client::Worker)> {
@@ -178,24 +187,63 @@ pub(crate) struct Embedded {
     pub(crate) remote: Remote,
     stop: tokio::sync::oneshot::Sender<()>,
     server: tokio::task::JoinHandle<Result<(), coordinator::server::ServeError>>,
+    http: Option<Http>,
+}
+
+/// The `--http` server (metrics and dashboard) of a coordinator of this process.
+pub(crate) struct Http {
+    pub(crate) addr: std::net::SocketAddr,
+    stop: tokio::sync::oneshot::Sender<()>,
+    server: tokio::task::JoinHandle<std::io::Result<()>>,
+}
+
+impl Http {
+    /// Serves `coordinator`'s metrics and dashboard on `at`.
+    pub(crate) async fn start(coordinator: &Coordinator, at: &str) -> anyhow::Result<Http> {
+        let (listener, addr) = bind(at).await.with_context(|| format!("--http: cannot listen on {at}"))?;
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let server = tokio::spawn(coordinator.clone().serve_http(listener, async {
+            let _ = stopped.await;
+        }));
+        Ok(Http { addr, stop, server })
+    }
+
+    /// Where to point a scraper and a browser (the dashboard signs in with `?token=`).
+    pub(crate) fn describe(&self) -> String {
+        format!("metrics on http://{0}/metrics, dashboard on http://{0}/ (sign in with ?token=)", self.addr)
+    }
+
+    pub(crate) async fn close(self) -> anyhow::Result<()> {
+        let _ = self.stop.send(());
+        Ok(self.server.await??)
+    }
 }
 
 impl Embedded {
     /// Opens DATA_DIR's database (to run experiments, or only to read it) and serves
-    /// it on `127.0.0.1:0`.
-    pub(crate) async fn start(data_dir: &Path, read_only: bool) -> anyhow::Result<Embedded> {
+    /// it on `127.0.0.1:0`, and its metrics and dashboard on `http` when given.
+    pub(crate) async fn start(
+        data_dir: &Path,
+        read_only: bool,
+        http: Option<&str>,
+    ) -> anyhow::Result<Embedded> {
         let token = random_hex(16).context("an admin token for the embedded coordinator")?;
         let db = data_dir.join(coordinator::DB_FILE_NAME);
         let mut config = Config::new(&db, Tokens { worker: vec![], admin: vec![token.clone()] });
         config.read_only = read_only;
+        config.metrics = http.is_some();
         let coordinator = Coordinator::open(config).await?;
+        let http = match http {
+            Some(at) => Some(Http::start(&coordinator, at).await?),
+            None => None,
+        };
         let (listener, addr) = bind("127.0.0.1:0").await?;
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
         let server = tokio::spawn(coordinator.clone().serve(listener, async {
             let _ = stopped.await;
         }));
         let remote = Remote { coordinator: format!("http://{addr}"), token, tls_ca: None };
-        Ok(Embedded { coordinator, remote, stop, server })
+        Ok(Embedded { coordinator, remote, stop, server, http })
     }
 
     /// A worker of this process for this coordinator.
@@ -215,10 +263,19 @@ impl Embedded {
             assets,
             versions: versions(),
             tls_ca: None,
+            declared_gpus: None,
         }
     }
 
+    /// The dashboard's sign-in address, with this process's admin token.
+    pub(crate) fn dashboard_login(&self) -> Option<String> {
+        self.http.as_ref().map(|h| format!("http://{}/?token={}", h.addr, self.remote.token))
+    }
+
     pub(crate) async fn close(self) -> anyhow::Result<()> {
+        if let Some(http) = self.http {
+            http.close().await?;
+        }
         let _ = self.stop.send(());
         self.server.await??;
         Ok(())
@@ -247,7 +304,7 @@ pub(crate) async fn open_source(
                     db.display()
                 );
             }
-            let embedded = Embedded::start(data_dir, true).await?;
+            let embedded = Embedded::start(data_dir, true, None).await?;
             let (control, workers) = control(&embedded.remote).await?;
             Ok((control, workers, Some(embedded)))
         }
@@ -365,14 +422,11 @@ pub fn coordinator(args: &CoordinatorArgs, data_dir: &Path) -> anyhow::Result<()
         let (listener, addr) =
             bind(&args.listen).await.with_context(|| format!("cannot listen on {}", args.listen))?;
         eprintln!("coordinator: listening on {addr}, database {}", db.display());
-        let (stop_http, http_stopped) = tokio::sync::oneshot::channel::<()>();
         let http = match &args.http {
             Some(at) => {
-                let (listener, addr) = bind(at).await.with_context(|| format!("--http: cannot listen on {at}"))?;
-                eprintln!("coordinator: metrics on http://{addr}/metrics");
-                Some(tokio::spawn(coordinator.clone().serve_http(listener, async {
-                    let _ = http_stopped.await;
-                })))
+                let http = Http::start(&coordinator, at).await?;
+                eprintln!("coordinator: {}", http.describe());
+                Some(http)
             }
             None => None,
         };
@@ -401,9 +455,8 @@ pub fn coordinator(args: &CoordinatorArgs, data_dir: &Path) -> anyhow::Result<()
             } => eprintln!("coordinator: calls still open after {} s (status streams): closing them", DRAIN.as_secs()),
         }
         coordinator.flush().await;
-        let _ = stop_http.send(());
         if let Some(http) = http {
-            http.await?.context("the metrics server")?;
+            http.close().await.context("the metrics and dashboard server")?;
         }
         eprintln!("coordinator: stopped; every acknowledged report is in {}", db.display());
         anyhow::Ok(())
@@ -438,6 +491,7 @@ pub fn worker(args: &WorkerArgs, data_dir: &Path, assets: Option<&Path>) -> anyh
         assets: crate::explicit_assets(assets)?,
         versions: versions(),
         tls_ca: args.remote.tls_ca.clone(),
+        declared_gpus: args.declare_gpus,
     };
     let stop = Arc::new(AtomicBool::new(false));
     runtime()?.block_on(async {
@@ -459,7 +513,15 @@ pub fn worker(args: &WorkerArgs, data_dir: &Path, assets: Option<&Path>) -> anyh
             eprintln!("worker: stopping now: the leases of unfinished jobs expire");
             std::process::exit(130);
         });
-        eprintln!("worker: {} slots, coordinator {}", config.slots, config.url);
+        let caps = worker::remote::capabilities(&config);
+        eprintln!(
+            "worker: {} slots, {} cores, {} CUDA devices, {:.1} GiB available, coordinator {}",
+            caps.slots,
+            caps.cores,
+            caps.cuda_devices,
+            caps.free_memory_bytes as f64 / f64::from(1 << 30),
+            config.url
+        );
         let stats = worker::remote::run(config, stop).await.map_err(anyhow::Error::msg)?;
         eprintln!(
             "worker: {} jobs, {} episodes recorded, {} duplicates, {} jobs given back",
@@ -569,7 +631,10 @@ pub fn run(args: &RunArgs, data_dir: &Path, assets: Option<&Path>) -> anyhow::Re
     // A spec that does not parse touches no database.
     let (mut spec, text) = read_spec(&args.spec)?;
     runtime()?.block_on(async {
-        let embedded = Embedded::start(data_dir, false).await?;
+        let embedded = Embedded::start(data_dir, false, args.http.as_deref()).await?;
+        if let Some(login) = embedded.dashboard_login() {
+            eprintln!("run: dashboard on {login} (metrics on /metrics)");
+        }
         let (mut control, mut workers) = control(&embedded.remote).await?;
         upload_policies(&mut spec, &text, &args.spec, &mut workers).await?;
         let started = Instant::now();

@@ -12,7 +12,7 @@ use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 use proto::v1 as pb;
 
 /// What a group of stages (one kind in one round) adds up to.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
 struct Tally {
     done: u64,
     total: u64,
@@ -20,6 +20,8 @@ struct Tally {
     /// Every stage of the group is done.
     finished: bool,
     failed: bool,
+    /// Why a stage of the group waits for a worker ("waiting for a gpu worker").
+    waiting: Option<String>,
 }
 
 /// Sums the stages of a status reply by group (kind and round), in pipeline order.
@@ -33,7 +35,7 @@ fn groups(status: &pb::StatusReply) -> Vec<(String, Tally)> {
         let at = match groups.iter().position(|(n, _)| *n == name) {
             Some(at) => at,
             None => {
-                let empty = Tally { done: 0, total: 0, successes: 0, finished: true, failed: false };
+                let empty = Tally { finished: true, ..Tally::default() };
                 groups.push((name, empty));
                 groups.len() - 1
             }
@@ -45,6 +47,9 @@ fn groups(status: &pb::StatusReply) -> Vec<(String, Tally)> {
         t.finished &=
             [StageState::Done.as_str(), StageState::Stopped.as_str()].contains(&stage.state.as_str());
         t.failed |= stage.state == StageState::Failed.as_str();
+        if !stage.waiting.is_empty() && t.waiting.is_none() {
+            t.waiting = Some(stage.waiting.clone());
+        }
     }
     groups
 }
@@ -104,6 +109,10 @@ fn note(name: &str, t: &Tally) -> String {
         "done"
     } else {
         ""
+    };
+    let state = match (&t.waiting, state) {
+        (Some(waiting), "") => waiting.as_str(),
+        (_, state) => state,
     };
     let rollouts = name.starts_with("eval") || name.starts_with("collect");
     match (rollouts && t.done > 0, state) {
@@ -213,8 +222,11 @@ mod tests {
         assert_eq!(rate(233_292.377_560_383_8), "233292.4/s");
         assert_eq!(rate(0.0), "-");
         assert_eq!(rate(f64::INFINITY), "-");
-        let t = Tally { done: 120, total: 600, successes: 33, finished: false, failed: false };
+        let t = Tally { done: 120, total: 600, successes: 33, ..Tally::default() };
         assert_eq!(line("eval r0", &t, 95.2), "eval r0        120/600 27.5% success at 95 s");
+        let waiting =
+            Tally { total: 1, waiting: Some("waiting for a gpu worker".into()), ..Tally::default() };
+        assert_eq!(line("train", &waiting, 3.0), "train          0/1 waiting for a gpu worker at 3 s");
     }
 
     fn stage(
@@ -234,6 +246,7 @@ mod tests {
             error: String::new(),
             kind: kind.into(),
             round,
+            waiting: String::new(),
         }
     }
 

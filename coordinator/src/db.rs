@@ -9,7 +9,7 @@ use sqlx::{Row, SqlitePool};
 use flywheel_core::episode::EndReason;
 use flywheel_core::metrics::{EpisodeMetrics, Mean};
 use flywheel_core::results;
-use flywheel_core::schedule::{ExperimentState, JobStatus};
+use flywheel_core::schedule::{Capabilities, ExperimentState, JobStatus};
 
 use crate::{Error, Result};
 
@@ -28,6 +28,17 @@ pub struct Event {
     pub at_unix_ms: i64,
     pub kind: String,
     pub detail: String,
+}
+
+/// One row of the `workers` table: a worker as it registered.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct WorkerRow {
+    pub id: String,
+    pub name: String,
+    pub capabilities: Capabilities,
+    /// `flywheel X mujoco Y libtorch Z`.
+    pub versions: String,
+    pub registered_unix_ms: i64,
 }
 
 impl Db {
@@ -68,9 +79,26 @@ impl Db {
 
     /// The event log, oldest first.
     pub async fn events(&self) -> Result<Vec<Event>> {
-        let rows = sqlx::query("SELECT at_unix_ms, kind, detail FROM events ORDER BY id")
-            .fetch_all(&self.pool)
-            .await?;
+        let mut events = self.events_matching("", usize::MAX).await?;
+        events.reverse();
+        Ok(events)
+    }
+
+    /// The newest `limit` events whose detail starts with `prefix` (an experiment's
+    /// id), newest first.
+    pub async fn events_matching(&self, prefix: &str, limit: usize) -> Result<Vec<Event>> {
+        let pattern: String = prefix
+            .chars()
+            .flat_map(|c| if matches!(c, '%' | '_' | '\\') { vec!['\\', c] } else { vec![c] })
+            .chain(['%'])
+            .collect();
+        let rows = sqlx::query(
+            "SELECT at_unix_ms, kind, detail FROM events WHERE detail LIKE ? ESCAPE '\\' ORDER BY id DESC LIMIT ?",
+        )
+        .bind(pattern)
+        .bind(i64::try_from(limit).unwrap_or(i64::MAX))
+        .fetch_all(&self.pool)
+        .await?;
         rows.iter()
             .map(|row| {
                 Ok(Event { at_unix_ms: row.try_get(0)?, kind: row.try_get(1)?, detail: row.try_get(2)? })
@@ -599,31 +627,57 @@ impl Db {
         Ok(())
     }
 
-    pub async fn upsert_worker(
-        &self,
-        id: &str,
-        name: &str,
-        slots: u32,
-        can_train: bool,
-        has_gpu: bool,
-        versions: &str,
-    ) -> Result<()> {
+    /// Records a worker that registered (again, with the same id: only when it was
+    /// last seen changes).
+    pub async fn upsert_worker(&self, worker: &WorkerRow) -> Result<()> {
         let now = now_unix_ms();
+        let caps = &worker.capabilities;
         sqlx::query(
-            "INSERT INTO workers (id, name, slots, can_train, has_gpu, versions, registered_unix_ms, last_seen_unix_ms) \
-             VALUES (?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT (id) DO UPDATE SET last_seen_unix_ms = excluded.last_seen_unix_ms",
+            "INSERT INTO workers (id, name, slots, can_train, has_gpu, versions, registered_unix_ms, last_seen_unix_ms, \
+             cores, cuda_devices, free_memory_bytes) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) \
+             ON CONFLICT (id) DO UPDATE SET last_seen_unix_ms = excluded.last_seen_unix_ms",
         )
-        .bind(id)
-        .bind(name)
-        .bind(slots)
-        .bind(can_train)
-        .bind(has_gpu)
-        .bind(versions)
+        .bind(&worker.id)
+        .bind(&worker.name)
+        .bind(caps.slots)
+        .bind(caps.can_train)
+        .bind(caps.cuda_devices > 0)
+        .bind(&worker.versions)
         .bind(now)
         .bind(now)
+        .bind(caps.cores)
+        .bind(caps.cuda_devices)
+        .bind(i64::try_from(caps.free_memory_bytes).unwrap_or(i64::MAX))
         .execute(&self.pool)
         .await?;
         Ok(())
+    }
+
+    /// Every worker that ever registered, in registration order.
+    pub async fn workers(&self) -> Result<Vec<WorkerRow>> {
+        let rows = sqlx::query(
+            "SELECT id, name, slots, can_train, cores, cuda_devices, free_memory_bytes, versions, \
+             registered_unix_ms FROM workers ORDER BY registered_unix_ms, id",
+        )
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter()
+            .map(|r| {
+                Ok(WorkerRow {
+                    id: r.try_get(0)?,
+                    name: r.try_get(1)?,
+                    capabilities: Capabilities {
+                        slots: r.try_get(2)?,
+                        can_train: r.try_get(3)?,
+                        cores: r.try_get(4)?,
+                        cuda_devices: r.try_get(5)?,
+                        free_memory_bytes: r.try_get::<i64, _>(6)?.max(0) as u64,
+                    },
+                    versions: r.try_get(7)?,
+                    registered_unix_ms: r.try_get(8)?,
+                })
+            })
+            .collect()
     }
 
     pub async fn insert_artifact(&self, hash: &str, size: u64) -> Result<()> {

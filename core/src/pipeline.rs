@@ -83,6 +83,15 @@ impl Stage {
         }
     }
 
+    /// Which workers may run the stage's jobs: trainings and fine-tunes where the spec
+    /// places them, rollouts and demonstrations anywhere.
+    pub fn need(&self, spec: &Spec) -> crate::schedule::Need {
+        match self.kind() {
+            JobKind::Train | JobKind::FineTune => crate::schedule::Need::Train(spec.train_placement()),
+            JobKind::Demos | JobKind::Rollout => crate::schedule::Need::Any,
+        }
+    }
+
     /// The (arm, round) columns of the stage's job rows: demos store their part as the
     /// arm, train jobs the index of their policy among `[train]`'s names.
     pub fn columns(&self, spec: &Spec) -> (u32, u32) {

@@ -11,8 +11,17 @@
 //!
 //! Jobs are handed out in the order of their [`Order`] key (round, phase, first trial,
 //! arm), so the trials of all arms interleave and partial results stay balanced.
+//!
+//! Placement: a job says which workers may run it ([`Need`]): rollouts and
+//! demonstrations run on any worker, trainings and fine-tunes where the spec's
+//! `[placement] train` ([`Placement`]) sends them. A lease hands a worker the first
+//! queued jobs it [`fits`], skipping the others, which wait for a worker that fits
+//! them; [`Scheduler::waiting`] says when none of the live workers (those heard from
+//! within a lease TTL) does, and for what kind of worker it waits.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
+
+use serde::{Deserialize, Serialize};
 
 /// Where a job stands.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -162,11 +171,129 @@ pub struct Order {
     pub arm: u32,
 }
 
+/// Where a spec's trainings and fine-tunes run (`[placement] train`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Placement {
+    /// On a GPU worker while one is live, else on any worker that trains.
+    #[default]
+    Any,
+    /// Only on a worker with a CUDA device: waits while none is live.
+    Gpu,
+    /// Only on a worker without one (keeping the GPUs for other work).
+    Cpu,
+}
+
+/// What a worker offers, as it registered.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Capabilities {
+    /// Jobs it runs at once.
+    pub slots: u32,
+    /// CPU cores it has.
+    pub cores: u32,
+    /// CUDA devices, as its libtorch sees them.
+    pub cuda_devices: u32,
+    /// Memory free when it registered.
+    pub free_memory_bytes: u64,
+    /// Whether it takes trainings and fine-tunes at all.
+    pub can_train: bool,
+}
+
+impl Capabilities {
+    /// A worker that said nothing of itself (no capabilities at Register, or never
+    /// registered with this coordinator): taken as one that trains on the CPU.
+    pub const UNDECLARED: Capabilities =
+        Capabilities { slots: 0, cores: 0, cuda_devices: 0, free_memory_bytes: 0, can_train: true };
+
+    fn has_gpu(&self) -> bool {
+        self.cuda_devices > 0
+    }
+
+    /// A worker that trains on a GPU.
+    fn trains_on_gpu(&self) -> bool {
+        self.can_train && self.has_gpu()
+    }
+}
+
+/// Which workers may run a job.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Need {
+    /// Rollouts and demonstrations: every worker.
+    #[default]
+    Any,
+    /// A training or a fine-tune, placed as the spec says.
+    Train(Placement),
+}
+
+/// Whether `worker` may run a job that needs `need`, given whether some live worker
+/// trains on a GPU (which `Placement::Any` then prefers).
+pub fn fits(need: Need, worker: &Capabilities, gpu_trainer_live: bool) -> bool {
+    match need {
+        Need::Any => true,
+        Need::Train(placement) => {
+            worker.can_train
+                && match placement {
+                    Placement::Any => worker.has_gpu() || !gpu_trainer_live,
+                    Placement::Gpu => worker.has_gpu(),
+                    Placement::Cpu => !worker.has_gpu(),
+                }
+        }
+    }
+}
+
+/// What kind of worker a job waits for when no live worker fits it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Wait {
+    /// No worker is live.
+    Worker,
+    /// Live workers, none of which trains.
+    Trainer,
+    Gpu,
+    Cpu,
+}
+
+impl std::fmt::Display for Wait {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Wait::Worker => "waiting for a worker",
+            Wait::Trainer => "waiting for a worker that trains",
+            Wait::Gpu => "waiting for a gpu worker",
+            Wait::Cpu => "waiting for a cpu worker",
+        })
+    }
+}
+
+/// Why none of `live` may run a job that needs `need`; `None` when one may.
+pub fn wait_for(need: Need, live: &[Capabilities]) -> Option<Wait> {
+    let gpu_trainer_live = live.iter().any(Capabilities::trains_on_gpu);
+    if live.iter().any(|w| fits(need, w, gpu_trainer_live)) {
+        return None;
+    }
+    Some(match need {
+        _ if live.is_empty() => Wait::Worker,
+        Need::Any => Wait::Worker,
+        Need::Train(_) if !live.iter().any(|w| w.can_train) => Wait::Trainer,
+        Need::Train(Placement::Cpu) => Wait::Cpu,
+        Need::Train(_) => Wait::Gpu,
+    })
+}
+
+/// A registered worker: what it offers, and when it was last heard from (`None`:
+/// restored from the database at start-up, not heard from since).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Registered {
+    pub capabilities: Capabilities,
+    pub heard_ms: Option<u64>,
+}
+
 #[derive(Debug, Clone, PartialEq)]
 pub struct Job {
     pub id: u64,
     pub experiment: String,
     pub order: Order,
+    /// Which workers may run it.
+    pub need: Need,
     /// Trials `[trial_start, trial_end)`.
     pub trial_end: u32,
     pub attempt: u32,
@@ -242,6 +369,8 @@ pub struct Scheduler {
     leases: HashMap<String, BTreeSet<u64>>,
     /// Per experiment: jobs not yet ended (queued or leased) and jobs failed.
     open: HashMap<String, (usize, usize)>,
+    /// Registered workers by id (live while heard from within a lease TTL).
+    workers: BTreeMap<String, Registered>,
 }
 
 /// How far an experiment's jobs are.
@@ -314,12 +443,69 @@ impl Scheduler {
         self.queue.len()
     }
 
-    /// Leases up to `max` queued jobs to `worker`, in order.
+    /// A worker registered (or registered again) with `capabilities`.
+    pub fn register(&mut self, worker: &str, capabilities: Capabilities, now_ms: u64) {
+        self.workers.insert(worker.to_owned(), Registered { capabilities, heard_ms: Some(now_ms) });
+    }
+
+    /// A worker that registered with an earlier coordinator on this database: workers
+    /// keep their ids across a restart and lease on without registering again, so
+    /// their capabilities are known, but they are live only once heard from.
+    pub fn restore(&mut self, worker: &str, capabilities: Capabilities) {
+        self.workers.entry(worker.to_owned()).or_insert(Registered { capabilities, heard_ms: None });
+    }
+
+    /// A registered worker was heard from (a lease or a heartbeat).
+    pub fn heard(&mut self, worker: &str, now_ms: u64) {
+        if let Some(w) = self.workers.get_mut(worker) {
+            w.heard_ms = Some(w.heard_ms.map_or(now_ms, |h| h.max(now_ms)));
+        }
+    }
+
+    /// The workers heard from within a lease TTL of `now_ms`, by id.
+    pub fn live_workers(&self, now_ms: u64) -> impl Iterator<Item = (&str, &Registered)> {
+        let ttl = self.policy.lease_ttl_ms;
+        self.workers
+            .iter()
+            .filter(move |(_, w)| w.heard_ms.is_some_and(|h| h + ttl > now_ms))
+            .map(|(id, w)| (id.as_str(), w))
+    }
+
+    /// Every registered worker, live or not, by id.
+    pub fn workers(&self) -> impl Iterator<Item = (&str, &Registered)> {
+        self.workers.iter().map(|(id, w)| (id.as_str(), w))
+    }
+
+    fn live_capabilities(&self, now_ms: u64) -> Vec<Capabilities> {
+        self.live_workers(now_ms).map(|(_, w)| w.capabilities).collect()
+    }
+
+    /// Why job `id`, queued, waits: no live worker fits it. `None` when one does, or
+    /// when the job is not queued.
+    pub fn waiting(&self, id: u64, now_ms: u64) -> Option<Wait> {
+        let job = self.jobs.get(&id).filter(|j| j.state == JobState::Queued)?;
+        wait_for(job.need, &self.live_capabilities(now_ms))
+    }
+
+    /// Leases to `worker` up to `max` of the queued jobs it [`fits`], in order (an
+    /// unregistered worker as [`Capabilities::UNDECLARED`]).
     pub fn lease(&mut self, worker: &str, max: usize, now_ms: u64) -> (Vec<Grant>, Vec<Change>) {
+        self.heard(worker, now_ms);
+        let caps = self.workers.get(worker).map_or(Capabilities::UNDECLARED, |w| w.capabilities);
+        let gpu_trainer_live = self.live_capabilities(now_ms).iter().any(Capabilities::trains_on_gpu);
+        // Only trainings are ever skipped, and there are few of them: the scan stops
+        // after `max` fits.
+        let picked: Vec<(Order, u64)> = self
+            .queue
+            .iter()
+            .filter(|(_, id)| fits(self.jobs[id].need, &caps, gpu_trainer_live))
+            .take(max)
+            .map(|(order, id)| (*order, *id))
+            .collect();
         let mut grants = Vec::new();
         let mut changes = Vec::new();
-        while grants.len() < max {
-            let Some((_, id)) = self.queue.pop_first() else { break };
+        for (order, id) in picked {
+            self.queue.remove(&order);
             let job = self.jobs.get_mut(&id).expect("queued jobs exist");
             job.state =
                 JobState::Leased { worker: worker.to_owned(), expires_ms: now_ms + self.policy.lease_ttl_ms };
@@ -333,6 +519,7 @@ impl Scheduler {
     /// Renews the leases `worker` still holds (job, attempt); returns the ones it
     /// holds but must drop (expired, given to someone else, cancelled, done).
     pub fn heartbeat(&mut self, worker: &str, held: &[(u64, u32)], now_ms: u64) -> Vec<(u64, u32)> {
+        self.heard(worker, now_ms);
         let mut revoked = Vec::new();
         for &(id, attempt) in held {
             match self.jobs.get_mut(&id) {
@@ -557,11 +744,101 @@ mod tests {
             id,
             experiment: "e".into(),
             order: Order { experiment: 0, round: 0, phase: 0, trial_start: trials.start, arm },
+            need: Need::Any,
             trial_end: trials.end,
             attempt: 0,
             state: JobState::Queued,
             recorded: BTreeSet::new(),
         }
+    }
+
+    const CPU: Capabilities =
+        Capabilities { slots: 2, cores: 2, cuda_devices: 0, free_memory_bytes: 1 << 30, can_train: true };
+    const GPU: Capabilities = Capabilities { cuda_devices: 1, ..CPU };
+    const ROLLOUTS_ONLY: Capabilities = Capabilities { can_train: false, ..CPU };
+
+    #[test]
+    fn trainings_fit_the_workers_their_placement_names() {
+        use Placement::*;
+        let train = Need::Train;
+        // (need, worker, a gpu trainer is live) -> fits
+        for (need, worker, gpu_live, fits_it) in [
+            (Need::Any, ROLLOUTS_ONLY, true, true),
+            (Need::Any, GPU, false, true),
+            (train(Any), CPU, false, true),
+            (train(Any), CPU, true, false),
+            (train(Any), GPU, true, true),
+            (train(Any), ROLLOUTS_ONLY, false, false),
+            (train(Gpu), CPU, false, false),
+            (train(Gpu), GPU, true, true),
+            (train(Gpu), Capabilities { can_train: false, ..GPU }, true, false),
+            (train(Cpu), GPU, true, false),
+            (train(Cpu), CPU, true, true),
+        ] {
+            assert_eq!(fits(need, &worker, gpu_live), fits_it, "{need:?} on {worker:?}, gpu live {gpu_live}");
+        }
+        // (need, live workers) -> what it waits for
+        for (need, live, wait) in [
+            (Need::Any, &[][..], Some(Wait::Worker)),
+            (Need::Any, &[ROLLOUTS_ONLY][..], None),
+            (train(Any), &[][..], Some(Wait::Worker)),
+            (train(Any), &[CPU][..], None),
+            (train(Any), &[CPU, GPU][..], None),
+            (train(Any), &[ROLLOUTS_ONLY][..], Some(Wait::Trainer)),
+            (train(Gpu), &[CPU, ROLLOUTS_ONLY][..], Some(Wait::Gpu)),
+            (train(Gpu), &[CPU, GPU][..], None),
+            (train(Cpu), &[GPU][..], Some(Wait::Cpu)),
+            (train(Cpu), &[GPU, CPU][..], None),
+        ] {
+            assert_eq!(wait_for(need, live), wait, "{need:?} with {live:?}");
+        }
+        assert_eq!(Wait::Gpu.to_string(), "waiting for a gpu worker");
+    }
+
+    /// A training job (first in order) among rollouts: each worker leases what fits it,
+    /// in order, and a training placed on any worker moves to a CPU one once the GPU
+    /// worker falls silent.
+    #[test]
+    fn leases_skip_the_jobs_a_worker_does_not_fit() {
+        let placed = |placement| {
+            let mut s = Scheduler::new(Policy { lease_ttl_ms: 100, max_attempts: 2 });
+            s.insert(Job { need: Need::Train(placement), ..job(0, 0, 0..1) });
+            for id in 1..4 {
+                s.insert(job(id, id as u32, 0..1));
+            }
+            s
+        };
+        let leased = |grants: Vec<Grant>| grants.iter().map(|g| g.job).collect::<Vec<_>>();
+
+        let mut s = placed(Placement::Gpu);
+        s.register("cpu", CPU, 0);
+        assert_eq!(s.waiting(0, 0), Some(Wait::Gpu));
+        assert_eq!(s.waiting(1, 0), None);
+        assert_eq!(leased(s.lease("cpu", 2, 0).0), [1, 2]);
+        s.register("gpu", GPU, 10);
+        assert_eq!(s.waiting(0, 10), None);
+        assert_eq!(leased(s.lease("gpu", 2, 10).0), [0, 3]);
+
+        let mut s = placed(Placement::Any);
+        s.register("cpu", CPU, 0);
+        s.register("gpu", GPU, 0);
+        assert_eq!(leased(s.lease("cpu", 1, 50).0), [1], "a live gpu worker is preferred");
+        assert_eq!(leased(s.lease("cpu", 1, 150).0), [0], "the gpu worker fell silent");
+        assert_eq!(s.live_workers(150).map(|(id, _)| id).collect::<Vec<_>>(), ["cpu"]);
+        s.restore("gpu", GPU);
+        assert_eq!(s.live_workers(150).count(), 1, "restoring keeps what was heard");
+        s.restore("gpu-from-before", GPU);
+        assert_eq!(leased(s.lease("gpu-from-before", 1, 160).0), [2], "live once heard");
+        assert_eq!(s.live_workers(160).count(), 2);
+
+        let mut s = placed(Placement::Cpu);
+        s.register("gpu", GPU, 0);
+        assert_eq!(leased(s.lease("gpu", 4, 0).0), [1, 2, 3]);
+        assert_eq!(s.waiting(0, 0), Some(Wait::Cpu));
+        s.register("rollouts-only", ROLLOUTS_ONLY, 0);
+        assert_eq!(leased(s.lease("rollouts-only", 4, 0).0), Vec::<u64>::new());
+        assert_eq!(leased(s.lease("never-registered", 4, 0).0), [0], "it trains on the CPU");
+        assert_eq!(s.waiting(0, 0), None, "a leased job waits for nothing");
     }
 
     fn scheduler() -> Scheduler {

@@ -30,7 +30,9 @@ mod tests {
         let caps = Capabilities {
             slots: 16,
             can_train: true,
-            has_gpu: false,
+            cores: 8,
+            cuda_devices: 1,
+            free_memory_bytes: 64 << 30,
             versions: Some(Versions {
                 flywheel: "0.1.0".into(),
                 mujoco: "3.17.0".into(),

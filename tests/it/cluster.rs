@@ -175,7 +175,7 @@ pub(crate) async fn submit(url: &str, trials: u32, batch: u32) -> (String, Spec)
     (reply.experiment_id, spec)
 }
 
-fn worker_config(url: &str, cache: &Path, slots: usize) -> WorkerConfig {
+pub(crate) fn worker_config(url: &str, cache: &Path, slots: usize) -> WorkerConfig {
     WorkerConfig {
         url: url.to_owned(),
         token: WORKER.into(),
@@ -185,6 +185,7 @@ fn worker_config(url: &str, cache: &Path, slots: usize) -> WorkerConfig {
         assets: None,
         versions: ("test".into(), "3.17.0".into(), "2.13.0".into()),
         tls_ca: None,
+        declared_gpus: None,
     }
 }
 

@@ -4,6 +4,7 @@
 mod architecture;
 mod cli;
 mod cluster;
+mod dashboard;
 mod demos;
 mod deploy;
 mod faults;
@@ -12,6 +13,7 @@ mod metrics;
 mod mujoco;
 mod mutations;
 mod pipeline;
+mod placement;
 mod policy;
 mod specs;
 mod stopping;

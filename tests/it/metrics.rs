@@ -10,7 +10,7 @@ use std::time::Duration;
 use coordinator::server::{Config, bind};
 use tokio::sync::oneshot;
 
-use crate::cluster::{check_complete, spawn_worker, start_config, submit, test_tokens, wait_done};
+use crate::cluster::{Running, check_complete, spawn_worker, start_config, submit, test_tokens, wait_done};
 
 /// `GET /metrics` over plain HTTP/1.0 (the body, once the server closes), asking for
 /// OpenMetrics as Prometheus does.
@@ -24,16 +24,52 @@ fn scrape_classic(addr: SocketAddr) -> String {
 }
 
 fn get(addr: SocketAddr, accept: &str, content_type: &str) -> String {
+    let (head, body) = http_get(addr, "/metrics", &format!("Accept: {accept}\r\n"));
+    assert!(head.starts_with("HTTP/1.0 200") || head.starts_with("HTTP/1.1 200"), "{head}");
+    assert!(head.to_ascii_lowercase().contains(content_type), "{head}");
+    body
+}
+
+/// `GET path` over plain HTTP/1.0 with `headers` (each ending in CRLF): the head and
+/// the body, once the server closes.
+pub(crate) fn http_get(addr: SocketAddr, path: &str, headers: &str) -> (String, String) {
     let mut stream = std::net::TcpStream::connect(addr).unwrap();
-    stream
-        .write_all(format!("GET /metrics HTTP/1.0\r\nHost: localhost\r\nAccept: {accept}\r\n\r\n").as_bytes())
-        .unwrap();
+    stream.write_all(format!("GET {path} HTTP/1.0\r\nHost: localhost\r\n{headers}\r\n").as_bytes()).unwrap();
     let mut reply = String::new();
     stream.read_to_string(&mut reply).unwrap();
     let (head, body) = reply.split_once("\r\n\r\n").unwrap();
-    assert!(head.starts_with("HTTP/1.0 200") || head.starts_with("HTTP/1.1 200"), "{head}");
-    assert!(head.to_ascii_lowercase().contains(content_type), "{head}");
-    body.to_owned()
+    (head.to_owned(), body.to_owned())
+}
+
+/// A coordinator counting metrics on 127.0.0.1:0 (10 s leases) with its `--http`
+/// server (metrics and dashboard) on another port.
+pub(crate) struct Served {
+    pub(crate) c: Running,
+    pub(crate) http: SocketAddr,
+    stop: oneshot::Sender<()>,
+    server: tokio::task::JoinHandle<std::io::Result<()>>,
+}
+
+impl Served {
+    pub(crate) async fn start(dir: &std::path::Path) -> Served {
+        let mut config = Config::new(&dir.join("db/flywheel.db"), test_tokens());
+        config.lease_ttl = Duration::from_secs(10);
+        config.heartbeat = Duration::from_secs(2);
+        config.metrics = true;
+        let c = start_config(config).await;
+        let (listener, http) = bind("127.0.0.1:0").await.unwrap();
+        let (stop, stopped) = oneshot::channel::<()>();
+        let server = tokio::spawn(c.coordinator.clone().serve_http(listener, async {
+            let _ = stopped.await;
+        }));
+        Served { c, http, stop, server }
+    }
+
+    pub(crate) async fn shutdown(self) {
+        let _ = self.stop.send(());
+        self.server.await.unwrap().unwrap();
+        self.c.shutdown().await;
+    }
 }
 
 /// The value of the sample `name` (with its labels, as written) in `text`, if any.
@@ -51,16 +87,8 @@ fn sample(text: &str, name: &str) -> f64 {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn metrics_count_what_the_database_holds() {
     let dir = tempfile::tempdir().unwrap();
-    let mut config = Config::new(&dir.path().join("db/flywheel.db"), test_tokens());
-    config.lease_ttl = Duration::from_secs(10);
-    config.heartbeat = Duration::from_secs(2);
-    config.metrics = true;
-    let c = start_config(config).await;
-    let (listener, addr) = bind("127.0.0.1:0").await.unwrap();
-    let (stop_http, stopped) = oneshot::channel::<()>();
-    let http = tokio::spawn(c.coordinator.clone().serve_http(listener, async {
-        let _ = stopped.await;
-    }));
+    let served = Served::start(dir.path()).await;
+    let (c, addr) = (&served.c, served.http);
     let (id, spec) = submit(&c.url(), 8, 2).await;
     let before = tokio::task::spawn_blocking(move || scrape(addr)).await.unwrap();
     assert_eq!(
@@ -130,7 +158,5 @@ async fn metrics_count_what_the_database_holds() {
             eprintln!("promtool not run ({e}): install Debian's prometheus package to check the exposition")
         }
     }
-    let _ = stop_http.send(());
-    http.await.unwrap().unwrap();
-    c.shutdown().await;
+    served.shutdown().await;
 }

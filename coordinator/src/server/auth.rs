@@ -59,14 +59,26 @@ pub(super) enum Role {
 /// any token's length: SHA-256 digests (64 hex digits each) are compared, every one of them,
 /// without stopping at the first difference.
 pub(super) fn matches_any(tokens: &[String], token: &str) -> bool {
-    let given = sha256_hex(token.as_bytes());
+    matches_digest(tokens, &sha256_hex(token.as_bytes()))
+}
+
+/// [`matches_any`] for a token known by its SHA-256 (hex) only: the dashboard's cookie.
+pub(super) fn matches_digest(tokens: &[String], digest: &str) -> bool {
     tokens.iter().fold(false, |found, t| {
         let want = sha256_hex(t.as_bytes());
-        found | (want.bytes().zip(given.bytes()).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0)
+        let same = want.len() == digest.len()
+            && want.bytes().zip(digest.bytes()).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0;
+        found | same
     })
 }
 
 impl Coordinator {
+    /// Whether the token with SHA-256 `digest` may read (an admin or a worker token).
+    pub(super) fn may_read_digest(&self, digest: &str) -> bool {
+        let tokens = &self.inner.config.tokens;
+        matches_digest(&tokens.admin, digest) | matches_digest(&tokens.worker, digest)
+    }
+
     /// Authorises `request` for `role` and unwraps its message.
     pub(super) fn admit<T>(&self, request: Request<T>, role: Role) -> Result<T, Status> {
         self.authorize(&request, role)?;

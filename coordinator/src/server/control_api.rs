@@ -7,7 +7,7 @@ use std::time::Duration;
 use flywheel_core::pipeline::JobKind;
 use flywheel_core::pipeline::Stage;
 use flywheel_core::results;
-use flywheel_core::schedule::{ExperimentState, JobStatus, StageState};
+use flywheel_core::schedule::{ExperimentState, JobStatus, StageState, Wait};
 use flywheel_core::sequential::{self, Anytime, Outcomes};
 use flywheel_core::spec::Spec;
 use proto::v1 as pb;
@@ -23,12 +23,14 @@ use crate::db::{ArmRow, EpisodeRow, ExperimentRow};
 use super::{Coordinator, Role, StatusStream, internal, job_update, stored_spec};
 
 /// Where each stage of `spec` stands, from its jobs and recorded trials; a stopped
-/// evaluation counts the trials before its stopping point.
+/// evaluation counts the trials before its stopping point, and a stage whose queued
+/// jobs no live worker may take says what it waits for (`waits`, by job id).
 pub(super) fn stage_progress(
     spec: &Spec,
     jobs: &[crate::db::JobRow],
     progress: &[TrialCounts],
     anytime: &BTreeMap<(u32, u32), Anytime>,
+    waits: &HashMap<u64, Wait>,
 ) -> Vec<(Stage, pb::StageProgress)> {
     let mut of_stage: HashMap<Stage, Vec<&crate::db::JobRow>> = HashMap::new();
     for j in jobs {
@@ -75,6 +77,7 @@ pub(super) fn stage_progress(
                     .iter()
                     .find_map(|j| j.last_error.clone().filter(|_| j.state == JobStatus::Failed))
                     .unwrap_or_default(),
+                waiting: jobs.iter().find_map(|j| waits.get(&j.id)).map(Wait::to_string).unwrap_or_default(),
             };
             (stage, reply)
         })
@@ -226,7 +229,8 @@ impl Coordinator {
             }
         }
         let anytime = sequential::evaluate(&spec, &outcomes);
-        let staged = stage_progress(&spec, &jobs, &progress, &anytime);
+        let waits = self.waits(&jobs);
+        let staged = stage_progress(&spec, &jobs, &progress, &anytime, &waits);
         let arms = staged
             .iter()
             .filter_map(|(stage, p)| match stage {
@@ -264,6 +268,16 @@ impl Coordinator {
             workers: self.inner.scheduler.lock().expect("scheduler lock").active_workers() as u32,
             stages,
         })
+    }
+
+    /// What each of `jobs` that is queued waits for, where no live worker may take it.
+    pub(super) fn waits(&self, jobs: &[crate::db::JobRow]) -> HashMap<u64, Wait> {
+        let now = super::now_ms(&self.inner);
+        let scheduler = self.inner.scheduler.lock().expect("scheduler lock");
+        jobs.iter()
+            .filter(|j| j.state == JobStatus::Queued)
+            .filter_map(|j| Some((j.id, scheduler.waiting(j.id, now)?)))
+            .collect()
     }
 
     pub(super) async fn experiment_row(&self, id: &str) -> Result<ExperimentRow, Status> {

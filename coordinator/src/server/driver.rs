@@ -92,6 +92,7 @@ pub(super) fn load(
             id: j.id,
             experiment: row.id.clone(),
             order: order(running.seq, &stage, &running.spec, j.trial_start),
+            need: stage.need(&running.spec),
             trial_end: j.trial_end,
             attempt: j.attempt,
             // A lease does not outlive the coordinator that granted it: queued again.
@@ -224,6 +225,7 @@ impl Coordinator {
                     id,
                     experiment: experiment_id.to_owned(),
                     order: order(running.seq, &stage, &spec, job.trials.start),
+                    need: stage.need(&spec),
                     trial_end: job.trials.end,
                     attempt: 0,
                     state: if done { JobState::Done } else { JobState::Queued },

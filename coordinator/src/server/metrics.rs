@@ -4,8 +4,6 @@
 //! scheduler at each scrape (workers seen within a lease TTL and their slots, queued
 //! jobs per experiment and kind).
 
-use std::collections::HashMap;
-use std::sync::Mutex;
 use std::time::Duration;
 
 use flywheel_core::episode::EndReason;
@@ -63,8 +61,6 @@ pub(super) struct Metrics {
     workers: Gauge,
     slots: Gauge,
     queued: Family<QueueLabels, Gauge>,
-    /// Per worker id: its slots and when it was last heard from (lease-clock ms).
-    seen: Mutex<HashMap<String, (u32, u64)>>,
 }
 
 /// An episode's end reason as a label value.
@@ -94,7 +90,6 @@ impl Metrics {
             workers: Gauge::default(),
             slots: Gauge::default(),
             queued: Family::default(),
-            seen: Mutex::new(HashMap::new()),
             registry: Registry::default(),
         };
         registry.register("leases", "Jobs leased to workers", metrics.leases.clone());
@@ -183,33 +178,11 @@ impl Metrics {
         self.artifact_bytes.get_or_create(&DirectionLabels { direction: "out" }).inc_by(bytes);
     }
 
-    /// A worker was heard from at `now_ms`; `slots` when it registered.
-    pub(super) fn heard(&self, worker: &str, slots: Option<u32>, now_ms: u64) {
-        if !self.enabled {
-            return;
-        }
-        let mut seen = self.seen.lock().expect("metrics lock");
-        match (seen.get_mut(worker), slots) {
-            (Some(entry), _) => {
-                entry.0 = slots.unwrap_or(entry.0);
-                entry.1 = now_ms;
-            }
-            (None, slots) => {
-                seen.insert(worker.to_owned(), (slots.unwrap_or(0), now_ms));
-            }
-        }
-    }
-
-    /// The text exposition at `now_ms`, with the queue as `queued` gives it ((short
-    /// experiment id, job kind) per queued job) and workers as those heard from within
-    /// `ttl_ms`.
-    pub(super) fn render(&self, queued: &[(String, &'static str)], now_ms: u64, ttl_ms: u64) -> String {
-        {
-            let mut seen = self.seen.lock().expect("metrics lock");
-            seen.retain(|_, (_, at)| now_ms.saturating_sub(*at) <= ttl_ms);
-            self.workers.set(seen.len() as i64);
-            self.slots.set(seen.values().map(|(s, _)| i64::from(*s)).sum());
-        }
+    /// The text exposition, with the queue as `queued` gives it ((short experiment id,
+    /// job kind) per queued job) and the live workers' slots (one entry per worker).
+    pub(super) fn render(&self, queued: &[(String, &'static str)], live_slots: &[u32]) -> String {
+        self.workers.set(live_slots.len() as i64);
+        self.slots.set(live_slots.iter().map(|s| i64::from(*s)).sum());
         self.queued.clear();
         for (experiment, kind) in queued {
             self.queued.get_or_create(&QueueLabels { experiment: experiment.clone(), kind }).inc();
@@ -259,7 +232,7 @@ mod tests {
     }
 
     /// The exposition by hand: counters with `_total`, labels, the gauges from the
-    /// scrape's inputs, workers forgotten after a TTL of silence.
+    /// scrape's inputs.
     #[test]
     fn counts_and_gauges_render_in_the_text_format() {
         let m = Metrics::new(true);
@@ -268,10 +241,7 @@ mod tests {
         m.reported(ReportOutcome::Recorded, Some((true, &EndReason::Success, Duration::from_millis(3))));
         m.reported(ReportOutcome::Duplicate, None);
         m.artifact_in(10);
-        m.heard("a", Some(4), 0);
-        m.heard("b", Some(2), 500);
-        m.heard("b", None, 900);
-        let text = m.render(&[("abc".into(), "rollout"), ("abc".into(), "rollout")], 1000, 600);
+        let text = m.render(&[("abc".into(), "rollout"), ("abc".into(), "rollout")], &[2]);
         for line in [
             "flywheel_leases_total 3",
             "flywheel_lease_renewals_total 2",
@@ -286,10 +256,10 @@ mod tests {
         ] {
             assert!(text.lines().any(|l| l == line), "{line:?} not in:\n{text}");
         }
-        let later = m.render(&[], 1000, 600);
+        let later = m.render(&[], &[]);
         assert!(!later.contains("flywheel_queued_jobs{"), "{later}");
         let off = Metrics::new(false);
         off.leased(3);
-        assert!(off.render(&[], 0, 600).lines().any(|l| l == "flywheel_leases_total 0"));
+        assert!(off.render(&[], &[]).lines().any(|l| l == "flywheel_leases_total 0"));
     }
 }

@@ -30,6 +30,7 @@ mod artifacts;
 mod auth;
 mod clock;
 mod control_api;
+mod dashboard;
 mod driver;
 mod metrics;
 mod wire;
@@ -288,6 +289,9 @@ impl Coordinator {
                 Err(_) => {}
             }
         }
+        for worker in db.workers().await? {
+            scheduler.restore(&worker.id, worker.capabilities);
+        }
         let (writer, rx) = mpsc::channel(8192);
         let (progress, _) = watch::channel(0);
         let read_only = config.read_only;
@@ -379,9 +383,10 @@ impl Coordinator {
         }
     }
 
-    /// Serves `/metrics` (Prometheus text format) over HTTP/1 on `listener` until
-    /// `shutdown` resolves. Unauthenticated, like most exporters: bind it to loopback or
-    /// a network only the scraper reaches.
+    /// Serves `/metrics` (Prometheus text format) and the dashboard (`dashboard`) over
+    /// HTTP/1 on `listener` until `shutdown` resolves. `/metrics` is unauthenticated,
+    /// like most exporters; the dashboard needs a token. Plain HTTP: bind it to loopback
+    /// or a network only the scraper and the people reading it reach.
     pub async fn serve_http(
         self,
         listener: tokio::net::TcpListener,
@@ -409,26 +414,28 @@ impl Coordinator {
                     },
                 ),
             )
+            .merge(dashboard::routes(self.clone()))
             .with_state(self);
         axum::serve(listener, app).with_graceful_shutdown(shutdown).await
     }
 
     /// The metrics as Prometheus scrapes them.
     pub fn metrics_text(&self) -> String {
-        let queued: Vec<(String, &'static str)> = {
+        let now = now_ms(&self.inner);
+        let (queued, live_slots): (Vec<(String, &'static str)>, Vec<u32>) = {
             let scheduler = self.inner.scheduler.lock().expect("scheduler lock");
             let experiments = self.inner.experiments.lock().expect("experiments lock");
-            scheduler
+            let queued = scheduler
                 .jobs()
                 .filter(|j| j.state == flywheel_core::schedule::JobState::Queued)
                 .filter_map(|j| {
                     let kind = experiments.get(&j.experiment)?.jobs.get(&j.id)?.stage.kind_name();
                     Some((j.experiment[..12.min(j.experiment.len())].to_owned(), kind))
                 })
-                .collect()
+                .collect();
+            (queued, scheduler.live_workers(now).map(|(_, w)| w.capabilities.slots).collect())
         };
-        let ttl = self.inner.config.lease_ttl.as_millis() as u64;
-        self.inner.metrics.render(&queued, now_ms(&self.inner), ttl)
+        self.inner.metrics.render(&queued, &live_slots)
     }
 
     /// Refuses a call that would change the database of a read-only coordinator.

@@ -1,7 +1,9 @@
 //! Conversions between the protobuf wire types and the coordinator's own: a job's
-//! kind and payload as `pb::job::Work`, and errors as `tonic::Status`.
+//! kind and payload as `pb::job::Work`, a worker's `pb::Capabilities`, and errors as
+//! `tonic::Status`.
 
 use flywheel_core::pipeline::JobKind;
+use flywheel_core::schedule::Capabilities;
 use proto::v1 as pb;
 use tonic::Status;
 
@@ -34,5 +36,17 @@ pub(super) fn work_of(kind: JobKind, payload: String) -> pb::job::Work {
         JobKind::Demos => pb::job::Work::DemosJson(payload),
         JobKind::Train => pb::job::Work::TrainJson(payload),
         JobKind::FineTune => pb::job::Work::FinetuneJson(payload),
+    }
+}
+
+/// A registering worker's capabilities, as the scheduler places jobs by them (a worker
+/// that sends none is `Capabilities::UNDECLARED`).
+pub(super) fn capabilities(caps: &pb::Capabilities) -> Capabilities {
+    Capabilities {
+        slots: caps.slots,
+        cores: caps.cores,
+        cuda_devices: caps.cuda_devices,
+        free_memory_bytes: caps.free_memory_bytes,
+        can_train: caps.can_train,
     }
 }

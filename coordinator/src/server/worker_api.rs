@@ -7,7 +7,7 @@ use std::sync::Arc;
 use flywheel_core::bundle::is_hash;
 use flywheel_core::metrics::EpisodeMetrics;
 use flywheel_core::pipeline::JobKind;
-use flywheel_core::schedule::Recorded;
+use flywheel_core::schedule::{Capabilities, Recorded};
 use proto::v1 as pb;
 use sha2::Digest;
 use tonic::Request;
@@ -16,8 +16,10 @@ use tonic::Status;
 
 use crate::db::EpisodeRow;
 use crate::db::JobUpdate;
+use crate::db::WorkerRow;
 
 use super::metrics::ReportOutcome;
+use super::wire::capabilities;
 use super::{
     CHUNK_BYTES, ChunkStream, Coordinator, Partial, Payload, Role, internal, job_update, now_ms, random_hex,
     stage_key, work_of,
@@ -30,27 +32,36 @@ impl pb::worker_server::Worker for Coordinator {
         request: Request<pb::RegisterRequest>,
     ) -> Result<Response<pb::RegisterReply>, Status> {
         let req = self.admit_write(request, Role::Worker)?;
-        let caps = req.capabilities.unwrap_or_default();
         let id = format!(
             "{}-{}",
             if req.name.is_empty() { "worker" } else { &req.name },
             random_hex(6).map_err(internal)?
         );
-        let versions = caps
-            .versions
+        let versions = req
+            .capabilities
+            .as_ref()
+            .and_then(|c| c.versions.as_ref())
             .map(|v| format!("flywheel {} mujoco {} libtorch {}", v.flywheel, v.mujoco, v.libtorch));
-        self.inner
-            .db
-            .upsert_worker(
-                &id,
-                &req.name,
-                caps.slots,
-                caps.can_train,
-                caps.has_gpu,
-                &versions.unwrap_or_default(),
-            )
-            .await?;
-        self.inner.metrics.heard(&id, Some(caps.slots), now_ms(&self.inner));
+        let row = WorkerRow {
+            id: id.clone(),
+            name: req.name,
+            capabilities: req.capabilities.as_ref().map_or(Capabilities::UNDECLARED, capabilities),
+            versions: versions.unwrap_or_default(),
+            registered_unix_ms: 0,
+        };
+        self.inner.db.upsert_worker(&row).await?;
+        let caps = &row.capabilities;
+        let detail = format!(
+            "{id}: {} slots, {} cores, {} CUDA devices, {:.1} GiB free{}",
+            caps.slots,
+            caps.cores,
+            caps.cuda_devices,
+            caps.free_memory_bytes as f64 / f64::from(1 << 30),
+            if caps.can_train { "" } else { ", rollouts only" }
+        );
+        self.inner.db.record_event("worker", &detail).await?;
+        let now = now_ms(&self.inner);
+        self.inner.scheduler.lock().expect("scheduler lock").register(&id, row.capabilities, now);
         Ok(Response::new(pb::RegisterReply {
             worker_id: id,
             lease_ttl_ms: self.inner.config.lease_ttl.as_millis() as u64,
@@ -72,7 +83,6 @@ impl pb::worker_server::Worker for Coordinator {
             let (grants, changes) = scheduler.lease(&req.worker_id, req.max_jobs.min(256) as usize, now);
             self.inner.metrics.expired(expired.len());
             self.inner.metrics.leased(grants.len());
-            self.inner.metrics.heard(&req.worker_id, None, now);
             let experiments = self.inner.experiments.lock().expect("experiments lock");
             let (mut jobs, mut lost) = (Vec::new(), Vec::new());
             for g in &grants {
@@ -125,7 +135,6 @@ impl pb::worker_server::Worker for Coordinator {
         let revoked =
             self.inner.scheduler.lock().expect("scheduler lock").heartbeat(&req.worker_id, &held, now);
         self.inner.metrics.renewed(held.len() - revoked.len());
-        self.inner.metrics.heard(&req.worker_id, None, now);
         Ok(Response::new(pb::HeartbeatReply {
             revoked: revoked
                 .into_iter()

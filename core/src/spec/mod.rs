@@ -270,6 +270,14 @@ pub enum Decide {
 /// an evaluation.
 pub const DEFAULT_MIN_TRIALS: u32 = 50;
 
+/// Where the experiment's trainings and fine-tunes run (the `[placement]` table).
+/// Rollouts and demonstrations run on every worker.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlacementSpec {
+    pub train: crate::schedule::Placement,
+}
+
 /// How an arm's policy improves from round to round.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Improvement {
@@ -308,6 +316,8 @@ struct RawSpec {
     rounds: Option<Spanned<RoundsSpec>>,
     #[serde(default)]
     stopping: Option<Spanned<StoppingSpec>>,
+    #[serde(default)]
+    placement: Option<PlacementSpec>,
     #[serde(default)]
     execution: ExecutionSpec,
     /// Checked by `Spec::check`, which points at `[idle]`.
@@ -406,6 +416,10 @@ pub struct Spec {
     /// as `None`, so that writing it does not change the experiment's id).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub stopping: Option<StoppingSpec>,
+    /// `None`: trainings on a GPU worker while one is live, else on any
+    /// (`train = "any"`, which the parser stores as `None`, keeping the id).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub placement: Option<PlacementSpec>,
     pub execution: ExecutionSpec,
     /// `None`: the task's default threshold with the PAC measure.
     pub idle: Option<IdleConfig>,
@@ -529,13 +543,21 @@ impl Spec {
         self
     }
 
-    /// `[stopping] rule = "fixed"` stored as no `[stopping]` (the default), so that
-    /// writing the default keeps the experiment's id.
-    fn fixed_as_default(mut self) -> Spec {
+    /// `[stopping] rule = "fixed"` and `[placement] train = "any"` stored as no table
+    /// (the defaults), so that writing a default keeps the experiment's id.
+    fn defaults_as_none(mut self) -> Spec {
         if self.stopping.is_some_and(|s| s.rule == StopRuleName::Fixed) {
             self.stopping = None;
         }
+        if self.placement.is_some_and(|p| p.train == crate::schedule::Placement::Any) {
+            self.placement = None;
+        }
         self
+    }
+
+    /// Where the trainings and fine-tunes run.
+    pub fn train_placement(&self) -> crate::schedule::Placement {
+        self.placement.map(|p| p.train).unwrap_or_default()
     }
 
     /// The experiment's id: the SHA-256 of its canonical JSON, so that the same spec
@@ -584,6 +606,7 @@ pub fn parse(origin: &str, text: &str) -> Result<Spec, SpecError> {
             .unwrap_or_default(),
         rounds: raw.rounds.as_ref().map(|r| r.get_ref().clone()),
         stopping: raw.stopping.as_ref().map(|s| *s.get_ref()),
+        placement: raw.placement,
         execution: raw.execution,
         idle: raw.idle.as_ref().map(|i| i.0),
         replicates: *raw.replicates.get_ref(),
@@ -642,7 +665,7 @@ pub fn parse(origin: &str, text: &str) -> Result<Spec, SpecError> {
         };
         at(span, message)
     })?;
-    Ok(spec.fixed_as_default().expanded())
+    Ok(spec.defaults_as_none().expanded())
 }
 
 /// Prefixes a value error (wrong type, value or variant) with the key written on its

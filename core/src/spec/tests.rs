@@ -234,6 +234,23 @@ strategy = { name = "noise", std = 0.1 }
         assert_ne!(defaults.id(), none.id());
     }
 
+    /// `[placement] train = "any"` is the default and keeps the experiment's id; the
+    /// others are kept, and place the trainings.
+    #[test]
+    fn placement_any_is_the_default() {
+        use crate::schedule::Placement;
+        let none = parse("s.toml", SPEC).unwrap();
+        let placed =
+            |train: &str| parse("s.toml", &format!("{SPEC}\n[placement]\ntrain = \"{train}\"\n")).unwrap();
+        let any = placed("any");
+        assert_eq!((any.placement, any.id()), (None, none.id()));
+        assert_eq!(none.train_placement(), Placement::Any);
+        let gpu = placed("gpu");
+        assert_eq!(gpu.train_placement(), Placement::Gpu);
+        assert_ne!(gpu.id(), none.id());
+        assert_eq!(placed("cpu").train_placement(), Placement::Cpu);
+    }
+
     #[test]
     fn errors_name_the_table_and_the_value() {
         let error = |table: &str| parse("s.toml", &with(table)).unwrap_err().to_string();

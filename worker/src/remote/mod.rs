@@ -47,6 +47,36 @@ pub struct WorkerConfig {
     pub versions: (String, String, String),
     /// CA certificate (PEM) to verify an `https://` coordinator with.
     pub tls_ca: Option<PathBuf>,
+    /// CUDA devices to declare instead of those libtorch sees: for tests of placement
+    /// on machines without a GPU (the worker still trains on the CPU).
+    pub declared_gpus: Option<u32>,
+}
+
+/// What this worker offers, as it registers: its slots, cores, CUDA devices (as
+/// libtorch sees them, or as declared) and the memory available now.
+pub fn capabilities(config: &WorkerConfig) -> pb::Capabilities {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let cuda = config.declared_gpus.unwrap_or_else(|| u32::try_from(tch::Cuda::device_count()).unwrap_or(0));
+    pb::Capabilities {
+        slots: config.slots.max(1) as u32,
+        can_train: true,
+        versions: Some(pb::Versions {
+            flywheel: config.versions.0.clone(),
+            mujoco: config.versions.1.clone(),
+            libtorch: config.versions.2.clone(),
+        }),
+        cores: u32::try_from(cores).unwrap_or(u32::MAX),
+        cuda_devices: cuda,
+        free_memory_bytes: available_memory().unwrap_or(0),
+    }
+}
+
+/// `MemAvailable` from /proc/meminfo, in bytes (Linux); `None` where it is not there.
+fn available_memory() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find_map(|l| l.strip_prefix("MemAvailable:"))?;
+    let kib: u64 = line.trim().strip_suffix("kB")?.trim().parse().ok()?;
+    Some(kib * 1024)
 }
 
 /// Counts of what a worker did, returned when it stops.
@@ -228,19 +258,8 @@ async fn lease(
 
 /// Registers with the coordinator: the worker's id and the heartbeat period it asks for.
 async fn register(client: &Worker, config: &WorkerConfig) -> Result<(String, Duration), String> {
-    let register = pb::RegisterRequest {
-        name: config.name.clone(),
-        capabilities: Some(pb::Capabilities {
-            slots: config.slots as u32,
-            can_train: false,
-            has_gpu: false,
-            versions: Some(pb::Versions {
-                flywheel: config.versions.0.clone(),
-                mujoco: config.versions.1.clone(),
-                libtorch: config.versions.2.clone(),
-            }),
-        }),
-    };
+    let register =
+        pb::RegisterRequest { name: config.name.clone(), capabilities: Some(capabilities(config)) };
     let reply = call(client, &register, |mut c, r| async move { c.register(r).await })
         .await
         .map_err(|s| format!("register with {}: {}", config.url, s.message()))?

@@ -1,0 +1,497 @@
+//! The dashboard: read-only HTML pages on the `--http` server, rendered on the server
+//! (maud, which escapes every spliced value) with the report crate's SVG figures, and
+//! no JavaScript. Pages refresh themselves every [`REFRESH_S`] seconds.
+//!
+//! - `/`: the experiments with their state and progress, the workers (slots,
+//!   capabilities, current jobs, last heartbeat) and the event log;
+//! - `/experiments/{id}`: one experiment's stages and arms with progress bars, what a
+//!   queued stage waits for, the live result table (with the anytime rule's state),
+//!   Figs. 3 and 5 and its events;
+//! - `/experiments/{id}/fig3.svg` and `fig5.svg`: the figures.
+//!
+//! Access needs an admin or worker token: `Authorization: Bearer TOKEN`, or `?token=`
+//! on any page, which sets a cookie holding the token's SHA-256 (never the token) and
+//! redirects to the page without it. Without one every page answers 401 and shows
+//! nothing. Every answer forbids scripts (`Content-Security-Policy`), so an SVG opened
+//! on its own cannot run one either.
+
+use std::collections::HashMap;
+use std::fmt::Write as _;
+
+use axum::extract::{Path, Query, State};
+use axum::http::{HeaderMap, HeaderValue, StatusCode, Uri, header};
+use axum::response::{IntoResponse, Response};
+use flywheel_core::bundle::sha256_hex;
+use flywheel_core::results;
+use maud::{DOCTYPE, Markup, html};
+use proto::v1 as pb;
+
+use super::Coordinator;
+
+/// Seconds between a page's refreshes.
+pub const REFRESH_S: u32 = 2;
+
+/// The cookie that holds the SHA-256 of the token a `?token=` login gave.
+const COOKIE: &str = "flywheel_session";
+
+/// Events shown on the front page (the newest).
+const EVENTS_SHOWN: usize = 50;
+
+/// Silent workers stay listed (as silent) this long after they were last heard from.
+const SILENT_SHOWN_MS: u64 = 10 * 60 * 1000;
+
+/// The pages, each behind [`admit`].
+pub(super) fn routes(coordinator: Coordinator) -> axum::Router<Coordinator> {
+    axum::Router::new()
+        .route("/", axum::routing::get(front))
+        .route("/experiments/{id}", axum::routing::get(experiment))
+        .route("/experiments/{id}/{figure}", axum::routing::get(figure))
+        .route_layer(axum::middleware::from_fn_with_state(coordinator, admit))
+}
+
+/// Lets a request through to its page only with a token that may read.
+async fn admit(
+    State(c): State<Coordinator>,
+    Query(params): Query<HashMap<String, String>>,
+    request: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> Response {
+    match admitted(&c, request.headers(), request.uri(), &params) {
+        Ok(()) => next.run(request).await,
+        Err(answer) => answer,
+    }
+}
+
+/// Whether the request may see the dashboard; `Err` is the answer instead (401, or
+/// the redirect of a `?token=` login).
+fn admitted(
+    c: &Coordinator,
+    headers: &HeaderMap,
+    uri: &Uri,
+    params: &HashMap<String, String>,
+) -> Result<(), Response> {
+    if let Some(token) = params.get("token") {
+        let digest = sha256_hex(token.as_bytes());
+        if !c.may_read_digest(&digest) {
+            return Err(refused("unknown token"));
+        }
+        let cookie = format!("{COOKIE}={digest}; HttpOnly; SameSite=Lax; Path=/");
+        let mut answer = secured(StatusCode::SEE_OTHER, "text/plain; charset=utf-8", "signed in".into());
+        let headers = answer.headers_mut();
+        headers
+            .insert(header::LOCATION, HeaderValue::from_str(uri.path()).expect("a path is a header value"));
+        headers.insert(header::SET_COOKIE, HeaderValue::from_str(&cookie).expect("hex is a header value"));
+        return Err(answer);
+    }
+    let bearer = headers
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer "))
+        .map(|t| sha256_hex(t.as_bytes()));
+    let cookie = headers
+        .get_all(header::COOKIE)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(';'))
+        .find_map(|kv| kv.trim().strip_prefix(COOKIE)?.strip_prefix('=').map(str::to_owned));
+    match bearer.or(cookie) {
+        Some(digest) if c.may_read_digest(&digest) => Ok(()),
+        Some(_) => Err(refused("unknown token")),
+        None => Err(refused("a token is needed")),
+    }
+}
+
+/// 401, saying how to sign in and nothing else.
+fn refused(why: &str) -> Response {
+    let body = format!(
+        "401 unauthorized: {why}: open this page with ?token=TOKEN (an admin or worker token) once, \
+         or send Authorization: Bearer TOKEN\n"
+    );
+    secured(StatusCode::UNAUTHORIZED, "text/plain; charset=utf-8", body)
+}
+
+/// An answer with the headers every dashboard answer carries: no scripts, no frames,
+/// no guessing of types, not cached.
+fn secured(status: StatusCode, kind: &'static str, body: String) -> Response {
+    let mut answer = (status, body).into_response();
+    let headers = answer.headers_mut();
+    headers.insert(header::CONTENT_TYPE, HeaderValue::from_static(kind));
+    headers.insert(
+        header::CONTENT_SECURITY_POLICY,
+        HeaderValue::from_static(
+            "default-src 'none'; img-src 'self'; style-src 'unsafe-inline'; frame-ancestors 'none'",
+        ),
+    );
+    headers.insert(header::X_CONTENT_TYPE_OPTIONS, HeaderValue::from_static("nosniff"));
+    headers.insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));
+    answer
+}
+
+fn page(title: &str, body: &Markup) -> Response {
+    let markup = html! {
+        (DOCTYPE)
+        html lang="en" {
+            head {
+                meta charset="utf-8";
+                meta http-equiv="refresh" content=(REFRESH_S);
+                title { (title) " - flywheel" }
+                style { (STYLE) }
+            }
+            body {
+                nav { a href="/" { "flywheel" } " " span.muted { "refreshes every " (REFRESH_S) " s" } }
+                (body)
+            }
+        }
+    };
+    secured(StatusCode::OK, "text/html; charset=utf-8", markup.into_string())
+}
+
+fn failed(status: &tonic::Status) -> Response {
+    let code = match status.code() {
+        tonic::Code::NotFound => StatusCode::NOT_FOUND,
+        tonic::Code::InvalidArgument => StatusCode::BAD_REQUEST,
+        _ => StatusCode::INTERNAL_SERVER_ERROR,
+    };
+    let markup = html! { (DOCTYPE) html { body { p { (status.message()) } } } };
+    secured(code, "text/html; charset=utf-8", markup.into_string())
+}
+
+const STYLE: &str = "body{font-family:sans-serif;margin:1.5em;color:#222}\
+    table{border-collapse:collapse;margin:.5em 0 1.5em}\
+    td,th{border-bottom:1px solid #ddd;padding:.2em .6em;text-align:left;font-size:.9em}\
+    th{background:#f4f4f4}.muted{color:#888}.bad{color:#b00}.wait{color:#a60}\
+    progress{width:10em}img{max-width:48em;display:block;margin:.5em 0}";
+
+async fn front(State(c): State<Coordinator>) -> Response {
+    let mut experiments = Vec::new();
+    let rows = match c.inner.db.experiments().await {
+        Ok(rows) => rows,
+        Err(e) => return failed(&e.into()),
+    };
+    for row in rows.iter().rev() {
+        match c.status_of(&row.id).await {
+            Ok(status) => experiments.push(status),
+            Err(e) => return failed(&e),
+        }
+    }
+    let workers = match c.worker_views().await {
+        Ok(w) => w,
+        Err(e) => return failed(&e),
+    };
+    let events = match c.inner.db.events_matching("", EVENTS_SHOWN).await {
+        Ok(e) => e,
+        Err(e) => return failed(&e.into()),
+    };
+    page(
+        "experiments",
+        &html! {
+            h1 { "Experiments" }
+            @if experiments.is_empty() { p.muted { "none submitted yet" } }
+            @else {
+                table {
+                    tr { th { "name" } th { "id" } th { "state" } th { "episodes" } th {} th { "episodes/s" } }
+                    @for s in &experiments {
+                        @let e = s.experiment.clone().unwrap_or_default();
+                        tr {
+                            td { a href={ "/experiments/" (e.experiment_id) } { (e.name) } }
+                            td.muted { (short(&e.experiment_id)) }
+                            td { (e.state) @if !e.error.is_empty() { " " span.bad { (e.error) } } }
+                            (progress_cells(e.trials_done, e.trials_total))
+                            td { (format!("{:.1}", s.episodes_per_second)) }
+                        }
+                    }
+                }
+            }
+            h2 { "Workers" }
+            (workers_table(&workers))
+            h2 { "Events" }
+            (events_table(&events))
+        },
+    )
+}
+
+async fn experiment(State(c): State<Coordinator>, Path(id): Path<String>) -> Response {
+    let status = match c.status_of(&id).await {
+        Ok(s) => s,
+        Err(e) => return failed(&e),
+    };
+    let e = status.experiment.clone().unwrap_or_default();
+    // A running experiment's results can still be refused (nothing recorded yet);
+    // the page then says why instead of a table.
+    let results = c.results(&e.experiment_id).await;
+    let events = match c.inner.db.events_matching(&e.experiment_id, usize::MAX).await {
+        Ok(events) => events,
+        Err(err) => return failed(&err.into()),
+    };
+    let rounds = results.as_ref().is_ok_and(|r| r.rows.iter().any(|row| row.round > 0));
+    page(
+        &e.name,
+        &html! {
+            h1 { (e.name) " " span.muted { (short(&e.experiment_id)) } }
+            p {
+                (e.state) ": " (e.trials_done) "/" (e.trials_total) " episodes " (bar(e.trials_done, e.trials_total))
+                " " (format!("{:.1}", status.episodes_per_second)) " episodes/s, "
+                (status.workers) " workers leasing"
+            }
+            @if !e.error.is_empty() { p.bad { (e.error) } }
+            h2 { "Arms" }
+            (arms_table(&status.arms))
+            h2 { "Stages" }
+            (stages_table(&status.stages))
+            h2 { "Results" }
+            @match &results {
+                Ok(r) => {
+                    (cells_table(&results::table(r)))
+                    @if let Some(saving) = &r.saving { p { (results::saving_line(saving)) } }
+                    @if r.rows.iter().any(|row| row.summary.episodes > 0) {
+                        img src={ "/experiments/" (e.experiment_id) "/fig3.svg" } alt="Fig. 3: success per arm";
+                        @if rounds {
+                            img src={ "/experiments/" (e.experiment_id) "/fig5.svg" }
+                                alt="Fig. 5: success across improvement rounds";
+                        }
+                    }
+                }
+                Err(why) => p.muted { (why.message()) }
+            }
+            h2 { "Events" }
+            (events_table(&events))
+        },
+    )
+}
+
+async fn figure(State(c): State<Coordinator>, Path((id, figure)): Path<(String, String)>) -> Response {
+    let results = match c.results(&id).await {
+        Ok(r) => r,
+        Err(e) => return failed(&e),
+    };
+    let rates = flywheel_report::rates(&results);
+    let title = format!("{}: {}", results.name, results.task);
+    let svg = match figure.as_str() {
+        "fig3.svg" => {
+            let round0: Vec<_> = rates.into_iter().filter(|r| r.round == 0).collect();
+            flywheel_report::success_bars_svg(
+                &round0,
+                &format!("{title}, success per arm"),
+                results.confidence,
+            )
+        }
+        "fig5.svg" => flywheel_report::rounds_lines_svg(
+            &rates,
+            &format!("{title}, success across improvement rounds"),
+            results.confidence,
+        ),
+        other => {
+            return failed(&tonic::Status::not_found(format!("no figure {other:?}: fig3.svg or fig5.svg")));
+        }
+    };
+    match svg {
+        Ok(svg) => secured(StatusCode::OK, "image/svg+xml", svg),
+        Err(e) => failed(&tonic::Status::not_found(e.to_string())),
+    }
+}
+
+/// A progress bar and its percentage.
+fn bar(done: u64, total: u64) -> Markup {
+    html! {
+        progress value=(done) max=(total.max(1)) {}
+        " " span.muted { (format!("{:.0}%", 100.0 * done as f64 / total.max(1) as f64)) }
+    }
+}
+
+/// Two cells: `done/total`, and its bar.
+fn progress_cells(done: u64, total: u64) -> Markup {
+    html! { td { (done) "/" (total) } td { (bar(done, total)) } }
+}
+
+fn short(id: &str) -> &str {
+    &id[..12.min(id.len())]
+}
+
+fn arms_table(arms: &[pb::ArmProgress]) -> Markup {
+    html! {
+        table {
+            tr { th { "arm" } th { "round" } th { "trials" } th {} th { "success" } th { "stopped" } }
+            @for a in arms {
+                tr {
+                    td { (a.name) }
+                    td { (a.round) }
+                    (progress_cells(a.done, a.total))
+                    td {
+                        @if a.done > 0 { (format!("{:.1}%", 100.0 * a.successes as f64 / a.done as f64)) }
+                        " (" (a.successes) ")"
+                    }
+                    td { (a.stopped) }
+                }
+            }
+        }
+    }
+}
+
+fn stages_table(stages: &[pb::StageProgress]) -> Markup {
+    html! {
+        table {
+            tr { th { "stage" } th { "state" } th { "done" } th {} th {} }
+            @for s in stages {
+                tr {
+                    td { (s.name) }
+                    td { (s.state) }
+                    (progress_cells(s.done, s.total))
+                    td {
+                        @if !s.waiting.is_empty() { span.wait { (s.waiting) } }
+                        @if !s.error.is_empty() { span.bad { (s.error) } }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// A table of text cells, the first row as the header.
+fn cells_table(cells: &[Vec<String>]) -> Markup {
+    html! {
+        table {
+            @if let Some(header) = cells.first() { tr { @for h in header { th { (h) } } } }
+            @for row in cells.iter().skip(1) { tr { @for cell in row { td { (cell) } } } }
+        }
+    }
+}
+
+fn events_table(events: &[crate::db::Event]) -> Markup {
+    html! {
+        @if events.is_empty() { p.muted { "no events" } }
+        @else {
+            table {
+                tr { th { "at (UTC)" } th { "kind" } th { "what" } }
+                @for e in events { tr { td.muted { (utc(e.at_unix_ms)) } td { (e.kind) } td { (e.detail) } } }
+            }
+        }
+    }
+}
+
+/// `2026-12-17 03:04:05` from Unix milliseconds (civil-from-days, proleptic Gregorian).
+fn utc(unix_ms: i64) -> String {
+    let secs = unix_ms.div_euclid(1000);
+    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    let mut out = String::new();
+    let _ =
+        write!(out, "{year:04}-{month:02}-{day:02} {:02}:{:02}:{:02}", rem / 3600, rem % 3600 / 60, rem % 60);
+    out
+}
+
+/// A worker as the front page shows it.
+#[derive(Debug, Clone)]
+pub(super) struct WorkerView {
+    pub row: crate::db::WorkerRow,
+    /// Milliseconds since it was last heard from (a lease, a heartbeat).
+    pub silent_ms: u64,
+    pub live: bool,
+    /// Its leased jobs, as `eval pip r0 trials 20..40`.
+    pub jobs: Vec<String>,
+}
+
+fn workers_table(workers: &[WorkerView]) -> Markup {
+    html! {
+        @if workers.is_empty() { p.muted { "no worker heard from in the last 10 minutes" } }
+        @else {
+            table {
+                tr {
+                    th { "worker" } th { "slots" } th { "cores" } th { "CUDA devices" } th { "memory free" }
+                    th { "trains" } th { "versions" } th { "last heard" } th { "jobs" }
+                }
+                @for w in workers {
+                    @let caps = &w.row.capabilities;
+                    tr {
+                        td { (w.row.id) }
+                        td { (caps.slots) }
+                        td { (caps.cores) }
+                        td { (caps.cuda_devices) }
+                        td { (format!("{:.1} GiB", caps.free_memory_bytes as f64 / f64::from(1 << 30))) }
+                        td { @if caps.can_train { "yes" } @else { "no" } }
+                        td.muted { (w.row.versions) }
+                        td {
+                            (format!("{:.1} s ago", w.silent_ms as f64 / 1e3))
+                            @if !w.live { " " span.bad { "(silent: its leases expire)" } }
+                        }
+                        td { @for (i, job) in w.jobs.iter().enumerate() { @if i > 0 { br; } (job) } }
+                    }
+                }
+            }
+        }
+    }
+}
+
+impl Coordinator {
+    /// The workers heard from within [`SILENT_SHOWN_MS`], with what each runs now.
+    pub(super) async fn worker_views(&self) -> Result<Vec<WorkerView>, tonic::Status> {
+        let rows = self.inner.db.workers().await?;
+        let now = super::now_ms(&self.inner);
+        let ttl = self.inner.config.lease_ttl.as_millis() as u64;
+        let scheduler = self.inner.scheduler.lock().expect("scheduler lock");
+        let experiments = self.inner.experiments.lock().expect("experiments lock");
+        let heard: HashMap<&str, u64> =
+            scheduler.workers().filter_map(|(id, w)| Some((id, w.heard_ms?))).collect();
+        Ok(rows
+            .into_iter()
+            .filter_map(|row| {
+                let silent_ms = now.saturating_sub(*heard.get(row.id.as_str())?);
+                let jobs = scheduler
+                    .leased_to(&row.id)
+                    .into_iter()
+                    .filter_map(|id| {
+                        let job = scheduler.job(id)?;
+                        let running = experiments.get(&job.experiment)?;
+                        let stage = &running.jobs.get(&id)?.stage;
+                        let trials = job.trials();
+                        Some(match stage.kind() {
+                            flywheel_core::pipeline::JobKind::Rollout => {
+                                format!(
+                                    "{} trials {}..{}",
+                                    stage.label(&running.spec),
+                                    trials.start,
+                                    trials.end
+                                )
+                            }
+                            _ => stage.label(&running.spec),
+                        })
+                    })
+                    .collect();
+                (silent_ms <= SILENT_SHOWN_MS).then_some(WorkerView {
+                    row,
+                    silent_ms,
+                    live: silent_ms < ttl,
+                    jobs,
+                })
+            })
+            .collect())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn times_print_in_utc() {
+        assert_eq!(utc(0), "1970-01-01 00:00:00");
+        // 2026-12-17 03:04:05 UTC, by `date -u -d @1797476645`.
+        assert_eq!(utc(1_797_476_645_000), "2026-12-17 03:04:05");
+        assert_eq!(utc(951_782_400_000), "2000-02-29 00:00:00");
+    }
+
+    #[test]
+    fn spliced_text_is_escaped() {
+        let cells = vec![vec!["arm".to_owned()], vec!["<script>alert(1)</script>".to_owned()]];
+        let html = cells_table(&cells).into_string();
+        assert!(html.contains("&lt;script&gt;alert(1)&lt;/script&gt;"), "{html}");
+        assert!(!html.contains("<script>"), "{html}");
+    }
+}

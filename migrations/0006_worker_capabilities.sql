@@ -1,0 +1,7 @@
+-- What a worker offers beyond its slots, as it registered: CPU cores, CUDA devices
+-- (as its libtorch sees them) and free memory. The scheduler places trainings by
+-- them (`[placement] train`); has_gpu stays, as cuda_devices > 0.
+
+ALTER TABLE workers ADD COLUMN cores INTEGER NOT NULL DEFAULT 0;
+ALTER TABLE workers ADD COLUMN cuda_devices INTEGER NOT NULL DEFAULT 0;
+ALTER TABLE workers ADD COLUMN free_memory_bytes INTEGER NOT NULL DEFAULT 0;
