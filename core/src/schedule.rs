@@ -172,7 +172,7 @@ pub struct Order {
 }
 
 /// Where a spec's trainings and fine-tunes run (`[placement] train`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Placement {
     /// On a GPU worker while one is live, else on any worker that trains.
@@ -216,7 +216,7 @@ impl Capabilities {
 }
 
 /// Which workers may run a job.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
 pub enum Need {
     /// Rollouts and demonstrations: every worker.
     #[default]
@@ -476,15 +476,24 @@ impl Scheduler {
         self.workers.iter().map(|(id, w)| (id.as_str(), w))
     }
 
-    fn live_capabilities(&self, now_ms: u64) -> Vec<Capabilities> {
-        self.live_workers(now_ms).map(|(_, w)| w.capabilities).collect()
-    }
-
     /// Why job `id`, queued, waits: no live worker fits it. `None` when one does, or
     /// when the job is not queued.
     pub fn waiting(&self, id: u64, now_ms: u64) -> Option<Wait> {
-        let job = self.jobs.get(&id).filter(|j| j.state == JobState::Queued)?;
-        wait_for(job.need, &self.live_capabilities(now_ms))
+        self.waits([id], now_ms).remove(&id)
+    }
+
+    /// [`Scheduler::waiting`] for each of `ids` that waits, looking at the live workers
+    /// once and deciding once per kind of need (a status reply asks for every job).
+    pub fn waits(&self, ids: impl IntoIterator<Item = u64>, now_ms: u64) -> HashMap<u64, Wait> {
+        let live: Vec<Capabilities> = self.live_workers(now_ms).map(|(_, w)| w.capabilities).collect();
+        let mut decided: HashMap<Need, Option<Wait>> = HashMap::new();
+        ids.into_iter()
+            .filter_map(|id| {
+                let job = self.jobs.get(&id).filter(|j| j.state == JobState::Queued)?;
+                let wait = *decided.entry(job.need).or_insert_with(|| wait_for(job.need, &live));
+                Some((id, wait?))
+            })
+            .collect()
     }
 
     /// Leases to `worker` up to `max` of the queued jobs it [`fits`], in order (an
@@ -492,13 +501,23 @@ impl Scheduler {
     pub fn lease(&mut self, worker: &str, max: usize, now_ms: u64) -> (Vec<Grant>, Vec<Change>) {
         self.heard(worker, now_ms);
         let caps = self.workers.get(worker).map_or(Capabilities::UNDECLARED, |w| w.capabilities);
-        let gpu_trainer_live = self.live_capabilities(now_ms).iter().any(Capabilities::trains_on_gpu);
+        // Whether a GPU trainer is live matters to trainings placed on any worker only:
+        // looked at once, the first time one is in the way, so that a lease of rollouts
+        // costs nothing per registered worker.
+        let gpu_trainer_live = std::cell::OnceCell::new();
+        let gpu_trainer_live = || {
+            *gpu_trainer_live
+                .get_or_init(|| self.live_workers(now_ms).any(|(_, w)| w.capabilities.trains_on_gpu()))
+        };
         // Only trainings are ever skipped, and there are few of them: the scan stops
         // after `max` fits.
         let picked: Vec<(Order, u64)> = self
             .queue
             .iter()
-            .filter(|(_, id)| fits(self.jobs[id].need, &caps, gpu_trainer_live))
+            .filter(|(_, id)| match self.jobs[id].need {
+                Need::Any => true,
+                need => fits(need, &caps, gpu_trainer_live()),
+            })
             .take(max)
             .map(|(order, id)| (*order, *id))
             .collect();

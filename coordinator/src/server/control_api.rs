@@ -273,11 +273,8 @@ impl Coordinator {
     /// What each of `jobs` that is queued waits for, where no live worker may take it.
     pub(super) fn waits(&self, jobs: &[crate::db::JobRow]) -> HashMap<u64, Wait> {
         let now = super::now_ms(&self.inner);
-        let scheduler = self.inner.scheduler.lock().expect("scheduler lock");
-        jobs.iter()
-            .filter(|j| j.state == JobStatus::Queued)
-            .filter_map(|j| Some((j.id, scheduler.waiting(j.id, now)?)))
-            .collect()
+        let queued = jobs.iter().filter(|j| j.state == JobStatus::Queued).map(|j| j.id);
+        self.inner.scheduler.lock().expect("scheduler lock").waits(queued, now)
     }
 
     pub(super) async fn experiment_row(&self, id: &str) -> Result<ExperimentRow, Status> {
