@@ -70,6 +70,7 @@ fn metrics(trial: u32) -> EpisodeMetrics {
         perturbed_steps: 10,
         variance_idle: Mean { sum: 0.01, n: 2 },
         variance_active: Mean { sum: 0.3, n: 18 },
+        by_coordinate: Default::default(),
     }
 }
 

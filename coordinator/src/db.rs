@@ -464,8 +464,8 @@ impl Db {
                 "INSERT OR IGNORE INTO episodes (experiment_id, arm, round, trial, seed, success, steps, max_reward, \
                  end_reason, idle_segments, idle_steps, first_idle, perturbations, perturbed_steps, \
                  variance_idle_sum, variance_idle_n, variance_active_sum, variance_active_n, job_id, attempt, \
-                 worker_id, wall_ms, episode_artifact, recorded_unix_ms) \
-                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                 worker_id, wall_ms, episode_artifact, recorded_unix_ms, variance_by_coordinate) \
+                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
             )
             .bind(&e.experiment_id)
             .bind(e.arm)
@@ -491,6 +491,10 @@ impl Db {
             .bind(e.wall_ms as i64)
             .bind(&e.episode_artifact)
             .bind(now)
+            .bind(
+                (!m.by_coordinate.is_empty())
+                    .then(|| serde_json::to_string(&m.by_coordinate).expect("means serialise")),
+            )
             .execute(&mut *tx)
             .await?;
         }
@@ -532,7 +536,7 @@ impl Db {
         let rows = sqlx::query(
             "SELECT arm, round, trial, seed, success, steps, max_reward, end_reason, idle_segments, idle_steps, \
              first_idle, perturbations, perturbed_steps, variance_idle_sum, variance_idle_n, variance_active_sum, \
-             variance_active_n, job_id, attempt, worker_id, wall_ms, episode_artifact \
+             variance_active_n, job_id, attempt, worker_id, wall_ms, episode_artifact, variance_by_coordinate \
              FROM episodes WHERE experiment_id = ? ORDER BY arm, round, trial",
         )
         .bind(experiment_id)
@@ -554,6 +558,10 @@ impl Db {
                     perturbed_steps: r.try_get(12)?,
                     variance_idle: Mean { sum: r.try_get(13)?, n: r.try_get::<i64, _>(14)? as u64 },
                     variance_active: Mean { sum: r.try_get(15)?, n: r.try_get::<i64, _>(16)? as u64 },
+                    by_coordinate: r
+                        .try_get::<Option<String>, _>(22)?
+                        .and_then(|j| serde_json::from_str(&j).ok())
+                        .unwrap_or_default(),
                 };
                 Ok(EpisodeRow {
                     experiment_id: experiment_id.to_owned(),

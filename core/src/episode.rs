@@ -28,6 +28,10 @@ pub struct Step {
     /// for this step, averaged over the action coordinates (paper, Table II).
     #[serde(default)]
     pub action_variance: Option<f64>,
+    /// The same variance per action coordinate, in the action's order (empty where the
+    /// policy was not queried, and in episodes recorded before it was kept).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub coordinate_variance: Vec<f64>,
 }
 
 /// Why an episode ended.

@@ -52,6 +52,55 @@ pub struct EpisodeMetrics {
     /// lies inside an idle segment.
     pub variance_idle: Mean,
     pub variance_active: Mean,
+    /// The same per action coordinate (empty for episodes without per-coordinate
+    /// variances).
+    #[serde(default, skip_serializing_if = "CoordinateMeans::is_empty")]
+    pub by_coordinate: CoordinateMeans,
+}
+
+/// Running means of the action variance per action coordinate, at idle and at
+/// non-idle query steps.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct CoordinateMeans {
+    pub idle: Vec<Mean>,
+    pub active: Vec<Mean>,
+}
+
+impl CoordinateMeans {
+    pub fn is_empty(&self) -> bool {
+        self.idle.is_empty() && self.active.is_empty()
+    }
+
+    fn add(&mut self, idle: bool, variances: &[f64]) {
+        let side = if idle { &mut self.idle } else { &mut self.active };
+        grow(side, variances.len());
+        for (m, v) in side.iter_mut().zip(variances) {
+            m.add(*v);
+        }
+    }
+
+    pub fn merge(&mut self, other: &CoordinateMeans) {
+        for (mine, theirs) in [(&mut self.idle, &other.idle), (&mut self.active, &other.active)] {
+            grow(mine, theirs.len());
+            for (m, t) in mine.iter_mut().zip(theirs) {
+                m.merge(*t);
+            }
+        }
+    }
+}
+
+fn grow(means: &mut Vec<Mean>, len: usize) {
+    if means.len() < len {
+        means.resize(len, Mean::default());
+    }
+}
+
+/// One action coordinate's variance, pooled over every query: at idle and non-idle
+/// states (Table II, per coordinate).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct CoordinateVariance {
+    pub idle: Option<f64>,
+    pub active: Option<f64>,
 }
 
 impl EpisodeMetrics {
@@ -60,11 +109,13 @@ impl EpisodeMetrics {
         let segments = &meta.idle_segments;
         let in_idle = |k: u32| segments.iter().any(|s| (s.start..s.end).contains(&k));
         let (mut variance_idle, mut variance_active) = (Mean::default(), Mean::default());
+        let mut by_coordinate = CoordinateMeans::default();
         let (mut perturbations, mut perturbed_steps, mut previous) = (0, 0, false);
         for step in &episode.steps {
             if let Some(v) = step.action_variance {
                 if in_idle(step.step) { variance_idle.add(v) } else { variance_active.add(v) }
             }
+            by_coordinate.add(in_idle(step.step), &step.coordinate_variance);
             if step.perturbed {
                 perturbed_steps += 1;
                 if !previous {
@@ -86,6 +137,7 @@ impl EpisodeMetrics {
             perturbed_steps,
             variance_idle,
             variance_active,
+            by_coordinate,
         }
     }
 
@@ -114,6 +166,10 @@ pub struct Summary {
     /// Pooled over all queries of all episodes.
     pub variance_idle: Option<f64>,
     pub variance_active: Option<f64>,
+    /// The same per action coordinate, in the action's order (empty when the episodes
+    /// have no per-coordinate variances).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub variance_by_coordinate: Vec<CoordinateVariance>,
     pub mean_steps: f64,
     pub mean_perturbations: f64,
     /// Failures that ended because the simulation diverged or the action was not finite.
@@ -128,10 +184,20 @@ impl Summary {
         let failures = n - successes;
         let failures_idle = episodes.iter().filter(|e| !e.success && e.idled()).count() as u64;
         let (mut idle, mut active) = (Mean::default(), Mean::default());
+        let mut by_coordinate = CoordinateMeans::default();
         for e in episodes {
             idle.merge(e.variance_idle);
             active.merge(e.variance_active);
+            by_coordinate.merge(&e.by_coordinate);
         }
+        let coordinates = by_coordinate.idle.len().max(by_coordinate.active.len());
+        let at = |side: &[Mean], i: usize| side.get(i).and_then(Mean::mean);
+        let variance_by_coordinate = (0..coordinates)
+            .map(|i| CoordinateVariance {
+                idle: at(&by_coordinate.idle, i),
+                active: at(&by_coordinate.active, i),
+            })
+            .collect();
         let per_episode = |f: fn(&EpisodeMetrics) -> f64| {
             if n == 0 { 0.0 } else { episodes.iter().map(f).sum::<f64>() / n as f64 }
         };
@@ -148,6 +214,7 @@ impl Summary {
             episodes_idle: episodes.iter().filter(|e| e.idled()).count() as u64,
             variance_idle: idle.mean(),
             variance_active: active.mean(),
+            variance_by_coordinate,
             mean_steps: per_episode(|e| f64::from(e.steps)),
             mean_perturbations: per_episode(|e| f64::from(e.perturbations)),
             unstable: ends(|e| matches!(e, EndReason::Unstable(_))),
@@ -184,6 +251,8 @@ mod tests {
             perturbed,
             paused: false,
             action_variance: variance,
+            // Two coordinates whose mean is `variance`: 2v and 0.
+            coordinate_variance: variance.map_or(vec![], |v| vec![2.0 * v, 0.0]),
         }
     }
 
@@ -228,6 +297,8 @@ mod tests {
         assert_eq!(m.variance_idle, Mean { sum: 0.1, n: 1 });
         assert_eq!(m.variance_active.n, 2);
         assert!((m.variance_active.mean().unwrap() - 0.45).abs() < 1e-12);
+        assert_eq!(m.by_coordinate.idle, [Mean { sum: 0.2, n: 1 }, Mean { sum: 0.0, n: 1 }]);
+        assert_eq!(m.by_coordinate.active, [Mean { sum: 1.8, n: 2 }, Mean { sum: 0.0, n: 2 }]);
         assert!(m.idled());
     }
 
@@ -249,6 +320,16 @@ mod tests {
         // Idle queries: 0.1, 0.3, 0.05 (mean 0.15); active: 0.2, 0.6 (mean 0.4).
         assert!((s.variance_idle.unwrap() - 0.15).abs() < 1e-12);
         assert!((s.variance_active.unwrap() - 0.4).abs() < 1e-12);
+        // Per coordinate: the first is twice those, the second 0 at every query.
+        let close = |x: Option<f64>, want: f64| (x.unwrap() - want).abs() < 1e-12;
+        let [first, second] = s.variance_by_coordinate[..] else { panic!("{:?}", s.variance_by_coordinate) };
+        assert!(close(first.idle, 0.3) && close(first.active, 0.8), "{first:?}");
+        assert!(close(second.idle, 0.0) && close(second.active, 0.0), "{second:?}");
+        // An episode recorded before per-coordinate variances were kept adds nothing to them.
+        let mut older = metrics[3].clone();
+        older.by_coordinate = CoordinateMeans::default();
+        let mixed = Summary::of(&[metrics[0].clone(), older], 0.9);
+        assert!(close(mixed.variance_by_coordinate[0].active, 0.4), "{:?}", mixed.variance_by_coordinate);
         assert_eq!(s.interval, wilson(2, 4, 0.9));
         assert!((s.mean_steps - 1.25).abs() < 1e-12);
         let empty = Summary::of(&[], 0.9);

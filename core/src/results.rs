@@ -671,6 +671,7 @@ mod tests {
             perturbed_steps: 0,
             variance_idle: Mean::default(),
             variance_active: Mean::default(),
+            by_coordinate: Default::default(),
         };
         Trial { arm, round: 0, trial, metrics, wall_ms: 500 }
     }

@@ -33,6 +33,7 @@ fn step(i: u32, q: f64, perturbed: bool) -> Step {
         perturbed,
         paused: false,
         action_variance: None,
+        coordinate_variance: vec![],
     }
 }
 

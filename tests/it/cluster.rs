@@ -74,6 +74,7 @@ pub(crate) fn metrics_json(trial: u32) -> String {
         perturbed_steps: 0,
         variance_idle: Default::default(),
         variance_active: Default::default(),
+        by_coordinate: Default::default(),
     };
     serde_json::to_string(&m).unwrap()
 }

@@ -135,6 +135,16 @@ async fn a_tiny_pipeline_runs_and_its_table_matches_the_database() {
         assert_eq!((s.episodes, s.successes, s.failures_idle), (n, k, idle_failures as u64), "{}", row.name);
         assert!((s.success_rate - k as f64 / n as f64).abs() < 1e-12);
         assert!((s.mean_steps - steps).abs() < 1e-9, "{} vs {steps}", s.mean_steps);
+        // Per action coordinate (x, y, z, gripper), through the database: every query
+        // has all four, so their mean is the pooled variance.
+        let coordinates = &s.variance_by_coordinate;
+        assert_eq!(coordinates.len(), 4, "{} r{}: {coordinates:?}", row.name, row.round);
+        let pooled = coordinates.iter().map(|c| c.active.unwrap()).sum::<f64>() / 4.0;
+        assert!(
+            (pooled / s.variance_active.unwrap() - 1.0).abs() < 1e-9,
+            "{pooled} vs {:?}",
+            s.variance_active
+        );
         let (lo, hi) = wilson(k, n);
         assert!(
             (row.interval.lo - lo).abs() < 1e-6 && (row.interval.hi - hi).abs() < 1e-6,

@@ -8,12 +8,14 @@ use crate::expert::reset_seed;
 use crate::task::{Task, TaskSpec};
 
 /// Per-step flags set by whoever chose the action.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct StepFlags {
     pub idle: bool,
     pub perturbed: bool,
     pub paused: bool,
-    /// The policy's action variance when it was queried at this step.
+    /// The policy's action variance when it was queried at this step: per action
+    /// coordinate (empty when it was not queried), and their mean.
+    pub coordinate_variance: Vec<f64>,
     pub action_variance: Option<f64>,
 }
 
@@ -104,6 +106,7 @@ impl Recorder {
             perturbed: flags.perturbed,
             paused: flags.paused,
             action_variance: flags.action_variance,
+            coordinate_variance: flags.coordinate_variance,
         });
         Ok(reward_stage)
     }

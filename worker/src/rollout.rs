@@ -261,10 +261,10 @@ impl Novelty {
     }
 }
 
-/// Mean over the action coordinates of the Laplace variance 2 b^2 of the first action
-/// of a predicted chunk.
-fn action_variance(prediction: &Prediction, act_dim: usize) -> f64 {
-    prediction.scale[..act_dim].iter().map(|b| 2.0 * b * b).sum::<f64>() / act_dim as f64
+/// The Laplace variance 2 b^2 of each coordinate of the first action of a predicted
+/// chunk.
+fn coordinate_variance(prediction: &Prediction, act_dim: usize) -> Vec<f64> {
+    prediction.scale[..act_dim].iter().map(|b| 2.0 * b * b).collect()
 }
 
 /// Runs `policy` on `task` with `config.strategy` from the initial state of episode
@@ -317,7 +317,8 @@ pub fn rollout(task: &mut dyn Task, policy: &Policy, seed: u64, config: &Rollout
                         EndReason::BadAction(format!("the policy predicted a non-finite chunk at step {k}"));
                     break;
                 }
-                flags.action_variance = Some(action_variance(&prediction, d));
+                flags.coordinate_variance = coordinate_variance(&prediction, d);
+                flags.action_variance = Some(flags.coordinate_variance.iter().sum::<f64>() / d as f64);
                 let chunk = match &mut novelty {
                     Some(n) => n.choose(prediction, &joints, d, horizon, &mut sampler),
                     None if config.sample => prediction.sample(&mut sampler),
