@@ -11,7 +11,7 @@ bash scripts/setup.sh
 if ! command -v chromium >/dev/null && command -v apt-get >/dev/null; then
     echo "test: installing chromium for the dashboard's browser test" >&2
     apt=(env DEBIAN_FRONTEND=noninteractive apt-get -qq -y --no-install-recommends)
-    [ "$(id -u)" -eq 0 ] || apt=(sudo "${apt[@]}")
+    [ "$(id -u)" -eq 0 ] || apt=(sudo -n "${apt[@]}")
     { "${apt[@]}" install chromium || { "${apt[@]}" update && "${apt[@]}" install chromium; }; } >/dev/null ||
         echo "test: could not install chromium: the dashboard's browser check is skipped" >&2
 fi

@@ -109,6 +109,10 @@ pub struct WorkerArgs {
     /// (trainings still run on the CPU).
     #[arg(long, value_name = "N", hide = true)]
     declare_gpus: Option<u32>,
+    /// Take rollouts and demonstrations only, never trainings or fine-tunes (a laptop
+    /// lending its cores to evaluations).
+    #[arg(long)]
+    rollouts_only: bool,
 }
 
 #[derive(Debug, clap::Args)]
@@ -264,6 +268,7 @@ impl Embedded {
             versions: versions(),
             tls_ca: None,
             declared_gpus: None,
+            rollouts_only: false,
         }
     }
 
@@ -492,6 +497,7 @@ pub fn worker(args: &WorkerArgs, data_dir: &Path, assets: Option<&Path>) -> anyh
         versions: versions(),
         tls_ca: args.remote.tls_ca.clone(),
         declared_gpus: args.declare_gpus,
+        rollouts_only: args.rollouts_only,
     };
     let stop = Arc::new(AtomicBool::new(false));
     runtime()?.block_on(async {
@@ -513,15 +519,7 @@ pub fn worker(args: &WorkerArgs, data_dir: &Path, assets: Option<&Path>) -> anyh
             eprintln!("worker: stopping now: the leases of unfinished jobs expire");
             std::process::exit(130);
         });
-        let caps = worker::remote::capabilities(&config);
-        eprintln!(
-            "worker: {} slots, {} cores, {} CUDA devices, {:.1} GiB available, coordinator {}",
-            caps.slots,
-            caps.cores,
-            caps.cuda_devices,
-            caps.free_memory_bytes as f64 / f64::from(1 << 30),
-            config.url
-        );
+        eprintln!("worker: {}, coordinator {}", worker::remote::capabilities(&config), config.url);
         let stats = worker::remote::run(config, stop).await.map_err(anyhow::Error::msg)?;
         eprintln!(
             "worker: {} jobs, {} episodes recorded, {} duplicates, {} jobs given back",

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use flywheel_core::results::{EpisodeRef, render};
-use flywheel_report::{Rate, Trace};
+use flywheel_report::Trace;
 
 use crate::rpc::results;
 
@@ -50,30 +50,12 @@ pub async fn write(
     std::fs::create_dir_all(out)
         .with_context(|| format!("{}: cannot create the report directory", out.display()))?;
     let results = results(control, experiment).await?;
-    let rates = flywheel_report::rates(&results);
+    let figures = flywheel_report::ExperimentFigures::of(&results);
     let mut files = Vec::new();
     let mut warned = false;
-    let title = format!("{}: {}", results.name, results.task);
-    let round0: Vec<Rate> = rates.iter().filter(|r| r.round == 0).cloned().collect();
-    files.extend(kept(
-        flywheel_report::success_bars(
-            &round0,
-            &format!("{title}, success per arm"),
-            results.confidence,
-            &out.join("fig3-success"),
-        ),
-        &mut warned,
-    )?);
-    if rates.iter().any(|r| r.round > 0) {
-        files.extend(kept(
-            flywheel_report::rounds_lines(
-                &rates,
-                &format!("{title}, success across improvement rounds"),
-                results.confidence,
-                &out.join("fig5-rounds"),
-            ),
-            &mut warned,
-        )?);
+    files.extend(kept(figures.success(&out.join("fig3-success")), &mut warned)?);
+    if figures.has_rounds() {
+        files.extend(kept(figures.rounds(&out.join("fig5-rounds")), &mut warned)?);
     }
     let episodes = crate::rpc::episodes(control, &results.experiment_id, true).await?;
     let arms: Vec<String> = results.rows.iter().filter(|r| r.round == 0).map(|r| r.name.clone()).collect();

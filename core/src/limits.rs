@@ -28,6 +28,8 @@ pub const WIDTH: u32 = 8_192;
 pub const LAYERS: usize = 16;
 /// Candidate actions RND scores per query.
 pub const RND_SAMPLES: u32 = 1_024;
+/// Action coordinates of a reported episode's per-coordinate variances (ALOHA has 14).
+pub const ACTION_COORDINATES: usize = 256;
 /// Improvement rounds, arms and early-stopping patience.
 pub const ROUNDS: u32 = 100;
 pub const ARMS: usize = 1_000;

@@ -509,7 +509,6 @@ fn pct(x: f64) -> String {
     format!("{:.1}", 100.0 * x)
 }
 
-/// The table as text (one row per arm and round), CSV, or JSON.
 /// The result table's cells, the header first: what `render(_, "table")` aligns and
 /// the dashboard shows as HTML.
 pub fn table(results: &Results) -> Vec<Vec<String>> {
@@ -574,6 +573,7 @@ pub fn table(results: &Results) -> Vec<Vec<String>> {
     rows
 }
 
+/// The table as text (one row per arm and round), CSV, or JSON.
 pub fn render(results: &Results, format: &str) -> Result<String, String> {
     match format {
         "json" => serde_json::to_string_pretty(results).map(|s| s + "\n").map_err(|e| e.to_string()),

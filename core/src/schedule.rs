@@ -209,9 +209,29 @@ impl Capabilities {
         self.cuda_devices > 0
     }
 
+    /// The memory available at registration, in GiB.
+    pub fn memory_gib(&self) -> f64 {
+        self.free_memory_bytes as f64 / f64::from(1u32 << 30)
+    }
+
     /// A worker that trains on a GPU.
     fn trains_on_gpu(&self) -> bool {
         self.can_train && self.has_gpu()
+    }
+}
+
+/// `2 slots, 2 cores, 0 CUDA devices, 22.7 GiB available` (`, rollouts only`).
+impl std::fmt::Display for Capabilities {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} slots, {} cores, {} CUDA devices, {:.1} GiB available{}",
+            self.slots,
+            self.cores,
+            self.cuda_devices,
+            self.memory_gib(),
+            if self.can_train { "" } else { ", rollouts only" }
+        )
     }
 }
 
@@ -279,12 +299,14 @@ pub fn wait_for(need: Need, live: &[Capabilities]) -> Option<Wait> {
     })
 }
 
-/// A registered worker: what it offers, and when it was last heard from (`None`:
-/// restored from the database at start-up, not heard from since).
+/// A registered worker: what it offers, and when it was last heard from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Registered {
     pub capabilities: Capabilities,
-    pub heard_ms: Option<u64>,
+    pub heard_ms: u64,
+    /// False for a worker restored from the database at start-up and not heard from
+    /// since: `heard_ms` is then the start-up, a lease TTL of grace.
+    pub heard: bool,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -445,29 +467,40 @@ impl Scheduler {
 
     /// A worker registered (or registered again) with `capabilities`.
     pub fn register(&mut self, worker: &str, capabilities: Capabilities, now_ms: u64) {
-        self.workers.insert(worker.to_owned(), Registered { capabilities, heard_ms: Some(now_ms) });
+        self.workers.insert(worker.to_owned(), Registered { capabilities, heard_ms: now_ms, heard: true });
     }
 
-    /// A worker that registered with an earlier coordinator on this database: workers
-    /// keep their ids across a restart and lease on without registering again, so
-    /// their capabilities are known, but they are live only once heard from.
-    pub fn restore(&mut self, worker: &str, capabilities: Capabilities) {
-        self.workers.entry(worker.to_owned()).or_insert(Registered { capabilities, heard_ms: None });
+    /// A worker that registered with an earlier coordinator on this database, at this
+    /// one's start-up (`now_ms`): workers keep their ids across a restart and lease on
+    /// without registering again. It counts as live for one lease TTL, as its leases
+    /// would have, so that a GPU worker's trainings, queued again at the restart, wait
+    /// for its first heartbeat instead of going to the first CPU worker that polls.
+    pub fn restore(&mut self, worker: &str, capabilities: Capabilities, now_ms: u64) {
+        self.workers.entry(worker.to_owned()).or_insert(Registered {
+            capabilities,
+            heard_ms: now_ms,
+            heard: false,
+        });
     }
 
     /// A registered worker was heard from (a lease or a heartbeat).
     pub fn heard(&mut self, worker: &str, now_ms: u64) {
         if let Some(w) = self.workers.get_mut(worker) {
-            w.heard_ms = Some(w.heard_ms.map_or(now_ms, |h| h.max(now_ms)));
+            w.heard_ms = w.heard_ms.max(now_ms);
+            w.heard = true;
         }
+    }
+
+    /// Whether a worker last heard from at `heard_ms` is live at `now_ms`.
+    pub fn is_live(&self, heard_ms: u64, now_ms: u64) -> bool {
+        heard_ms + self.policy.lease_ttl_ms > now_ms
     }
 
     /// The workers heard from within a lease TTL of `now_ms`, by id.
     pub fn live_workers(&self, now_ms: u64) -> impl Iterator<Item = (&str, &Registered)> {
-        let ttl = self.policy.lease_ttl_ms;
         self.workers
             .iter()
-            .filter(move |(_, w)| w.heard_ms.is_some_and(|h| h + ttl > now_ms))
+            .filter(move |(_, w)| self.is_live(w.heard_ms, now_ms))
             .map(|(id, w)| (id.as_str(), w))
     }
 
@@ -812,6 +845,11 @@ mod tests {
             assert_eq!(wait_for(need, live), wait, "{need:?} with {live:?}");
         }
         assert_eq!(Wait::Gpu.to_string(), "waiting for a gpu worker");
+        assert_eq!(GPU.to_string(), "2 slots, 2 cores, 1 CUDA devices, 1.0 GiB available");
+        assert_eq!(
+            ROLLOUTS_ONLY.to_string(),
+            "2 slots, 2 cores, 0 CUDA devices, 1.0 GiB available, rollouts only"
+        );
     }
 
     /// A training job (first in order) among rollouts: each worker leases what fits it,
@@ -844,11 +882,16 @@ mod tests {
         assert_eq!(leased(s.lease("cpu", 1, 50).0), [1], "a live gpu worker is preferred");
         assert_eq!(leased(s.lease("cpu", 1, 150).0), [0], "the gpu worker fell silent");
         assert_eq!(s.live_workers(150).map(|(id, _)| id).collect::<Vec<_>>(), ["cpu"]);
-        s.restore("gpu", GPU);
+        s.restore("gpu", GPU, 150);
         assert_eq!(s.live_workers(150).count(), 1, "restoring keeps what was heard");
-        s.restore("gpu-from-before", GPU);
-        assert_eq!(leased(s.lease("gpu-from-before", 1, 160).0), [2], "live once heard");
+        // Restored at a restart: live for a TTL of grace, heard once it leases.
+        s.restore("gpu-from-before", GPU, 150);
+        let heard = |s: &Scheduler| s.workers().find(|(id, _)| *id == "gpu-from-before").unwrap().1.heard;
+        assert!(!heard(&s));
         assert_eq!(s.live_workers(160).count(), 2);
+        assert_eq!(leased(s.lease("gpu-from-before", 1, 160).0), [2]);
+        assert!(heard(&s));
+        assert_eq!(s.live_workers(255).count(), 1, "the other one fell silent");
 
         let mut s = placed(Placement::Cpu);
         s.register("gpu", GPU, 0);

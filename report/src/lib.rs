@@ -77,6 +77,60 @@ impl Rate {
     }
 }
 
+/// An experiment's Figs. 3 and 5-6, from its results: what `flywheel report` writes
+/// and the dashboard serves.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ExperimentFigures {
+    rates: Vec<Rate>,
+    title: String,
+    confidence: f64,
+}
+
+impl ExperimentFigures {
+    pub fn of(results: &flywheel_core::results::Results) -> ExperimentFigures {
+        ExperimentFigures {
+            rates: rates(results),
+            title: format!("{}: {}", results.name, results.task),
+            confidence: results.confidence,
+        }
+    }
+
+    /// Whether there are rounds past 0 (and so a Fig. 5 to draw).
+    pub fn has_rounds(&self) -> bool {
+        self.rates.iter().any(|r| r.round > 0)
+    }
+
+    fn round0(&self) -> Vec<Rate> {
+        self.rates.iter().filter(|r| r.round == 0).cloned().collect()
+    }
+
+    fn success_title(&self) -> String {
+        format!("{}, success per arm", self.title)
+    }
+
+    fn rounds_title(&self) -> String {
+        format!("{}, success across improvement rounds", self.title)
+    }
+
+    /// Fig. 3 (round 0) into `STEM.svg` and `STEM.png`.
+    pub fn success(&self, out_stem: &Path) -> Result<Vec<PathBuf>> {
+        success_bars(&self.round0(), &self.success_title(), self.confidence, out_stem)
+    }
+
+    pub fn success_svg(&self) -> Result<String> {
+        success_bars_svg(&self.round0(), &self.success_title(), self.confidence)
+    }
+
+    /// Figs. 5-6 into `STEM.svg` and `STEM.png`.
+    pub fn rounds(&self, out_stem: &Path) -> Result<Vec<PathBuf>> {
+        rounds_lines(&self.rates, &self.rounds_title(), self.confidence, out_stem)
+    }
+
+    pub fn rounds_svg(&self) -> Result<String> {
+        rounds_lines_svg(&self.rates, &self.rounds_title(), self.confidence)
+    }
+}
+
 /// The figures' data from an experiment's results: one rate per result row.
 pub fn rates(results: &flywheel_core::results::Results) -> Vec<Rate> {
     results

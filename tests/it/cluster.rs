@@ -187,6 +187,7 @@ pub(crate) fn worker_config(url: &str, cache: &Path, slots: usize) -> WorkerConf
         versions: ("test".into(), "3.17.0".into(), "2.13.0".into()),
         tls_ca: None,
         declared_gpus: None,
+        rollouts_only: false,
     }
 }
 

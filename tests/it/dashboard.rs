@@ -14,16 +14,19 @@ use crate::metrics::{Served, http_get};
 const ARM: &str = "<script>alert(1)</script>pip";
 
 /// Headless Chromium with the flags this machine's closed network needs and a fresh
-/// profile; `None` where it is not installed.
+/// profile; `None` where it is not installed. A browser that hangs is killed after
+/// [`BROWSER_LIMIT`] (a bound on a hang, not a performance budget: a page load takes
+/// about a second here).
 fn chromium(profile: &Path, args: &[&str]) -> Option<std::process::Output> {
     let bin = ["chromium", "chromium-browser"]
         .into_iter()
         .find(|b| Command::new(b).arg("--version").output().is_ok())?;
-    let out = Command::new(bin)
+    let mut child = Command::new(bin)
         .args([
             "--headless",
             "--no-sandbox",
             "--disable-gpu",
+            "--disable-dev-shm-usage",
             "--disable-quic",
             "--no-first-run",
             "--disable-background-networking",
@@ -33,11 +36,40 @@ fn chromium(profile: &Path, args: &[&str]) -> Option<std::process::Output> {
         ])
         .arg(format!("--user-data-dir={}", profile.display()))
         .args(args)
-        .output()
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
         .unwrap();
+    // Read both pipes while waiting: a DOM larger than a pipe's buffer would otherwise
+    // block the browser until it is killed.
+    let drain = |pipe: Option<Box<dyn std::io::Read + Send>>| {
+        std::thread::spawn(move || {
+            let mut bytes = Vec::new();
+            if let Some(mut pipe) = pipe {
+                std::io::Read::read_to_end(&mut pipe, &mut bytes).unwrap();
+            }
+            bytes
+        })
+    };
+    let stdout = drain(child.stdout.take().map(|p| Box::new(p) as Box<dyn std::io::Read + Send>));
+    let stderr = drain(child.stderr.take().map(|p| Box::new(p) as Box<dyn std::io::Read + Send>));
+    let started = std::time::Instant::now();
+    let status = loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            break status;
+        }
+        if started.elapsed() > BROWSER_LIMIT {
+            let _ = child.kill();
+            panic!("chromium {args:?} still running after {BROWSER_LIMIT:?}");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    };
+    let out = std::process::Output { status, stdout: stdout.join().unwrap(), stderr: stderr.join().unwrap() };
     assert!(out.status.success(), "chromium {args:?}: {}", String::from_utf8_lossy(&out.stderr));
     Some(out)
 }
+
+const BROWSER_LIMIT: std::time::Duration = std::time::Duration::from_secs(300);
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_dashboard_shows_an_experiment_to_token_holders_only() {
@@ -121,8 +153,8 @@ async fn the_dashboard_shows_an_experiment_to_token_holders_only() {
     .unwrap();
     let Some(dom) = dom else {
         assert!(
-            std::env::var_os("CI").is_none(),
-            "CI runs the dashboard in chromium: install Debian's chromium"
+            std::env::var_os("FLYWHEEL_REQUIRE_BROWSER").is_none(),
+            "FLYWHEEL_REQUIRE_BROWSER is set and chromium is not installed (Debian's chromium)"
         );
         eprintln!(
             "chromium not installed: the dashboard's browser check is skipped (scripts/test.sh installs it)"
@@ -137,7 +169,7 @@ async fn the_dashboard_shows_an_experiment_to_token_holders_only() {
     // The result table: its header and each arm's success cell, as the text table has them.
     let cells = flywheel_core::results::table(&results);
     for header in &cells[0] {
-        assert!(dom.contains(&format!("<th>{}</th>", header.trim())), "{header:?} in:\n{dom}");
+        assert!(dom.contains(&format!("<th>{header}</th>")), "{header:?} in:\n{dom}");
     }
     for row in &cells[1..] {
         assert!(dom.contains(&format!("<td>{}</td>", row[3])), "{:?} in:\n{dom}", row[3]);

@@ -108,6 +108,9 @@ async fn trainings_wait_for_and_land_on_the_gpu_worker() {
     assert!(on(JobKind::Demos).iter().all(|w| w.starts_with("cpu-")), "{jobs:?}");
     assert!(cpu.jobs >= 1 && gpu.jobs >= 1, "cpu {cpu:?}, gpu {gpu:?}");
     let events = c.coordinator.db().events().await.unwrap();
-    assert!(events.iter().any(|e| e.kind == "worker" && e.detail.contains("1 CUDA devices")), "{events:?}");
+    assert!(
+        events.iter().any(|e| e.kind == "worker" && e.detail.contains(", 1 CUDA devices, ")),
+        "{events:?}"
+    );
     c.shutdown().await;
 }

@@ -59,24 +59,23 @@ pub(super) enum Role {
 /// any token's length: SHA-256 digests (64 hex digits each) are compared, every one of them,
 /// without stopping at the first difference.
 pub(super) fn matches_any(tokens: &[String], token: &str) -> bool {
-    matches_digest(tokens, &sha256_hex(token.as_bytes()))
-}
-
-/// [`matches_any`] for a token known by its SHA-256 (hex) only: the dashboard's cookie.
-pub(super) fn matches_digest(tokens: &[String], digest: &str) -> bool {
+    let given = sha256_hex(token.as_bytes());
     tokens.iter().fold(false, |found, t| {
         let want = sha256_hex(t.as_bytes());
-        let same = want.len() == digest.len()
-            && want.bytes().zip(digest.bytes()).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0;
-        found | same
+        found | (want.bytes().zip(given.bytes()).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0)
     })
 }
 
+/// The token of an `authorization` value, `Bearer TOKEN`.
+pub(super) fn bearer(value: &str) -> Option<&str> {
+    value.strip_prefix("Bearer ")
+}
+
 impl Coordinator {
-    /// Whether the token with SHA-256 `digest` may read (an admin or a worker token).
-    pub(super) fn may_read_digest(&self, digest: &str) -> bool {
+    /// Whether `token` may read (an admin or a worker token).
+    pub(super) fn may_read(&self, token: &str) -> bool {
         let tokens = &self.inner.config.tokens;
-        matches_digest(&tokens.admin, digest) | matches_digest(&tokens.worker, digest)
+        matches_any(&tokens.admin, token) | matches_any(&tokens.worker, token)
     }
 
     /// Authorises `request` for `role` and unwraps its message.
@@ -95,7 +94,7 @@ impl Coordinator {
 
     pub(super) fn authorize<T>(&self, request: &Request<T>, role: Role) -> Result<(), Status> {
         let header = request.metadata().get("authorization").and_then(|v| v.to_str().ok());
-        let Some(token) = header.and_then(|h| h.strip_prefix("Bearer ")) else {
+        let Some(token) = header.and_then(bearer) else {
             return Err(Status::unauthenticated("missing bearer token (authorization: Bearer <token>)"));
         };
         let tokens = &self.inner.config.tokens;

@@ -10,10 +10,11 @@
 //! - `/experiments/{id}/fig3.svg` and `fig5.svg`: the figures.
 //!
 //! Access needs an admin or worker token: `Authorization: Bearer TOKEN`, or `?token=`
-//! on any page, which sets a cookie holding the token's SHA-256 (never the token) and
-//! redirects to the page without it. Without one every page answers 401 and shows
-//! nothing. Every answer forbids scripts (`Content-Security-Policy`), so an SVG opened
-//! on its own cannot run one either.
+//! on any page, which opens a session (a random id in a cookie, never the token nor
+//! anything derived from it, valid for [`SESSION_S`] and forgotten when the
+//! coordinator restarts) and redirects to the page without the token. Without either
+//! every page answers 401 and shows nothing. Every answer forbids scripts
+//! (`Content-Security-Policy`), so an SVG opened on its own cannot run one either.
 
 use std::collections::HashMap;
 use std::fmt::Write as _;
@@ -21,7 +22,6 @@ use std::fmt::Write as _;
 use axum::extract::{Path, Query, State};
 use axum::http::{HeaderMap, HeaderValue, StatusCode, Uri, header};
 use axum::response::{IntoResponse, Response};
-use flywheel_core::bundle::sha256_hex;
 use flywheel_core::results;
 use maud::{DOCTYPE, Markup, html};
 use proto::v1 as pb;
@@ -31,10 +31,40 @@ use super::Coordinator;
 /// Seconds between a page's refreshes.
 pub const REFRESH_S: u32 = 2;
 
-/// The cookie that holds the SHA-256 of the token a `?token=` login gave.
+/// The cookie that holds a session's id.
 const COOKIE: &str = "flywheel_session";
 
-/// Events shown on the front page (the newest).
+/// How long a session lasts.
+pub const SESSION_S: u64 = 12 * 3600;
+
+/// Sessions open at once; signing in past it ends the oldest.
+const MAX_SESSIONS: usize = 4096;
+
+/// The dashboard's sessions: random ids and when each expires (lease-clock ms).
+#[derive(Debug, Default)]
+pub(super) struct Sessions(std::sync::Mutex<HashMap<String, u64>>);
+
+impl Sessions {
+    /// A new session from `now_ms`; its id.
+    fn open(&self, now_ms: u64) -> std::io::Result<String> {
+        let id = super::random_hex(32)?;
+        let mut sessions = self.0.lock().expect("sessions lock");
+        sessions.retain(|_, expires| *expires > now_ms);
+        if sessions.len() >= MAX_SESSIONS
+            && let Some(oldest) = sessions.iter().min_by_key(|(_, e)| **e).map(|(id, _)| id.clone())
+        {
+            sessions.remove(&oldest);
+        }
+        sessions.insert(id.clone(), now_ms + SESSION_S * 1000);
+        Ok(id)
+    }
+
+    fn valid(&self, id: &str, now_ms: u64) -> bool {
+        self.0.lock().expect("sessions lock").get(id).is_some_and(|expires| *expires > now_ms)
+    }
+}
+
+/// Events shown on a page (the newest).
 const EVENTS_SHOWN: usize = 50;
 
 /// Silent workers stay listed (as silent) this long after they were last heard from.
@@ -70,35 +100,47 @@ fn admitted(
     uri: &Uri,
     params: &HashMap<String, String>,
 ) -> Result<(), Response> {
+    let now = super::now_ms(&c.inner);
     if let Some(token) = params.get("token") {
-        let digest = sha256_hex(token.as_bytes());
-        if !c.may_read_digest(&digest) {
+        if !c.may_read(token) {
             return Err(refused("unknown token"));
         }
-        let cookie = format!("{COOKIE}={digest}; HttpOnly; SameSite=Lax; Path=/");
+        let session = c.inner.sessions.open(now).map_err(|e| failed(&super::internal(e)))?;
+        let cookie = format!("{COOKIE}={session}; HttpOnly; SameSite=Lax; Path=/; Max-Age={SESSION_S}");
         let mut answer = secured(StatusCode::SEE_OTHER, "text/plain; charset=utf-8", "signed in".into());
         let headers = answer.headers_mut();
-        headers
-            .insert(header::LOCATION, HeaderValue::from_str(uri.path()).expect("a path is a header value"));
+        headers.insert(header::LOCATION, back_to(uri));
         headers.insert(header::SET_COOKIE, HeaderValue::from_str(&cookie).expect("hex is a header value"));
         return Err(answer);
     }
-    let bearer = headers
-        .get(header::AUTHORIZATION)
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.strip_prefix("Bearer "))
-        .map(|t| sha256_hex(t.as_bytes()));
+    if let Some(token) = bearer(headers) {
+        return if c.may_read(token) { Ok(()) } else { Err(refused("unknown token")) };
+    }
     let cookie = headers
         .get_all(header::COOKIE)
         .iter()
         .filter_map(|v| v.to_str().ok())
         .flat_map(|v| v.split(';'))
-        .find_map(|kv| kv.trim().strip_prefix(COOKIE)?.strip_prefix('=').map(str::to_owned));
-    match bearer.or(cookie) {
-        Some(digest) if c.may_read_digest(&digest) => Ok(()),
-        Some(_) => Err(refused("unknown token")),
+        .find_map(|kv| kv.trim().strip_prefix(COOKIE)?.strip_prefix('='));
+    match cookie {
+        Some(session) if c.inner.sessions.valid(session, now) => Ok(()),
+        Some(_) => Err(refused("the session has expired (or the coordinator restarted)")),
         None => Err(refused("a token is needed")),
     }
+}
+
+/// Where a `?token=` sign-in sends the browser: the same page without the token, as a
+/// path on this server (a path the header cannot carry, or one a browser would read
+/// as another host's, `//host`, goes to `/`).
+fn back_to(uri: &Uri) -> HeaderValue {
+    let path = uri.path();
+    let local = path.starts_with('/') && !path.starts_with("//") && !path.starts_with("/\\");
+    local.then(|| HeaderValue::from_str(path).ok()).flatten().unwrap_or(HeaderValue::from_static("/"))
+}
+
+/// The token of an `Authorization: Bearer TOKEN` header.
+fn bearer(headers: &HeaderMap) -> Option<&str> {
+    headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()).and_then(super::auth::bearer)
 }
 
 /// 401, saying how to sign in and nothing else.
@@ -219,7 +261,7 @@ async fn experiment(State(c): State<Coordinator>, Path(id): Path<String>) -> Res
     // A running experiment's results can still be refused (nothing recorded yet);
     // the page then says why instead of a table.
     let results = c.results(&e.experiment_id).await;
-    let events = match c.inner.db.events_matching(&e.experiment_id, usize::MAX).await {
+    let events = match c.inner.db.events_matching(&e.experiment_id, EVENTS_SHOWN).await {
         Ok(events) => events,
         Err(err) => return failed(&err.into()),
     };
@@ -264,22 +306,10 @@ async fn figure(State(c): State<Coordinator>, Path((id, figure)): Path<(String, 
         Ok(r) => r,
         Err(e) => return failed(&e),
     };
-    let rates = flywheel_report::rates(&results);
-    let title = format!("{}: {}", results.name, results.task);
+    let figures = flywheel_report::ExperimentFigures::of(&results);
     let svg = match figure.as_str() {
-        "fig3.svg" => {
-            let round0: Vec<_> = rates.into_iter().filter(|r| r.round == 0).collect();
-            flywheel_report::success_bars_svg(
-                &round0,
-                &format!("{title}, success per arm"),
-                results.confidence,
-            )
-        }
-        "fig5.svg" => flywheel_report::rounds_lines_svg(
-            &rates,
-            &format!("{title}, success across improvement rounds"),
-            results.confidence,
-        ),
+        "fig3.svg" => figures.success_svg(),
+        "fig5.svg" => figures.rounds_svg(),
         other => {
             return failed(&tonic::Status::not_found(format!("no figure {other:?}: fig3.svg or fig5.svg")));
         }
@@ -404,7 +434,7 @@ fn workers_table(workers: &[WorkerView]) -> Markup {
         @else {
             table {
                 tr {
-                    th { "worker" } th { "slots" } th { "cores" } th { "CUDA devices" } th { "memory free" }
+                    th { "worker" } th { "slots" } th { "cores" } th { "CUDA devices" } th { "memory at registration" }
                     th { "trains" } th { "versions" } th { "last heard" } th { "jobs" }
                 }
                 @for w in workers {
@@ -414,7 +444,7 @@ fn workers_table(workers: &[WorkerView]) -> Markup {
                         td { (caps.slots) }
                         td { (caps.cores) }
                         td { (caps.cuda_devices) }
-                        td { (format!("{:.1} GiB", caps.free_memory_bytes as f64 / f64::from(1 << 30))) }
+                        td { (format!("{:.1} GiB", caps.memory_gib())) }
                         td { @if caps.can_train { "yes" } @else { "no" } }
                         td.muted { (w.row.versions) }
                         td {
@@ -434,15 +464,18 @@ impl Coordinator {
     pub(super) async fn worker_views(&self) -> Result<Vec<WorkerView>, tonic::Status> {
         let rows = self.inner.db.workers().await?;
         let now = super::now_ms(&self.inner);
-        let ttl = self.inner.config.lease_ttl.as_millis() as u64;
         let scheduler = self.inner.scheduler.lock().expect("scheduler lock");
         let experiments = self.inner.experiments.lock().expect("experiments lock");
+        // Workers restored at start-up and not heard from since are not shown: nothing
+        // says they still run.
         let heard: HashMap<&str, u64> =
-            scheduler.workers().filter_map(|(id, w)| Some((id, w.heard_ms?))).collect();
+            scheduler.workers().filter(|(_, w)| w.heard).map(|(id, w)| (id, w.heard_ms)).collect();
         Ok(rows
             .into_iter()
             .filter_map(|row| {
-                let silent_ms = now.saturating_sub(*heard.get(row.id.as_str())?);
+                let heard_ms = *heard.get(row.id.as_str())?;
+                let silent_ms = now.saturating_sub(heard_ms);
+                let live = scheduler.is_live(heard_ms, now);
                 let jobs = scheduler
                     .leased_to(&row.id)
                     .into_iter()
@@ -464,12 +497,7 @@ impl Coordinator {
                         })
                     })
                     .collect();
-                (silent_ms <= SILENT_SHOWN_MS).then_some(WorkerView {
-                    row,
-                    silent_ms,
-                    live: silent_ms < ttl,
-                    jobs,
-                })
+                (silent_ms <= SILENT_SHOWN_MS).then_some(WorkerView { row, silent_ms, live, jobs })
             })
             .collect())
     }
@@ -485,6 +513,35 @@ mod tests {
         // 2026-12-17 03:04:05 UTC, by `date -u -d @1797476645`.
         assert_eq!(utc(1_797_476_645_000), "2026-12-17 03:04:05");
         assert_eq!(utc(951_782_400_000), "2000-02-29 00:00:00");
+    }
+
+    #[test]
+    fn sign_ins_go_back_to_a_local_path() {
+        let back = |path: &str| back_to(&Uri::try_from(path).unwrap()).to_str().unwrap().to_owned();
+        assert_eq!(back("/experiments/ab12?token=x"), "/experiments/ab12");
+        assert_eq!(back("//evil.example/x"), "/");
+        assert_eq!(back("/\\evil.example/x"), "/");
+        // A path a header cannot carry (raw UTF-8, which the HTTP parser lets through).
+        if let Ok(uri) = Uri::try_from("/experiments/\u{e9}".as_bytes()) {
+            assert_eq!(back_to(&uri), "/");
+        }
+    }
+
+    #[test]
+    fn sessions_expire_and_the_oldest_goes_first() {
+        let sessions = Sessions::default();
+        let first = sessions.open(0).unwrap();
+        assert_eq!(first.len(), 64);
+        assert!(sessions.valid(&first, SESSION_S * 1000 - 1));
+        assert!(!sessions.valid(&first, SESSION_S * 1000));
+        assert!(!sessions.valid("00", 0));
+        for at in 1..MAX_SESSIONS as u64 {
+            sessions.open(at).unwrap();
+        }
+        assert!(sessions.valid(&first, 5));
+        let last = sessions.open(MAX_SESSIONS as u64).unwrap();
+        assert!(!sessions.valid(&first, 5), "full: the oldest session ended");
+        assert!(sessions.valid(&last, 5));
     }
 
     #[test]

@@ -172,6 +172,8 @@ struct Inner {
     /// One permit per upload in progress.
     uploads: Arc<tokio::sync::Semaphore>,
     metrics: metrics::Metrics,
+    /// The dashboard's sign-ins.
+    sessions: dashboard::Sessions,
 }
 
 /// A handle to a running coordinator; cheap to clone.
@@ -290,7 +292,7 @@ impl Coordinator {
             }
         }
         for worker in db.workers().await? {
-            scheduler.restore(&worker.id, worker.capabilities);
+            scheduler.restore(&worker.id, worker.capabilities, config.clock.now_ms());
         }
         let (writer, rx) = mpsc::channel(8192);
         let (progress, _) = watch::channel(0);
@@ -310,6 +312,7 @@ impl Coordinator {
             stopping: watch::channel(false).0,
             uploads,
             metrics: metrics::Metrics::new(metrics),
+            sessions: dashboard::Sessions::default(),
         });
         tokio::spawn(write_loop(inner.db.clone(), rx));
         if read_only {

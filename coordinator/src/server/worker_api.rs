@@ -50,15 +50,7 @@ impl pb::worker_server::Worker for Coordinator {
             registered_unix_ms: 0,
         };
         self.inner.db.upsert_worker(&row).await?;
-        let caps = &row.capabilities;
-        let detail = format!(
-            "{id}: {} slots, {} cores, {} CUDA devices, {:.1} GiB free{}",
-            caps.slots,
-            caps.cores,
-            caps.cuda_devices,
-            caps.free_memory_bytes as f64 / f64::from(1 << 30),
-            if caps.can_train { "" } else { ", rollouts only" }
-        );
+        let detail = format!("{id}: {}", row.capabilities);
         self.inner.db.record_event("worker", &detail).await?;
         let now = now_ms(&self.inner);
         self.inner.scheduler.lock().expect("scheduler lock").register(&id, row.capabilities, now);
@@ -147,6 +139,13 @@ impl pb::worker_server::Worker for Coordinator {
         let req = self.admit_write(request, Role::Worker)?;
         let metrics: EpisodeMetrics = serde_json::from_str(&req.metrics_json)
             .map_err(|e| Status::invalid_argument(format!("metrics_json: {e}")))?;
+        let coordinates = metrics.by_coordinate.idle.len().max(metrics.by_coordinate.active.len());
+        if coordinates > flywheel_core::limits::ACTION_COORDINATES {
+            return Err(Status::invalid_argument(format!(
+                "metrics_json: variances of {coordinates} action coordinates: expected at most {}",
+                flywheel_core::limits::ACTION_COORDINATES
+            )));
+        }
         if !req.episode_artifact.is_empty() && !is_hash(&req.episode_artifact) {
             return Err(Status::invalid_argument("episode_artifact is not a hex SHA-256"));
         }

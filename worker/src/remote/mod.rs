@@ -18,6 +18,7 @@ use client::{Worker, call, connect, fetch, transient, upload};
 use flywheel_core::episode::Episode;
 use flywheel_core::job::{DemosJob, FineTuneJob, RolloutJob, TrainJob, trial_seed};
 use flywheel_core::metrics::EpisodeMetrics;
+use flywheel_core::schedule::Capabilities;
 use proto::v1 as pb;
 use tokio::sync::mpsc;
 
@@ -50,24 +51,21 @@ pub struct WorkerConfig {
     /// CUDA devices to declare instead of those libtorch sees: for tests of placement
     /// on machines without a GPU (the worker still trains on the CPU).
     pub declared_gpus: Option<u32>,
+    /// Take rollouts and demonstrations only, never trainings or fine-tunes.
+    pub rollouts_only: bool,
 }
 
 /// What this worker offers, as it registers: its slots, cores, CUDA devices (as
 /// libtorch sees them, or as declared) and the memory available now.
-pub fn capabilities(config: &WorkerConfig) -> pb::Capabilities {
+pub fn capabilities(config: &WorkerConfig) -> Capabilities {
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let cuda = config.declared_gpus.unwrap_or_else(|| u32::try_from(tch::Cuda::device_count()).unwrap_or(0));
-    pb::Capabilities {
+    Capabilities {
         slots: config.slots.max(1) as u32,
-        can_train: true,
-        versions: Some(pb::Versions {
-            flywheel: config.versions.0.clone(),
-            mujoco: config.versions.1.clone(),
-            libtorch: config.versions.2.clone(),
-        }),
         cores: u32::try_from(cores).unwrap_or(u32::MAX),
         cuda_devices: cuda,
         free_memory_bytes: available_memory().unwrap_or(0),
+        can_train: !config.rollouts_only,
     }
 }
 
@@ -258,8 +256,22 @@ async fn lease(
 
 /// Registers with the coordinator: the worker's id and the heartbeat period it asks for.
 async fn register(client: &Worker, config: &WorkerConfig) -> Result<(String, Duration), String> {
-    let register =
-        pb::RegisterRequest { name: config.name.clone(), capabilities: Some(capabilities(config)) };
+    let caps = capabilities(config);
+    let register = pb::RegisterRequest {
+        name: config.name.clone(),
+        capabilities: Some(pb::Capabilities {
+            slots: caps.slots,
+            can_train: caps.can_train,
+            versions: Some(pb::Versions {
+                flywheel: config.versions.0.clone(),
+                mujoco: config.versions.1.clone(),
+                libtorch: config.versions.2.clone(),
+            }),
+            cores: caps.cores,
+            cuda_devices: caps.cuda_devices,
+            free_memory_bytes: caps.free_memory_bytes,
+        }),
+    };
     let reply = call(client, &register, |mut c, r| async move { c.register(r).await })
         .await
         .map_err(|s| format!("register with {}: {}", config.url, s.message()))?
