@@ -357,11 +357,47 @@ fn arms_table(arms: &[pb::ArmProgress]) -> Markup {
     }
 }
 
+/// The stages as the page lists them: the demonstrations' parts (40 in the
+/// quickstart) as one row, the others as they are.
+fn listed(stages: &[pb::StageProgress]) -> Vec<pb::StageProgress> {
+    let demos: Vec<&pb::StageProgress> = stages.iter().filter(|s| s.kind == "demos").collect();
+    let mut rows = Vec::new();
+    if demos.len() > 1 {
+        let all = |state: &str| demos.iter().all(|s| s.state == state);
+        let any = |state: &str| demos.iter().any(|s| s.state == state);
+        let state = if any("failed") {
+            "failed"
+        } else if all("done") {
+            "done"
+        } else if any("running") || any("done") {
+            "running"
+        } else {
+            demos[0].state.as_str()
+        };
+        let first = |f: fn(&pb::StageProgress) -> &String| {
+            demos.iter().map(|s| f(s)).find(|t| !t.is_empty()).cloned().unwrap_or_default()
+        };
+        rows.push(pb::StageProgress {
+            name: format!("demos ({} parts)", demos.len()),
+            state: state.to_owned(),
+            done: demos.iter().map(|s| s.done).sum(),
+            total: demos.iter().map(|s| s.total).sum(),
+            successes: demos.iter().map(|s| s.successes).sum(),
+            error: first(|s| &s.error),
+            kind: "demos".to_owned(),
+            round: 0,
+            waiting: first(|s| &s.waiting),
+        });
+    }
+    rows.extend(stages.iter().filter(|s| demos.len() <= 1 || s.kind != "demos").cloned());
+    rows
+}
+
 fn stages_table(stages: &[pb::StageProgress]) -> Markup {
     html! {
         table {
             tr { th { "stage" } th { "state" } th { "done" } th {} th {} }
-            @for s in stages {
+            @for s in &listed(stages) {
                 tr {
                     td { (s.name) }
                     td { (s.state) }
@@ -542,6 +578,30 @@ mod tests {
         let last = sessions.open(MAX_SESSIONS as u64).unwrap();
         assert!(!sessions.valid(&first, 5), "full: the oldest session ended");
         assert!(sessions.valid(&last, 5));
+    }
+
+    #[test]
+    fn demonstration_parts_show_as_one_row() {
+        let stage = |name: &str, kind: &str, state: &str, done: u64| pb::StageProgress {
+            name: name.into(),
+            kind: kind.into(),
+            state: state.into(),
+            done,
+            total: 25,
+            ..Default::default()
+        };
+        let stages = [
+            stage("demos 0", "demos", "done", 25),
+            stage("demos 1", "demos", "queued", 0),
+            stage("train base", "train", "waiting", 0),
+        ];
+        let rows = listed(&stages);
+        let names: Vec<&str> = rows.iter().map(|r| r.name.as_str()).collect();
+        assert_eq!(names, ["demos (2 parts)", "train base"]);
+        assert_eq!((rows[0].state.as_str(), rows[0].done, rows[0].total), ("running", 25, 50));
+        assert_eq!(listed(&stages[1..]), stages[1..], "one part stays as it is");
+        let failed = [stage("demos 0", "demos", "done", 25), stage("demos 1", "demos", "failed", 3)];
+        assert_eq!(listed(&failed)[0].state, "failed");
     }
 
     #[test]
