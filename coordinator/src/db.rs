@@ -38,7 +38,6 @@ pub struct WorkerRow {
     pub capabilities: Capabilities,
     /// `flywheel X mujoco Y libtorch Z`.
     pub versions: String,
-    pub registered_unix_ms: i64,
 }
 
 impl Db {
@@ -664,8 +663,8 @@ impl Db {
     /// Every worker that ever registered, in registration order.
     pub async fn workers(&self) -> Result<Vec<WorkerRow>> {
         let rows = sqlx::query(
-            "SELECT id, name, slots, can_train, cores, cuda_devices, free_memory_bytes, versions, \
-             registered_unix_ms FROM workers ORDER BY registered_unix_ms, id",
+            "SELECT id, name, slots, can_train, cores, cuda_devices, free_memory_bytes, versions \
+             FROM workers ORDER BY registered_unix_ms, id",
         )
         .fetch_all(&self.pool)
         .await?;
@@ -682,7 +681,6 @@ impl Db {
                         free_memory_bytes: r.try_get::<i64, _>(6)?.max(0) as u64,
                     },
                     versions: r.try_get(7)?,
-                    registered_unix_ms: r.try_get(8)?,
                 })
             })
             .collect()

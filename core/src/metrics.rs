@@ -71,6 +71,11 @@ impl CoordinateMeans {
         self.idle.is_empty() && self.active.is_empty()
     }
 
+    /// The action coordinates it has means of.
+    pub fn coordinates(&self) -> usize {
+        self.idle.len().max(self.active.len())
+    }
+
     fn add(&mut self, idle: bool, variances: &[f64]) {
         let side = if idle { &mut self.idle } else { &mut self.active };
         grow(side, variances.len());
@@ -190,7 +195,7 @@ impl Summary {
             active.merge(e.variance_active);
             by_coordinate.merge(&e.by_coordinate);
         }
-        let coordinates = by_coordinate.idle.len().max(by_coordinate.active.len());
+        let coordinates = by_coordinate.coordinates();
         let at = |side: &[Mean], i: usize| side.get(i).and_then(Mean::mean);
         let variance_by_coordinate = (0..coordinates)
             .map(|i| CoordinateVariance {

@@ -114,10 +114,8 @@ impl pb::control_server::Control for Coordinator {
         request: Request<pb::ListRequest>,
     ) -> Result<Response<pb::ListReply>, Status> {
         self.authorize(&request, Role::Worker)?;
-        let mut experiments = Vec::new();
-        for row in self.inner.db.experiments().await? {
-            experiments.push(self.status_of(&row.id).await?.experiment.unwrap_or_default());
-        }
+        let statuses = self.statuses().await?;
+        let experiments = statuses.into_iter().map(|s| s.experiment.unwrap_or_default()).collect();
         Ok(Response::new(pb::ListReply { experiments }))
     }
 
@@ -268,6 +266,15 @@ impl Coordinator {
             workers: self.inner.scheduler.lock().expect("scheduler lock").active_workers() as u32,
             stages,
         })
+    }
+
+    /// Every experiment's status, in submission order.
+    pub(super) async fn statuses(&self) -> Result<Vec<pb::StatusReply>, Status> {
+        let mut statuses = Vec::new();
+        for row in self.inner.db.experiments().await? {
+            statuses.push(self.status_of(&row.id).await?);
+        }
+        Ok(statuses)
     }
 
     /// What each of `jobs` that is queued waits for, where no live worker may take it.

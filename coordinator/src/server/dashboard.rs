@@ -105,7 +105,7 @@ fn admitted(
         if !c.may_read(token) {
             return Err(refused("unknown token"));
         }
-        let session = c.inner.sessions.open(now).map_err(|e| failed(&super::internal(e)))?;
+        let session = c.inner.sessions.open(now).map_err(|e| failure(super::internal(e)))?;
         let cookie = format!("{COOKIE}={session}; HttpOnly; SameSite=Lax; Path=/; Max-Age={SESSION_S}");
         let mut answer = secured(StatusCode::SEE_OTHER, "text/plain; charset=utf-8", "signed in".into());
         let headers = answer.headers_mut();
@@ -188,7 +188,9 @@ fn page(title: &str, body: &Markup) -> Response {
     secured(StatusCode::OK, "text/html; charset=utf-8", markup.into_string())
 }
 
-fn failed(status: &tonic::Status) -> Response {
+/// The error page of a failed call.
+fn failure(status: impl Into<tonic::Status>) -> Response {
+    let status: tonic::Status = status.into();
     let code = match status.code() {
         tonic::Code::NotFound => StatusCode::NOT_FOUND,
         tonic::Code::InvalidArgument => StatusCode::BAD_REQUEST,
@@ -204,27 +206,15 @@ const STYLE: &str = "body{font-family:sans-serif;margin:1.5em;color:#222}\
     th{background:#f4f4f4}.muted{color:#888}.bad{color:#b00}.wait{color:#a60}\
     progress{width:10em}img{max-width:48em;display:block;margin:.5em 0}";
 
-async fn front(State(c): State<Coordinator>) -> Response {
-    let mut experiments = Vec::new();
-    let rows = match c.inner.db.experiments().await {
-        Ok(rows) => rows,
-        Err(e) => return failed(&e.into()),
-    };
-    for row in rows.iter().rev() {
-        match c.status_of(&row.id).await {
-            Ok(status) => experiments.push(status),
-            Err(e) => return failed(&e),
-        }
-    }
-    let workers = match c.worker_views().await {
-        Ok(w) => w,
-        Err(e) => return failed(&e),
-    };
-    let events = match c.inner.db.events_matching("", EVENTS_SHOWN).await {
-        Ok(e) => e,
-        Err(e) => return failed(&e.into()),
-    };
-    page(
+/// A handler's answer: its page, or the error page (`failure`) in its place.
+type Answer = Result<Response, Response>;
+
+async fn front(State(c): State<Coordinator>) -> Answer {
+    let mut experiments = c.statuses().await.map_err(failure)?;
+    experiments.reverse();
+    let workers = c.worker_views().await.map_err(failure)?;
+    let events = c.inner.db.events_matching("", EVENTS_SHOWN).await.map_err(failure)?;
+    Ok(page(
         "experiments",
         &html! {
             h1 { "Experiments" }
@@ -249,24 +239,18 @@ async fn front(State(c): State<Coordinator>) -> Response {
             h2 { "Events" }
             (events_table(&events))
         },
-    )
+    ))
 }
 
-async fn experiment(State(c): State<Coordinator>, Path(id): Path<String>) -> Response {
-    let status = match c.status_of(&id).await {
-        Ok(s) => s,
-        Err(e) => return failed(&e),
-    };
+async fn experiment(State(c): State<Coordinator>, Path(id): Path<String>) -> Answer {
+    let status = c.status_of(&id).await.map_err(failure)?;
     let e = status.experiment.clone().unwrap_or_default();
     // A running experiment's results can still be refused (nothing recorded yet);
     // the page then says why instead of a table.
     let results = c.results(&e.experiment_id).await;
-    let events = match c.inner.db.events_matching(&e.experiment_id, EVENTS_SHOWN).await {
-        Ok(events) => events,
-        Err(err) => return failed(&err.into()),
-    };
-    let rounds = results.as_ref().is_ok_and(|r| r.rows.iter().any(|row| row.round > 0));
-    page(
+    let events = c.inner.db.events_matching(&e.experiment_id, EVENTS_SHOWN).await.map_err(failure)?;
+    let rounds = results.as_ref().is_ok_and(|r| flywheel_report::ExperimentFigures::of(r).has_rounds());
+    Ok(page(
         &e.name,
         &html! {
             h1 { (e.name) " " span.muted { (short(&e.experiment_id)) } }
@@ -298,26 +282,23 @@ async fn experiment(State(c): State<Coordinator>, Path(id): Path<String>) -> Res
             h2 { "Events" }
             (events_table(&events))
         },
-    )
+    ))
 }
 
-async fn figure(State(c): State<Coordinator>, Path((id, figure)): Path<(String, String)>) -> Response {
-    let results = match c.results(&id).await {
-        Ok(r) => r,
-        Err(e) => return failed(&e),
-    };
+async fn figure(State(c): State<Coordinator>, Path((id, figure)): Path<(String, String)>) -> Answer {
+    let results = c.results(&id).await.map_err(failure)?;
     let figures = flywheel_report::ExperimentFigures::of(&results);
     let svg = match figure.as_str() {
         "fig3.svg" => figures.success_svg(),
         "fig5.svg" => figures.rounds_svg(),
         other => {
-            return failed(&tonic::Status::not_found(format!("no figure {other:?}: fig3.svg or fig5.svg")));
+            return Err(failure(tonic::Status::not_found(format!(
+                "no figure {other:?}: fig3.svg or fig5.svg"
+            ))));
         }
     };
-    match svg {
-        Ok(svg) => secured(StatusCode::OK, "image/svg+xml", svg),
-        Err(e) => failed(&tonic::Status::not_found(e.to_string())),
-    }
+    let svg = svg.map_err(|e| failure(tonic::Status::not_found(e.to_string())))?;
+    Ok(secured(StatusCode::OK, "image/svg+xml", svg))
 }
 
 /// A progress bar and its percentage.

@@ -47,7 +47,6 @@ impl pb::worker_server::Worker for Coordinator {
             name: req.name,
             capabilities: req.capabilities.as_ref().map_or(Capabilities::UNDECLARED, capabilities),
             versions: versions.unwrap_or_default(),
-            registered_unix_ms: 0,
         };
         self.inner.db.upsert_worker(&row).await?;
         let detail = format!("{id}: {}", row.capabilities);
@@ -139,7 +138,7 @@ impl pb::worker_server::Worker for Coordinator {
         let req = self.admit_write(request, Role::Worker)?;
         let metrics: EpisodeMetrics = serde_json::from_str(&req.metrics_json)
             .map_err(|e| Status::invalid_argument(format!("metrics_json: {e}")))?;
-        let coordinates = metrics.by_coordinate.idle.len().max(metrics.by_coordinate.active.len());
+        let coordinates = metrics.by_coordinate.coordinates();
         if coordinates > flywheel_core::limits::ACTION_COORDINATES {
             return Err(Status::invalid_argument(format!(
                 "metrics_json: variances of {coordinates} action coordinates: expected at most {}",
