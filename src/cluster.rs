@@ -476,7 +476,7 @@ fn token_lines(text: &str) -> impl Iterator<Item = String> + '_ {
 
 fn versions() -> (String, String, String) {
     (
-        env!("CARGO_PKG_VERSION").to_owned(),
+        crate::VERSION.to_owned(),
         worker::native::mujoco_version().to_owned(),
         worker::native::libtorch_version().unwrap_or_else(|_| "unknown".into()),
     )

@@ -23,7 +23,7 @@ pub struct Args {
 
 pub fn run(args: &Args, data_dir: &Path, assets: Option<&Path>) -> anyhow::Result<ExitCode> {
     let mut problems: Vec<String> = Vec::new();
-    println!("flywheel {}", env!("CARGO_PKG_VERSION"));
+    println!("flywheel {}", crate::VERSION);
 
     let mujoco = native::mujoco_version();
     let verdict = versions::check("MuJoCo", versions::MUJOCO, mujoco).map_err(|e| e.to_string());

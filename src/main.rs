@@ -19,10 +19,14 @@ mod rollout;
 mod rpc;
 mod train;
 
+/// This build: the package version and the commit it was built from (see
+/// `worker/build.rs`), as `--version`, `doctor` and the workers' registrations say it.
+pub const VERSION: &str = concat!(env!("CARGO_PKG_VERSION"), " (", env!("FLYWHEEL_COMMIT"), ")");
+
 /// Runs robot-learning experiments at scale: rollouts, idle detection, PIP and
 /// iterative self-improvement.
 #[derive(Debug, Parser)]
-#[command(name = "flywheel", version, about)]
+#[command(name = "flywheel", version = VERSION, about)]
 struct Cli {
     /// Directory holding the database and the artifacts.
     #[arg(long, global = true, env = "FLYWHEEL_DATA", default_value = coordinator::DEFAULT_DATA_DIR)]
