@@ -316,7 +316,7 @@ pub(crate) async fn open_source(
     }
 }
 
-fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+pub(crate) fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
     Ok(tokio::runtime::Builder::new_multi_thread().enable_all().build()?)
 }
 
@@ -330,7 +330,7 @@ async fn prepare_spec(path: &Path, workers: &mut client::Worker) -> anyhow::Resu
 
 /// Reads and checks the spec at `path`; returns it and its text (which later errors
 /// point into).
-fn read_spec(path: &Path) -> anyhow::Result<(Spec, String)> {
+pub(crate) fn read_spec(path: &Path) -> anyhow::Result<(Spec, String)> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("{}: cannot read the spec", path.display()))?;
     Ok((flywheel_core::spec::parse(&path.display().to_string(), &text)?, text))

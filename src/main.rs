@@ -14,6 +14,7 @@ mod demos;
 mod doctor;
 mod finetune;
 mod progress;
+mod publish;
 mod report;
 mod rollout;
 mod rpc;
@@ -69,6 +70,10 @@ enum Command {
     /// Runs an experiment spec on this machine: an embedded coordinator on the data
     /// directory's database and a local worker pool, through the same code paths.
     Run(cluster::RunArgs),
+    /// Publishes an experiment into a results directory (docs/results): its report,
+    /// its record with provenance, and the pages of every task published there
+    /// (README.md with the tables and figures, claims.md beside the paper's).
+    Publish(publish::Args),
 }
 
 /// The assets directory named on the command line, checked; `None` lets each task
@@ -120,6 +125,7 @@ fn main() -> ExitCode {
         Command::Run(args) => {
             cluster::run(&args, &cli.data_dir, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS)
         }
+        Command::Publish(args) => publish::run(&args, &cli.data_dir).map(|()| ExitCode::SUCCESS),
     };
     match result {
         Ok(code) => code,

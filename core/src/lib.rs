@@ -17,6 +17,7 @@ pub mod metrics;
 pub mod optim;
 pub mod perturb;
 pub mod pipeline;
+pub mod published;
 pub mod results;
 pub mod rnd;
 pub mod rng;

@@ -397,8 +397,9 @@ fn csv_paired(p: Option<&Paired>) -> [String; 4] {
     }
 }
 
-/// The difference with its interval, in points, and p, for the text table.
-fn table_paired(p: Option<&Paired>) -> (String, String) {
+/// The difference with its interval, in points, and p, for the text table ("-" for
+/// both without a pairing).
+pub fn table_paired(p: Option<&Paired>) -> (String, String) {
     match p {
         Some(p) => (
             format!(
@@ -427,11 +428,10 @@ fn aligned(rows: &[Vec<String>]) -> String {
     out
 }
 
-/// The rows pooled over replicates: rate, interval, each replicate's rate and the
-/// spread, the pooled paired differences, and in how many replicates the difference to
-/// the first arm was significant each way.
-fn pooled_table(results: &Results) -> String {
-    let n = results.pooled.iter().map(|p| p.replicates.len()).max().unwrap_or(0);
+/// The cells of the rows pooled over replicates, the header first: rate, interval,
+/// each replicate's rate and the spread, the pooled paired differences, and in how
+/// many replicates the difference to the first arm was significant each way.
+pub fn pooled_cells(results: &Results) -> Vec<Vec<String>> {
     let ci = format!("{:.0}% CI", 100.0 * results.confidence);
     let header = [
         "arm",
@@ -475,8 +475,14 @@ fn pooled_table(results: &Results) -> String {
             pp,
         ]);
     }
+    rows
+}
+
+/// [`pooled_cells`] aligned under a line saying what they are.
+fn pooled_table(results: &Results) -> String {
+    let n = results.pooled.iter().map(|p| p.replicates.len()).max().unwrap_or(0);
     format!("pooled over {n} replicates (paired differences within each replicate, pooled)\n")
-        + &aligned(&rows)
+        + &aligned(&pooled_cells(results))
 }
 
 /// Where and why a row's evaluation stopped ("" while it runs, and for a fixed design).

@@ -10,13 +10,15 @@
 //!   coordinator's dashboard;
 //! - [`joint_motion`]: Fig. 2, one episode's joint motion with its idle segments and
 //!   perturbed steps;
-//! - [`markdown`]: a summary page linking the files.
+//! - [`markdown`]: a summary page linking the files;
+//! - [`docs`]: the pages of `docs/results`, from what `flywheel publish` recorded.
 //!
 //! Text in the PNGs is drawn with a TrueType font found at run time (see [`font`]):
 //! `FLYWHEEL_FONT`, else DejaVu Sans (Debian `fonts-dejavu-core`, which
 //! `scripts/setup.sh` installs). The SVG is always written, since SVG text needs no
 //! glyphs; without a font only the PNG fails, with [`Error::Font`].
 
+pub mod docs;
 pub mod font;
 mod motion;
 mod render;

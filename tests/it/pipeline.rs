@@ -394,18 +394,58 @@ async fn a_changed_spec_reuses_the_stages_it_shares() {
     assert_eq!(second.rows.iter().find(|r| r.round == 1).unwrap().planned, Some(2));
 }
 
-/// The shipped ALOHA smoke specs run every stage of the paper's protocol, tiny.
+/// The shipped ALOHA smoke specs run every stage of the paper's protocol, tiny; and
+/// `flywheel publish` makes of them the pages docs/results has: the same headings and
+/// the same table columns, from the commands those pages name.
 #[test]
-fn the_aloha_smoke_specs_run() {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("experiments");
+fn the_aloha_smoke_specs_run_and_publish_as_docs_results() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let out = tempfile::tempdir().unwrap();
     for name in ["aloha-transfer-cube-smoke", "aloha-insertion-smoke"] {
         let dir = tempfile::tempdir().unwrap();
         let started = Instant::now();
-        let results = results_of(&run(dir.path(), &root.join(format!("{name}.toml")), &[]));
+        let spec = format!("experiments/{name}.toml");
+        let results = results_of(&run(dir.path(), &root.join(&spec), &[]));
         assert_eq!(results.state, "done", "{name}");
         let rounds: Vec<u32> = results.rows.iter().map(|r| r.round).collect();
         assert_eq!(rounds, [0, 0, 0, 0, 0, 0, 1, 1, 1], "{name}: six arms, three improving");
         assert!(results.rows.iter().all(|r| r.summary.episodes == 4), "{name}");
+        let published = Command::new(flywheel_bin())
+            .current_dir(root)
+            .arg("--data-dir")
+            .arg(dir.path())
+            .args(["publish", name, "--spec", &spec, "--out"])
+            .arg(out.path())
+            .output()
+            .unwrap();
+        assert!(published.status.success(), "{name}: {}", String::from_utf8_lossy(&published.stderr));
+        let task = results.task.clone();
+        let record: flywheel_core::published::Published =
+            serde_json::from_slice(&std::fs::read(out.path().join(&task).join("published.json")).unwrap())
+                .unwrap();
+        assert_eq!(record.results, results, "{name}: the record holds the run's results");
+        let counted: u64 =
+            results.rows.iter().map(|r| r.summary.episodes + r.collected.map_or(0, |c| c.0)).sum();
+        assert!(record.provenance.episodes >= counted, "{name}: every recorded episode");
+        assert!(record.provenance.builds().iter().all(|b| b.starts_with("flywheel 0.1.0 (")), "{name}");
+        assert!(!record.coordinates.is_empty(), "{name}: names from a kept failure");
+        for figure in &record.figures {
+            assert!(out.path().join(figure).is_file(), "{name}: {figure}");
+        }
+        assert!(record.figures.iter().any(|f| f.ends_with("fig3-success.svg")), "{name}");
         eprintln!("{name}: {:.1} s", started.elapsed().as_secs_f64());
     }
+    for page in ["README.md", "claims.md"] {
+        let made = std::fs::read_to_string(out.path().join(page)).unwrap();
+        let committed = std::fs::read_to_string(root.join("docs/results").join(page)).unwrap();
+        let (made, committed) =
+            (flywheel_report::docs::outline(&made), flywheel_report::docs::outline(&committed));
+        assert!(made.len() > 10, "{page}: {made:?}");
+        assert_eq!(made, committed, "docs/results/{page} is not what `flywheel publish` writes");
+    }
+    let readme = std::fs::read_to_string(out.path().join("README.md")).unwrap();
+    assert!(readme.contains(
+        "flywheel --data-dir flywheel-data/aloha-insertion-smoke publish aloha-insertion-smoke \
+         --spec experiments/aloha-insertion-smoke.toml --out docs/results"
+    ));
 }

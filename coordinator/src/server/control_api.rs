@@ -6,6 +6,7 @@ use std::time::Duration;
 
 use flywheel_core::pipeline::JobKind;
 use flywheel_core::pipeline::Stage;
+use flywheel_core::published::{Provenance, RanOn};
 use flywheel_core::results;
 use flywheel_core::schedule::{ExperimentState, JobStatus, StageState, Wait};
 use flywheel_core::sequential::{self, Anytime, Outcomes};
@@ -196,6 +197,17 @@ impl pb::control_server::Control for Coordinator {
         }))
     }
 
+    async fn provenance(
+        &self,
+        request: Request<pb::ProvenanceRequest>,
+    ) -> Result<Response<pb::ProvenanceReply>, Status> {
+        let experiment_id = self.admit(request, Role::Worker)?.experiment_id;
+        let provenance = Coordinator::provenance(self, &experiment_id).await?;
+        Ok(Response::new(pb::ProvenanceReply {
+            provenance_json: serde_json::to_string(&provenance).map_err(internal)?,
+        }))
+    }
+
     async fn cancel(&self, request: Request<pb::CancelRequest>) -> Result<Response<pb::CancelReply>, Status> {
         let experiment_id = self.admit_write(request, Role::Admin)?.experiment_id;
         let row = self.experiment_row(&experiment_id).await?;
@@ -327,6 +339,41 @@ impl Coordinator {
         let mut results = results::compute(&row.id, row.state, &spec, &arms, &trials);
         results.policies = policies;
         Ok(results)
+    }
+
+    /// Where an experiment's numbers came from (by id, id prefix or name): the workers
+    /// that ran its jobs as they registered, its times, its episodes' wall time.
+    pub async fn provenance(&self, id: &str) -> Result<Provenance, Status> {
+        let row = self.experiment_row(id).await?;
+        let jobs = self.inner.db.jobs(&row.id).await?;
+        let episodes = self.inner.db.episodes(&row.id).await?;
+        let workers = self
+            .inner
+            .db
+            .workers()
+            .await?
+            .into_iter()
+            .filter_map(|w| {
+                let ran = jobs.iter().filter(|j| j.worker_id.as_deref() == Some(w.id.as_str())).count();
+                (ran > 0).then_some(RanOn {
+                    name: w.name,
+                    versions: w.versions,
+                    slots: w.capabilities.slots,
+                    cores: w.capabilities.cores,
+                    cuda_devices: w.capabilities.cuda_devices,
+                    free_memory_bytes: w.capabilities.free_memory_bytes,
+                    jobs: ran as u64,
+                })
+            })
+            .collect();
+        Ok(Provenance {
+            experiment_id: row.id,
+            created_unix_ms: row.created_unix_ms,
+            finished_unix_ms: row.finished_unix_ms,
+            episodes: episodes.len() as u64,
+            episode_wall_ms: episodes.iter().map(|e| e.wall_ms).sum(),
+            workers,
+        })
     }
 
     /// The recorded episodes of an experiment (by id, id prefix or name).

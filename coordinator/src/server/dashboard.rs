@@ -17,11 +17,11 @@
 //! (`Content-Security-Policy`), so an SVG opened on its own cannot run one either.
 
 use std::collections::HashMap;
-use std::fmt::Write as _;
 
 use axum::extract::{Path, Query, State};
 use axum::http::{HeaderMap, HeaderValue, StatusCode, Uri, header};
 use axum::response::{IntoResponse, Response};
+use flywheel_core::published::utc;
 use flywheel_core::results;
 use maud::{DOCTYPE, Markup, html};
 use proto::v1 as pb;
@@ -415,25 +415,6 @@ fn events_table(events: &[crate::db::Event]) -> Markup {
     }
 }
 
-/// `2026-12-17 03:04:05` from Unix milliseconds (civil-from-days, proleptic Gregorian).
-fn utc(unix_ms: i64) -> String {
-    let secs = unix_ms.div_euclid(1000);
-    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
-    let z = days + 719_468;
-    let era = z.div_euclid(146_097);
-    let doe = z.rem_euclid(146_097);
-    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let day = doy - (153 * mp + 2) / 5 + 1;
-    let month = if mp < 10 { mp + 3 } else { mp - 9 };
-    let year = yoe + era * 400 + i64::from(month <= 2);
-    let mut out = String::new();
-    let _ =
-        write!(out, "{year:04}-{month:02}-{day:02} {:02}:{:02}:{:02}", rem / 3600, rem % 3600 / 60, rem % 60);
-    out
-}
-
 /// A worker as the front page shows it.
 #[derive(Debug, Clone)]
 pub(super) struct WorkerView {
@@ -523,14 +504,6 @@ impl Coordinator {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn times_print_in_utc() {
-        assert_eq!(utc(0), "1970-01-01 00:00:00");
-        // 2026-12-17 03:04:05 UTC, by `date -u -d @1797476645`.
-        assert_eq!(utc(1_797_476_645_000), "2026-12-17 03:04:05");
-        assert_eq!(utc(951_782_400_000), "2000-02-29 00:00:00");
-    }
 
     #[test]
     fn sign_ins_go_back_to_a_local_path() {

@@ -1,0 +1,252 @@
+use super::*;
+use crate::episode::{EndReason, EpisodeMeta, Step};
+use crate::idle::Segment;
+use crate::metrics::{EpisodeMetrics, Mean};
+use crate::results::{Arm, Trial, compute};
+use crate::schedule::ExperimentState;
+
+#[test]
+fn written_arms_strip_only_a_replicate_suffix() {
+    assert_eq!(written_arm("pip/r2"), "pip");
+    assert_eq!(written_arm("pip-bc/r10"), "pip-bc");
+    assert_eq!(written_arm("pip"), "pip");
+    assert_eq!(written_arm("a/rx"), "a/rx");
+    assert_eq!(written_arm("a/r"), "a/r");
+    assert_eq!(replicate_of("pip/r2"), "/r2");
+    assert_eq!(replicate_of("pip"), "");
+}
+
+fn trial(arm: u32, trial: u32, success: bool, idle: bool, variance: (f64, f64)) -> Trial {
+    let mean = |v: f64| Mean { sum: v, n: 1 };
+    let metrics = EpisodeMetrics {
+        seed: u64::from(trial),
+        success,
+        steps: 10,
+        max_reward: u8::from(success),
+        end: if success { EndReason::Success } else { EndReason::MaxSteps },
+        idle_segments: u32::from(idle),
+        idle_steps: if idle { 9 } else { 0 },
+        first_idle: idle.then_some(1),
+        perturbations: 0,
+        perturbed_steps: 0,
+        variance_idle: mean(variance.0),
+        variance_active: mean(variance.1),
+        by_coordinate: Default::default(),
+    };
+    Trial { arm, round: 0, trial, metrics, wall_ms: 100 }
+}
+
+/// Three arms (base, pip-bc, pip) of 4 trials, from the outcomes given per arm
+/// (`None`: not recorded).
+fn three_arms(outcomes: [[Option<bool>; 4]; 3]) -> (Results, Vec<EpisodeRef>) {
+    let text = format!(
+        "name = \"t\"\ntask = \"peg-slot\"\ntrials = 4\n[policies]\np = \"sha256:{}\"\n\
+         [[arms]]\nname = \"base\"\npolicy = \"p\"\nstrategy = {{ name = \"base\" }}\n\
+         [[arms]]\nname = \"pip-bc\"\npolicy = \"p\"\nstrategy = {{ name = \"pip\" }}\n\
+         [[arms]]\nname = \"pip\"\npolicy = \"p\"\nstrategy = {{ name = \"pip\" }}\n",
+        "0".repeat(64)
+    );
+    let spec = crate::spec::parse("t.toml", &text).unwrap();
+    let arms: Vec<Arm> = (0..3)
+        .map(|a| Arm { arm: a, name: spec.arms[a as usize].name.clone(), strategy: serde_json::Value::Null })
+        .collect();
+    let mut trials = Vec::new();
+    for (arm, row) in outcomes.iter().enumerate() {
+        for (t, o) in row.iter().enumerate() {
+            if let Some(success) = o {
+                // Failures idle on even trials; variance idle 1e-4, non-idle 1e-3.
+                trials.push(trial(arm as u32, t as u32, *success, !success && t % 2 == 0, (1e-4, 1e-3)));
+            }
+        }
+    }
+    let results = compute("x", ExperimentState::Done, &spec, &arms, &trials);
+    let episodes = trials
+        .iter()
+        .map(|t| EpisodeRef {
+            arm: t.arm,
+            round: 0,
+            trial: t.trial,
+            success: t.metrics.success,
+            steps: 10,
+            idle_segments: t.metrics.idle_segments,
+            perturbations: 0,
+            artifact: None,
+        })
+        .collect();
+    (results, episodes)
+}
+
+#[test]
+fn compare_pairs_other_arms_by_trial() {
+    let (f, t) = (Some(false), Some(true));
+    // pip-bc F F F T, pip T T F T: pip wins trials 0 and 1, loses none.
+    let (results, episodes) = three_arms([[t, f, t, f], [f, f, f, t], [t, t, f, t]]);
+    let c = compare(&results, &episodes, "pip-bc", "pip", 0);
+    let p = c.paired.unwrap();
+    assert_eq!((p.trials, p.difference), (4, 0.5));
+    // McNemar exact with 2 discordant pairs, both one way: p = 2 * 0.5^2.
+    assert!((p.p_value - 0.5).abs() < 1e-12, "{}", p.p_value);
+
+    // Trial 3 of pip not recorded: only the 3 trials both have pair, +2/3.
+    let (results, episodes) = three_arms([[t, f, t, f], [f, f, f, t], [t, t, f, None]]);
+    let p = compare(&results, &episodes, "pip-bc", "pip", 0).paired.unwrap();
+    assert_eq!(p.trials, 3);
+    assert!((p.difference - 2.0 / 3.0).abs() < 1e-12);
+
+    // An arm that is not there: no pairing, and no panic.
+    assert_eq!(compare(&results, &episodes, "pip-bc", "rnd", 0).paired, None);
+}
+
+#[test]
+fn replicates_pair_with_their_own_replicate() {
+    let (f, t) = (Some(false), Some(true));
+    let (mut results, episodes) = three_arms([[t, f, t, f], [f, f, f, t], [t, t, f, t]]);
+    // As if pip-bc and pip were replicate 0 and 1 of one arm each: nothing pairs.
+    results.rows[1].name = "pip-bc/r0".into();
+    results.rows[2].name = "pip/r1".into();
+    assert_eq!(compare(&results, &episodes, "pip-bc", "pip", 0).paired, None);
+    results.rows[2].name = "pip/r0".into();
+    assert_eq!(compare(&results, &episodes, "pip-bc", "pip", 0).paired.unwrap().trials, 4);
+    assert_eq!(replicate_rows(&results, "pip", 0).len(), 1);
+}
+
+#[test]
+fn arm_lines_failures_and_variance_by_hand() {
+    let (f, t) = (Some(false), Some(true));
+    let (results, _) = three_arms([[t, f, t, f], [f, f, f, t], [t, t, f, t]]);
+    let pip = arm_line(&results, "pip", 0).unwrap();
+    assert_eq!((pip.successes, pip.episodes, pip.rate), (3, 4, 0.75));
+    // pip against base: T T F T vs T F T F: +1 on trials 1 and 3, -1 on trial 2: +1/4.
+    assert_eq!(pip.vs_first.unwrap().difference, 0.25);
+    assert_eq!((pip.above, pip.below), (0, 0));
+    assert!(arm_line(&results, "rnd", 0).is_none());
+    // pip-bc fails trials 0, 1, 2, of which 0 and 2 idle.
+    assert_eq!(failures_idle(&results, "pip-bc"), (2, 3));
+    let (s, i) = share(2, 3, 0.9).unwrap();
+    assert!((s - 2.0 / 3.0).abs() < 1e-12 && i.lo < s && s < i.hi);
+    assert_eq!(share(0, 0, 0.9), None);
+    let v = variance(&results, "base");
+    assert_eq!(v.replicates.len(), 1);
+    let (idle, active) = v.mean().unwrap();
+    assert!((idle - 1e-4).abs() < 1e-15 && (active - 1e-3).abs() < 1e-15);
+    assert_eq!(v.idle_lower(), (1, 1));
+}
+
+#[test]
+fn variance_over_coordinates_skips_the_ones_left_out() {
+    let v = Variance {
+        replicates: vec![(1.0, 2.0), (3.0, 1.0)],
+        by_coordinate: vec![(Some(1.0), Some(3.0)), (Some(5.0), Some(7.0)), (None, Some(1.0))],
+    };
+    assert_eq!(v.mean(), Some((2.0, 1.5)));
+    assert_eq!(v.idle_lower(), (1, 2));
+    assert_eq!(v.over(|_| true), Some((3.0, 5.0)));
+    assert_eq!(v.over(|c| c != 1), Some((1.0, 3.0)));
+    assert_eq!(v.over(|c| c == 2), None);
+    assert!(is_gripper("left/gripper") && !is_gripper("left/waist"));
+}
+
+#[test]
+fn verdicts() {
+    let i = |lo, hi| Some(Interval { lo, hi });
+    assert_eq!(Verdict::positive(i(0.01, 0.05)), Verdict::Agrees);
+    assert_eq!(Verdict::positive(i(-0.05, -0.01)), Verdict::Disagrees);
+    assert_eq!(Verdict::positive(i(-0.01, 0.05)), Verdict::Unsettled);
+    assert_eq!(Verdict::positive(None), Verdict::Missing);
+    assert_eq!(Verdict::of_draws(3, 3), Verdict::Agrees);
+    assert_eq!(Verdict::of_draws(0, 3), Verdict::Disagrees);
+    assert_eq!(Verdict::of_draws(2, 3), Verdict::Unsettled);
+    assert_eq!(Verdict::of_draws(0, 0), Verdict::Missing);
+}
+
+fn step(k: u32, joints: f64, prediction: f64) -> Step {
+    Step {
+        step: k,
+        observation: vec![],
+        action: vec![prediction, 0.0],
+        predicted_action: None,
+        joints: vec![joints, 0.0],
+        reward_stage: 0,
+        idle: false,
+        perturbed: false,
+        paused: false,
+        action_variance: None,
+        coordinate_variance: vec![],
+    }
+}
+
+fn episode(steps: Vec<Step>, recorded: Vec<Segment>) -> Episode {
+    let meta = EpisodeMeta {
+        task: "t".into(),
+        seed: 0,
+        initial_joints: vec![],
+        initial_objects: vec![],
+        policy: "p".into(),
+        strategy: "base".into(),
+        params: "{}".into(),
+        joint_names: vec![],
+        control_hz: 50.0,
+        success: false,
+        max_reward: 0,
+        end: EndReason::MaxSteps,
+        steps: steps.len() as u32,
+        idle_segments: recorded,
+    };
+    Episode { meta, steps, frames: vec![] }
+}
+
+/// 30 steps each. Still joints and still predictions: the chunk measure has its
+/// first value at step 20, so steps 20..30 are still (10 > 8, idle, 10 steps); the
+/// prediction measure from step 1, so 1..30 (29 > 2, idle, 29 steps). Joints moving
+/// 0.1 a step (2.0 a chunk) with still predictions: prediction-idle only. Both
+/// moving: neither.
+#[test]
+fn idle_measures_by_hand() {
+    let still = episode((0..30).map(|k| step(k, 0.0, 0.5)).collect(), vec![Segment { start: 20, end: 30 }]);
+    let moving_joints = episode((0..30).map(|k| step(k, 0.1 * f64::from(k), 0.5)).collect(), vec![]);
+    let moving = episode((0..30).map(|k| step(k, 0.1 * f64::from(k), 0.01 * f64::from(k))).collect(), vec![]);
+    let m = idle_measures([&still, &moving_joints, &moving], &COMPARED);
+    assert_eq!((m.episodes, m.steps, m.recorded_idle), (3, 90, 1));
+    assert_eq!((m.tallies[0].episodes_idle, m.tallies[0].idle_steps), (1, 10));
+    assert_eq!((m.tallies[1].episodes_idle, m.tallies[1].idle_steps), (2, 58));
+    assert_eq!((m.both, m.one, m.neither), (1, 1, 1));
+    // A replaced action is measured by what the policy predicted, not what ran.
+    let mut replaced = moving;
+    for s in &mut replaced.steps {
+        s.predicted_action = Some(vec![0.5, 0.0]);
+    }
+    assert_eq!(idle_measures([&replaced], &COMPARED).tallies[1].episodes_idle, 1);
+}
+
+#[test]
+fn provenance_elapsed_and_builds() {
+    let w = |versions: &str| RanOn {
+        name: "w".into(),
+        versions: versions.into(),
+        slots: 2,
+        cores: 2,
+        cuda_devices: 0,
+        free_memory_bytes: 0,
+        jobs: 1,
+    };
+    let p = Provenance {
+        experiment_id: "x".into(),
+        created_unix_ms: 1_000,
+        finished_unix_ms: None,
+        episodes: 0,
+        episode_wall_ms: 0,
+        workers: vec![w("a"), w("b"), w("a")],
+    };
+    assert_eq!(p.elapsed_ms(4_500), 3_500);
+    assert_eq!(p.builds(), ["a", "b"]);
+    let done = Provenance { finished_unix_ms: Some(2_000), ..p };
+    assert_eq!(done.elapsed_ms(9_999), 1_000);
+}
+
+#[test]
+fn times_print_in_utc() {
+    assert_eq!(utc(0), "1970-01-01 00:00:00");
+    // 2026-12-17 03:04:05 UTC, by `date -u -d @1797476645`.
+    assert_eq!(utc(1_797_476_645_000), "2026-12-17 03:04:05");
+    assert_eq!(utc(951_782_400_000), "2000-02-29 00:00:00");
+}

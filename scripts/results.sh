@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# docs/results: runs the paper's protocol on both ALOHA tasks and publishes it.
+#
+#   bash scripts/results.sh              # the full specs into docs/results (hours on 2 cores)
+#   bash scripts/results.sh --smoke OUT  # the smoke specs into OUT, in minutes
+#
+# Each spec runs on the embedded coordinator under flywheel-data/NAME/, resumably: run
+# it again after an interruption and it goes on where it stopped (or, when done, only
+# publishes). `flywheel publish` then writes OUT/TASK/ (the report and its record) and
+# rewrites OUT/README.md and OUT/claims.md from every task published there. CI runs
+# the same two commands on the smoke specs and checks that the committed pages have
+# the headings and columns they write (tests/it/pipeline.rs).
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+suffix="" out=docs/results
+if [ "${1:-}" = --smoke ]; then
+    suffix=-smoke out=${2:?usage: scripts/results.sh --smoke OUT}
+fi
+bash scripts/setup.sh
+cargo build --release --locked --bin flywheel
+flywheel=./target/release/flywheel
+for task in aloha-insertion aloha-transfer-cube; do
+    name=$task$suffix spec=experiments/$task$suffix.toml
+    $flywheel --data-dir "flywheel-data/$name" run "$spec"
+    $flywheel --data-dir "flywheel-data/$name" publish "$name" --spec "$spec" --out "$out"
+done
+echo "results: $out/README.md, $out/claims.md"

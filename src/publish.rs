@@ -1,0 +1,178 @@
+//! `flywheel publish`: one experiment's numbers into a results directory
+//! (`docs/results`), then that directory's pages rewritten from every experiment
+//! published into it.
+//!
+//! For the experiment it writes `OUT/TASK/`: the report (`flywheel report`: figures as
+//! SVG and PNG, a summary) and `published.json`, which holds the results with their
+//! provenance (the workers and builds that ran it, its wall time), the paired
+//! comparisons the result table lacks, and the idle measures re-run over the kept base
+//! failures. `OUT/README.md` and `OUT/claims.md` are then written from every
+//! `OUT/*/published.json`, so tasks can be published one at a time, each from its own
+//! database, and the pages always show all of them.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, bail};
+use flywheel_core::published::{self, COMPARED, IdleMeasures, Provenance, Published, arms};
+use flywheel_core::spec::PolicyRef;
+use flywheel_report::docs;
+use proto::v1 as pb;
+
+use crate::cluster::{ReadFrom, open_source, read_spec, runtime};
+use crate::rpc::{self, status_err};
+
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    #[command(flatten)]
+    source: ReadFrom,
+    /// Experiment id (or a prefix, or its name).
+    experiment: String,
+    /// The spec it was submitted from, as the pages name it; checked against the
+    /// experiment's id.
+    #[arg(long)]
+    spec: PathBuf,
+    /// The results directory.
+    #[arg(long, default_value = "docs/results")]
+    out: PathBuf,
+    /// Joint-motion figures (paper Fig. 2) per arm of round 0.
+    #[arg(long, default_value_t = 1)]
+    episodes_per_arm: usize,
+}
+
+pub fn run(args: &Args, data_dir: &Path) -> anyhow::Result<()> {
+    runtime()?.block_on(async {
+        let (mut control, mut workers, embedded) = open_source(&args.source, data_dir).await?;
+        let written = publish(&mut control, &mut workers, args).await;
+        if let Some(e) = embedded {
+            e.close().await?;
+        }
+        for f in written? {
+            println!("{}", f.display());
+        }
+        anyhow::Ok(())
+    })
+}
+
+async fn publish(
+    control: &mut client::Control,
+    workers: &mut client::Worker,
+    args: &Args,
+) -> anyhow::Result<Vec<PathBuf>> {
+    let results = rpc::results(control, &args.experiment).await?;
+    let (spec, _) = read_spec(&args.spec)?;
+    // A spec naming policies by path has its id only once they are uploaded.
+    let by_hash = spec.policies.values().all(|p| !matches!(p, PolicyRef::Path(_)));
+    if by_hash && spec.id() != results.experiment_id {
+        bail!(
+            "{}: this spec is experiment {}, not {} ({}): publish names the spec it was run from",
+            args.spec.display(),
+            &spec.id()[..12],
+            &results.experiment_id[..12.min(results.experiment_id.len())],
+            results.name
+        );
+    }
+    let reply = control
+        .provenance(pb::ProvenanceRequest { experiment_id: results.experiment_id.clone() })
+        .await
+        .map_err(status_err("provenance"))?;
+    let provenance: Provenance = serde_json::from_str(&reply.into_inner().provenance_json)?;
+
+    let dir = args.out.join(&results.task);
+    if dir.exists() {
+        std::fs::remove_dir_all(&dir)
+            .with_context(|| format!("{}: cannot clear the task's earlier pages", dir.display()))?;
+    }
+    let files =
+        crate::report::write(control, workers, &results.experiment_id, &dir, args.episodes_per_arm).await?;
+    let figures: Vec<String> = files
+        .iter()
+        .filter(|f| f.extension().is_some_and(|e| e == "svg" || e == "png"))
+        .filter_map(|f| f.strip_prefix(&args.out).ok())
+        .map(|f| f.to_string_lossy().into_owned())
+        .collect();
+
+    let episodes = rpc::episodes(control, &results.experiment_id, false).await?;
+    let comparisons = published::comparisons(&results, &episodes);
+    // The base arm's kept evaluation failures of round 0, every replicate.
+    let base_arms: Vec<u32> =
+        published::replicate_rows(&results, arms::BASE, 0).iter().map(|r| r.arm).collect();
+    let mut measures = IdleMeasures::new(&COMPARED);
+    let mut coordinates = Vec::new();
+    for e in episodes.iter().filter(|e| {
+        base_arms.contains(&e.arm) && e.round == 0 && !e.success && e.trial < results.trials_per_arm
+    }) {
+        let Some(hash) = e.artifact.as_deref() else { continue };
+        let bytes = client::fetch(workers, hash).await.map_err(anyhow::Error::msg)?;
+        let episode = worker::episode_file::read_from(&bytes, Path::new(hash))?;
+        if coordinates.is_empty() {
+            coordinates = episode.meta.joint_names.clone();
+        }
+        measures.add(&episode);
+    }
+    let record = Published {
+        spec: args.spec.to_string_lossy().into_owned(),
+        results,
+        provenance,
+        published_by: crate::VERSION.to_owned(),
+        machine: machine(),
+        published_unix_ms: coordinator::db::now_unix_ms(),
+        coordinates,
+        figures,
+        comparisons,
+        idle_measures: (measures.episodes > 0).then_some(measures),
+    };
+    let record_path = dir.join(docs::RECORD);
+    write(&record_path, &(serde_json::to_string_pretty(&record)? + "\n"))?;
+    let mut written = files;
+    written.push(record_path);
+    written.extend(pages(&args.out)?);
+    Ok(written)
+}
+
+/// Rewrites `OUT/README.md` and `OUT/claims.md` from every `OUT/*/published.json`,
+/// in task order; returns the pages.
+pub fn pages(out: &Path) -> anyhow::Result<Vec<PathBuf>> {
+    let mut records: Vec<Published> = Vec::new();
+    let listing = std::fs::read_dir(out).with_context(|| format!("{}: cannot list", out.display()))?;
+    for entry in listing {
+        let path = entry?.path().join(docs::RECORD);
+        if !path.is_file() {
+            continue;
+        }
+        let text =
+            std::fs::read_to_string(&path).with_context(|| format!("{}: cannot read", path.display()))?;
+        let record: Published = serde_json::from_str(&text)
+            .with_context(|| format!("{}: not a record `flywheel publish` wrote", path.display()))?;
+        records.push(record);
+    }
+    records.sort_by(|a, b| a.results.task.cmp(&b.results.task));
+    let readme = out.join(docs::README);
+    write(&readme, &docs::readme(&records))?;
+    let claims = out.join(docs::CLAIMS);
+    write(&claims, &docs::claims(&records))?;
+    Ok(vec![readme, claims])
+}
+
+fn write(path: &Path, text: &str) -> anyhow::Result<()> {
+    std::fs::write(path, text).with_context(|| format!("{}: cannot write", path.display()))
+}
+
+/// This machine in a few words: its CPU model, CPU threads and memory.
+fn machine() -> String {
+    let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let model = cpuinfo
+        .lines()
+        .find_map(|l| l.strip_prefix("model name").and_then(|r| r.split_once(':')).map(|(_, m)| m.trim()))
+        .unwrap_or("unknown CPU");
+    let meminfo = std::fs::read_to_string("/proc/meminfo").unwrap_or_default();
+    let kib: u64 = meminfo
+        .lines()
+        .find_map(|l| l.strip_prefix("MemTotal:"))
+        .and_then(|r| r.split_whitespace().next()?.parse().ok())
+        .unwrap_or(0);
+    format!(
+        "{model}, {} CPU threads, {:.1} GiB",
+        crate::default_threads(),
+        kib as f64 / f64::from(1u32 << 20)
+    )
+}
