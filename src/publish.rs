@@ -13,13 +13,12 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
-use flywheel_core::published::{self, COMPARED, IdleMeasures, Provenance, Published, arms};
+use flywheel_core::published::{self, COMPARED, IdleMeasures, Published, arms};
 use flywheel_core::spec::PolicyRef;
 use flywheel_report::docs;
-use proto::v1 as pb;
 
 use crate::cluster::{ReadFrom, open_source, read_spec, runtime};
-use crate::rpc::{self, status_err};
+use crate::rpc;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -71,11 +70,7 @@ async fn publish(
             results.name
         );
     }
-    let reply = control
-        .provenance(pb::ProvenanceRequest { experiment_id: results.experiment_id.clone() })
-        .await
-        .map_err(status_err("provenance"))?;
-    let provenance: Provenance = serde_json::from_str(&reply.into_inner().provenance_json)?;
+    let provenance = rpc::provenance(control, &results.experiment_id).await?;
 
     let dir = args.out.join(&results.task);
     if dir.exists() {

@@ -1,7 +1,9 @@
 //! The command line's calls on a coordinator shared by its commands (`cluster.rs` for
-//! submit, status and results, `report.rs`, the benchmarks): reading an experiment's
-//! results and episodes, and a refused call as an error that names the call.
+//! submit, status and results, `report.rs`, `publish.rs`, the benchmarks): reading an
+//! experiment's results, episodes and provenance, and a refused call as an error that
+//! names the call.
 
+use flywheel_core::published::Provenance;
 use flywheel_core::results::{EpisodeRef, Results};
 use proto::v1 as pb;
 
@@ -31,4 +33,13 @@ pub(crate) async fn episodes(
         .await
         .map_err(status_err("episodes"))?;
     Ok(serde_json::from_str(&reply.into_inner().episodes_json)?)
+}
+
+/// Where experiment `id`'s numbers came from: its workers and builds, its times.
+pub(crate) async fn provenance(control: &mut client::Control, id: &str) -> anyhow::Result<Provenance> {
+    let reply = control
+        .provenance(pb::ProvenanceRequest { experiment_id: id.to_owned() })
+        .await
+        .map_err(status_err("provenance"))?;
+    Ok(serde_json::from_str(&reply.into_inner().provenance_json)?)
 }
