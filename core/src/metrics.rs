@@ -146,6 +146,26 @@ impl EpisodeMetrics {
         }
     }
 
+    /// An episode known by its outcome alone: it ended in success or ran out of steps,
+    /// with no idling, no perturbations and no variances recorded.
+    pub fn outcome(seed: u64, success: bool, steps: u32) -> EpisodeMetrics {
+        EpisodeMetrics {
+            seed,
+            success,
+            steps,
+            max_reward: u8::from(success),
+            end: if success { EndReason::Success } else { EndReason::MaxSteps },
+            idle_segments: 0,
+            idle_steps: 0,
+            first_idle: None,
+            perturbations: 0,
+            perturbed_steps: 0,
+            variance_idle: Mean::default(),
+            variance_active: Mean::default(),
+            by_coordinate: CoordinateMeans::default(),
+        }
+    }
+
     /// Whether the episode contains idling.
     pub fn idled(&self) -> bool {
         self.idle_segments > 0

@@ -660,25 +660,9 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::episode::EndReason;
-    use crate::metrics::Mean;
 
     fn trial(arm: u32, trial: u32, success: bool) -> Trial {
-        let metrics = EpisodeMetrics {
-            seed: u64::from(trial),
-            success,
-            steps: 10,
-            max_reward: u8::from(success),
-            end: if success { EndReason::Success } else { EndReason::MaxSteps },
-            idle_segments: 0,
-            idle_steps: 0,
-            first_idle: None,
-            perturbations: 0,
-            perturbed_steps: 0,
-            variance_idle: Mean::default(),
-            variance_active: Mean::default(),
-            by_coordinate: Default::default(),
-        };
+        let metrics = EpisodeMetrics::outcome(u64::from(trial), success, 10);
         Trial { arm, round: 0, trial, metrics, wall_ms: 500 }
     }
 

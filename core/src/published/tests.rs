@@ -19,19 +19,12 @@ fn written_arms_strip_only_a_replicate_suffix() {
 fn trial(arm: u32, trial: u32, success: bool, idle: bool, variance: (f64, f64)) -> Trial {
     let mean = |v: f64| Mean { sum: v, n: 1 };
     let metrics = EpisodeMetrics {
-        seed: u64::from(trial),
-        success,
-        steps: 10,
-        max_reward: u8::from(success),
-        end: if success { EndReason::Success } else { EndReason::MaxSteps },
         idle_segments: u32::from(idle),
         idle_steps: if idle { 9 } else { 0 },
         first_idle: idle.then_some(1),
-        perturbations: 0,
-        perturbed_steps: 0,
         variance_idle: mean(variance.0),
         variance_active: mean(variance.1),
-        by_coordinate: Default::default(),
+        ..EpisodeMetrics::outcome(u64::from(trial), success, 10)
     };
     Trial { arm, round: 0, trial, metrics, wall_ms: 100 }
 }
@@ -60,19 +53,7 @@ fn three_arms(outcomes: [[Option<bool>; 4]; 3]) -> (Results, Vec<EpisodeRef>) {
         }
     }
     let results = compute("x", ExperimentState::Done, &spec, &arms, &trials);
-    let episodes = trials
-        .iter()
-        .map(|t| EpisodeRef {
-            arm: t.arm,
-            round: 0,
-            trial: t.trial,
-            success: t.metrics.success,
-            steps: 10,
-            idle_segments: t.metrics.idle_segments,
-            perturbations: 0,
-            artifact: None,
-        })
-        .collect();
+    let episodes = trials.iter().map(|t| EpisodeRef::of(t, None)).collect();
     (results, episodes)
 }
 

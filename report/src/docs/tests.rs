@@ -38,37 +38,16 @@ fn record(task: &str, successes: [u32; 6]) -> Published {
             let success = t < k;
             let idle = !success && t % 2 == 0;
             let metrics = EpisodeMetrics {
-                seed: u64::from(t),
-                success,
-                steps: 10,
-                max_reward: 0,
-                end: flywheel_core::episode::EndReason::MaxSteps,
                 idle_segments: u32::from(idle),
-                idle_steps: 0,
-                first_idle: None,
-                perturbations: 0,
-                perturbed_steps: 0,
                 variance_idle: Mean { sum: 1e-4, n: 1 },
                 variance_active: Mean { sum: 2e-3, n: 1 },
-                by_coordinate: Default::default(),
+                ..EpisodeMetrics::outcome(u64::from(t), success, 10)
             };
             trials.push(Trial { arm: arm as u32, round: 0, trial: t, metrics, wall_ms: 1 });
         }
     }
     let results = compute("e", ExperimentState::Done, &spec, &arms, &trials);
-    let episodes: Vec<EpisodeRef> = trials
-        .iter()
-        .map(|t| EpisodeRef {
-            arm: t.arm,
-            round: 0,
-            trial: t.trial,
-            success: t.metrics.success,
-            steps: 10,
-            idle_segments: 0,
-            perturbations: 0,
-            artifact: None,
-        })
-        .collect();
+    let episodes: Vec<EpisodeRef> = trials.iter().map(|t| EpisodeRef::of(t, None)).collect();
     Published {
         spec: format!("experiments/{task}.toml"),
         comparisons: comparisons(&results, &episodes),
