@@ -88,14 +88,13 @@ async fn publish(
 
     let episodes = rpc::episodes(control, &results.experiment_id, false).await?;
     let comparisons = published::comparisons(&results, &episodes);
-    // The base arm's kept evaluation failures of round 0, every replicate.
+    // The base arm's kept failures of round 0, every replicate: its evaluation's and
+    // its collection's, the same policy and strategy from other start states.
     let base_arms: Vec<u32> =
         published::replicate_rows(&results, arms::BASE, 0).iter().map(|r| r.arm).collect();
     let mut measures = IdleMeasures::new(&COMPARED);
     let mut coordinates = Vec::new();
-    for e in episodes.iter().filter(|e| {
-        base_arms.contains(&e.arm) && e.round == 0 && !e.success && e.trial < results.trials_per_arm
-    }) {
+    for e in episodes.iter().filter(|e| base_arms.contains(&e.arm) && e.round == 0 && !e.success) {
         let Some(hash) = e.artifact.as_deref() else { continue };
         let bytes = client::fetch(workers, hash).await.map_err(anyhow::Error::msg)?;
         let episode = worker::episode_file::read_from(&bytes, Path::new(hash))?;

@@ -5,7 +5,8 @@
 //! ([`Provenance`]: the workers and the builds that recorded them, the wall time) and
 //! the two things the result table does not carry: paired comparisons between arms
 //! other than the first ([`Comparison`]), and the idle measures re-run over the kept
-//! base failures ([`IdleMeasures`]). The claims ([`claims`]) are read off it; the
+//! failures of the base arm ([`IdleMeasures`]). The claims are read off it with the
+//! helpers below ([`arm_line`], [`failures_idle`], [`variance`], [`Verdict`]); the
 //! Markdown is the report crate's (`flywheel_report::docs`).
 
 use serde::{Deserialize, Serialize};
@@ -153,8 +154,9 @@ pub struct MeasureTally {
     pub idle_steps: u64,
 }
 
-/// The idle detectors re-run over the same episodes (the kept base failures of round
-/// 0): how often each finds idling and how often two agree.
+/// The idle detectors re-run over the same episodes (the base arm's kept failures of
+/// round 0, evaluation and collection): how often each finds idling and how often two
+/// agree.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct IdleMeasures {
     pub episodes: u64,

@@ -298,9 +298,9 @@ fn measure_name(m: &flywheel_core::idle::Measure) -> String {
 
 fn measure_section(p: &Published) -> String {
     let mut md = String::from(
-        "Both of the paper's detectors re-run over the same kept episodes, the base arm's failures in \
-         round 0 (every replicate): the per-chunk one PIP runs on and the per-prediction one of the \
-         paper's real-robot setting.\n\n",
+        "Both of the paper's detectors re-run over the same kept episodes, the base arm's failed \
+         rollouts of round 0 (its evaluation's and its collection's, every replicate): the per-chunk \
+         one PIP runs on and the per-prediction one of the paper's real-robot setting.\n\n",
     );
     let mut rows = vec![vec![
         "measure".to_owned(),
@@ -579,8 +579,8 @@ pub fn claims(tasks: &[Published]) -> String {
     md += &markdown_table(&rows);
 
     md += "\n## Per-prediction and per-chunk idle measures\n\n";
-    md += "Both detectors over the same kept base failures of round 0 (README.md has each task's \
-           table):\n\n";
+    md += "Both detectors over the same kept failures of the base arm in round 0, evaluation and \
+           collection (README.md has each task's table):\n\n";
     let mut rows = vec![vec![
         "task".to_owned(),
         "failures examined".into(),
