@@ -67,7 +67,7 @@ fn pct(x: f64) -> String {
 }
 
 fn points(p: Option<&Paired>) -> String {
-    match p {
+    match p.filter(|p| p.trials > 0) {
         Some(p) => format!(
             "{:+.1} [{:+.1}, {:+.1}] (n {}, p {:.3})",
             100.0 * p.difference,
@@ -366,7 +366,7 @@ fn line_text(p: &Published, name: &str, round: u32) -> String {
 /// The difference of `name` to base in `round`, with how many replicates agree.
 fn gain(p: &Published, name: &str, round: u32) -> (String, Verdict) {
     match arm_line(&p.results, name, round) {
-        Some(l) if l.vs_first.is_some() => {
+        Some(l) if l.vs_first.as_ref().is_some_and(|p| p.trials > 0) => {
             let n = l.replicate_rates.len();
             let text = format!(
                 "{}; replicates above/below 0: {}/{} of {n}",
