@@ -118,7 +118,8 @@ fn state_line(p: &Published) -> String {
             r.state
         )
     };
-    if let Some(saving) = &r.saving {
+    // What stopping saved is known once every arm has stopped or run out.
+    if let Some(saving) = r.saving.as_ref().filter(|_| r.state == "done") {
         line += &format!("; {}", results::saving_line(saving).trim_end());
     }
     line + "."
