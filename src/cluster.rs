@@ -600,14 +600,9 @@ pub fn results_cmd(args: &ResultsArgs, data_dir: &Path) -> anyhow::Result<()> {
 pub fn report_cmd(args: &ReportArgs, data_dir: &Path) -> anyhow::Result<()> {
     runtime()?.block_on(async {
         let (mut control, mut workers, embedded) = open_source(&args.source, data_dir).await?;
-        let files = crate::report::write(
-            &mut control,
-            &mut workers,
-            &args.experiment,
-            &args.out,
-            args.episodes_per_arm,
-        )
-        .await?;
+        let r = results(&mut control, &args.experiment).await?;
+        let kept = crate::rpc::episodes(&mut control, &r.experiment_id, true).await?;
+        let files = crate::report::write(&mut workers, &r, &kept, &args.out, args.episodes_per_arm).await?;
         for f in files {
             println!("{}", f.display());
         }
@@ -660,7 +655,8 @@ pub fn run(args: &RunArgs, data_dir: &Path, assets: Option<&Path>) -> anyhow::Re
         let r = results(&mut control, &id).await?;
         print!("{}", render(&r, &args.format).map_err(anyhow::Error::msg)?);
         if let Some(dir) = &args.report {
-            let files = crate::report::write(&mut control, &mut workers, &id, dir, 2).await?;
+            let kept = crate::rpc::episodes(&mut control, &r.experiment_id, true).await?;
+            let files = crate::report::write(&mut workers, &r, &kept, dir, 2).await?;
             eprintln!("run: report in {} ({} files)", dir.display(), files.len());
         }
         embedded.close().await?;

@@ -77,8 +77,8 @@ async fn publish(
         std::fs::remove_dir_all(&dir)
             .with_context(|| format!("{}: cannot clear the task's earlier pages", dir.display()))?;
     }
-    let files =
-        crate::report::write(control, workers, &results.experiment_id, &dir, args.episodes_per_arm).await?;
+    let episodes = rpc::episodes(control, &results.experiment_id, false).await?;
+    let files = crate::report::write(workers, &results, &episodes, &dir, args.episodes_per_arm).await?;
     let figures: Vec<String> = files
         .iter()
         .filter(|f| f.extension().is_some_and(|e| e == "svg" || e == "png"))
@@ -86,7 +86,6 @@ async fn publish(
         .map(|f| f.to_string_lossy().into_owned())
         .collect();
 
-    let episodes = rpc::episodes(control, &results.experiment_id, false).await?;
     let comparisons = published::comparisons(&results, &episodes);
     // The base arm's kept failures of round 0, every replicate: its evaluation's and
     // its collection's, the same policy and strategy from other start states.

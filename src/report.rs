@@ -5,10 +5,8 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use flywheel_core::results::{EpisodeRef, render};
+use flywheel_core::results::{EpisodeRef, Results, render};
 use flywheel_report::Trace;
-
-use crate::rpc::results;
 
 /// The kept round-0 episodes worth drawing, `per_arm` per arm: perturbed successes
 /// first (a perturbation that got the policy unstuck; with `keep = "failures"` only
@@ -39,27 +37,26 @@ fn kept(figure: flywheel_report::Result<Vec<PathBuf>>, warned: &mut bool) -> any
     }
 }
 
-/// Writes the report of `experiment` into `out`; returns the files written.
+/// Writes the report of `results` into `out`, drawing Fig. 2 from the kept ones of
+/// its `episodes` (fetched through `workers`); returns the files written.
 pub async fn write(
-    control: &mut client::Control,
     workers: &mut client::Worker,
-    experiment: &str,
+    results: &Results,
+    episodes: &[EpisodeRef],
     out: &Path,
     per_arm: usize,
 ) -> anyhow::Result<Vec<PathBuf>> {
     std::fs::create_dir_all(out)
         .with_context(|| format!("{}: cannot create the report directory", out.display()))?;
-    let results = results(control, experiment).await?;
-    let figures = flywheel_report::ExperimentFigures::of(&results);
+    let figures = flywheel_report::ExperimentFigures::of(results);
     let mut files = Vec::new();
     let mut warned = false;
     files.extend(kept(figures.success(&out.join("fig3-success")), &mut warned)?);
     if figures.has_rounds() {
         files.extend(kept(figures.rounds(&out.join("fig5-rounds")), &mut warned)?);
     }
-    let episodes = crate::rpc::episodes(control, &results.experiment_id, true).await?;
     let arms: Vec<String> = results.rows.iter().filter(|r| r.round == 0).map(|r| r.name.clone()).collect();
-    for e in chosen(&episodes, arms.len(), per_arm) {
+    for e in chosen(episodes, arms.len(), per_arm) {
         let hash = e.artifact.as_deref().expect("chosen episodes are kept");
         let bytes = client::fetch(workers, hash).await.map_err(anyhow::Error::msg)?;
         let episode = worker::episode_file::read_from(&bytes, Path::new(hash))?;
@@ -74,7 +71,7 @@ pub async fn write(
         let figure = flywheel_report::joint_motion(&Trace { label, episode: &episode }, None, &stem);
         files.extend(kept(figure, &mut warned)?);
     }
-    let table = render(&results, "table").map_err(anyhow::Error::msg)?;
+    let table = render(results, "table").map_err(anyhow::Error::msg)?;
     let notes = vec![
         format!("Experiment `{}`, {}.", results.experiment_id, results.state),
         format!(
