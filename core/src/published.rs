@@ -75,20 +75,12 @@ pub struct Comparison {
 /// The rows of written arm `name` in `round`: the arm itself, or its replicates
 /// (`NAME/r0`, `NAME/r1`, ...), in replicate order.
 pub fn replicate_rows<'a>(results: &'a Results, name: &str, round: u32) -> Vec<&'a Row> {
-    results.rows.iter().filter(|r| r.round == round && written_arm(&r.name) == name).collect()
+    results.rows.iter().filter(|r| r.round == round && written_arm(r) == name).collect()
 }
 
-/// The arm a row's name was written as: `pip/r2` is a replicate of `pip`.
-pub fn written_arm(row_name: &str) -> &str {
-    match row_name.rsplit_once("/r") {
-        Some((arm, r)) if !r.is_empty() && r.bytes().all(|b| b.is_ascii_digit()) => arm,
-        _ => row_name,
-    }
-}
-
-/// The replicate of a row's name (`0` for an arm without replicates).
-fn replicate_of(row_name: &str) -> &str {
-    row_name.strip_prefix(written_arm(row_name)).unwrap_or("")
+/// The arm a row was written as: the one it is a replicate of, else its own.
+pub fn written_arm(row: &Row) -> &str {
+    row.replicate.as_ref().map_or(&row.name, |r| &r.arm)
 }
 
 /// Whether `row` counts trial `trial`: an evaluation trial before its stopping point.
@@ -108,9 +100,10 @@ pub fn compare(
 ) -> Comparison {
     let (mut b, mut o) = (Vec::new(), Vec::new());
     for base_row in replicate_rows(results, base, round) {
-        let replicate = replicate_of(&base_row.name);
-        let Some(other_row) =
-            replicate_rows(results, other, round).into_iter().find(|r| replicate_of(&r.name) == replicate)
+        let replicate = base_row.replicate.as_ref().map(|r| r.index);
+        let Some(other_row) = replicate_rows(results, other, round)
+            .into_iter()
+            .find(|r| r.replicate.as_ref().map(|r| r.index) == replicate)
         else {
             continue;
         };

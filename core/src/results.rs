@@ -10,7 +10,7 @@ use crate::metrics::{EpisodeMetrics, Summary, paired};
 use crate::pipeline::Stage;
 use crate::schedule::ExperimentState;
 use crate::sequential::{self, Anytime, Outcomes};
-use crate::spec::{IntervalKind, Spec};
+use crate::spec::{IntervalKind, Replicate, Spec};
 use crate::stats::{Interval, clopper_pearson, wilson};
 
 /// An arm as the tables name it.
@@ -65,6 +65,9 @@ pub struct Row {
     /// The row's other columns are on the counted trials only.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub anytime: Option<Anytime>,
+    /// In a spec with `replicates`: the written arm this row is a replicate of.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub replicate: Option<Replicate>,
 }
 
 /// What anytime stopping saved against the fixed design.
@@ -200,6 +203,7 @@ pub fn compute(id: &str, state: ExperimentState, spec: &Spec, arms: &[Arm], epis
         let (n, s) = mine.fold((0, 0), |(n, s), e| (n + 1, s + u64::from(e.metrics.success)));
         row.collected = (n > 0).then_some((n, s));
         row.anytime = anytime.get(&(row.arm, row.round)).copied();
+        row.replicate = spec.arms.get(row.arm as usize).and_then(|a| a.replicate.clone());
     }
     let saving = spec.stop_rule(0).map(|_| Saving {
         counted: eval.len() as u64,
@@ -335,6 +339,7 @@ pub fn rows(
                 planned: None,
                 collected: None,
                 anytime: None,
+                replicate: None,
             });
         }
     }

@@ -5,17 +5,6 @@ use crate::metrics::{EpisodeMetrics, Mean};
 use crate::results::{Arm, Trial, compute};
 use crate::schedule::ExperimentState;
 
-#[test]
-fn written_arms_strip_only_a_replicate_suffix() {
-    assert_eq!(written_arm("pip/r2"), "pip");
-    assert_eq!(written_arm("pip-bc/r10"), "pip-bc");
-    assert_eq!(written_arm("pip"), "pip");
-    assert_eq!(written_arm("a/rx"), "a/rx");
-    assert_eq!(written_arm("a/r"), "a/r");
-    assert_eq!(replicate_of("pip/r2"), "/r2");
-    assert_eq!(replicate_of("pip"), "");
-}
-
 fn trial(arm: u32, trial: u32, success: bool, idle: bool, variance: (f64, f64)) -> Trial {
     let mean = |v: f64| Mean { sum: v, n: 1 };
     let metrics = EpisodeMetrics {
@@ -78,17 +67,51 @@ fn compare_pairs_other_arms_by_trial() {
     assert_eq!(compare(&results, &episodes, "pip-bc", "rnd", 0).paired, None);
 }
 
+/// Base, pip-bc and pip on one trained policy with 2 replicates, as the coordinator
+/// runs it (the spec expanded: arms 0-2 are replicate 0, arms 3-5 replicate 1), 4
+/// trials each from `outcomes` per arm.
+fn replicated(outcomes: [[bool; 4]; 6]) -> (Results, Vec<EpisodeRef>) {
+    let text = "name = \"t\"\ntask = \"peg-slot\"\ntrials = 4\nreplicates = 2\n[demos]\nepisodes = 4\n\
+                [train.p]\n[[arms]]\nname = \"base\"\npolicy = \"p\"\nstrategy = { name = \"base\" }\n\
+                [[arms]]\nname = \"pip-bc\"\npolicy = \"p\"\nstrategy = { name = \"pip\" }\n\
+                [[arms]]\nname = \"pip\"\npolicy = \"p\"\nstrategy = { name = \"pip\" }\n";
+    let spec = crate::spec::parse("t.toml", text).unwrap().expanded();
+    let arms: Vec<Arm> = spec
+        .arms
+        .iter()
+        .enumerate()
+        .map(|(a, arm)| Arm { arm: a as u32, name: arm.name.clone(), strategy: serde_json::Value::Null })
+        .collect();
+    assert_eq!(arms.len(), 6);
+    let trials: Vec<Trial> = outcomes
+        .iter()
+        .enumerate()
+        .flat_map(|(arm, row)| {
+            row.iter().enumerate().map(move |(t, &s)| trial(arm as u32, t as u32, s, false, (0.0, 0.0)))
+        })
+        .collect();
+    let results = compute("x", ExperimentState::Done, &spec, &arms, &trials);
+    let episodes = trials.iter().map(|t| EpisodeRef::of(t, None)).collect();
+    (results, episodes)
+}
+
 #[test]
 fn replicates_pair_with_their_own_replicate() {
-    let (f, t) = (Some(false), Some(true));
-    let (mut results, episodes) = three_arms([[t, f, t, f], [f, f, f, t], [t, t, f, t]]);
-    // As if pip-bc and pip were replicate 0 and 1 of one arm each: nothing pairs.
-    results.rows[1].name = "pip-bc/r0".into();
-    results.rows[2].name = "pip/r1".into();
-    assert_eq!(compare(&results, &episodes, "pip-bc", "pip", 0).paired, None);
-    results.rows[2].name = "pip/r0".into();
-    assert_eq!(compare(&results, &episodes, "pip-bc", "pip", 0).paired.unwrap().trials, 4);
-    assert_eq!(replicate_rows(&results, "pip", 0).len(), 1);
+    let (f, t) = (false, true);
+    // Replicate 0: pip-bc F F F T, pip T T F T (+2 for pip); replicate 1: pip-bc T T T T,
+    // pip F T T T (-1). Pooled within replicates: 8 pairs, +1/8. Pairing pip/r1 with
+    // pip-bc/r0 instead would give 0 and 4 discordant pairs.
+    let (results, episodes) =
+        replicated([[t, f, t, f], [f, f, f, t], [t, t, f, t], [t, t, t, t], [t, t, t, t], [f, t, t, t]]);
+    let rows = replicate_rows(&results, "pip", 0);
+    assert_eq!(rows.iter().map(|r| r.name.as_str()).collect::<Vec<_>>(), ["pip/r0", "pip/r1"]);
+    assert!(rows.iter().all(|r| written_arm(r) == "pip"));
+    let p = compare(&results, &episodes, "pip-bc", "pip", 0).paired.unwrap();
+    assert_eq!((p.trials, p.difference), (8, 0.125));
+    // Without replicates a row is its own written arm.
+    let (plain, _) = three_arms([[Some(true); 4], [Some(true); 4], [Some(true); 4]]);
+    assert_eq!(written_arm(&plain.rows[2]), "pip");
+    assert_eq!(plain.rows[2].replicate, None);
 }
 
 #[test]
