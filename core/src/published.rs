@@ -222,18 +222,6 @@ impl IdleMeasures {
     }
 }
 
-/// [`IdleMeasures::add`] over every episode.
-pub fn idle_measures<'a>(
-    episodes: impl IntoIterator<Item = &'a Episode>,
-    settings: &[(Measure, f64, u32)],
-) -> IdleMeasures {
-    let mut out = IdleMeasures::new(settings);
-    for episode in episodes {
-        out.add(episode);
-    }
-    out
-}
-
 /// What `flywheel publish` wrote of one experiment (`docs/results/TASK/published.json`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Published {
@@ -343,11 +331,7 @@ pub struct Variance {
 impl Variance {
     /// The mean over replicates of (idle, non-idle).
     pub fn mean(&self) -> Option<(f64, f64)> {
-        let n = self.replicates.len() as f64;
-        (n > 0.0).then(|| {
-            let (i, a) = self.replicates.iter().fold((0.0, 0.0), |(i, a), (x, y)| (i + x, a + y));
-            (i / n, a / n)
-        })
+        mean_of_pairs(&self.replicates)
     }
 
     /// Replicates whose idle variance is below their non-idle one, of all.
@@ -365,12 +349,17 @@ impl Variance {
             .filter(|(c, _)| keep(*c))
             .filter_map(|(_, v)| Some((v.0?, v.1?)))
             .collect();
-        let n = picked.len() as f64;
-        (n > 0.0).then(|| {
-            let (i, a) = picked.iter().fold((0.0, 0.0), |(i, a), (x, y)| (i + x, a + y));
-            (i / n, a / n)
-        })
+        mean_of_pairs(&picked)
     }
+}
+
+/// The mean of each side of `pairs` (`None` for none).
+fn mean_of_pairs(pairs: &[(f64, f64)]) -> Option<(f64, f64)> {
+    let n = pairs.len() as f64;
+    (n > 0.0).then(|| {
+        let (i, a) = pairs.iter().fold((0.0, 0.0), |(i, a), (x, y)| (i + x, a + y));
+        (i / n, a / n)
+    })
 }
 
 pub fn variance(results: &Results, name: &str) -> Variance {
@@ -396,6 +385,13 @@ pub fn variance(results: &Results, name: &str) -> Variance {
 /// Whether a coordinate name is a gripper's (in 0..1 units, not radians or metres).
 pub fn is_gripper(name: &str) -> bool {
     name.contains("gripper")
+}
+
+impl Published {
+    /// Whether action coordinate `c` is a gripper's (by its name; `false` unnamed).
+    pub fn is_gripper_at(&self, c: usize) -> bool {
+        self.coordinates.get(c).is_some_and(|n| is_gripper(n))
+    }
 }
 
 /// How a number of ours stands to the paper's claim.

@@ -8,7 +8,7 @@
 //! the commands they name write, on the smoke specs.
 
 use flywheel_core::published::{
-    COMPARED, Published, Verdict, arm_line, arms, failures_idle, is_gripper, share, utc, variance,
+    COMPARED, Published, Verdict, arm_line, arms, failures_idle, share, utc, variance,
 };
 use flywheel_core::results::{self, Paired};
 use flywheel_core::stats::Interval;
@@ -237,33 +237,13 @@ fn task_section(p: &Published) -> String {
     md
 }
 
-/// Each figure once, its SVG shown, with links to its files.
+/// Each figure once, its SVG shown, with links to its files (relative to the pages).
 fn figures(files: &[String]) -> String {
-    let mut md = String::new();
-    let mut stems: Vec<&str> = Vec::new();
-    for f in files {
-        let stem = f.rsplit_once('.').map_or(f.as_str(), |(s, _)| s);
-        if !stems.contains(&stem) {
-            stems.push(stem);
-        }
+    let files: Vec<std::path::PathBuf> = files.iter().map(std::path::PathBuf::from).collect();
+    if files.is_empty() {
+        return "None written.\n".into();
     }
-    for stem in &stems {
-        let mine: Vec<&String> =
-            files.iter().filter(|f| f.rsplit_once('.').map(|(s, _)| s) == Some(*stem)).collect();
-        if let Some(svg) = mine.iter().find(|f| f.ends_with(".svg")) {
-            md += &format!("![{stem}]({svg})\n\n");
-        }
-        let links: Vec<String> = mine
-            .iter()
-            .map(|f| format!("[{}]({f})", f.rsplit_once('/').map_or(f.as_str(), |(_, n)| n)))
-            .collect();
-        md += &links.join(" · ");
-        md += "\n\n";
-    }
-    if stems.is_empty() {
-        md += "None written.\n";
-    }
-    md
+    crate::figure_links(&files, std::path::Path::new(""), crate::Caption::Path)
 }
 
 fn coordinate_name(p: &Published, c: usize) -> String {
@@ -277,10 +257,9 @@ fn coordinate_rows(p: &Published, arm: &str) -> Vec<Vec<String>> {
     for (c, (idle, active)) in v.by_coordinate.iter().enumerate() {
         rows.push(vec![coordinate_name(p, c), sci(*idle), sci(*active), ratio(*idle, *active)]);
     }
-    let gripper = |c: usize| p.coordinates.get(c).is_some_and(|n| is_gripper(n));
     for (label, over) in [
-        ("joints (grippers left out)", v.over(|c| !gripper(c))),
-        ("grippers", v.over(gripper)),
+        ("joints (grippers left out)", v.over(|c| !p.is_gripper_at(c))),
+        ("grippers", v.over(|c| p.is_gripper_at(c))),
         ("all (the pooled number)", v.mean()),
     ] {
         let (i, a) = over.map_or((None, None), |(i, a)| (Some(i), Some(a)));
@@ -415,8 +394,7 @@ fn claims_of(p: &Published) -> Vec<(String, Verdict)> {
         None => "-".into(),
     };
     out.push((text, Verdict::of_draws(lower_in, n)));
-    let gripper = |c: usize| p.coordinates.get(c).is_some_and(|n| is_gripper(n));
-    let joints = v.over(|c| !gripper(c));
+    let joints = v.over(|c| !p.is_gripper_at(c));
     out.push(match joints {
         Some((i, a)) => (
             format!("{} vs {}", sci(Some(i)), sci(Some(a))),
@@ -519,7 +497,6 @@ pub fn claims(tasks: &[Published]) -> String {
             let v = variance(&p.results, name);
             let each: Vec<String> =
                 v.replicates.iter().map(|(i, a)| format!("{} / {}", sci(Some(*i)), sci(Some(*a)))).collect();
-            let gripper = |c: usize| p.coordinates.get(c).is_some_and(|n| is_gripper(n));
             let pair = |x: Option<(f64, f64)>| {
                 x.map_or("-".into(), |(i, a)| format!("{} / {}", sci(Some(i)), sci(Some(a))))
             };
@@ -527,8 +504,8 @@ pub fn claims(tasks: &[Published]) -> String {
                 p.results.task.clone(),
                 name.to_owned(),
                 if each.is_empty() { "-".into() } else { each.join("; ") },
-                pair(v.over(|c| !gripper(c))),
-                pair(v.over(gripper)),
+                pair(v.over(|c| !p.is_gripper_at(c))),
+                pair(v.over(|c| p.is_gripper_at(c))),
             ]);
         }
     }

@@ -209,7 +209,27 @@ pub fn markdown(title: &str, table: &str, notes: &[String], files: &[PathBuf], d
         md.push('\n');
     }
 
-    // Figures in the order of their first file; each figure's files in the given order.
+    md += &figure_links(files, dir, Caption::Name);
+    md.truncate(md.trim_end().len());
+    md.push('\n');
+    md
+}
+
+/// What an image's text says of its figure.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Caption {
+    /// The stem's file name (`fig2`).
+    Name,
+    /// The stem relative to the page's folder (`aloha-insertion/fig2`).
+    Path,
+}
+
+/// Each figure (files sharing a stem, in the order of their first file) as one image,
+/// its SVG when it has one, else its PNG, captioned as `caption` says, followed by
+/// links to all its files, each figure's files in the given order. Paths are written
+/// relative to `dir` when they lie under it.
+pub fn figure_links(files: &[PathBuf], dir: &Path, caption: Caption) -> String {
+    let mut md = String::new();
     let mut figures: Vec<(PathBuf, Vec<&PathBuf>)> = Vec::new();
     for file in files {
         let stem = file.with_extension("");
@@ -219,7 +239,10 @@ pub fn markdown(title: &str, table: &str, notes: &[String], files: &[PathBuf], d
         }
     }
     for (stem, group) in &figures {
-        let name = stem.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let name = match (caption, stem.strip_prefix(dir)) {
+            (Caption::Path, Ok(relative)) => relative.to_string_lossy().into_owned(),
+            _ => stem.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+        };
         let has = |ext: &str| group.iter().find(|f| f.extension().is_some_and(|e| e == ext));
         if let Some(image) = has("svg").or_else(|| has("png")) {
             md.push_str(&format!("![{name}]({})\n\n", link_target(image, dir)));
@@ -234,8 +257,6 @@ pub fn markdown(title: &str, table: &str, notes: &[String], files: &[PathBuf], d
         md.push_str(&links.join(" · "));
         md.push_str("\n\n");
     }
-    md.truncate(md.trim_end().len());
-    md.push('\n');
     md
 }
 

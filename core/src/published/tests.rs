@@ -204,6 +204,18 @@ fn episode(steps: Vec<Step>, recorded: Vec<Segment>) -> Episode {
 /// prediction measure from step 1, so 1..30 (29 > 2, idle, 29 steps). Joints moving
 /// 0.1 a step (2.0 a chunk) with still predictions: prediction-idle only. Both
 /// moving: neither.
+/// [`IdleMeasures::add`] over every episode.
+fn idle_measures<'a>(
+    episodes: impl IntoIterator<Item = &'a Episode>,
+    settings: &[(Measure, f64, u32)],
+) -> IdleMeasures {
+    let mut out = IdleMeasures::new(settings);
+    for episode in episodes {
+        out.add(episode);
+    }
+    out
+}
+
 #[test]
 fn idle_measures_by_hand() {
     let still = episode((0..30).map(|k| step(k, 0.0, 0.5)).collect(), vec![Segment { start: 20, end: 30 }]);
