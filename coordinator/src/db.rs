@@ -611,6 +611,17 @@ impl Db {
             .await?)
     }
 
+    /// An experiment's recorded episodes and the wall time they took, summed.
+    pub async fn episode_totals(&self, experiment_id: &str) -> Result<(u64, u64)> {
+        let (n, wall): (i64, i64) = sqlx::query_as(
+            "SELECT COUNT(*), COALESCE(SUM(wall_ms), 0) FROM episodes WHERE experiment_id = ?",
+        )
+        .bind(experiment_id)
+        .fetch_one(&self.pool)
+        .await?;
+        Ok((n.max(0) as u64, wall.max(0) as u64))
+    }
+
     pub async fn set_experiment_state(&self, id: &str, state: ExperimentState) -> Result<()> {
         self.end_experiment(id, state, None).await
     }

@@ -345,8 +345,13 @@ impl Coordinator {
     /// that ran its jobs as they registered, its times, its episodes' wall time.
     pub async fn provenance(&self, id: &str) -> Result<Provenance, Status> {
         let row = self.experiment_row(id).await?;
-        let jobs = self.inner.db.jobs(&row.id).await?;
-        let episodes = self.inner.db.episodes(&row.id).await?;
+        let mut ran: HashMap<String, u64> = HashMap::new();
+        for job in self.inner.db.jobs(&row.id).await? {
+            if let Some(worker) = job.worker_id {
+                *ran.entry(worker).or_default() += 1;
+            }
+        }
+        let (episodes, episode_wall_ms) = self.inner.db.episode_totals(&row.id).await?;
         let workers = self
             .inner
             .db
@@ -354,15 +359,15 @@ impl Coordinator {
             .await?
             .into_iter()
             .filter_map(|w| {
-                let ran = jobs.iter().filter(|j| j.worker_id.as_deref() == Some(w.id.as_str())).count();
-                (ran > 0).then_some(RanOn {
+                let jobs = ran.get(&w.id).copied()?;
+                Some(RanOn {
                     name: w.name,
                     versions: w.versions,
                     slots: w.capabilities.slots,
                     cores: w.capabilities.cores,
                     cuda_devices: w.capabilities.cuda_devices,
                     free_memory_bytes: w.capabilities.free_memory_bytes,
-                    jobs: ran as u64,
+                    jobs,
                 })
             })
             .collect();
@@ -370,8 +375,8 @@ impl Coordinator {
             experiment_id: row.id,
             created_unix_ms: row.created_unix_ms,
             finished_unix_ms: row.finished_unix_ms,
-            episodes: episodes.len() as u64,
-            episode_wall_ms: episodes.iter().map(|e| e.wall_ms).sum(),
+            episodes,
+            episode_wall_ms,
             workers,
         })
     }
