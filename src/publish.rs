@@ -87,6 +87,7 @@ async fn publish(
         .collect();
 
     let comparisons = published::comparisons(&results, &episodes);
+    let splits = published::splits(&results, &episodes);
     // The base arm's kept failures of round 0, every replicate: its evaluation's and
     // its collection's, the same policy and strategy from other start states.
     let base_arms: Vec<u32> =
@@ -113,6 +114,7 @@ async fn publish(
         figures,
         comparisons,
         idle_measures: (measures.episodes > 0).then_some(measures),
+        splits,
     };
     let record_path = dir.join(docs::RECORD);
     write(&record_path, &(serde_json::to_string_pretty(&record)? + "\n"))?;

@@ -28,11 +28,16 @@ pub(crate) async fn episodes(
     id: &str,
     kept_only: bool,
 ) -> anyhow::Result<Vec<EpisodeRef>> {
-    let reply = control
+    let mut pages = control
         .episodes(pb::EpisodesRequest { experiment_id: id.to_owned(), kept_only })
         .await
-        .map_err(status_err("episodes"))?;
-    Ok(serde_json::from_str(&reply.into_inner().episodes_json)?)
+        .map_err(status_err("episodes"))?
+        .into_inner();
+    let mut episodes = Vec::new();
+    while let Some(page) = pages.message().await.map_err(status_err("episodes"))? {
+        episodes.extend(serde_json::from_str::<Vec<EpisodeRef>>(&page.episodes_json)?);
+    }
+    Ok(episodes)
 }
 
 /// Where experiment `id`'s numbers came from: its workers and builds, its times.

@@ -21,7 +21,21 @@ use crate::db::TrialCounts;
 use crate::db::now_unix_ms;
 use crate::db::{ArmRow, EpisodeRow, ExperimentRow};
 
-use super::{Coordinator, Role, StatusStream, internal, job_update, stored_spec};
+use super::{Coordinator, EpisodesStream, Role, StatusStream, internal, job_update, stored_spec};
+
+/// Episodes per page of an `Episodes` reply: an `EpisodeRef` is under 300 bytes of
+/// JSON, so a page stays well under `proto::MAX_MESSAGE_BYTES`.
+const EPISODES_PER_PAGE: usize = 4096;
+
+/// An episode listing as the JSON pages of an `Episodes` reply, `per_page` episodes
+/// each: at least one page, empty for no episodes, so that a reply always says
+/// something.
+fn episode_pages(episodes: &[results::EpisodeRef], per_page: usize) -> serde_json::Result<Vec<String>> {
+    if episodes.is_empty() {
+        return Ok(vec!["[]".to_owned()]);
+    }
+    episodes.chunks(per_page).map(serde_json::to_string).collect()
+}
 
 /// Where each stage of `spec` stands, from its jobs and recorded trials; a stopped
 /// evaluation counts the trials before its stopping point, and a stage whose queued
@@ -186,15 +200,18 @@ impl pb::control_server::Control for Coordinator {
         }))
     }
 
+    type EpisodesStream = EpisodesStream;
+
     async fn episodes(
         &self,
         request: Request<pb::EpisodesRequest>,
-    ) -> Result<Response<pb::EpisodesReply>, Status> {
+    ) -> Result<Response<EpisodesStream>, Status> {
         let req = self.admit(request, Role::Worker)?;
         let episodes = Coordinator::episodes(self, &req.experiment_id, req.kept_only).await?;
-        Ok(Response::new(pb::EpisodesReply {
-            episodes_json: serde_json::to_string(&episodes).map_err(internal)?,
-        }))
+        let pages = episode_pages(&episodes, EPISODES_PER_PAGE).map_err(internal)?;
+        let replies: Vec<Result<pb::EpisodesReply, Status>> =
+            pages.into_iter().map(|episodes_json| Ok(pb::EpisodesReply { episodes_json })).collect();
+        Ok(Response::new(Box::pin(tokio_stream::iter(replies))))
     }
 
     async fn provenance(
@@ -390,5 +407,30 @@ impl Coordinator {
             .filter(|e| !kept_only || e.episode_artifact.is_some())
             .map(EpisodeRow::into_ref)
             .collect())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use flywheel_core::metrics::EpisodeMetrics;
+    use flywheel_core::results::{EpisodeRef, Trial};
+
+    use super::episode_pages;
+
+    #[test]
+    fn episode_pages_concatenate_to_the_listing() {
+        let episodes: Vec<EpisodeRef> = (0..5)
+            .map(|t| {
+                let metrics = EpisodeMetrics::outcome(u64::from(t), t % 2 == 0, 10);
+                EpisodeRef::of(&Trial { arm: 0, round: 0, trial: t, metrics, wall_ms: 1 }, None)
+            })
+            .collect();
+        let pages = episode_pages(&episodes, 2).unwrap();
+        assert_eq!(pages.len(), 3);
+        let back: Vec<EpisodeRef> =
+            pages.iter().flat_map(|p| serde_json::from_str::<Vec<EpisodeRef>>(p).unwrap()).collect();
+        assert_eq!(back, episodes);
+        assert_eq!(episode_pages(&episodes, 5).unwrap().len(), 1);
+        assert_eq!(episode_pages(&[], 2).unwrap(), ["[]"]);
     }
 }

@@ -219,6 +219,7 @@ async fn write_loop(db: Db, mut rx: mpsc::Receiver<Write>) {
 }
 
 type ChunkStream = Pin<Box<dyn Stream<Item = Result<pb::ArtifactChunk, Status>> + Send>>;
+type EpisodesStream = Pin<Box<dyn Stream<Item = Result<pb::EpisodesReply, Status>> + Send>>;
 type StatusStream = Pin<Box<dyn Stream<Item = Result<pb::StatusReply, Status>> + Send>>;
 
 /// Why serving stopped.
