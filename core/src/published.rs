@@ -89,6 +89,42 @@ fn counts(results: &Results, row: &Row, trial: u32) -> bool {
         && row.anytime.as_ref().is_none_or(|a| a.stop.is_none() || trial < a.trials)
 }
 
+/// The trials `base` and `other` both count in `round`, each replicate paired with the
+/// same replicate: (base's episode, other's episode), pooled over the replicates.
+fn paired_episodes<'e>(
+    results: &Results,
+    episodes: &'e [EpisodeRef],
+    base: &str,
+    other: &str,
+    round: u32,
+) -> Vec<(&'e EpisodeRef, &'e EpisodeRef)> {
+    let mut pairs = Vec::new();
+    for base_row in replicate_rows(results, base, round) {
+        let replicate = base_row.replicate.as_ref().map(|r| r.index);
+        let Some(other_row) = replicate_rows(results, other, round)
+            .into_iter()
+            .find(|r| r.replicate.as_ref().map(|r| r.index) == replicate)
+        else {
+            continue;
+        };
+        let counted = |row: &Row| {
+            let mut by_trial: Vec<&EpisodeRef> = episodes
+                .iter()
+                .filter(|e| e.arm == row.arm && e.round == round && counts(results, row, e.trial))
+                .collect();
+            by_trial.sort_unstable_by_key(|e| e.trial);
+            by_trial
+        };
+        let (ob, oo) = (counted(base_row), counted(other_row));
+        for b in ob {
+            if let Ok(i) = oo.binary_search_by_key(&b.trial, |e| e.trial) {
+                pairs.push((b, oo[i]));
+            }
+        }
+    }
+    pairs
+}
+
 /// `other` against `base` in `round`, each replicate paired with the same replicate,
 /// on the trials both rows count, pooled.
 pub fn compare(
@@ -98,33 +134,9 @@ pub fn compare(
     other: &str,
     round: u32,
 ) -> Comparison {
-    let (mut b, mut o) = (Vec::new(), Vec::new());
-    for base_row in replicate_rows(results, base, round) {
-        let replicate = base_row.replicate.as_ref().map(|r| r.index);
-        let Some(other_row) = replicate_rows(results, other, round)
-            .into_iter()
-            .find(|r| r.replicate.as_ref().map(|r| r.index) == replicate)
-        else {
-            continue;
-        };
-        let outcomes = |row: &Row| {
-            let mut by_trial: Vec<(u32, bool)> = episodes
-                .iter()
-                .filter(|e| e.arm == row.arm && e.round == round && counts(results, row, e.trial))
-                .map(|e| (e.trial, e.success))
-                .collect();
-            by_trial.sort_unstable();
-            by_trial
-        };
-        let (ob, oo) = (outcomes(base_row), outcomes(other_row));
-        for (trial, success) in &ob {
-            if let Ok(i) = oo.binary_search_by_key(trial, |(t, _)| *t) {
-                b.push(*success);
-                o.push(oo[i].1);
-            }
-        }
-    }
-    let paired = (!b.is_empty()).then(|| {
+    let pairs = paired_episodes(results, episodes, base, other, round);
+    let paired = (!pairs.is_empty()).then(|| {
+        let (b, o): (Vec<bool>, Vec<bool>) = pairs.iter().map(|(b, o)| (b.success, o.success)).unzip();
         let p = Pairs::of(&b, &o);
         Paired {
             trials: p.n,
@@ -134,6 +146,76 @@ pub fn compare(
         }
     });
     Comparison { base: base.to_owned(), other: other.to_owned(), round, paired }
+}
+
+/// Where two arms' paired trials part, in one round pooled over the replicates: the
+/// trials only base succeeded in, and those only `other` did, with what the failing
+/// run did. With PIP as `other`, both runs of a trial are the same episode up to PIP's
+/// first perturbation (same start state, same policy), so a trial lost after one is a
+/// trial PIP's perturbation changed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Split {
+    pub base: String,
+    pub other: String,
+    pub round: u32,
+    /// The trials both arms count.
+    pub pairs: u64,
+    /// Base succeeded and `other` failed.
+    pub lost: Parting,
+    /// `other` succeeded and base failed.
+    pub won: Parting,
+}
+
+/// The discordant trials of one direction.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Parting {
+    pub trials: u64,
+    /// Of them, those in which `other` perturbed (PIP fired at least once).
+    pub perturbed: u64,
+    /// The step the first idle segment began in `other`'s run, over the perturbed
+    /// trials: their lower median.
+    pub first_idle_median: Option<u32>,
+    /// The failing run's highest reward, counted: `failed_max_reward[r]` trials reached
+    /// reward `r` and no higher.
+    pub failed_max_reward: Vec<u64>,
+}
+
+impl Parting {
+    fn add(&mut self, other: &EpisodeRef, failed: &EpisodeRef, first_idles: &mut Vec<u32>) {
+        self.trials += 1;
+        if other.perturbations > 0 {
+            self.perturbed += 1;
+            first_idles.extend(other.first_idle);
+        }
+        let r = usize::from(failed.max_reward);
+        if self.failed_max_reward.len() <= r {
+            self.failed_max_reward.resize(r + 1, 0);
+        }
+        self.failed_max_reward[r] += 1;
+    }
+}
+
+/// The lower median: the middle value, or the lower of the two middle ones.
+fn lower_median(mut xs: Vec<u32>) -> Option<u32> {
+    xs.sort_unstable();
+    xs.get(xs.len().saturating_sub(1) / 2).copied()
+}
+
+/// `other` against `base` in `round`, split by which one succeeded (see [`Split`]).
+pub fn split(results: &Results, episodes: &[EpisodeRef], base: &str, other: &str, round: u32) -> Split {
+    let pairs = paired_episodes(results, episodes, base, other, round);
+    let (mut lost, mut won) = (Parting::default(), Parting::default());
+    let (mut lost_idles, mut won_idles) = (Vec::new(), Vec::new());
+    for (b, o) in &pairs {
+        match (b.success, o.success) {
+            (true, false) => lost.add(o, o, &mut lost_idles),
+            (false, true) => won.add(o, b, &mut won_idles),
+            _ => {}
+        }
+    }
+    lost.first_idle_median = lower_median(lost_idles);
+    won.first_idle_median = lower_median(won_idles);
+    Split { base: base.to_owned(), other: other.to_owned(), round, pairs: pairs.len() as u64, lost, won }
 }
 
 /// One idle detector setting, and what it found in the episodes it ran over.
@@ -239,6 +321,10 @@ pub struct Published {
     pub figures: Vec<String>,
     pub comparisons: Vec<Comparison>,
     pub idle_measures: Option<IdleMeasures>,
+    /// PIP against base in every round, split by which one succeeded (records
+    /// published before this field have none).
+    #[serde(default)]
+    pub splits: Vec<Split>,
 }
 
 /// The arms the claims read, as the ALOHA specs name them.
@@ -257,8 +343,20 @@ pub mod arms {
 /// The comparisons `flywheel publish` computes: in every round, PIP + PMPO against PIP
 /// + BC (the issue of Figs. 5-6 the result table's first-arm pairing does not cover).
 pub fn comparisons(results: &Results, episodes: &[EpisodeRef]) -> Vec<Comparison> {
-    let rounds = results.rows.iter().map(|r| r.round).max().unwrap_or(0);
-    (0..=rounds).map(|round| compare(results, episodes, arms::PIP_BC, arms::PIP, round)).collect()
+    (0..=last_round(results))
+        .map(|round| compare(results, episodes, arms::PIP_BC, arms::PIP, round))
+        .collect()
+}
+
+/// PIP against base in every round, split by which one succeeded: where PIP's
+/// perturbations win and lose trials.
+pub fn splits(results: &Results, episodes: &[EpisodeRef]) -> Vec<Split> {
+    (0..=last_round(results)).map(|round| split(results, episodes, arms::BASE, arms::PIP, round)).collect()
+}
+
+/// The last round of the result table.
+pub fn last_round(results: &Results) -> u32 {
+    results.rows.iter().map(|r| r.round).max().unwrap_or(0)
 }
 
 /// An arm in one round with its replicates pooled (or its one row).

@@ -157,6 +157,12 @@ pub struct EpisodeRef {
     pub steps: u32,
     pub idle_segments: u32,
     pub perturbations: u32,
+    /// The highest task reward reached (the task's stage: 0 is nothing done).
+    #[serde(default)]
+    pub max_reward: u8,
+    /// The step its first idle segment began, if it idled.
+    #[serde(default)]
+    pub first_idle: Option<u32>,
     /// The kept MCAP episode, if it was kept.
     pub artifact: Option<String>,
 }
@@ -172,6 +178,8 @@ impl EpisodeRef {
             steps: trial.metrics.steps,
             idle_segments: trial.metrics.idle_segments,
             perturbations: trial.metrics.perturbations,
+            max_reward: trial.metrics.max_reward,
+            first_idle: trial.metrics.first_idle,
             artifact,
         }
     }

@@ -8,7 +8,7 @@
 //! the commands they name write, on the smoke specs.
 
 use flywheel_core::published::{
-    COMPARED, Published, Verdict, arm_line, arms, failures_idle, share, utc, variance,
+    COMPARED, Parting, Published, Verdict, arm_line, arms, failures_idle, last_round, share, utc, variance,
 };
 use flywheel_core::results::{self, Paired};
 use flywheel_core::stats::Interval;
@@ -368,9 +368,26 @@ fn idle_share(p: &Published, name: &str) -> (String, Option<f64>) {
     }
 }
 
+/// A [`Parting`]'s cells: trials, perturbed, first idle, the failing run's rewards.
+fn parting(p: &Parting) -> [String; 4] {
+    let rewards: Vec<String> = p
+        .failed_max_reward
+        .iter()
+        .enumerate()
+        .filter(|(_, n)| **n > 0)
+        .map(|(r, n)| format!("{r}: {n}"))
+        .collect();
+    [
+        p.trials.to_string(),
+        format!("{} ({})", p.perturbed, pct_of(p.perturbed, p.trials)),
+        p.first_idle_median.map_or("-".into(), |s| s.to_string()),
+        if rewards.is_empty() { "-".into() } else { rewards.join(", ") },
+    ]
+}
+
 fn claims_of(p: &Published) -> Vec<(String, Verdict)> {
     let r = &p.results;
-    let last = r.rows.iter().map(|x| x.round).max().unwrap_or(0);
+    let last = last_round(r);
     let mut out = vec![gain(p, arms::PIP, 0)];
     let (text, base_share) = idle_share(p, arms::BASE);
     out.push((
@@ -471,6 +488,41 @@ pub fn claims(tasks: &[Published]) -> String {
     }
     md += &markdown_table(&rows);
 
+    md += "\n## Where PIP and base part\n\n";
+    md += "The paired trials only one of the two succeeded in, every round, pooled over the \
+           replicates. Both runs of a trial are the same episode until PIP's first perturbation, so \
+           a trial PIP lost after perturbing is one its perturbation changed; the step is where that \
+           run's first idle segment began (median), and the highest reward is the failing run's \
+           (the task's stage, counted per reward):\n\n";
+    let mut rows = vec![vec![
+        "task".to_owned(),
+        "round".into(),
+        "pairs".into(),
+        "only base succeeds".into(),
+        "PIP perturbed in them".into(),
+        "first idle (median step)".into(),
+        "PIP's highest reward".into(),
+        "only PIP succeeds".into(),
+        "PIP perturbed in them".into(),
+        "first idle (median step)".into(),
+        "base's highest reward".into(),
+    ]];
+    for p in tasks {
+        for round in 0..=last_round(&p.results) {
+            let mut row = vec![p.results.task.clone(), round.to_string()];
+            match p.splits.iter().find(|s| s.round == round) {
+                Some(s) => {
+                    row.push(s.pairs.to_string());
+                    row.extend(parting(&s.lost));
+                    row.extend(parting(&s.won));
+                }
+                None => row.extend(std::iter::repeat_n("-".to_owned(), 9)),
+            }
+            rows.push(row);
+        }
+    }
+    md += &markdown_table(&rows);
+
     md += "\n## Failures that idle\n\n";
     md += "The share of round-0 failures with at least one idle segment under the spec's detector, \
            pooled over the replicates, with its Wilson interval:\n\n";
@@ -540,7 +592,7 @@ pub fn claims(tasks: &[Published]) -> String {
         "PIP + PMPO vs PIP + BC".into(),
     ]];
     for p in tasks {
-        let last = p.results.rows.iter().map(|x| x.round).max().unwrap_or(0);
+        let last = last_round(&p.results);
         for round in 0..=last {
             let direct = p.comparisons.iter().find(|c| c.round == round).and_then(|c| c.paired.as_ref());
             rows.push(vec![

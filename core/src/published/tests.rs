@@ -67,6 +67,41 @@ fn compare_pairs_other_arms_by_trial() {
     assert_eq!(compare(&results, &episodes, "pip-bc", "rnd", 0).paired, None);
 }
 
+#[test]
+fn splits_count_the_trials_one_arm_alone_won_and_what_the_failing_run_did() {
+    let (f, t) = (Some(false), Some(true));
+    // base T T F F, pip F T T F: pip loses trial 0 and wins trial 2; 1 and 3 agree.
+    let (results, mut episodes) = three_arms([[t, t, f, f], [f, f, f, f], [f, t, t, f]]);
+    for e in &mut episodes {
+        match (e.arm, e.trial) {
+            // The lost trial: pip perturbed after an idle from step 30 and reached reward 1.
+            (2, 0) => (e.perturbations, e.first_idle, e.max_reward) = (1, Some(30), 1),
+            // The won trial: pip perturbed after an idle from step 50; base reached 3.
+            (2, 2) => (e.perturbations, e.first_idle) = (2, Some(50)),
+            (0, 2) => e.max_reward = 3,
+            // An agreeing trial pip perturbed in counts in neither direction.
+            (2, 3) => e.perturbations = 1,
+            _ => {}
+        }
+    }
+    let s = split(&results, &episodes, "base", "pip", 0);
+    assert_eq!(s.pairs, 4);
+    let lost =
+        Parting { trials: 1, perturbed: 1, first_idle_median: Some(30), failed_max_reward: vec![0, 1] };
+    assert_eq!(s.lost, lost);
+    let won =
+        Parting { trials: 1, perturbed: 1, first_idle_median: Some(50), failed_max_reward: vec![0, 0, 0, 1] };
+    assert_eq!(s.won, won);
+    // The split agrees with the paired difference: (won - lost) / pairs.
+    let p = compare(&results, &episodes, "base", "pip", 0).paired.unwrap();
+    assert_eq!(p.difference, (s.won.trials as f64 - s.lost.trials as f64) / s.pairs as f64);
+    assert_eq!(lower_median(vec![5, 1, 3, 9]), Some(3));
+    assert_eq!(lower_median(vec![7]), Some(7));
+    assert_eq!(lower_median(vec![]), None);
+    // Every round of the table, with no arm missing.
+    assert_eq!(splits(&results, &episodes), vec![s]);
+}
+
 /// Base, pip-bc and pip on one trained policy with 2 replicates, as the coordinator
 /// runs it (the spec expanded: arms 0-2 are replicate 0, arms 3-5 replicate 1), 4
 /// trials each from `outcomes` per arm.

@@ -2,7 +2,7 @@
 //! and the numbers land where the claims say.
 
 use flywheel_core::metrics::{EpisodeMetrics, Mean};
-use flywheel_core::published::{Provenance, Published, RanOn, comparisons};
+use flywheel_core::published::{Provenance, Published, RanOn, comparisons, splits};
 use flywheel_core::results::{Arm, EpisodeRef, Trial, compute};
 use flywheel_core::schedule::ExperimentState;
 
@@ -51,6 +51,7 @@ fn record(task: &str, successes: [u32; 6]) -> Published {
     Published {
         spec: format!("experiments/{task}.toml"),
         comparisons: comparisons(&results, &episodes),
+        splits: splits(&results, &episodes),
         results,
         provenance: Provenance {
             experiment_id: "e".into(),
@@ -122,6 +123,10 @@ fn claims_read_the_numbers_they_name() {
     // One round only: the round claims have nothing to read.
     let rounds = page.lines().find(|l| l.starts_with("| PIP + PMPO vs base after")).unwrap();
     assert!(rounds.contains("no data yet"), "{rounds}");
+    // Pip alone succeeds in trials 5-8, where base reached reward 0 (a failure's, by
+    // `EpisodeMetrics::outcome`), without perturbing; base never alone.
+    let split = page.lines().find(|l| l.starts_with("| aloha-insertion | 0 | 20 |")).unwrap();
+    assert_eq!(split, "| aloha-insertion | 0 | 20 | 0 | 0 (-) | - | - | 4 | 0 (0.0%) | - | 0: 4 |");
     let readme = readme(&[record("aloha-insertion", [5, 9, 9, 6, 5, 2])]);
     assert!(readme.contains("![t/fig3-success](t/fig3-success.svg)"), "{readme}");
     assert!(readme.contains("| wall time | 1 h 00 min |"), "{readme}");
