@@ -400,6 +400,39 @@ pub(crate) async fn watch(control: &mut client::Control, id: &str, quiet: bool) 
     Ok(state)
 }
 
+/// SIGINT and SIGTERM (systemd stop, pod deletion, scancel, `kill`) as one source:
+/// the first asks a process to stop gracefully, the next to stop now. Made before the
+/// work starts, so that no signal between two waits is missed.
+/// What a worker does on a first signal, `flywheel worker`'s and `flywheel run`'s.
+const STOPPING: &str = "finishing the episodes under way (trainings stop at the next epoch), giving back the \
+                        rest; a second signal stops now";
+
+struct Interrupts {
+    term: Option<tokio::signal::unix::Signal>,
+}
+
+impl Interrupts {
+    fn new() -> Interrupts {
+        Interrupts { term: tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok() }
+    }
+
+    /// The next SIGINT or SIGTERM.
+    async fn next(&mut self) {
+        let term = async {
+            match self.term.as_mut() {
+                Some(t) => {
+                    t.recv().await;
+                }
+                None => std::future::pending().await,
+            }
+        };
+        tokio::select! {
+            _ = tokio::signal::ctrl_c() => {}
+            () = term => {}
+        }
+    }
+}
+
 pub fn coordinator(args: &CoordinatorArgs, data_dir: &Path) -> anyhow::Result<()> {
     let db = args.db.clone().unwrap_or_else(|| data_dir.join(coordinator::DB_FILE_NAME));
     let with_file = |given: &[String], file: &Option<PathBuf>| -> anyhow::Result<Vec<String>> {
@@ -441,12 +474,9 @@ pub fn coordinator(args: &CoordinatorArgs, data_dir: &Path) -> anyhow::Result<()
         // committed and the process exits 0.
         const DRAIN: Duration = Duration::from_secs(10);
         let (signalled, drain) = tokio::sync::oneshot::channel::<()>();
-        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+        let mut interrupts = Interrupts::new();
         let shutdown = async move {
-            tokio::select! {
-                _ = tokio::signal::ctrl_c() => {}
-                _ = term.recv() => {}
-            }
+            interrupts.next().await;
             eprintln!("coordinator: stopping: answering the calls under way, then committing what is queued");
             let _ = signalled.send(());
         };
@@ -502,20 +532,12 @@ pub fn worker(args: &WorkerArgs, data_dir: &Path, assets: Option<&Path>) -> anyh
     let stop = Arc::new(AtomicBool::new(false));
     runtime()?.block_on(async {
         let flag = Arc::clone(&stop);
+        let mut interrupts = Interrupts::new();
         tokio::spawn(async move {
-            let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
-            let mut signalled = async || {
-                tokio::select! {
-                    _ = tokio::signal::ctrl_c() => {}
-                    _ = async { match term.as_mut() { Some(t) => { t.recv().await; } None => std::future::pending().await } } => {}
-                }
-            };
-            signalled().await;
-            eprintln!(
-                "worker: stopping: finishing the episodes under way (trainings stop at the next epoch), giving back the rest; a second signal stops now"
-            );
+            interrupts.next().await;
+            eprintln!("worker: stopping: {STOPPING}");
             flag.store(true, Ordering::Relaxed);
-            signalled().await;
+            interrupts.next().await;
             eprintln!("worker: stopping now: the leases of unfinished jobs expire");
             std::process::exit(130);
         });
@@ -648,9 +670,30 @@ pub fn run(args: &RunArgs, data_dir: &Path, assets: Option<&Path>) -> anyhow::Re
         );
         let stop = Arc::new(AtomicBool::new(false));
         let worker_config = embedded.local_worker("local", slots, data_dir.join("worker-cache"), assets);
+        let mut interrupts = Interrupts::new();
         let worker = tokio::spawn(worker::remote::run(worker_config, Arc::clone(&stop)));
-        let state = watch(&mut control, &id, false).await?;
+        let state = tokio::select! {
+            state = watch(&mut control, &id, false) => Some(state?),
+            () = interrupts.next() => None,
+        };
         stop.store(true, Ordering::Relaxed);
+        let Some(state) = state else {
+            // Stopped before the end: what the worker is doing is finished and recorded,
+            // its other jobs given back, the database closed; the same command resumes.
+            eprintln!("run: stopping: {STOPPING}");
+            tokio::spawn(async move {
+                interrupts.next().await;
+                eprintln!("run: stopping now: the unfinished jobs run again on the next run");
+                std::process::exit(130);
+            });
+            let stats = worker.await?.map_err(anyhow::Error::msg)?;
+            embedded.close().await?;
+            eprintln!(
+                "run: stopped after {} episodes and {} training jobs this run; the same command resumes",
+                stats.episodes, stats.outputs
+            );
+            std::process::exit(130);
+        };
         let stats = worker.await?.map_err(anyhow::Error::msg)?;
         let r = results(&mut control, &id).await?;
         print!("{}", render(&r, &args.format).map_err(anyhow::Error::msg)?);

@@ -309,11 +309,61 @@ async fn a_killed_run_resumes_to_the_same_results() {
     assert!(a == b, "the resumed run's episodes differ from the uninterrupted run's");
 }
 
+/// SIGTERM (systemd stop, `kill`; Ctrl-C the same) stops a run the way it stops a
+/// worker: the episodes under way are finished and recorded, the other jobs given back
+/// (none left leased, to wait out their lease on the next run), the database closed,
+/// exit 130 with how to resume; run again, it finishes with every trial recorded once.
+/// Before, SIGTERM killed it wherever it was (exit 143).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_sigtermed_run_gives_its_jobs_back_and_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let spec = write_spec(dir.path(), TINY);
+    let data = dir.path().join("stopped");
+    let log_path = dir.path().join("stopped.log");
+    let status = signal_after(&data, &spec, 3, &log_path, "-TERM").await;
+    let log = std::fs::read_to_string(&log_path).unwrap();
+    assert_eq!(status.code(), Some(130), "{log}");
+    assert!(log.contains("run: stopping: finishing the episodes under way"), "{log}");
+    assert!(log.contains("the same command resumes"), "{log}");
+    let db = Db::open(&data.join("flywheel.db")).await.unwrap();
+    let experiment = db.experiments().await.unwrap().remove(0);
+    let jobs = db.jobs(&experiment.id).await.unwrap();
+    db.close().await;
+    assert_eq!(
+        experiment.state,
+        ExperimentState::Running,
+        "the stop came after the end: the test proves nothing"
+    );
+    let leased: Vec<_> = jobs.iter().filter(|j| j.state == JobStatus::Leased).collect();
+    assert!(leased.is_empty(), "jobs left leased after a graceful stop: {leased:?}");
+
+    let resumed = results_of(&run(&data, &spec, &[]));
+    assert_eq!(resumed.experiment_id, experiment.id);
+    let mut trials: Vec<_> =
+        episodes(&data, &experiment.id).await.iter().map(|e| (e.arm, e.round, e.trial)).collect();
+    let all = trials.len();
+    trials.dedup();
+    assert_eq!((all, trials.len()), (28, 28), "every trial recorded, once");
+}
+
 /// Starts `flywheel run` of `spec` on `data` and SIGKILLs it once `episodes` episodes
-/// are recorded. The run is looked at while it is stopped (SIGSTOP), so that it cannot
-/// race past the kill point however slowly a loaded machine lets the check run: it
-/// makes progress only between two looks, 50 ms at a time.
+/// are recorded (see [`signal_after`]).
 pub(crate) async fn kill_after(data: &Path, spec: &Path, episodes: usize, log_path: &Path) {
+    signal_after(data, spec, episodes, log_path, "-KILL").await;
+}
+
+/// Starts `flywheel run` of `spec` on `data`, sends it `signal` once `episodes`
+/// episodes are recorded and waits for it to exit. The run is looked at while it is
+/// stopped (SIGSTOP), so that it cannot race past the signal point however slowly a
+/// loaded machine lets the check run: it makes progress only between two looks, 50 ms
+/// at a time.
+pub(crate) async fn signal_after(
+    data: &Path,
+    spec: &Path,
+    episodes: usize,
+    log_path: &Path,
+    signal: &str,
+) -> std::process::ExitStatus {
     let mut child = Command::new(flywheel_bin())
         .arg("--data-dir")
         .arg(data)
@@ -326,7 +376,7 @@ pub(crate) async fn kill_after(data: &Path, spec: &Path, episodes: usize, log_pa
         .unwrap();
     let log = || std::fs::read_to_string(log_path).unwrap_or_default();
     let pid = child.id().to_string();
-    let signal = |name: &str| {
+    let send = |name: &str| {
         let status = Command::new("kill").args([name, &pid]).status().unwrap();
         assert!(status.success(), "kill {name}");
     };
@@ -337,17 +387,21 @@ pub(crate) async fn kill_after(data: &Path, spec: &Path, episodes: usize, log_pa
             "the run ended before {episodes} episodes were recorded:\n{}",
             log()
         );
-        signal("-STOP");
+        send("-STOP");
         if let Ok(n) = recorded(data).await
             && n >= episodes
         {
             break;
         }
-        signal("-CONT");
+        send("-CONT");
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
-    child.kill().unwrap();
-    child.wait().unwrap();
+    send(signal);
+    if signal != "-KILL" {
+        // A stopped process acts on its other signals once continued.
+        send("-CONT");
+    }
+    child.wait().unwrap()
 }
 
 /// Episodes recorded so far in the run's database, read through a read-only
