@@ -4,8 +4,8 @@ use std::path::{Path, PathBuf};
 
 use flywheel_core::spec::{self, ExecutionSpec};
 use flywheel_core::strategy::Strategy;
-use worker::policy::Policy;
 use worker::policy::finetune::{FineTuneConfig, Init, Recipe, Redetect, RoundData, fine_tune};
+use worker::policy::{Policy, artifact_dir};
 use worker::rollout::RolloutConfig;
 use worker::task::Task;
 use worker::tasks::make_task;
@@ -22,7 +22,9 @@ enum RecipeName {
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// The policy to fine-tune (an artifact flywheel built).
+    /// The policy to fine-tune: an artifact directory flywheel built, or a policy bundle
+    /// as a run stores it (`DATA_DIR/artifacts/HASH`), unpacked into
+    /// `DATA_DIR/worker-cache`.
     #[arg(long)]
     policy: PathBuf,
     /// Directory of MCAP rollouts (successes and failures).
@@ -104,7 +106,8 @@ pub struct Args {
     threads: Option<usize>,
 }
 
-pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
+pub fn run(args: &Args, data_dir: &Path, assets: Option<&Path>) -> anyhow::Result<()> {
+    let policy = artifact_dir(&args.policy, &data_dir.join("worker-cache"))?;
     if let Some(threads) = args.threads {
         worker::kernels::set_torch_threads(threads);
     }
@@ -146,7 +149,7 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
     let mut task = match args.select_trials {
         0 => None,
         _ => {
-            let task_name = Policy::load(&args.policy)?.meta.task;
+            let task_name = Policy::load(&policy)?.meta.task;
             Some(make_task(&task_name, crate::explicit_assets(assets)?.as_ref())?)
         }
     };
@@ -159,11 +162,10 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
     });
     let select =
         task.as_mut().zip(rollout.as_ref()).map(|(task, rollout)| (task.as_mut() as &mut dyn Task, rollout));
-    let report =
-        fine_tune(&args.policy, &episodes, &demos, &config, select, &args.out, &mut |epoch, loss| {
-            eprintln!("epoch {epoch:>3}/{}  objective {loss:.4}", config.epochs);
-            std::ops::ControlFlow::Continue(())
-        })?;
+    let report = fine_tune(&policy, &episodes, &demos, &config, select, &args.out, &mut |epoch, loss| {
+        eprintln!("epoch {epoch:>3}/{}  objective {loss:.4}", config.epochs);
+        std::ops::ControlFlow::Continue(())
+    })?;
     let rejected = report
         .rejected_nll
         .map(|(before, after)| format!(", rejected NLL {before:.3} -> {after:.3}"))

@@ -109,8 +109,12 @@ fn main() -> ExitCode {
         Command::Doctor(args) => doctor::run(&args, &cli.data_dir, cli.assets.as_deref()),
         Command::Demos(args) => demos::run(&args, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS),
         Command::Train(args) => train::run(&args, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS),
-        Command::Finetune(args) => finetune::run(&args, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS),
-        Command::Rollout(args) => rollout::run(&args, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS),
+        Command::Finetune(args) => {
+            finetune::run(&args, &cli.data_dir, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS)
+        }
+        Command::Rollout(args) => {
+            rollout::run(&args, &cli.data_dir, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS)
+        }
         Command::Bench(args) => {
             bench::run(&args, &cli.data_dir, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS)
         }

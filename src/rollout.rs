@@ -13,7 +13,7 @@ use flywheel_core::schedule::ExperimentState;
 use flywheel_core::spec::{ExecutionSpec, IntervalKind};
 use flywheel_core::strategy::{self, IdleConfig, MeasureName, Strategy};
 use worker::episode_file::write_episode;
-use worker::policy::Policy;
+use worker::policy::{Policy, artifact_dir};
 use worker::pool::run_indexed;
 use worker::rollout::{RolloutConfig, check, rollout};
 use worker::tasks::make_task;
@@ -22,11 +22,13 @@ use worker::tasks::make_task;
 pub struct Args {
     #[arg(long, default_value = "peg-slot")]
     task: String,
-    /// Policy artifact directory (from `flywheel train`).
+    /// The policy: an artifact directory (from `flywheel train`), or a policy bundle
+    /// as a run stores it (`DATA_DIR/artifacts/HASH`, the hashes its results list),
+    /// unpacked into `DATA_DIR/worker-cache`.
     #[arg(long)]
     policy: PathBuf,
-    /// The policy of the pause-filtered strategy (trained with --filter-small-actions);
-    /// default: --policy.
+    /// The policy of the pause-filtered strategy (trained with --filter-small-actions),
+    /// a directory or a bundle as --policy; default: --policy.
     #[arg(long)]
     filtered_policy: Option<PathBuf>,
     /// Strategy, repeatable: NAME[:KEY=VALUE,...] with NAME one of base, pip, noise,
@@ -97,7 +99,13 @@ fn parse_measure(text: &str) -> Result<MeasureName, String> {
     }
 }
 
-pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
+pub fn run(args: &Args, data_dir: &Path, assets: Option<&Path>) -> anyhow::Result<()> {
+    let cache = data_dir.join("worker-cache");
+    let policy_dir = artifact_dir(&args.policy, &cache)?;
+    let filtered = match &args.filtered_policy {
+        Some(path) => artifact_dir(path, &cache)?,
+        None => policy_dir.clone(),
+    };
     let assets = crate::explicit_assets(assets)?;
     let probe_task = make_task(&args.task, assets.as_ref())?;
     let idle = IdleConfig {
@@ -125,16 +133,24 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
             strategy: strategy.clone(),
         })
         .collect();
-    let filtered = args.filtered_policy.as_ref().unwrap_or(&args.policy);
     let policy_of = |config: &RolloutConfig| match config.strategy {
-        Strategy::PauseFiltered { .. } => filtered,
-        _ => &args.policy,
+        Strategy::PauseFiltered { .. } => &filtered,
+        _ => &policy_dir,
     };
-    // Check every strategy against its policy and the task once, before starting threads.
+    // Check every strategy against its policy and the task once, before starting threads,
+    // and name each policy used by its hash, as a run's results do.
+    let mut policies: Vec<(String, String)> = Vec::new();
     for config in &configs {
         let policy = Policy::load(policy_of(config))?;
         check(probe_task.as_ref(), &policy, config)
             .map_err(|e| anyhow::anyhow!("--strategy {}: {e}", config.strategy.name()))?;
+        let stage = match config.strategy {
+            Strategy::PauseFiltered { .. } => "filtered-policy",
+            _ => "policy",
+        };
+        if !policies.iter().any(|(s, _)| s == stage) {
+            policies.push((stage.to_owned(), policy.id().to_owned()));
+        }
     }
     drop(probe_task);
     if let Some(out) = &args.out {
@@ -145,8 +161,8 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
     let threads = args.threads.unwrap_or_else(crate::default_threads);
     let needs_filtered = configs.iter().any(|c| matches!(c.strategy, Strategy::PauseFiltered { .. }));
     let init = || {
-        let filtered = needs_filtered.then(|| Policy::load(filtered)).transpose()?;
-        Ok((make_task(&args.task, assets.as_ref())?, Policy::load(&args.policy)?, filtered))
+        let filtered = needs_filtered.then(|| Policy::load(&filtered)).transpose()?;
+        Ok((make_task(&args.task, assets.as_ref())?, Policy::load(&policy_dir)?, filtered))
     };
     let n_strategies = configs.len();
     let total = args.episodes * n_strategies;
@@ -187,7 +203,7 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
     }
     let seconds = started.elapsed().as_secs_f64();
     let steps: u64 = results.iter().map(|m| u64::from(m.steps)).sum();
-    let table = table(args, &configs, results);
+    let table = table(args, &configs, results, policies);
     eprintln!(
         "{}: {} episodes per strategy on shared seeds from {}; idle: {:?} measure, epsilon {}, T {}{}",
         args.task,
@@ -212,8 +228,14 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
 }
 
 /// The same table as an experiment's: one arm per strategy, trials paired by seed
-/// (`results` interleave the strategies: item j is strategy j % S, episode j / S).
-fn table(args: &Args, configs: &[RolloutConfig], results: Vec<EpisodeMetrics>) -> Results {
+/// (`results` interleave the strategies: item j is strategy j % S, episode j / S),
+/// with the `policies` rolled out as (`policy` or `filtered-policy`, artifact hash).
+fn table(
+    args: &Args,
+    configs: &[RolloutConfig],
+    results: Vec<EpisodeMetrics>,
+    policies: Vec<(String, String)>,
+) -> Results {
     let n_strategies = configs.len();
     let arms: Vec<Arm> = configs
         .iter()
@@ -245,7 +267,7 @@ fn table(args: &Args, configs: &[RolloutConfig], results: Vec<EpisodeMetrics>) -
         interval: IntervalKind::Wilson,
         trials_per_arm: args.episodes as u32,
         rows: rows(args.confidence, IntervalKind::Wilson, &arms, &trials, &|_| 0),
-        policies: Vec::new(),
+        policies,
         pooled: Vec::new(),
         saving: None,
     }

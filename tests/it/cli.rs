@@ -154,3 +154,57 @@ fn a_missing_policy_directory_is_named_at_its_line() {
     assert!(stderr.contains("spec.toml:5:8: policies.base = \"nowhere\": "), "{stderr}");
     assert_eq!(stderr.matches("No such file or directory").count(), 1, "{stderr}");
 }
+
+/// `flywheel rollout --policy` takes a run's stored artifact (a bundle named by its
+/// hash) as well as a directory: it is unpacked into the data directory's cache under
+/// its hash, and rolls out the same episodes as the directory it was made from. A
+/// file that is no bundle is refused with its path.
+#[test]
+fn rollout_takes_a_policy_bundle_as_a_run_stores_it() {
+    let fixture = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/peg-slot-bc");
+    let dir = tempfile::tempdir().unwrap();
+    let bytes = worker::policy::bundle(&fixture).unwrap();
+    let hash = flywheel_core::bundle::sha256_hex(&bytes);
+    let stored = dir.path().join("artifacts").join(&hash);
+    std::fs::create_dir_all(stored.parent().unwrap()).unwrap();
+    std::fs::write(&stored, &bytes).unwrap();
+    let rollout = |policy: &std::path::Path, summary: &str| {
+        Command::new(flywheel_bin())
+            .current_dir(dir.path())
+            .args([
+                "--data-dir",
+                "data",
+                "rollout",
+                "--episodes",
+                "2",
+                "--threads",
+                "1",
+                "--summary-json",
+                summary,
+            ])
+            .arg("--policy")
+            .arg(policy)
+            .output()
+            .unwrap()
+    };
+    for (policy, summary) in [(fixture.as_path(), "from-dir.json"), (stored.as_path(), "from-bundle.json")] {
+        let out = rollout(policy, summary);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    }
+    let cached = dir.path().join("data/worker-cache/policies").join(&hash);
+    assert_eq!(worker::policy::Policy::load(&cached).unwrap().id(), hash);
+    let summary = |name: &str| std::fs::read_to_string(dir.path().join(name)).unwrap();
+    assert_eq!(summary("from-dir.json"), summary("from-bundle.json"));
+    let table: serde_json::Value = serde_json::from_str(&summary("from-bundle.json")).unwrap();
+    assert_eq!(table["policies"], serde_json::json!([["policy", hash]]));
+
+    let junk = dir.path().join("junk");
+    std::fs::write(&junk, b"not a bundle").unwrap();
+    let out = rollout(&junk, "junk.json");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert!(
+        stderr.contains(&format!("{}: neither an artifact directory nor a policy bundle", junk.display())),
+        "{stderr}"
+    );
+}

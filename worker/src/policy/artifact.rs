@@ -245,6 +245,40 @@ pub fn unbundle(bytes: &[u8], dir: &Path) -> Result<()> {
     Ok(())
 }
 
+/// Unpacks the policy bundle `bytes`, whose hash is `hash`, into
+/// `cache/policies/HASH` unless a policy is there already; returns that directory. The
+/// files land in a `.partial` sibling first and are renamed into place, so a crash
+/// never leaves half a policy under its hash.
+pub fn cache_bundle(bytes: &[u8], hash: &str, cache: &Path) -> Result<PathBuf> {
+    let dir = cache.join("policies").join(hash);
+    if dir.join(META_FILE).is_file() {
+        return Ok(dir);
+    }
+    let tmp = cache.join("policies").join(format!("{hash}.partial"));
+    let _ = std::fs::remove_dir_all(&tmp);
+    unbundle(bytes, &tmp)?;
+    std::fs::rename(&tmp, &dir)
+        .or_else(|e| if dir.is_dir() { Ok(()) } else { Err(e) })
+        .map_err(io_err(&dir))?;
+    Ok(dir)
+}
+
+/// The artifact directory that `path` names: `path` itself when it is a directory (from
+/// `flywheel train`), else the policy bundle it holds (a run's artifact, as
+/// `DATA_DIR/artifacts/HASH` stores it) unpacked into `cache` by [`cache_bundle`].
+pub fn artifact_dir(path: &Path, cache: &Path) -> Result<PathBuf> {
+    if path.is_dir() {
+        return Ok(path.to_path_buf());
+    }
+    let bytes = std::fs::read(path).map_err(io_err(path))?;
+    let files = flywheel_core::bundle::unpack(&bytes)
+        .map_err(|e| policy_err(path, format!("neither an artifact directory nor a policy bundle ({e})")))?;
+    if !files.iter().any(|(name, _)| name == META_FILE) {
+        return Err(policy_err(path, format!("a bundle without {META_FILE}: not a policy")));
+    }
+    cache_bundle(&bytes, &flywheel_core::bundle::sha256_hex(&bytes), cache)
+}
+
 /// The content hash of the artifact in `dir`: the SHA-256 of its bundle.
 pub fn artifact_id(dir: &Path) -> Result<String> {
     Ok(flywheel_core::bundle::sha256_hex(&bundle(dir)?))

@@ -25,5 +25,7 @@ mod model;
 pub mod select;
 pub mod train;
 
-pub use artifact::{META_FILE, Policy, PolicyMeta, Prediction, Source, bundle, unbundle};
+pub use artifact::{
+    META_FILE, Policy, PolicyMeta, Prediction, Source, artifact_dir, bundle, cache_bundle, unbundle,
+};
 pub use model::{Mlp, MlpShape, ScaleHead};

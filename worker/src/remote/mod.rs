@@ -25,7 +25,7 @@ use tokio::sync::mpsc;
 use crate::episode_file::read_from;
 use crate::native::AssetsDir;
 use crate::policy::finetune::fine_tune;
-use crate::policy::{Policy, unbundle};
+use crate::policy::{Policy, cache_bundle};
 use crate::rollout::{RolloutConfig, rollout};
 use crate::task::Task;
 use crate::tasks::make_task;
@@ -95,13 +95,7 @@ async fn ensure_policy(client: &mut Worker, cache: &Path, hash: &str) -> Result<
         return Ok(dir);
     }
     let bytes = fetch(client, hash).await?;
-    let tmp = cache.join("policies").join(format!("{hash}.partial"));
-    let _ = std::fs::remove_dir_all(&tmp);
-    unbundle(&bytes, &tmp).map_err(|e| e.to_string())?;
-    std::fs::rename(&tmp, &dir)
-        .or_else(|e| if dir.is_dir() { Ok(()) } else { Err(e) })
-        .map_err(|e| e.to_string())?;
-    Ok(dir)
+    cache_bundle(&bytes, hash, cache).map_err(|e| e.to_string())
 }
 
 /// Runs a worker until `stop` is set (then drains) or the coordinator refuses it.
