@@ -400,13 +400,13 @@ pub(crate) async fn watch(control: &mut client::Control, id: &str, quiet: bool) 
     Ok(state)
 }
 
-/// SIGINT and SIGTERM (systemd stop, pod deletion, scancel, `kill`) as one source:
-/// the first asks a process to stop gracefully, the next to stop now. Made before the
-/// work starts, so that no signal between two waits is missed.
 /// What a worker does on a first signal, `flywheel worker`'s and `flywheel run`'s.
 const STOPPING: &str = "finishing the episodes under way (trainings stop at the next epoch), giving back the \
                         rest; a second signal stops now";
 
+/// SIGINT and SIGTERM (systemd stop, pod deletion, scancel, `kill`) as one source:
+/// the first asks a process to stop gracefully, the next to stop now. Made before the
+/// work starts, so that no signal between two waits is missed.
 struct Interrupts {
     term: Option<tokio::signal::unix::Signal>,
 }
@@ -677,16 +677,18 @@ pub fn run(args: &RunArgs, data_dir: &Path, assets: Option<&Path>) -> anyhow::Re
             () = interrupts.next() => None,
         };
         stop.store(true, Ordering::Relaxed);
-        let Some(state) = state else {
-            // Stopped before the end: what the worker is doing is finished and recorded,
-            // its other jobs given back, the database closed; the same command resumes.
+        if state.is_none() {
             eprintln!("run: stopping: {STOPPING}");
             tokio::spawn(async move {
                 interrupts.next().await;
                 eprintln!("run: stopping now: the unfinished jobs run again on the next run");
                 std::process::exit(130);
             });
-            let stats = worker.await?.map_err(anyhow::Error::msg)?;
+        }
+        let stats = worker.await?.map_err(anyhow::Error::msg)?;
+        let Some(state) = state else {
+            // Stopped before the end: what the worker was doing is finished and recorded,
+            // its other jobs given back; the database closed, the same command resumes.
             embedded.close().await?;
             eprintln!(
                 "run: stopped after {} episodes and {} training jobs this run; the same command resumes",
@@ -694,7 +696,6 @@ pub fn run(args: &RunArgs, data_dir: &Path, assets: Option<&Path>) -> anyhow::Re
             );
             std::process::exit(130);
         };
-        let stats = worker.await?.map_err(anyhow::Error::msg)?;
         let r = results(&mut control, &id).await?;
         print!("{}", render(&r, &args.format).map_err(anyhow::Error::msg)?);
         if let Some(dir) = &args.report {

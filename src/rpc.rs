@@ -28,16 +28,7 @@ pub(crate) async fn episodes(
     id: &str,
     kept_only: bool,
 ) -> anyhow::Result<Vec<EpisodeRef>> {
-    let mut pages = control
-        .episodes(pb::EpisodesRequest { experiment_id: id.to_owned(), kept_only })
-        .await
-        .map_err(status_err("episodes"))?
-        .into_inner();
-    let mut episodes = Vec::new();
-    while let Some(page) = pages.message().await.map_err(status_err("episodes"))? {
-        episodes.extend(serde_json::from_str::<Vec<EpisodeRef>>(&page.episodes_json)?);
-    }
-    Ok(episodes)
+    client::episodes(control, id, kept_only).await.map_err(status_err("episodes"))
 }
 
 /// Where experiment `id`'s numbers came from: its workers and builds, its times.

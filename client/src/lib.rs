@@ -7,6 +7,7 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use flywheel_core::bundle::sha256_hex;
+use flywheel_core::results::EpisodeRef;
 use proto::v1 as pb;
 use proto::v1::control_client::ControlClient;
 use proto::v1::worker_client::WorkerClient;
@@ -148,6 +149,26 @@ pub async fn fetch(client: &mut Worker, hash: &str) -> Result<Vec<u8>, String> {
         return Err(format!("artifact {hash} arrived with hash {got}: refusing it"));
     }
     Ok(bytes)
+}
+
+/// The recorded episodes of experiment `id` (all, or only those kept as MCAP): the
+/// `Episodes` reply's pages, concatenated in the order they arrive. A page that is not
+/// an episode list is `DataLoss`.
+pub async fn episodes(
+    client: &mut Control,
+    id: &str,
+    kept_only: bool,
+) -> Result<Vec<EpisodeRef>, tonic::Status> {
+    let request = pb::EpisodesRequest { experiment_id: id.to_owned(), kept_only };
+    let mut pages = client.episodes(request).await?.into_inner();
+    let mut episodes = Vec::new();
+    while let Some(page) = pages.message().await? {
+        let page: Vec<EpisodeRef> = serde_json::from_str(&page.episodes_json).map_err(|e| {
+            tonic::Status::data_loss(format!("an episodes page that is no episode list: {e}"))
+        })?;
+        episodes.extend(page);
+    }
+    Ok(episodes)
 }
 
 /// Uploads an artifact in chunks, retried as [`retry`] does; returns its hash.

@@ -676,17 +676,8 @@ fn a_sigtermed_coordinator_exits_cleanly_and_loses_nothing() {
     let _ = watcher.wait();
 
     let (mut again, url) = coordinator_process(&db);
-    let episodes = rt.block_on(async {
-        let request = pb::EpisodesRequest { experiment_id: id.clone(), kept_only: false };
-        let mut pages = control(&url, WORKER).await.episodes(request).await.unwrap().into_inner();
-        let mut episodes = Vec::new();
-        while let Some(page) = pages.message().await.unwrap() {
-            episodes.extend(
-                serde_json::from_str::<Vec<flywheel_core::results::EpisodeRef>>(&page.episodes_json).unwrap(),
-            );
-        }
-        episodes
-    });
+    let episodes =
+        rt.block_on(async { client::episodes(&mut control(&url, WORKER).await, &id, false).await.unwrap() });
     assert_eq!(episodes.iter().map(|e| (e.arm, e.trial)).collect::<Vec<_>>(), [(0, 0), (0, 1)]);
     again.kill().unwrap();
     again.wait().unwrap();
