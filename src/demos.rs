@@ -41,9 +41,17 @@ pub struct Args {
     /// Standard deviation of the tremor while paused (metres of end-effector or hand position).
     #[arg(long, default_value_t = PauseConfig::teleop().jitter)]
     pause_jitter: f64,
-    /// Pause only at these sites (comma separated, e.g. grasp,insertion); default: all.
+    /// Pause only at these sites (comma separated, e.g. grasp,insertion,random); default: all.
     #[arg(long, value_delimiter = ',')]
     pause_at: Vec<String>,
+    /// Operator noise: standard deviation of the noise on the position targets at every
+    /// step (metres of end-effector or hand position); 0 is none.
+    #[arg(long, default_value_t = 0.0)]
+    operator_noise: f64,
+    /// Pause sites at random script times per demonstration, besides the task's named
+    /// ones (site `random`).
+    #[arg(long, default_value_t = 0)]
+    random_pause_sites: u32,
     /// Also record camera frames (PNG, foxglove.CompressedImage on /camera); needs EGL.
     #[arg(long)]
     render: bool,
@@ -76,18 +84,10 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
         max_steps: args.pause_max_steps,
         jitter: args.pause_jitter,
         sites: args.pause_at.clone(),
+        noise: args.operator_noise,
+        random_sites: args.random_pause_sites,
     };
-    anyhow::ensure!(
-        (0.0..=1.0).contains(&pauses.probability),
-        "--pause-probability {}: expected a probability in [0, 1]",
-        pauses.probability
-    );
-    anyhow::ensure!(
-        pauses.min_steps <= pauses.max_steps,
-        "--pause-min-steps {} is above --pause-max-steps {}",
-        pauses.min_steps,
-        pauses.max_steps
-    );
+    pauses.validate().map_err(|e| anyhow::anyhow!("pauses: {e}"))?;
     let assets = crate::explicit_assets(assets)?;
     let render = args.render.then(|| RenderConfig {
         camera: args.camera.clone(),

@@ -112,9 +112,71 @@ pub struct PauseConfig {
     /// Standard deviation of the jitter added to the held targets while paused, in the
     /// targets' units (metres for end-effector positions, joint units otherwise).
     pub jitter: f64,
-    /// The sites (as the task's expert names them, e.g. `grasp`, `insertion`) where the
-    /// expert may pause; empty means every site.
+    /// The sites (as the task's expert names them, e.g. `grasp`, `insertion`, and
+    /// `random` for the random ones) where the expert may pause; empty means every site.
     pub sites: Vec<String>,
+    /// Operator noise: the standard deviation of white noise added to the position
+    /// targets at every step, paused or not (in the targets' units); 0, the default,
+    /// is none.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub noise: f64,
+    /// Pause sites at random script times, drawn per demonstration on top of the
+    /// task's named ones (`random` in `sites`), each paused at like those: pauses at
+    /// states that other demonstrations pass through without stopping, so that a
+    /// paused state looks like a moving one. 0, the default, is none.
+    #[serde(skip_serializing_if = "is_zero_u32")]
+    pub random_sites: u32,
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
+}
+
+fn is_zero_u32(x: &u32) -> bool {
+    *x == 0
+}
+
+/// The name of the pause sites [`random_sites`] draws.
+pub const RANDOM_SITE: &str = "random";
+
+/// `config.random_sites` sites at uniform script times in `1..duration`, from `rng`
+/// (none when the script is too short to have an inside).
+pub fn random_sites(config: &PauseConfig, duration: u32, rng: &mut Rng) -> Vec<PauseSite> {
+    if duration < 2 {
+        return Vec::new();
+    }
+    (0..config.random_sites)
+        .map(|_| PauseSite { name: RANDOM_SITE, t: rng.int_inclusive(1, u64::from(duration - 1)) as u32 })
+        .collect()
+}
+
+/// The operator's hand on the targets of one demonstration: tremor (`jitter`) while
+/// paused and operator `noise` at every step, each from its own seeded stream, so
+/// that turning one on leaves the other's draws as they were.
+#[derive(Debug, Clone)]
+pub struct Hand {
+    jitter: f64,
+    noise: f64,
+    jitter_rng: Rng,
+    noise_rng: Rng,
+}
+
+impl Hand {
+    pub fn new(config: &PauseConfig, jitter_rng: Rng, noise_rng: Rng) -> Hand {
+        Hand { jitter: config.jitter, noise: config.noise, jitter_rng, noise_rng }
+    }
+
+    /// Moves the position targets `xs` of one step as the hand does.
+    pub fn apply<'a>(&mut self, paused: bool, xs: impl IntoIterator<Item = &'a mut f64>) {
+        for x in xs {
+            if paused {
+                *x += self.jitter * self.jitter_rng.normal();
+            }
+            if self.noise > 0.0 {
+                *x += self.noise * self.noise_rng.normal();
+            }
+        }
+    }
 }
 
 impl PauseConfig {
@@ -128,6 +190,8 @@ impl PauseConfig {
             max_steps: 60,
             jitter: 3e-4,
             sites: Vec::new(),
+            noise: 0.0,
+            random_sites: 0,
         }
     }
 
@@ -150,9 +214,16 @@ impl PauseConfig {
         if !(self.jitter.is_finite() && self.jitter >= 0.0) {
             return Err(format!("jitter = {}: expected a standard deviation >= 0", self.jitter));
         }
+        if !(self.noise.is_finite() && self.noise >= 0.0) {
+            return Err(format!("noise = {}: expected a standard deviation >= 0", self.noise));
+        }
+        crate::limits::count("random_sites", self.random_sites.into(), 0, MAX_RANDOM_SITES.into())?;
         Ok(())
     }
 }
+
+/// The most random pause sites a demonstration may have.
+pub const MAX_RANDOM_SITES: u32 = 100;
 
 impl Default for PauseConfig {
     fn default() -> PauseConfig {
@@ -270,6 +341,61 @@ mod tests {
 
     /// Two pauses: 3 steps at script step 2 and 2 steps at script step 5.
     /// Episode steps 0 1 | 2 3 4 | 5 6 7 | 8 9 | 10 map to script 0 1 | 2 2 2 | 2 3 4 | 5 5 | 5.
+    #[test]
+    fn random_sites_fall_inside_the_script_and_pause_like_named_ones() {
+        let config = PauseConfig { random_sites: 50, probability: 1.0, ..PauseConfig::teleop() };
+        let sites = random_sites(&config, 10, &mut Rng::new(3));
+        assert_eq!(sites.len(), 50);
+        assert!(sites.iter().all(|s| s.name == RANDOM_SITE && (1..10).contains(&s.t)));
+        // Every time inside is drawn at some point, and the same seed draws the same.
+        let times: std::collections::BTreeSet<u32> = sites.iter().map(|s| s.t).collect();
+        assert_eq!(times.len(), 9);
+        assert_eq!(random_sites(&config, 10, &mut Rng::new(3)), sites);
+        assert!(random_sites(&config, 1, &mut Rng::new(3)).is_empty());
+        assert!(random_sites(&PauseConfig::teleop(), 300, &mut Rng::new(3)).is_empty());
+        // Named out, they do not pause.
+        let only_grasp = PauseConfig { sites: vec!["grasp".into()], ..config };
+        assert!(plan_pauses(&only_grasp, &sites, &mut Rng::new(1)).is_empty());
+        assert_eq!(plan_pauses(&config, &sites, &mut Rng::new(1)).len(), 50);
+    }
+
+    #[test]
+    fn the_hand_trembles_while_paused_and_adds_noise_everywhere() {
+        let mut xs = [0.0; 3];
+        // Neither: nothing moves, whatever the streams.
+        let still = PauseConfig { jitter: 0.0, ..PauseConfig::teleop() };
+        let mut hand = Hand::new(&still, Rng::new(1), Rng::new(2));
+        hand.apply(true, &mut xs);
+        hand.apply(false, &mut xs);
+        assert_eq!(xs, [0.0; 3]);
+        // Jitter alone: only paused steps move, by jitter times the jitter stream's draws.
+        let mut hand = Hand::new(&PauseConfig::teleop(), Rng::new(1), Rng::new(2));
+        hand.apply(false, &mut xs);
+        assert_eq!(xs, [0.0; 3]);
+        hand.apply(true, &mut xs);
+        let mut stream = Rng::new(1);
+        let want: Vec<f64> = (0..3).map(|_| 3e-4 * stream.normal()).collect();
+        assert_eq!(xs.to_vec(), want);
+        // Noise alone: every step, from the noise stream only.
+        let noisy = PauseConfig { jitter: 0.0, noise: 0.01, ..PauseConfig::teleop() };
+        let mut hand = Hand::new(&noisy, Rng::new(1), Rng::new(2));
+        let mut ys = [0.0; 2];
+        hand.apply(false, &mut ys);
+        let mut stream = Rng::new(2);
+        assert_eq!(ys.to_vec(), (0..2).map(|_| 0.01 * stream.normal()).collect::<Vec<_>>());
+    }
+
+    #[test]
+    fn new_options_keep_the_serialised_defaults_and_are_checked() {
+        // Left out, they leave the JSON (and so every spec id and cache key) as it was.
+        let json = serde_json::to_string(&PauseConfig::teleop()).unwrap();
+        assert!(!json.contains("noise") && !json.contains("random_sites"), "{json}");
+        let bad = PauseConfig { noise: -1.0, ..PauseConfig::teleop() };
+        assert_eq!(bad.validate().unwrap_err(), "noise = -1: expected a standard deviation >= 0");
+        let many = PauseConfig { random_sites: 101, ..PauseConfig::teleop() };
+        assert!(many.validate().unwrap_err().contains("random_sites"));
+    }
+
     #[test]
     fn timeline_stops_the_script_clock_inside_pauses() {
         let timeline = Timeline::new(vec![

@@ -7,10 +7,13 @@
 //!
 //! Seeds: episode seed `s` resets the task with `derive_seed(s, 0)` (so the same `s`
 //! gives the same objects with or without pauses), draws the pause plan from
-//! `derive_seed(s, 1)` and the jitter from `derive_seed(s, 2)`.
+//! `derive_seed(s, 1)`, the jitter from `derive_seed(s, 2)`, the operator noise from
+//! `derive_seed(s, 3)` and the random pause sites from `derive_seed(s, 4)`.
 
 use flywheel_core::rng::{Rng, derive_seed};
-use flywheel_core::script::{Pause, PauseConfig, PauseSite, Script, Timeline, Waypoint, plan_pauses};
+use flywheel_core::script::{
+    Hand, Pause, PauseConfig, PauseSite, Script, Timeline, Waypoint, plan_pauses, random_sites,
+};
 
 use mujoco_rs::wrappers::mj_model::{MjModel, MjtEq};
 
@@ -55,20 +58,23 @@ pub trait Expert: Send + std::fmt::Debug {
     fn demo(&mut self, task: &mut dyn Task, seed: u64, pauses: &PauseConfig) -> Result<Demo>;
 }
 
-/// Plays scripts through a pause timeline: `emit(script_step, paused, jitter_rng)`
-/// is called once per episode step.
+/// Plays scripts through a pause timeline: `emit(script_step, paused, hand)` is
+/// called once per episode step, and moves its position targets with the hand.
 fn play(
     duration: u32,
     sites: &[PauseSite],
     seed: u64,
     config: &PauseConfig,
-    mut emit: impl FnMut(u32, bool, &mut Rng) -> Result<()>,
+    mut emit: impl FnMut(u32, bool, &mut Hand) -> Result<()>,
 ) -> Result<Vec<Pause>> {
-    let timeline = Timeline::new(plan_pauses(config, sites, &mut Rng::new(derive_seed(seed, 1))));
-    let mut jitter = Rng::new(derive_seed(seed, 2));
+    // The named sites first, so that their draws are what they were without random ones.
+    let mut all = sites.to_vec();
+    all.extend(random_sites(config, duration, &mut Rng::new(derive_seed(seed, 4))));
+    let timeline = Timeline::new(plan_pauses(config, &all, &mut Rng::new(derive_seed(seed, 1))));
+    let mut hand = Hand::new(config, Rng::new(derive_seed(seed, 2)), Rng::new(derive_seed(seed, 3)));
     for k in 0..=timeline.episode_len(duration) {
         let (t, paused) = timeline.script_time(k);
-        emit(t, paused, &mut jitter)?;
+        emit(t, paused, &mut hand)?;
     }
     Ok(timeline.pauses().to_vec())
 }
@@ -117,13 +123,9 @@ impl Expert for PegSlotExpert {
         let mut demo =
             Demo { actions: Vec::new(), paused: Vec::new(), pauses: Vec::new(), twin_max_reward: None };
         let mut target = [0.0; 4];
-        demo.pauses = play(script.duration(), &PEG_SLOT_SITES, seed, pauses, |t, paused, rng| {
+        demo.pauses = play(script.duration(), &PEG_SLOT_SITES, seed, pauses, |t, paused, hand| {
             script.at(t, &mut target);
-            if paused {
-                for x in &mut target[..3] {
-                    *x += pauses.jitter * rng.normal();
-                }
-            }
+            hand.apply(paused, &mut target[..3]);
             demo.actions.push(target.to_vec());
             demo.paused.push(paused);
             Ok(())
@@ -288,14 +290,10 @@ impl Expert for AlohaExpert {
         let (scene, layout, stages, mocap) = (&mut self.scene, &self.layout, &self.stages, self.mocap);
         let mut twin_max = 0;
         demo.pauses =
-            play(left.duration(), &AlohaExpert::sites(self.variant), seed, pauses, |t, paused, rng| {
+            play(left.duration(), &AlohaExpert::sites(self.variant), seed, pauses, |t, paused, hand| {
                 left.at(t, &mut l);
                 right.at(t, &mut r);
-                if paused {
-                    for x in l[..3].iter_mut().chain(&mut r[..3]) {
-                        *x += pauses.jitter * rng.normal();
-                    }
-                }
+                hand.apply(paused, l[..3].iter_mut().chain(&mut r[..3]));
                 let data = scene.data_mut();
                 for (arm, target) in [&l, &r].into_iter().enumerate() {
                     data.mocap_pos_mut()[mocap[arm]] = [target[0], target[1], target[2]];
