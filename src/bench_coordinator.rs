@@ -268,6 +268,7 @@ fn bench_spec(trials: u32, batch: u32, policy: String, name: &str) -> Spec {
         execution: ExecutionSpec::default(),
         idle: None,
         replicates: 1,
+        sweep: None,
         arms: vec![Arm {
             name: "base".into(),
             policy: "p".into(),

@@ -115,6 +115,7 @@ async fn orchestrated(
         execution: job.execution,
         idle: None,
         replicates: 1,
+        sweep: None,
         arms: vec![Arm {
             name: "arm".into(),
             policy: "policy".into(),

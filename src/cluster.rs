@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use coordinator::server::{Config, Coordinator, Tokens, bind, random_hex};
-use flywheel_core::results::render;
+use flywheel_core::results::{render, render_sweep};
 use flywheel_core::schedule::ExperimentState;
 use flywheel_core::spec::{PolicyRef, Spec};
 use proto::v1 as pb;
@@ -320,44 +320,52 @@ pub(crate) fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
     Ok(tokio::runtime::Builder::new_multi_thread().enable_all().build()?)
 }
 
-/// Reads and validates a spec file, uploads its policies (bundles, by hash) and
-/// returns the spec as the coordinator takes it.
-async fn prepare_spec(path: &Path, workers: &mut client::Worker) -> anyhow::Result<Spec> {
-    let (mut spec, text) = read_spec(path)?;
-    upload_policies(&mut spec, &text, path, workers).await?;
-    Ok(spec)
-}
-
-/// Reads and checks the spec at `path`; returns it and its text (which later errors
-/// point into).
-pub(crate) fn read_spec(path: &Path) -> anyhow::Result<(Spec, String)> {
+/// Reads and checks the spec at `path`: its points (one, unless it has a `[sweep]`),
+/// and its text (which later errors point into).
+pub(crate) fn read_spec(path: &Path) -> anyhow::Result<(Vec<Spec>, String)> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("{}: cannot read the spec", path.display()))?;
-    Ok((flywheel_core::spec::parse(&path.display().to_string(), &text)?, text))
+    Ok((flywheel_core::spec::parse_points(&path.display().to_string(), &text)?, text))
 }
 
-/// Uploads the policies `spec` (`text`, read from `path`) names by local path, and
-/// names them by their artifact ids instead.
-async fn upload_policies(
-    spec: &mut Spec,
-    text: &str,
-    path: &Path,
-    workers: &mut client::Worker,
-) -> anyhow::Result<()> {
+/// The policies the points name by local path, each bundled and loaded once (it must
+/// fit the task) before anything is sent or opened: (the path as written, its bundle).
+fn local_policies(specs: &[Spec], text: &str, path: &Path) -> anyhow::Result<Vec<(String, Vec<u8>)>> {
     let base = path.parent().unwrap_or(Path::new("."));
-    for (key, policy) in spec.policies.iter_mut() {
-        if let PolicyRef::Path(p) = policy {
-            let dir = base.join(&*p);
+    let mut bundles: Vec<(String, Vec<u8>)> = Vec::new();
+    for spec in specs {
+        for (key, policy) in &spec.policies {
+            let PolicyRef::Path(p) = policy else { continue };
+            if bundles.iter().any(|(q, _)| q == p) {
+                continue;
+            }
+            let dir = base.join(p);
             let (line, col) = flywheel_core::spec::policy_position(text, key).unwrap_or((1, 1));
             let at = format!("{}:{line}:{col}: policies.{key} = {p:?}", path.display());
             let bundle = worker::policy::bundle(&dir).with_context(|| at.clone())?;
-            // Check it loads and fits the task before anyone runs it.
             let loaded = worker::policy::Policy::load(&dir).with_context(|| at.clone())?;
             if loaded.meta.task != spec.task {
                 bail!("{at} is a policy for {}, the spec's task is {}", loaded.meta.task, spec.task);
             }
-            let hash = client::upload(workers, bundle).await.map_err(status_err("uploading a policy"))?;
-            *policy = PolicyRef::Artifact(hash);
+            bundles.push((p.clone(), bundle));
+        }
+    }
+    Ok(bundles)
+}
+
+/// Uploads the `bundles` ([`local_policies`]) and names them in every point by their
+/// artifact ids instead of their paths.
+async fn upload_policies(
+    specs: &mut [Spec],
+    bundles: Vec<(String, Vec<u8>)>,
+    workers: &mut client::Worker,
+) -> anyhow::Result<()> {
+    for (path, bundle) in bundles {
+        let hash = client::upload(workers, bundle).await.map_err(status_err("uploading a policy"))?;
+        for policy in specs.iter_mut().flat_map(|s| s.policies.values_mut()) {
+            if *policy == PolicyRef::Path(path.clone()) {
+                *policy = PolicyRef::Artifact(hash.clone());
+            }
         }
     }
     Ok(())
@@ -552,13 +560,18 @@ pub fn worker(args: &WorkerArgs, data_dir: &Path, assets: Option<&Path>) -> anyh
 }
 
 pub fn submit_cmd(args: &SubmitArgs) -> anyhow::Result<()> {
+    let (mut specs, text) = read_spec(&args.spec)?;
+    let bundles = local_policies(&specs, &text, &args.spec)?;
     runtime()?.block_on(async {
         let (mut control, mut workers) = control(&args.remote).await?;
-        let spec = prepare_spec(&args.spec, &mut workers).await?;
-        let (id, created) = submit(&mut control, &spec, &args.spec).await?;
-        println!("{id}");
-        if !created {
-            eprintln!("submit: the same spec was submitted before: experiment {id}");
+        upload_policies(&mut specs, bundles, &mut workers).await?;
+        // A sweep's points: one experiment each, one id a line.
+        for spec in &specs {
+            let (id, created) = submit(&mut control, spec, &args.spec).await?;
+            println!("{id}");
+            if !created {
+                eprintln!("submit: the same spec was submitted before: experiment {id} ({})", spec.name);
+            }
         }
         anyhow::Ok(())
     })
@@ -610,13 +623,46 @@ pub fn status(args: &StatusArgs, data_dir: &Path) -> anyhow::Result<()> {
 pub fn results_cmd(args: &ResultsArgs, data_dir: &Path) -> anyhow::Result<()> {
     runtime()?.block_on(async {
         let (mut control, _, embedded) = open_source(&args.source, data_dir).await?;
-        let r = results(&mut control, &args.experiment).await?;
-        print!("{}", render(&r, &args.format).map_err(anyhow::Error::msg)?);
+        let text = match results(&mut control, &args.experiment).await {
+            Ok(r) => render(&r, &args.format).map_err(anyhow::Error::msg)?,
+            // Not an experiment: the points of a sweep of that name, as one table.
+            Err(e) => match sweep_results(&mut control, &args.experiment).await? {
+                Some(points) => render_sweep(&points, &args.format).map_err(anyhow::Error::msg)?,
+                None => return Err(e),
+            },
+        };
+        print!("{text}");
         if let Some(e) = embedded {
             e.close().await?;
         }
         anyhow::Ok(())
     })
+}
+
+/// The results of every point of the sweep named `name`, in point order; `None` when
+/// no experiment is a point of it.
+pub(crate) async fn sweep_results(
+    control: &mut client::Control,
+    name: &str,
+) -> anyhow::Result<Option<Vec<flywheel_core::results::Results>>> {
+    let list = control.list_experiments(pb::ListRequest {}).await.map_err(status_err("list"))?.into_inner();
+    let prefix = format!("{name}-p");
+    let mut points = Vec::new();
+    for e in list.experiments {
+        let is_point = e
+            .name
+            .strip_prefix(&prefix)
+            .is_some_and(|i| !i.is_empty() && i.bytes().all(|b| b.is_ascii_digit()));
+        if !is_point {
+            continue;
+        }
+        let r = results(control, &e.experiment_id).await?;
+        if r.sweep.as_ref().is_some_and(|s| s.sweep == name) {
+            points.push(r);
+        }
+    }
+    points.sort_by_key(|r| r.sweep.as_ref().map(|s| s.index));
+    Ok((!points.is_empty()).then_some(points))
 }
 
 pub fn report_cmd(args: &ReportArgs, data_dir: &Path) -> anyhow::Result<()> {
@@ -637,47 +683,67 @@ pub fn report_cmd(args: &ReportArgs, data_dir: &Path) -> anyhow::Result<()> {
 
 /// `flywheel run`: the embedded coordinator on DATA_DIR/flywheel.db, listening on
 /// loopback with a fresh token, and a local worker with `--slots` slots, through the
-/// same gRPC paths as a cluster. Every stage of the spec's pipeline runs here.
-/// Re-running the same spec resumes it: finished stages and trials are kept, the rest
-/// run.
+/// same gRPC paths as a cluster. Every stage of the spec's pipeline runs here; a
+/// sweep's points are submitted together (they share identical stages) and followed in
+/// order. Re-running the same spec resumes it: finished stages and trials are kept,
+/// the rest run.
 pub fn run(args: &RunArgs, data_dir: &Path, assets: Option<&Path>) -> anyhow::Result<()> {
     let slots = args.slots.unwrap_or_else(crate::default_threads);
     let assets = crate::explicit_assets(assets)?;
-    // A spec that does not parse touches no database.
-    let (mut spec, text) = read_spec(&args.spec)?;
+    // A spec that does not parse, or names a policy that does not load, touches no
+    // database.
+    let (mut specs, text) = read_spec(&args.spec)?;
+    let bundles = local_policies(&specs, &text, &args.spec)?;
     runtime()?.block_on(async {
         let embedded = Embedded::start(data_dir, false, args.http.as_deref()).await?;
         if let Some(login) = embedded.dashboard_login() {
             eprintln!("run: dashboard on {login} (metrics on /metrics)");
         }
         let (mut control, mut workers) = control(&embedded.remote).await?;
-        upload_policies(&mut spec, &text, &args.spec, &mut workers).await?;
+        upload_policies(&mut specs, bundles, &mut workers).await?;
         let started = Instant::now();
-        let (id, created) = submit(&mut control, &spec, &args.spec).await?;
-        let stages = spec.stages();
-        eprintln!(
-            "run: experiment {} ({}), {} stages: {} arms x {} trials{}, {slots} slots, database {}",
-            &id[..12],
-            if created { "new" } else { "resumed" },
-            stages.len(),
-            spec.arms.len(),
-            spec.trials,
-            match &spec.rounds {
-                Some(r) => format!(", {} rounds of {} rollouts", r.count, r.rollouts),
-                None => String::new(),
-            },
-            embedded.coordinator.db().path().display()
-        );
+        let mut ids = Vec::new();
+        for spec in &specs {
+            let (id, created) = submit(&mut control, spec, &args.spec).await?;
+            let stages = spec.stages();
+            eprintln!(
+                "run: experiment {} ({}{}), {} stages: {} arms x {} trials{}, {slots} slots, database {}",
+                &id[..12],
+                if created { "new" } else { "resumed" },
+                spec.sweep.as_ref().map_or(String::new(), |p| format!(
+                    ", sweep point {} of {}: {}",
+                    p.index,
+                    p.points,
+                    p.values.iter().map(|(k, v)| format!("{k} = {v}")).collect::<Vec<_>>().join(", ")
+                )),
+                stages.len(),
+                spec.arms.len(),
+                spec.trials,
+                match &spec.rounds {
+                    Some(r) => format!(", {} rounds of {} rollouts", r.count, r.rollouts),
+                    None => String::new(),
+                },
+                embedded.coordinator.db().path().display()
+            );
+            ids.push(id);
+        }
         let stop = Arc::new(AtomicBool::new(false));
         let worker_config = embedded.local_worker("local", slots, data_dir.join("worker-cache"), assets);
         let mut interrupts = Interrupts::new();
         let worker = tokio::spawn(worker::remote::run(worker_config, Arc::clone(&stop)));
-        let state = tokio::select! {
-            state = watch(&mut control, &id, false) => Some(state?),
+        let follow = async {
+            let mut states = Vec::new();
+            for id in &ids {
+                states.push(watch(&mut control, id, false).await?);
+            }
+            anyhow::Ok(states)
+        };
+        let states = tokio::select! {
+            states = follow => Some(states?),
             () = interrupts.next() => None,
         };
         stop.store(true, Ordering::Relaxed);
-        if state.is_none() {
+        if states.is_none() {
             eprintln!("run: stopping: {STOPPING}");
             tokio::spawn(async move {
                 interrupts.next().await;
@@ -686,7 +752,7 @@ pub fn run(args: &RunArgs, data_dir: &Path, assets: Option<&Path>) -> anyhow::Re
             });
         }
         let stats = worker.await?.map_err(anyhow::Error::msg)?;
-        let Some(state) = state else {
+        let Some(states) = states else {
             // Stopped before the end: what the worker was doing is finished and recorded,
             // its other jobs given back; the database closed, the same command resumes.
             embedded.close().await?;
@@ -696,16 +762,35 @@ pub fn run(args: &RunArgs, data_dir: &Path, assets: Option<&Path>) -> anyhow::Re
             );
             std::process::exit(130);
         };
-        let r = results(&mut control, &id).await?;
-        print!("{}", render(&r, &args.format).map_err(anyhow::Error::msg)?);
-        if let Some(dir) = &args.report {
-            let kept = crate::rpc::episodes(&mut control, &r.experiment_id, true).await?;
-            let files = crate::report::write(&mut workers, &r, &kept, dir, 2).await?;
-            eprintln!("run: report in {} ({} files)", dir.display(), files.len());
+        let mut all = Vec::new();
+        for id in &ids {
+            let r = results(&mut control, id).await?;
+            if let Some(dir) = &args.report {
+                // A sweep's reports go to one folder per point.
+                let dir = match &r.sweep {
+                    Some(point) => dir.join(format!("p{}", point.index)),
+                    None => dir.clone(),
+                };
+                let kept = crate::rpc::episodes(&mut control, &r.experiment_id, true).await?;
+                let files = crate::report::write(&mut workers, &r, &kept, &dir, 2).await?;
+                eprintln!("run: report in {} ({} files)", dir.display(), files.len());
+            }
+            all.push(r);
+        }
+        match all.as_slice() {
+            [one] if one.sweep.is_none() => {
+                print!("{}", render(one, &args.format).map_err(anyhow::Error::msg)?)
+            }
+            points => print!("{}", render_sweep(points, &args.format).map_err(anyhow::Error::msg)?),
         }
         embedded.close().await?;
-        let episodes: u64 = r.rows.iter().map(|row| row.summary.episodes).sum();
+        let episodes: u64 = all.iter().flat_map(|r| &r.rows).map(|row| row.summary.episodes).sum();
         let seconds = started.elapsed().as_secs_f64();
+        let state = if states.iter().all(|s| s == ExperimentState::Done.as_str()) {
+            ExperimentState::Done.as_str().to_owned()
+        } else {
+            states.iter().find(|s| *s != ExperimentState::Done.as_str()).cloned().unwrap_or_default()
+        };
         eprintln!(
             "run: {state}: {} episodes and {} training jobs this run in {seconds:.1} s ({:.2} episodes/s); \
              {episodes} evaluation episodes recorded in all",
@@ -713,8 +798,13 @@ pub fn run(args: &RunArgs, data_dir: &Path, assets: Option<&Path>) -> anyhow::Re
             stats.outputs,
             stats.episodes as f64 / seconds
         );
-        if state != ExperimentState::Done.as_str() {
-            bail!("experiment {id} ended {state}: `flywheel status {}` shows which stage failed", &id[..12]);
+        for (id, state) in ids.iter().zip(&states) {
+            if state != ExperimentState::Done.as_str() {
+                bail!(
+                    "experiment {id} ended {state}: `flywheel status {}` shows which stage failed",
+                    &id[..12]
+                );
+            }
         }
         anyhow::Ok(())
     })

@@ -58,7 +58,12 @@ async fn publish(
     args: &Args,
 ) -> anyhow::Result<Vec<PathBuf>> {
     let results = rpc::results(control, &args.experiment).await?;
-    let (spec, _) = read_spec(&args.spec)?;
+    let (points, _) = read_spec(&args.spec)?;
+    // A sweep's point is published on its own: the one the experiment is.
+    let spec = match points.iter().find(|p| p.name == results.name) {
+        Some(point) => point.clone(),
+        None => points[0].clone(),
+    };
     // A spec naming policies by path has its id only once they are uploaded.
     let by_hash = spec.policies.values().all(|p| !matches!(p, PolicyRef::Path(_)));
     if by_hash && spec.id() != results.experiment_id {

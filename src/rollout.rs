@@ -270,5 +270,6 @@ fn table(
         policies,
         pooled: Vec::new(),
         saving: None,
+        sweep: None,
     }
 }

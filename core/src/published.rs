@@ -73,7 +73,7 @@ pub struct Comparison {
 }
 
 /// The rows of written arm `name` in `round`: the arm itself, or its replicates
-/// (`NAME/r0`, `NAME/r1`, ...), in replicate order.
+/// (`NAME/draw0`, `NAME/draw1`, ...), in replicate order.
 pub fn replicate_rows<'a>(results: &'a Results, name: &str, round: u32) -> Vec<&'a Row> {
     results.rows.iter().filter(|r| r.round == round && written_arm(r) == name).collect()
 }
@@ -554,6 +554,8 @@ pub fn utc(unix_ms: i64) -> String {
     let year = yoe + era * 400 + i64::from(month <= 2);
     format!("{year:04}-{month:02}-{day:02} {:02}:{:02}:{:02}", rem / 3600, rem % 3600 / 60, rem % 60)
 }
+
+pub mod sweep;
 
 #[cfg(test)]
 mod tests;

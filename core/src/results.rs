@@ -145,6 +145,9 @@ pub struct Results {
     /// With `[stopping] rule = "anytime"`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub saving: Option<Saving>,
+    /// Which point of a sweep the experiment is.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sweep: Option<crate::spec::SweepPoint>,
 }
 
 /// A recorded episode, as listed for reports.
@@ -231,6 +234,7 @@ pub fn compute(id: &str, state: ExperimentState, spec: &Spec, arms: &[Arm], epis
         policies: Vec::new(),
         pooled,
         saving,
+        sweep: spec.sweep.clone(),
     }
 }
 
@@ -473,8 +477,8 @@ pub fn pooled_cells(results: &Results) -> Vec<Vec<String>> {
             r.name.clone(),
             r.round.to_string(),
             r.episodes.to_string(),
-            format!("{}% ({})", pct(r.success_rate), r.successes),
-            format!("[{}, {}]", pct(r.interval.lo), pct(r.interval.hi)),
+            rate_cell(r.episodes, r.success_rate, r.successes),
+            interval_cell(r.episodes, &r.interval),
             each.join(" / "),
             format!("{} pts", pct(r.spread)),
             d,
@@ -524,6 +528,16 @@ fn csv_field(text: &str) -> String {
     }
 }
 
+/// A success rate with its count, or "no data" for a row with no trials yet (whose
+/// interval would read [0, 100]).
+fn rate_cell(episodes: u64, rate: f64, successes: u64) -> String {
+    if episodes == 0 { "no data".into() } else { format!("{}% ({successes})", pct(rate)) }
+}
+
+fn interval_cell(episodes: u64, interval: &Interval) -> String {
+    if episodes == 0 { "-".into() } else { format!("[{}, {}]", pct(interval.lo), pct(interval.hi)) }
+}
+
 fn pct(x: f64) -> String {
     format!("{:.1}", 100.0 * x)
 }
@@ -563,8 +577,8 @@ pub fn table(results: &Results) -> Vec<Vec<String>> {
             r.name.clone(),
             r.round.to_string(),
             format!("{}/{}", s.episodes, r.planned.unwrap_or(results.trials_per_arm)),
-            format!("{}% ({})", pct(s.success_rate), s.successes),
-            format!("[{}, {}]", pct(r.interval.lo), pct(r.interval.hi)),
+            rate_cell(s.episodes, s.success_rate, s.successes),
+            interval_cell(s.episodes, &r.interval),
             d,
             p,
             pd,
@@ -590,6 +604,78 @@ pub fn table(results: &Results) -> Vec<Vec<String>> {
         }
     }
     rows
+}
+
+/// One table of a sweep's points (each point's [`Results`], in point order): the swept
+/// keys as the first columns, then per arm and round its trials, success with interval,
+/// the paired difference to the point's first arm with p, and the share of failures
+/// that idle; the header first.
+pub fn sweep_cells(points: &[Results]) -> Vec<Vec<String>> {
+    let keys: Vec<String> = points
+        .iter()
+        .find_map(|p| p.sweep.as_ref())
+        .map(|s| s.values.iter().map(|(k, _)| k.clone()).collect())
+        .unwrap_or_default();
+    let ci = format!("{:.0}% CI", 100.0 * points.first().map_or(0.9, |p| p.confidence));
+    let mut header = keys.clone();
+    header.extend(
+        ["point", "state", "arm", "round", "trials", "success", &ci, "vs first", "p", "fail idle"]
+            .map(String::from),
+    );
+    let mut rows = vec![header];
+    for p in points {
+        let values: Vec<String> = keys
+            .iter()
+            .map(|k| {
+                let value = p.sweep.as_ref().and_then(|s| s.values.iter().find(|(key, _)| key == k));
+                value.map_or("-".into(), |(_, v)| v.clone())
+            })
+            .collect();
+        let point = p.sweep.as_ref().map_or("-".into(), |s| s.index.to_string());
+        if p.rows.is_empty() {
+            let mut row = values.clone();
+            row.extend([point.clone(), p.state.clone()]);
+            row.extend(["-", "-", "-", "no data", "-", "-", "-", "-"].map(String::from));
+            rows.push(row);
+        }
+        for r in &p.rows {
+            let s = &r.summary;
+            let (d, pv) = table_paired(r.vs_first.as_ref());
+            let mut row = values.clone();
+            row.extend([
+                point.clone(),
+                p.state.clone(),
+                r.name.clone(),
+                r.round.to_string(),
+                format!("{}/{}", s.episodes, r.planned.unwrap_or(p.trials_per_arm)),
+                rate_cell(s.episodes, s.success_rate, s.successes),
+                interval_cell(s.episodes, &r.interval),
+                d,
+                pv,
+                s.failures_idle_share
+                    .map_or("-".into(), |x| format!("{}% ({}/{})", pct(x), s.failures_idle, s.failures)),
+            ]);
+            rows.push(row);
+        }
+    }
+    rows
+}
+
+/// A sweep's points as one table (text), CSV (the same cells) or JSON (every point's
+/// whole results).
+pub fn render_sweep(points: &[Results], format: &str) -> Result<String, String> {
+    match format {
+        "json" => serde_json::to_string_pretty(points).map(|s| s + "\n").map_err(|e| e.to_string()),
+        "csv" => Ok(sweep_cells(points)
+            .iter()
+            .map(|row| row.iter().map(|c| csv_field(c)).collect::<Vec<_>>().join(",") + "\n")
+            .collect()),
+        "table" => {
+            let name = points.iter().find_map(|p| p.sweep.as_ref()).map_or("", |s| s.sweep.as_str());
+            Ok(format!("sweep {name}: {} points\n", points.len()) + &aligned(&sweep_cells(points)))
+        }
+        other => Err(format!("unknown format {other:?} (expected table, csv or json)")),
+    }
 }
 
 /// The table as text (one row per arm and round), CSV, or JSON.

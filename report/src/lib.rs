@@ -10,6 +10,8 @@
 //!   coordinator's dashboard;
 //! - [`joint_motion`]: Fig. 2, one episode's joint motion with its idle segments and
 //!   perturbed steps;
+//! - [`gain_vs_idle`]: the regime study's PIP gain against the share of failures
+//!   that idle, a point per sweep point;
 //! - [`markdown`]: a summary page linking the files;
 //! - [`docs`]: the pages of `docs/results`, from what `flywheel publish` recorded.
 //!
@@ -20,6 +22,7 @@
 
 pub mod docs;
 pub mod font;
+mod gain;
 mod motion;
 mod render;
 mod rounds;
@@ -31,6 +34,7 @@ mod tests;
 use std::path::{Path, PathBuf};
 
 pub use font::FontError;
+pub use gain::gain_vs_idle;
 pub use motion::joint_motion;
 pub use rounds::{rounds_lines, rounds_lines_svg};
 pub use success::{success_bars, success_bars_svg};

@@ -19,4 +19,5 @@ mod specs;
 mod stopping;
 mod strategies;
 mod support;
+mod sweeps;
 mod tasks;

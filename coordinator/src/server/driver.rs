@@ -2,7 +2,7 @@
 //! finished jobs unlock (`advance`), and end what has ended (`settle`); and rebuilding a
 //! running experiment from its stored jobs at start-up (`load`).
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 
 use flywheel_core::bundle::sha256_hex;
 use flywheel_core::job::FineTuneJob;
@@ -143,8 +143,27 @@ impl Coordinator {
     /// Creates the jobs of every stage of `experiment_id` whose inputs are now done
     /// (outputs already cached from identical work are reused at once), until nothing
     /// more can start.
+    ///
+    /// A stage whose identical work (kind and payload) is being made by another running
+    /// experiment right now (the points of a sweep share their demonstrations and
+    /// trainings) waits for it instead (`Running::waiting`): when that job ends, its
+    /// output is reused, or, when it failed, this experiment makes its own.
     pub(super) async fn advance(&self, experiment_id: &str) -> Result<(), Status> {
         let _guard = self.inner.advancing.lock().await;
+        let mut waiting = BTreeSet::new();
+        let result = self.advance_planned(experiment_id, &mut waiting).await;
+        if let Some(running) = self.inner.experiments.lock().expect("experiments lock").get_mut(experiment_id)
+        {
+            running.waiting = waiting;
+        }
+        result
+    }
+
+    async fn advance_planned(
+        &self,
+        experiment_id: &str,
+        waiting: &mut BTreeSet<Stage>,
+    ) -> Result<(), Status> {
         loop {
             let (spec, planned) = {
                 let scheduler = self.inner.scheduler.lock().expect("scheduler lock");
@@ -152,6 +171,7 @@ impl Coordinator {
                 let Some(running) = experiments.get(experiment_id) else { return Ok(()) };
                 (running.spec.clone(), pipeline::next(&running.spec, &running.facts(&scheduler)))
             };
+            let planned: Vec<_> = planned.into_iter().filter(|p| !waiting.contains(&p.stage)).collect();
             if planned.is_empty() {
                 return Ok(());
             }
@@ -208,6 +228,14 @@ impl Coordinator {
                     }
                 }
             }
+            let elsewhere = self.made_elsewhere(experiment_id, &jobs);
+            jobs.retain(|(stage, _)| {
+                let wait = elsewhere.contains(stage);
+                if wait {
+                    waiting.insert(stage.clone());
+                }
+                !wait
+            });
             let new: Vec<NewJob> = jobs.iter().map(|(_, j)| j.clone()).collect();
             let ids = self.inner.db.insert_jobs(experiment_id, &new).await?;
             let mut scheduler = self.inner.scheduler.lock().expect("scheduler lock");
@@ -233,6 +261,46 @@ impl Coordinator {
                 });
                 running.jobs.insert(id, JobEntry { stage, payload });
             }
+        }
+    }
+
+    /// The stages of `jobs` (to be created for `experiment_id`, none of them cached)
+    /// whose identical work a job of another running experiment is doing now.
+    fn made_elsewhere(&self, experiment_id: &str, jobs: &[(Stage, NewJob)]) -> BTreeSet<Stage> {
+        let wanted: Vec<(&Stage, &NewJob)> = jobs
+            .iter()
+            .filter(|(s, j)| s.kind().has_output() && j.output.is_none())
+            .map(|(s, j)| (s, j))
+            .collect();
+        if wanted.is_empty() {
+            return BTreeSet::new();
+        }
+        let scheduler = self.inner.scheduler.lock().expect("scheduler lock");
+        let experiments = self.inner.experiments.lock().expect("experiments lock");
+        let open: Vec<&Payload> = experiments
+            .iter()
+            .filter(|(id, _)| id.as_str() != experiment_id)
+            .flat_map(|(_, running)| &running.jobs)
+            .filter(|(id, _)| scheduler.job(**id).is_some_and(|j| !j.state.finished()))
+            .filter_map(|(_, entry)| entry.payload.as_ref())
+            .filter(|p| p.kind.has_output())
+            .collect();
+        wanted
+            .into_iter()
+            .filter(|(stage, job)| open.iter().any(|p| p.kind == stage.kind() && p.json == job.payload_json))
+            .map(|(stage, _)| stage.clone())
+            .collect()
+    }
+
+    /// Settles the experiments that wait for another's stage (after a job with an
+    /// output ended: done, they reuse it; failed, they make their own).
+    pub(super) async fn settle_waiting(&self) {
+        let ids: Vec<String> = {
+            let experiments = self.inner.experiments.lock().expect("experiments lock");
+            experiments.iter().filter(|(_, r)| !r.waiting.is_empty()).map(|(id, _)| id.clone()).collect()
+        };
+        for id in ids {
+            self.settle(&id).await;
         }
     }
 
@@ -313,6 +381,8 @@ impl Coordinator {
             let experiments = self.inner.experiments.lock().expect("experiments lock");
             experiments.get(experiment_id).and_then(|running| match scheduler.progress(experiment_id) {
                 Progress::Running => None,
+                // A stage it needs is being made by another experiment.
+                _ if !running.waiting.is_empty() => None,
                 Progress::Failed => Some(ExperimentState::Failed),
                 Progress::Done if pipeline::complete(&running.spec, &running.facts(&scheduler)) => {
                     Some(ExperimentState::Done)

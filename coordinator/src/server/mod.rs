@@ -109,11 +109,21 @@ struct Running {
     outputs: BTreeMap<Stage, String>,
     /// The recorded outcomes of its evaluation trials, for the stopping rule.
     outcomes: Outcomes,
+    /// Stages planned but not created: another running experiment's job is making the
+    /// same work (`Coordinator::advance`). While any wait, the experiment runs.
+    waiting: BTreeSet<Stage>,
 }
 
 impl Running {
     fn new(spec: Spec, seq: u64) -> Running {
-        Running { spec, seq, jobs: HashMap::new(), outputs: BTreeMap::new(), outcomes: Outcomes::new() }
+        Running {
+            spec,
+            seq,
+            jobs: HashMap::new(),
+            outputs: BTreeMap::new(),
+            outcomes: Outcomes::new(),
+            waiting: BTreeSet::new(),
+        }
     }
 
     /// Keeps a recorded trial's outcome when it is an evaluation trial.

@@ -296,6 +296,7 @@ impl pb::worker_server::Worker for Coordinator {
             running.outputs.insert(stage, req.output_artifact);
         }
         self.settle(&experiment_id).await;
+        self.settle_waiting().await;
         Ok(Response::new(pb::ReportReply { recorded: true }))
     }
 
@@ -315,6 +316,9 @@ impl pb::worker_server::Worker for Coordinator {
             self.write(vec![job_update(&change, error)]).await;
             if let Some(experiment_id) = self.experiment_of(req.job_id) {
                 self.settle(&experiment_id).await;
+            }
+            if change.state.finished() {
+                self.settle_waiting().await;
             }
         }
         Ok(Response::new(pb::ReleaseReply {}))

@@ -134,12 +134,12 @@ fn replicated(outcomes: [[bool; 4]; 6]) -> (Results, Vec<EpisodeRef>) {
 fn replicates_pair_with_their_own_replicate() {
     let (f, t) = (false, true);
     // Replicate 0: pip-bc F F F T, pip T T F T (+2 for pip); replicate 1: pip-bc T T T T,
-    // pip F T T T (-1). Pooled within replicates: 8 pairs, +1/8. Pairing pip/r1 with
-    // pip-bc/r0 instead would give 0 and 4 discordant pairs.
+    // pip F T T T (-1). Pooled within replicates: 8 pairs, +1/8. Pairing pip/draw1 with
+    // pip-bc/draw0 instead would give 0 and 4 discordant pairs.
     let (results, episodes) =
         replicated([[t, f, t, f], [f, f, f, t], [t, t, f, t], [t, t, t, t], [t, t, t, t], [f, t, t, t]]);
     let rows = replicate_rows(&results, "pip", 0);
-    assert_eq!(rows.iter().map(|r| r.name.as_str()).collect::<Vec<_>>(), ["pip/r0", "pip/r1"]);
+    assert_eq!(rows.iter().map(|r| r.name.as_str()).collect::<Vec<_>>(), ["pip/draw0", "pip/draw1"]);
     assert!(rows.iter().all(|r| written_arm(r) == "pip"));
     let p = compare(&results, &episodes, "pip-bc", "pip", 0).paired.unwrap();
     assert_eq!((p.trials, p.difference), (8, 0.125));
@@ -300,4 +300,44 @@ fn times_print_in_utc() {
     // 2026-12-17 03:04:05 UTC, by `date -u -d @1797476645`.
     assert_eq!(utc(1_797_476_645_000), "2026-12-17 03:04:05");
     assert_eq!(utc(951_782_400_000), "2000-02-29 00:00:00");
+}
+
+/// A sweep's lines: base's rate, its failures that idle (failures idle on even
+/// trials), PIP paired against base, no pause-filtered arm; in point order, with the
+/// point's values; the table says "no data" where an arm has none.
+#[test]
+fn sweep_points_line_up_in_order_with_their_values() {
+    let (f, t) = (Some(false), Some(true));
+    // base F F F T: failures at trials 0, 1, 2, of which 0 and 2 idle; pip T F T T.
+    let (mut first, _) = three_arms([[f, f, f, t], [None; 4], [t, f, t, t]]);
+    first.sweep = Some(crate::spec::SweepPoint {
+        sweep: "s".into(),
+        index: 1,
+        points: 2,
+        values: vec![("max_steps".into(), "2500".into())],
+    });
+    let (mut second, _) = three_arms([[None; 4], [None; 4], [None; 4]]);
+    second.sweep = Some(crate::spec::SweepPoint {
+        index: 0,
+        values: vec![("max_steps".into(), "500".into())],
+        ..first.sweep.clone().unwrap()
+    });
+    let lines = sweep::point_lines(&[first, second]);
+    assert_eq!(lines.iter().map(|l| l.index).collect::<Vec<_>>(), vec![0, 1]);
+    let l = &lines[1];
+    let base = l.base.unwrap();
+    assert_eq!((base.part, base.of), (1, 4));
+    let idle = l.failures_idle.unwrap();
+    assert_eq!((idle.part, idle.of), (2, 3));
+    assert_eq!(idle.interval, wilson(2, 3, 0.9));
+    let pip = l.pip.clone().unwrap();
+    assert_eq!((pip.trials, pip.difference), (4, 0.5));
+    assert!(l.filtered.is_none());
+    assert!(lines[0].base.is_none() && lines[0].pip.is_none());
+    let cells = sweep::cells(&lines, 0.9);
+    assert_eq!(cells[0][..3], ["max_steps".to_owned(), "point".to_owned(), "state".to_owned()]);
+    assert_eq!(cells[1][..4], ["500".to_owned(), "0".to_owned(), "done".to_owned(), "no data".to_owned()]);
+    assert!(cells[2][3].starts_with("25.0% (1/4) ["), "{:?}", cells[2]);
+    assert!(cells[2][5].starts_with("+50.0 ["), "{:?}", cells[2]);
+    assert_eq!(cells[2][7], "no data");
 }

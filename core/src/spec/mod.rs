@@ -43,6 +43,9 @@ use crate::script::PauseConfig;
 use crate::strategy::{IdleConfig, Strategy, Unchecked};
 
 mod check;
+pub mod sweep;
+
+pub use sweep::{SweepPoint, parse_points};
 
 /// The known task names, the one list: specs are validated against it here (purely),
 /// and the worker's `make_task` accepts exactly these (`worker::tasks::TASK_NAMES`; a
@@ -326,6 +329,9 @@ struct RawSpec {
     #[serde(default = "default_replicates")]
     replicates: Spanned<u32>,
     arms: Spanned<Vec<RawArm>>,
+    /// Read by [`sweep::parse_points`]; [`parse`] refuses it.
+    #[serde(default)]
+    sweep: Option<Spanned<toml::Value>>,
 }
 
 fn default_replicates() -> Spanned<u32> {
@@ -424,11 +430,15 @@ pub struct Spec {
     /// `None`: the task's default threshold with the PAC measure.
     pub idle: Option<IdleConfig>,
     /// Independent training draws: every `[train.NAME]` is trained this many times from
-    /// independent seeds and every arm runs with each draw, as arms `NAME/rK` (see
+    /// independent seeds and every arm runs with each draw, as arms `NAME/drawK` (see
     /// [`Spec::expanded`]); 1 (the default) keeps the spec as written.
     #[serde(default = "one", skip_serializing_if = "is_one")]
     pub replicates: u32,
     pub arms: Vec<Arm>,
+    /// Which point of a `[sweep]` this spec is (see [`sweep`]); `None` for a spec
+    /// written without one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sweep: Option<SweepPoint>,
 }
 
 fn one() -> u32 {
@@ -492,9 +502,9 @@ pub enum Field {
 
 impl Spec {
     /// The spec with its replicates spelled out (itself when `replicates` is 1, or when
-    /// they already are): each `[train.NAME]` becomes `NAME/r0` .. `NAME/r{N-1}`, trained
+    /// they already are): each `[train.NAME]` becomes `NAME/draw0` .. `NAME/draw{N-1}`, trained
     /// with seeds `seed`, `derive_seed(seed, 1)`, ...; each arm on a trained policy
-    /// becomes one arm per replicate, `ARM/rK` on `NAME/rK` (collecting with `COLLECT/rK`
+    /// becomes one arm per replicate, `ARM/drawK` on `NAME/drawK` (collecting with `COLLECT/drawK`
     /// when that arm is replicated too), in replicate order; arms on given policies are
     /// kept once, as written. Every other key is shared: the demos, the trials (so each
     /// replicate's arms are paired with each other), the rounds.
@@ -503,7 +513,7 @@ impl Spec {
             return self;
         }
         let n = self.replicates;
-        let name = |base: &str, r: u32| format!("{base}/r{r}");
+        let name = |base: &str, r: u32| format!("{base}/draw{r}");
         self.train = std::mem::take(&mut self.train)
             .into_iter()
             .flat_map(|(policy, config)| {
@@ -567,8 +577,15 @@ impl Spec {
     }
 }
 
-/// Parses and validates a spec; `origin` (a file name) prefixes every error.
+/// Parses and validates a spec without a `[sweep]` (see [`parse_points`] for one that
+/// may have it); `origin` (a file name) prefixes every error.
 pub fn parse(origin: &str, text: &str) -> Result<Spec, SpecError> {
+    parse_text(origin, text, false)
+}
+
+/// [`parse`], with `[sweep]` ignored when `sweep` (the base of a sweep) and refused
+/// otherwise.
+fn parse_text(origin: &str, text: &str, sweep: bool) -> Result<Spec, SpecError> {
     let at = |span: std::ops::Range<usize>, message: String| {
         let (line, column) = line_col(text, span.start);
         SpecError { origin: origin.to_owned(), line, column, message }
@@ -580,6 +597,13 @@ pub fn parse(origin: &str, text: &str) -> Result<Spec, SpecError> {
             None => at(span.clone(), with_key(text, span.start, e.message())),
         }
     })?;
+    if let Some(table) = raw.sweep.as_ref().filter(|_| !sweep) {
+        return Err(at(
+            table.span(),
+            "[sweep]: this spec is a sweep of several points: `flywheel run` and `submit` expand it into its points"
+                .to_owned(),
+        ));
+    }
     let mut policies = BTreeMap::new();
     let no_policies = BTreeMap::new();
     for (key, value) in raw.policies.as_ref().map_or(&no_policies, Spanned::get_ref) {
@@ -634,6 +658,7 @@ pub fn parse(origin: &str, text: &str) -> Result<Spec, SpecError> {
                 })
             })
             .collect::<Result<_, SpecError>>()?,
+        sweep: None,
     };
     spec.check().map_err(|(field, message)| {
         let arm = |i: usize| &raw.arms.get_ref()[i];
@@ -696,22 +721,31 @@ fn with_key(text: &str, offset: usize, message: &str) -> String {
 /// field whose value it is about, and the message naming `table.field`.
 fn inline_field(text: &str, span: std::ops::Range<usize>, message: &str) -> Option<(usize, String)> {
     let table_text = text.get(span.clone())?;
-    if !table_text.starts_with('{') || !message.starts_with("invalid type: ") {
+    if !table_text.starts_with('{') {
         return None;
     }
-    // "invalid type: string \"0.9\", expected f64": the offending value as TOML.
-    let (found, _) = message["invalid type: ".len()..].split_once(", expected")?;
-    let (_, literal) = found.split_once(' ')?;
-    let literal = literal.trim_matches('`');
     let table: toml::Table = format!("t = {table_text}").parse().ok()?;
     let inner = table.get("t")?.as_table()?;
-    let (field, _) = inner.iter().find(|(_, v)| {
-        let shown = match v {
-            toml::Value::String(s) => format!("{s:?}"),
-            other => other.to_string(),
-        };
-        shown == literal
-    })?;
+    let (field, _) = if let Some(rest) = message.strip_prefix("invalid type: ") {
+        // "invalid type: string \"0.9\", expected f64": the offending value as TOML.
+        let (found, _) = rest.split_once(", expected")?;
+        let (_, literal) = found.split_once(' ')?;
+        let literal = literal.trim_matches('`');
+        inner.iter().find(|(_, v)| {
+            let shown = match v {
+                toml::Value::String(s) => format!("{s:?}"),
+                other => other.to_string(),
+            };
+            shown == literal
+        })?
+    } else if let Some(rest) = message.strip_prefix("invalid length ") {
+        // "invalid length 2, expected an array of length 3": the array with 2 elements.
+        let (n, _) = rest.split_once(',')?;
+        let n: usize = n.parse().ok()?;
+        inner.iter().find(|(_, v)| v.as_array().is_some_and(|a| a.len() == n))?
+    } else {
+        return None;
+    };
     let in_table = table_text.find(&format!("{field} ")).or_else(|| table_text.find(&format!("{field}=")))?;
     let line_start = text[..span.start].rfind('\n').map_or(0, |i| i + 1);
     let key = text[line_start..span.start].split_once('=').map(|(k, _)| k.trim()).unwrap_or("table");

@@ -84,6 +84,17 @@ strategy = { name = "pip", sigma = 0.9 }
         );
     }
 
+    /// A list of the wrong length inside an inline table names its key and points at it.
+    #[test]
+    fn a_wrong_length_list_names_its_key() {
+        let text = GOOD.replace(
+            "{ name = \"pip\", sigma = 0.9 }",
+            "{ name = \"pip\", perturbation = \"retreat\", offset = [0.0, 0.05] }",
+        );
+        let e = error(&text);
+        assert_eq!(e, "bad.toml:19:54: strategy.offset: invalid length 2, expected an array of length 3");
+    }
+
     #[test]
     fn line_and_column_are_one_based() {
         assert_eq!(line_col("ab\ncd", 0), (1, 1));
@@ -152,9 +163,9 @@ strategy = { name = "base" }
         assert_eq!(
             seeds,
             [
-                ("base/r0", 4),
-                ("base/r1", crate::rng::derive_seed(4, 1)),
-                ("base/r2", crate::rng::derive_seed(4, 2))
+                ("base/draw0", 4),
+                ("base/draw1", crate::rng::derive_seed(4, 1)),
+                ("base/draw2", crate::rng::derive_seed(4, 2))
             ]
         );
         let arms: Vec<(&str, &str)> =
@@ -162,16 +173,16 @@ strategy = { name = "base" }
         assert_eq!(
             arms,
             [
-                ("base/r0", "base/r0"),
-                ("pip/r0", "base/r0"),
+                ("base/draw0", "base/draw0"),
+                ("pip/draw0", "base/draw0"),
                 ("given", "given"),
-                ("base/r1", "base/r1"),
-                ("pip/r1", "base/r1"),
-                ("base/r2", "base/r2"),
-                ("pip/r2", "base/r2"),
+                ("base/draw1", "base/draw1"),
+                ("pip/draw1", "base/draw1"),
+                ("base/draw2", "base/draw2"),
+                ("pip/draw2", "base/draw2"),
             ]
         );
-        assert_eq!(spec.arms[4].improve.as_ref().unwrap().collect.as_deref(), Some("pip/r1"));
+        assert_eq!(spec.arms[4].improve.as_ref().unwrap().collect.as_deref(), Some("pip/draw1"));
         assert_eq!(spec.arms[4].replicate, Some(Replicate { arm: "pip".into(), index: 1 }));
         assert_eq!(spec.arms[2].replicate, None);
         assert_eq!(spec.clone().expanded(), spec, "expanding twice changes nothing");

@@ -1,0 +1,133 @@
+//! What `flywheel publish` records of a sweep (the regime study): per point, its swept
+//! values, base's success, the share of base's failures that idle, and PIP and the
+//! pause-filtered policy against base, paired; the lines the page and the figure
+//! (PIP's gain against the share of failures that idle) are drawn from.
+
+use serde::{Deserialize, Serialize};
+
+use super::{arm_line, arms, failures_idle, share};
+use crate::results::{Paired, Results};
+use crate::stats::Interval;
+
+/// One point of a sweep, as the regime study reports it (round 0).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PointLine {
+    pub index: u32,
+    /// The swept keys with this point's values, as TOML.
+    pub values: Vec<(String, String)>,
+    pub experiment_id: String,
+    pub state: String,
+    /// Base: successes of episodes counted, with its interval.
+    pub base: Option<Rate>,
+    /// Base's failures that idle, of its failures, with the Wilson interval.
+    pub failures_idle: Option<Rate>,
+    /// PIP (arm `pip`) against base on the trials both ran: difference, interval, p.
+    pub pip: Option<Paired>,
+    /// The pause-filtered policy against base.
+    pub filtered: Option<Paired>,
+}
+
+/// A count of a count, its share and interval.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Rate {
+    pub part: u64,
+    pub of: u64,
+    pub share: f64,
+    pub interval: Interval,
+}
+
+/// The lines of a sweep's points (their results, in any order), in point order.
+pub fn point_lines(points: &[Results]) -> Vec<PointLine> {
+    let mut lines: Vec<PointLine> = points
+        .iter()
+        .map(|r| {
+            let base = arm_line(r, arms::BASE, 0).filter(|b| b.episodes > 0);
+            let (idle, failures) = failures_idle(r, arms::BASE);
+            let paired = |name: &str| arm_line(r, name, 0).and_then(|l| l.vs_first).filter(|p| p.trials > 0);
+            PointLine {
+                index: r.sweep.as_ref().map_or(0, |s| s.index),
+                values: r.sweep.as_ref().map(|s| s.values.clone()).unwrap_or_default(),
+                experiment_id: r.experiment_id.clone(),
+                state: r.state.clone(),
+                base: base.map(|b| Rate {
+                    part: b.successes,
+                    of: b.episodes,
+                    share: b.rate,
+                    interval: b.interval,
+                }),
+                failures_idle: share(idle, failures, r.confidence).map(|(share, interval)| Rate {
+                    part: idle,
+                    of: failures,
+                    share,
+                    interval,
+                }),
+                pip: paired(arms::PIP),
+                filtered: paired(arms::PAUSE_FILTERED),
+            }
+        })
+        .collect();
+    lines.sort_by_key(|l| l.index);
+    lines
+}
+
+/// The cells of the regime table, the header first: the swept keys, then per point
+/// base's success, the failures that idle, PIP vs base with p, pause-filtered vs base
+/// with p (points, "no data" where an arm has none yet).
+pub fn cells(lines: &[PointLine], confidence: f64) -> Vec<Vec<String>> {
+    let ci = format!("{:.0}%", 100.0 * confidence);
+    let mut header: Vec<String> =
+        lines.first().map(|l| l.values.iter().map(|(k, _)| k.clone()).collect()).unwrap_or_default();
+    header.extend([
+        "point".to_owned(),
+        "state".to_owned(),
+        format!("base success [{ci}]"),
+        format!("base failures that idle [{ci}]"),
+        format!("PIP vs base, pts [{ci}]"),
+        "p".to_owned(),
+        format!("pause-filtered vs base, pts [{ci}]"),
+        "p ".to_owned(),
+    ]);
+    let rate = |r: &Option<Rate>| {
+        r.map_or("no data".to_owned(), |r| {
+            format!(
+                "{:.1}% ({}/{}) [{:.1}, {:.1}]",
+                100.0 * r.share,
+                r.part,
+                r.of,
+                100.0 * r.interval.lo,
+                100.0 * r.interval.hi
+            )
+        })
+    };
+    let paired = |p: &Option<Paired>| match p {
+        Some(p) => (
+            format!(
+                "{:+.1} [{:+.1}, {:+.1}] ({} pairs)",
+                100.0 * p.difference,
+                100.0 * p.interval.lo,
+                100.0 * p.interval.hi,
+                p.trials
+            ),
+            format!("{:.3}", p.p_value),
+        ),
+        None => ("no data".to_owned(), "-".to_owned()),
+    };
+    let mut rows = vec![header];
+    for l in lines {
+        let (pip, pip_p) = paired(&l.pip);
+        let (filtered, filtered_p) = paired(&l.filtered);
+        let mut row: Vec<String> = l.values.iter().map(|(_, v)| v.clone()).collect();
+        row.extend([
+            l.index.to_string(),
+            l.state.clone(),
+            rate(&l.base),
+            rate(&l.failures_idle),
+            pip,
+            pip_p,
+            filtered,
+            filtered_p,
+        ]);
+        rows.push(row);
+    }
+    rows
+}

@@ -1,0 +1,147 @@
+//! Sweeps through the real `flywheel run`: a small grid on peg-slot whose points share
+//! their demonstrations and trainings (each made once, counted in the database), that
+//! resumes after a SIGKILL to the tables of an uninterrupted run, and whose table
+//! (`flywheel run`, `flywheel results NAME`) lists every point with its values.
+
+use std::path::Path;
+use std::process::Command;
+
+use coordinator::db::Db;
+use flywheel_core::results::Results;
+
+use crate::pipeline::{comparable, kill_after, run};
+use crate::support::flywheel_bin;
+
+/// Two points: PIP's sigma swept. Both record the same demonstrations, train the same
+/// two policies and fine-tune base on the same collection; only PIP's rollouts and its
+/// fine-tune differ.
+const SWEEP: &str = r#"
+name = "tiny-sweep"
+task = "peg-slot"
+seed = 43
+trials = 4
+batch = 2
+max_steps = 120
+keep = "failures"
+
+[demos]
+episodes = 12
+batch = 6
+
+[train.base]
+epochs = 1
+hidden = [32, 32]
+select_trials = 2
+
+[train.filtered]
+epochs = 1
+hidden = [32, 32]
+select_trials = 0
+filter_small_actions = 0.0015
+
+[rounds]
+count = 1
+rollouts = 4
+epochs = 1
+batch = 64
+select_trials = 2
+
+[[arms]]
+name = "base"
+policy = "base"
+strategy = { name = "base" }
+improve = { recipe = "bc" }
+
+[[arms]]
+name = "pip"
+policy = "base"
+strategy = { name = "pip", sigma = 0.9 }
+improve = { recipe = "pmpo" }
+
+[[arms]]
+name = "pause-filtered"
+policy = "filtered"
+strategy = { name = "pause-filtered" }
+
+[sweep]
+"arms.1.strategy.sigma" = [0.9, 0.5]
+"#;
+
+#[track_caller]
+fn points_of(out: &std::process::Output) -> Vec<Results> {
+    assert!(out.status.success(), "flywheel run failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// Jobs of `kind` over every experiment in `data` that a worker ran (a cached stage's
+/// job names no worker).
+async fn ran(data: &Path, kind: &str) -> usize {
+    let db = Db::open(&data.join("flywheel.db")).await.unwrap();
+    let mut n = 0;
+    for e in db.experiments().await.unwrap() {
+        n += db.jobs(&e.id).await.unwrap().iter().filter(|j| j.kind == kind && j.worker_id.is_some()).count();
+    }
+    db.close().await;
+    n
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_sweep_shares_its_stages_resumes_and_tables_every_point() {
+    let dir = tempfile::tempdir().unwrap();
+    let spec = dir.path().join("sweep.toml");
+    std::fs::write(&spec, SWEEP).unwrap();
+
+    let whole_data = dir.path().join("whole");
+    let whole = points_of(&run(&whole_data, &spec, &[]));
+    assert_eq!(whole.len(), 2);
+    for (i, point) in whole.iter().enumerate() {
+        let sweep = point.sweep.as_ref().expect("a sweep point");
+        assert_eq!(
+            (sweep.sweep.as_str(), sweep.index, point.name.clone()),
+            ("tiny-sweep", i as u32, format!("tiny-sweep-p{i}"))
+        );
+        assert_eq!(point.state, "done");
+        assert_eq!(point.rows.len(), 5, "3 arms in round 0, 2 in round 1");
+    }
+    assert_ne!(whole[0].experiment_id, whole[1].experiment_id);
+    assert_eq!(whole[0].policies[..2], whole[1].policies[..2], "the same two trained policies");
+    // The shared stages ran once over both points: 2 demo parts, 2 trainings, and the
+    // fine-tunes of base (shared) and of each point's PIP.
+    assert_eq!(ran(&whole_data, "demos").await, 2);
+    assert_eq!(ran(&whole_data, "train").await, 2);
+    assert_eq!(ran(&whole_data, "finetune").await, 3);
+
+    // Killed mid-way and run again, every point ends as the uninterrupted run did.
+    let data = dir.path().join("killed");
+    kill_after(&data, &spec, 3, &dir.path().join("killed.log")).await;
+    let db = Db::open(&data.join("flywheel.db")).await.unwrap();
+    let states: Vec<_> = db.experiments().await.unwrap().iter().map(|e| e.state).collect();
+    db.close().await;
+    assert!(
+        states.contains(&flywheel_core::schedule::ExperimentState::Running),
+        "the kill came after the end: the test proves nothing ({states:?})"
+    );
+    let resumed = points_of(&run(&data, &spec, &[]));
+    let ids = |p: &[Results]| p.iter().map(|r| r.experiment_id.clone()).collect::<Vec<_>>();
+    assert_eq!(ids(&resumed), ids(&whole));
+    for (a, b) in resumed.iter().zip(&whole) {
+        assert_eq!(comparable(a), comparable(b), "point {}", a.name);
+    }
+    assert_eq!(ran(&data, "train").await, 2, "a resumed sweep still trains each policy once");
+
+    // `flywheel results NAME` of the sweep: one table, the swept key as a column.
+    let out = Command::new(flywheel_bin())
+        .arg("--data-dir")
+        .arg(&data)
+        .args(["results", "tiny-sweep"])
+        .output()
+        .unwrap();
+    let table = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(table.starts_with("sweep tiny-sweep: 2 points\narms.1.strategy.sigma  point  state"), "{table}");
+    for (sigma, point) in [("0.9", "0"), ("0.5", "1")] {
+        let lines =
+            table.lines().filter(|l| l.starts_with(sigma) && l.split_whitespace().nth(1) == Some(point));
+        assert_eq!(lines.count(), 5, "point {point} (sigma {sigma}): a line per arm and round:\n{table}");
+    }
+}
