@@ -48,7 +48,8 @@ fn doctor_fails_on_missing_assets() {
     );
 }
 
-/// Every spec shipped in experiments/ parses and passes the checks.
+/// Every spec shipped in experiments/ parses and passes the checks (a sweep: each of
+/// its points).
 #[test]
 fn shipped_specs_parse() {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("experiments");
@@ -57,7 +58,8 @@ fn shipped_specs_parse() {
         let path = entry.unwrap().path();
         if path.extension().is_some_and(|e| e == "toml") {
             let text = std::fs::read_to_string(&path).unwrap();
-            flywheel_core::spec::parse(&path.display().to_string(), &text).unwrap_or_else(|e| panic!("{e}"));
+            flywheel_core::spec::parse_points(&path.display().to_string(), &text)
+                .unwrap_or_else(|e| panic!("{e}"));
             n += 1;
         }
     }
@@ -207,4 +209,25 @@ fn rollout_takes_a_policy_bundle_as_a_run_stores_it() {
         stderr.contains(&format!("{}: neither an artifact directory nor a policy bundle", junk.display())),
         "{stderr}"
     );
+}
+
+/// A spec whose `[policies]` path does not load is refused, naming the file, line, key
+/// and path, before `flywheel run` creates anything in its data directory.
+#[test]
+fn run_refuses_a_missing_policy_before_it_creates_a_database() {
+    let dir = tempfile::tempdir().unwrap();
+    let spec = dir.path().join("spec.toml");
+    std::fs::write(
+        &spec,
+        "name = \"x\"\ntask = \"peg-slot\"\ntrials = 4\n\n[policies]\nbase = \"missing/policy\"\n\n\
+         [[arms]]\nname = \"base\"\npolicy = \"base\"\nstrategy = { name = \"base\" }\n",
+    )
+    .unwrap();
+    let data = dir.path().join("data");
+    let out =
+        Command::new(flywheel_bin()).arg("--data-dir").arg(&data).arg("run").arg(&spec).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    assert!(stderr.contains("spec.toml:6:8: policies.base = \"missing/policy\""), "{stderr}");
+    assert!(!data.join("flywheel.db").exists(), "the database was created for a spec that was refused");
 }

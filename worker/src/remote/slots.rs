@@ -97,7 +97,7 @@ pub(super) fn slot_thread(
             }
             Prepared::Demos(job) => output(&slot, stop, events, || run_demos(job, assets)),
             Prepared::Train { job, demos, out } => {
-                output(&slot, stop, events, || run_train(job, demos, out, assets, &go_on))
+                output(&slot, stop, events, || run_train(id, job, demos, out, assets, &go_on))
             }
         };
         let result = caught(id, run);
@@ -227,6 +227,7 @@ fn successful_demos(bundles: &[Vec<u8>]) -> Result<Vec<(String, Episode)>, Strin
 /// Trains a policy by BC on the successful demonstrations of the bundles; returns its
 /// bundle and the training report.
 fn run_train(
+    id: u64,
     job: &TrainJob,
     demos: &[Vec<u8>],
     out: &Path,
@@ -237,8 +238,20 @@ fn run_train(
     let mut task = make_task(&job.task, assets).map_err(|e| e.to_string())?;
     let _ = std::fs::remove_dir_all(out);
     let select = RolloutConfig::base(&job.execution, job.max_steps, task.spec().idle_epsilon);
+    // A line per checkpoint evaluation: a training takes minutes, and this is the
+    // worker's (and `flywheel run`'s) only sign of it off a terminal.
+    let epochs = job.config.epochs;
+    let mut progress = |log: &crate::policy::train::EpochLog| {
+        if let Some((successes, trials)) = log.select {
+            eprintln!(
+                "worker: training job {id}: epoch {}/{epochs}, loss {:.4}, {successes}/{trials} held-out starts succeeded",
+                log.epoch, log.train_loss
+            );
+        }
+        go_on()
+    };
     let report =
-        crate::policy::train::train_bc(task.as_mut(), &episodes, &job.config, &select, out, &mut |_| go_on())
+        crate::policy::train::train_bc(task.as_mut(), &episodes, &job.config, &select, out, &mut progress)
             .map_err(|e| e.to_string())?;
     let bundle = crate::policy::bundle(out).map_err(|e| e.to_string())?;
     let _ = std::fs::remove_dir_all(out);
