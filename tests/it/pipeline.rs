@@ -228,24 +228,24 @@ async fn replicates_train_independent_draws_and_pool_them() {
     assert_eq!(results.state, "done");
     let names: Vec<(&str, u32)> = results.rows.iter().map(|r| (r.name.as_str(), r.round)).collect();
     let want = [
-        ("base/r0", 0),
-        ("pip/r0", 0),
-        ("pause-filtered/r0", 0),
-        ("base/r1", 0),
-        ("pip/r1", 0),
-        ("pause-filtered/r1", 0),
-        ("base/r0", 1),
-        ("pip/r0", 1),
-        ("base/r1", 1),
-        ("pip/r1", 1),
+        ("base/draw0", 0),
+        ("pip/draw0", 0),
+        ("pause-filtered/draw0", 0),
+        ("base/draw1", 0),
+        ("pip/draw1", 0),
+        ("pause-filtered/draw1", 0),
+        ("base/draw0", 1),
+        ("pip/draw0", 1),
+        ("base/draw1", 1),
+        ("pip/draw1", 1),
     ];
     assert_eq!(names, want);
     let hash = |stage: &str| results.policies.iter().find(|(s, _)| s == stage).unwrap().1.clone();
-    assert_ne!(hash("train base/r0"), hash("train base/r1"), "independent draws");
-    // pip/r1 is compared with base/r1, not with base/r0.
+    assert_ne!(hash("train base/draw0"), hash("train base/draw1"), "independent draws");
+    // pip/draw1 is compared with base/draw1, not with base/draw0.
     let row =
         |name: &str, round: u32| results.rows.iter().find(|r| r.name == name && r.round == round).unwrap();
-    let (pip, base) = (row("pip/r1", 0), row("base/r1", 0));
+    let (pip, base) = (row("pip/draw1", 0), row("base/draw1", 0));
     let difference = pip.summary.success_rate - base.summary.success_rate;
     assert!((pip.vs_first.as_ref().unwrap().difference - difference).abs() < 1e-12);
     assert!(base.vs_first.is_none(), "each replicate's first arm is its baseline");
@@ -253,7 +253,7 @@ async fn replicates_train_independent_draws_and_pool_them() {
     assert_eq!(pooled, [("base", 0), ("pip", 0), ("pause-filtered", 0), ("base", 1), ("pip", 1)]);
     for p in &results.pooled {
         let parts: Vec<&flywheel_core::results::Row> =
-            (0..2).map(|r| row(&format!("{}/r{r}", p.name), p.round)).collect();
+            (0..2).map(|r| row(&format!("{}/draw{r}", p.name), p.round)).collect();
         assert_eq!(p.successes, parts.iter().map(|r| r.summary.successes).sum::<u64>());
         assert_eq!(p.episodes, 8);
         let rates: Vec<f64> = parts.iter().map(|r| r.summary.success_rate).collect();
