@@ -41,7 +41,14 @@ pub struct Args {
 pub fn run(args: &Args, data_dir: &Path) -> anyhow::Result<()> {
     runtime()?.block_on(async {
         let (mut control, mut workers, embedded) = open_source(&args.source, data_dir).await?;
-        let written = publish(&mut control, &mut workers, args).await;
+        let written = match rpc::results(&mut control, &args.experiment).await {
+            Ok(_) => publish(&mut control, &mut workers, args).await,
+            // Not an experiment: a sweep of that name, published as one page.
+            Err(e) => match crate::cluster::sweep_results(&mut control, &args.experiment).await? {
+                Some(points) => publish_sweep(&mut control, points, args).await,
+                None => Err(e),
+            },
+        };
         if let Some(e) = embedded {
             e.close().await?;
         }
@@ -126,6 +133,90 @@ async fn publish(
     let mut written = files;
     written.push(record_path);
     written.extend(pages(&args.out)?);
+    Ok(written)
+}
+
+/// The folder of `OUT` that sweeps are published into.
+pub const SWEEPS: &str = "regime";
+
+/// A sweep's points into `OUT/regime/`: `NAME.json` (the record: each point's line,
+/// results and provenance), `NAME-gain.svg`/`.png` (PIP's gain against the share of
+/// base failures that idle) and the folder's README.md, rewritten from every record
+/// in it. Every point the database has is published, finished or not.
+async fn publish_sweep(
+    control: &mut client::Control,
+    points: Vec<flywheel_core::results::Results>,
+    args: &Args,
+) -> anyhow::Result<Vec<PathBuf>> {
+    use flywheel_core::published::sweep::{SweepRecord, point_lines};
+    let (specs, _) = read_spec(&args.spec)?;
+    for r in &points {
+        let Some(spec) = specs.iter().find(|s| s.name == r.name) else {
+            bail!("{}: its sweep has no point {} ({})", args.spec.display(), r.name, &r.experiment_id[..12]);
+        };
+        let by_hash = spec.policies.values().all(|p| !matches!(p, PolicyRef::Path(_)));
+        if by_hash && spec.id() != r.experiment_id {
+            bail!(
+                "{}: point {} is experiment {}, not {}: publish names the spec it was run from",
+                args.spec.display(),
+                r.name,
+                &spec.id()[..12],
+                &r.experiment_id[..12]
+            );
+        }
+    }
+    let mut provenance = Vec::new();
+    for r in &points {
+        provenance.push(rpc::provenance(control, &r.experiment_id).await?);
+    }
+    let dir = args.out.join(SWEEPS);
+    std::fs::create_dir_all(&dir).with_context(|| format!("{}: cannot create", dir.display()))?;
+    let lines = point_lines(&points);
+    let confidence = points.first().map_or(0.9, |p| p.confidence);
+    let task = points.first().map(|p| p.task.clone()).unwrap_or_default();
+    let title = format!("{}: PIP's gain against base failures that idle", args.experiment);
+    let stem = dir.join(format!("{}-gain", args.experiment));
+    let figures = match flywheel_report::gain_vs_idle(&lines, &title, confidence, &stem) {
+        Ok(files) => files,
+        // No point has both numbers yet: the page says so by its table.
+        Err(flywheel_report::Error::NoData { .. }) => Vec::new(),
+        Err(e) => return Err(e.into()),
+    };
+    let record = SweepRecord {
+        sweep: args.experiment.clone(),
+        spec: args.spec.to_string_lossy().into_owned(),
+        task,
+        confidence,
+        lines,
+        points,
+        provenance,
+        figures: figures
+            .iter()
+            .filter_map(|f| f.file_name())
+            .map(|f| f.to_string_lossy().into_owned())
+            .collect(),
+        published_by: crate::VERSION.to_owned(),
+        machine: machine(),
+        published_unix_ms: coordinator::db::now_unix_ms(),
+    };
+    let record_path = dir.join(format!("{}.json", args.experiment));
+    write(&record_path, &(serde_json::to_string_pretty(&record)? + "\n"))?;
+    let mut records: Vec<SweepRecord> = Vec::new();
+    for entry in std::fs::read_dir(&dir).with_context(|| format!("{}: cannot list", dir.display()))? {
+        let path = entry?.path();
+        if path.extension().is_some_and(|e| e == "json") {
+            let text =
+                std::fs::read_to_string(&path).with_context(|| format!("{}: cannot read", path.display()))?;
+            records.push(serde_json::from_str(&text).with_context(|| {
+                format!("{}: not a sweep record `flywheel publish` wrote", path.display())
+            })?);
+        }
+    }
+    records.sort_by(|a, b| a.sweep.cmp(&b.sweep));
+    let page = dir.join(docs::README);
+    write(&page, &docs::sweeps_page(&records))?;
+    let mut written = figures;
+    written.extend([record_path, page]);
     Ok(written)
 }
 

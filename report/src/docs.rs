@@ -647,3 +647,42 @@ pub fn claims(tasks: &[Published]) -> String {
 
 #[cfg(test)]
 mod tests;
+
+/// `OUT/regime/README.md`: every published sweep (its record), each with the commands
+/// that made it, when and where, its table of points and its figure.
+pub fn sweeps_page(records: &[flywheel_core::published::sweep::SweepRecord]) -> String {
+    let mut out = String::from(
+        "# The regime study: where does exploiting idling pay off?\n\n\
+         Written by `flywheel publish` from the records beside this page (`NAME.json`), one\n\
+         section per sweep. Each point is an experiment of its own on the same trials; every\n\
+         point that ran is listed, finished or not. PIP and pause-filtered are paired with\n\
+         base on the trials both counted (McNemar's exact p); base failures that idle use the\n\
+         spec's detector. The discussion is in [../discussion.md](../discussion.md).\n",
+    );
+    for r in records {
+        let (wall, slots) = r.times(r.published_unix_ms);
+        let done = r.lines.iter().filter(|l| l.state == "done").count();
+        out += &format!("\n## {} ({})\n\n", r.sweep, r.task);
+        out += &format!(
+            "```sh\nflywheel run {spec}\nflywheel publish {name} --spec {spec}\n```\n\n",
+            spec = r.spec,
+            name = r.sweep
+        );
+        out += &format!(
+            "{done} of {} points done; {:.0} min of wall time since the first submission, {:.0} min of slot time in episodes; published {} by {} on {}.\n\n",
+            r.lines.len(),
+            wall / 60.0,
+            slots / 60.0,
+            utc(r.published_unix_ms),
+            r.published_by,
+            r.machine
+        );
+        out += &markdown_table(&flywheel_core::published::sweep::cells(&r.lines, r.confidence));
+        for figure in &r.figures {
+            if figure.ends_with(".svg") {
+                out += &format!("\n![PIP's gain against the share of base failures that idle]({figure})\n");
+            }
+        }
+    }
+    out
+}

@@ -144,4 +144,25 @@ async fn a_sweep_shares_its_stages_resumes_and_tables_every_point() {
             table.lines().filter(|l| l.starts_with(sigma) && l.split_whitespace().nth(1) == Some(point));
         assert_eq!(lines.count(), 5, "point {point} (sigma {sigma}): a line per arm and round:\n{table}");
     }
+
+    // `flywheel publish NAME` of the sweep: its record and page under OUT/regime.
+    let out_dir = dir.path().join("results");
+    let published = Command::new(flywheel_bin())
+        .arg("--data-dir")
+        .arg(&data)
+        .args(["publish", "tiny-sweep", "--spec"])
+        .arg(&spec)
+        .arg("--out")
+        .arg(&out_dir)
+        .output()
+        .unwrap();
+    assert!(published.status.success(), "{}", String::from_utf8_lossy(&published.stderr));
+    let page = std::fs::read_to_string(out_dir.join("regime/README.md")).unwrap();
+    assert!(page.contains("## tiny-sweep (peg-slot)") && page.contains("2 of 2 points done"), "{page}");
+    assert!(page.contains("| arms.1.strategy.sigma | point | state | base success [90%]"), "{page}");
+    let record: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out_dir.join("regime/tiny-sweep.json")).unwrap())
+            .unwrap();
+    assert_eq!(record["lines"].as_array().unwrap().len(), 2);
+    assert!(out_dir.join("regime/tiny-sweep-gain.svg").is_file());
 }

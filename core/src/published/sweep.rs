@@ -131,3 +131,34 @@ pub fn cells(lines: &[PointLine], confidence: f64) -> Vec<Vec<String>> {
     }
     rows
 }
+
+/// What `flywheel publish` records of a sweep: `OUT/regime/NAME.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SweepRecord {
+    pub sweep: String,
+    /// The spec it was run from, as given to publish.
+    pub spec: String,
+    pub task: String,
+    pub confidence: f64,
+    pub lines: Vec<PointLine>,
+    /// Each point's whole results and provenance, in point order.
+    pub points: Vec<Results>,
+    pub provenance: Vec<super::Provenance>,
+    /// The figure files, relative to the page.
+    pub figures: Vec<String>,
+    pub published_by: String,
+    pub machine: String,
+    pub published_unix_ms: i64,
+}
+
+impl SweepRecord {
+    /// From the first point's submission to the last one's end (or `now` while any
+    /// runs), and the episodes' slot time summed, in seconds.
+    pub fn times(&self, now_unix_ms: i64) -> (f64, f64) {
+        let start = self.provenance.iter().map(|p| p.created_unix_ms).min().unwrap_or(now_unix_ms);
+        let end =
+            self.provenance.iter().map(|p| p.finished_unix_ms.unwrap_or(now_unix_ms)).max().unwrap_or(start);
+        let slots: u64 = self.provenance.iter().map(|p| p.episode_wall_ms).sum();
+        ((end - start).max(0) as f64 / 1000.0, slots as f64 / 1000.0)
+    }
+}
