@@ -415,9 +415,11 @@ fn csv_paired(p: Option<&Paired>) -> [String; 4] {
 }
 
 /// The difference with its interval, in points, and p, for the text table ("-" for
-/// both without a pairing).
+/// both without a pairing, "no data" for a pairing of no trials).
 pub fn table_paired(p: Option<&Paired>) -> (String, String) {
     match p {
+        // Paired on no trials (an arm not run yet): [-100, +100] would read as a result.
+        Some(p) if p.trials == 0 => ("no data".into(), "-".into()),
         Some(p) => (
             format!(
                 "{:+.1} [{:+.1}, {:+.1}]",
@@ -783,6 +785,20 @@ mod tests {
             })
             .collect();
         (spec, arms)
+    }
+
+    /// An arm with no trials yet reads "no data", in its rate and in its pairing with
+    /// base, instead of 0.0% [0.0, 100.0] and +0.0 [-100.0, +100.0].
+    #[test]
+    fn an_arm_with_no_trials_reads_no_data() {
+        let (spec, arms) = two_arms(4, "", "pip", "pip");
+        let trials: Vec<Trial> = (0..4).map(|k| trial(0, k, k % 2 == 0)).collect();
+        let results = compute("x", ExperimentState::Running, &spec, &arms, &trials);
+        let cells = table(&results);
+        let pip = cells.iter().find(|row| row[0] == "pip").unwrap();
+        assert_eq!(pip[2..7], ["0/4", "no data", "-", "no data", "-"].map(String::from));
+        let base = cells.iter().find(|row| row[0] == "base").unwrap();
+        assert_eq!(base[3], "50.0% (2)");
     }
 
     /// Two arms on four evaluation trials, by hand: base 2/4, pip 3/4, and one trial

@@ -1,4 +1,4 @@
-//! The malformed-spec corpus (tests/fixtures/specs/bad): each spec fails with the
+//! The malformed-spec corpus (tests/fixtures/specs/bad, sweeps included): each spec fails with the
 //! message in its `.err` file, which names the file, line, column and key and says
 //! what is allowed. `FLYWHEEL_BLESS=1 cargo test specs` rewrites the `.err` files
 //! (review the diff).
@@ -22,7 +22,7 @@ fn malformed_specs_fail_with_their_messages() {
     for path in &cases {
         let name = format!("bad/{}", path.file_name().unwrap().to_string_lossy());
         let text = std::fs::read_to_string(path).unwrap();
-        let got = match flywheel_core::spec::parse(&name, &text) {
+        let got = match flywheel_core::spec::parse_points(&name, &text) {
             Ok(_) => format!("{name}: accepted, but it should fail"),
             Err(e) => e.to_string(),
         };
