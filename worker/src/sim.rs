@@ -139,6 +139,20 @@ impl Scene {
         self.data.forward();
     }
 
+    /// Recomputes what an episode reads of the current state between steps, and only
+    /// that: the bodies', geoms' and sites' poses (`mj_kinematics`), the centres of
+    /// mass and motion axes that site Jacobians use (`mj_comPos`), the cameras
+    /// (`mj_camlight`) and the contacts (`mj_collision`) that reward stages use. The rest
+    /// of `mj_forward` (tendons, inertia, constraints, velocities, actuation, the
+    /// constraint solve) is what the next `mj_step` recomputes anyway, and cost the
+    /// episode loop up to a tenth of its speed.
+    pub fn update_positions(&mut self) {
+        self.data.kinematics();
+        self.data.com_pos();
+        self.data.camlight();
+        self.data.collision();
+    }
+
     fn id(&self, kind: MjtObjBase, what: &'static str, name: &str) -> Result<usize> {
         self.model.name_to_id(kind, name).ok_or_else(|| Error::MissingElement { what, name: name.to_owned() })
     }

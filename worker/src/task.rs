@@ -93,16 +93,17 @@ pub trait Task: Send + std::fmt::Debug {
     }
 
     /// Applies `action` for one control period and returns the reward stage after it.
-    /// The stage is computed on the state reached: `mj_step` leaves contacts computed
-    /// before its last integration, one substep stale, so they are recomputed first
-    /// (`mj_forward`, as dm_control's step leaves them, and so gym-aloha and ACT). The
-    /// dynamics are unchanged: the next `mj_step` recomputes everything anyway.
+    /// The stage is computed on the state reached: `mj_step` leaves poses and contacts
+    /// computed before its last integration, one substep stale, so they are recomputed
+    /// first (as dm_control's step leaves them after its `mj_forward`, and so gym-aloha
+    /// and ACT), by the position passes alone ([`Scene::update_positions`]). The dynamics
+    /// are unchanged: the next `mj_step` recomputes everything anyway.
     fn step(&mut self, action: &[f64]) -> Result<u8, Unstable> {
         self.set_action(action);
         let substeps = self.spec().substeps;
         let scene = self.scene_mut();
         scene.step_checked(substeps)?;
-        scene.forward();
+        scene.update_positions();
         Ok(self.reward_stage())
     }
 
