@@ -3,9 +3,10 @@
 use std::path::Path;
 use std::time::Instant;
 
-use worker::policy::Policy;
+use worker::policy::train::{BcLearner, TrainConfig};
+use worker::policy::{MlpShape, Policy, ScaleHead};
 use worker::rollout::{RolloutConfig, rollout};
-use worker::task::Task;
+use worker::task::{Task, TaskSpec};
 use worker::tasks::{TASK_NAMES, make_task};
 
 #[derive(Debug, clap::Args)]
@@ -38,6 +39,27 @@ enum What {
         queries: usize,
         #[arg(long, default_value_t = 20)]
         episodes: usize,
+    },
+    /// Samples/s of flywheel's BC step (`BcLearner`: forward, Laplace NLL, backward,
+    /// AdamW, EMA) against the same network, batch and optimiser in a PyTorch Python
+    /// loop (scripts/bench_train.py, run with the setup's venv) in the same run, one
+    /// thread each, best of `--repeats` interleaved measurements.
+    Train {
+        /// The task whose observation and action dimensions the network has.
+        #[arg(long, default_value = "peg-slot")]
+        task: String,
+        #[arg(long, default_value_t = TrainConfig::default().batch)]
+        batch: u32,
+        /// Timed steps per measurement (after `--warmup` untimed ones).
+        #[arg(long, default_value_t = 300)]
+        steps: usize,
+        #[arg(long, default_value_t = 30)]
+        warmup: usize,
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+        /// Python with torch; default: the venv scripts/setup.sh made for this build.
+        #[arg(long)]
+        python: Option<std::path::PathBuf>,
     },
     /// Control steps/s of each task's episode loop (observe, act, step, reward)
     /// against raw mj_step on the same model and state.
@@ -95,6 +117,38 @@ pub fn run(args: &Args, data_dir: &Path, assets: Option<&Path>) -> anyhow::Resul
             );
             Ok(())
         }
+        What::Train { task, batch, steps, warmup, repeats, python } => {
+            let assets = crate::explicit_assets(assets)?;
+            let spec = make_task(task, assets.as_ref())?.spec().clone();
+            let config = TrainConfig { batch: *batch, ..TrainConfig::default() };
+            let python = match python {
+                Some(p) => p.clone(),
+                None => worker::native::BUILT_IN_ASSETS
+                    .map(|a| Path::new(a).with_file_name("venv").join("bin/python3"))
+                    .filter(|p| p.is_file())
+                    .ok_or_else(|| anyhow::anyhow!("no venv of scripts/setup.sh for this build: give --python"))?,
+            };
+            worker::kernels::set_torch_threads(1);
+            let (mut ours, mut theirs, mut version) = (0.0f64, 0.0f64, String::new());
+            for _ in 0..(*repeats).max(1) {
+                ours = ours.max(train_rate(&spec, &config, *steps, *warmup)?);
+                let (rate, v) = torch_rate(&python, &spec, &config, *steps, *warmup)?;
+                theirs = theirs.max(rate);
+                version = v;
+            }
+            println!(
+                "{}: obs {} act {} chunk {} hidden {:?} batch {}, one thread each: flywheel {ours:.0} samples/s, \
+                 PyTorch {version} {theirs:.0} samples/s; ratio {:.3}",
+                spec.name,
+                spec.obs_dim,
+                spec.act_dim,
+                config.chunk,
+                config.hidden,
+                config.batch,
+                ours / theirs
+            );
+            Ok(())
+        }
         What::Sim { tasks, steps, repeats } => {
             let assets = crate::explicit_assets(assets)?;
             let names: Vec<&str> = if tasks.is_empty() {
@@ -116,6 +170,70 @@ pub fn run(args: &Args, data_dir: &Path, assets: Option<&Path>) -> anyhow::Resul
             Ok(())
         }
     }
+}
+
+/// The random samples both sides draw their batches from.
+const TRAIN_SAMPLES: usize = 8192;
+
+/// Samples/s of `steps` BC steps through flywheel's learner on random data of
+/// `spec`'s shapes, after `warmup` untimed ones.
+fn train_rate(spec: &TaskSpec, config: &TrainConfig, steps: usize, warmup: usize) -> anyhow::Result<f64> {
+    let shape = MlpShape {
+        obs_dim: spec.obs_dim,
+        hidden: config.hidden.iter().map(|&h| h as usize).collect(),
+        chunk: config.chunk as usize,
+        act_dim: spec.act_dim,
+        head: ScaleHead::Softplus { min_scale: config.min_scale },
+    };
+    Ok(BcLearner::samples_per_second(&shape, config, TRAIN_SAMPLES, steps, warmup)?)
+}
+
+/// Samples/s of the same steps in PyTorch (scripts/bench_train.py), and its version.
+fn torch_rate(
+    python: &Path,
+    spec: &TaskSpec,
+    config: &TrainConfig,
+    steps: usize,
+    warmup: usize,
+) -> anyhow::Result<(f64, String)> {
+    let hidden: Vec<String> = config.hidden.iter().map(u32::to_string).collect();
+    let out = std::process::Command::new(python)
+        .args(["-c", include_str!("../scripts/bench_train.py"), "--obs-dim"])
+        .arg(spec.obs_dim.to_string())
+        .arg("--act-dim")
+        .arg(spec.act_dim.to_string())
+        .arg("--chunk")
+        .arg(config.chunk.to_string())
+        .arg("--hidden")
+        .arg(hidden.join(","))
+        .arg("--batch")
+        .arg(config.batch.to_string())
+        .arg("--samples")
+        .arg(TRAIN_SAMPLES.to_string())
+        .arg("--steps")
+        .arg(steps.to_string())
+        .arg("--warmup")
+        .arg(warmup.to_string())
+        .arg("--lr")
+        .arg(config.lr.to_string())
+        .arg("--weight-decay")
+        .arg(config.weight_decay.to_string())
+        .arg("--min-scale")
+        .arg(config.min_scale.to_string())
+        .env("OMP_NUM_THREADS", "1")
+        .output()
+        .map_err(|e| anyhow::anyhow!("{}: cannot run: {e}", python.display()))?;
+    if !out.status.success() {
+        anyhow::bail!(
+            "{} scripts/bench_train.py failed ({}): {}",
+            python.display(),
+            out.status,
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    let line: serde_json::Value = serde_json::from_slice(&out.stdout)?;
+    let rate = line["samples_per_s"].as_f64().ok_or_else(|| anyhow::anyhow!("bench_train.py: no rate in {line}"))?;
+    Ok((rate, line["torch"].as_str().unwrap_or("?").to_owned()))
 }
 
 /// Best-of-`repeats` physics steps/s of bare stepping and control steps/s of the full

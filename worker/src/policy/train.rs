@@ -241,12 +241,7 @@ pub fn train_bc(
         act_dim: spec.act_dim,
         head: ScaleHead::Softplus { min_scale: config.min_scale },
     };
-    let vs = nn::VarStore::new(device);
-    let net = Mlp::seeded(&vs.root(), &shape, config.seed as i64);
-    let mut opt = nn::AdamW { wd: config.weight_decay, ..nn::AdamW::default() }
-        .build(&vs, config.lr)
-        .map_err(|e| Error::Training(e.to_string()))?;
-    let mut ema = Ema::new(&vs, &shape, config.ema_power, config.ema_max)?;
+    let mut learner = BcLearner::new(&shape, config, device)?;
 
     let meta = PolicyMeta {
         task: spec.name.to_owned(),
@@ -255,7 +250,7 @@ pub fn train_bc(
         chunk,
         obs_norm,
         act_norm,
-        source: Source::Mlp { hidden: shape.hidden, min_scale: Some(config.min_scale) },
+        source: Source::Mlp { hidden: shape.hidden.clone(), min_scale: Some(config.min_scale) },
         parent: None,
         recipe: serde_json::Value::Null,
         data: train_names,
@@ -275,24 +270,21 @@ pub fn train_bc(
         let (mut total, mut batches) = (0.0, 0usize);
         for batch in index.chunks(batch_size) {
             lr = warmup_cosine(step, u64::from(config.warmup_steps), total_steps, config.lr);
-            opt.set_lr(lr);
             let idx = Tensor::from_slice(batch).to_device(device);
-            let out = net.forward(&train_split.obs.index_select(0, &idx));
-            let loss = laplace_nll(
-                &out,
+            total += learner.step(
+                &train_split.obs.index_select(0, &idx),
                 &train_split.actions.index_select(0, &idx),
                 &train_split.mask.index_select(0, &idx),
+                lr,
             );
-            opt.backward_step(&loss);
             step += 1;
-            ema.update(step);
-            total += loss.double_value(&[]);
             batches += 1;
         }
         let train_loss = total / batches.max(1) as f64;
         if !train_loss.is_finite() {
             return Err(Error::Training(format!("epoch {epoch}: the loss became {train_loss}")));
         }
+        let ema = &learner.ema;
         let saved = ema.net();
         let val_loss = (val_split.n > 0).then(|| {
             tch::no_grad(|| laplace_nll(&saved.forward(&val_split.obs), &val_split.actions, &val_split.mask))
@@ -314,6 +306,7 @@ pub fn train_bc(
         logs.push(log);
     }
 
+    let ema = &learner.ema;
     let selected = selector.restore(ema.store())?;
     ema.net().save(ema.store(), out)?;
     let recipe = serde_json::json!({
@@ -336,6 +329,80 @@ pub fn train_bc(
         seconds: started.elapsed().as_secs_f64(),
         select_seconds: selector.seconds,
     })
+}
+
+/// What one behaviour-cloning step updates: a seeded [`Mlp`], its AdamW (decoupled
+/// weight decay) and the EMA of its weights. `train_bc` runs every step through it,
+/// and `flywheel bench train` times it against the same step in PyTorch.
+pub struct BcLearner {
+    _store: nn::VarStore,
+    net: Mlp,
+    opt: nn::Optimizer,
+    ema: Ema,
+    steps: u64,
+}
+
+impl BcLearner {
+    /// A fresh network of `shape` seeded with `config.seed`, with `config`'s AdamW and EMA.
+    pub fn new(shape: &MlpShape, config: &TrainConfig, device: Device) -> Result<BcLearner> {
+        let store = nn::VarStore::new(device);
+        let net = Mlp::seeded(&store.root(), shape, config.seed as i64);
+        let opt = nn::AdamW { wd: config.weight_decay, ..nn::AdamW::default() }
+            .build(&store, config.lr)
+            .map_err(|e| Error::Training(e.to_string()))?;
+        let ema = Ema::new(&store, shape, config.ema_power, config.ema_max)?;
+        Ok(BcLearner { _store: store, net, opt, ema, steps: 0 })
+    }
+
+    /// One step on a batch at learning rate `lr`: forward, the masked Laplace NLL,
+    /// backward, AdamW, the EMA; returns the batch's loss.
+    pub fn step(&mut self, obs: &Tensor, actions: &Tensor, mask: &Tensor, lr: f64) -> f64 {
+        self.opt.set_lr(lr);
+        let loss = laplace_nll(&self.net.forward(obs), actions, mask);
+        self.opt.backward_step(&loss);
+        self.steps += 1;
+        self.ema.update(self.steps);
+        loss.double_value(&[])
+    }
+}
+
+impl BcLearner {
+    /// Samples/s of `steps` steps on batches drawn from `samples` random samples of
+    /// `shape` (all steps imitated), after `warmup` untimed steps, at `config.lr`: what
+    /// `flywheel bench train` measures.
+    pub fn samples_per_second(
+        shape: &MlpShape,
+        config: &TrainConfig,
+        samples: usize,
+        steps: usize,
+        warmup: usize,
+    ) -> Result<f64> {
+        let mut learner = BcLearner::new(shape, config, Device::Cpu)?;
+        let (n, chunk, act) = (samples as i64, shape.chunk as i64, shape.act_dim as i64);
+        let options = (Kind::Float, Device::Cpu);
+        let obs = Tensor::randn([n, shape.obs_dim as i64], options);
+        let actions = Tensor::randn([n, chunk, act], options);
+        let mask = Tensor::ones([n, chunk], options);
+        let mut step = || {
+            let idx = Tensor::randint(n, [i64::from(config.batch)], (Kind::Int64, Device::Cpu));
+            let batch = |t: &Tensor| t.index_select(0, &idx);
+            learner.step(&batch(&obs), &batch(&actions), &batch(&mask), config.lr)
+        };
+        for _ in 0..warmup {
+            step();
+        }
+        let started = Instant::now();
+        for _ in 0..steps {
+            std::hint::black_box(step());
+        }
+        Ok((steps * config.batch as usize) as f64 / started.elapsed().as_secs_f64())
+    }
+}
+
+impl std::fmt::Debug for BcLearner {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("BcLearner").field("steps", &self.steps).finish_non_exhaustive()
+    }
 }
 
 /// An exponential moving average of a network's weights, in a store and network of
