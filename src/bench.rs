@@ -70,7 +70,8 @@ enum What {
         /// Control steps per measurement.
         #[arg(long, default_value_t = 2000)]
         steps: usize,
-        /// Measurements of each kind; the fastest counts.
+        /// Paired measurements (bare, then the loop): the rates are the fastest, the
+        /// ratio the median of the pairs'.
         #[arg(long, default_value_t = 3)]
         repeats: usize,
     },
@@ -126,25 +127,32 @@ pub fn run(args: &Args, data_dir: &Path, assets: Option<&Path>) -> anyhow::Resul
                 None => worker::native::BUILT_IN_ASSETS
                     .map(|a| Path::new(a).with_file_name("venv").join("bin/python3"))
                     .filter(|p| p.is_file())
-                    .ok_or_else(|| anyhow::anyhow!("no venv of scripts/setup.sh for this build: give --python"))?,
+                    .ok_or_else(|| {
+                        anyhow::anyhow!("no venv of scripts/setup.sh for this build: give --python")
+                    })?,
             };
             worker::kernels::set_torch_threads(1);
+            let shapes = format!(
+                "{}: obs {} act {} chunk {} hidden {:?} batch {}, one thread each",
+                spec.name, spec.obs_dim, spec.act_dim, config.chunk, config.hidden, config.batch
+            );
             let (mut ours, mut theirs, mut version) = (0.0f64, 0.0f64, String::new());
             for _ in 0..(*repeats).max(1) {
                 ours = ours.max(train_rate(&spec, &config, *steps, *warmup)?);
-                let (rate, v) = torch_rate(&python, &spec, &config, *steps, *warmup)?;
-                theirs = theirs.max(rate);
-                version = v;
+                match torch_rate(&python, &spec, &config, *steps, *warmup) {
+                    Ok((rate, v)) => {
+                        theirs = theirs.max(rate);
+                        version = v;
+                    }
+                    // flywheel's own rate is still measured and said.
+                    Err(e) => {
+                        println!("{shapes}: flywheel {ours:.0} samples/s; PyTorch peer not run");
+                        return Err(e);
+                    }
+                }
             }
             println!(
-                "{}: obs {} act {} chunk {} hidden {:?} batch {}, one thread each: flywheel {ours:.0} samples/s, \
-                 PyTorch {version} {theirs:.0} samples/s; ratio {:.3}",
-                spec.name,
-                spec.obs_dim,
-                spec.act_dim,
-                config.chunk,
-                config.hidden,
-                config.batch,
+                "{shapes}: flywheel {ours:.0} samples/s, PyTorch {version} {theirs:.0} samples/s; ratio {:.3}",
                 ours / theirs
             );
             Ok(())
@@ -159,12 +167,12 @@ pub fn run(args: &Args, data_dir: &Path, assets: Option<&Path>) -> anyhow::Resul
             println!("{:<22} {:>16} {:>16} {:>7}", "task", "raw mj_step/s", "loop steps/s", "ratio");
             for name in names {
                 let mut task = make_task(name, assets.as_ref())?;
-                let (raw, looped) = sim(task.as_mut(), *steps, (*repeats).max(1))?;
+                let (raw, looped, ratio) = sim(task.as_mut(), *steps, (*repeats).max(1))?;
                 let substeps = task.spec().substeps as f64;
                 println!(
-                    "{name:<22} {raw:>16.0} {looped:>16.0} {:>7.3}   (control steps/s: raw {:.0}, loop {looped:.0})",
-                    looped * substeps / raw,
-                    raw / substeps
+                    "{name:<22} {raw:>16.0} {looped:>16.0} {ratio:>7.3}   (control steps/s: raw {:.0}, loop {looped:.0}; ratio: median of {} paired runs)",
+                    raw / substeps,
+                    (*repeats).max(1)
                 );
             }
             Ok(())
@@ -224,33 +232,46 @@ fn torch_rate(
         .output()
         .map_err(|e| anyhow::anyhow!("{}: cannot run: {e}", python.display()))?;
     if !out.status.success() {
-        anyhow::bail!(
-            "{} scripts/bench_train.py failed ({}): {}",
-            python.display(),
-            out.status,
-            String::from_utf8_lossy(&out.stderr)
-        );
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        // The setup's torch is the CPU-use wheel without its CUDA stack: libtorch loads
+        // (what flywheel needs), `import torch` does not.
+        if let Some(missing) = stderr.lines().find(|l| l.contains("ImportError")) {
+            anyhow::bail!(
+                "{}: cannot import torch ({}): scripts/setup.sh installs the torch wheel without its CUDA \
+                 libraries, which `import torch` needs; give --python with a complete torch {} \
+                 (`pip install torch=={}` in a venv of its own, 2.7 GB more)",
+                python.display(),
+                missing.trim(),
+                flywheel_core::versions::LIBTORCH,
+                flywheel_core::versions::LIBTORCH
+            );
+        }
+        anyhow::bail!("{} scripts/bench_train.py failed ({}): {stderr}", python.display(), out.status);
     }
     let line: serde_json::Value = serde_json::from_slice(&out.stdout)?;
-    let rate = line["samples_per_s"].as_f64().ok_or_else(|| anyhow::anyhow!("bench_train.py: no rate in {line}"))?;
+    let rate =
+        line["samples_per_s"].as_f64().ok_or_else(|| anyhow::anyhow!("bench_train.py: no rate in {line}"))?;
     Ok((rate, line["torch"].as_str().unwrap_or("?").to_owned()))
 }
 
-/// Best-of-`repeats` physics steps/s of bare stepping and control steps/s of the full
-/// episode loop, both from the state after `reset(0)` with the start pose held.
-fn sim(task: &mut dyn Task, steps: usize, repeats: usize) -> anyhow::Result<(f64, f64)> {
+/// Physics steps/s of bare stepping and control steps/s of the full episode loop,
+/// both from the state after `reset(0)` with the start pose held, measured `repeats`
+/// times as adjacent pairs (bare, then loop), so that a busy machine slows both sides
+/// of a pair alike: the best rate of each, and the median of the pairs' ratios
+/// (loop physics steps per second over bare), which is what the table reports.
+fn sim(task: &mut dyn Task, steps: usize, repeats: usize) -> anyhow::Result<(f64, f64, f64)> {
     let spec = task.spec().clone();
     let mut hold = vec![0.0; spec.act_dim];
     let mut obs = vec![0.0; spec.obs_dim];
     let mut joints = vec![0.0; spec.act_dim];
-    let (mut raw, mut looped) = (0.0f64, 0.0f64);
+    let (mut raw, mut looped, mut ratios) = (0.0f64, 0.0f64, Vec::with_capacity(repeats));
     for _ in 0..repeats {
         task.reset(0);
         task.joint_positions(&mut hold);
         task.set_action(&hold);
         let started = Instant::now();
         task.scene_mut().step(steps * spec.substeps);
-        raw = raw.max((steps * spec.substeps) as f64 / started.elapsed().as_secs_f64());
+        let bare = (steps * spec.substeps) as f64 / started.elapsed().as_secs_f64();
 
         task.reset(0);
         let started = Instant::now();
@@ -259,8 +280,12 @@ fn sim(task: &mut dyn Task, steps: usize, repeats: usize) -> anyhow::Result<(f64
             task.joint_positions(&mut joints);
             task.step(&hold)?;
         }
-        looped = looped.max(steps as f64 / started.elapsed().as_secs_f64());
+        let control = steps as f64 / started.elapsed().as_secs_f64();
         std::hint::black_box((&obs, &joints));
+        raw = raw.max(bare);
+        looped = looped.max(control);
+        ratios.push(control * spec.substeps as f64 / bare);
     }
-    Ok((raw, looped))
+    ratios.sort_by(f64::total_cmp);
+    Ok((raw, looped, ratios[ratios.len() / 2]))
 }

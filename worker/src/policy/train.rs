@@ -250,7 +250,7 @@ pub fn train_bc(
         chunk,
         obs_norm,
         act_norm,
-        source: Source::Mlp { hidden: shape.hidden.clone(), min_scale: Some(config.min_scale) },
+        source: Source::Mlp { hidden: shape.hidden, min_scale: Some(config.min_scale) },
         parent: None,
         recipe: serde_json::Value::Null,
         data: train_names,
