@@ -536,6 +536,16 @@ fn rate_cell(episodes: u64, rate: f64, successes: u64) -> String {
     if episodes == 0 { "no data".into() } else { format!("{}% ({successes})", pct(rate)) }
 }
 
+/// A row's counted trials of those planned.
+fn trials_cell(results: &Results, r: &Row) -> String {
+    format!("{}/{}", r.summary.episodes, r.planned.unwrap_or(results.trials_per_arm))
+}
+
+/// The share of failures that idle, with its counts.
+fn fail_idle_cell(s: &Summary) -> String {
+    s.failures_idle_share.map_or("-".into(), |x| format!("{}% ({}/{})", pct(x), s.failures_idle, s.failures))
+}
+
 fn interval_cell(episodes: u64, interval: &Interval) -> String {
     if episodes == 0 { "-".into() } else { format!("[{}, {}]", pct(interval.lo), pct(interval.hi)) }
 }
@@ -578,15 +588,14 @@ pub fn table(results: &Results) -> Vec<Vec<String>> {
         rows.push(vec![
             r.name.clone(),
             r.round.to_string(),
-            format!("{}/{}", s.episodes, r.planned.unwrap_or(results.trials_per_arm)),
+            trials_cell(results, r),
             rate_cell(s.episodes, s.success_rate, s.successes),
             interval_cell(s.episodes, &r.interval),
             d,
             p,
             pd,
             pp,
-            s.failures_idle_share
-                .map_or("-".into(), |x| format!("{}% ({}/{})", pct(x), s.failures_idle, s.failures)),
+            fail_idle_cell(s),
             s.variance_idle.map_or("-".into(), |v| format!("{v:.2e}")),
             s.variance_active.map_or("-".into(), |v| format!("{v:.2e}")),
             format!("{:.1}", s.mean_steps),
@@ -649,13 +658,12 @@ pub fn sweep_cells(points: &[Results]) -> Vec<Vec<String>> {
                 p.state.clone(),
                 r.name.clone(),
                 r.round.to_string(),
-                format!("{}/{}", s.episodes, r.planned.unwrap_or(p.trials_per_arm)),
+                trials_cell(p, r),
                 rate_cell(s.episodes, s.success_rate, s.successes),
                 interval_cell(s.episodes, &r.interval),
                 d,
                 pv,
-                s.failures_idle_share
-                    .map_or("-".into(), |x| format!("{}% ({}/{})", pct(x), s.failures_idle, s.failures)),
+                fail_idle_cell(s),
             ]);
             rows.push(row);
         }

@@ -16,7 +16,7 @@ use crate::support::flywheel_bin;
 /// Every stage, tiny: 2 demo parts, 2 trainings, 3 arms x 4 trials, one round of 4
 /// collected rollouts per improving arm, PMPO finding idling again per step so that
 /// its short failures give it rejected samples, 2 fine-tunes, 2 round-1 evaluations.
-const TINY: &str = r#"
+pub(crate) const TINY: &str = r#"
 name = "tiny-pipeline"
 task = "peg-slot"
 seed = 41

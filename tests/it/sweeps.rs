@@ -9,63 +9,16 @@ use std::process::Command;
 use coordinator::db::Db;
 use flywheel_core::results::Results;
 
-use crate::pipeline::{comparable, kill_after, run};
+use crate::pipeline::{TINY, comparable, kill_after, run};
 use crate::support::flywheel_bin;
 
-/// Two points: PIP's sigma swept. Both record the same demonstrations, train the same
-/// two policies and fine-tune base on the same collection; only PIP's rollouts and its
-/// fine-tune differ.
-const SWEEP: &str = r#"
-name = "tiny-sweep"
-task = "peg-slot"
-seed = 43
-trials = 4
-batch = 2
-max_steps = 120
-keep = "failures"
-
-[demos]
-episodes = 12
-batch = 6
-
-[train.base]
-epochs = 1
-hidden = [32, 32]
-select_trials = 2
-
-[train.filtered]
-epochs = 1
-hidden = [32, 32]
-select_trials = 0
-filter_small_actions = 0.0015
-
-[rounds]
-count = 1
-rollouts = 4
-epochs = 1
-batch = 64
-select_trials = 2
-
-[[arms]]
-name = "base"
-policy = "base"
-strategy = { name = "base" }
-improve = { recipe = "bc" }
-
-[[arms]]
-name = "pip"
-policy = "base"
-strategy = { name = "pip", sigma = 0.9 }
-improve = { recipe = "pmpo" }
-
-[[arms]]
-name = "pause-filtered"
-policy = "filtered"
-strategy = { name = "pause-filtered" }
-
-[sweep]
-"arms.1.strategy.sigma" = [0.9, 0.5]
-"#;
+/// The tiny pipeline with PIP's sigma swept over two points. Both record the same
+/// demonstrations, train the same two policies and fine-tune base on the same
+/// collection; only PIP's rollouts and its fine-tune differ.
+fn sweep_spec() -> String {
+    let tiny = TINY.replace("name = \"tiny-pipeline\"", "name = \"tiny-sweep\"");
+    format!("{tiny}\n[sweep]\n\"arms.1.strategy.sigma\" = [0.9, 0.5]\n")
+}
 
 #[track_caller]
 fn points_of(out: &std::process::Output) -> Vec<Results> {
@@ -89,7 +42,7 @@ async fn ran(data: &Path, kind: &str) -> usize {
 async fn a_sweep_shares_its_stages_resumes_and_tables_every_point() {
     let dir = tempfile::tempdir().unwrap();
     let spec = dir.path().join("sweep.toml");
-    std::fs::write(&spec, SWEEP).unwrap();
+    std::fs::write(&spec, sweep_spec()).unwrap();
 
     let whole_data = dir.path().join("whole");
     let whole = points_of(&run(&whole_data, &spec, &[]));
