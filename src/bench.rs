@@ -3,8 +3,8 @@
 use std::path::Path;
 use std::time::Instant;
 
+use worker::policy::Policy;
 use worker::policy::train::{BcLearner, TrainConfig};
-use worker::policy::{MlpShape, Policy, ScaleHead};
 use worker::rollout::{RolloutConfig, rollout};
 use worker::task::{Task, TaskSpec};
 use worker::tasks::{TASK_NAMES, make_task};
@@ -138,7 +138,8 @@ pub fn run(args: &Args, data_dir: &Path, assets: Option<&Path>) -> anyhow::Resul
             );
             let (mut ours, mut theirs, mut version) = (0.0f64, 0.0f64, String::new());
             for _ in 0..(*repeats).max(1) {
-                ours = ours.max(train_rate(&spec, &config, *steps, *warmup)?);
+                ours =
+                    ours.max(BcLearner::samples_per_second(&spec, &config, TRAIN_SAMPLES, *steps, *warmup)?);
                 match torch_rate(&python, &spec, &config, *steps, *warmup) {
                     Ok((rate, v)) => {
                         theirs = theirs.max(rate);
@@ -182,19 +183,6 @@ pub fn run(args: &Args, data_dir: &Path, assets: Option<&Path>) -> anyhow::Resul
 
 /// The random samples both sides draw their batches from.
 const TRAIN_SAMPLES: usize = 8192;
-
-/// Samples/s of `steps` BC steps through flywheel's learner on random data of
-/// `spec`'s shapes, after `warmup` untimed ones.
-fn train_rate(spec: &TaskSpec, config: &TrainConfig, steps: usize, warmup: usize) -> anyhow::Result<f64> {
-    let shape = MlpShape {
-        obs_dim: spec.obs_dim,
-        hidden: config.hidden.iter().map(|&h| h as usize).collect(),
-        chunk: config.chunk as usize,
-        act_dim: spec.act_dim,
-        head: ScaleHead::Softplus { min_scale: config.min_scale },
-    };
-    Ok(BcLearner::samples_per_second(&shape, config, TRAIN_SAMPLES, steps, warmup)?)
-}
 
 /// Samples/s of the same steps in PyTorch (scripts/bench_train.py), and its version.
 fn torch_rate(

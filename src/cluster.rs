@@ -714,7 +714,7 @@ pub fn run(args: &RunArgs, data_dir: &Path, assets: Option<&Path>) -> anyhow::Re
                     ", sweep point {} of {}: {}",
                     p.index,
                     p.points,
-                    p.values.iter().map(|(k, v)| format!("{k} = {v}")).collect::<Vec<_>>().join(", ")
+                    p.describe()
                 )),
                 stages.len(),
                 spec.arms.len(),
@@ -786,11 +786,9 @@ pub fn run(args: &RunArgs, data_dir: &Path, assets: Option<&Path>) -> anyhow::Re
         embedded.close().await?;
         let episodes: u64 = all.iter().flat_map(|r| &r.rows).map(|row| row.summary.episodes).sum();
         let seconds = started.elapsed().as_secs_f64();
-        let state = if states.iter().all(|s| s == ExperimentState::Done.as_str()) {
-            ExperimentState::Done.as_str().to_owned()
-        } else {
-            states.iter().find(|s| *s != ExperimentState::Done.as_str()).cloned().unwrap_or_default()
-        };
+        let done = ExperimentState::Done.as_str();
+        // The first point that did not end done, else done.
+        let state = states.iter().map(String::as_str).find(|s| *s != done).unwrap_or(done);
         eprintln!(
             "run: {state}: {} episodes and {} training jobs this run in {seconds:.1} s ({:.2} episodes/s); \
              {episodes} evaluation episodes recorded in all",

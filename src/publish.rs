@@ -14,7 +14,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 use flywheel_core::published::{self, COMPARED, IdleMeasures, Published, arms};
-use flywheel_core::spec::PolicyRef;
+use flywheel_core::results::Results;
+use flywheel_core::spec::{PolicyRef, Spec};
 use flywheel_report::docs;
 
 use crate::cluster::{ReadFrom, open_source, read_spec, runtime};
@@ -42,7 +43,7 @@ pub fn run(args: &Args, data_dir: &Path) -> anyhow::Result<()> {
     runtime()?.block_on(async {
         let (mut control, mut workers, embedded) = open_source(&args.source, data_dir).await?;
         let written = match rpc::results(&mut control, &args.experiment).await {
-            Ok(_) => publish(&mut control, &mut workers, args).await,
+            Ok(results) => publish(&mut control, &mut workers, results, args).await,
             // Not an experiment: a sweep of that name, published as one page.
             Err(e) => match crate::cluster::sweep_results(&mut control, &args.experiment).await? {
                 Some(points) => publish_sweep(&mut control, points, args).await,
@@ -62,26 +63,13 @@ pub fn run(args: &Args, data_dir: &Path) -> anyhow::Result<()> {
 async fn publish(
     control: &mut client::Control,
     workers: &mut client::Worker,
+    results: Results,
     args: &Args,
 ) -> anyhow::Result<Vec<PathBuf>> {
-    let results = rpc::results(control, &args.experiment).await?;
     let (points, _) = read_spec(&args.spec)?;
     // A sweep's point is published on its own: the one the experiment is.
-    let spec = match points.iter().find(|p| p.name == results.name) {
-        Some(point) => point.clone(),
-        None => points[0].clone(),
-    };
-    // A spec naming policies by path has its id only once they are uploaded.
-    let by_hash = spec.policies.values().all(|p| !matches!(p, PolicyRef::Path(_)));
-    if by_hash && spec.id() != results.experiment_id {
-        bail!(
-            "{}: this spec is experiment {}, not {} ({}): publish names the spec it was run from",
-            args.spec.display(),
-            &spec.id()[..12],
-            &results.experiment_id[..12.min(results.experiment_id.len())],
-            results.name
-        );
-    }
+    let spec = points.iter().find(|p| p.name == results.name).unwrap_or(&points[0]);
+    check_spec_is(spec, &results, &args.spec)?;
     let provenance = rpc::provenance(control, &results.experiment_id).await?;
 
     let dir = args.out.join(&results.task);
@@ -145,7 +133,7 @@ pub const SWEEPS: &str = "regime";
 /// in it. Every point the database has is published, finished or not.
 async fn publish_sweep(
     control: &mut client::Control,
-    points: Vec<flywheel_core::results::Results>,
+    points: Vec<Results>,
     args: &Args,
 ) -> anyhow::Result<Vec<PathBuf>> {
     use flywheel_core::published::sweep::{SweepRecord, point_lines};
@@ -154,16 +142,7 @@ async fn publish_sweep(
         let Some(spec) = specs.iter().find(|s| s.name == r.name) else {
             bail!("{}: its sweep has no point {} ({})", args.spec.display(), r.name, &r.experiment_id[..12]);
         };
-        let by_hash = spec.policies.values().all(|p| !matches!(p, PolicyRef::Path(_)));
-        if by_hash && spec.id() != r.experiment_id {
-            bail!(
-                "{}: point {} is experiment {}, not {}: publish names the spec it was run from",
-                args.spec.display(),
-                r.name,
-                &spec.id()[..12],
-                &r.experiment_id[..12]
-            );
-        }
+        check_spec_is(spec, r, &args.spec)?;
     }
     let mut provenance = Vec::new();
     for r in &points {
@@ -205,11 +184,7 @@ async fn publish_sweep(
     for entry in std::fs::read_dir(&dir).with_context(|| format!("{}: cannot list", dir.display()))? {
         let path = entry?.path();
         if path.extension().is_some_and(|e| e == "json") {
-            let text =
-                std::fs::read_to_string(&path).with_context(|| format!("{}: cannot read", path.display()))?;
-            records.push(serde_json::from_str(&text).with_context(|| {
-                format!("{}: not a sweep record `flywheel publish` wrote", path.display())
-            })?);
+            records.push(read_record(&path)?);
         }
     }
     records.sort_by(|a, b| a.sweep.cmp(&b.sweep));
@@ -230,11 +205,7 @@ pub fn pages(out: &Path) -> anyhow::Result<Vec<PathBuf>> {
         if !path.is_file() {
             continue;
         }
-        let text =
-            std::fs::read_to_string(&path).with_context(|| format!("{}: cannot read", path.display()))?;
-        let record: Published = serde_json::from_str(&text)
-            .with_context(|| format!("{}: not a record `flywheel publish` wrote", path.display()))?;
-        records.push(record);
+        records.push(read_record(&path)?);
     }
     records.sort_by(|a, b| a.results.task.cmp(&b.results.task));
     let readme = out.join(docs::README);
@@ -242,6 +213,30 @@ pub fn pages(out: &Path) -> anyhow::Result<Vec<PathBuf>> {
     let claims = out.join(docs::CLAIMS);
     write(&claims, &docs::claims(&records))?;
     Ok(vec![readme, claims])
+}
+
+/// Refuses to publish `results` as run from `spec` (the point of `path` it names)
+/// unless it is that experiment. A spec naming policies by path has its id only once
+/// they are uploaded, so it is taken at its word.
+fn check_spec_is(spec: &Spec, results: &Results, path: &Path) -> anyhow::Result<()> {
+    let by_hash = spec.policies.values().all(|p| !matches!(p, PolicyRef::Path(_)));
+    if by_hash && spec.id() != results.experiment_id {
+        bail!(
+            "{}: this spec is experiment {}, not {} ({}): publish names the spec it was run from",
+            path.display(),
+            &spec.id()[..12],
+            &results.experiment_id[..12.min(results.experiment_id.len())],
+            results.name
+        );
+    }
+    Ok(())
+}
+
+/// A record `flywheel publish` wrote (an experiment's or a sweep's), read back.
+fn read_record<T: serde::de::DeserializeOwned>(path: &Path) -> anyhow::Result<T> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read", path.display()))?;
+    serde_json::from_str(&text)
+        .with_context(|| format!("{}: not a record `flywheel publish` wrote", path.display()))
 }
 
 fn write(path: &Path, text: &str) -> anyhow::Result<()> {

@@ -635,20 +635,12 @@ pub fn sweep_cells(points: &[Results]) -> Vec<Vec<String>> {
     );
     let mut rows = vec![header];
     for p in points {
-        let values: Vec<String> = keys
-            .iter()
-            .map(|k| {
-                let value = p.sweep.as_ref().and_then(|s| s.values.iter().find(|(key, _)| key == k));
-                value.map_or("-".into(), |(_, v)| v.clone())
-            })
-            .collect();
+        // The points of one sweep have its keys in the same order.
+        let values: Vec<String> = p.sweep.as_ref().map_or_else(
+            || vec!["-".to_owned(); keys.len()],
+            |s| s.values.iter().map(|(_, v)| v.clone()).collect(),
+        );
         let point = p.sweep.as_ref().map_or("-".into(), |s| s.index.to_string());
-        if p.rows.is_empty() {
-            let mut row = values.clone();
-            row.extend([point.clone(), p.state.clone()]);
-            row.extend(["-", "-", "-", "no data", "-", "-", "-", "-"].map(String::from));
-            rows.push(row);
-        }
         for r in &p.rows {
             let s = &r.summary;
             let (d, pv) = table_paired(r.vs_first.as_ref());

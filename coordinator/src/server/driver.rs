@@ -283,7 +283,6 @@ impl Coordinator {
             .flat_map(|(_, running)| &running.jobs)
             .filter(|(id, _)| scheduler.job(**id).is_some_and(|j| !j.state.finished()))
             .filter_map(|(_, entry)| entry.payload.as_ref())
-            .filter(|p| p.kind.has_output())
             .collect();
         wanted
             .into_iter()

@@ -54,6 +54,13 @@ pub struct SweepPoint {
     pub values: Vec<(String, String)>,
 }
 
+impl SweepPoint {
+    /// `key = value, ...` of this point.
+    pub fn describe(&self) -> String {
+        self.values.iter().map(|(k, v)| format!("{k} = {v}")).collect::<Vec<_>>().join(", ")
+    }
+}
+
 /// One `key = [values]` of `[sweep]` as written.
 #[derive(Debug, Clone)]
 struct Entry {
@@ -127,6 +134,16 @@ pub fn parse_points(origin: &str, text: &str) -> Result<Vec<Spec>, SpecError> {
             }
             Ok(())
         };
+        let at = SweepPoint {
+            sweep: base.name.clone(),
+            index: index as u32,
+            points: n,
+            values: entries
+                .iter()
+                .zip(choice)
+                .map(|(e, &c)| (e.key.clone(), e.values[c].to_string()))
+                .collect(),
+        };
         let mut point = table.clone();
         assign(&mut point, &(0..entries.len()).collect::<Vec<_>>())?;
         point.insert("name".into(), toml::Value::String(format!("{}-p{index}", base.name)));
@@ -158,36 +175,14 @@ pub fn parse_points(origin: &str, text: &str) -> Result<Vec<Spec>, SpecError> {
                             ),
                         )
                     }
-                    None => err_at(
-                        table_span,
-                        format!("sweep point {index} ({}): {message}", describe(&entries, choice)),
-                    ),
+                    None => err_at(table_span, format!("sweep point {index} ({}): {message}", at.describe())),
                 });
             }
         };
-        spec.sweep = Some(SweepPoint {
-            sweep: base.name.clone(),
-            index: index as u32,
-            points: n,
-            values: entries
-                .iter()
-                .zip(choice)
-                .map(|(e, &c)| (e.key.clone(), e.values[c].to_string()))
-                .collect(),
-        });
+        spec.sweep = Some(at);
         points.push(spec);
     }
     Ok(points)
-}
-
-/// `key = value, ...` of one point.
-fn describe(entries: &[Entry], choice: &[usize]) -> String {
-    entries
-        .iter()
-        .zip(choice)
-        .map(|(e, &c)| format!("{} = {}", e.key, e.values[c]))
-        .collect::<Vec<_>>()
-        .join(", ")
 }
 
 /// The points as indices into each list: a grid's every combination, the first list

@@ -234,13 +234,7 @@ pub fn train_bc(
     // Training uses CUDA when libtorch sees a GPU; the artifact is always saved for CPU.
     let device = Device::cuda_if_available();
     let (train_split, val_split) = (train_split.into_device(device), val_split.into_device(device));
-    let shape = MlpShape {
-        obs_dim: spec.obs_dim,
-        hidden: config.hidden.iter().map(|&h| h as usize).collect(),
-        chunk,
-        act_dim: spec.act_dim,
-        head: ScaleHead::Softplus { min_scale: config.min_scale },
-    };
+    let shape = bc_shape(&spec, config);
     let mut learner = BcLearner::new(&shape, config, device)?;
 
     let meta = PolicyMeta {
@@ -366,17 +360,30 @@ impl BcLearner {
     }
 }
 
+/// The network `config` trains for `spec`'s task: its widths and chunk, the softplus
+/// scale head with `config.min_scale`.
+pub fn bc_shape(spec: &TaskSpec, config: &TrainConfig) -> MlpShape {
+    MlpShape {
+        obs_dim: spec.obs_dim,
+        hidden: config.hidden.iter().map(|&h| h as usize).collect(),
+        chunk: config.chunk as usize,
+        act_dim: spec.act_dim,
+        head: ScaleHead::Softplus { min_scale: config.min_scale },
+    }
+}
+
 impl BcLearner {
-    /// Samples/s of `steps` steps on batches drawn from `samples` random samples of
-    /// `shape` (all steps imitated), after `warmup` untimed steps, at `config.lr`: what
-    /// `flywheel bench train` measures.
+    /// Samples/s of `steps` steps of the network `config` trains for `spec`, on batches
+    /// drawn from `samples` random samples (all steps imitated), after `warmup` untimed
+    /// steps, at `config.lr`: what `flywheel bench train` measures.
     pub fn samples_per_second(
-        shape: &MlpShape,
+        spec: &TaskSpec,
         config: &TrainConfig,
         samples: usize,
         steps: usize,
         warmup: usize,
     ) -> Result<f64> {
+        let shape = &bc_shape(spec, config);
         let mut learner = BcLearner::new(shape, config, Device::Cpu)?;
         let (n, chunk, act) = (samples as i64, shape.chunk as i64, shape.act_dim as i64);
         let options = (Kind::Float, Device::Cpu);
