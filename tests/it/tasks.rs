@@ -150,3 +150,32 @@ fn reward_stages_use_the_contacts_of_the_current_state() {
         assert_eq!(stale, 0, "{name}: steps whose stage was not the current state's");
     }
 }
+
+/// A control period that starts at `mj_step2` from the `mj_step1` the previous one
+/// ended with (`Scene::advance`, what `Task::step` runs) reaches the same state, bit for
+/// bit, as `substeps` plain `mj_step`s, and the same stage as a full `mj_forward` on it:
+/// on every task, along scripted demonstrations (grasps, lifts, contacts).
+#[test]
+fn split_steps_are_mj_steps_bit_for_bit() {
+    for name in ["aloha-transfer-cube", "aloha-insertion", "peg-slot"] {
+        let mut split = make_task(name, Some(&assets())).unwrap();
+        let mut plain = make_task(name, Some(&assets())).unwrap();
+        let mut expert = expert_for(split.as_ref(), Some(&assets())).unwrap();
+        let demo = expert.demo(split.as_mut(), 5, &PauseConfig::off()).unwrap();
+        split.reset(reset_seed(5));
+        plain.reset(reset_seed(5));
+        let bits = |task: &dyn Task| -> Vec<u64> {
+            let data = task.scene().data();
+            data.qpos().iter().chain(data.qvel()).chain(data.qacc_warmstart()).map(|x| x.to_bits()).collect()
+        };
+        let substeps = plain.spec().substeps;
+        for (k, action) in demo.actions.iter().enumerate() {
+            let stage = split.step(action).unwrap();
+            plain.set_action(action);
+            plain.scene_mut().step(substeps);
+            plain.scene_mut().forward();
+            assert_eq!(bits(split.as_ref()), bits(plain.as_ref()), "{name} step {k}: states differ");
+            assert_eq!(stage, plain.reward_stage(), "{name} step {k}: stages differ");
+        }
+    }
+}

@@ -5,7 +5,7 @@ use std::sync::Arc;
 
 use mujoco_rs::prelude::*;
 use mujoco_rs::wrappers::mj_data::MjtWarning;
-use mujoco_rs::wrappers::mj_model::{MjtObjBase, MjtTrn};
+use mujoco_rs::wrappers::mj_model::{MjtIntegrator, MjtObjBase, MjtTrn};
 
 use crate::{Error, Result};
 
@@ -16,6 +16,13 @@ use crate::{Error, Result};
 pub struct Scene {
     model: Arc<MjModel>,
     data: MjData<Arc<MjModel>>,
+    /// Whether everything `mj_step1` computes (positions, contacts, inertia,
+    /// constraints, velocities) is current for the present state, so that the next
+    /// physics step can start at `mj_step2`. Set by [`Scene::forward`] and
+    /// [`Scene::advance`]; cleared by anything that may change the state otherwise
+    /// ([`Scene::data_mut`], [`Scene::step`], [`Scene::reset`]). Controls, which only
+    /// `mj_step2` reads, go through [`Scene::ctrl_mut`] and keep it.
+    primed: bool,
 }
 
 impl Scene {
@@ -45,7 +52,7 @@ impl Scene {
     fn new(model: MjModel) -> Scene {
         quiet_warnings();
         let model = Arc::new(model);
-        Scene { data: MjData::new(Arc::clone(&model)), model }
+        Scene { data: MjData::new(Arc::clone(&model)), model, primed: false }
     }
 
     pub fn model(&self) -> &MjModel {
@@ -57,7 +64,14 @@ impl Scene {
     }
 
     pub fn data_mut(&mut self) -> &mut MjData<Arc<MjModel>> {
+        self.primed = false;
         &mut self.data
+    }
+
+    /// The actuators' controls. Writing them keeps the state primed: no part of
+    /// `mj_step1` reads them.
+    pub fn ctrl_mut(&mut self) -> &mut [f64] {
+        self.data.ctrl_mut()
     }
 
     /// Simulated seconds since the last reset.
@@ -76,7 +90,7 @@ impl Scene {
             origin: format!("keyframe {key}"),
             message: err.to_string(),
         })?;
-        self.data.forward();
+        self.forward();
         Ok(())
     }
 
@@ -108,6 +122,7 @@ impl Scene {
 
     /// Advances the physics by `n` timesteps with the current controls.
     pub fn step(&mut self, n: usize) {
+        self.primed = false;
         for _ in 0..n {
             self.data.step();
         }
@@ -116,14 +131,78 @@ impl Scene {
     /// Like [`Scene::step`], but fails as soon as MuJoCo reports the simulation
     /// unstable (bad qacc, qpos or qvel: MuJoCo then resets the state by itself).
     pub fn step_checked(&mut self, n: usize) -> Result<(), Unstable> {
+        self.primed = false;
         for _ in 0..n {
             self.data.step();
-            let warnings = self.data.warning();
-            for (kind, name) in UNSTABLE_WARNINGS {
-                let stat = &warnings[kind as usize];
-                if stat.number > 0 {
-                    return Err(Unstable { warning: name, time: self.data.time(), info: stat.lastinfo });
-                }
+            self.check_stable()?;
+        }
+        Ok(())
+    }
+
+    /// One control period: `n` physics steps with the current controls, checked like
+    /// [`Scene::step_checked`], that leave the reached state's positions and contacts
+    /// current (what reward stages, observations and site Jacobians read), the same
+    /// bits as `n` calls of `mj_step` followed by the position passes.
+    ///
+    /// `mj_step` is `mj_step1` (position and velocity passes: kinematics, inertia,
+    /// collision, constraints) then `mj_step2` (actuation, the constraint solve, the
+    /// integration), and only `mj_step2` reads the controls (MuJoCo's "step1, set
+    /// controls, step2" loop). So the period ends with the `mj_step1` of the state
+    /// reached, which is what readers need, and the next period starts at `mj_step2`:
+    /// `n` steps' work in all, where a full recomputation after `n` `mj_step`s cost
+    /// the ALOHA loop an eighth of its speed. (Euler and implicit integrators only:
+    /// with RK4 `mj_step2` integrates by Euler, so those models take `mj_step`s and the
+    /// position passes.)
+    ///
+    /// A state that MuJoCo's own `mj_checkPos`/`mj_checkVel` would reject is left
+    /// as it is for the next period's first `mj_step` to reject (and reset), as
+    /// `mj_step`s alone do (`mj_step1` would reset it now); only its positions are
+    /// recomputed for the readers.
+    pub fn advance(&mut self, n: usize) -> Result<(), Unstable> {
+        if n == 0 {
+            return Ok(());
+        }
+        let split = self.model.opt().integrator != MjtIntegrator::mjINT_RK4 as i32;
+        if split && self.primed {
+            self.data.step2();
+        } else {
+            self.data.step();
+        }
+        self.check_stable()?;
+        for _ in 1..n {
+            self.data.step();
+            self.check_stable()?;
+        }
+        if split && !self.state_is_bad() {
+            self.data.step1();
+            self.primed = true;
+        } else {
+            // The position passes alone: poses (`mj_kinematics`), the centres of mass
+            // and motion axes of site Jacobians (`mj_comPos`), cameras (`mj_camlight`)
+            // and contacts (`mj_collision`).
+            self.data.kinematics();
+            self.data.com_pos();
+            self.data.camlight();
+            self.data.collision();
+            self.primed = false;
+        }
+        Ok(())
+    }
+
+    /// What `mj_checkPos` and `mj_checkVel` test: a NaN, or a magnitude above
+    /// MuJoCo's `mjMAXVAL`, in qpos or qvel.
+    fn state_is_bad(&self) -> bool {
+        const MJ_MAXVAL: f64 = 1e10;
+        let bad = |x: &f64| x.is_nan() || x.abs() > MJ_MAXVAL;
+        self.data.qpos().iter().any(bad) || self.data.qvel().iter().any(bad)
+    }
+
+    fn check_stable(&self) -> Result<(), Unstable> {
+        let warnings = self.data.warning();
+        for (kind, name) in UNSTABLE_WARNINGS {
+            let stat = &warnings[kind as usize];
+            if stat.number > 0 {
+                return Err(Unstable { warning: name, time: self.data.time(), info: stat.lastinfo });
             }
         }
         Ok(())
@@ -131,26 +210,14 @@ impl Scene {
 
     /// Clears MuJoCo's warning counters and resets the data to the model defaults.
     pub fn reset(&mut self) {
+        self.primed = false;
         self.data.reset();
     }
 
     /// Recomputes positions, contacts and everything derived from qpos and qvel.
     pub fn forward(&mut self) {
         self.data.forward();
-    }
-
-    /// Recomputes what an episode reads of the current state between steps, and only
-    /// that: the bodies', geoms' and sites' poses (`mj_kinematics`), the centres of
-    /// mass and motion axes that site Jacobians use (`mj_comPos`), the cameras
-    /// (`mj_camlight`) and the contacts (`mj_collision`) that reward stages use. The rest
-    /// of `mj_forward` (tendons, inertia, constraints, velocities, actuation, the
-    /// constraint solve) is what the next `mj_step` recomputes anyway, and cost the
-    /// episode loop up to a tenth of its speed.
-    pub fn update_positions(&mut self) {
-        self.data.kinematics();
-        self.data.com_pos();
-        self.data.camlight();
-        self.data.collision();
+        self.primed = true;
     }
 
     fn id(&self, kind: MjtObjBase, what: &'static str, name: &str) -> Result<usize> {

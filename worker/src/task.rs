@@ -96,14 +96,12 @@ pub trait Task: Send + std::fmt::Debug {
     /// The stage is computed on the state reached: `mj_step` leaves poses and contacts
     /// computed before its last integration, one substep stale, so they are recomputed
     /// first (as dm_control's step leaves them after its `mj_forward`, and so gym-aloha
-    /// and ACT), by the position passes alone ([`Scene::update_positions`]). The dynamics
-    /// are unchanged: the next `mj_step` recomputes everything anyway.
+    /// and ACT), by the `mj_step1` that the next period starts from ([`Scene::advance`]).
     fn step(&mut self, action: &[f64]) -> Result<u8, Unstable> {
         self.set_action(action);
         let substeps = self.spec().substeps;
         let scene = self.scene_mut();
-        scene.step_checked(substeps)?;
-        scene.update_positions();
+        scene.advance(substeps)?;
         Ok(self.reward_stage())
     }
 

@@ -374,7 +374,7 @@ impl Task for Aloha {
     }
 
     fn set_action(&mut self, action: &[f64]) {
-        let ctrl = self.scene.data_mut().ctrl_mut();
+        let ctrl = self.scene.ctrl_mut();
         for arm in 0..2 {
             ctrl[8 * arm..8 * arm + 6].copy_from_slice(&action[7 * arm..7 * arm + 6]);
             let finger = gripper_unnormalize(action[7 * arm + 6]);

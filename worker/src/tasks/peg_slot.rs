@@ -177,7 +177,7 @@ impl Task for PegSlot {
 
     fn set_action(&mut self, action: &[f64]) {
         let finger = action[3] * FINGER_TRAVEL;
-        self.scene.data_mut().ctrl_mut().copy_from_slice(&[action[0], action[1], action[2], finger, finger]);
+        self.scene.ctrl_mut().copy_from_slice(&[action[0], action[1], action[2], finger, finger]);
     }
 
     fn reward_stage(&self) -> u8 {
