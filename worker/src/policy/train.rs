@@ -56,6 +56,21 @@ pub struct EpochLog {
     pub lr: f64,
     /// Successes out of trials of the selection rollouts, on the epochs that ran them.
     pub select: Option<(u32, u32)>,
+    /// Where the epoch's wall time went; for progress lines only, never recorded (the
+    /// report, like the policy, is the same bits on every run).
+    #[serde(skip)]
+    pub seconds: EpochSeconds,
+}
+
+/// Wall seconds of one epoch's parts.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct EpochSeconds {
+    /// The optimiser steps (batch gathering, forward, loss, backward, AdamW, EMA).
+    pub steps: f64,
+    /// The validation loss of the EMA weights.
+    pub validation: f64,
+    /// The selection rollouts from held-out start states (0 on epochs without them).
+    pub select: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -261,6 +276,7 @@ pub fn train_bc(
     let mut index: Vec<i64> = (0..train_split.n as i64).collect();
     for epoch in 1..=config.epochs {
         shuffle(&mut index, &mut rng);
+        let clock = Instant::now();
         let (mut total, mut batches) = (0.0, 0usize);
         for batch in index.chunks(batch_size) {
             lr = warmup_cosine(step, u64::from(config.warmup_steps), total_steps, config.lr);
@@ -278,12 +294,14 @@ pub fn train_bc(
         if !train_loss.is_finite() {
             return Err(Error::Training(format!("epoch {epoch}: the loss became {train_loss}")));
         }
+        let steps_seconds = clock.elapsed().as_secs_f64();
         let ema = &learner.ema;
         let saved = ema.net();
         let val_loss = (val_split.n > 0).then(|| {
             tch::no_grad(|| laplace_nll(&saved.forward(&val_split.obs), &val_split.actions, &val_split.mask))
                 .double_value(&[])
         });
+        let validation_seconds = clock.elapsed().as_secs_f64() - steps_seconds;
         let select_result = if config.select_trials > 0
             && evaluates_after(epoch, config.epochs, config.select_every)
         {
@@ -293,7 +311,13 @@ pub fn train_bc(
         } else {
             None
         };
-        let log = EpochLog { epoch: epoch as usize, train_loss, val_loss, lr, select: select_result };
+        let seconds = EpochSeconds {
+            steps: steps_seconds,
+            validation: validation_seconds,
+            select: clock.elapsed().as_secs_f64() - steps_seconds - validation_seconds,
+        };
+        let log =
+            EpochLog { epoch: epoch as usize, train_loss, val_loss, lr, select: select_result, seconds };
         if progress(&log).is_break() {
             return Err(Error::Stopped);
         }

@@ -240,13 +240,21 @@ fn run_train(
     let select = RolloutConfig::base(&job.execution, job.max_steps, task.spec().idle_epsilon);
     // A line per checkpoint evaluation: a training takes minutes, and this is the
     // worker's (and `flywheel run`'s) only sign of it off a terminal.
+    // It says where the time since the last line went, which is what sizing a
+    // training budget needs.
     let epochs = job.config.epochs;
+    let mut spent = crate::policy::train::EpochSeconds::default();
     let mut progress = |log: &crate::policy::train::EpochLog| {
+        spent.steps += log.seconds.steps;
+        spent.validation += log.seconds.validation;
+        spent.select += log.seconds.select;
         if let Some((successes, trials)) = log.select {
             eprintln!(
-                "worker: training job {id}: epoch {}/{epochs}, loss {:.4}, {successes}/{trials} held-out starts succeeded",
-                log.epoch, log.train_loss
+                "worker: training job {id}: epoch {}/{epochs}, loss {:.4}, {successes}/{trials} held-out starts \
+                 succeeded ({:.0} s of steps, {:.1} s validation, {:.1} s held-out rollouts)",
+                log.epoch, log.train_loss, spent.steps, spent.validation, spent.select
             );
+            spent = Default::default();
         }
         go_on()
     };
