@@ -257,7 +257,13 @@ fn pooled(spec: &Spec, rows: &[Row], eval: &[Trial], baseline: &dyn Fn(u32) -> u
         let episodes: u64 = members.iter().map(|(_, r)| r.summary.episodes).sum();
         let rate = |s: u64, n: u64| if n == 0 { 0.0 } else { s as f64 / n as f64 };
         let interval = interval_of(spec.interval, successes, episodes, spec.confidence);
-        let rates: Vec<f64> = members.iter().map(|(_, r)| r.summary.success_rate).collect();
+        // A replicate without trials yet has no rate: it neither widens the spread
+        // nor reads as 0%.
+        let rates: Vec<f64> = members
+            .iter()
+            .filter(|(_, r)| r.summary.episodes > 0)
+            .map(|(_, r)| r.summary.success_rate)
+            .collect();
         let spread = rates.iter().copied().fold(f64::NEG_INFINITY, f64::max)
             - rates.iter().copied().fold(f64::INFINITY, f64::min);
         let against_first: Vec<(Vec<&Trial>, Vec<&Trial>)> = members
@@ -473,8 +479,9 @@ pub fn pooled_cells(results: &Results) -> Vec<Vec<String>> {
         let each: Vec<String> = r
             .replicates
             .iter()
-            .map(|x| pct(if x.episodes == 0 { 0.0 } else { x.successes as f64 / x.episodes as f64 }))
+            .map(|x| if x.episodes == 0 { "-".into() } else { pct(x.successes as f64 / x.episodes as f64) })
             .collect();
+        let spread = if r.episodes == 0 { "-".into() } else { format!("{} pts", pct(r.spread)) };
         rows.push(vec![
             r.name.clone(),
             r.round.to_string(),
@@ -482,7 +489,7 @@ pub fn pooled_cells(results: &Results) -> Vec<Vec<String>> {
             rate_cell(r.episodes, r.success_rate, r.successes),
             interval_cell(r.episodes, &r.interval),
             each.join(" / "),
-            format!("{} pts", pct(r.spread)),
+            spread,
             d,
             p,
             if r.vs_first.is_some() {
@@ -799,6 +806,31 @@ mod tests {
         assert_eq!(pip[2..7], ["0/4", "no data", "-", "no data", "-"].map(String::from));
         let base = cells.iter().find(|row| row[0] == "base").unwrap();
         assert_eq!(base[3], "50.0% (2)");
+    }
+
+    /// Pooled over replicates, a replicate with no trials yet reads "-" in the
+    /// per-replicate rates and leaves the spread to those that have trials; an arm with
+    /// none in any replicate reads "no data" and "-", not 0.0% and 0.0 points.
+    #[test]
+    fn pooled_rows_say_which_replicates_have_no_data() {
+        let text = "name = \"t\"\ntask = \"peg-slot\"\ntrials = 4\nreplicates = 2\n[demos]\nepisodes = 10\n\
+                    [train.b]\n[[arms]]\nname = \"base\"\npolicy = \"b\"\nstrategy = { name = \"base\" }\n\
+                    [[arms]]\nname = \"pip\"\npolicy = \"b\"\nstrategy = { name = \"pip\" }\n";
+        let spec = crate::spec::parse("t.toml", text).unwrap();
+        let arms: Vec<Arm> = (0..spec.arms.len() as u32)
+            .map(|a| Arm {
+                arm: a,
+                name: spec.arms[a as usize].name.clone(),
+                strategy: serde_json::Value::Null,
+            })
+            .collect();
+        let base0 = arms.iter().find(|a| a.name == "base/draw0").unwrap().arm;
+        let trials: Vec<Trial> = (0..4).map(|k| trial(base0, k, k % 2 == 0)).collect();
+        let results = compute("x", ExperimentState::Running, &spec, &arms, &trials);
+        let cells = pooled_cells(&results);
+        let row = |name: &str| cells.iter().find(|row| row[0] == name).unwrap().clone();
+        assert_eq!(row("base")[5..7], ["50.0 / -", "0.0 pts"].map(String::from), "{cells:?}");
+        assert_eq!(row("pip")[3..7], ["no data", "-", "- / -", "-"].map(String::from), "{cells:?}");
     }
 
     /// Two arms on four evaluation trials, by hand: base 2/4, pip 3/4, and one trial
