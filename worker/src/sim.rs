@@ -163,16 +163,16 @@ impl Scene {
             return Ok(());
         }
         let split = self.model.opt().integrator != MjtIntegrator::mjINT_RK4 as i32;
-        if split && self.primed {
+        // The state moves on from here: primed again only by the `mj_step1` below, so an
+        // unstable step's early return leaves it unprimed.
+        let primed = std::mem::take(&mut self.primed);
+        if split && primed {
             self.data.step2();
         } else {
             self.data.step();
         }
         self.check_stable()?;
-        for _ in 1..n {
-            self.data.step();
-            self.check_stable()?;
-        }
+        self.step_checked(n - 1)?;
         if split && !self.state_is_bad() {
             self.data.step1();
             self.primed = true;
@@ -184,7 +184,6 @@ impl Scene {
             self.data.com_pos();
             self.data.camlight();
             self.data.collision();
-            self.primed = false;
         }
         Ok(())
     }

@@ -239,9 +239,8 @@ fn run_train(
     let _ = std::fs::remove_dir_all(out);
     let select = RolloutConfig::base(&job.execution, job.max_steps, task.spec().idle_epsilon);
     // A line per checkpoint evaluation: a training takes minutes, and this is the
-    // worker's (and `flywheel run`'s) only sign of it off a terminal.
-    // It says where the time since the last line went, which is what sizing a
-    // training budget needs.
+    // worker's (and `flywheel run`'s) only sign of it off a terminal. It says where the
+    // time since the last line went, which is what sizing a training budget needs.
     let epochs = job.config.epochs;
     let mut spent = crate::policy::train::EpochSeconds::default();
     let mut progress = |log: &crate::policy::train::EpochLog| {
