@@ -483,6 +483,12 @@ impl Scheduler {
         });
     }
 
+    /// Whether `worker` registered with this coordinator or with an earlier one on its
+    /// database (restored at start-up).
+    pub fn is_registered(&self, worker: &str) -> bool {
+        self.workers.contains_key(worker)
+    }
+
     /// A registered worker was heard from (a lease or a heartbeat).
     pub fn heard(&mut self, worker: &str, now_ms: u64) {
         if let Some(w) = self.workers.get_mut(worker) {

@@ -484,6 +484,92 @@ async fn one_coordinator_per_database_file() {
     }
 }
 
+/// A commit into a deleted database file is not acknowledged: the report that follows
+/// the deletion (with the -wal and -shm files) is refused as unavailable with the reason,
+/// the trial is not counted, and serving stops, well before the periodic check (every
+/// lease TTL / 4, here 15 s) would have seen it. Before, it answered `recorded`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn no_report_is_acknowledged_into_a_deleted_database() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("flywheel.db");
+    let c = start(&db, Duration::from_secs(60)).await;
+    submit(&c.url(), 2, 2).await;
+    let mut w = workers_client(&c.url(), WORKER).await;
+    let worker_id = register(&mut w, "one").await;
+    let jobs = w.lease(pb::LeaseRequest { worker_id: worker_id.clone(), max_jobs: 1 }).await.unwrap();
+    let job = jobs.into_inner().jobs.remove(0);
+    assert!(w.report(trial_report(&worker_id, &job, 0)).await.unwrap().into_inner().recorded);
+    for suffix in ["", "-wal", "-shm"] {
+        let _ = std::fs::remove_file(format!("{}{suffix}", db.display()));
+    }
+    let refused = w.report(trial_report(&worker_id, &job, 1)).await.unwrap_err();
+    assert_eq!(refused.code(), Code::Unavailable, "{refused:?}");
+    assert!(refused.message().contains("the database file was deleted"), "{}", refused.message());
+    let stopped = tokio::time::timeout(Duration::from_secs(120), c.stopped()).await.expect("it stops");
+    assert!(matches!(stopped, Err(coordinator::server::ServeError::DatabaseGone(_))), "{stopped:?}");
+}
+
+/// Leases, heartbeats, reports, outputs and releases must name a worker that
+/// registered with this coordinator's database; an id that never did is refused with
+/// `failed_precondition`, naming it, and records nothing (before, a report from it was
+/// recorded with a provenance naming a worker that does not exist). A worker restored
+/// from the database after a restart is known.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_unknown_worker_id_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("flywheel.db");
+    let c = start(&db, Duration::from_secs(60)).await;
+    let (id, _) = submit(&c.url(), 2, 2).await;
+    let mut w = workers_client(&c.url(), WORKER).await;
+    let worker_id = register(&mut w, "one").await;
+    let job = w
+        .lease(pb::LeaseRequest { worker_id: worker_id.clone(), max_jobs: 1 })
+        .await
+        .unwrap()
+        .into_inner()
+        .jobs
+        .remove(0);
+    let stranger = "ghost-000000000000";
+    let refused = |status: tonic::Status| {
+        assert_eq!(status.code(), Code::FailedPrecondition, "{status:?}");
+        assert!(
+            status.message().contains(stranger) && status.message().contains("not registered"),
+            "{status:?}"
+        );
+    };
+    refused(w.lease(pb::LeaseRequest { worker_id: stranger.into(), max_jobs: 1 }).await.unwrap_err());
+    refused(
+        w.heartbeat(pb::HeartbeatRequest { worker_id: stranger.into(), held: vec![] }).await.unwrap_err(),
+    );
+    refused(w.report(trial_report(stranger, &job, 0)).await.unwrap_err());
+    let release = pb::ReleaseRequest {
+        worker_id: stranger.into(),
+        job_id: job.job_id,
+        attempt: job.attempt,
+        error: String::new(),
+    };
+    refused(w.release(release).await.unwrap_err());
+    let complete = pb::CompleteRequest {
+        worker_id: stranger.into(),
+        job_id: job.job_id,
+        attempt: job.attempt,
+        output_artifact: "0".repeat(64),
+        report_json: "{}".into(),
+        wall_ms: 1,
+    };
+    refused(w.complete(complete).await.unwrap_err());
+    assert!(c.coordinator.db().episodes(&id).await.unwrap().is_empty(), "nothing recorded");
+    // The registered worker's report of the same trial is recorded, also after a restart.
+    assert!(w.report(trial_report(&worker_id, &job, 0)).await.unwrap().into_inner().recorded);
+    c.shutdown().await;
+    let c = start(&db, Duration::from_secs(60)).await;
+    let mut w = workers_client(&c.url(), WORKER).await;
+    assert!(w.report(trial_report(&worker_id, &job, 1)).await.unwrap().into_inner().recorded);
+    let trials: Vec<u32> = c.coordinator.db().episodes(&id).await.unwrap().iter().map(|e| e.trial).collect();
+    assert_eq!(trials, [0, 1]);
+    c.shutdown().await;
+}
+
 /// A worker told to stop during a training gives the job back at the next epoch,
 /// queued again as it was (before, drain waited for the whole training: 101 s past
 /// SIGTERM, beyond the usual grace periods).

@@ -12,7 +12,7 @@ use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::pin::Pin;
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, Weak};
 use std::time::Duration;
 
 use flywheel_core::pipeline::{Facts, Stage};
@@ -95,7 +95,26 @@ impl Config {
 struct Write {
     episode: Option<EpisodeRow>,
     jobs: Vec<JobUpdate>,
-    done: Option<oneshot::Sender<Result<(), String>>>,
+    done: Option<oneshot::Sender<Result<(), WriteError>>>,
+}
+
+/// Why a group commit was not acknowledged.
+#[derive(Debug, Clone)]
+enum WriteError {
+    /// The transaction failed (disk full, a locked file): the caller retries.
+    Failed(String),
+    /// The database path no longer names the file the coordinator has open: nothing
+    /// is acknowledged from then on, and serving stops with this reason.
+    Gone(String),
+}
+
+impl From<WriteError> for Status {
+    fn from(e: WriteError) -> Status {
+        match e {
+            WriteError::Failed(e) => internal(e),
+            WriteError::Gone(reason) => Status::unavailable(format!("the coordinator stopped: {reason}")),
+        }
+    }
 }
 
 /// What the coordinator keeps about a running experiment.
@@ -165,8 +184,9 @@ struct Payload {
 struct Inner {
     db: Db,
     config: Config,
-    /// The exclusive lock on `DB.lock` a writing coordinator holds while it runs.
-    _lock: Option<std::fs::File>,
+    /// The database file, opened and `flock`ed for as long as a writing coordinator
+    /// runs (none when read-only): the one its path must keep naming.
+    db_file: Option<std::fs::File>,
     scheduler: Mutex<Scheduler>,
     experiments: Mutex<HashMap<String, Running>>,
     /// Held while planning new stages, so that two finishing jobs do not both create
@@ -186,6 +206,14 @@ struct Inner {
     sessions: dashboard::Sessions,
 }
 
+impl Inner {
+    /// Why the database path no longer names the file this coordinator opened and
+    /// locked, if it does not (never for a read-only coordinator, which writes nothing).
+    fn database_gone(&self) -> Option<String> {
+        self.db_file.as_ref().and_then(|f| database_gone(&self.config.db_path, f))
+    }
+}
+
 /// A handle to a running coordinator; cheap to clone.
 #[derive(Clone)]
 pub struct Coordinator {
@@ -203,23 +231,51 @@ fn now_ms(inner: &Inner) -> u64 {
 }
 
 /// The group-commit writer: drains what is queued, writes it in one transaction,
-/// then acknowledges every write in it.
-async fn write_loop(db: Db, mut rx: mpsc::Receiver<Write>) {
+/// then acknowledges every write in it, but only once it knows that the database path
+/// still names the file it has open (`inner`'s lock, an `fstat` and a `stat` a commit):
+/// a commit into a deleted or replaced file is answered with the reason, serving stops,
+/// and every later write is refused unwritten.
+async fn write_loop(db: Db, mut rx: mpsc::Receiver<Write>, inner: Weak<Inner>) {
     let mut batch = Vec::new();
+    let mut gone: Option<String> = None;
     while rx.recv_many(&mut batch, 1024).await > 0 {
-        let episodes: Vec<EpisodeRow> = batch.iter_mut().filter_map(|w| w.episode.take()).collect();
-        let jobs: Vec<JobUpdate> = batch.iter_mut().flat_map(|w| std::mem::take(&mut w.jobs)).collect();
-        let result = db.write_batch(&episodes, &jobs).await.map_err(|e| e.to_string());
-        if let Err(e) = &result {
-            // Reports and outputs get the error back and are retried; lease, expiry and
-            // release writes have no caller waiting, so the failure is said here (the
-            // scheduler's state is rebuilt from the database at the next start).
-            eprintln!(
-                "coordinator: a group commit of {} episodes and {} job updates failed: {e}",
-                episodes.len(),
-                jobs.len()
-            );
-        }
+        let result = match &gone {
+            Some(reason) => Err(WriteError::Gone(reason.clone())),
+            None => {
+                let episodes: Vec<EpisodeRow> = batch.iter_mut().filter_map(|w| w.episode.take()).collect();
+                let jobs: Vec<JobUpdate> =
+                    batch.iter_mut().flat_map(|w| std::mem::take(&mut w.jobs)).collect();
+                let written = db.write_batch(&episodes, &jobs).await;
+                match (written, inner.upgrade().and_then(|i| i.database_gone())) {
+                    (_, Some(reason)) => {
+                        eprintln!(
+                            "coordinator: {reason}: a group commit of {} episodes and {} job updates went \
+                             into the unlinked file and is not acknowledged; serving stops",
+                            episodes.len(),
+                            jobs.len()
+                        );
+                        if let Some(inner) = inner.upgrade() {
+                            let _ = inner.gone.send(Some(reason.clone()));
+                        }
+                        gone = Some(reason.clone());
+                        Err(WriteError::Gone(reason))
+                    }
+                    (Err(e), None) => {
+                        // Reports and outputs get the error back and are retried; lease,
+                        // expiry and release writes have no caller waiting, so the failure
+                        // is said here (the scheduler's state is rebuilt from the database
+                        // at the next start).
+                        eprintln!(
+                            "coordinator: a group commit of {} episodes and {} job updates failed: {e}",
+                            episodes.len(),
+                            jobs.len()
+                        );
+                        Err(WriteError::Failed(e.to_string()))
+                    }
+                    (Ok(()), None) => Ok(()),
+                }
+            }
+        };
         for w in batch.drain(..) {
             if let Some(done) = w.done {
                 let _ = done.send(result.clone());
@@ -313,7 +369,7 @@ impl Coordinator {
         let inner = Arc::new(Inner {
             db,
             config,
-            _lock: lock,
+            db_file: lock,
             scheduler: Mutex::new(scheduler),
             experiments: Mutex::new(experiments),
             advancing: tokio::sync::Mutex::new(()),
@@ -325,7 +381,7 @@ impl Coordinator {
             metrics: metrics::Metrics::new(metrics),
             sessions: dashboard::Sessions::default(),
         });
-        tokio::spawn(write_loop(inner.db.clone(), rx));
+        tokio::spawn(write_loop(inner.db.clone(), rx, Arc::downgrade(&inner)));
         if read_only {
             return Ok(Coordinator { inner });
         }
@@ -336,9 +392,7 @@ impl Coordinator {
             loop {
                 tick.tick().await;
                 let Some(inner) = weak.upgrade() else { break };
-                if let Some(reason) =
-                    inner._lock.as_ref().and_then(|f| database_gone(&inner.config.db_path, f))
-                {
+                if let Some(reason) = inner.database_gone() {
                     let _ = inner.gone.send(Some(reason));
                     break;
                 }
@@ -468,7 +522,7 @@ impl Coordinator {
         let gone = || Status::unavailable("the coordinator is shutting down");
         let (tx, rx) = oneshot::channel();
         self.inner.writer.send(Write { episode, jobs, done: Some(tx) }).await.map_err(|_| gone())?;
-        rx.await.map_err(|_| gone())?.map_err(internal)
+        Ok(rx.await.map_err(|_| gone())??)
     }
 
     /// Waits until every write queued so far is committed (before exiting).

@@ -25,6 +25,23 @@ use super::{
     stage_key, work_of,
 };
 
+impl Coordinator {
+    /// Refuses a worker id that never registered with this coordinator or with an
+    /// earlier one on its database: leases, reports and outputs name a real worker in
+    /// the provenance (a late report of an expired lease still names one).
+    fn registered(&self, worker_id: &str) -> Result<(), Status> {
+        if worker_id.is_empty() {
+            return Err(Status::invalid_argument("worker_id is empty: register first"));
+        }
+        if !self.inner.scheduler.lock().expect("scheduler lock").is_registered(worker_id) {
+            return Err(Status::failed_precondition(format!(
+                "worker {worker_id:?} is not registered with this coordinator's database: register first"
+            )));
+        }
+        Ok(())
+    }
+}
+
 #[tonic::async_trait]
 impl pb::worker_server::Worker for Coordinator {
     async fn register(
@@ -62,9 +79,7 @@ impl pb::worker_server::Worker for Coordinator {
 
     async fn lease(&self, request: Request<pb::LeaseRequest>) -> Result<Response<pb::LeaseReply>, Status> {
         let req = self.admit_write(request, Role::Worker)?;
-        if req.worker_id.is_empty() {
-            return Err(Status::invalid_argument("worker_id is empty: register first"));
-        }
+        self.registered(&req.worker_id)?;
         let (expired, changes, jobs) = {
             let mut scheduler = self.inner.scheduler.lock().expect("scheduler lock");
             let now = now_ms(&self.inner);
@@ -121,6 +136,7 @@ impl pb::worker_server::Worker for Coordinator {
         request: Request<pb::HeartbeatRequest>,
     ) -> Result<Response<pb::HeartbeatReply>, Status> {
         let req = self.admit(request, Role::Worker)?;
+        self.registered(&req.worker_id)?;
         let held: Vec<(u64, u32)> = req.held.iter().map(|h| (h.job_id, h.attempt)).collect();
         let now = now_ms(&self.inner);
         let revoked =
@@ -136,6 +152,7 @@ impl pb::worker_server::Worker for Coordinator {
 
     async fn report(&self, request: Request<pb::ReportRequest>) -> Result<Response<pb::ReportReply>, Status> {
         let req = self.admit_write(request, Role::Worker)?;
+        self.registered(&req.worker_id)?;
         let metrics: EpisodeMetrics = serde_json::from_str(&req.metrics_json)
             .map_err(|e| Status::invalid_argument(format!("metrics_json: {e}")))?;
         let coordinates = metrics.by_coordinate.coordinates();
@@ -238,6 +255,7 @@ impl pb::worker_server::Worker for Coordinator {
         request: Request<pb::CompleteRequest>,
     ) -> Result<Response<pb::ReportReply>, Status> {
         let req = self.admit_write(request, Role::Worker)?;
+        self.registered(&req.worker_id)?;
         if !is_hash(&req.output_artifact) || !self.artifact_path(&req.output_artifact).is_file() {
             return Err(Status::failed_precondition(format!(
                 "output artifact {:?} is not on the coordinator: upload it first",
@@ -305,6 +323,7 @@ impl pb::worker_server::Worker for Coordinator {
         request: Request<pb::ReleaseRequest>,
     ) -> Result<Response<pb::ReleaseReply>, Status> {
         let req = self.admit_write(request, Role::Worker)?;
+        self.registered(&req.worker_id)?;
         let error = (!req.error.is_empty()).then_some(req.error);
         let change = self.inner.scheduler.lock().expect("scheduler lock").release(
             &req.worker_id,
