@@ -3,8 +3,9 @@
 # flywheel in release mode, runs `flywheel doctor` (loaded MuJoCo and libtorch, a real
 # ALOHA scene stepped), then the whole flywheel of experiments/quickstart.toml on the
 # embedded coordinator under flywheel-data/quickstart/: paused scripted demonstrations
-# on the built-in task, a BC policy and a pause-filtered one, the five strategies on
-# paired trials, one improvement round (BC on successes, PIP + PMPO), ending with the
+# on the built-in task, a pause-filtered BC policy trained on them beside the shipped
+# BC policy experiments/policies/peg-slot-bc, the five strategies on paired trials, one
+# improvement round (BC on successes, PIP + PMPO), ending with the
 # result table and the figures in flywheel-data/quickstart/report/. Run it again and it
 # resumes (or, when done, prints the same table).
 set -euo pipefail

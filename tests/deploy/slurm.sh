@@ -143,7 +143,7 @@ trials = $trials
 batch = 20
 
 [policies]
-bc = "$root/tests/fixtures/peg-slot-bc"
+bc = "$root/experiments/policies/peg-slot-bc"
 
 [[arms]]
 name = "base"

@@ -163,7 +163,7 @@ fn a_missing_policy_directory_is_named_at_its_line() {
 /// file that is no bundle is refused with its path.
 #[test]
 fn rollout_takes_a_policy_bundle_as_a_run_stores_it() {
-    let fixture = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/peg-slot-bc");
+    let fixture = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("experiments/policies/peg-slot-bc");
     let dir = tempfile::tempdir().unwrap();
     let bytes = worker::policy::bundle(&fixture).unwrap();
     let hash = flywheel_core::bundle::sha256_hex(&bytes);

@@ -17,7 +17,7 @@ use crate::support::flywheel_bin;
 /// A BC policy for peg-slot (`flywheel train`, 60 epochs, hidden [256, 256], chunk 50,
 /// selected by rollouts: 35 of 50 held-out successes), about 70% on its own.
 fn policy() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/peg-slot-bc")
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("experiments/policies/peg-slot-bc")
 }
 
 const TRIALS: u32 = 120;

@@ -184,7 +184,8 @@ impl Policy {
         Ok(())
     }
 
-    fn forward(&self, obs: &Tensor) -> Result<Tensor> {
+    /// The module's raw output for normalised observations `[B, obs_dim]`.
+    pub(crate) fn forward(&self, obs: &Tensor) -> Result<Tensor> {
         tch::no_grad(|| self.module.forward_ts(&[obs]))
             .map_err(|e| policy_err(&self.dir.join(MODULE_FILE), e))
     }

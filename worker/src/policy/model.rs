@@ -208,3 +208,29 @@ impl Average {
         });
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::policy::Policy;
+
+    /// The policy the main job starts from (`experiments/policies/peg-slot-bc`) keeps
+    /// its weights beside its traced module (written by
+    /// `scripts/weights_from_module.py`): rounds fine-tune from them, so the network
+    /// built from them must be the module, bit for bit.
+    #[test]
+    fn shipped_weights_are_the_module() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../experiments/policies/peg-slot-bc");
+        let policy = Policy::load(&dir).unwrap();
+        let shape = policy.meta.mlp_shape().expect("an MLP policy");
+        let mut vs = nn::VarStore::new(Device::Cpu);
+        let net = Mlp::new(&vs.root(), &shape);
+        vs.load(dir.join(WEIGHTS_FILE)).unwrap();
+        tch::manual_seed(7);
+        let obs = Tensor::randn([64, shape.obs_dim as i64], (Kind::Float, Device::Cpu)) * 2.0;
+        let built = tch::no_grad(|| net.forward(&obs));
+        let traced = policy.forward(&obs).unwrap();
+        assert_eq!(built.size(), traced.size());
+        assert!(built.equal(&traced), "max difference {}", (&built - &traced).abs().max().double_value(&[]));
+    }
+}
