@@ -29,6 +29,11 @@ pub struct Args {
     /// Trials per job.
     #[arg(long, default_value_t = 10)]
     batch: u32,
+    /// Reports per `ReportBatch` call in the batched closed-loop phase (the workers
+    /// send a job's trials this many at a time), run after the same phase with single
+    /// reports; 1 skips it.
+    #[arg(long, default_value_t = 10)]
+    report_batch: usize,
     /// Stop after this many seconds whatever is left.
     #[arg(long, default_value_t = 120)]
     limit: u64,
@@ -89,6 +94,7 @@ async fn simulated_worker(
     deadline: Instant,
     period: Option<Duration>,
     phase: f64,
+    per_call: usize,
 ) -> Result<Load, String> {
     let channel = client::connect(&url, None, Duration::from_secs(30)).await?;
     let client = client::worker(channel, &token)?;
@@ -117,25 +123,40 @@ async fn simulated_worker(
             .jobs;
         let Some(job) = jobs.into_iter().next() else { break };
         load.leases += 1;
-        for trial in job.pending_trials {
+        for trials in job.pending_trials.chunks(per_call.max(1)) {
             if let Some(pace) = pace.as_mut() {
                 pace.tick().await;
             }
             let started = Instant::now();
-            let report = pb::ReportRequest {
-                worker_id: id.clone(),
-                job_id: job.job_id,
-                attempt: job.attempt,
-                trial,
-                metrics_json: serde_json::to_string(&metrics(trial)).expect("metrics serialise"),
-                episode_artifact: String::new(),
-                wall_ms: 1,
-            };
-            call(&client, &report, |mut c, r| async move { c.report(r).await })
-                .await
-                .map_err(|s| format!("report: {} ({:?})", s.message(), s.code()))?;
-            load.latencies_us.push(started.elapsed().as_micros() as u64);
-            load.reports += 1;
+            let reports: Vec<pb::ReportRequest> = trials
+                .iter()
+                .map(|&trial| pb::ReportRequest {
+                    worker_id: id.clone(),
+                    job_id: job.job_id,
+                    attempt: job.attempt,
+                    trial,
+                    metrics_json: serde_json::to_string(&metrics(trial)).expect("metrics serialise"),
+                    episode_artifact: String::new(),
+                    wall_ms: 1,
+                })
+                .collect();
+            if per_call <= 1 {
+                call(&client, &reports[0], |mut c, r| async move { c.report(r).await })
+                    .await
+                    .map_err(|s| format!("report: {} ({:?})", s.message(), s.code()))?;
+            } else {
+                let batch = pb::ReportBatchRequest { worker_id: id.clone(), reports };
+                let reply = call(&client, &batch, |mut c, r| async move { c.report_batch(r).await })
+                    .await
+                    .map_err(|s| format!("report batch: {} ({:?})", s.message(), s.code()))?;
+                if let Some(refused) = reply.get_ref().outcomes.iter().find(|o| !o.refused.is_empty()) {
+                    return Err(format!("report batch: {}", refused.refused));
+                }
+            }
+            // Every report of a call is acknowledged when the call returns.
+            let latency = started.elapsed().as_micros() as u64;
+            load.latencies_us.extend(std::iter::repeat_n(latency, trials.len()));
+            load.reports += trials.len() as u64;
         }
     }
     Ok(load)
@@ -194,7 +215,7 @@ async fn bench(args: &Args, dir: &std::path::Path) -> anyhow::Result<()> {
         Target::Connect { url, .. } => format!("coordinator at {url}"),
     };
     println!("{where_}, {} simulated workers in this process", args.workers);
-    let closed = phase(args, &target, &dir.join("closed"), None, false).await?;
+    let closed = phase(args, &target, &dir.join("closed"), None, false, 1).await?;
     println!(
         "closed loop ({} workers reporting as fast as they can): {:.0} reports/s ({:.3} of the baseline), {:.0} leases/s, \
          report latency p50 {:.2} ms, p99 {:.2} ms; {} recorded{}",
@@ -207,6 +228,21 @@ async fn bench(args: &Args, dir: &std::path::Path) -> anyhow::Result<()> {
         closed.recorded,
         closed.mib_per_10k.map(|m| format!("; database {m:.2} MiB per 10k episodes")).unwrap_or_default()
     );
+    if args.report_batch > 1 {
+        let batched =
+            phase(args, &target, &dir.join("closed-batched"), None, false, args.report_batch).await?;
+        println!(
+            "closed loop, {} reports per ReportBatch call: {:.0} reports/s ({:.3} of single reports, {:.3} of the \
+             baseline), acknowledgement latency p50 {:.2} ms, p99 {:.2} ms; {} recorded",
+            args.report_batch,
+            batched.reports_per_s,
+            batched.reports_per_s / closed.reports_per_s,
+            batched.reports_per_s / baseline,
+            batched.p50,
+            batched.p99,
+            batched.recorded
+        );
+    }
     if matches!(target, Target::InProcess) {
         // The same closed loop with the Prometheus metrics counted (`--http`), against
         // it without, in the order on, off, on (after the first off above): the drift
@@ -215,7 +251,7 @@ async fn bench(args: &Args, dir: &std::path::Path) -> anyhow::Result<()> {
         let mut without = vec![closed.reports_per_s];
         for (k, counted) in [true, false, true].into_iter().enumerate() {
             let dir = dir.join(format!("closed-{k}"));
-            let p = phase(args, &target, &dir, None, counted).await?;
+            let p = phase(args, &target, &dir, None, counted, 1).await?;
             if counted { with.push(p.reports_per_s) } else { without.push(p.reports_per_s) }
         }
         let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
@@ -228,7 +264,7 @@ async fn bench(args: &Args, dir: &std::path::Path) -> anyhow::Result<()> {
     }
     if args.rate > 0.0 {
         let period = Duration::from_secs_f64(args.workers as f64 / args.rate);
-        let paced = phase(args, &target, &dir.join("paced"), Some(period), false).await?;
+        let paced = phase(args, &target, &dir.join("paced"), Some(period), false, 1).await?;
         println!(
             "paced ({} workers offering {:.0} reports/s together): {:.0} reports/s, report latency p50 {:.2} ms, p99 {:.2} ms",
             args.workers, args.rate, paced.reports_per_s, paced.p50, paced.p99
@@ -318,6 +354,7 @@ async fn phase(
     dir: &std::path::Path,
     period: Option<Duration>,
     metrics: bool,
+    per_call: usize,
 ) -> anyhow::Result<Phase> {
     let token = random_hex(16)?;
     let name = format!("bench-{}", random_hex(4)?);
@@ -360,7 +397,7 @@ async fn phase(
     let tasks: Vec<_> = (0..args.workers)
         .map(|i| {
             let phase = i as f64 / args.workers as f64;
-            tokio::spawn(simulated_worker(url.to_string(), token.clone(), deadline, period, phase))
+            tokio::spawn(simulated_worker(url.to_string(), token.clone(), deadline, period, phase, per_call))
         })
         .collect();
     let mut total = Load::default();

@@ -16,8 +16,8 @@ use sqlx::sqlite::SqliteConnection;
 use tonic::Code;
 
 use crate::cluster::{
-    ADMIN, WORKER, control, coordinator_process_at, fixture, register, spawn_worker, spec_text, start,
-    start_config, submit, submit_spec, test_tokens, trial_report, wait_done, workers_client,
+    ADMIN, Running, WORKER, control, coordinator_process_at, fixture, register, spawn_worker, spec_text,
+    start, start_config, submit, submit_spec, test_tokens, trial_report, wait_done, workers_client,
 };
 use crate::support::flywheel_bin;
 
@@ -61,6 +61,19 @@ async fn open_upload(
     (tx, upload)
 }
 
+/// A coordinator on `db` (lease TTL 60 s) with a 2-trial, 2-per-job experiment, a
+/// registered worker, and the first job leased to it: (coordinator, experiment id,
+/// worker client, worker id, job).
+async fn one_leased_job(db: &Path) -> (Running, String, client::Worker, String, pb::Job) {
+    let c = start(db, Duration::from_secs(60)).await;
+    let (id, _) = submit(&c.url(), 2, 2).await;
+    let mut w = workers_client(&c.url(), WORKER).await;
+    let worker_id = register(&mut w, "one").await;
+    let lease = pb::LeaseRequest { worker_id: worker_id.clone(), max_jobs: 1 };
+    let job = w.lease(lease).await.unwrap().into_inner().jobs.remove(0);
+    (c, id, w, worker_id, job)
+}
+
 /// A report whose commit fails is not counted: its retry after the disk recovers
 /// records the trial (before, the retry was answered `recorded = false` and the
 /// experiment ended with the trial missing, for good).
@@ -68,12 +81,7 @@ async fn open_upload(
 async fn a_failed_write_leaves_the_trial_pending() {
     let dir = tempfile::tempdir().unwrap();
     let db = dir.path().join("flywheel.db");
-    let c = start(&db, Duration::from_secs(60)).await;
-    let (id, _) = submit(&c.url(), 2, 2).await;
-    let mut w = workers_client(&c.url(), WORKER).await;
-    let worker_id = register(&mut w, "one").await;
-    let jobs = w.lease(pb::LeaseRequest { worker_id: worker_id.clone(), max_jobs: 1 }).await.unwrap();
-    let job = jobs.into_inner().jobs.remove(0);
+    let (c, id, mut w, worker_id, job) = one_leased_job(&db).await;
     let report = |trial: u32| trial_report(&worker_id, &job, trial);
 
     let lock = WriteLock::take(&db).await;
@@ -94,6 +102,61 @@ async fn a_failed_write_leaves_the_trial_pending() {
     let jobs = c.coordinator.db().jobs(&id).await.unwrap();
     let state = jobs.iter().find(|j| j.id == job.job_id).map(|j| j.state);
     assert_eq!(state, Some(JobStatus::Done));
+    c.shutdown().await;
+}
+
+/// A `ReportBatch` is answered report by report as `Report` would answer each (new,
+/// duplicate within the batch, another job's unknown trial, another worker's report),
+/// committed together: a failed commit fails the whole call and counts nothing, the
+/// same batch sent again records each trial once and ends the job, and sent a third
+/// time records nothing.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_report_batch_is_recorded_together_and_exactly_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("flywheel.db");
+    let (c, id, mut w, worker_id, job) = one_leased_job(&db).await;
+    let mut unknown = trial_report(&worker_id, &job, 1);
+    unknown.job_id = 999;
+    let mut other = trial_report(&worker_id, &job, 0);
+    other.worker_id = "someone-else".into();
+    let batch = pb::ReportBatchRequest {
+        worker_id: worker_id.clone(),
+        reports: vec![
+            trial_report(&worker_id, &job, 0),
+            trial_report("", &job, 1),
+            trial_report(&worker_id, &job, 0),
+            unknown,
+            other,
+        ],
+    };
+    let lock = WriteLock::take(&db).await;
+    let failed = w.report_batch(batch.clone()).await.unwrap_err();
+    assert_eq!(failed.code(), Code::Internal, "{failed:?}");
+    lock.drop_it().await;
+    assert!(c.coordinator.db().episodes(&id).await.unwrap().is_empty(), "a failed commit counts nothing");
+
+    let outcomes = w.report_batch(batch.clone()).await.unwrap().into_inner().outcomes;
+    let got: Vec<(bool, bool)> = outcomes.iter().map(|o| (o.recorded, o.refused.is_empty())).collect();
+    assert_eq!(
+        got,
+        [(true, true), (true, true), (false, true), (false, false), (false, false)],
+        "{outcomes:?}"
+    );
+    assert!(outcomes[3].refused.contains("job 999 has no trial 1"), "{outcomes:?}");
+    assert!(outcomes[4].refused.contains("someone-else"), "{outcomes:?}");
+    let again = w.report_batch(batch).await.unwrap().into_inner().outcomes;
+    assert!(again.iter().all(|o| !o.recorded), "sent again, nothing is recorded twice: {again:?}");
+
+    let episodes = c.coordinator.db().episodes(&id).await.unwrap();
+    assert_eq!(episodes.iter().map(|e| (e.arm, e.trial)).collect::<Vec<_>>(), [(0, 0), (0, 1)]);
+    assert!(episodes.iter().all(|e| e.worker_id == worker_id));
+    let jobs = c.coordinator.db().jobs(&id).await.unwrap();
+    assert_eq!(jobs.iter().find(|j| j.id == job.job_id).map(|j| j.state), Some(JobStatus::Done));
+    let too_many = pb::ReportBatchRequest {
+        worker_id: worker_id.clone(),
+        reports: vec![trial_report(&worker_id, &job, 0); coordinator::server::MAX_BATCH_REPORTS + 1],
+    };
+    assert_eq!(w.report_batch(too_many).await.unwrap_err().code(), Code::InvalidArgument);
     c.shutdown().await;
 }
 
@@ -492,12 +555,7 @@ async fn one_coordinator_per_database_file() {
 async fn no_report_is_acknowledged_into_a_deleted_database() {
     let dir = tempfile::tempdir().unwrap();
     let db = dir.path().join("flywheel.db");
-    let c = start(&db, Duration::from_secs(60)).await;
-    submit(&c.url(), 2, 2).await;
-    let mut w = workers_client(&c.url(), WORKER).await;
-    let worker_id = register(&mut w, "one").await;
-    let jobs = w.lease(pb::LeaseRequest { worker_id: worker_id.clone(), max_jobs: 1 }).await.unwrap();
-    let job = jobs.into_inner().jobs.remove(0);
+    let (c, _, mut w, worker_id, job) = one_leased_job(&db).await;
     assert!(w.report(trial_report(&worker_id, &job, 0)).await.unwrap().into_inner().recorded);
     for suffix in ["", "-wal", "-shm"] {
         let _ = std::fs::remove_file(format!("{}{suffix}", db.display()));
@@ -518,17 +576,7 @@ async fn no_report_is_acknowledged_into_a_deleted_database() {
 async fn an_unknown_worker_id_is_refused() {
     let dir = tempfile::tempdir().unwrap();
     let db = dir.path().join("flywheel.db");
-    let c = start(&db, Duration::from_secs(60)).await;
-    let (id, _) = submit(&c.url(), 2, 2).await;
-    let mut w = workers_client(&c.url(), WORKER).await;
-    let worker_id = register(&mut w, "one").await;
-    let job = w
-        .lease(pb::LeaseRequest { worker_id: worker_id.clone(), max_jobs: 1 })
-        .await
-        .unwrap()
-        .into_inner()
-        .jobs
-        .remove(0);
+    let (c, id, mut w, worker_id, job) = one_leased_job(&db).await;
     let stranger = "ghost-000000000000";
     let refused = |status: tonic::Status| {
         assert_eq!(status.code(), Code::FailedPrecondition, "{status:?}");

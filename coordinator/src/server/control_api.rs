@@ -232,7 +232,7 @@ impl pb::control_server::Control for Coordinator {
             return Ok(Response::new(pb::CancelReply { cancelled: false }));
         }
         let changes = self.inner.scheduler.lock().expect("scheduler lock").cancel(&row.id);
-        let _ = self.commit(None, changes.iter().map(|c| job_update(c, None)).collect()).await;
+        let _ = self.commit(vec![], changes.iter().map(|c| job_update(c, None)).collect()).await;
         self.inner.db.set_experiment_state(&row.id, ExperimentState::Cancelled).await?;
         self.inner.experiments.lock().expect("experiments lock").remove(&row.id);
         self.inner.progress.send_modify(|p| *p += 1);

@@ -392,7 +392,7 @@ impl Coordinator {
         };
         if let Some(state) = ended {
             // Wait for the writer to commit what came before.
-            let _ = self.commit(None, vec![]).await;
+            let _ = self.commit(vec![], vec![]).await;
             match self.inner.db.set_experiment_state(experiment_id, state).await {
                 Ok(()) => {
                     self.inner.experiments.lock().expect("experiments lock").remove(experiment_id);

@@ -42,6 +42,7 @@ pub use auth::{MIN_TOKEN_BYTES, Tokens};
 pub use clock::Clock;
 use driver::{job_update, load, stage_key, stored_spec};
 use wire::{internal, work_of};
+pub use worker_api::MAX_BATCH_REPORTS;
 
 pub use proto::{CHUNK_BYTES, MAX_MESSAGE_BYTES};
 
@@ -93,7 +94,7 @@ impl Config {
 
 /// A write for the group-commit task.
 struct Write {
-    episode: Option<EpisodeRow>,
+    episodes: Vec<EpisodeRow>,
     jobs: Vec<JobUpdate>,
     done: Option<oneshot::Sender<Result<(), WriteError>>>,
 }
@@ -242,7 +243,8 @@ async fn write_loop(db: Db, mut rx: mpsc::Receiver<Write>, inner: Weak<Inner>) {
         let result = match &gone {
             Some(reason) => Err(WriteError::Gone(reason.clone())),
             None => {
-                let episodes: Vec<EpisodeRow> = batch.iter_mut().filter_map(|w| w.episode.take()).collect();
+                let episodes: Vec<EpisodeRow> =
+                    batch.iter_mut().flat_map(|w| std::mem::take(&mut w.episodes)).collect();
                 let jobs: Vec<JobUpdate> =
                     batch.iter_mut().flat_map(|w| std::mem::take(&mut w.jobs)).collect();
                 let written = db.write_batch(&episodes, &jobs).await;
@@ -517,24 +519,24 @@ impl Coordinator {
     }
 
     /// Queues a write and waits until the group commit holding it is done (with no
-    /// episode and no jobs: until everything queued before it is committed).
-    async fn commit(&self, episode: Option<EpisodeRow>, jobs: Vec<JobUpdate>) -> Result<(), Status> {
+    /// episodes and no jobs: until everything queued before it is committed).
+    async fn commit(&self, episodes: Vec<EpisodeRow>, jobs: Vec<JobUpdate>) -> Result<(), Status> {
         let gone = || Status::unavailable("the coordinator is shutting down");
         let (tx, rx) = oneshot::channel();
-        self.inner.writer.send(Write { episode, jobs, done: Some(tx) }).await.map_err(|_| gone())?;
+        self.inner.writer.send(Write { episodes, jobs, done: Some(tx) }).await.map_err(|_| gone())?;
         Ok(rx.await.map_err(|_| gone())??)
     }
 
     /// Waits until every write queued so far is committed (before exiting).
     pub async fn flush(&self) {
-        if let Err(e) = self.commit(None, vec![]).await {
+        if let Err(e) = self.commit(vec![], vec![]).await {
             eprintln!("coordinator: the last group commit failed: {}", e.message());
         }
     }
 
     async fn write(&self, jobs: Vec<JobUpdate>) {
         if !jobs.is_empty() {
-            let _ = self.inner.writer.send(Write { episode: None, jobs, done: None }).await;
+            let _ = self.inner.writer.send(Write { episodes: vec![], jobs, done: None }).await;
         }
     }
 

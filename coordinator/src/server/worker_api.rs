@@ -7,7 +7,7 @@ use std::sync::Arc;
 use flywheel_core::bundle::is_hash;
 use flywheel_core::metrics::EpisodeMetrics;
 use flywheel_core::pipeline::JobKind;
-use flywheel_core::schedule::{Capabilities, Recorded};
+use flywheel_core::schedule::{Capabilities, Change, Recorded};
 use proto::v1 as pb;
 use sha2::Digest;
 use tonic::Request;
@@ -25,6 +25,33 @@ use super::{
     stage_key, work_of,
 };
 
+/// The most reports one `ReportBatch` may carry.
+pub const MAX_BATCH_REPORTS: usize = 256;
+
+/// A report as checked against the scheduler.
+enum Checked {
+    /// Its trial is recorded already: acknowledged, not recorded again.
+    Duplicate,
+    New(Box<NewReport>),
+}
+
+/// A new trial's row, and the job's change when this trial ends the job.
+struct NewReport {
+    row: EpisodeRow,
+    change: Option<Change>,
+}
+
+/// What is counted of a committed report once its row is durable.
+struct Counted {
+    experiment_id: String,
+    arm: u32,
+    round: u32,
+    job_id: u64,
+    trial: u32,
+    success: bool,
+    end: flywheel_core::episode::EndReason,
+}
+
 impl Coordinator {
     /// Refuses a worker id that never registered with this coordinator or with an
     /// earlier one on its database: leases, reports and outputs name a real worker in
@@ -39,6 +66,141 @@ impl Coordinator {
             )));
         }
         Ok(())
+    }
+
+    /// Checks a report and the trial it names against the scheduler: a duplicate, or
+    /// the row to commit (with the job's change if this trial ends it). A report the
+    /// coordinator cannot take is refused with the reason.
+    fn check_report(&self, req: pb::ReportRequest) -> Result<Checked, Status> {
+        let metrics: EpisodeMetrics = serde_json::from_str(&req.metrics_json)
+            .map_err(|e| Status::invalid_argument(format!("metrics_json: {e}")))?;
+        let coordinates = metrics.by_coordinate.coordinates();
+        if coordinates > flywheel_core::limits::ACTION_COORDINATES {
+            return Err(Status::invalid_argument(format!(
+                "metrics_json: variances of {coordinates} action coordinates: expected at most {}",
+                flywheel_core::limits::ACTION_COORDINATES
+            )));
+        }
+        if !req.episode_artifact.is_empty() && !is_hash(&req.episode_artifact) {
+            return Err(Status::invalid_argument("episode_artifact is not a hex SHA-256"));
+        }
+        // Checked, committed, then recorded: the scheduler counts the trial only once
+        // the row is durable, so a failed write (disk full, a locked file) leaves it
+        // pending and the worker's retry records it.
+        let (checked, change, job) = {
+            let scheduler = self.inner.scheduler.lock().expect("scheduler lock");
+            let experiments = self.inner.experiments.lock().expect("experiments lock");
+            let stage = scheduler
+                .job(req.job_id)
+                .and_then(|j| Some((j, experiments.get(&j.experiment)?)))
+                .and_then(|(j, r)| Some((j, &r.jobs.get(&req.job_id)?.stage, &r.spec)));
+            match stage {
+                Some((_, stage, spec))
+                    if stage.kind() == JobKind::Rollout
+                        && metrics.seed != flywheel_core::job::trial_seed(spec.seed, req.trial) =>
+                {
+                    return Err(Status::invalid_argument(format!(
+                        "metrics.seed {} is not trial {}'s episode seed {}",
+                        metrics.seed,
+                        req.trial,
+                        flywheel_core::job::trial_seed(spec.seed, req.trial)
+                    )));
+                }
+                Some((job, stage, spec)) if stage.kind() == JobKind::Rollout => {
+                    let (arm, round) = stage.columns(spec);
+                    let (checked, change) = scheduler.check(req.job_id, req.trial);
+                    (checked, change, Some((job.experiment.clone(), arm, round)))
+                }
+                _ => (Recorded::Unknown, None, None),
+            }
+        };
+        let (experiment_id, arm, round) = match (checked, job) {
+            (Recorded::Unknown, _) | (_, None) => {
+                return Err(Status::not_found(format!("job {} has no trial {}", req.job_id, req.trial)));
+            }
+            (Recorded::Duplicate, _) => {
+                self.inner.metrics.reported(ReportOutcome::Duplicate, None);
+                return Ok(Checked::Duplicate);
+            }
+            (Recorded::New { .. }, Some(job)) => job,
+        };
+        let row = EpisodeRow {
+            experiment_id,
+            arm,
+            round,
+            trial: req.trial,
+            metrics,
+            job_id: req.job_id,
+            attempt: req.attempt,
+            worker_id: req.worker_id,
+            wall_ms: req.wall_ms,
+            episode_artifact: (!req.episode_artifact.is_empty()).then_some(req.episode_artifact),
+        };
+        Ok(Checked::New(Box::new(NewReport { row, change })))
+    }
+
+    /// Commits the rows of checked reports in one group commit (with the job changes
+    /// they bring), then counts each trial: whether each was recorded (false: another
+    /// report of it, in this batch or in flight beside it, was recorded first).
+    async fn record_reports(&self, new: Vec<NewReport>) -> Result<Vec<bool>, Status> {
+        let committed: Vec<JobUpdate> =
+            new.iter().filter_map(|n| n.change.as_ref()).map(|c| job_update(c, None)).collect();
+        let (rows, changes): (Vec<EpisodeRow>, Vec<Option<Change>>) =
+            new.into_iter().map(|n| (n.row, n.change)).unzip();
+        let keys: Vec<Counted> = rows
+            .iter()
+            .map(|r| Counted {
+                experiment_id: r.experiment_id.clone(),
+                arm: r.arm,
+                round: r.round,
+                job_id: r.job_id,
+                trial: r.trial,
+                success: r.metrics.success,
+                end: r.metrics.end.clone(),
+            })
+            .collect();
+        let started = std::time::Instant::now();
+        self.commit(rows, committed).await?;
+        let commit_time = started.elapsed();
+        let mut recorded = Vec::with_capacity(keys.len());
+        let (mut later, mut ended) = (Vec::new(), Vec::new());
+        for (key, change) in keys.iter().zip(&changes) {
+            let (counted, done) =
+                self.inner.scheduler.lock().expect("scheduler lock").record(key.job_id, key.trial);
+            // Two reports of one trial can pass the check together: the row was written
+            // once (INSERT OR IGNORE) and the later one is a duplicate.
+            let Recorded::New { job_done } = counted else {
+                self.inner.metrics.reported(ReportOutcome::Duplicate, None);
+                recorded.push(false);
+                continue;
+            };
+            self.inner.metrics.reported(ReportOutcome::Recorded, Some((key.success, &key.end, commit_time)));
+            if let Some(running) =
+                self.inner.experiments.lock().expect("experiments lock").get_mut(&key.experiment_id)
+            {
+                running.record_outcome(key.arm, key.round, key.trial, key.success);
+            }
+            if let Some(done) = done.filter(|d| change.as_ref() != Some(d)) {
+                // Another trial of the job was committed in the meantime (or in this
+                // batch), so this one ended it after all. Were this write lost, the
+                // restart would end the job anyway (every trial of it is recorded).
+                later.push(job_update(&done, None));
+            }
+            self.inner.progress.send_modify(|p| *p += 1);
+            if job_done {
+                self.with_job(key.job_id, |job| job.payload = None);
+                ended.push(key.experiment_id.clone());
+            }
+            recorded.push(true);
+        }
+        if !later.is_empty() {
+            self.commit(vec![], later).await?;
+        }
+        ended.dedup();
+        for experiment_id in ended {
+            self.settle(&experiment_id).await;
+        }
+        Ok(recorded)
     }
 }
 
@@ -153,101 +315,48 @@ impl pb::worker_server::Worker for Coordinator {
     async fn report(&self, request: Request<pb::ReportRequest>) -> Result<Response<pb::ReportReply>, Status> {
         let req = self.admit_write(request, Role::Worker)?;
         self.registered(&req.worker_id)?;
-        let metrics: EpisodeMetrics = serde_json::from_str(&req.metrics_json)
-            .map_err(|e| Status::invalid_argument(format!("metrics_json: {e}")))?;
-        let coordinates = metrics.by_coordinate.coordinates();
-        if coordinates > flywheel_core::limits::ACTION_COORDINATES {
+        let recorded = match self.check_report(req)? {
+            Checked::Duplicate => false,
+            Checked::New(new) => self.record_reports(vec![*new]).await?[0],
+        };
+        Ok(Response::new(pb::ReportReply { recorded }))
+    }
+
+    async fn report_batch(
+        &self,
+        request: Request<pb::ReportBatchRequest>,
+    ) -> Result<Response<pb::ReportBatchReply>, Status> {
+        let req = self.admit_write(request, Role::Worker)?;
+        self.registered(&req.worker_id)?;
+        if req.reports.len() > MAX_BATCH_REPORTS {
             return Err(Status::invalid_argument(format!(
-                "metrics_json: variances of {coordinates} action coordinates: expected at most {}",
-                flywheel_core::limits::ACTION_COORDINATES
+                "a batch of {} reports: at most {MAX_BATCH_REPORTS}",
+                req.reports.len()
             )));
         }
-        if !req.episode_artifact.is_empty() && !is_hash(&req.episode_artifact) {
-            return Err(Status::invalid_argument("episode_artifact is not a hex SHA-256"));
-        }
-        // Checked, committed, then recorded: the scheduler counts the trial only once
-        // the row is durable, so a failed write (disk full, a locked file) leaves it
-        // pending and the worker's retry records it.
-        let (checked, change, job) = {
-            let scheduler = self.inner.scheduler.lock().expect("scheduler lock");
-            let experiments = self.inner.experiments.lock().expect("experiments lock");
-            let stage = scheduler
-                .job(req.job_id)
-                .and_then(|j| Some((j, experiments.get(&j.experiment)?)))
-                .and_then(|(j, r)| Some((j, &r.jobs.get(&req.job_id)?.stage, &r.spec)));
-            match stage {
-                Some((_, stage, spec))
-                    if stage.kind() == JobKind::Rollout
-                        && metrics.seed != flywheel_core::job::trial_seed(spec.seed, req.trial) =>
-                {
-                    return Err(Status::invalid_argument(format!(
-                        "metrics.seed {} is not trial {}'s episode seed {}",
-                        metrics.seed,
-                        req.trial,
-                        flywheel_core::job::trial_seed(spec.seed, req.trial)
-                    )));
-                }
-                Some((job, stage, spec)) if stage.kind() == JobKind::Rollout => {
-                    let (arm, round) = stage.columns(spec);
-                    let (checked, change) = scheduler.check(req.job_id, req.trial);
-                    (checked, change, Some((job.experiment.clone(), arm, round)))
-                }
-                _ => (Recorded::Unknown, None, None),
+        // Checked one by one, as Report would check each; the new ones are committed
+        // together, so a failed commit fails the call and counts none of them.
+        let mut outcomes = vec![pb::ReportOutcome::default(); req.reports.len()];
+        let mut new = Vec::new();
+        for (i, mut report) in req.reports.into_iter().enumerate() {
+            if !report.worker_id.is_empty() && report.worker_id != req.worker_id {
+                outcomes[i].refused =
+                    format!("report {i} names worker {:?}, the batch {:?}", report.worker_id, req.worker_id);
+                continue;
             }
-        };
-        let (experiment_id, arm, round) = match (checked, job) {
-            (Recorded::Unknown, _) | (_, None) => {
-                return Err(Status::not_found(format!("job {} has no trial {}", req.job_id, req.trial)));
+            report.worker_id.clone_from(&req.worker_id);
+            match self.check_report(report) {
+                Ok(Checked::Duplicate) => {}
+                Ok(Checked::New(report)) => new.push((i, *report)),
+                Err(status) => outcomes[i].refused = status.message().to_owned(),
             }
-            (Recorded::Duplicate, _) => {
-                self.inner.metrics.reported(ReportOutcome::Duplicate, None);
-                return Ok(Response::new(pb::ReportReply { recorded: false }));
-            }
-            (Recorded::New { .. }, Some(job)) => job,
-        };
-        let (success, end) = (metrics.success, metrics.end.clone());
-        let row = EpisodeRow {
-            experiment_id: experiment_id.clone(),
-            arm,
-            round,
-            trial: req.trial,
-            metrics,
-            job_id: req.job_id,
-            attempt: req.attempt,
-            worker_id: req.worker_id,
-            wall_ms: req.wall_ms,
-            episode_artifact: (!req.episode_artifact.is_empty()).then_some(req.episode_artifact),
-        };
-        let committed: Vec<JobUpdate> = change.iter().map(|c| job_update(c, None)).collect();
-        let started = std::time::Instant::now();
-        self.commit(Some(row), committed).await?;
-        let commit_time = started.elapsed();
-        let (recorded, done) =
-            self.inner.scheduler.lock().expect("scheduler lock").record(req.job_id, req.trial);
-        // Two reports of one trial can pass the check together: the row was written
-        // once (INSERT OR IGNORE) and the later one is a duplicate.
-        let Recorded::New { job_done } = recorded else {
-            self.inner.metrics.reported(ReportOutcome::Duplicate, None);
-            return Ok(Response::new(pb::ReportReply { recorded: false }));
-        };
-        self.inner.metrics.reported(ReportOutcome::Recorded, Some((success, &end, commit_time)));
-        if let Some(running) =
-            self.inner.experiments.lock().expect("experiments lock").get_mut(&experiment_id)
-        {
-            running.record_outcome(arm, round, req.trial, success);
         }
-        if let Some(done) = done.filter(|d| change.as_ref() != Some(d)) {
-            // Another trial of the job was committed in the meantime, so this one ended
-            // it after all. Were this write lost, the restart would end the job anyway
-            // (every trial of it is recorded).
-            self.commit(None, vec![job_update(&done, None)]).await?;
+        let (at, new): (Vec<usize>, Vec<NewReport>) = new.into_iter().unzip();
+        let recorded = if new.is_empty() { vec![] } else { self.record_reports(new).await? };
+        for (i, recorded) in at.into_iter().zip(recorded) {
+            outcomes[i].recorded = recorded;
         }
-        self.inner.progress.send_modify(|p| *p += 1);
-        if job_done {
-            self.with_job(req.job_id, |job| job.payload = None);
-            self.settle(&experiment_id).await;
-        }
-        Ok(Response::new(pb::ReportReply { recorded: true }))
+        Ok(Response::new(pb::ReportBatchReply { outcomes }))
     }
 
     async fn complete(
@@ -288,7 +397,7 @@ impl pb::worker_server::Worker for Coordinator {
         };
         let mut update = job_update(&change, None);
         update.output = Some((req.output_artifact.clone(), req.report_json.clone()));
-        self.commit(None, vec![update]).await?;
+        self.commit(vec![], vec![update]).await?;
         if !matches!(
             self.inner.scheduler.lock().expect("scheduler lock").record(req.job_id, 0).0,
             Recorded::New { .. }

@@ -149,31 +149,19 @@ pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerSt
         while let Ok(e) = events.try_recv() {
             pending.push(e);
         }
+        // The episodes first, reported in batches of what is pending (never waiting to
+        // fill one, so a report is as prompt as before); a job's Finished comes after
+        // its episodes from the same slot, so it still follows their reports.
+        let (episodes, pending): (Vec<Event>, Vec<Event>) =
+            pending.into_iter().partition(|e| matches!(e, Event::Episode { .. }));
+        let mut episodes = episodes.into_iter().peekable();
+        while episodes.peek().is_some() {
+            let batch: Vec<Event> = episodes.by_ref().take(REPORT_BATCH).collect();
+            report_episodes(&mut client, &worker_id, batch, &mut stats, &held, &mut failed).await?;
+        }
         for event in pending {
             match event {
-                Event::Episode { job, attempt, trial, metrics, episode, wall_ms } => {
-                    let reported = async {
-                        let episode_artifact = match episode {
-                            Some(bytes) => {
-                                upload(&mut client, bytes).await.map_err(|s| refused("upload", &s))?
-                            }
-                            None => String::new(),
-                        };
-                        let req = pb::ReportRequest {
-                            worker_id: worker_id.clone(),
-                            job_id: job,
-                            attempt,
-                            trial,
-                            metrics_json: serde_json::to_string(&metrics).expect("metrics serialise"),
-                            episode_artifact,
-                            wall_ms,
-                        };
-                        recorded("report", &client, &req, |mut c, r| async move { c.report(r).await }).await
-                    };
-                    let done = reported.await;
-                    let counter = &mut stats.episodes;
-                    settle_result(done, counter, &mut stats.duplicates, &mut held_now(), &mut failed, job)?;
-                }
+                Event::Episode { .. } => unreachable!("episodes are reported above"),
                 Event::Output { job, attempt, bundle, report_json, wall_ms } => {
                     let completed = async {
                         let output_artifact =
@@ -293,6 +281,106 @@ fn start_slots(
         slots.push(tx);
     }
     Ok(slots)
+}
+
+/// The most episodes one `ReportBatch` carries (the coordinator takes up to
+/// `MAX_BATCH_REPORTS`, 256): what a crash can lose unacknowledged is at most one batch
+/// per worker, and every report in it is sent again by the retry or the next lease.
+const REPORT_BATCH: usize = 64;
+
+/// Uploads the kept episodes of `batch` and reports all of it in one `ReportBatch`
+/// (one group commit on the coordinator), settling each episode's outcome as a single
+/// report's. A coordinator without `ReportBatch` gets the reports one by one.
+async fn report_episodes(
+    client: &mut Worker,
+    worker_id: &str,
+    batch: Vec<Event>,
+    stats: &mut WorkerStats,
+    held: &std::sync::Mutex<Held>,
+    failed: &mut HashMap<u64, String>,
+) -> Result<(), String> {
+    // Locked only to settle, never across an await: the heartbeat task reads it.
+    let held = || held.lock().expect("held lock");
+    let mut reports = Vec::with_capacity(batch.len());
+    for event in batch {
+        let Event::Episode { job, attempt, trial, metrics, episode, wall_ms } = event else {
+            unreachable!("a batch of episodes")
+        };
+        let episode_artifact = match episode {
+            Some(bytes) => match upload(client, bytes).await {
+                Ok(hash) => hash,
+                Err(status) => {
+                    let result = Err(refused("upload", &status));
+                    settle_result(
+                        result,
+                        &mut stats.episodes,
+                        &mut stats.duplicates,
+                        &mut held(),
+                        failed,
+                        job,
+                    )?;
+                    continue;
+                }
+            },
+            None => String::new(),
+        };
+        reports.push(pb::ReportRequest {
+            worker_id: worker_id.to_owned(),
+            job_id: job,
+            attempt,
+            trial,
+            metrics_json: serde_json::to_string(&metrics).expect("metrics serialise"),
+            episode_artifact,
+            wall_ms,
+        });
+    }
+    if reports.is_empty() {
+        return Ok(());
+    }
+    let request = pb::ReportBatchRequest { worker_id: worker_id.to_owned(), reports };
+    let results: Vec<Result<bool, Refused>> =
+        match call(client, &request, |mut c, r| async move { c.report_batch(r).await }).await {
+            Ok(reply) => reply
+                .into_inner()
+                .outcomes
+                .into_iter()
+                .map(|o| {
+                    if o.refused.is_empty() {
+                        Ok(o.recorded)
+                    } else {
+                        Err(Refused::Job(format!("report: {}", o.refused)))
+                    }
+                })
+                .collect(),
+            Err(status) if status.code() == tonic::Code::Unimplemented => {
+                let mut results = Vec::new();
+                for report in &request.reports {
+                    results.push(
+                        recorded("report", client, report, |mut c, r| async move { c.report(r).await }).await,
+                    );
+                }
+                results
+            }
+            Err(status) => request.reports.iter().map(|_| Err(refused("report", &status))).collect(),
+        };
+    if results.len() != request.reports.len() {
+        return Err(format!(
+            "report: the coordinator answered {} outcomes for {} reports",
+            results.len(),
+            request.reports.len()
+        ));
+    }
+    for (report, result) in request.reports.iter().zip(results) {
+        settle_result(
+            result,
+            &mut stats.episodes,
+            &mut stats.duplicates,
+            &mut held(),
+            failed,
+            report.job_id,
+        )?;
+    }
+    Ok(())
 }
 
 /// Sends a report or a completion (retried as [`call`] does): whether it was recorded
