@@ -64,8 +64,12 @@ fn mutants(original: &[u8], seed: u64, n: usize, mut check: impl FnMut(&[u8])) {
 #[test]
 fn mutated_specs_never_panic_and_name_the_file() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let mut files: Vec<_> =
-        std::fs::read_dir(root.join("experiments")).unwrap().map(|e| e.unwrap().path()).collect();
+    // Every spec in experiments/ (the folder also holds the policies they name).
+    let mut files: Vec<_> = std::fs::read_dir(root.join("experiments"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "toml"))
+        .collect();
     files.push(root.join("tests/fixtures/specs/base.toml"));
     files.sort();
     for (k, path) in files.iter().enumerate() {

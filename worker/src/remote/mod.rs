@@ -299,8 +299,11 @@ async fn report_episodes(
     held: &std::sync::Mutex<Held>,
     failed: &mut HashMap<u64, String>,
 ) -> Result<(), String> {
-    // Locked only to settle, never across an await: the heartbeat task reads it.
-    let held = || held.lock().expect("held lock");
+    // `held` is locked only to settle, never across an await: the heartbeat task reads it.
+    let mut settle = |result: Result<bool, Refused>, job: u64| {
+        let held = &mut held.lock().expect("held lock");
+        settle_result(result, &mut stats.episodes, &mut stats.duplicates, held, failed, job)
+    };
     let mut reports = Vec::with_capacity(batch.len());
     for event in batch {
         let Event::Episode { job, attempt, trial, metrics, episode, wall_ms } = event else {
@@ -310,15 +313,7 @@ async fn report_episodes(
             Some(bytes) => match upload(client, bytes).await {
                 Ok(hash) => hash,
                 Err(status) => {
-                    let result = Err(refused("upload", &status));
-                    settle_result(
-                        result,
-                        &mut stats.episodes,
-                        &mut stats.duplicates,
-                        &mut held(),
-                        failed,
-                        job,
-                    )?;
+                    settle(Err(refused("upload", &status)), job)?;
                     continue;
                 }
             },
@@ -371,14 +366,7 @@ async fn report_episodes(
         ));
     }
     for (report, result) in request.reports.iter().zip(results) {
-        settle_result(
-            result,
-            &mut stats.episodes,
-            &mut stats.duplicates,
-            &mut held(),
-            failed,
-            report.job_id,
-        )?;
+        settle(result, report.job_id)?;
     }
     Ok(())
 }
