@@ -238,28 +238,28 @@ fn now_ms(inner: &Inner) -> u64 {
 /// and every later write is refused unwritten.
 async fn write_loop(db: Db, mut rx: mpsc::Receiver<Write>, inner: Weak<Inner>) {
     let mut batch = Vec::new();
-    let mut gone: Option<String> = None;
     while rx.recv_many(&mut batch, 1024).await > 0 {
-        let result = match &gone {
-            Some(reason) => Err(WriteError::Gone(reason.clone())),
+        let inner = inner.upgrade();
+        // Once the file is gone (found by a commit or by the periodic check), nothing
+        // more is written.
+        let stopped = inner.as_ref().and_then(|i| i.gone.borrow().clone());
+        let result = match stopped {
+            Some(reason) => Err(WriteError::Gone(reason)),
             None => {
                 let episodes: Vec<EpisodeRow> =
                     batch.iter_mut().flat_map(|w| std::mem::take(&mut w.episodes)).collect();
                 let jobs: Vec<JobUpdate> =
                     batch.iter_mut().flat_map(|w| std::mem::take(&mut w.jobs)).collect();
                 let written = db.write_batch(&episodes, &jobs).await;
-                match (written, inner.upgrade().and_then(|i| i.database_gone())) {
-                    (_, Some(reason)) => {
+                match (written, inner.as_ref().and_then(|i| Some((i, i.database_gone()?)))) {
+                    (_, Some((inner, reason))) => {
                         eprintln!(
                             "coordinator: {reason}: a group commit of {} episodes and {} job updates went \
                              into the unlinked file and is not acknowledged; serving stops",
                             episodes.len(),
                             jobs.len()
                         );
-                        if let Some(inner) = inner.upgrade() {
-                            let _ = inner.gone.send(Some(reason.clone()));
-                        }
-                        gone = Some(reason.clone());
+                        let _ = inner.gone.send(Some(reason.clone()));
                         Err(WriteError::Gone(reason))
                     }
                     (Err(e), None) => {

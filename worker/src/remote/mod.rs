@@ -32,7 +32,7 @@ use crate::tasks::make_task;
 
 mod slots;
 
-use slots::{Event, Prepared, SlotJob, slot_thread};
+use slots::{EpisodeDone, Event, Prepared, SlotJob, slot_thread};
 
 /// What a worker needs to know.
 #[derive(Debug, Clone)]
@@ -152,16 +152,21 @@ pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerSt
         // The episodes first, reported in batches of what is pending (never waiting to
         // fill one, so a report is as prompt as before); a job's Finished comes after
         // its episodes from the same slot, so it still follows their reports.
-        let (episodes, pending): (Vec<Event>, Vec<Event>) =
-            pending.into_iter().partition(|e| matches!(e, Event::Episode { .. }));
-        let mut episodes = episodes.into_iter().peekable();
-        while episodes.peek().is_some() {
-            let batch: Vec<Event> = episodes.by_ref().take(REPORT_BATCH).collect();
-            report_episodes(&mut client, &worker_id, batch, &mut stats, &held, &mut failed).await?;
-        }
+        let (mut episodes, mut others) = (Vec::new(), Vec::new());
         for event in pending {
             match event {
-                Event::Episode { .. } => unreachable!("episodes are reported above"),
+                Event::Episode(finished) => episodes.push(finished),
+                other => others.push(other),
+            }
+        }
+        let mut episodes = episodes.into_iter().peekable();
+        while episodes.peek().is_some() {
+            let batch: Vec<EpisodeDone> = episodes.by_ref().take(REPORT_BATCH).collect();
+            report_episodes(&mut client, &worker_id, batch, &mut stats, &held, &mut failed).await?;
+        }
+        for event in others {
+            match event {
+                Event::Episode(_) => unreachable!("episodes are reported above"),
                 Event::Output { job, attempt, bundle, report_json, wall_ms } => {
                     let completed = async {
                         let output_artifact =
@@ -294,7 +299,7 @@ const REPORT_BATCH: usize = 64;
 async fn report_episodes(
     client: &mut Worker,
     worker_id: &str,
-    batch: Vec<Event>,
+    batch: Vec<EpisodeDone>,
     stats: &mut WorkerStats,
     held: &std::sync::Mutex<Held>,
     failed: &mut HashMap<u64, String>,
@@ -305,10 +310,7 @@ async fn report_episodes(
         settle_result(result, &mut stats.episodes, &mut stats.duplicates, held, failed, job)
     };
     let mut reports = Vec::with_capacity(batch.len());
-    for event in batch {
-        let Event::Episode { job, attempt, trial, metrics, episode, wall_ms } = event else {
-            unreachable!("a batch of episodes")
-        };
+    for EpisodeDone { job, attempt, trial, metrics, episode, wall_ms } in batch {
         let episode_artifact = match episode {
             Some(bytes) => match upload(client, bytes).await {
                 Ok(hash) => hash,

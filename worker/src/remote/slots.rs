@@ -42,16 +42,20 @@ pub(super) enum Prepared {
     },
 }
 
+/// A finished trial, to report.
+pub(super) struct EpisodeDone {
+    pub(super) job: u64,
+    pub(super) attempt: u32,
+    pub(super) trial: u32,
+    pub(super) metrics: EpisodeMetrics,
+    /// The MCAP episode, when the job keeps it.
+    pub(super) episode: Option<Vec<u8>>,
+    pub(super) wall_ms: u64,
+}
+
 /// What slot threads send back.
 pub(super) enum Event {
-    Episode {
-        job: u64,
-        attempt: u32,
-        trial: u32,
-        metrics: EpisodeMetrics,
-        episode: Option<Vec<u8>>,
-        wall_ms: u64,
-    },
+    Episode(EpisodeDone),
     /// A job's output artifact (a demo bundle, a new policy's bundle) and report.
     Output {
         job: u64,
@@ -302,14 +306,14 @@ fn run_job(
         } else {
             None
         };
-        let event = Event::Episode {
+        let event = Event::Episode(EpisodeDone {
             job: slot.job.job_id,
             attempt: slot.job.attempt,
             trial,
             metrics,
             episode: bytes,
             wall_ms: started.elapsed().as_millis() as u64,
-        };
+        });
         if events.send(event).is_err() {
             return Ok(false);
         }
