@@ -283,6 +283,8 @@ impl Embedded {
         }
         let _ = self.stop.send(());
         self.server.await??;
+        // The server is done with its handles: wait until the database is let go.
+        self.coordinator.close().await;
         Ok(())
     }
 }
@@ -489,18 +491,19 @@ pub fn coordinator(args: &CoordinatorArgs, data_dir: &Path) -> anyhow::Result<()
             let _ = signalled.send(());
         };
         let serve = coordinator.clone().serve(listener, shutdown);
-        tokio::pin!(serve);
         tokio::select! {
-            served = &mut serve => served?,
+            served = serve => served?,
             () = async {
                 let _ = drain.await;
                 tokio::time::sleep(DRAIN).await;
             } => eprintln!("coordinator: calls still open after {} s (status streams): closing them", DRAIN.as_secs()),
         }
-        coordinator.flush().await;
         if let Some(http) = http {
             http.close().await.context("the metrics and dashboard server")?;
         }
+        // The queue is committed first; a connection cut at DRAIN may still hold a
+        // handle, and then exiting lets go of the database all the same.
+        let _ = tokio::time::timeout(DRAIN, coordinator.close()).await;
         eprintln!("coordinator: stopped; every acknowledged report is in {}", db.display());
         anyhow::Ok(())
     })

@@ -96,9 +96,12 @@ impl Running {
         self.server.await.unwrap()
     }
 
+    /// Stops serving and waits until the database is let go, so that a coordinator
+    /// started next on the same file is not refused as a second one.
     pub(crate) async fn shutdown(mut self) {
         let _ = self.stop.take().unwrap().send(());
         self.server.await.unwrap().unwrap();
+        self.coordinator.close().await;
     }
 }
 

@@ -517,6 +517,35 @@ async fn artifacts_over_the_wire_are_content_ids_only() {
     c.shutdown().await;
 }
 
+/// `close` returns once the database is let go: a coordinator opened on the same file
+/// right after it is never refused as a second one, even while another handle of the
+/// closed one was still committing when `close` was called (CI once restarted a
+/// coordinator while its last commit still held the lock).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_closed_coordinator_lets_go_of_its_database() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("flywheel.db");
+    let tokens = || Tokens { worker: vec![], admin: vec![ADMIN.into()] };
+    for round in 0..10 {
+        let c = Coordinator::open(Config::new(&db, tokens())).await.unwrap();
+        let other = c.clone();
+        let commits = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+        let counted = commits.clone();
+        tokio::spawn(async move {
+            for _ in 0..20 {
+                other.flush().await;
+                counted.fetch_add(1, Ordering::SeqCst);
+            }
+        });
+        c.close().await;
+        let commits = commits.load(Ordering::SeqCst);
+        assert_eq!(commits, 20, "round {round}: close returned while another handle was still committing");
+        let reopened = Coordinator::open(Config::new(&db, tokens())).await;
+        assert!(reopened.is_ok(), "round {round}: {reopened:?}");
+        reopened.unwrap().close().await;
+    }
+}
+
 /// One writing coordinator per database file, however it is named: a second one on
 /// the same path, through a symlink or through a hard link is refused (before, the
 /// lock was a side file, `DB.lock`, which none of these share). Deleting the database

@@ -12,7 +12,7 @@ use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::pin::Pin;
-use std::sync::{Arc, Mutex, Weak};
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use flywheel_core::pipeline::{Facts, Stage};
@@ -185,9 +185,9 @@ struct Payload {
 struct Inner {
     db: Db,
     config: Config,
-    /// The database file, opened and `flock`ed for as long as a writing coordinator
-    /// runs (none when read-only): the one its path must keep naming.
-    db_file: Option<std::fs::File>,
+    /// The database file a writing coordinator opened and `flock`ed (none when
+    /// read-only), shared with the writer.
+    db_file: Option<Arc<Locked>>,
     scheduler: Mutex<Scheduler>,
     experiments: Mutex<HashMap<String, Running>>,
     /// Held while planning new stages, so that two finishing jobs do not both create
@@ -198,6 +198,9 @@ struct Inner {
     progress: watch::Sender<u64>,
     /// Set when the database file under the open handle is gone: serving stops.
     gone: watch::Sender<Option<String>>,
+    /// Closed once the writer has made its last commit and let go of the lock (see
+    /// [`Coordinator::close`]).
+    released: watch::Receiver<()>,
     /// Set when serving stops (a signal, or the database gone): status streams end.
     stopping: watch::Sender<bool>,
     /// One permit per upload in progress.
@@ -211,7 +214,22 @@ impl Inner {
     /// Why the database path no longer names the file this coordinator opened and
     /// locked, if it does not (never for a read-only coordinator, which writes nothing).
     fn database_gone(&self) -> Option<String> {
-        self.db_file.as_ref().and_then(|f| database_gone(&self.config.db_path, f))
+        self.db_file.as_ref().and_then(|f| f.gone())
+    }
+}
+
+/// The database file as a writing coordinator opened and `flock`ed it. The coordinator
+/// and its writer each hold it, so the lock is let go only once both are done: never
+/// while a commit decided by this coordinator may still land.
+struct Locked {
+    path: PathBuf,
+    file: std::fs::File,
+}
+
+impl Locked {
+    /// Why `path` no longer names the locked file, if it does not.
+    fn gone(&self) -> Option<String> {
+        database_gone(&self.path, &self.file)
     }
 }
 
@@ -236,13 +254,18 @@ fn now_ms(inner: &Inner) -> u64 {
 /// still names the file it has open (`inner`'s lock, an `fstat` and a `stat` a commit):
 /// a commit into a deleted or replaced file is answered with the reason, serving stops,
 /// and every later write is refused unwritten.
-async fn write_loop(db: Db, mut rx: mpsc::Receiver<Write>, inner: Weak<Inner>) {
+async fn write_loop(
+    db: Db,
+    mut rx: mpsc::Receiver<Write>,
+    file: Option<Arc<Locked>>,
+    gone: watch::Sender<Option<String>>,
+    released: watch::Sender<()>,
+) {
     let mut batch = Vec::new();
     while rx.recv_many(&mut batch, 1024).await > 0 {
-        let inner = inner.upgrade();
         // Once the file is gone (found by a commit or by the periodic check), nothing
         // more is written.
-        let stopped = inner.as_ref().and_then(|i| i.gone.borrow().clone());
+        let stopped = gone.borrow().clone();
         let result = match stopped {
             Some(reason) => Err(WriteError::Gone(reason)),
             None => {
@@ -251,15 +274,15 @@ async fn write_loop(db: Db, mut rx: mpsc::Receiver<Write>, inner: Weak<Inner>) {
                 let jobs: Vec<JobUpdate> =
                     batch.iter_mut().flat_map(|w| std::mem::take(&mut w.jobs)).collect();
                 let written = db.write_batch(&episodes, &jobs).await;
-                match (written, inner.as_ref().and_then(|i| Some((i, i.database_gone()?)))) {
-                    (_, Some((inner, reason))) => {
+                match (written, file.as_ref().and_then(|f| f.gone())) {
+                    (_, Some(reason)) => {
                         eprintln!(
                             "coordinator: {reason}: a group commit of {} episodes and {} job updates went \
                              into the unlinked file and is not acknowledged; serving stops",
                             episodes.len(),
                             jobs.len()
                         );
-                        let _ = inner.gone.send(Some(reason.clone()));
+                        let _ = gone.send(Some(reason.clone()));
                         Err(WriteError::Gone(reason))
                     }
                     (Err(e), None) => {
@@ -284,6 +307,11 @@ async fn write_loop(db: Db, mut rx: mpsc::Receiver<Write>, inner: Weak<Inner>) {
             }
         }
     }
+    // Every sender is gone, so the coordinator is: close the database, then let go of
+    // the lock, then say so.
+    db.close().await;
+    drop(file);
+    drop(released);
 }
 
 type ChunkStream = Pin<Box<dyn Stream<Item = Result<pb::ArtifactChunk, Status>> + Send>>;
@@ -324,7 +352,10 @@ impl Coordinator {
     /// the lease-expiry tasks (on the current tokio runtime).
     pub async fn open(config: Config) -> crate::Result<Coordinator> {
         config.tokens.validate().map_err(crate::Error::Tokens)?;
-        let lock = if config.read_only { None } else { Some(lock(&config.db_path)?) };
+        let locked = match config.read_only {
+            true => None,
+            false => Some(Arc::new(Locked { path: config.db_path.clone(), file: lock(&config.db_path)? })),
+        };
         let db = Db::open(&config.db_path).await?;
         std::fs::create_dir_all(&config.artifacts_dir).map_err(|source| crate::Error::Io {
             path: config.artifacts_dir.clone(),
@@ -365,25 +396,28 @@ impl Coordinator {
         }
         let (writer, rx) = mpsc::channel(8192);
         let (progress, _) = watch::channel(0);
+        let (gone, _) = watch::channel(None);
+        let (release, released) = watch::channel(());
         let read_only = config.read_only;
         let metrics = config.metrics;
         let uploads = Arc::new(tokio::sync::Semaphore::new(config.max_uploads.max(1)));
         let inner = Arc::new(Inner {
             db,
             config,
-            db_file: lock,
+            db_file: locked.clone(),
             scheduler: Mutex::new(scheduler),
             experiments: Mutex::new(experiments),
             advancing: tokio::sync::Mutex::new(()),
             writer,
             progress,
-            gone: watch::channel(None).0,
+            gone: gone.clone(),
+            released,
             stopping: watch::channel(false).0,
             uploads,
             metrics: metrics::Metrics::new(metrics),
             sessions: dashboard::Sessions::default(),
         });
-        tokio::spawn(write_loop(inner.db.clone(), rx, Arc::downgrade(&inner)));
+        tokio::spawn(write_loop(inner.db.clone(), rx, locked, gone, release));
         if read_only {
             return Ok(Coordinator { inner });
         }
@@ -532,6 +566,18 @@ impl Coordinator {
         if let Err(e) = self.commit(vec![], vec![]).await {
             eprintln!("coordinator: the last group commit failed: {}", e.message());
         }
+    }
+
+    /// Commits what is queued, drops this handle and waits until the database is let
+    /// go: once every other handle is dropped too (a stopped `serve` drops its own),
+    /// the writer makes its last commit, closes the database and releases the lock,
+    /// so a coordinator opened on the same file after this returns is never refused
+    /// as a second one, and never reads a state that a commit still in flight changes.
+    pub async fn close(self) {
+        self.flush().await;
+        let mut released = self.inner.released.clone();
+        drop(self);
+        while released.changed().await.is_ok() {}
     }
 
     async fn write(&self, jobs: Vec<JobUpdate>) {
