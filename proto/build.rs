@@ -3,6 +3,10 @@
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut config = tonic_prost_build::Config::new();
     config.protoc_executable(protoc_bin_vendored::protoc_bin_path()?);
-    tonic_prost_build::configure().compile_with_config(config, &["flywheel.proto"], &["."])?;
+    tonic_prost_build::configure().compile_with_config(
+        config,
+        &["flywheel.proto", "policy.proto"],
+        &["."],
+    )?;
     Ok(())
 }

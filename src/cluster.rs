@@ -417,17 +417,17 @@ const STOPPING: &str = "finishing the episodes under way (trainings stop at the 
 /// SIGINT and SIGTERM (systemd stop, pod deletion, scancel, `kill`) as one source:
 /// the first asks a process to stop gracefully, the next to stop now. Made before the
 /// work starts, so that no signal between two waits is missed.
-struct Interrupts {
+pub(crate) struct Interrupts {
     term: Option<tokio::signal::unix::Signal>,
 }
 
 impl Interrupts {
-    fn new() -> Interrupts {
+    pub(crate) fn new() -> Interrupts {
         Interrupts { term: tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok() }
     }
 
     /// The next SIGINT or SIGTERM.
-    async fn next(&mut self) {
+    pub(crate) async fn next(&mut self) {
         let term = async {
             match self.term.as_mut() {
                 Some(t) => {

@@ -18,6 +18,7 @@ mod publish;
 mod report;
 mod rollout;
 mod rpc;
+mod serve_policy;
 mod train;
 
 /// This build: the package version and the commit it was built from (see
@@ -53,6 +54,8 @@ enum Command {
     Finetune(finetune::Args),
     /// Rolls a policy out on a task on all cores, without a coordinator.
     Rollout(rollout::Args),
+    /// Serves a policy over the policy service, for workers on other machines.
+    ServePolicy(serve_policy::Args),
     /// Measures speed against a baseline taken in the same run.
     Bench(bench::Args),
     /// Serves experiments to workers over gRPC, keeping everything in SQLite.
@@ -115,6 +118,7 @@ fn main() -> ExitCode {
         Command::Rollout(args) => {
             rollout::run(&args, &cli.data_dir, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS)
         }
+        Command::ServePolicy(args) => serve_policy::run(&args, &cli.data_dir).map(|()| ExitCode::SUCCESS),
         Command::Bench(args) => {
             bench::run(&args, &cli.data_dir, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS)
         }

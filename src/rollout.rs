@@ -13,7 +13,8 @@ use flywheel_core::schedule::ExperimentState;
 use flywheel_core::spec::{ExecutionSpec, IntervalKind};
 use flywheel_core::strategy::{self, IdleConfig, MeasureName, Strategy};
 use worker::episode_file::write_episode;
-use worker::policy::{Policy, artifact_dir};
+use worker::policy::served::{Served, ServedConfig};
+use worker::policy::{Handle, artifact_dir};
 use worker::pool::run_indexed;
 use worker::rollout::{RolloutConfig, check, rollout};
 use worker::tasks::make_task;
@@ -22,15 +23,19 @@ use worker::tasks::make_task;
 pub struct Args {
     #[arg(long, default_value = "peg-slot")]
     task: String,
-    /// The policy: an artifact directory (from `flywheel train`), or a policy bundle
-    /// as a run stores it (`DATA_DIR/artifacts/HASH`, the hashes its results list),
-    /// unpacked into `DATA_DIR/worker-cache`.
-    #[arg(long)]
-    policy: PathBuf,
+    /// The policy: an artifact directory (from `flywheel train`), a policy bundle as a
+    /// run stores it (`DATA_DIR/artifacts/HASH`, the hashes its results list),
+    /// unpacked into `DATA_DIR/worker-cache`, or a policy server's URL
+    /// (`http://HOST:PORT`, see `flywheel serve-policy`), whose queries from every
+    /// thread go to it in batches.
+    #[arg(long, value_parser = parse_policy)]
+    policy: PolicyArg,
     /// The policy of the pause-filtered strategy (trained with --filter-small-actions),
-    /// a directory or a bundle as --policy; default: --policy.
-    #[arg(long)]
-    filtered_policy: Option<PathBuf>,
+    /// as --policy; default: --policy.
+    #[arg(long, value_parser = parse_policy)]
+    filtered_policy: Option<PolicyArg>,
+    #[command(flatten)]
+    served: ServedArgs,
     /// Strategy, repeatable: NAME[:KEY=VALUE,...] with NAME one of base, pip, noise,
     /// rnd, pause-filtered, e.g. `pip:sigma=0.8,steps=5` or
     /// `pip:perturbation=retreat,offset=[0,0,0.05]`. The first is the baseline of the
@@ -86,6 +91,61 @@ pub struct Args {
     threads: Option<usize>,
 }
 
+/// A policy on the command line: a path, or a policy server's URL.
+#[derive(Debug, Clone)]
+pub(crate) enum PolicyArg {
+    Path(PathBuf),
+    Served(String),
+}
+
+pub(crate) fn parse_policy(text: &str) -> Result<PolicyArg, String> {
+    match text {
+        "" => Err("an empty path".to_owned()),
+        url if url.starts_with("http://") || url.starts_with("https://") => {
+            Ok(PolicyArg::Served(url.to_owned()))
+        }
+        path => Ok(PolicyArg::Path(PathBuf::from(path))),
+    }
+}
+
+/// How to talk to a policy server.
+#[derive(Debug, Clone, clap::Args)]
+pub(crate) struct ServedArgs {
+    /// Bearer token for a policy server that wants one.
+    #[arg(long, env = "FLYWHEEL_POLICY_TOKEN", hide_env_values = true)]
+    policy_token: Option<String>,
+    /// Most queries in one call to a policy server.
+    #[arg(long, default_value_t = 64)]
+    policy_max_batch: usize,
+    /// How long a call to a policy server waits for more queries (0: it goes at once
+    /// with whatever is queued).
+    #[arg(long, default_value_t = 0)]
+    policy_max_wait_ms: u64,
+    /// Seconds a policy server may take to answer a call.
+    #[arg(long, default_value_t = 30)]
+    policy_timeout: u64,
+}
+
+impl ServedArgs {
+    /// The policy `arg` names, ready for threads to load: a path resolved (a bundle
+    /// unpacked into `cache`), or a server connected to.
+    pub(crate) fn open(&self, arg: &PolicyArg, cache: &Path) -> anyhow::Result<Handle> {
+        match arg {
+            PolicyArg::Path(path) => Ok(Handle::Dir(artifact_dir(path, cache)?)),
+            PolicyArg::Served(url) => {
+                let config = ServedConfig {
+                    token: self.policy_token.clone(),
+                    max_batch: self.policy_max_batch.max(1),
+                    max_wait: std::time::Duration::from_millis(self.policy_max_wait_ms),
+                    timeout: std::time::Duration::from_secs(self.policy_timeout.max(1)),
+                    ..ServedConfig::default()
+                };
+                Ok(Handle::Served(Served::connect(url, config).map_err(anyhow::Error::msg)?))
+            }
+        }
+    }
+}
+
 pub(crate) fn parse_strategy(text: &str) -> Result<Strategy, String> {
     strategy::parse(text).map_err(|e| e.to_string())
 }
@@ -101,10 +161,10 @@ fn parse_measure(text: &str) -> Result<MeasureName, String> {
 
 pub fn run(args: &Args, data_dir: &Path, assets: Option<&Path>) -> anyhow::Result<()> {
     let cache = data_dir.join("worker-cache");
-    let policy_dir = artifact_dir(&args.policy, &cache)?;
+    let policy = args.served.open(&args.policy, &cache)?;
     let filtered = match &args.filtered_policy {
-        Some(path) => artifact_dir(path, &cache)?,
-        None => policy_dir.clone(),
+        Some(arg) => args.served.open(arg, &cache)?,
+        None => policy.clone(),
     };
     let assets = crate::explicit_assets(assets)?;
     let probe_task = make_task(&args.task, assets.as_ref())?;
@@ -135,13 +195,13 @@ pub fn run(args: &Args, data_dir: &Path, assets: Option<&Path>) -> anyhow::Resul
         .collect();
     let policy_of = |config: &RolloutConfig| match config.strategy {
         Strategy::PauseFiltered { .. } => &filtered,
-        _ => &policy_dir,
+        _ => &policy,
     };
     // Check every strategy against its policy and the task once, before starting threads,
     // and name each policy used by its hash, as a run's results do.
     let mut policies: Vec<(String, String)> = Vec::new();
     for config in &configs {
-        let policy = Policy::load(policy_of(config))?;
+        let policy = policy_of(config).load()?;
         check(probe_task.as_ref(), &policy, config)
             .map_err(|e| anyhow::anyhow!("--strategy {}: {e}", config.strategy.name()))?;
         let stage = match config.strategy {
@@ -161,8 +221,8 @@ pub fn run(args: &Args, data_dir: &Path, assets: Option<&Path>) -> anyhow::Resul
     let threads = args.threads.unwrap_or_else(crate::default_threads);
     let needs_filtered = configs.iter().any(|c| matches!(c.strategy, Strategy::PauseFiltered { .. }));
     let init = || {
-        let filtered = needs_filtered.then(|| Policy::load(&filtered)).transpose()?;
-        Ok((make_task(&args.task, assets.as_ref())?, Policy::load(&policy_dir)?, filtered))
+        let filtered = needs_filtered.then(|| filtered.load()).transpose()?;
+        Ok((make_task(&args.task, assets.as_ref())?, policy.load()?, filtered))
     };
     let n_strategies = configs.len();
     let total = args.episodes * n_strategies;

@@ -8,6 +8,7 @@ use std::time::{Duration, Instant};
 
 use flywheel_core::bundle::sha256_hex;
 use flywheel_core::results::EpisodeRef;
+use proto::policy::v1::policy_service_client::PolicyServiceClient;
 use proto::v1 as pb;
 use proto::v1::control_client::ControlClient;
 use proto::v1::worker_client::WorkerClient;
@@ -19,13 +20,18 @@ pub type Worker = WorkerClient<InterceptedService<Channel, Auth>>;
 /// A `Control` service client carrying a bearer token.
 pub type Control = ControlClient<InterceptedService<Channel, Auth>>;
 
-/// Adds the bearer token to every call.
+/// A `PolicyService` client, with the bearer token when the server wants one.
+pub type Policy = PolicyServiceClient<InterceptedService<Channel, Auth>>;
+
+/// Adds the bearer token to every call (none for a server that takes no token).
 #[derive(Clone)]
-pub struct Auth(tonic::metadata::MetadataValue<tonic::metadata::Ascii>);
+pub struct Auth(Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>);
 
 impl tonic::service::Interceptor for Auth {
     fn call(&mut self, mut request: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
-        request.metadata_mut().insert("authorization", self.0.clone());
+        if let Some(value) = &self.0 {
+            request.metadata_mut().insert("authorization", value.clone());
+        }
         Ok(request)
     }
 }
@@ -40,8 +46,13 @@ impl Auth {
     pub fn new(token: &str) -> Result<Auth, String> {
         format!("Bearer {token}")
             .parse()
-            .map(Auth)
+            .map(|value| Auth(Some(value)))
             .map_err(|_| "the token has characters a header cannot carry".into())
+    }
+
+    /// No token.
+    pub fn none() -> Auth {
+        Auth(None)
     }
 }
 
@@ -49,8 +60,18 @@ impl Auth {
 /// at most `patience`. An `https://` URL needs `tls_ca`, the CA that signed the
 /// coordinator's certificate.
 pub async fn connect(url: &str, tls_ca: Option<&Path>, patience: Duration) -> Result<Channel, String> {
+    connect_to("coordinator", url, tls_ca, patience).await
+}
+
+/// [`connect`] to a server of any kind, named `what` in the errors.
+pub async fn connect_to(
+    what: &str,
+    url: &str,
+    tls_ca: Option<&Path>,
+    patience: Duration,
+) -> Result<Channel, String> {
     let mut endpoint = Channel::from_shared(url.to_owned())
-        .map_err(|e| format!("coordinator url {url:?}: {e}"))?
+        .map_err(|e| format!("{what} url {url:?}: {e}"))?
         .connect_timeout(Duration::from_secs(5))
         .tcp_nodelay(true);
     match (url.starts_with("https://"), tls_ca) {
@@ -70,7 +91,7 @@ pub async fn connect(url: &str, tls_ca: Option<&Path>, patience: Duration) -> Re
         match endpoint.connect().await {
             Ok(channel) => return Ok(channel),
             Err(e) if started.elapsed() >= patience => {
-                return Err(format!("cannot reach the coordinator at {url}: {e}"));
+                return Err(format!("cannot reach the {what} at {url}: {e}"));
             }
             Err(_) => {
                 tokio::time::sleep(delay).await;
@@ -197,6 +218,18 @@ pub async fn upload(client: &mut Worker, bytes: Vec<u8>) -> Result<String, tonic
 /// A `Worker` client with the bearer token on every call and the message-size limits.
 pub fn worker(channel: Channel, token: &str) -> Result<Worker, String> {
     Ok(WorkerClient::with_interceptor(channel, Auth::new(token)?)
+        .max_decoding_message_size(proto::MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(proto::MAX_MESSAGE_BYTES))
+}
+
+/// A `PolicyService` client with the message-size limits, and the bearer token on every
+/// call when `token` is given.
+pub fn policy(channel: Channel, token: Option<&str>) -> Result<Policy, String> {
+    let auth = match token {
+        Some(token) => Auth::new(token)?,
+        None => Auth::none(),
+    };
+    Ok(PolicyServiceClient::with_interceptor(channel, auth)
         .max_decoding_message_size(proto::MAX_MESSAGE_BYTES)
         .max_encoding_message_size(proto::MAX_MESSAGE_BYTES))
 }

@@ -27,4 +27,5 @@ pub mod sequential;
 pub mod spec;
 pub mod stats;
 pub mod strategy;
+pub mod token;
 pub mod versions;

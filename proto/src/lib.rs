@@ -1,4 +1,5 @@
-//! flywheel's gRPC wire types, generated from `flywheel.proto` at build time.
+//! flywheel's gRPC wire types, generated from `flywheel.proto` and `policy.proto` at
+//! build time.
 //!
 //! This is the only crate that knows protobuf: other crates convert these messages to
 //! their own domain types in one place.
@@ -7,6 +8,17 @@
 pub mod v1 {
     tonic::include_proto!("flywheel.v1");
 }
+
+/// The policy service (`policy.proto`): how workers query a policy served elsewhere.
+#[allow(clippy::all, missing_debug_implementations, unused_qualifications)]
+pub mod policy {
+    pub mod v1 {
+        tonic::include_proto!("flywheel.policy.v1");
+    }
+}
+
+/// What a policy server's `Describe` names its protocol.
+pub const POLICY_PROTOCOL: &str = "flywheel.policy.v1";
 
 /// Largest message either side accepts; artifacts travel in chunks below it.
 pub const MAX_MESSAGE_BYTES: usize = 4 << 20;

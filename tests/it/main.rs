@@ -15,6 +15,7 @@ mod mutations;
 mod pipeline;
 mod placement;
 mod policy;
+mod served;
 mod specs;
 mod stopping;
 mod strategies;

@@ -25,6 +25,9 @@ pub enum Error {
     Render(String),
     #[error("{path}: {message}")]
     Policy { path: PathBuf, message: String },
+    /// A policy server failed a query (its message names the server).
+    #[error("{message}")]
+    Served { message: String },
     #[error("{path}: the policy is {policy} but the task is {task}")]
     PolicyMismatch { path: PathBuf, policy: String, task: String },
     #[error("training: {0}")]

@@ -122,6 +122,12 @@ pub fn check(task: &dyn Task, policy: &Policy, config: &RolloutConfig) -> Result
     // built in code (tests, benchmarks) is checked here.
     config.strategy.validate().map_err(|e| invalid(e.to_string()))?;
     config.idle.validate().map_err(|e| invalid(e.to_string()))?;
+    if !policy.has_distribution() && (config.sample || matches!(config.strategy, Strategy::Rnd { .. })) {
+        return Err(invalid(format!(
+            "{} needs a policy with a distribution (a Laplace scale per action); this one returns actions only",
+            if config.sample { "sampling (--sample, execution.sample)" } else { "rnd" }
+        )));
+    }
     match &config.strategy {
         Strategy::PauseFiltered { .. } if !trained_filtered(policy) => Err(invalid(
             "pause-filtered runs a policy trained with `flywheel train --filter-small-actions`; this one was not \

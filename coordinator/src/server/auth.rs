@@ -2,7 +2,7 @@
 //! (SHA-256 digests compared, so a token's prefix leaks nothing), and the rules that
 //! refuse a token set which would let anyone in.
 
-use flywheel_core::bundle::sha256_hex;
+pub(super) use flywheel_core::token::{bearer, matches_any};
 use tonic::Request;
 use tonic::Status;
 
@@ -53,22 +53,6 @@ impl Tokens {
 pub(super) enum Role {
     Worker,
     Admin,
-}
-
-/// Whether `token` is one of `tokens`, in time that depends on neither which one nor
-/// any token's length: SHA-256 digests (64 hex digits each) are compared, every one of them,
-/// without stopping at the first difference.
-pub(super) fn matches_any(tokens: &[String], token: &str) -> bool {
-    let given = sha256_hex(token.as_bytes());
-    tokens.iter().fold(false, |found, t| {
-        let want = sha256_hex(t.as_bytes());
-        found | (want.bytes().zip(given.bytes()).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0)
-    })
-}
-
-/// The token of an `authorization` value, `Bearer TOKEN`.
-pub(super) fn bearer(value: &str) -> Option<&str> {
-    value.strip_prefix("Bearer ")
 }
 
 impl Coordinator {
@@ -136,15 +120,5 @@ mod tests {
             err(&[good], &["tok"]),
             "worker token 1 of 1 is 3 bytes: expected at least 16 (e.g. `openssl rand -hex 16`)"
         );
-    }
-
-    #[test]
-    fn tokens_match_whole() {
-        let set = ["0123456789abcdef".to_owned(), "fedcba9876543210".to_owned()];
-        assert!(matches_any(&set, "fedcba9876543210"));
-        assert!(!matches_any(&set, "fedcba987654321"));
-        assert!(!matches_any(&set, "fedcba98765432100"));
-        assert!(!matches_any(&set, ""));
-        assert!(!matches_any(&[], "0123456789abcdef"));
     }
 }

@@ -7,6 +7,7 @@ use flywheel_core::rng::Rng;
 use serde::{Deserialize, Serialize};
 use tch::{CModule, Device, Kind, Tensor};
 
+use super::served::Served;
 use crate::task::TaskSpec;
 use crate::{Error, Result};
 
@@ -28,6 +29,8 @@ pub enum Source {
     },
     /// A module scripted in Python (`torch.jit.script`): it holds its own parameters.
     Scripted,
+    /// Served over the policy service at `url` ([`super::served`]): nothing on disk.
+    Served { url: String },
 }
 
 /// `policy.json`.
@@ -60,7 +63,7 @@ impl PolicyMeta {
                 act_dim: self.act_dim,
                 head: super::model::ScaleHead::of(*min_scale),
             }),
-            Source::Scripted => None,
+            Source::Scripted | Source::Served { .. } => None,
         }
     }
 }
@@ -102,13 +105,21 @@ impl Prediction {
     }
 }
 
-/// A loaded policy, ready for queries.
+/// A loaded policy, ready for queries: a TorchScript module in this process, or a
+/// connection to a policy server.
 #[derive(Debug)]
 pub struct Policy {
     pub meta: PolicyMeta,
-    module: CModule,
+    backend: Backend,
     id: String,
+    /// The artifact directory, or the server's URL (what errors name).
     dir: PathBuf,
+}
+
+#[derive(Debug)]
+enum Backend {
+    Module(CModule),
+    Served(Served),
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
@@ -149,7 +160,7 @@ impl Policy {
             CModule::load(&module_path).map_err(|e| policy_err(&module_path, torch_message(&e)))?;
         module.set_eval();
         let id = artifact_id(dir)?;
-        let policy = Policy { meta, module, id, dir: dir.to_path_buf() };
+        let policy = Policy { meta, backend: Backend::Module(module), id, dir: dir.to_path_buf() };
         let out =
             policy.forward(&Tensor::zeros([1, policy.meta.obs_dim as i64], (Kind::Float, Device::Cpu)))?;
         let want = [1, 2, policy.meta.chunk as i64, policy.meta.act_dim as i64];
@@ -162,9 +173,44 @@ impl Policy {
         Ok(policy)
     }
 
-    /// The artifact's content hash (hex SHA-256).
+    /// The policy a server serves (see [`Served`]). Its id is the one the server's
+    /// `Describe` gave. It takes and returns the task's units, so its observation
+    /// normaliser is the identity; its action normaliser is the server's when it gave
+    /// one (RND reads it), else the identity.
+    pub fn served(served: Served) -> Policy {
+        let d = served.description().clone();
+        let identity = |n: usize| Normalizer { mean: vec![0.0; n], std: vec![1.0; n] };
+        let url = served.url().to_owned();
+        let meta = PolicyMeta {
+            task: d.task.clone(),
+            obs_dim: d.state_dim,
+            act_dim: d.action_dim,
+            chunk: d.chunk,
+            obs_norm: identity(d.state_dim),
+            act_norm: match &d.action_norm {
+                Some((mean, std)) => Normalizer { mean: mean.clone(), std: std.clone() },
+                None => identity(d.action_dim),
+            },
+            source: Source::Served { url: url.clone() },
+            parent: None,
+            recipe: serde_json::json!({ "served": { "url": url, "id": d.id } }),
+            data: vec![],
+        };
+        Policy { meta, id: d.id, dir: PathBuf::from(url), backend: Backend::Served(served) }
+    }
+
+    /// The artifact's content hash (hex SHA-256), or the id a server gave.
     pub fn id(&self) -> &str {
         &self.id
+    }
+
+    /// Whether each prediction comes with a Laplace scale (a served policy may return
+    /// actions only).
+    pub fn has_distribution(&self) -> bool {
+        match &self.backend {
+            Backend::Module(_) => true,
+            Backend::Served(served) => served.description().distribution,
+        }
     }
 
     pub fn dir(&self) -> &Path {
@@ -186,12 +232,18 @@ impl Policy {
 
     /// The module's raw output for normalised observations `[B, obs_dim]`.
     pub(crate) fn forward(&self, obs: &Tensor) -> Result<Tensor> {
-        tch::no_grad(|| self.module.forward_ts(&[obs]))
-            .map_err(|e| policy_err(&self.dir.join(MODULE_FILE), e))
+        match &self.backend {
+            Backend::Module(module) => tch::no_grad(|| module.forward_ts(&[obs]))
+                .map_err(|e| policy_err(&self.dir.join(MODULE_FILE), e)),
+            Backend::Served(_) => Err(policy_err(&self.dir, "a served policy has no module in this process")),
+        }
     }
 
     /// Queries the policy for one observation (raw units in, action units out).
     pub fn predict(&self, obs: &[f64]) -> Result<Prediction> {
+        if let Backend::Served(served) = &self.backend {
+            return served.infer(obs).map_err(|message| Error::Served { message });
+        }
         let mut normalized = vec![0f32; self.meta.obs_dim];
         self.meta.obs_norm.normalize(obs, &mut normalized);
         let input = Tensor::from_slice(&normalized).view([1, self.meta.obs_dim as i64]);

@@ -448,7 +448,7 @@ impl Data {
         // on the CPU they were loaded on. Artifacts are always saved for the CPU.
         let device = match meta.source {
             Source::Mlp { .. } => Device::cuda_if_available(),
-            Source::Scripted => Device::Cpu,
+            Source::Scripted | Source::Served { .. } => Device::Cpu,
         };
         let split = |t: &[Trajectory], keep: Option<(&[Rejected], u32)>| {
             let samples = match keep {
@@ -586,6 +586,12 @@ impl Net {
                 module.set_train();
                 Ok(Net::Scripted(module))
             }
+            Source::Served { url } => Err(Error::Policy {
+                path: dir.to_path_buf(),
+                message: format!(
+                    "a policy served at {url} cannot be fine-tuned here: flywheel trains only the policies it holds"
+                ),
+            }),
         }
     }
 

@@ -1,5 +1,7 @@
 //! Policies: TorchScript modules with a Laplace action-chunk head, stored as
-//! content-addressed artifacts, run one query at a time on a simulation thread.
+//! content-addressed artifacts, run one query at a time on a simulation thread; or
+//! policies served over the policy service ([`served`], `proto/policy.proto`), whose
+//! queries from many threads go to their server in batches.
 //!
 //! # The policy contract
 //!
@@ -23,9 +25,29 @@ mod artifact;
 pub mod finetune;
 mod model;
 pub mod select;
+pub mod serve;
+pub mod served;
 pub mod train;
 
 pub use artifact::{
     META_FILE, Policy, PolicyMeta, Prediction, Source, artifact_dir, bundle, cache_bundle, unbundle,
 };
 pub use model::{Mlp, MlpShape, ScaleHead};
+
+/// A policy to run on many threads: a directory each thread loads its own module
+/// from, or one connection to a server that every thread's queries share (and batch).
+#[derive(Debug, Clone)]
+pub enum Handle {
+    Dir(std::path::PathBuf),
+    Served(served::Served),
+}
+
+impl Handle {
+    /// The policy for one thread.
+    pub fn load(&self) -> crate::Result<Policy> {
+        match self {
+            Handle::Dir(dir) => Policy::load(dir),
+            Handle::Served(served) => Ok(Policy::served(served.clone())),
+        }
+    }
+}

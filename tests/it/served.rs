@@ -1,0 +1,352 @@
+//! Policies served over the policy service: the real `PolicyServer` (what `flywheel
+//! serve-policy` runs) and hand-written servers that misbehave, on 127.0.0.1:0,
+//! queried by the real client from simulation threads running real MuJoCo rollouts.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Duration;
+
+use flywheel_core::episode::{EndReason, Episode};
+use flywheel_core::strategy::parse;
+use proto::policy::v1 as pb;
+use proto::policy::v1::policy_service_server::{PolicyService, PolicyServiceServer};
+use tokio::sync::oneshot;
+use tonic::{Request, Response, Status};
+use worker::policy::Policy;
+use worker::policy::serve::PolicyServer;
+use worker::policy::served::{Served, ServedConfig};
+use worker::rollout::{RolloutConfig, rollout};
+use worker::tasks::make_task;
+
+use crate::support::assert_same_episode;
+
+fn shipped_policy() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("experiments/policies/peg-slot-bc")
+}
+
+fn config(strategy: &str, max_steps: usize) -> RolloutConfig {
+    RolloutConfig {
+        max_steps: Some(max_steps),
+        strategy: parse(strategy).unwrap(),
+        ..RolloutConfig::open_loop(20)
+    }
+}
+
+fn episode(policy: &Policy, seed: u64, config: &RolloutConfig) -> worker::Result<Episode> {
+    let mut task = make_task("peg-slot", None).unwrap();
+    rollout(task.as_mut(), policy, seed, config)
+}
+
+/// A server on `addr` (port 0: any), stopped by the sender it returns.
+async fn serve<S: PolicyService>(
+    service: S,
+    addr: &str,
+) -> (String, oneshot::Sender<()>, tokio::task::JoinHandle<()>) {
+    let (listener, addr) = coordinator::server::bind(addr).await.unwrap();
+    let (stop, stopped) = oneshot::channel::<()>();
+    let incoming = tonic::transport::server::TcpIncoming::from(listener);
+    let server = tokio::spawn(async move {
+        tonic::transport::Server::builder()
+            .add_service(PolicyServiceServer::new(service))
+            .serve_with_incoming_shutdown(incoming, async {
+                let _ = stopped.await;
+            })
+            .await
+            .unwrap();
+    });
+    (format!("http://{addr}"), stop, server)
+}
+
+async fn serve_policy(addr: &str) -> (String, oneshot::Sender<()>, tokio::task::JoinHandle<()>) {
+    let server = PolicyServer::new(Policy::load(&shipped_policy()).unwrap(), vec![]);
+    let (listener, addr) = coordinator::server::bind(addr).await.unwrap();
+    let (stop, stopped) = oneshot::channel::<()>();
+    let task = tokio::spawn(async move {
+        server
+            .serve(listener, async {
+                let _ = stopped.await;
+            })
+            .await
+            .unwrap()
+    });
+    (format!("http://{addr}"), stop, task)
+}
+
+/// The shipped policy in process and behind its server gives the same episodes, bit
+/// for bit, for every strategy that queries it (RND's sampling and its action scaling
+/// included), with four threads' queries batched into shared calls; the episodes name
+/// the policy by the id the server gave, which is the artifact's hash.
+#[test]
+fn a_served_policy_gives_the_in_process_episodes() {
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let (url, stop, server) = rt.block_on(serve_policy("127.0.0.1:0"));
+    let local = Policy::load(&shipped_policy()).unwrap();
+    let served = Served::connect(&url, ServedConfig::default()).unwrap();
+    assert_eq!(served.description().id, local.id());
+    let strategies = ["base", "pip:sigma=0.9", "noise:probability=0.3", "rnd:samples=4"];
+    std::thread::scope(|s| {
+        let threads: Vec<_> = strategies
+            .iter()
+            .map(|strategy| {
+                let served = Policy::served(served.clone());
+                s.spawn(move || {
+                    let c = config(strategy, 150);
+                    (0..2).map(|seed| episode(&served, seed, &c).unwrap()).collect::<Vec<_>>()
+                })
+            })
+            .collect();
+        for (strategy, thread) in strategies.iter().zip(threads) {
+            let c = config(strategy, 150);
+            for (seed, got) in thread.join().unwrap().iter().enumerate() {
+                let want = episode(&local, seed as u64, &c).unwrap();
+                assert_same_episode(got, &want);
+                assert_eq!(got.meta.policy, local.id(), "{strategy}");
+            }
+        }
+    });
+    let counters = served.counters();
+    let (calls, observations) =
+        (counters.calls.load(Ordering::Relaxed), counters.observations.load(Ordering::Relaxed));
+    assert_eq!(observations, counters.asked.load(Ordering::Relaxed), "every query answered once");
+    assert!(calls <= observations && calls > 0, "{calls} calls for {observations} observations");
+    let _ = stop.send(());
+    rt.block_on(server).unwrap();
+}
+
+/// A server whose first `Infer` is held until the test lets it go, counting the
+/// observations of each call.
+#[derive(Clone)]
+struct Gate {
+    description: pb::PolicyDescription,
+    release: Arc<tokio::sync::Notify>,
+    calls: Arc<std::sync::Mutex<Vec<usize>>>,
+}
+
+#[tonic::async_trait]
+impl PolicyService for Gate {
+    async fn describe(
+        &self,
+        _: Request<pb::DescribeRequest>,
+    ) -> Result<Response<pb::PolicyDescription>, Status> {
+        Ok(Response::new(self.description.clone()))
+    }
+    async fn infer(&self, request: Request<pb::InferRequest>) -> Result<Response<pb::InferReply>, Status> {
+        let n = request.get_ref().observations.len();
+        let first = {
+            let mut calls = self.calls.lock().unwrap();
+            calls.push(n);
+            calls.len() == 1
+        };
+        if first {
+            self.release.notified().await;
+        }
+        Ok(Response::new(pb::InferReply { chunks: vec![chunk(&self.description, 0.0); n] }))
+    }
+}
+
+fn description(chunk: u32) -> pb::PolicyDescription {
+    pb::PolicyDescription {
+        protocol: proto::POLICY_PROTOCOL.into(),
+        id: "test-server-v1".into(),
+        task: "peg-slot".into(),
+        state_dim: 17,
+        action_dim: 4,
+        chunk,
+        distribution: true,
+        cameras: vec![],
+        max_batch: 0,
+        action_mean: vec![],
+        action_std: vec![],
+    }
+}
+
+fn chunk(d: &pb::PolicyDescription, value: f64) -> pb::ActionChunk {
+    let n = (d.chunk * d.action_dim) as usize;
+    pb::ActionChunk { actions: vec![value; n], scale: vec![0.01; n] }
+}
+
+/// Queries that arrive while a call is in flight go together in the next: with the
+/// first call held, three more queries queue up, and the second call carries all three.
+#[test]
+fn queries_queued_during_a_call_share_the_next() {
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let gate = Gate {
+        description: description(50),
+        release: Arc::new(tokio::sync::Notify::new()),
+        calls: Arc::default(),
+    };
+    let (url, stop, server) = rt.block_on(serve(gate.clone(), "127.0.0.1:0"));
+    let served = Served::connect(&url, ServedConfig::default()).unwrap();
+    std::thread::scope(|s| {
+        let first = s.spawn(|| served.infer(&[0.0; 17]));
+        while gate.calls.lock().unwrap().is_empty() {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let rest: Vec<_> = (0..3).map(|_| s.spawn(|| served.infer(&[0.0; 17]))).collect();
+        while served.counters().asked.load(Ordering::SeqCst) < 4 {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        gate.release.notify_one();
+        assert!(first.join().unwrap().is_ok());
+        for r in rest {
+            assert_eq!(r.join().unwrap().unwrap().loc.len(), 200);
+        }
+    });
+    assert_eq!(*gate.calls.lock().unwrap(), vec![1, 3]);
+    assert_eq!(served.counters().largest.load(Ordering::Relaxed), 3);
+    let _ = stop.send(());
+    rt.block_on(server).unwrap();
+}
+
+/// What a misbehaving server does.
+#[derive(Clone, Copy, Debug)]
+enum Fault {
+    /// One chunk too many.
+    ExtraChunk,
+    /// Chunks of the wrong length.
+    ShortChunk,
+    /// NaN actions.
+    NotANumber,
+    /// No answer at all.
+    Silent,
+    /// Refuses with an error status.
+    Refuse,
+}
+
+#[derive(Clone)]
+struct Faulty {
+    fault: Fault,
+    description: pb::PolicyDescription,
+}
+
+#[tonic::async_trait]
+impl PolicyService for Faulty {
+    async fn describe(
+        &self,
+        _: Request<pb::DescribeRequest>,
+    ) -> Result<Response<pb::PolicyDescription>, Status> {
+        Ok(Response::new(self.description.clone()))
+    }
+    async fn infer(&self, request: Request<pb::InferRequest>) -> Result<Response<pb::InferReply>, Status> {
+        let n = request.get_ref().observations.len();
+        let d = &self.description;
+        let chunks = match self.fault {
+            Fault::ExtraChunk => vec![chunk(d, 0.0); n + 1],
+            Fault::ShortChunk => {
+                vec![pb::ActionChunk { actions: vec![0.0; 7], scale: vec![0.01; 7] }; n]
+            }
+            Fault::NotANumber => vec![chunk(d, f64::NAN); n],
+            Fault::Silent => std::future::pending().await,
+            Fault::Refuse => return Err(Status::resource_exhausted("out of GPU memory")),
+        };
+        Ok(Response::new(pb::InferReply { chunks }))
+    }
+}
+
+/// A server that answers the wrong number of chunks, chunks of the wrong length, an
+/// error or nothing fails the episode's rollout with a message that names the server
+/// and what it did, and the thread goes on to the next; NaN actions end the episode as
+/// a failure with the reason, as a policy in process that predicts them does.
+#[test]
+fn a_misbehaving_server_is_named_and_nothing_panics() {
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let faults = [Fault::ExtraChunk, Fault::ShortChunk, Fault::NotANumber, Fault::Silent, Fault::Refuse];
+    for fault in faults {
+        let (url, stop, server) =
+            rt.block_on(serve(Faulty { fault, description: description(50) }, "127.0.0.1:0"));
+        let served_config = ServedConfig { timeout: Duration::from_millis(300), ..ServedConfig::default() };
+        let policy = Policy::served(Served::connect(&url, served_config).unwrap());
+        let got = episode(&policy, 1, &config("base", 40));
+        let prefix = format!("policy server {url}: Infer: ");
+        match (fault, got) {
+            (Fault::ExtraChunk, Err(e)) => {
+                assert_eq!(e.to_string(), format!("{prefix}2 chunks for 1 observations"))
+            }
+            (Fault::ShortChunk, Err(e)) => assert_eq!(
+                e.to_string(),
+                format!("{prefix}chunk 0 has 7 action values, expected chunk 50 x action_dim 4 = 200")
+            ),
+            (Fault::NotANumber, Ok(e)) => assert_eq!(
+                e.meta.end,
+                EndReason::BadAction("the policy predicted a non-finite chunk at step 0".into())
+            ),
+            (Fault::Silent, Err(e)) => {
+                assert_eq!(
+                    e.to_string(),
+                    format!("policy server {url}: Infer of 1 observations: no answer within 300ms")
+                )
+            }
+            (Fault::Refuse, Err(e)) => {
+                assert_eq!(
+                    e.to_string(),
+                    format!("{prefix}Some resource has been exhausted: out of GPU memory")
+                )
+            }
+            (fault, got) => panic!("{fault:?}: {got:?}"),
+        }
+        // The same client is still usable: the next query gets the same answer.
+        if !matches!(fault, Fault::NotANumber) {
+            assert!(episode(&policy, 2, &config("base", 40)).is_err(), "{fault:?}");
+        }
+        let _ = stop.send(());
+        rt.block_on(server).unwrap();
+    }
+    // A server that speaks another protocol, or describes a policy without a chunk, is
+    // refused when the client connects.
+    for (d, want) in [
+        (
+            pb::PolicyDescription { protocol: "openpi".into(), ..description(50) },
+            "it speaks protocol \"openpi\"",
+        ),
+        (description(0), "chunk = 0"),
+    ] {
+        let (url, stop, server) =
+            rt.block_on(serve(Faulty { fault: Fault::Refuse, description: d }, "127.0.0.1:0"));
+        let e = Served::connect(&url, ServedConfig::default()).unwrap_err();
+        assert!(e.starts_with(&format!("policy server {url}: Describe: ")) && e.contains(want), "{e}");
+        let _ = stop.send(());
+        rt.block_on(server).unwrap();
+    }
+    // Nobody listening: the connection's patience runs out with the address named.
+    let e = Served::connect(
+        "http://127.0.0.1:9",
+        ServedConfig { patience: Duration::ZERO, ..ServedConfig::default() },
+    )
+    .unwrap_err();
+    assert!(e.starts_with("cannot reach the policy server at http://127.0.0.1:9"), "{e}");
+}
+
+/// A server stopped in the middle of an episode and started again on the same
+/// address: the client calls again until it answers, and the episodes are the ones
+/// an uninterrupted server gives.
+#[test]
+fn a_restarted_server_loses_no_episode() {
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let (url, stop, server) = rt.block_on(serve_policy("127.0.0.1:0"));
+    let addr = url.trim_start_matches("http://").to_owned();
+    let served = Served::connect(&url, ServedConfig::default()).unwrap();
+    let policy = Policy::served(served.clone());
+    let c = config("pip:sigma=0.9", 300);
+    let restarts = AtomicU64::new(0);
+    let episodes = std::thread::scope(|s| {
+        let episodes = s.spawn(|| (0..2).map(|seed| episode(&policy, seed, &c).unwrap()).collect::<Vec<_>>());
+        while served.counters().calls.load(Ordering::SeqCst) < 5 {
+            assert!(!episodes.is_finished(), "the episodes ended before the server was stopped");
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        let _ = stop.send(());
+        rt.block_on(server).unwrap();
+        let (_, stop, server) = rt.block_on(serve_policy(&addr));
+        restarts.fetch_add(1, Ordering::SeqCst);
+        let episodes = episodes.join().unwrap();
+        let _ = stop.send(());
+        rt.block_on(server).unwrap();
+        episodes
+    });
+    assert_eq!(restarts.load(Ordering::SeqCst), 1);
+    let local = Policy::load(&shipped_policy()).unwrap();
+    for (seed, got) in episodes.iter().enumerate() {
+        assert_same_episode(got, &episode(&local, seed as u64, &c).unwrap());
+    }
+}
