@@ -53,6 +53,7 @@ fn job(args: &Args, policy: String) -> RolloutJob {
         idle: None,
         max_steps: None,
         seed: 2_000_000,
+        served: None,
         keep: Keep::Failures,
     }
 }

@@ -355,6 +355,60 @@ fn local_policies(specs: &[Spec], text: &str, path: &Path) -> anyhow::Result<Vec
     Ok(bundles)
 }
 
+/// Asks each policy server the points name what it serves (`Describe`), checks it
+/// against the spec (its task; the id the spec gives, if any; a distribution for the
+/// arms that sample) and pins its id in every point, so that the experiment's id names
+/// the weights and workers refuse a server that changed them.
+fn pin_served(specs: &mut [Spec], text: &str, path: &Path) -> anyhow::Result<()> {
+    let mut described: Vec<(String, worker::policy::served::Description)> = Vec::new();
+    for spec in specs.iter_mut() {
+        for (key, policy) in spec.policies.iter_mut() {
+            let PolicyRef::Served { url, id, token_env } = policy else { continue };
+            let (line, col) = flywheel_core::spec::policy_position(text, key).unwrap_or((1, 1));
+            let at = format!("{}:{line}:{col}: policies.{key}", path.display());
+            if !described.iter().any(|(u, _)| u == url) {
+                let token = match token_env {
+                    Some(name) => Some(
+                        std::env::var(name.as_str()).with_context(|| format!("{at}: token_env {name}"))?,
+                    ),
+                    None => None,
+                };
+                let config = worker::policy::served::ServedConfig { token, ..Default::default() };
+                let served = worker::policy::served::Served::connect(url, config)
+                    .map_err(|e| anyhow::anyhow!("{at}: {e}"))?;
+                described.push((url.clone(), served.description().clone()));
+            }
+            let d = &described.iter().find(|(u, _)| u == url).expect("described above").1;
+            if d.task != spec.task {
+                bail!(
+                    "{at}: the server at {url} serves a policy for {}, the spec's task is {}",
+                    d.task,
+                    spec.task
+                );
+            }
+            if let Some(given) = id.as_ref().filter(|given| **given != d.id) {
+                bail!("{at}: the spec says id = {given:?}, the server at {url} serves {:?}", d.id);
+            }
+            *id = Some(d.id.clone());
+        }
+        for arm in &spec.arms {
+            let Some(PolicyRef::Served { url, .. }) = spec.policies.get(&arm.policy) else { continue };
+            let d = &described.iter().find(|(u, _)| u == url).expect("described above").1;
+            let samples = spec.execution.sample
+                || matches!(arm.strategy, flywheel_core::strategy::Strategy::Rnd { .. });
+            if samples && !d.distribution {
+                bail!(
+                    "{}: arm {:?}: {} needs a policy with a distribution; the server at {url} returns actions only",
+                    path.display(),
+                    arm.name,
+                    if spec.execution.sample { "execution.sample" } else { "rnd" }
+                );
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Uploads the `bundles` ([`local_policies`]) and names them in every point by their
 /// artifact ids instead of their paths.
 async fn upload_policies(
@@ -565,6 +619,7 @@ pub fn worker(args: &WorkerArgs, data_dir: &Path, assets: Option<&Path>) -> anyh
 pub fn submit_cmd(args: &SubmitArgs) -> anyhow::Result<()> {
     let (mut specs, text) = read_spec(&args.spec)?;
     let bundles = local_policies(&specs, &text, &args.spec)?;
+    pin_served(&mut specs, &text, &args.spec)?;
     runtime()?.block_on(async {
         let (mut control, mut workers) = control(&args.remote).await?;
         upload_policies(&mut specs, bundles, &mut workers).await?;
@@ -697,6 +752,7 @@ pub fn run(args: &RunArgs, data_dir: &Path, assets: Option<&Path>) -> anyhow::Re
     // database.
     let (mut specs, text) = read_spec(&args.spec)?;
     let bundles = local_policies(&specs, &text, &args.spec)?;
+    pin_served(&mut specs, &text, &args.spec)?;
     runtime()?.block_on(async {
         let embedded = Embedded::start(data_dir, false, args.http.as_deref()).await?;
         if let Some(login) = embedded.dashboard_login() {

@@ -216,10 +216,12 @@ pub fn pages(out: &Path) -> anyhow::Result<Vec<PathBuf>> {
 }
 
 /// Refuses to publish `results` as run from `spec` (the point of `path` it names)
-/// unless it is that experiment. A spec naming policies by path has its id only once
-/// they are uploaded, so it is taken at its word.
+/// unless it is that experiment. A spec naming policies by path (or served ones without
+/// their id) has its id only once they are uploaded (or asked), so it is taken at its
+/// word.
 fn check_spec_is(spec: &Spec, results: &Results, path: &Path) -> anyhow::Result<()> {
-    let by_hash = spec.policies.values().all(|p| !matches!(p, PolicyRef::Path(_)));
+    let by_hash =
+        spec.policies.values().all(|p| !matches!(p, PolicyRef::Path(_) | PolicyRef::Served { id: None, .. }));
     if by_hash && spec.id() != results.experiment_id {
         bail!(
             "{}: this spec is experiment {}, not {} ({}): publish names the spec it was run from",

@@ -67,7 +67,7 @@ impl ExecutionSpec {
 #[serde(deny_unknown_fields)]
 pub struct RolloutJob {
     pub task: String,
-    /// Content hash of the policy bundle.
+    /// Content hash of the policy bundle (or a served policy's id).
     pub policy: String,
     pub strategy: Strategy,
     pub execution: ExecutionSpec,
@@ -77,6 +77,20 @@ pub struct RolloutJob {
     /// The experiment seed: trial i runs episode seed `trial_seed(seed, i)`.
     pub seed: u64,
     pub keep: Keep,
+    /// Where `policy` is served, when a policy server runs it (`policy` is then the id
+    /// its `Describe` gave); none for a policy artifact.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub served: Option<ServedPolicy>,
+}
+
+/// A policy server, as a rollout job names it.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ServedPolicy {
+    pub url: String,
+    /// The environment variable holding the server's bearer token on the worker.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub token_env: Option<String>,
 }
 
 /// The episode seed of trial `trial`: the same in every arm (common random numbers).

@@ -23,7 +23,7 @@ use std::ops::Range;
 
 use serde::{Deserialize, Serialize};
 
-use crate::job::{DemosJob, FineTuneConfig, Recipe, RolloutJob, RoundData, TrainJob};
+use crate::job::{DemosJob, FineTuneConfig, Recipe, RolloutJob, RoundData, ServedPolicy, TrainJob};
 use crate::rng::derive_seed;
 use crate::spec::{Keep, PolicyRef, Spec};
 
@@ -335,8 +335,21 @@ pub fn policy_of(spec: &Spec, facts: &Facts, arm: u32, round: u32) -> Option<Str
     let name = &spec.arms.get(arm as usize)?.policy;
     match spec.policies.get(name) {
         Some(PolicyRef::Artifact(hash)) => Some(hash.clone()),
+        Some(PolicyRef::Served { id, .. }) => id.clone(),
         Some(PolicyRef::Path(_)) => None,
         None => facts.outputs.get(&Stage::Train { policy: name.clone() }).cloned(),
+    }
+}
+
+/// Where arm `arm`'s round-`round` policy is served, when a server runs it (only a
+/// given policy can be: fine-tunes are flywheel's own artifacts).
+pub fn served_of(spec: &Spec, arm: u32, round: u32) -> Option<ServedPolicy> {
+    let name = &spec.arms.get(arm as usize)?.policy;
+    match spec.policies.get(name) {
+        Some(PolicyRef::Served { url, token_env, .. }) if round == 0 => {
+            Some(ServedPolicy { url: url.clone(), token_env: token_env.clone() })
+        }
+        _ => None,
     }
 }
 
@@ -359,10 +372,17 @@ pub fn complete(spec: &Spec, facts: &Facts) -> bool {
     spec.stages().iter().all(|s| facts.done.contains(s))
 }
 
-fn rollout(spec: &Spec, policy: String, strategy_arm: usize, keep: Keep) -> RolloutJob {
+fn rollout(
+    spec: &Spec,
+    policy: String,
+    served: Option<ServedPolicy>,
+    strategy_arm: usize,
+    keep: Keep,
+) -> RolloutJob {
     RolloutJob {
         task: spec.task.clone(),
         policy,
+        served,
         strategy: spec.arms[strategy_arm].strategy.clone(),
         execution: spec.execution,
         idle: spec.idle,
@@ -400,7 +420,7 @@ pub fn work(spec: &Spec, facts: &Facts, stage: &Stage) -> Option<Work> {
         }
         Stage::Eval { arm, round } => {
             let policy = policy_of(spec, facts, *arm, *round)?;
-            let job = rollout(spec, policy, *arm as usize, spec.keep);
+            let job = rollout(spec, policy, served_of(spec, *arm, *round), *arm as usize, spec.keep);
             Some(Work::Rollouts { job, trials: 0..spec.eval_trials(*round) })
         }
         Stage::Collect { arm, round } => {
@@ -411,7 +431,7 @@ pub fn work(spec: &Spec, facts: &Facts, stage: &Stage) -> Option<Work> {
                 None => *arm as usize,
             };
             // Every collected episode is kept: the fine-tune reads them.
-            let job = rollout(spec, policy, by, Keep::All);
+            let job = rollout(spec, policy, served_of(spec, *arm, *round), by, Keep::All);
             Some(Work::Rollouts { job, trials: spec.collect_trials(*round)? })
         }
         Stage::FineTune { arm, round } => {
@@ -432,8 +452,8 @@ pub fn work(spec: &Spec, facts: &Facts, stage: &Stage) -> Option<Work> {
             } else {
                 Vec::new()
             };
-            let select =
-                (config.select_trials > 0).then(|| rollout(spec, parent.clone(), *arm as usize, Keep::None));
+            let select = (config.select_trials > 0)
+                .then(|| rollout(spec, parent.clone(), None, *arm as usize, Keep::None));
             Some(Work::FineTune { parent, config, episodes_of, demos, select })
         }
     }

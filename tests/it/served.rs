@@ -350,3 +350,67 @@ fn a_restarted_server_loses_no_episode() {
         assert_same_episode(got, &episode(&local, seed as u64, &c).unwrap());
     }
 }
+
+/// An experiment whose arms run a served policy, through the coordinator and a
+/// two-slot worker, with the server stopped and started again after the first trials:
+/// every trial is recorded once, and each episode's metrics are those of the same
+/// experiment run on the policy's artifact.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_served_arm_runs_through_the_coordinator_across_a_server_restart() {
+    use flywheel_core::spec::PolicyRef;
+
+    use crate::cluster::{
+        check_complete, spawn_worker, spec_text, start, submit_spec, wait_done, workers_client,
+    };
+
+    let (url, stop, server) = serve_policy("127.0.0.1:0").await;
+    let addr = url.trim_start_matches("http://").to_owned();
+    let id = Policy::load(&shipped_policy()).unwrap().id().to_owned();
+    let dir = tempfile::tempdir().unwrap();
+    let c = start(&dir.path().join("flywheel.db"), Duration::from_secs(10)).await;
+    let mut spec = flywheel_core::spec::parse("served.toml", &spec_text(30, 2, "unused")).unwrap();
+    spec.policies
+        .insert("base".into(), PolicyRef::Served { url: url.clone(), id: Some(id.clone()), token_env: None });
+    let served = submit_spec(&c.url(), &spec).await.unwrap().experiment_id;
+    let (stop_worker, worker) = spawn_worker(&c.url(), &dir.path().join("cache"), 2);
+    while c.coordinator.db().episodes(&served).await.unwrap().len() < 3 {
+        assert!(!worker.is_finished(), "the worker exited");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let _ = stop.send(());
+    server.await.unwrap();
+    let before = c.coordinator.db().episodes(&served).await.unwrap().len();
+    assert!(before < 60, "the experiment should not be finished yet ({before} of 60 episodes)");
+    let (_, stop, server) = serve_policy(&addr).await;
+    assert_eq!(wait_done(&c.url(), &served, &[&worker]).await, "done");
+    check_complete(&c.coordinator, &served, &spec).await;
+
+    // The same experiment on the artifact.
+    let mut w = workers_client(&c.url(), crate::cluster::ADMIN).await;
+    let hash = client::upload(&mut w, worker::policy::bundle(&shipped_policy()).unwrap()).await.unwrap();
+    assert_eq!(hash, id, "the server names the policy by its artifact's hash");
+    spec.policies.insert("base".into(), PolicyRef::Artifact(hash));
+    let local = submit_spec(&c.url(), &spec).await.unwrap().experiment_id;
+    assert_ne!(local, served);
+    assert_eq!(wait_done(&c.url(), &local, &[&worker]).await, "done");
+    stop_worker.store(true, Ordering::Relaxed);
+    worker.await.unwrap().unwrap();
+    let mut runs = Vec::new();
+    for id in [&served, &local] {
+        let mut rows: Vec<_> = c
+            .coordinator
+            .db()
+            .episodes(id)
+            .await
+            .unwrap()
+            .into_iter()
+            .map(|e| ((e.arm, e.trial), e.metrics))
+            .collect();
+        rows.sort_by_key(|(key, _)| *key);
+        runs.push(rows);
+    }
+    assert_eq!(runs[0], runs[1]);
+    let _ = stop.send(());
+    server.await.unwrap();
+    c.shutdown().await;
+}

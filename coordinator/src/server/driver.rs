@@ -437,6 +437,13 @@ impl Coordinator {
                         "policies.{key} = {path:?} is a local path: submit uploads it and sends its hash"
                     )));
                 }
+                PolicyRef::Served { id: Some(_), .. } => {}
+                PolicyRef::Served { url, id: None, .. } => {
+                    return Err(Status::invalid_argument(format!(
+                        "policies.{key}: the policy served at {url} has no id: submit asks the server (Describe) and \
+                         pins it"
+                    )));
+                }
             }
         }
         let id = spec.id();
@@ -455,6 +462,9 @@ impl Coordinator {
                 policy_artifact: match &spec.policies.get(&arm.policy) {
                     Some(PolicyRef::Artifact(h)) => h.clone(),
                     Some(PolicyRef::Path(p)) => p.clone(),
+                    Some(PolicyRef::Served { url, id, .. }) => {
+                        format!("served:{}@{url}", id.as_deref().unwrap_or_default())
+                    }
                     None => format!("train:{}", arm.policy),
                 },
             })

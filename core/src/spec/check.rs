@@ -63,6 +63,11 @@ impl Spec {
                 format!("policies.{key}: artifact {id:?} is not a 64-digit hex SHA-256"),
             ));
         }
+        if let Some((key, PolicyRef::Served { url, .. })) = self.policies.iter().find(|(_, p)| {
+            matches!(p, PolicyRef::Served { url, .. } if !(url.starts_with("http://") || url.starts_with("https://")))
+        }) {
+            return Err((Field::Policies, format!("policies.{key}: served = {url:?}: expected an http:// or https:// URL")));
+        }
         if self.policies.is_empty() && self.train.is_empty() {
             return Err((
                 Field::Policies,
@@ -189,6 +194,28 @@ impl Spec {
             arm.strategy
                 .validate()
                 .map_err(|e| (Field::ArmStrategy(i), format!("arm {:?}: {e}", arm.name)))?;
+            if let Some(PolicyRef::Served { url, .. }) = self.policies.get(&arm.policy) {
+                if arm.improve.is_some() {
+                    return Err((
+                        Field::ArmImprove(i),
+                        format!(
+                            "arm {:?}: policy {:?} is served at {url}, and flywheel fine-tunes only the policies it \
+                             holds: drop improve (export the arm's rollouts to train it elsewhere)",
+                            arm.name, arm.policy
+                        ),
+                    ));
+                }
+                if matches!(arm.strategy, Strategy::PauseFiltered { .. }) {
+                    return Err((
+                        Field::ArmStrategy(i),
+                        format!(
+                            "arm {:?}: pause-filtered runs a policy flywheel trained with filter_small_actions; {:?} \
+                             is served at {url} (run it with base and a longer execution.open_loop)",
+                            arm.name, arm.policy
+                        ),
+                    ));
+                }
+            }
             if let Some(improve) = &arm.improve {
                 let field = || Field::ArmImprove(i);
                 if self.rounds.is_none() {

@@ -11,8 +11,9 @@
 //! batch = 10              # trials per job
 //! keep = "failures"       # which episodes to keep as MCAP artifacts: all, failures, none
 //!
-//! [policies]              # paths relative to this file, or "sha256:<hex>"
+//! [policies]              # paths relative to this file, "sha256:<hex>", or a server
 //! base = "policies/base"
+//! # theirs = { served = "http://gpu-host:50061" }   # see proto/policy.proto
 //!
 //! [idle]
 //! epsilon = 0.01
@@ -310,7 +311,7 @@ struct RawSpec {
     #[serde(default)]
     keep: Keep,
     #[serde(default)]
-    policies: Option<Spanned<BTreeMap<String, Spanned<String>>>>,
+    policies: Option<Spanned<BTreeMap<String, Spanned<toml::Value>>>>,
     #[serde(default)]
     demos: Option<Spanned<DemosSpec>>,
     #[serde(default)]
@@ -349,15 +350,60 @@ fn default_batch() -> Spanned<u32> {
     Spanned::new(0..0, 10)
 }
 
-/// A policy reference: a path (relative to the spec's directory) or an artifact hash.
+/// A policy reference: a path (relative to the spec's directory), an artifact hash, or
+/// a policy server.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum PolicyRef {
     Path(String),
     Artifact(String),
+    /// Served over the policy service (`proto/policy.proto`) at `url`. `id` is what
+    /// the server's `Describe` says it serves: `flywheel submit` and `run` ask and pin
+    /// it (a spec may give it, and then the server must agree), so the experiment's id
+    /// and results name the weights, and workers refuse a server that now serves others.
+    Served {
+        url: String,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        id: Option<String>,
+        /// The environment variable that holds the server's bearer token on each worker.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        token_env: Option<String>,
+    },
 }
 
 impl PolicyRef {
+    /// A `[policies]` value: a string (path or `sha256:<hex>`) or a table `{ served =
+    /// URL, id = ID, token_env = NAME }`.
+    fn from_toml(value: &toml::Value) -> Result<PolicyRef, String> {
+        let table = match value {
+            toml::Value::String(text) => {
+                return PolicyRef::parse(text).map_err(|e| format!("{e}: expected a path or sha256:<hex>"));
+            }
+            toml::Value::Table(table) => table,
+            other => {
+                return Err(format!(
+                    "expected a path, sha256:<hex> or {{ served = \"http://HOST:PORT\" }}, not the {} {other}",
+                    other.type_str()
+                ));
+            }
+        };
+        let text = |key: &str| match table.get(key) {
+            None => Ok(None),
+            Some(toml::Value::String(s)) if !s.trim().is_empty() => Ok(Some(s.clone())),
+            Some(other) => Err(format!("{key} = {other}: expected a non-empty string")),
+        };
+        if let Some(key) = table.keys().find(|k| !["served", "id", "token_env"].contains(&k.as_str())) {
+            return Err(format!("unknown key {key:?} (expected served, id, token_env)"));
+        }
+        let Some(url) = text("served")? else {
+            return Err("a table without served = \"http://HOST:PORT\"".to_owned());
+        };
+        if !(url.starts_with("http://") || url.starts_with("https://")) {
+            return Err(format!("served = {url:?}: expected an http:// or https:// URL"));
+        }
+        Ok(PolicyRef::Served { url, id: text("id")?, token_env: text("token_env")? })
+    }
+
     fn parse(text: &str) -> Result<PolicyRef, String> {
         match text.strip_prefix("sha256:") {
             Some(hex) if hex.len() == 64 && hex.bytes().all(|b| b.is_ascii_hexdigit()) => {
@@ -607,8 +653,8 @@ fn parse_text(origin: &str, text: &str, sweep: bool) -> Result<Spec, SpecError> 
     let mut policies = BTreeMap::new();
     let no_policies = BTreeMap::new();
     for (key, value) in raw.policies.as_ref().map_or(&no_policies, Spanned::get_ref) {
-        let policy = PolicyRef::parse(value.get_ref())
-            .map_err(|e| at(value.span(), format!("policies.{key}: {e}: expected a path or sha256:<hex>")))?;
+        let policy = PolicyRef::from_toml(value.get_ref())
+            .map_err(|e| at(value.span(), format!("policies.{key}: {e}")))?;
         policies.insert(key.clone(), policy);
     }
     let spec = Spec {

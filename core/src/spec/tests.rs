@@ -39,6 +39,55 @@ strategy = { name = "pip", sigma = 0.9 }
         parse("bad.toml", text).unwrap_err().to_string()
     }
 
+    /// A served policy is a table; a bad one says what is wrong with its key and
+    /// position; arms on it can neither improve nor run pause-filtered, since flywheel
+    /// trains neither.
+    #[test]
+    fn served_policies_parse_and_their_arms_are_checked() {
+        let served = |table: &str| {
+            GOOD.replace(
+                "other = \"sha256:00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff\"",
+                &format!("other = {table}"),
+            )
+        };
+        let spec =
+            parse("good.toml", &served("{ served = \"http://gpu:50061\", token_env = \"TOKEN\" }")).unwrap();
+        assert_eq!(
+            spec.policies["other"],
+            PolicyRef::Served { url: "http://gpu:50061".into(), id: None, token_env: Some("TOKEN".into()) }
+        );
+        let e = error(&served("{ served = \"gpu:50061\" }"));
+        assert!(
+            e.starts_with(
+                "bad.toml:9:9: policies.other: served = \"gpu:50061\": expected an http:// or https:// URL"
+            ),
+            "{e}"
+        );
+        let e = error(&served("{ served = \"http://gpu:1\", model = \"act\" }"));
+        assert!(e.contains("policies.other: unknown key \"model\" (expected served, id, token_env)"), "{e}");
+        let e = error(&served("{ id = \"x\" }"));
+        assert!(e.contains("policies.other: a table without served"), "{e}");
+        let e = error(&served("3"));
+        assert!(e.ends_with("policies.other: expected a path, sha256:<hex> or { served = \"http://HOST:PORT\" }, not the integer 3"), "{e}");
+        let improving = served("{ served = \"http://gpu:1\" }").replace(
+            "strategy = { name = \"pip\", sigma = 0.9 }",
+            "strategy = { name = \"pip\", sigma = 0.9 }\nimprove = { recipe = \"bc\" }",
+        ) + "\n[rounds]\ncount = 1\nrollouts = 4\n";
+        let e = error(&improving);
+        assert!(
+            e.contains(
+                "arm \"pip\": policy \"other\" is served at http://gpu:1, and flywheel fine-tunes only"
+            ),
+            "{e}"
+        );
+        let filtered = served("{ served = \"http://gpu:1\" }").replace(
+            "strategy = { name = \"pip\", sigma = 0.9 }",
+            "strategy = { name = \"pause-filtered\" }",
+        );
+        let e = error(&filtered);
+        assert!(e.contains("arm \"pip\": pause-filtered runs a policy flywheel trained"), "{e}");
+    }
+
     /// A given policy's rounds may replay flywheel's demonstrations; demonstrations
     /// that nothing uses are refused.
     #[test]

@@ -16,7 +16,7 @@ use std::time::{Duration, Instant};
 
 use client::{Worker, call, connect, fetch, transient, upload};
 use flywheel_core::episode::Episode;
-use flywheel_core::job::{DemosJob, FineTuneJob, RolloutJob, TrainJob, trial_seed};
+use flywheel_core::job::{DemosJob, FineTuneJob, RolloutJob, ServedPolicy, TrainJob, trial_seed};
 use flywheel_core::metrics::EpisodeMetrics;
 use flywheel_core::schedule::Capabilities;
 use proto::v1 as pb;
@@ -25,7 +25,8 @@ use tokio::sync::mpsc;
 use crate::episode_file::read_from;
 use crate::native::AssetsDir;
 use crate::policy::finetune::fine_tune;
-use crate::policy::{Policy, cache_bundle};
+use crate::policy::served::{Served, ServedConfig};
+use crate::policy::{Handle, Policy, cache_bundle};
 use crate::rollout::{RolloutConfig, rollout};
 use crate::task::Task;
 use crate::tasks::make_task;
@@ -125,14 +126,17 @@ pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerSt
     let mut failed: HashMap<u64, String> = HashMap::new();
     let mut stats = WorkerStats::default();
     let mut poll = Duration::from_millis(50);
+    // One connection per policy server, shared by every slot, so that their queries
+    // go in shared calls.
+    let mut servers = Servers::default();
     loop {
         let stopping = stop.load(Ordering::Relaxed);
         if stopping && held_now().is_empty() {
             break;
         }
         if !stopping && !idle_slots.is_empty() {
-            let leased =
-                lease(&mut client, &config.cache_dir, &worker_id, &mut idle_slots, &held, &slots, &mut stats);
+            let inputs = Inputs { cache: &config.cache_dir, servers: &mut servers };
+            let leased = lease(&mut client, inputs, &worker_id, &mut idle_slots, &held, &slots, &mut stats);
             poll = if leased.await? {
                 Duration::from_millis(50)
             } else {
@@ -207,7 +211,7 @@ pub async fn run(config: WorkerConfig, stop: Arc<AtomicBool>) -> Result<WorkerSt
 /// was granted.
 async fn lease(
     client: &mut Worker,
-    cache: &Path,
+    inputs: Inputs<'_>,
     worker_id: &str,
     idle_slots: &mut Vec<usize>,
     held: &std::sync::Mutex<Held>,
@@ -227,7 +231,7 @@ async fn lease(
         let slot = idle_slots.pop().expect("leased no more than the idle slots");
         let revoked = Arc::new(AtomicBool::new(false));
         held_now().insert(job.job_id, (job.attempt, slot, Arc::clone(&revoked)));
-        match prepare(client, cache, &job, slot).await {
+        match prepare(client, inputs.cache, inputs.servers, &job, slot).await {
             Ok(work) => {
                 let _ = slots[slot].send(SlotJob { job, work, revoked });
             }
@@ -468,15 +472,67 @@ fn fail_held(held: &mut Held, failed: &mut HashMap<u64, String>, job: u64, error
     failed.entry(job).or_insert(error);
 }
 
+/// Where a worker finds what its jobs need: the artifact cache and its connections
+/// to policy servers.
+struct Inputs<'a> {
+    cache: &'a Path,
+    servers: &'a mut Servers,
+}
+
+/// A worker's policy servers, by URL.
+type Servers = HashMap<String, Served>;
+
+/// The server a rollout job names, connected once per worker; refused unless it still
+/// serves the policy the experiment was submitted with.
+async fn ensure_served(servers: &mut Servers, served: &ServedPolicy, id: &str) -> Result<Served, String> {
+    let connection = match servers.get(&served.url) {
+        Some(connection) => connection.clone(),
+        None => {
+            let token = match &served.token_env {
+                Some(name) => Some(std::env::var(name).map_err(|e| {
+                    format!("policy server {}: its token's variable {name} on this worker: {e}", served.url)
+                })?),
+                None => None,
+            };
+            let url = served.url.clone();
+            let config = ServedConfig { token, ..ServedConfig::default() };
+            let connection = tokio::task::spawn_blocking(move || Served::connect(&url, config))
+                .await
+                .map_err(|e| format!("policy server {}: connecting: {e}", served.url))??;
+            servers.insert(served.url.clone(), connection.clone());
+            connection
+        }
+    };
+    let serves = &connection.description().id;
+    if serves != id {
+        // Asked again next time: the server may be serving the right weights by then.
+        servers.remove(&served.url);
+        return Err(format!(
+            "policy server {}: it serves {serves}, and this experiment was submitted with {id}",
+            served.url
+        ));
+    }
+    Ok(connection)
+}
+
 /// Fetches what a leased job needs (policies, episodes) and says what to run.
-async fn prepare(client: &mut Worker, cache: &Path, job: &pb::Job, slot: usize) -> Result<Prepared, String> {
+async fn prepare(
+    client: &mut Worker,
+    cache: &Path,
+    servers: &mut Servers,
+    job: &pb::Job,
+    slot: usize,
+) -> Result<Prepared, String> {
     match &job.work {
         Some(pb::job::Work::RolloutJson(json)) => {
             // Reading a job checks its strategy and idle detector (flywheel_core::strategy).
             let rollout: RolloutJob =
                 serde_json::from_str(json).map_err(|e| format!("job {}: rollout_json: {e}", job.job_id))?;
-            let policy_dir = ensure_policy(client, cache, &rollout.policy).await?;
-            Ok(Prepared::Rollout { rollout, policy_dir })
+            let policy = match &rollout.served {
+                Some(served) => Handle::Served(ensure_served(servers, served, &rollout.policy).await?),
+                None => Handle::Dir(ensure_policy(client, cache, &rollout.policy).await?),
+            };
+            Ok(Prepared::Rollout { rollout, policy })
         }
         Some(pb::job::Work::FinetuneJson(json)) => {
             let ft: FineTuneJob =

@@ -22,7 +22,7 @@ impl SlotJob {
 pub(super) enum Prepared {
     Rollout {
         rollout: RolloutJob,
-        policy_dir: PathBuf,
+        policy: Handle,
     },
     /// The parent policy's directory and the episodes (artifact hash, MCAP bytes).
     FineTune {
@@ -80,7 +80,8 @@ pub(super) fn slot_thread(
     stop: &AtomicBool,
 ) {
     let mut tasks: HashMap<String, Box<dyn Task>> = HashMap::new();
-    let mut policies: HashMap<PathBuf, Policy> = HashMap::new();
+    // By policy id (an artifact's hash, a served policy's id).
+    let mut policies: HashMap<String, Policy> = HashMap::new();
     while let Ok(slot) = jobs.recv() {
         let (id, attempt) = (slot.job.job_id, slot.job.attempt);
         // Trainings look between epochs: a draining worker gives the job back at once
@@ -91,8 +92,8 @@ pub(super) fn slot_thread(
         // A panic (libtorch refusing an allocation, a bug) fails this job with its
         // message; the slot, the worker and its other jobs go on.
         let run = || match &slot.work {
-            Prepared::Rollout { rollout, policy_dir } => {
-                run_job(&slot, rollout, policy_dir, &mut tasks, &mut policies, assets, stop, events)
+            Prepared::Rollout { rollout, policy } => {
+                run_job(&slot, rollout, policy, &mut tasks, &mut policies, assets, stop, events)
             }
             Prepared::FineTune { job, parent_dir, episodes, demos, out } => {
                 output(&slot, stop, events, || {
@@ -274,9 +275,9 @@ fn run_train(
 fn run_job(
     slot: &SlotJob,
     r: &RolloutJob,
-    policy_dir: &Path,
+    handle: &Handle,
     tasks: &mut HashMap<String, Box<dyn Task>>,
-    policies: &mut HashMap<PathBuf, Policy>,
+    policies: &mut HashMap<String, Policy>,
     assets: Option<&AssetsDir>,
     stop: &AtomicBool,
     events: &mpsc::UnboundedSender<Event>,
@@ -285,10 +286,10 @@ fn run_job(
         tasks.insert(r.task.clone(), make_task(&r.task, assets).map_err(|e| e.to_string())?);
     }
     let task = tasks.get_mut(&r.task).expect("inserted");
-    if !policies.contains_key(policy_dir) {
-        policies.insert(policy_dir.to_path_buf(), Policy::load(policy_dir).map_err(|e| e.to_string())?);
+    if !policies.contains_key(&r.policy) {
+        policies.insert(r.policy.clone(), handle.load().map_err(|e| e.to_string())?);
     }
-    let policy = &policies[policy_dir];
+    let policy = &policies[&r.policy];
     let config = RolloutConfig::for_job(r, task.spec().idle_epsilon);
     for &trial in &slot.job.pending_trials {
         if slot.stopped(stop) {
