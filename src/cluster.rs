@@ -349,6 +349,20 @@ fn local_policies(specs: &[Spec], text: &str, path: &Path) -> anyhow::Result<Vec
             if loaded.meta.task != spec.task {
                 bail!("{at} is a policy for {}, the spec's task is {}", loaded.meta.task, spec.task);
             }
+            if !loaded.has_distribution() {
+                for arm in spec.arms.iter().filter(|a| &a.policy == key) {
+                    let needs = if arm.improve.is_some() {
+                        "improve"
+                    } else if spec.execution.sample {
+                        "execution.sample"
+                    } else if matches!(arm.strategy, flywheel_core::strategy::Strategy::Rnd { .. }) {
+                        "rnd"
+                    } else {
+                        continue;
+                    };
+                    bail!("{at} returns actions only, and arm {:?}'s {needs} needs a distribution", arm.name);
+                }
+            }
             bundles.push((p.clone(), bundle));
         }
     }

@@ -175,7 +175,8 @@ fn mismatched_or_damaged_policies_are_refused() {
     let err = Policy::load(&dir.path().join("policy")).unwrap_err().to_string();
     assert!(
         err.contains(
-            "policy.pt: forward gives shape [1, 2, 10, 4], the contract (policy.json) says [1, 2, 11, 4]"
+            "policy.pt: forward gives shape [1, 2, 10, 4]; the contract (policy.json) says [1, 2, 11, 4] (Laplace \
+             location and log scale) or [1, 11, 4] (actions only)"
         ),
         "{err}"
     );
@@ -228,7 +229,7 @@ fn pmpo(alpha: f64, beta: f64) -> Recipe {
 }
 
 /// A fine-tune on the rollouts alone, every epoch run (no held-out set).
-fn config(recipe: Recipe) -> FineTuneConfig {
+pub(crate) fn config(recipe: Recipe) -> FineTuneConfig {
     FineTuneConfig {
         recipe,
         epochs: 2,

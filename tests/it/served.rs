@@ -414,3 +414,76 @@ async fn a_served_arm_runs_through_the_coordinator_across_a_server_restart() {
     server.await.unwrap();
     c.shutdown().await;
 }
+
+/// The shipped policy's Laplace location alone, traced into a module that returns
+/// actions only (`[B, chunk, act_dim]`), in `dir`.
+fn actions_only(dir: &Path) -> PathBuf {
+    let shipped = shipped_policy();
+    let module = tch::CModule::load(shipped.join("policy.pt")).unwrap();
+    let example = tch::Tensor::zeros([1, 17], (tch::Kind::Float, tch::Device::Cpu));
+    let traced = tch::CModule::create_by_tracing("ActionsOnly", "forward", &[example], &mut |x| {
+        vec![module.forward_ts(&[&x[0]]).unwrap().select(1, 0)]
+    })
+    .unwrap();
+    let out = dir.join("actions-only");
+    std::fs::create_dir_all(&out).unwrap();
+    traced.save(out.join("policy.pt")).unwrap();
+    let mut meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(shipped.join("policy.json")).unwrap()).unwrap();
+    meta["source"] = serde_json::json!({ "kind": "scripted" });
+    std::fs::write(out.join("policy.json"), meta.to_string()).unwrap();
+    out
+}
+
+/// A module that returns actions only runs base and PIP with the actions of the
+/// Laplace policy it was cut from, records no variance (the results read "-"), is
+/// refused by RND, sampling and fine-tuning with the reason, and behind a server gives
+/// the same episodes as in process.
+#[test]
+fn an_actions_only_policy_runs_where_it_can_and_says_where_it_cannot() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = actions_only(dir.path());
+    let policy = Policy::load(&path).unwrap();
+    assert!(!policy.has_distribution());
+    let laplace = Policy::load(&shipped_policy()).unwrap();
+    for strategy in ["base", "pip:sigma=0.9"] {
+        let c = config(strategy, 150);
+        let (got, want) = (episode(&policy, 3, &c).unwrap(), episode(&laplace, 3, &c).unwrap());
+        assert_eq!(got.meta.end, want.meta.end, "{strategy}");
+        for (g, w) in got.steps.iter().zip(&want.steps) {
+            assert_eq!((&g.action, &g.joints), (&w.action, &w.joints), "{strategy}: step {}", w.step);
+            assert_eq!((g.action_variance, g.coordinate_variance.len()), (None, 0), "step {}", g.step);
+        }
+    }
+    let e = episode(&policy, 3, &config("rnd:samples=4", 10)).unwrap_err().to_string();
+    assert!(e.ends_with("rnd needs a policy with a distribution (a Laplace scale per action); this one returns actions only"), "{e}");
+    let sampled = RolloutConfig { sample: true, ..config("base", 10) };
+    let e = episode(&policy, 3, &sampled).unwrap_err().to_string();
+    assert!(e.contains("sampling (--sample, execution.sample) needs a policy with a distribution"), "{e}");
+    let ft = worker::policy::finetune::fine_tune(
+        &path,
+        &[],
+        &[],
+        &crate::policy::config(flywheel_core::job::Recipe::Bc),
+        None,
+        &dir.path().join("ft"),
+        &mut |_, _| std::ops::ControlFlow::Continue(()),
+    );
+    let e = ft.unwrap_err().to_string();
+    assert!(e.ends_with("this policy returns actions only; fine-tuning (BC's and PMPO's Laplace likelihood) needs a distribution"), "{e}");
+
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let server = PolicyServer::new(Policy::load(&path).unwrap(), vec![]);
+    let (listener, addr) = rt.block_on(coordinator::server::bind("127.0.0.1:0")).unwrap();
+    let (stop, stopped) = oneshot::channel::<()>();
+    let task = rt.spawn(server.serve(listener, async {
+        let _ = stopped.await;
+    }));
+    let served = Served::connect(&format!("http://{addr}"), ServedConfig::default()).unwrap();
+    assert!(!served.description().distribution);
+    let remote = Policy::served(served);
+    let c = config("pip:sigma=0.9", 150);
+    assert_same_episode(&episode(&remote, 4, &c).unwrap(), &episode(&policy, 4, &c).unwrap());
+    let _ = stop.send(());
+    rt.block_on(task).unwrap().unwrap();
+}

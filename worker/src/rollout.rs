@@ -323,8 +323,12 @@ pub fn rollout(task: &mut dyn Task, policy: &Policy, seed: u64, config: &Rollout
                         EndReason::BadAction(format!("the policy predicted a non-finite chunk at step {k}"));
                     break;
                 }
-                flags.coordinate_variance = coordinate_variance(&prediction, d);
-                flags.action_variance = Some(flags.coordinate_variance.iter().sum::<f64>() / d as f64);
+                // A policy without a distribution has no variance to record (the
+                // results read "-", not 0).
+                if policy.has_distribution() {
+                    flags.coordinate_variance = coordinate_variance(&prediction, d);
+                    flags.action_variance = Some(flags.coordinate_variance.iter().sum::<f64>() / d as f64);
+                }
                 let chunk = match &mut novelty {
                     Some(n) => n.choose(prediction, &joints, d, horizon, &mut sampler),
                     None if config.sample => prediction.sample(&mut sampler),

@@ -118,7 +118,12 @@ pub struct Policy {
 
 #[derive(Debug)]
 enum Backend {
-    Module(CModule),
+    /// `distribution`: whether the module returns a Laplace scale with its actions
+    /// (`[B, 2, chunk, act_dim]`) or actions only (`[B, chunk, act_dim]`).
+    Module {
+        module: CModule,
+        distribution: bool,
+    },
     Served(Served),
 }
 
@@ -160,15 +165,30 @@ impl Policy {
             CModule::load(&module_path).map_err(|e| policy_err(&module_path, torch_message(&e)))?;
         module.set_eval();
         let id = artifact_id(dir)?;
-        let policy = Policy { meta, backend: Backend::Module(module), id, dir: dir.to_path_buf() };
+        let mut policy = Policy {
+            meta,
+            backend: Backend::Module { module, distribution: true },
+            id,
+            dir: dir.to_path_buf(),
+        };
         let out =
             policy.forward(&Tensor::zeros([1, policy.meta.obs_dim as i64], (Kind::Float, Device::Cpu)))?;
-        let want = [1, 2, policy.meta.chunk as i64, policy.meta.act_dim as i64];
-        if out.size() != want {
-            return Err(policy_err(
-                &module_path,
-                format!("forward gives shape {:?}, the contract (policy.json) says {want:?}", out.size()),
-            ));
+        let (chunk, act) = (policy.meta.chunk as i64, policy.meta.act_dim as i64);
+        let distribution = match out.size().as_slice() {
+            [1, 2, c, a] if (*c, *a) == (chunk, act) => true,
+            [1, c, a] if (*c, *a) == (chunk, act) => false,
+            other => {
+                return Err(policy_err(
+                    &module_path,
+                    format!(
+                        "forward gives shape {other:?}; the contract (policy.json) says [1, 2, {chunk}, {act}] (Laplace \
+                         location and log scale) or [1, {chunk}, {act}] (actions only)"
+                    ),
+                ));
+            }
+        };
+        if let Backend::Module { distribution: d, .. } = &mut policy.backend {
+            *d = distribution;
         }
         Ok(policy)
     }
@@ -208,7 +228,7 @@ impl Policy {
     /// actions only).
     pub fn has_distribution(&self) -> bool {
         match &self.backend {
-            Backend::Module(_) => true,
+            Backend::Module { distribution, .. } => *distribution,
             Backend::Served(served) => served.description().distribution,
         }
     }
@@ -233,7 +253,7 @@ impl Policy {
     /// The module's raw output for normalised observations `[B, obs_dim]`.
     pub(crate) fn forward(&self, obs: &Tensor) -> Result<Tensor> {
         match &self.backend {
-            Backend::Module(module) => tch::no_grad(|| module.forward_ts(&[obs]))
+            Backend::Module { module, .. } => tch::no_grad(|| module.forward_ts(&[obs]))
                 .map_err(|e| policy_err(&self.dir.join(MODULE_FILE), e)),
             Backend::Served(_) => Err(policy_err(&self.dir, "a served policy has no module in this process")),
         }
@@ -251,16 +271,22 @@ impl Policy {
         let flat: Vec<f32> = Vec::try_from(out.flatten(0, -1)).map_err(|e| policy_err(&self.dir, e))?;
         let n = self.meta.chunk * self.meta.act_dim;
         let (loc_n, log_scale) = flat.split_at(n);
+        // An actions-only module's chunk has no scale: zeros, which sample to the
+        // location (the strategies that need a distribution refuse it beforehand).
+        let log_scale: &[f32] = if self.has_distribution() { log_scale } else { &[] };
         let mut loc = vec![0.0; n];
         let d = self.meta.act_dim;
         for (row, out) in loc_n.chunks(d).zip(loc.chunks_mut(d)) {
             self.meta.act_norm.denormalize(row, out);
         }
-        let scale = log_scale
-            .iter()
-            .enumerate()
-            .map(|(i, &ls)| f64::from(ls).exp() * self.meta.act_norm.std[i % d])
-            .collect();
+        let scale = match log_scale {
+            [] => vec![0.0; n],
+            _ => log_scale
+                .iter()
+                .enumerate()
+                .map(|(i, &ls)| f64::from(ls).exp() * self.meta.act_norm.std[i % d])
+                .collect(),
+        };
         Ok(Prediction { loc, scale })
     }
 }

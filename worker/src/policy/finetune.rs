@@ -193,6 +193,15 @@ pub fn fine_tune(
     let started = Instant::now();
     config.validate().map_err(Error::Training)?;
     let reference = Policy::load(parent)?;
+    if !reference.has_distribution() {
+        return Err(Error::Policy {
+            path: parent.to_path_buf(),
+            message:
+                "this policy returns actions only; fine-tuning (BC's and PMPO's Laplace likelihood) needs a \
+                      distribution"
+                    .to_owned(),
+        });
+    }
     let meta = reference.meta.clone();
     // With selection rollouts they choose, the parent first (epoch 0); else the
     // held-out NLL does.

@@ -9,7 +9,7 @@
 //!
 //! | file | what |
 //! | --- | --- |
-//! | `policy.pt` | TorchScript module. `forward(obs: float32[B, obs_dim]) -> float32[B, 2, chunk, act_dim]`: input the normalised observation, output `[:, 0]` the Laplace location and `[:, 1]` the log scale of each action of the chunk, in normalised action units. |
+//! | `policy.pt` | TorchScript module. `forward(obs: float32[B, obs_dim]) -> float32[B, 2, chunk, act_dim]`: input the normalised observation, output `[:, 0]` the Laplace location and `[:, 1]` the log scale of each action of the chunk, in normalised action units. A module may instead return actions only, `float32[B, chunk, act_dim]` (a deterministic policy): base, noise and PIP run it; RND, sampling, the variance columns and fine-tuning need the scale and say so. |
 //! | `policy.json` | [`PolicyMeta`]: task, `obs_dim`, `act_dim`, `chunk`, the observation and action normalisers (mean, std per dimension), where the weights came from, parent policy, training recipe and data. |
 //! | `weights.safetensors` | for policies built by flywheel (`tch::nn`): the trainable weights, because a traced module stores its weights as constants. |
 //!

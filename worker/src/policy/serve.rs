@@ -140,10 +140,16 @@ impl PolicyService for PolicyServer {
         check_request(&request, self.policy.id(), self.policy.meta.obs_dim)?;
         let policy = self.policy.clone();
         let chunks = tokio::task::spawn_blocking(move || {
+            // An actions-only policy sends no scales (its predictions carry zeros).
+            let distribution = policy.has_distribution();
+            let chunk = |p: super::Prediction| pb::ActionChunk {
+                actions: p.loc,
+                scale: if distribution { p.scale } else { vec![] },
+            };
             request
                 .observations
                 .iter()
-                .map(|o| policy.predict(&o.state).map(|p| pb::ActionChunk { actions: p.loc, scale: p.scale }))
+                .map(|o| policy.predict(&o.state).map(chunk))
                 .collect::<crate::Result<Vec<_>>>()
         })
         .await
