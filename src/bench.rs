@@ -24,6 +24,10 @@ enum What {
     /// local workers) against `flywheel rollout`'s in-process pool: the ratio is what
     /// the orchestration leaves of the simulation speed.
     Run(crate::bench_run::Args),
+    /// Episodes/s of rollouts on a policy behind the policy service (one shared,
+    /// batching connection; a connection per thread, one query a call) against the
+    /// same rollouts in process, in the same run.
+    Served(crate::bench_served::Args),
     /// Episodes the anytime-valid stopping rule saves against a fixed number of trials
     /// per arm, and how often it reaches the fixed design's conclusion, on evaluations
     /// simulated from given rates or resampled from a finished experiment.
@@ -82,6 +86,7 @@ pub fn run(args: &Args, data_dir: &Path, assets: Option<&Path>) -> anyhow::Resul
         What::Coordinator(args) => crate::bench_coordinator::run(args),
         What::Run(args) => crate::bench_run::run(args, assets),
         What::Stopping(args) => crate::bench_stopping::run(args, data_dir),
+        What::Served(args) => crate::bench_served::run(args),
         What::Policy { task, policy, queries, episodes } => {
             let assets = crate::explicit_assets(assets)?;
             let mut task = make_task(task, assets.as_ref())?;

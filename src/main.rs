@@ -8,6 +8,7 @@ use clap::{Parser, Subcommand};
 mod bench;
 mod bench_coordinator;
 mod bench_run;
+mod bench_served;
 mod bench_stopping;
 mod cluster;
 mod demos;

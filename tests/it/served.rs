@@ -166,8 +166,9 @@ fn chunk(d: &pb::PolicyDescription, value: f64) -> pb::ActionChunk {
     pb::ActionChunk { actions: vec![value; n], scale: vec![0.01; n] }
 }
 
-/// Queries that arrive while a call is in flight go together in the next: with the
-/// first call held, three more queries queue up, and the second call carries all three.
+/// Queries that arrive while every call is under way go together in the next: with one
+/// call at a time and the first held, three more queries queue up, and the second call
+/// carries all three.
 #[test]
 fn queries_queued_during_a_call_share_the_next() {
     let rt = tokio::runtime::Runtime::new().unwrap();
@@ -177,7 +178,7 @@ fn queries_queued_during_a_call_share_the_next() {
         calls: Arc::default(),
     };
     let (url, stop, server) = rt.block_on(serve(gate.clone(), "127.0.0.1:0"));
-    let served = Served::connect(&url, ServedConfig::default()).unwrap();
+    let served = Served::connect(&url, ServedConfig { max_in_flight: 1, ..ServedConfig::default() }).unwrap();
     std::thread::scope(|s| {
         let first = s.spawn(|| served.infer(&[0.0; 17]));
         while gate.calls.lock().unwrap().is_empty() {

@@ -4,10 +4,11 @@
 //!
 //! The client owns a thread with its own single-threaded tokio runtime, so that it
 //! works the same under a worker's runtime, a rayon-style pool or a plain `main`. A
-//! query waits on a channel for its answer. While one call is in flight, the queries
-//! that arrive queue up and go together in the next (at most `max_batch` of them), so
-//! batches grow with the load and a lone query waits for nobody; `max_wait` makes a
-//! call wait that long for company, for servers that run faster on bigger batches.
+//! query waits on a channel for its answer. Up to `max_in_flight` calls run at once;
+//! while all of them are, the queries that arrive queue up and go together in the next
+//! (at most `max_batch` of them), so batches grow with the load and a lone query waits
+//! for nobody; `max_wait` makes a call wait that long for company, for servers that
+//! run faster on bigger batches.
 //!
 //! Everything the server answers is checked before a simulation sees it: as many
 //! chunks as observations, `chunk * action_dim` actions each, a scale per action when
@@ -33,6 +34,9 @@ pub struct ServedConfig {
     pub token: Option<String>,
     /// Most observations in one call (a smaller `max_batch` from the server wins).
     pub max_batch: usize,
+    /// Most calls under way at once; the queries that arrive while all are share the
+    /// next one.
+    pub max_in_flight: usize,
     /// How long a call waits for more queries before it goes (zero: it goes at once
     /// with what is queued).
     pub max_wait: Duration,
@@ -47,6 +51,7 @@ impl Default for ServedConfig {
         ServedConfig {
             token: None,
             max_batch: 64,
+            max_in_flight: 4,
             max_wait: Duration::ZERO,
             timeout: Duration::from_secs(30),
             patience: Duration::from_secs(30),
@@ -257,15 +262,22 @@ struct Batcher {
 }
 
 impl Batcher {
-    async fn run(mut self, mut incoming: tokio::sync::mpsc::UnboundedReceiver<Query>) {
+    async fn run(self, mut incoming: tokio::sync::mpsc::UnboundedReceiver<Query>) {
         let limit = match self.description.max_batch {
             0 => self.config.max_batch.max(1),
             server => server.min(self.config.max_batch.max(1)),
         };
-        let mut batch = Vec::with_capacity(limit);
-        while incoming.recv_many(&mut batch, limit).await > 0 {
-            if !self.config.max_wait.is_zero() && batch.len() < limit {
-                let until = tokio::time::Instant::now() + self.config.max_wait;
+        let calls = Arc::new(tokio::sync::Semaphore::new(self.config.max_in_flight.max(1)));
+        let this = Arc::new(self);
+        loop {
+            // While every call is under way, the queries that arrive wait here together.
+            let Ok(permit) = calls.clone().acquire_owned().await else { break };
+            let mut batch = Vec::with_capacity(limit);
+            if incoming.recv_many(&mut batch, limit).await == 0 {
+                break;
+            }
+            if !this.config.max_wait.is_zero() && batch.len() < limit {
+                let until = tokio::time::Instant::now() + this.config.max_wait;
                 while batch.len() < limit {
                     match tokio::time::timeout_at(until, incoming.recv()).await {
                         Ok(Some(query)) => batch.push(query),
@@ -273,24 +285,29 @@ impl Batcher {
                     }
                 }
             }
-            let states: Vec<&[f64]> = batch.iter().map(|q| q.state.as_slice()).collect();
-            match self.call(&states).await {
-                Ok(predictions) => {
-                    for (query, prediction) in batch.drain(..).zip(predictions) {
-                        let _ = query.reply.send(Ok(prediction));
+            let call = this.clone();
+            tokio::spawn(async move {
+                let states: Vec<&[f64]> = batch.iter().map(|q| q.state.as_slice()).collect();
+                let answers = call.call(&states).await;
+                match answers {
+                    Ok(predictions) => {
+                        for (query, prediction) in batch.into_iter().zip(predictions) {
+                            let _ = query.reply.send(Ok(prediction));
+                        }
+                    }
+                    Err(message) => {
+                        for query in batch {
+                            let _ = query.reply.send(Err(message.clone()));
+                        }
                     }
                 }
-                Err(message) => {
-                    for query in batch.drain(..) {
-                        let _ = query.reply.send(Err(message.clone()));
-                    }
-                }
-            }
+                drop(permit);
+            });
         }
     }
 
     /// One `Infer` call for `states`, retried while the server cannot be reached.
-    async fn call(&mut self, states: &[&[f64]]) -> Result<Vec<Prediction>, String> {
+    async fn call(&self, states: &[&[f64]]) -> Result<Vec<Prediction>, String> {
         let request = pb::InferRequest {
             observations: states
                 .iter()
@@ -302,7 +319,8 @@ impl Batcher {
         let started = Instant::now();
         let mut delay = Duration::from_millis(100);
         let reply = loop {
-            let call = tokio::time::timeout(self.config.timeout, self.client.infer(request.clone())).await;
+            let call =
+                tokio::time::timeout(self.config.timeout, self.client.clone().infer(request.clone())).await;
             match call {
                 Ok(Ok(reply)) => break reply.into_inner(),
                 Ok(Err(s)) if client::transient(&s) && started.elapsed() < self.config.patience => {
