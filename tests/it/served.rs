@@ -488,3 +488,61 @@ fn an_actions_only_policy_runs_where_it_can_and_says_where_it_cannot() {
     let _ = stop.send(());
     rt.block_on(task).unwrap().unwrap();
 }
+
+/// The Python reference server (`examples/policy_server.py`, numpy and grpcio from the
+/// setup's venv) serves the shipped policy: it names it by the artifact's id (it
+/// hashes the bundle as flywheel does), and its actions and scales agree with
+/// libtorch's to float32 rounding along a real episode's states.
+#[test]
+fn the_python_reference_server_agrees_with_the_policy_in_process() {
+    use std::io::BufRead;
+
+    let python = worker::native::BUILT_IN_ASSETS
+        .map(|a| Path::new(a).with_file_name("venv").join("bin/python3"))
+        .filter(|p| p.is_file())
+        .expect("the venv of scripts/setup.sh");
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/policy_server.py");
+    /// Kills the server however the test ends.
+    struct Server(std::process::Child);
+    impl Drop for Server {
+        fn drop(&mut self) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+    let mut child = std::process::Command::new(python)
+        .arg(script)
+        .arg("--policy")
+        .arg(shipped_policy())
+        .args(["--listen", "127.0.0.1:0"])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let stderr = child.stderr.take().unwrap();
+    let _server = Server(child);
+    let mut lines = std::io::BufReader::new(stderr).lines();
+    let line = lines.next().expect("a line from the server").unwrap();
+    let addr = line
+        .split("listening on ")
+        .nth(1)
+        .and_then(|s| s.split(',').next())
+        .unwrap_or_else(|| panic!("{line}"));
+    let served = Served::connect(&format!("http://{addr}"), ServedConfig::default()).unwrap();
+    let local = Policy::load(&shipped_policy()).unwrap();
+    assert_eq!(served.description().id, local.id());
+    let remote = Policy::served(served);
+    let want = episode(&local, 2, &config("base", 200)).unwrap();
+    // Differences in the policy's own units (normalised actions: O(1) values, where
+    // float32 rounds at about 1e-7).
+    let std = &local.meta.act_norm.std;
+    let mut worst = 0.0f64;
+    for step in want.steps.iter().step_by(20) {
+        let (a, b) = (local.predict(&step.observation).unwrap(), remote.predict(&step.observation).unwrap());
+        let pairs = a.loc.iter().zip(&b.loc).chain(a.scale.iter().zip(&b.scale));
+        for (i, (x, y)) in pairs.enumerate() {
+            worst = worst.max((x - y).abs() / std[i % std.len()]);
+        }
+    }
+    assert!(worst < 1e-4, "the largest difference is {worst:e} action standard deviations");
+    eprintln!("python reference server: the largest difference is {worst:.1e} action standard deviations");
+}
