@@ -9,9 +9,9 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use flywheel_core::job::trial_seed;
 use worker::policy::Policy;
-use worker::policy::serve::PolicyServer;
-use worker::policy::served::{Served, ServedConfig};
 use worker::pool::run_indexed;
+use worker::remote::policy_server::PolicyServer;
+use worker::remote::served::{Served, ServedConfig};
 use worker::rollout::{RolloutConfig, rollout};
 use worker::tasks::make_task;
 

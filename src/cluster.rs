@@ -374,7 +374,7 @@ fn local_policies(specs: &[Spec], text: &str, path: &Path) -> anyhow::Result<Vec
 /// arms that sample) and pins its id in every point, so that the experiment's id names
 /// the weights and workers refuse a server that changed them.
 fn pin_served(specs: &mut [Spec], text: &str, path: &Path) -> anyhow::Result<()> {
-    let mut described: Vec<(String, worker::policy::served::Description)> = Vec::new();
+    let mut described: Vec<(String, worker::remote::served::Description)> = Vec::new();
     for spec in specs.iter_mut() {
         for (key, policy) in spec.policies.iter_mut() {
             let PolicyRef::Served { url, id, token_env } = policy else { continue };
@@ -387,8 +387,8 @@ fn pin_served(specs: &mut [Spec], text: &str, path: &Path) -> anyhow::Result<()>
                     ),
                     None => None,
                 };
-                let config = worker::policy::served::ServedConfig { token, ..Default::default() };
-                let served = worker::policy::served::Served::connect(url, config)
+                let config = worker::remote::served::ServedConfig { token, ..Default::default() };
+                let served = worker::remote::served::Served::connect(url, config)
                     .map_err(|e| anyhow::anyhow!("{at}: {e}"))?;
                 described.push((url.clone(), served.description().clone()));
             }

@@ -13,9 +13,9 @@ use flywheel_core::schedule::ExperimentState;
 use flywheel_core::spec::{ExecutionSpec, IntervalKind};
 use flywheel_core::strategy::{self, IdleConfig, MeasureName, Strategy};
 use worker::episode_file::write_episode;
-use worker::policy::served::{Served, ServedConfig};
 use worker::policy::{Handle, artifact_dir};
 use worker::pool::run_indexed;
+use worker::remote::served::{Served, ServedConfig};
 use worker::rollout::{RolloutConfig, check, rollout};
 use worker::tasks::make_task;
 

@@ -5,8 +5,8 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use worker::policy::serve::PolicyServer;
 use worker::policy::{Policy, artifact_dir};
+use worker::remote::policy_server::PolicyServer;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {

@@ -14,8 +14,8 @@ use proto::policy::v1::policy_service_server::{PolicyService, PolicyServiceServe
 use tokio::sync::oneshot;
 use tonic::{Request, Response, Status};
 use worker::policy::Policy;
-use worker::policy::serve::PolicyServer;
-use worker::policy::served::{Served, ServedConfig};
+use worker::remote::policy_server::PolicyServer;
+use worker::remote::served::{Served, ServedConfig};
 use worker::rollout::{RolloutConfig, rollout};
 use worker::tasks::make_task;
 

@@ -7,7 +7,7 @@ use flywheel_core::rng::Rng;
 use serde::{Deserialize, Serialize};
 use tch::{CModule, Device, Kind, Tensor};
 
-use super::served::Served;
+use crate::remote::served::Served;
 use crate::task::TaskSpec;
 use crate::{Error, Result};
 
@@ -29,7 +29,7 @@ pub enum Source {
     },
     /// A module scripted in Python (`torch.jit.script`): it holds its own parameters.
     Scripted,
-    /// Served over the policy service at `url` ([`super::served`]): nothing on disk.
+    /// Served over the policy service at `url` ([`crate::remote::served`]): nothing on disk.
     Served { url: String },
 }
 

@@ -1,6 +1,6 @@
 //! Policies: TorchScript modules with a Laplace action-chunk head, stored as
 //! content-addressed artifacts, run one query at a time on a simulation thread; or
-//! policies served over the policy service ([`served`], `proto/policy.proto`), whose
+//! policies served over the policy service ([`crate::remote::served`], `proto/policy.proto`), whose
 //! queries from many threads go to their server in batches.
 //!
 //! # The policy contract
@@ -25,8 +25,6 @@ mod artifact;
 pub mod finetune;
 mod model;
 pub mod select;
-pub mod serve;
-pub mod served;
 pub mod train;
 
 pub use artifact::{
@@ -39,7 +37,7 @@ pub use model::{Mlp, MlpShape, ScaleHead};
 #[derive(Debug, Clone)]
 pub enum Handle {
     Dir(std::path::PathBuf),
-    Served(served::Served),
+    Served(crate::remote::served::Served),
 }
 
 impl Handle {

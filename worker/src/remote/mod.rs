@@ -25,12 +25,14 @@ use tokio::sync::mpsc;
 use crate::episode_file::read_from;
 use crate::native::AssetsDir;
 use crate::policy::finetune::fine_tune;
-use crate::policy::served::{Served, ServedConfig};
 use crate::policy::{Handle, Policy, cache_bundle};
+use crate::remote::served::{Served, ServedConfig};
 use crate::rollout::{RolloutConfig, rollout};
 use crate::task::Task;
 use crate::tasks::make_task;
 
+pub mod policy_server;
+pub mod served;
 mod slots;
 
 use slots::{EpisodeDone, Event, Prepared, SlotJob, slot_thread};

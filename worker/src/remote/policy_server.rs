@@ -15,7 +15,7 @@ use proto::policy::v1 as pb;
 use proto::policy::v1::policy_service_server::{PolicyService, PolicyServiceServer};
 use tonic::{Request, Response, Status};
 
-use super::Policy;
+use crate::policy::Policy;
 
 /// Observations one `Infer` call may carry.
 pub const MAX_BATCH: usize = 1024;
@@ -142,7 +142,7 @@ impl PolicyService for PolicyServer {
         let chunks = tokio::task::spawn_blocking(move || {
             // An actions-only policy sends no scales (its predictions carry zeros).
             let distribution = policy.has_distribution();
-            let chunk = |p: super::Prediction| pb::ActionChunk {
+            let chunk = |p: crate::policy::Prediction| pb::ActionChunk {
                 actions: p.loc,
                 scale: if distribution { p.scale } else { vec![] },
             };

@@ -25,7 +25,7 @@ use std::time::{Duration, Instant};
 
 use proto::policy::v1 as pb;
 
-use super::Prediction;
+use crate::policy::Prediction;
 
 /// How a client talks to its server.
 #[derive(Debug, Clone)]
