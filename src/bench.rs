@@ -44,6 +44,21 @@ enum What {
         #[arg(long, default_value_t = 20)]
         episodes: usize,
     },
+    /// Microseconds to render a camera for a seeing policy's query (offscreen, raw
+    /// RGB) against a control step of the same task in the same run.
+    Render {
+        #[arg(long, default_value = "peg-slot")]
+        task: String,
+        /// The camera; default: the task's.
+        #[arg(long)]
+        camera: Option<String>,
+        #[arg(long, default_value_t = 64)]
+        width: u32,
+        #[arg(long, default_value_t = 48)]
+        height: u32,
+        #[arg(long, default_value_t = 300)]
+        frames: usize,
+    },
     /// Samples/s of flywheel's BC step (`BcLearner`: forward, Laplace NLL, backward,
     /// AdamW, EMA) against the same network, batch and optimiser in a PyTorch Python
     /// loop (scripts/bench_train.py, run with the setup's venv) in the same run, one
@@ -120,6 +135,45 @@ pub fn run(args: &Args, data_dir: &Path, assets: Option<&Path>) -> anyhow::Resul
                 worker::kernels::torch_threads(),
                 steps as f64 / total,
                 100.0 * query_time / total
+            );
+            Ok(())
+        }
+        What::Render { task, camera, width, height, frames } => {
+            let assets = crate::explicit_assets(assets)?;
+            let mut task = make_task(task, assets.as_ref())?;
+            let config = worker::render::RenderConfig {
+                camera: camera.clone(),
+                width: *width,
+                height: *height,
+                every: 1,
+            };
+            let mut cam = worker::render::Camera::new(task.scene(), task.spec().camera, &config)?;
+            task.reset(0);
+            let mut hold = vec![0.0; task.spec().act_dim];
+            task.joint_positions(&mut hold);
+            let frames = (*frames).max(1);
+            for _ in 0..10 {
+                cam.rgb(task.scene_mut())?; // warm up
+            }
+            let started = Instant::now();
+            for _ in 0..frames {
+                std::hint::black_box(cam.rgb(task.scene_mut())?);
+            }
+            let per_frame = started.elapsed().as_secs_f64() / frames as f64;
+            let started = Instant::now();
+            for _ in 0..frames {
+                let _ = task.step(&hold);
+            }
+            let per_step = started.elapsed().as_secs_f64() / frames as f64;
+            let (name, w, h) = cam.describe();
+            println!(
+                "{}: camera {name} at {w} x {h}: {:.0} us a frame, {:.1} us a control step: a frame costs {:.1} control steps \
+                 (at open loop 20, rendering at each query adds {:.0}% to the physics)",
+                task.spec().name,
+                per_frame * 1e6,
+                per_step * 1e6,
+                per_frame / per_step,
+                100.0 * per_frame / (20.0 * per_step)
             );
             Ok(())
         }

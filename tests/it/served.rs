@@ -180,11 +180,11 @@ fn queries_queued_during_a_call_share_the_next() {
     let (url, stop, server) = rt.block_on(serve(gate.clone(), "127.0.0.1:0"));
     let served = Served::connect(&url, ServedConfig { max_in_flight: 1, ..ServedConfig::default() }).unwrap();
     std::thread::scope(|s| {
-        let first = s.spawn(|| served.infer(&[0.0; 17]));
+        let first = s.spawn(|| served.infer(&[0.0; 17], vec![]));
         while gate.calls.lock().unwrap().is_empty() {
             std::thread::sleep(Duration::from_millis(5));
         }
-        let rest: Vec<_> = (0..3).map(|_| s.spawn(|| served.infer(&[0.0; 17]))).collect();
+        let rest: Vec<_> = (0..3).map(|_| s.spawn(|| served.infer(&[0.0; 17], vec![]))).collect();
         while served.counters().asked.load(Ordering::SeqCst) < 4 {
             std::thread::sleep(Duration::from_millis(5));
         }
@@ -545,4 +545,152 @@ fn the_python_reference_server_agrees_with_the_policy_in_process() {
     }
     assert!(worst < 1e-4, "the largest difference is {worst:e} action standard deviations");
     eprintln!("python reference server: the largest difference is {worst:.1e} action standard deviations");
+}
+
+/// A small convolutional policy that sees peg-slot's `overview` camera at 32 x 24: each
+/// action is the hand's joints moved by 0.01 tanh(CNN(image)), so what it does depends
+/// on the pixels. It keeps what it was shown.
+#[derive(Clone)]
+struct Seeing {
+    net: Arc<std::sync::Mutex<tch::nn::Sequential>>,
+    _weights: Arc<tch::nn::VarStore>,
+    seen: Arc<std::sync::Mutex<Vec<Seen>>>,
+}
+
+/// An image a [`Seeing`] server was shown: width, height, bytes, mean pixel, hash.
+type Seen = (u32, u32, usize, f64, u64);
+
+impl Seeing {
+    fn new() -> Seeing {
+        use tch::nn::{self, Module};
+        tch::manual_seed(7);
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let root = vs.root();
+        let conv = nn::ConvConfig { stride: 2, ..Default::default() };
+        let net = nn::seq()
+            .add(nn::conv2d(&root / "conv", 3, 4, 5, conv))
+            .add_fn(|x| x.relu().adaptive_avg_pool2d([1, 1]).flatten(1, -1))
+            .add(nn::linear(&root / "head", 4, 40, Default::default()));
+        let _ = net.forward(&tch::Tensor::zeros([1, 3, 24, 32], (tch::Kind::Float, tch::Device::Cpu)));
+        Seeing { net: Arc::new(std::sync::Mutex::new(net)), _weights: Arc::new(vs), seen: Arc::default() }
+    }
+}
+
+#[tonic::async_trait]
+impl PolicyService for Seeing {
+    async fn describe(
+        &self,
+        _: Request<pb::DescribeRequest>,
+    ) -> Result<Response<pb::PolicyDescription>, Status> {
+        Ok(Response::new(pb::PolicyDescription {
+            cameras: vec![pb::CameraRequest { name: "overview".into(), width: 32, height: 24 }],
+            id: "seeing-cnn-v1".into(),
+            ..description(10)
+        }))
+    }
+    async fn infer(&self, request: Request<pb::InferRequest>) -> Result<Response<pb::InferReply>, Status> {
+        use std::hash::{Hash, Hasher};
+        use tch::nn::Module;
+        let mut chunks = Vec::new();
+        for o in &request.get_ref().observations {
+            let [image] = o.images.as_slice() else {
+                return Err(Status::invalid_argument("one image expected"));
+            };
+            let mean = image.rgb.iter().map(|&b| f64::from(b)).sum::<f64>() / image.rgb.len().max(1) as f64;
+            let mut hasher = std::collections::hash_map::DefaultHasher::new();
+            image.rgb.hash(&mut hasher);
+            self.seen.lock().unwrap().push((
+                image.width,
+                image.height,
+                image.rgb.len(),
+                mean,
+                hasher.finish(),
+            ));
+            if image.rgb.len() != 32 * 24 * 3 {
+                return Err(Status::invalid_argument(format!("{} bytes", image.rgb.len())));
+            }
+            let pixels = tch::Tensor::from_slice(&image.rgb)
+                .to_kind(tch::Kind::Float)
+                .view([24, 32, 3])
+                .permute([2, 0, 1])
+                .unsqueeze(0)
+                / 255.0;
+            let out: Vec<f32> =
+                Vec::try_from(self.net.lock().unwrap().forward(&pixels).tanh().flatten(0, -1)).unwrap();
+            let actions = (0..40).map(|i| o.state[i % 4] + 0.01 * f64::from(out[i])).collect();
+            chunks.push(pb::ActionChunk { actions, scale: vec![0.01; 40] });
+        }
+        Ok(Response::new(pb::InferReply { chunks }))
+    }
+}
+
+/// A policy that sees runs end to end through the coordinator: its server asks for a
+/// camera, the workers render it at each query (real offscreen frames that change as
+/// the scene moves), every trial is recorded once, and the same spec run again gives
+/// the same metrics (the renders are deterministic). A policy asking for a camera the
+/// task lacks is refused with the task's cameras named.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_seeing_policy_runs_on_rendered_cameras_through_the_coordinator() {
+    use flywheel_core::spec::PolicyRef;
+
+    use crate::cluster::{check_complete, spawn_worker, spec_text, start, submit_spec, wait_done};
+
+    let seeing = Seeing::new();
+    let (url, stop, server) = serve(seeing.clone(), "127.0.0.1:0").await;
+    let dir = tempfile::tempdir().unwrap();
+    let c = start(&dir.path().join("flywheel.db"), Duration::from_secs(10)).await;
+    let policy = PolicyRef::Served { url: url.clone(), id: Some("seeing-cnn-v1".into()), token_env: None };
+    let mut runs = Vec::new();
+    let (stop_worker, worker) = spawn_worker(&c.url(), &dir.path().join("cache"), 2);
+    for name in ["seeing-a", "seeing-b"] {
+        let text = spec_text(4, 2, "unused").replace("cluster-test", name);
+        let mut spec = flywheel_core::spec::parse("seeing.toml", &text).unwrap();
+        spec.policies.insert("base".into(), policy.clone());
+        let id = submit_spec(&c.url(), &spec).await.unwrap().experiment_id;
+        assert_eq!(wait_done(&c.url(), &id, &[&worker]).await, "done");
+        check_complete(&c.coordinator, &id, &spec).await;
+        let mut rows: Vec<_> = c
+            .coordinator
+            .db()
+            .episodes(&id)
+            .await
+            .unwrap()
+            .into_iter()
+            .map(|e| ((e.arm, e.trial), e.metrics))
+            .collect();
+        rows.sort_by_key(|(key, _)| *key);
+        runs.push(rows);
+    }
+    stop_worker.store(true, Ordering::Relaxed);
+    worker.await.unwrap().unwrap();
+    assert_eq!(runs[0], runs[1], "the same spec on the same renders gives the same metrics");
+    let seen = seeing.seen.lock().unwrap().clone();
+    assert!(seen.len() >= 16, "{} images", seen.len());
+    assert!(seen.iter().all(|&(w, h, bytes, _, _)| (w, h, bytes) == (32, 24, 32 * 24 * 3)));
+    assert!(seen.iter().all(|&(_, _, _, mean, _)| mean > 1.0 && mean < 254.0), "blank frames");
+    let distinct: std::collections::HashSet<u64> = seen.iter().map(|s| s.4).collect();
+    assert!(distinct.len() > 1, "every frame was the same");
+
+    // A camera the task does not have.
+    let mut task = make_task("peg-slot", None).unwrap();
+    let wrong = Faulty {
+        fault: Fault::Refuse,
+        description: pb::PolicyDescription {
+            cameras: vec![pb::CameraRequest { name: "wrist".into(), width: 8, height: 8 }],
+            ..description(10)
+        },
+    };
+    let (wrong_url, wrong_stop, wrong_server) = serve(wrong, "127.0.0.1:0").await;
+    let e = tokio::task::spawn_blocking(move || {
+        let policy = Policy::served(Served::connect(&wrong_url, ServedConfig::default()).unwrap());
+        rollout(task.as_mut(), &policy, 1, &config("base", 10)).unwrap_err().to_string()
+    })
+    .await
+    .unwrap();
+    assert!(e.ends_with("the policy asks for camera \"wrist\"; peg-slot's cameras are overview"), "{e}");
+    let _ = wrong_stop.send(());
+    wrong_server.await.unwrap();
+    let _ = stop.send(());
+    server.await.unwrap();
+    c.shutdown().await;
 }

@@ -57,13 +57,27 @@ impl Camera {
         step.is_multiple_of(self.every)
     }
 
+    /// The camera's name, width and height.
+    pub fn describe(&self) -> (&str, u32, u32) {
+        (&self.name, self.width, self.height)
+    }
+
+    /// Renders the scene's current state: row-major RGB, 8 bits a channel, `width *
+    /// height * 3` bytes.
+    pub fn rgb(&mut self, scene: &mut Scene) -> Result<&[u8]> {
+        self.renderer
+            .sync_data(scene.data_for_rendering())
+            .map_err(|err| Error::Render(format!("{err:?}")))?;
+        self.renderer.render().map_err(|err| Error::Render(format!("{err:?}")))?;
+        self.renderer.rgb_flat().ok_or_else(|| Error::Render("no RGB buffer".into()))
+    }
+
     /// Renders the scene's current state as a PNG frame labelled with `step`.
     pub fn capture(&mut self, scene: &mut Scene, step: u32) -> Result<Frame> {
-        self.renderer.sync_data(scene.data_mut()).map_err(|err| Error::Render(format!("{err:?}")))?;
-        self.renderer.render().map_err(|err| Error::Render(format!("{err:?}")))?;
-        let rgb = self.renderer.rgb_flat().ok_or_else(|| Error::Render("no RGB buffer".into()))?;
+        let (width, height) = (self.width, self.height);
+        let rgb = self.rgb(scene)?;
         let mut data = Vec::new();
-        let mut encoder = png::Encoder::new(&mut data, self.width, self.height);
+        let mut encoder = png::Encoder::new(&mut data, width, height);
         encoder.set_color(png::ColorType::Rgb);
         encoder.set_depth(png::BitDepth::Eight);
         encoder.set_compression(png::Compression::Fast);

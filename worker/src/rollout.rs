@@ -28,8 +28,9 @@ use flywheel_core::spec::ExecutionSpec;
 use flywheel_core::strategy::{IdleConfig, MeasureName, PerturbationKind, Strategy};
 use serde::Serialize;
 
-use crate::policy::{Policy, Prediction};
+use crate::policy::{CameraImage, Policy, Prediction};
 use crate::recorder::{Recorder, StepFlags};
+use crate::render::{Camera, RenderConfig};
 use crate::task::Task;
 use crate::{Error, Result};
 
@@ -126,6 +127,14 @@ pub fn check(task: &dyn Task, policy: &Policy, config: &RolloutConfig) -> Result
         return Err(invalid(format!(
             "{} needs a policy with a distribution (a Laplace scale per action); this one returns actions only",
             if config.sample { "sampling (--sample, execution.sample)" } else { "rnd" }
+        )));
+    }
+    let cameras = task.scene().camera_names();
+    if let Some((name, _, _)) = policy.cameras().iter().find(|(name, _, _)| !cameras.contains(name)) {
+        return Err(invalid(format!(
+            "the policy asks for camera {name:?}; {}'s cameras are {}",
+            task.spec().name,
+            cameras.join(", ")
         )));
     }
     match &config.strategy {
@@ -300,6 +309,16 @@ pub fn rollout(task: &mut dyn Task, policy: &Policy, seed: u64, config: &Rollout
         _ => None,
     };
     let mut detector = config.idle.detector();
+    // The cameras a seeing policy asks for, rendered at each query (none otherwise).
+    let mut cameras = policy
+        .cameras()
+        .iter()
+        .map(|(name, width, height)| {
+            let render =
+                RenderConfig { camera: Some(name.clone()), width: *width, height: *height, every: 1 };
+            Camera::new(task.scene(), name, &render)
+        })
+        .collect::<Result<Vec<_>>>()?;
     let mut recorder = Recorder::start(task, seed);
     let mut observation = vec![0.0; spec.obs_dim];
     let mut joints = vec![0.0; d];
@@ -315,7 +334,18 @@ pub fn rollout(task: &mut dyn Task, policy: &Policy, seed: u64, config: &Rollout
         let policy_ran = perturbation.is_none();
         if policy_ran {
             if executor.needs_query(k) {
-                let prediction = policy.predict(&observation)?;
+                let prediction = match cameras.as_mut_slice() {
+                    [] => policy.predict(&observation)?,
+                    cameras => {
+                        let mut images = Vec::with_capacity(cameras.len());
+                        for camera in cameras.iter_mut() {
+                            let rgb = camera.rgb(task.scene_mut())?.to_vec();
+                            let (name, width, height) = camera.describe();
+                            images.push(CameraImage { camera: name.to_owned(), width, height, rgb });
+                        }
+                        policy.predict_seeing(&observation, images)?
+                    }
+                };
                 // A non-finite prediction ends the episode as a failure with the reason:
                 // its variance would be no number, and its action would blow up the sim.
                 if !prediction.loc.iter().chain(&prediction.scale).all(|x| x.is_finite()) {

@@ -68,6 +68,19 @@ impl Scene {
         &mut self.data
     }
 
+    /// The data for a renderer, which reads the state (and uses the data's scratch
+    /// stack) without changing it: the state stays primed for the next period.
+    pub(crate) fn data_for_rendering(&mut self) -> &mut MjData<Arc<MjModel>> {
+        &mut self.data
+    }
+
+    /// The names of the scene's cameras, in model order.
+    pub fn camera_names(&self) -> Vec<String> {
+        (0..self.model.ffi().ncam as usize)
+            .filter_map(|id| self.model.id_to_name(MjtObjBase::mjOBJ_CAMERA, id).map(str::to_owned))
+            .collect()
+    }
+
     /// The actuators' controls. Writing them keeps the state primed: no part of
     /// `mj_step1` reads them.
     pub fn ctrl_mut(&mut self) -> &mut [f64] {

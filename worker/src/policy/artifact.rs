@@ -105,6 +105,15 @@ impl Prediction {
     }
 }
 
+/// A camera image passed to a policy that sees: row-major RGB, 8 bits a channel.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct CameraImage {
+    pub camera: String,
+    pub width: u32,
+    pub height: u32,
+    pub rgb: Vec<u8>,
+}
+
 /// A loaded policy, ready for queries: a TorchScript module in this process, or a
 /// connection to a policy server.
 #[derive(Debug)]
@@ -224,6 +233,15 @@ impl Policy {
         &self.id
     }
 
+    /// The cameras the policy wants with each observation (name, width, height): none
+    /// for a module, whatever its server asked for a served policy.
+    pub fn cameras(&self) -> &[(String, u32, u32)] {
+        match &self.backend {
+            Backend::Module { .. } => &[],
+            Backend::Served(served) => &served.description().cameras,
+        }
+    }
+
     /// Whether each prediction comes with a Laplace scale (a served policy may return
     /// actions only).
     pub fn has_distribution(&self) -> bool {
@@ -261,8 +279,13 @@ impl Policy {
 
     /// Queries the policy for one observation (raw units in, action units out).
     pub fn predict(&self, obs: &[f64]) -> Result<Prediction> {
+        self.predict_seeing(obs, Vec::new())
+    }
+
+    /// [`Policy::predict`] with the images of [`Policy::cameras`], in that order.
+    pub fn predict_seeing(&self, obs: &[f64], images: Vec<CameraImage>) -> Result<Prediction> {
         if let Backend::Served(served) = &self.backend {
-            return served.infer(obs).map_err(|message| Error::Served { message });
+            return served.infer(obs, images).map_err(|message| Error::Served { message });
         }
         let mut normalized = vec![0f32; self.meta.obs_dim];
         self.meta.obs_norm.normalize(obs, &mut normalized);

@@ -28,7 +28,8 @@ pub mod select;
 pub mod train;
 
 pub use artifact::{
-    META_FILE, Policy, PolicyMeta, Prediction, Source, artifact_dir, bundle, cache_bundle, unbundle,
+    CameraImage, META_FILE, Policy, PolicyMeta, Prediction, Source, artifact_dir, bundle, cache_bundle,
+    unbundle,
 };
 pub use model::{Mlp, MlpShape, ScaleHead};
 

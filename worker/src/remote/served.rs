@@ -25,7 +25,7 @@ use std::time::{Duration, Instant};
 
 use proto::policy::v1 as pb;
 
-use crate::policy::Prediction;
+use crate::policy::{CameraImage, Prediction};
 
 /// How a client talks to its server.
 #[derive(Debug, Clone)]
@@ -58,6 +58,9 @@ impl Default for ServedConfig {
         }
     }
 }
+
+/// The largest camera side a server may ask for, in pixels.
+pub const MAX_CAMERA_SIDE: u32 = 2048;
 
 /// What a server's `Describe` said, checked.
 #[derive(Debug, Clone, PartialEq)]
@@ -95,11 +98,24 @@ impl Description {
                 return bad(format!("{name} = 0"));
             }
         }
-        if !d.cameras.is_empty() {
-            let names: Vec<&str> = d.cameras.iter().map(|c| c.name.as_str()).collect();
+        let mut cameras: Vec<(String, u32, u32)> = Vec::with_capacity(d.cameras.len());
+        for c in &d.cameras {
+            if c.name.trim().is_empty() || cameras.iter().any(|(name, _, _)| name == &c.name) {
+                return bad(format!("camera {:?}: an empty or repeated name", c.name));
+            }
+            if !(1..=MAX_CAMERA_SIDE).contains(&c.width) || !(1..=MAX_CAMERA_SIDE).contains(&c.height) {
+                return bad(format!(
+                    "camera {:?} of {} x {} pixels: expected 1 to {MAX_CAMERA_SIDE} a side",
+                    c.name, c.width, c.height
+                ));
+            }
+            cameras.push((c.name.clone(), c.width, c.height));
+        }
+        let image_bytes: usize = cameras.iter().map(|(_, w, h)| (*w as usize) * (*h as usize) * 3).sum();
+        if image_bytes > proto::MAX_MESSAGE_BYTES / 2 {
             return bad(format!(
-                "it asks for cameras ({}); this flywheel passes the state vector only",
-                names.join(", ")
+                "its cameras take {image_bytes} bytes an observation; at most {} fit a call",
+                proto::MAX_MESSAGE_BYTES / 2
             ));
         }
         let action_norm = match (d.action_mean.len(), d.action_std.len()) {
@@ -124,7 +140,7 @@ impl Description {
             action_dim: d.action_dim as usize,
             chunk: d.chunk as usize,
             distribution: d.distribution,
-            cameras: vec![],
+            cameras,
             max_batch: d.max_batch as usize,
             action_norm,
         })
@@ -146,6 +162,7 @@ pub struct Counters {
 
 struct Query {
     state: Vec<f64>,
+    images: Vec<CameraImage>,
     reply: std::sync::mpsc::SyncSender<Result<Prediction, String>>,
 }
 
@@ -225,8 +242,21 @@ impl Served {
     }
 
     /// One chunk for `state` (the task's units), in action units; waits for the answer.
-    pub fn infer(&self, state: &[f64]) -> Result<Prediction, String> {
+    pub fn infer(&self, state: &[f64], images: Vec<CameraImage>) -> Result<Prediction, String> {
         let d = &self.shared.description;
+        let sizes: Vec<(&str, u32, u32, usize)> =
+            images.iter().map(|i| (i.camera.as_str(), i.width, i.height, i.rgb.len())).collect();
+        let want: Vec<(&str, u32, u32, usize)> = d
+            .cameras
+            .iter()
+            .map(|(n, w, h)| (n.as_str(), *w, *h, (*w as usize) * (*h as usize) * 3))
+            .collect();
+        if sizes != want {
+            return Err(format!(
+                "policy server {}: images {sizes:?} (camera, width, height, bytes) for a policy that asks for {want:?}",
+                self.shared.url
+            ));
+        }
         if state.len() != d.state_dim {
             return Err(format!(
                 "policy server {}: a state of {} values for a policy of state_dim {}",
@@ -238,7 +268,7 @@ impl Served {
         let (reply, answer) = std::sync::mpsc::sync_channel(1);
         let gone = || format!("policy server {}: the client thread stopped", self.shared.url);
         self.shared.counters.asked.fetch_add(1, Ordering::Relaxed);
-        self.shared.queries.send(Query { state: state.to_vec(), reply }).map_err(|_| gone())?;
+        self.shared.queries.send(Query { state: state.to_vec(), images, reply }).map_err(|_| gone())?;
         answer.recv().map_err(|_| gone())?
     }
 }
@@ -263,10 +293,21 @@ struct Batcher {
 
 impl Batcher {
     async fn run(self, mut incoming: tokio::sync::mpsc::UnboundedReceiver<Query>) {
-        let limit = match self.description.max_batch {
-            0 => self.config.max_batch.max(1),
-            server => server.min(self.config.max_batch.max(1)),
-        };
+        // A call stays within the message limit: as many observations as their images
+        // (and states) fit in half of it.
+        let d = &self.description;
+        let per_observation = 16
+            + 8 * d.state_dim
+            + d.cameras
+                .iter()
+                .map(|(name, w, h)| 32 + name.len() + (*w as usize) * (*h as usize) * 3)
+                .sum::<usize>();
+        let fit = (proto::MAX_MESSAGE_BYTES / 2 / per_observation).max(1);
+        let limit = match d.max_batch {
+            0 => self.config.max_batch,
+            server => server.min(self.config.max_batch),
+        }
+        .clamp(1, fit);
         let calls = Arc::new(tokio::sync::Semaphore::new(self.config.max_in_flight.max(1)));
         let this = Arc::new(self);
         loop {
@@ -287,8 +328,7 @@ impl Batcher {
             }
             let call = this.clone();
             tokio::spawn(async move {
-                let states: Vec<&[f64]> = batch.iter().map(|q| q.state.as_slice()).collect();
-                let answers = call.call(&states).await;
+                let answers = call.call(&batch).await;
                 match answers {
                     Ok(predictions) => {
                         for (query, prediction) in batch.into_iter().zip(predictions) {
@@ -306,15 +346,26 @@ impl Batcher {
         }
     }
 
-    /// One `Infer` call for `states`, retried while the server cannot be reached.
-    async fn call(&self, states: &[&[f64]]) -> Result<Vec<Prediction>, String> {
+    /// One `Infer` call for the queries of `batch`, retried while the server cannot be
+    /// reached.
+    async fn call(&self, batch: &[Query]) -> Result<Vec<Prediction>, String> {
+        let image = |i: &CameraImage| pb::Image {
+            camera: i.camera.clone(),
+            width: i.width,
+            height: i.height,
+            rgb: i.rgb.clone(),
+        };
         let request = pb::InferRequest {
-            observations: states
+            observations: batch
                 .iter()
-                .map(|s| pb::Observation { state: s.to_vec(), images: vec![] })
+                .map(|q| pb::Observation {
+                    state: q.state.clone(),
+                    images: q.images.iter().map(image).collect(),
+                })
                 .collect(),
             policy_id: self.description.id.clone(),
         };
+        let asked = batch.len();
         let url = &self.url;
         let started = Instant::now();
         let mut delay = Duration::from_millis(100);
@@ -332,18 +383,17 @@ impl Batcher {
                 }
                 Err(_) => {
                     return Err(format!(
-                        "policy server {url}: Infer of {} observations: no answer within {:?}",
-                        states.len(),
+                        "policy server {url}: Infer of {asked} observations: no answer within {:?}",
                         self.config.timeout
                     ));
                 }
             }
         };
-        let predictions = check_reply(&self.description, states.len(), reply)
+        let predictions = check_reply(&self.description, asked, reply)
             .map_err(|what| format!("policy server {url}: Infer: {what}"))?;
         self.counters.calls.fetch_add(1, Ordering::Relaxed);
-        self.counters.observations.fetch_add(states.len() as u64, Ordering::Relaxed);
-        self.counters.largest.fetch_max(states.len() as u64, Ordering::Relaxed);
+        self.counters.observations.fetch_add(asked as u64, Ordering::Relaxed);
+        self.counters.largest.fetch_max(asked as u64, Ordering::Relaxed);
         Ok(predictions)
     }
 }
@@ -468,7 +518,13 @@ mod tests {
         );
         assert!(err(norm(vec![0.0], vec![1.0])).contains("action_mean has 1 and action_std 1 values"));
         assert!(err(norm(vec![0.0, 0.0], vec![1.0, 0.0])).contains("not positive"));
-        let camera = pb::CameraRequest { name: "top".into(), width: 64, height: 48 };
-        assert!(err(pb::PolicyDescription { cameras: vec![camera], ..good }).contains("cameras (top)"));
+        let camera = |name: &str, width, height| pb::CameraRequest { name: name.into(), width, height };
+        let seeing = |cameras| pb::PolicyDescription { cameras, ..good.clone() };
+        let d = Description::from_wire("u", seeing(vec![camera("top", 64, 48), camera("wrist", 32, 32)]))
+            .unwrap();
+        assert_eq!(d.cameras, vec![("top".to_owned(), 64, 48), ("wrist".to_owned(), 32, 32)]);
+        assert!(err(seeing(vec![camera("top", 64, 48), camera("top", 8, 8)])).contains("repeated name"));
+        assert!(err(seeing(vec![camera("top", 0, 48)])).contains("of 0 x 48 pixels: expected 1 to 2048"));
+        assert!(err(seeing(vec![camera("a", 2048, 2048)])).contains("bytes an observation; at most 2097152"));
     }
 }
