@@ -114,37 +114,6 @@ fn a_served_policy_gives_the_in_process_episodes() {
     rt.block_on(server).unwrap();
 }
 
-/// A server whose first `Infer` is held until the test lets it go, counting the
-/// observations of each call.
-#[derive(Clone)]
-struct Gate {
-    description: pb::PolicyDescription,
-    release: Arc<tokio::sync::Notify>,
-    calls: Arc<std::sync::Mutex<Vec<usize>>>,
-}
-
-#[tonic::async_trait]
-impl PolicyService for Gate {
-    async fn describe(
-        &self,
-        _: Request<pb::DescribeRequest>,
-    ) -> Result<Response<pb::PolicyDescription>, Status> {
-        Ok(Response::new(self.description.clone()))
-    }
-    async fn infer(&self, request: Request<pb::InferRequest>) -> Result<Response<pb::InferReply>, Status> {
-        let n = request.get_ref().observations.len();
-        let first = {
-            let mut calls = self.calls.lock().unwrap();
-            calls.push(n);
-            calls.len() == 1
-        };
-        if first {
-            self.release.notified().await;
-        }
-        Ok(Response::new(pb::InferReply { chunks: vec![chunk(&self.description, 0.0); n] }))
-    }
-}
-
 fn description(chunk: u32) -> pb::PolicyDescription {
     pb::PolicyDescription {
         protocol: proto::POLICY_PROTOCOL.into(),
@@ -172,11 +141,7 @@ fn chunk(d: &pb::PolicyDescription, value: f64) -> pb::ActionChunk {
 #[test]
 fn queries_queued_during_a_call_share_the_next() {
     let rt = tokio::runtime::Runtime::new().unwrap();
-    let gate = Gate {
-        description: description(50),
-        release: Arc::new(tokio::sync::Notify::new()),
-        calls: Arc::default(),
-    };
+    let gate = Faulty::new(Fault::HoldFirst, description(50));
     let (url, stop, server) = rt.block_on(serve(gate.clone(), "127.0.0.1:0"));
     let served = Served::connect(&url, ServedConfig { max_in_flight: 1, ..ServedConfig::default() }).unwrap();
     std::thread::scope(|s| {
@@ -200,9 +165,11 @@ fn queries_queued_during_a_call_share_the_next() {
     rt.block_on(server).unwrap();
 }
 
-/// What a misbehaving server does.
+/// What a test server does wrong (or, for [`Fault::HoldFirst`], right but slowly).
 #[derive(Clone, Copy, Debug)]
 enum Fault {
+    /// Answers right, but holds its first call until the test lets it go.
+    HoldFirst,
     /// One chunk too many.
     ExtraChunk,
     /// Chunks of the wrong length.
@@ -215,10 +182,19 @@ enum Fault {
     Refuse,
 }
 
+/// A test server: its description, its fault, and the observations of each call.
 #[derive(Clone)]
 struct Faulty {
     fault: Fault,
     description: pb::PolicyDescription,
+    release: Arc<tokio::sync::Notify>,
+    calls: Arc<std::sync::Mutex<Vec<usize>>>,
+}
+
+impl Faulty {
+    fn new(fault: Fault, description: pb::PolicyDescription) -> Faulty {
+        Faulty { fault, description, release: Arc::default(), calls: Arc::default() }
+    }
 }
 
 #[tonic::async_trait]
@@ -231,8 +207,19 @@ impl PolicyService for Faulty {
     }
     async fn infer(&self, request: Request<pb::InferRequest>) -> Result<Response<pb::InferReply>, Status> {
         let n = request.get_ref().observations.len();
+        let first = {
+            let mut calls = self.calls.lock().unwrap();
+            calls.push(n);
+            calls.len() == 1
+        };
         let d = &self.description;
         let chunks = match self.fault {
+            Fault::HoldFirst => {
+                if first {
+                    self.release.notified().await;
+                }
+                vec![chunk(d, 0.0); n]
+            }
             Fault::ExtraChunk => vec![chunk(d, 0.0); n + 1],
             Fault::ShortChunk => {
                 vec![pb::ActionChunk { actions: vec![0.0; 7], scale: vec![0.01; 7] }; n]
@@ -254,8 +241,7 @@ fn a_misbehaving_server_is_named_and_nothing_panics() {
     let rt = tokio::runtime::Runtime::new().unwrap();
     let faults = [Fault::ExtraChunk, Fault::ShortChunk, Fault::NotANumber, Fault::Silent, Fault::Refuse];
     for fault in faults {
-        let (url, stop, server) =
-            rt.block_on(serve(Faulty { fault, description: description(50) }, "127.0.0.1:0"));
+        let (url, stop, server) = rt.block_on(serve(Faulty::new(fault, description(50)), "127.0.0.1:0"));
         let served_config = ServedConfig { timeout: Duration::from_millis(300), ..ServedConfig::default() };
         let policy = Policy::served(Served::connect(&url, served_config).unwrap());
         let got = episode(&policy, 1, &config("base", 40));
@@ -302,8 +288,7 @@ fn a_misbehaving_server_is_named_and_nothing_panics() {
         ),
         (description(0), "chunk = 0"),
     ] {
-        let (url, stop, server) =
-            rt.block_on(serve(Faulty { fault: Fault::Refuse, description: d }, "127.0.0.1:0"));
+        let (url, stop, server) = rt.block_on(serve(Faulty::new(Fault::Refuse, d), "127.0.0.1:0"));
         let e = Served::connect(&url, ServedConfig::default()).unwrap_err();
         assert!(e.starts_with(&format!("policy server {url}: Describe: ")) && e.contains(want), "{e}");
         let _ = stop.send(());
@@ -398,22 +383,29 @@ async fn a_served_arm_runs_through_the_coordinator_across_a_server_restart() {
     worker.await.unwrap().unwrap();
     let mut runs = Vec::new();
     for id in [&served, &local] {
-        let mut rows: Vec<_> = c
-            .coordinator
-            .db()
-            .episodes(id)
-            .await
-            .unwrap()
-            .into_iter()
-            .map(|e| ((e.arm, e.trial), e.metrics))
-            .collect();
-        rows.sort_by_key(|(key, _)| *key);
-        runs.push(rows);
+        runs.push(metrics_by_trial(&c.coordinator, id).await);
     }
     assert_eq!(runs[0], runs[1]);
     let _ = stop.send(());
     server.await.unwrap();
     c.shutdown().await;
+}
+
+/// Each recorded episode's metrics, by (arm, trial).
+async fn metrics_by_trial(
+    coordinator: &coordinator::server::Coordinator,
+    id: &str,
+) -> Vec<((u32, u32), flywheel_core::metrics::EpisodeMetrics)> {
+    let mut rows: Vec<_> = coordinator
+        .db()
+        .episodes(id)
+        .await
+        .unwrap()
+        .into_iter()
+        .map(|e| ((e.arm, e.trial), e.metrics))
+        .collect();
+    rows.sort_by_key(|(key, _)| *key);
+    rows
 }
 
 /// The shipped policy's Laplace location alone, traced into a module that returns
@@ -649,17 +641,7 @@ async fn a_seeing_policy_runs_on_rendered_cameras_through_the_coordinator() {
         let id = submit_spec(&c.url(), &spec).await.unwrap().experiment_id;
         assert_eq!(wait_done(&c.url(), &id, &[&worker]).await, "done");
         check_complete(&c.coordinator, &id, &spec).await;
-        let mut rows: Vec<_> = c
-            .coordinator
-            .db()
-            .episodes(&id)
-            .await
-            .unwrap()
-            .into_iter()
-            .map(|e| ((e.arm, e.trial), e.metrics))
-            .collect();
-        rows.sort_by_key(|(key, _)| *key);
-        runs.push(rows);
+        runs.push(metrics_by_trial(&c.coordinator, &id).await);
     }
     stop_worker.store(true, Ordering::Relaxed);
     worker.await.unwrap().unwrap();
@@ -673,13 +655,13 @@ async fn a_seeing_policy_runs_on_rendered_cameras_through_the_coordinator() {
 
     // A camera the task does not have.
     let mut task = make_task("peg-slot", None).unwrap();
-    let wrong = Faulty {
-        fault: Fault::Refuse,
-        description: pb::PolicyDescription {
+    let wrong = Faulty::new(
+        Fault::Refuse,
+        pb::PolicyDescription {
             cameras: vec![pb::CameraRequest { name: "wrist".into(), width: 8, height: 8 }],
             ..description(10)
         },
-    };
+    );
     let (wrong_url, wrong_stop, wrong_server) = serve(wrong, "127.0.0.1:0").await;
     let e = tokio::task::spawn_blocking(move || {
         let policy = Policy::served(Served::connect(&wrong_url, ServedConfig::default()).unwrap());
