@@ -15,6 +15,10 @@ use crate::{Error, Result};
 
 static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations");
 
+/// The most episode rows in one INSERT: 25 columns each, far below SQLite's 32,766
+/// variables a statement.
+const EPISODE_CHUNK: usize = 256;
+
 /// A handle to the database; cheap to clone.
 #[derive(Debug, Clone)]
 pub struct Db {
@@ -457,45 +461,51 @@ impl Db {
     pub async fn write_batch(&self, episodes: &[EpisodeRow], jobs: &[JobUpdate]) -> Result<()> {
         let now = now_unix_ms();
         let mut tx = self.pool.begin().await?;
-        for e in episodes {
-            let m = &e.metrics;
-            sqlx::query(
+        // Multi-row inserts, in chunks of powers of two (256, 128, ..., 1 rows): at most
+        // nine statement texts, each prepared once per connection and reused.
+        let mut rest = episodes;
+        while !rest.is_empty() {
+            let n = EPISODE_CHUNK.min(1 << rest.len().ilog2());
+            let (chunk, tail) = rest.split_at(n);
+            let mut insert = sqlx::QueryBuilder::<sqlx::Sqlite>::new(
                 "INSERT OR IGNORE INTO episodes (experiment_id, arm, round, trial, seed, success, steps, max_reward, \
                  end_reason, idle_segments, idle_steps, first_idle, perturbations, perturbed_steps, \
                  variance_idle_sum, variance_idle_n, variance_active_sum, variance_active_n, job_id, attempt, \
-                 worker_id, wall_ms, episode_artifact, recorded_unix_ms, variance_by_coordinate) \
-                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-            )
-            .bind(&e.experiment_id)
-            .bind(e.arm)
-            .bind(e.round)
-            .bind(e.trial)
-            .bind(m.seed as i64)
-            .bind(m.success)
-            .bind(m.steps)
-            .bind(m.max_reward)
-            .bind(end_reason_text(&m.end))
-            .bind(m.idle_segments)
-            .bind(m.idle_steps)
-            .bind(m.first_idle)
-            .bind(m.perturbations)
-            .bind(m.perturbed_steps)
-            .bind(m.variance_idle.sum)
-            .bind(m.variance_idle.n as i64)
-            .bind(m.variance_active.sum)
-            .bind(m.variance_active.n as i64)
-            .bind(e.job_id as i64)
-            .bind(e.attempt)
-            .bind(&e.worker_id)
-            .bind(e.wall_ms as i64)
-            .bind(&e.episode_artifact)
-            .bind(now)
-            .bind(
-                (!m.by_coordinate.is_empty())
-                    .then(|| serde_json::to_string(&m.by_coordinate).expect("means serialise")),
-            )
-            .execute(&mut *tx)
-            .await?;
+                 worker_id, wall_ms, episode_artifact, recorded_unix_ms, variance_by_coordinate) ",
+            );
+            insert.push_values(chunk, |mut row, e| {
+                let m = &e.metrics;
+                row.push_bind(&e.experiment_id)
+                    .push_bind(e.arm)
+                    .push_bind(e.round)
+                    .push_bind(e.trial)
+                    .push_bind(m.seed as i64)
+                    .push_bind(m.success)
+                    .push_bind(m.steps)
+                    .push_bind(m.max_reward)
+                    .push_bind(end_reason_text(&m.end))
+                    .push_bind(m.idle_segments)
+                    .push_bind(m.idle_steps)
+                    .push_bind(m.first_idle)
+                    .push_bind(m.perturbations)
+                    .push_bind(m.perturbed_steps)
+                    .push_bind(m.variance_idle.sum)
+                    .push_bind(m.variance_idle.n as i64)
+                    .push_bind(m.variance_active.sum)
+                    .push_bind(m.variance_active.n as i64)
+                    .push_bind(e.job_id as i64)
+                    .push_bind(e.attempt)
+                    .push_bind(&e.worker_id)
+                    .push_bind(e.wall_ms as i64)
+                    .push_bind(&e.episode_artifact)
+                    .push_bind(now)
+                    .push_bind(
+                        (!m.by_coordinate.is_empty())
+                            .then(|| serde_json::to_string(&m.by_coordinate).expect("means serialise")),
+                    );
+            });
+            insert.build().persistent(true).execute(&mut *tx).await?;
+            rest = tail;
         }
         for j in jobs {
             sqlx::query("UPDATE jobs SET state = ?, attempt = ?, worker_id = COALESCE(?, worker_id), last_error = ? WHERE id = ?")
@@ -762,6 +772,53 @@ mod tests {
         assert!(events[0].at_unix_ms > 1_600_000_000_000, "timestamp {}", events[0].at_unix_ms);
         let mode: String = sqlx::query_scalar("PRAGMA journal_mode").fetch_one(&db.pool).await.unwrap();
         assert_eq!(mode, "wal");
+    }
+
+    /// A group commit of 301 episodes (inserted as chunks of 256, 32, 8, 4 and 1 rows)
+    /// records each once; sent again with two new ones, it records only those, and a
+    /// duplicate keeps the row first written.
+    #[tokio::test]
+    async fn multi_row_inserts_record_each_episode_once() {
+        let dir = tempfile::tempdir().unwrap();
+        let db = Db::open(&dir.path().join("flywheel.db")).await.unwrap();
+        let experiment = ExperimentRow {
+            id: "e".into(),
+            seq: 1,
+            name: "e".into(),
+            spec_json: "{}".into(),
+            state: ExperimentState::Running,
+            created_unix_ms: 0,
+            finished_unix_ms: None,
+            error: None,
+        };
+        db.insert_experiment(&experiment, &[]).await.unwrap();
+        let row = |trial: u32, worker: &str| EpisodeRow {
+            experiment_id: "e".into(),
+            arm: trial % 2,
+            round: 0,
+            trial,
+            metrics: EpisodeMetrics::outcome(u64::from(trial), trial % 3 == 0, trial),
+            job_id: 1,
+            attempt: 0,
+            worker_id: worker.into(),
+            wall_ms: 1,
+            episode_artifact: None,
+        };
+        let first: Vec<EpisodeRow> = (0..301).map(|t| row(t, "first")).collect();
+        db.write_batch(&first, &[]).await.unwrap();
+        let again: Vec<EpisodeRow> = (0..303).map(|t| row(t, "again")).collect();
+        db.write_batch(&again, &[]).await.unwrap();
+        let got = db.episodes("e").await.unwrap();
+        assert_eq!(got.len(), 303);
+        let mut keys: Vec<(u32, u32)> = got.iter().map(|e| (e.arm, e.trial)).collect();
+        keys.sort_unstable();
+        keys.dedup();
+        assert_eq!(keys.len(), 303, "no trial twice");
+        assert!(got.iter().all(|e| e.metrics.steps == e.trial && e.metrics.seed == u64::from(e.trial)));
+        let mut again_rows =
+            got.iter().filter(|e| e.worker_id == "again").map(|e| e.trial).collect::<Vec<_>>();
+        again_rows.sort_unstable();
+        assert_eq!(again_rows, vec![301, 302]);
     }
 
     /// A path that cannot be a database names the path in the error.
