@@ -24,4 +24,11 @@ for task in aloha-insertion aloha-transfer-cube; do
     $flywheel --data-dir "flywheel-data/$name" run "$spec"
     $flywheel --data-dir "flywheel-data/$name" publish "$name" --spec "$spec" --out "$out"
 done
+# Both rounds of the transfer cube in about an hour of a 2-core machine (its own folder,
+# since a folder holds one experiment a task); the smoke specs above run every stage.
+if [ -z "$suffix" ]; then
+    name=aloha-transfer-cube-rounds spec=experiments/$name.toml
+    $flywheel --data-dir "flywheel-data/$name" run "$spec"
+    $flywheel --data-dir "flywheel-data/$name" publish "$name" --spec "$spec" --out docs/results/rounds
+fi
 echo "results: $out/README.md, $out/claims.md"

@@ -209,7 +209,7 @@ pub fn pages(out: &Path) -> anyhow::Result<Vec<PathBuf>> {
     }
     records.sort_by(|a, b| a.results.task.cmp(&b.results.task));
     let readme = out.join(docs::README);
-    write(&readme, &docs::readme(&records))?;
+    write(&readme, &docs::readme(&records, &out.display().to_string()))?;
     let claims = out.join(docs::CLAIMS);
     write(&claims, &docs::claims(&records))?;
     Ok(vec![readme, claims])

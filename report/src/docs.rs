@@ -125,20 +125,20 @@ fn state_line(p: &Published) -> String {
     line + "."
 }
 
-/// The commands that make and publish a task's numbers.
-pub fn commands(p: &Published) -> Vec<String> {
+/// The commands that make and publish a task's numbers into the folder `out`.
+pub fn commands(p: &Published, out: &str) -> Vec<String> {
     let name = &p.results.name;
     vec![
         format!("./target/release/flywheel --data-dir flywheel-data/{name} run {}", p.spec),
         format!(
-            "./target/release/flywheel --data-dir flywheel-data/{name} publish {name} --spec {} --out docs/results",
+            "./target/release/flywheel --data-dir flywheel-data/{name} publish {name} --spec {} --out {out}",
             p.spec
         ),
     ]
 }
 
-/// `docs/results/README.md`.
-pub fn readme(tasks: &[Published]) -> String {
+/// `docs/results/README.md` (or that of another folder, `out`, as the commands name it).
+pub fn readme(tasks: &[Published], out: &str) -> String {
     let mut md = String::from(
         "# Results: the paper's protocol on the ALOHA tasks\n\n\
          Written by `flywheel publish` from each experiment's database; do not edit it by hand. \
@@ -152,7 +152,7 @@ pub fn readme(tasks: &[Published]) -> String {
          bash scripts/setup.sh && cargo build --release --locked --bin flywheel\n",
     );
     for p in tasks {
-        for c in commands(p) {
+        for c in commands(p, out) {
             md += &c;
             md.push('\n');
         }

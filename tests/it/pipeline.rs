@@ -498,8 +498,9 @@ fn the_aloha_smoke_specs_run_and_publish_as_docs_results() {
         assert_eq!(made, committed, "docs/results/{page} is not what `flywheel publish` writes");
     }
     let readme = std::fs::read_to_string(out.path().join("README.md")).unwrap();
-    assert!(readme.contains(
+    assert!(readme.contains(&format!(
         "flywheel --data-dir flywheel-data/aloha-insertion-smoke publish aloha-insertion-smoke \
-         --spec experiments/aloha-insertion-smoke.toml --out docs/results"
-    ));
+         --spec experiments/aloha-insertion-smoke.toml --out {}",
+        out.path().display()
+    )));
 }
