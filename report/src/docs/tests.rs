@@ -101,9 +101,9 @@ fn the_pages_outline_does_not_depend_on_the_numbers() {
         record("aloha-insertion", [0, 0, 0, 0, 0, 0]),
         record("aloha-transfer-cube", [20, 20, 20, 20, 20, 20]),
     ];
-    assert_eq!(outline(&readme(&one)), outline(&readme(&two)));
+    assert_eq!(outline(&readme(&one, "docs/results")), outline(&readme(&two, "docs/results")));
     assert_eq!(outline(&claims(&one)), outline(&claims(&two)));
-    assert!(outline(&readme(&one)).contains(&"## aloha-transfer-cube".to_owned()));
+    assert!(outline(&readme(&one, "docs/results")).contains(&"## aloha-transfer-cube".to_owned()));
 }
 
 #[test]
@@ -127,7 +127,8 @@ fn claims_read_the_numbers_they_name() {
     // `EpisodeMetrics::outcome`), without perturbing; base never alone.
     let split = page.lines().find(|l| l.starts_with("| aloha-insertion | 0 | 20 |")).unwrap();
     assert_eq!(split, "| aloha-insertion | 0 | 20 | 0 | 0 (-) | - | - | 4 | 0 (0.0%) | - | 0: 4 |");
-    let readme = readme(&[record("aloha-insertion", [5, 9, 9, 6, 5, 2])]);
+    let readme = readme(&[record("aloha-insertion", [5, 9, 9, 6, 5, 2])], "docs/results/rounds");
+    assert!(readme.contains("--out docs/results/rounds\n"), "{readme}");
     assert!(readme.contains("![t/fig3-success](t/fig3-success.svg)"), "{readme}");
     assert!(readme.contains("| wall time | 1 h 00 min |"), "{readme}");
 }
