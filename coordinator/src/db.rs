@@ -797,7 +797,7 @@ mod tests {
             arm: trial % 2,
             round: 0,
             trial,
-            metrics: EpisodeMetrics::outcome(u64::from(trial), trial % 3 == 0, trial),
+            metrics: EpisodeMetrics::outcome(u64::from(trial), trial.is_multiple_of(3), trial),
             job_id: 1,
             attempt: 0,
             worker_id: worker.into(),
