@@ -381,13 +381,8 @@ fn pin_served(specs: &mut [Spec], text: &str, path: &Path) -> anyhow::Result<()>
             let (line, col) = flywheel_core::spec::policy_position(text, key).unwrap_or((1, 1));
             let at = format!("{}:{line}:{col}: policies.{key}", path.display());
             if !described.iter().any(|(u, _)| u == url) {
-                let token = match token_env {
-                    Some(name) => Some(
-                        std::env::var(name.as_str()).with_context(|| format!("{at}: token_env {name}"))?,
-                    ),
-                    None => None,
-                };
-                let config = worker::remote::served::ServedConfig { token, ..Default::default() };
+                let config = worker::remote::served::ServedConfig::with_token_env(token_env.as_deref())
+                    .map_err(|e| anyhow::anyhow!("{at}: {e}"))?;
                 let served = worker::remote::served::Served::connect(url, config)
                     .map_err(|e| anyhow::anyhow!("{at}: {e}"))?;
                 described.push((url.clone(), served.description().clone()));

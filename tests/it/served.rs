@@ -10,7 +10,7 @@ use std::time::Duration;
 use flywheel_core::episode::{EndReason, Episode};
 use flywheel_core::strategy::parse;
 use proto::policy::v1 as pb;
-use proto::policy::v1::policy_service_server::{PolicyService, PolicyServiceServer};
+use proto::policy::v1::policy_service_server::PolicyService;
 use tokio::sync::oneshot;
 use tonic::{Request, Response, Status};
 use worker::policy::Policy;
@@ -45,32 +45,19 @@ async fn serve<S: PolicyService>(
 ) -> (String, oneshot::Sender<()>, tokio::task::JoinHandle<()>) {
     let (listener, addr) = coordinator::server::bind(addr).await.unwrap();
     let (stop, stopped) = oneshot::channel::<()>();
-    let incoming = tonic::transport::server::TcpIncoming::from(listener);
     let server = tokio::spawn(async move {
-        tonic::transport::Server::builder()
-            .add_service(PolicyServiceServer::new(service))
-            .serve_with_incoming_shutdown(incoming, async {
-                let _ = stopped.await;
-            })
-            .await
-            .unwrap();
+        worker::remote::policy_server::serve(service, listener, async {
+            let _ = stopped.await;
+        })
+        .await
+        .unwrap();
     });
     (format!("http://{addr}"), stop, server)
 }
 
+/// The shipped policy behind the real server, on `addr`.
 async fn serve_policy(addr: &str) -> (String, oneshot::Sender<()>, tokio::task::JoinHandle<()>) {
-    let server = PolicyServer::new(Policy::load(&shipped_policy()).unwrap(), vec![]);
-    let (listener, addr) = coordinator::server::bind(addr).await.unwrap();
-    let (stop, stopped) = oneshot::channel::<()>();
-    let task = tokio::spawn(async move {
-        server
-            .serve(listener, async {
-                let _ = stopped.await;
-            })
-            .await
-            .unwrap()
-    });
-    (format!("http://{addr}"), stop, task)
+    serve(PolicyServer::new(Policy::load(&shipped_policy()).unwrap(), vec![]), addr).await
 }
 
 /// The shipped policy in process and behind its server gives the same episodes, bit
@@ -466,19 +453,15 @@ fn an_actions_only_policy_runs_where_it_can_and_says_where_it_cannot() {
     assert!(e.ends_with("this policy returns actions only; fine-tuning (BC's and PMPO's Laplace likelihood) needs a distribution"), "{e}");
 
     let rt = tokio::runtime::Runtime::new().unwrap();
-    let server = PolicyServer::new(Policy::load(&path).unwrap(), vec![]);
-    let (listener, addr) = rt.block_on(coordinator::server::bind("127.0.0.1:0")).unwrap();
-    let (stop, stopped) = oneshot::channel::<()>();
-    let task = rt.spawn(server.serve(listener, async {
-        let _ = stopped.await;
-    }));
-    let served = Served::connect(&format!("http://{addr}"), ServedConfig::default()).unwrap();
+    let (url, stop, task) =
+        rt.block_on(serve(PolicyServer::new(Policy::load(&path).unwrap(), vec![]), "127.0.0.1:0"));
+    let served = Served::connect(&url, ServedConfig::default()).unwrap();
     assert!(!served.description().distribution);
     let remote = Policy::served(served);
     let c = config("pip:sigma=0.9", 150);
     assert_same_episode(&episode(&remote, 4, &c).unwrap(), &episode(&policy, 4, &c).unwrap());
     let _ = stop.send(());
-    rt.block_on(task).unwrap().unwrap();
+    rt.block_on(task).unwrap();
 }
 
 /// The Python reference server (`examples/policy_server.py`, numpy and grpcio from the

@@ -129,7 +129,8 @@ pub fn check(task: &dyn Task, policy: &Policy, config: &RolloutConfig) -> Result
             if config.sample { "sampling (--sample, execution.sample)" } else { "rnd" }
         )));
     }
-    let cameras = task.scene().camera_names();
+    // Only a policy that sees costs the lookup (this check runs before every episode).
+    let cameras = if policy.cameras().is_empty() { Vec::new() } else { task.scene().camera_names() };
     if let Some((name, _, _)) = policy.cameras().iter().find(|(name, _, _)| !cameras.contains(name)) {
         return Err(invalid(format!(
             "the policy asks for camera {name:?}; {}'s cameras are {}",

@@ -174,15 +174,12 @@ impl Policy {
             CModule::load(&module_path).map_err(|e| policy_err(&module_path, torch_message(&e)))?;
         module.set_eval();
         let id = artifact_id(dir)?;
-        let mut policy = Policy {
-            meta,
-            backend: Backend::Module { module, distribution: true },
-            id,
-            dir: dir.to_path_buf(),
-        };
-        let out =
-            policy.forward(&Tensor::zeros([1, policy.meta.obs_dim as i64], (Kind::Float, Device::Cpu)))?;
-        let (chunk, act) = (policy.meta.chunk as i64, policy.meta.act_dim as i64);
+        let out = forward_module(
+            &module,
+            &module_path,
+            &Tensor::zeros([1, meta.obs_dim as i64], (Kind::Float, Device::Cpu)),
+        )?;
+        let (chunk, act) = (meta.chunk as i64, meta.act_dim as i64);
         let distribution = match out.size().as_slice() {
             [1, 2, c, a] if (*c, *a) == (chunk, act) => true,
             [1, c, a] if (*c, *a) == (chunk, act) => false,
@@ -196,10 +193,7 @@ impl Policy {
                 ));
             }
         };
-        if let Backend::Module { distribution: d, .. } = &mut policy.backend {
-            *d = distribution;
-        }
-        Ok(policy)
+        Ok(Policy { meta, backend: Backend::Module { module, distribution }, id, dir: dir.to_path_buf() })
     }
 
     /// The policy a server serves (see [`Served`]). Its id is the one the server's
@@ -271,8 +265,7 @@ impl Policy {
     /// The module's raw output for normalised observations `[B, obs_dim]`.
     pub(crate) fn forward(&self, obs: &Tensor) -> Result<Tensor> {
         match &self.backend {
-            Backend::Module { module, .. } => tch::no_grad(|| module.forward_ts(&[obs]))
-                .map_err(|e| policy_err(&self.dir.join(MODULE_FILE), e)),
+            Backend::Module { module, .. } => forward_module(module, &self.dir.join(MODULE_FILE), obs),
             Backend::Served(_) => Err(policy_err(&self.dir, "a served policy has no module in this process")),
         }
     }
@@ -312,6 +305,11 @@ impl Policy {
         };
         Ok(Prediction { loc, scale })
     }
+}
+
+/// `module`'s output for `obs` (loaded from `path`, which errors name), without gradients.
+fn forward_module(module: &CModule, path: &Path, obs: &Tensor) -> Result<Tensor> {
+    tch::no_grad(|| module.forward_ts(&[obs])).map_err(|e| policy_err(path, e))
 }
 
 /// The files that make up the artifact in `dir`, in hashing order.

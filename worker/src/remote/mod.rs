@@ -490,14 +490,9 @@ async fn ensure_served(servers: &mut Servers, served: &ServedPolicy, id: &str) -
     let connection = match servers.get(&served.url) {
         Some(connection) => connection.clone(),
         None => {
-            let token = match &served.token_env {
-                Some(name) => Some(std::env::var(name).map_err(|e| {
-                    format!("policy server {}: its token's variable {name} on this worker: {e}", served.url)
-                })?),
-                None => None,
-            };
+            let config = ServedConfig::with_token_env(served.token_env.as_deref())
+                .map_err(|e| format!("policy server {}: {e} on this worker", served.url))?;
             let url = served.url.clone();
-            let config = ServedConfig { token, ..ServedConfig::default() };
             let connection = tokio::task::spawn_blocking(move || Served::connect(&url, config))
                 .await
                 .map_err(|e| format!("policy server {}: connecting: {e}", served.url))??;

@@ -52,14 +52,7 @@ impl PolicyServer {
         listener: tokio::net::TcpListener,
         shutdown: impl Future<Output = ()> + Send,
     ) -> Result<(), tonic::transport::Error> {
-        let service = PolicyServiceServer::new(self)
-            .max_decoding_message_size(proto::MAX_MESSAGE_BYTES)
-            .max_encoding_message_size(proto::MAX_MESSAGE_BYTES);
-        let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
-        tonic::transport::Server::builder()
-            .add_service(service)
-            .serve_with_incoming_shutdown(incoming, shutdown)
-            .await
+        serve(self, listener, shutdown).await
     }
 
     fn authorize<T>(&self, request: &Request<T>) -> Result<(), Status> {
@@ -91,6 +84,23 @@ impl PolicyServer {
             action_std: meta.act_norm.std.clone(),
         }
     }
+}
+
+/// Serves any implementation of the policy service on `listener` until `shutdown`
+/// resolves, with the message-size limits the client keeps to.
+pub async fn serve<S: PolicyService>(
+    service: S,
+    listener: tokio::net::TcpListener,
+    shutdown: impl Future<Output = ()> + Send,
+) -> Result<(), tonic::transport::Error> {
+    let service = PolicyServiceServer::new(service)
+        .max_decoding_message_size(proto::MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(proto::MAX_MESSAGE_BYTES);
+    let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
+    tonic::transport::Server::builder()
+        .add_service(service)
+        .serve_with_incoming_shutdown(incoming, shutdown)
+        .await
 }
 
 /// Checks a request's observations against the policy's state size.

@@ -46,6 +46,17 @@ pub struct ServedConfig {
     pub patience: Duration,
 }
 
+impl ServedConfig {
+    /// The default settings, with the bearer token read from the environment variable
+    /// `token_env` when one is named (a spec's `token_env`, read where the client runs).
+    pub fn with_token_env(token_env: Option<&str>) -> Result<ServedConfig, String> {
+        let token = token_env
+            .map(|name| std::env::var(name).map_err(|e| format!("the bearer token's variable {name}: {e}")))
+            .transpose()?;
+        Ok(ServedConfig { token, ..ServedConfig::default() })
+    }
+}
+
 impl Default for ServedConfig {
     fn default() -> ServedConfig {
         ServedConfig {
