@@ -9,30 +9,124 @@
 //! after every later trial, so an experiment may stop whenever the interval settles the
 //! question and still quote it.
 //!
-//! The sequence here is the predictable plug-in empirical-Bernstein one (PrPl-EB) of
-//! Waudby-Smith and Ramdas, "Estimating means of bounded random variables by betting"
-//! (JRSS-B 2024, Theorem 2), for outcomes in [0, 1]: closed form, one pass, and
-//! adaptive to the variance, so a rate near 0 or a paired difference with few discordant
-//! trials narrows quickly. Success rates are Bernoulli outcomes; a paired difference is
-//! the mean of `other - base` in {-1, 0, 1}, mapped to {0, 1/2, 1}. The running
-//! intersection of the intervals is reported (itself a confidence sequence).
+//! Two sequences are here, for outcomes in [0, 1], both from Waudby-Smith and Ramdas,
+//! "Estimating means of bounded random variables by betting" (JRSS-B 2024), chosen by
+//! `[stopping] sequence`:
+//!
+//! - `empirical-bernstein` ([`EmpiricalBernstein`]): the predictable plug-in
+//!   empirical-Bernstein sequence (PrPl-EB, Theorem 2): closed form, one pass, adaptive
+//!   to the variance. The default, so that stored experiments stop where they stopped.
+//! - `betting` ([`Betting`]): the hedged-capital sequence (Section 4, "Hedged capital
+//!   process", with the predictable plug-in bets of its eq. (26)): for each candidate
+//!   mean m, two gamblers bet on the outcomes being above and below m; m leaves the
+//!   sequence once either one's capital reaches 1/alpha (Ville's inequality). On the same
+//!   outcomes it is markedly tighter, since it pays only what the outcomes cost instead
+//!   of a Bernstein bound of it. Its set is found on a fixed grid of candidate means.
+//!
+//! Success rates are Bernoulli outcomes; a paired difference is the mean of
+//! `other - base` in {-1, 0, 1}, mapped to {0, 1/2, 1}. Both report the running
+//! intersection of their intervals (itself a confidence sequence), so an interval never
+//! widens, and both are pure functions of the outcomes in order.
 
 use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
-use crate::spec::{DEFAULT_MIN_TRIALS, Spec, StopRuleName};
+use crate::spec::{DEFAULT_MIN_TRIALS, Family, SequenceKind, Spec, StopRuleName};
 use crate::stats::Interval;
 
 /// A confidence sequence for the mean of outcomes in [0, 1], fed one outcome at a time.
 #[derive(Debug, Clone, PartialEq)]
-pub struct MeanSequence {
-    /// `log(2 / alpha)`.
-    log_term: f64,
+pub enum MeanSequence {
+    EmpiricalBernstein(EmpiricalBernstein),
+    Betting(Betting),
+}
+
+impl MeanSequence {
+    /// A sequence of `kind` at `confidence` (e.g. 0.9: the truth stays inside at every
+    /// n with probability at least 0.9).
+    pub fn new(kind: SequenceKind, confidence: f64) -> MeanSequence {
+        match kind {
+            SequenceKind::EmpiricalBernstein => {
+                MeanSequence::EmpiricalBernstein(EmpiricalBernstein::new(confidence))
+            }
+            SequenceKind::Betting => MeanSequence::Betting(Betting::new(confidence)),
+        }
+    }
+
+    /// Adds outcome `x` (in [0, 1]) and returns the interval after it.
+    pub fn push(&mut self, x: f64) -> Interval {
+        debug_assert!((0.0..=1.0).contains(&x), "outcome {x} is outside [0, 1]");
+        match self {
+            MeanSequence::EmpiricalBernstein(s) => s.push(x),
+            MeanSequence::Betting(s) => s.push(x),
+        }
+    }
+
+    /// The interval after the outcomes so far ([0, 1] before any).
+    pub fn interval(&self) -> Interval {
+        match self {
+            MeanSequence::EmpiricalBernstein(s) => s.interval,
+            MeanSequence::Betting(s) => s.interval,
+        }
+    }
+
+    /// Outcomes seen.
+    pub fn n(&self) -> u64 {
+        self.estimates().t
+    }
+
+    fn estimates(&self) -> &Estimates {
+        match self {
+            MeanSequence::EmpiricalBernstein(s) => &s.estimates,
+            MeanSequence::Betting(s) => &s.estimates,
+        }
+    }
+}
+
+/// The running mean and variance estimates both sequences bet with, each regularised by
+/// one fake outcome (mean 1/2, variance 1/4), and the bet of the next outcome.
+#[derive(Debug, Clone, PartialEq)]
+struct Estimates {
     t: u64,
     sum_x: f64,
     /// Sum of `(x_i - mean_i)^2`, each against the mean including `x_i`.
     sum_sq: f64,
+}
+
+impl Estimates {
+    fn new() -> Estimates {
+        Estimates { t: 0, sum_x: 0.0, sum_sq: 0.0 }
+    }
+
+    /// Before outcome `t + 1`: the mean and variance estimates of outcomes `1..=t`, and
+    /// the predictable plug-in bet `sqrt(2 log_term / (variance t' log(1 + t')))` with
+    /// `t' = t + 1` (untruncated).
+    fn before_next(&self, log_term: f64) -> (f64, f64, f64) {
+        let t = (self.t + 1) as f64;
+        let mean = (0.5 + self.sum_x) / t;
+        let variance = (0.25 + self.sum_sq) / t;
+        (mean, variance, (2.0 * log_term / (variance * t * (1.0 + t).ln())).sqrt())
+    }
+
+    fn add(&mut self, x: f64) {
+        self.t += 1;
+        self.sum_x += x;
+        let mean_now = (0.5 + self.sum_x) / (self.t as f64 + 1.0);
+        self.sum_sq += (x - mean_now) * (x - mean_now);
+    }
+}
+
+/// The largest empirical-Bernstein bet (the paper's c; 1/2 keeps `psi` small), and the
+/// betting sequence's truncation scale (its bets stay under c/m and c/(1 - m)).
+const MAX_LAMBDA: f64 = 0.5;
+
+/// The predictable plug-in empirical-Bernstein sequence (PrPl-EB).
+#[derive(Debug, Clone, PartialEq)]
+pub struct EmpiricalBernstein {
+    /// `log(2 / alpha)`.
+    log_term: f64,
+    estimates: Estimates,
     sum_lambda: f64,
     sum_lambda_x: f64,
     /// Sum of `v_i psi(lambda_i)`.
@@ -40,19 +134,12 @@ pub struct MeanSequence {
     interval: Interval,
 }
 
-/// The largest bet (the paper's c; 1/2 keeps `psi` small).
-const MAX_LAMBDA: f64 = 0.5;
-
-impl MeanSequence {
-    /// A sequence at `confidence` (e.g. 0.9: the truth stays inside at every n with
-    /// probability at least 0.9).
-    pub fn new(confidence: f64) -> MeanSequence {
+impl EmpiricalBernstein {
+    pub fn new(confidence: f64) -> EmpiricalBernstein {
         assert!(confidence > 0.0 && confidence < 1.0, "confidence {confidence} is outside (0, 1)");
-        MeanSequence {
+        EmpiricalBernstein {
             log_term: (2.0 / (1.0 - confidence)).ln(),
-            t: 0,
-            sum_x: 0.0,
-            sum_sq: 0.0,
+            estimates: Estimates::new(),
             sum_lambda: 0.0,
             sum_lambda_x: 0.0,
             sum_penalty: 0.0,
@@ -60,27 +147,13 @@ impl MeanSequence {
         }
     }
 
-    /// Outcomes seen.
-    pub fn n(&self) -> u64 {
-        self.t
-    }
-
-    /// Adds outcome `x` (in [0, 1]) and returns the interval after it.
-    pub fn push(&mut self, x: f64) -> Interval {
-        debug_assert!((0.0..=1.0).contains(&x), "outcome {x} is outside [0, 1]");
-        let t = self.t + 1;
+    fn push(&mut self, x: f64) -> Interval {
         // Predictable: the bet and the variance term use outcomes before this one.
-        let mean_before = (0.5 + self.sum_x) / t as f64;
-        let variance_before = (0.25 + self.sum_sq) / t as f64;
-        let lambda = (2.0 * self.log_term / (variance_before * t as f64 * (1.0 + t as f64).ln()))
-            .sqrt()
-            .min(MAX_LAMBDA);
+        let (mean_before, _, lambda) = self.estimates.before_next(self.log_term);
+        let lambda = lambda.min(MAX_LAMBDA);
         let v = 4.0 * (x - mean_before) * (x - mean_before);
         let psi = (-(1.0 - lambda).ln() - lambda) / 4.0;
-        self.t = t;
-        self.sum_x += x;
-        let mean_now = (0.5 + self.sum_x) / (t as f64 + 1.0);
-        self.sum_sq += (x - mean_now) * (x - mean_now);
+        self.estimates.add(x);
         self.sum_lambda += lambda;
         self.sum_lambda_x += lambda * x;
         self.sum_penalty += v * psi;
@@ -98,9 +171,130 @@ impl MeanSequence {
         }
         self.interval
     }
+}
 
-    /// The interval after the outcomes so far ([0, 1] before any).
-    pub fn interval(&self) -> Interval {
+/// Candidate means of the betting sequence: the midpoints `(j + 1/2) / G` of `G` equal
+/// cells of [0, 1]. No candidate is 1/2, so a paired difference separates from 0
+/// exactly when the candidate next above (or below) 1/2 leaves the sequence, and its
+/// interval then excludes 0. 2000 cells resolve a difference to 0.1 points.
+pub const BETTING_GRID: usize = 2000;
+
+/// The hedged-capital weight on the gambler betting on "above m" (the paper's theta).
+const THETA: f64 = 0.5;
+
+/// The hedged-capital betting sequence on the grid [`BETTING_GRID`].
+///
+/// For a candidate mean m, after outcomes `x_1..x_t`:
+///
+/// - the bet on outcome i is `l_i = sqrt(2 log(2 / alpha) / (s2_{i-1} i log(1 + i)))`,
+///   from the variance estimate of outcomes before it (as in PrPl-EB, not truncated);
+/// - the capital betting on "above m" is `K+ = prod (1 + min(l_i, c / m) (x_i - m))`,
+///   on "below m" `K- = prod (1 - min(l_i, c / (1 - m)) (x_i - m))`, with c = 1/2, so
+///   every factor is at least 1 - c;
+/// - m is rejected at t once `theta K+ >= 1/alpha` or `(1 - theta) K- >= 1/alpha`
+///   (theta = 1/2). Under the mean m both are nonnegative martingales started at 1,
+///   so by Ville's inequality the true mean is ever rejected with probability at most
+///   alpha.
+///
+/// The sequence is the set of grid candidates never rejected so far. `K+` falls and
+/// `K-` rises with m, so that set is a run of neighbouring candidates; the interval
+/// reported is from the rejected candidate just below the run to the one just above
+/// (0 and 1 at the ends), which holds every mean the exact sequence holds. Should every
+/// candidate be rejected (probability under alpha), the interval becomes the midpoint
+/// of the last one and stays there.
+///
+/// Only the candidates still in the run are updated: a rejected one never returns.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Betting {
+    /// `log(2 / alpha)`: the bets'.
+    log_term: f64,
+    /// `1 / alpha`: a gambler's capital that rejects.
+    threshold: f64,
+    estimates: Estimates,
+    /// The run of candidates not yet rejected: `first..=last` (empty when `first > last`).
+    first: usize,
+    last: usize,
+    /// Per candidate: `K+` and `K-`, current inside the run.
+    above: Vec<f64>,
+    below: Vec<f64>,
+    interval: Interval,
+}
+
+/// Candidate `j` of the grid.
+fn candidate(j: usize) -> f64 {
+    (j as f64 + 0.5) / BETTING_GRID as f64
+}
+
+/// Per candidate m: m, and the truncations `c / m` and `c / (1 - m)` of its bets.
+struct Grid {
+    m: Vec<f64>,
+    above_cap: Vec<f64>,
+    below_cap: Vec<f64>,
+}
+
+fn grid() -> &'static Grid {
+    static GRID: std::sync::OnceLock<Grid> = std::sync::OnceLock::new();
+    GRID.get_or_init(|| {
+        let m: Vec<f64> = (0..BETTING_GRID).map(candidate).collect();
+        Grid {
+            above_cap: m.iter().map(|m| MAX_LAMBDA / m).collect(),
+            below_cap: m.iter().map(|m| MAX_LAMBDA / (1.0 - m)).collect(),
+            m,
+        }
+    })
+}
+
+impl Betting {
+    pub fn new(confidence: f64) -> Betting {
+        assert!(confidence > 0.0 && confidence < 1.0, "confidence {confidence} is outside (0, 1)");
+        let alpha = 1.0 - confidence;
+        Betting {
+            log_term: (2.0 / alpha).ln(),
+            threshold: 1.0 / alpha,
+            estimates: Estimates::new(),
+            first: 0,
+            last: BETTING_GRID - 1,
+            above: vec![1.0; BETTING_GRID],
+            below: vec![1.0; BETTING_GRID],
+            interval: Interval { lo: 0.0, hi: 1.0 },
+        }
+    }
+
+    fn rejects(&self, j: usize) -> bool {
+        THETA * self.above[j] >= self.threshold || (1.0 - THETA) * self.below[j] >= self.threshold
+    }
+
+    fn push(&mut self, x: f64) -> Interval {
+        let (_, _, lambda) = self.estimates.before_next(self.log_term);
+        self.estimates.add(x);
+        if self.first > self.last {
+            return self.interval;
+        }
+        let run = self.first..=self.last;
+        let grid = grid();
+        let (above, below) = (&mut self.above[run.clone()], &mut self.below[run.clone()]);
+        let (m, above_cap, below_cap) =
+            (&grid.m[run.clone()], &grid.above_cap[run.clone()], &grid.below_cap[run]);
+        for j in 0..m.len() {
+            let gap = x - m[j];
+            above[j] *= 1.0 + lambda.min(above_cap[j]) * gap;
+            below[j] *= 1.0 - lambda.min(below_cap[j]) * gap;
+        }
+        while self.first <= self.last && self.rejects(self.first) {
+            self.first += 1;
+        }
+        while self.first <= self.last && self.rejects(self.last) {
+            self.last -= 1;
+        }
+        self.interval = if self.first > self.last {
+            let mid = 0.5 * (self.interval.lo + self.interval.hi);
+            Interval { lo: mid, hi: mid }
+        } else {
+            Interval {
+                lo: if self.first == 0 { 0.0 } else { candidate(self.first - 1) },
+                hi: if self.last == BETTING_GRID - 1 { 1.0 } else { candidate(self.last + 1) },
+            }
+        };
         self.interval
     }
 }
@@ -110,8 +304,8 @@ impl MeanSequence {
 pub struct RateSequence(MeanSequence);
 
 impl RateSequence {
-    pub fn new(confidence: f64) -> RateSequence {
-        RateSequence(MeanSequence::new(confidence))
+    pub fn new(kind: SequenceKind, confidence: f64) -> RateSequence {
+        RateSequence(MeanSequence::new(kind, confidence))
     }
 
     pub fn push(&mut self, success: bool) -> Interval {
@@ -133,8 +327,8 @@ impl RateSequence {
 pub struct DifferenceSequence(MeanSequence);
 
 impl DifferenceSequence {
-    pub fn new(confidence: f64) -> DifferenceSequence {
-        DifferenceSequence(MeanSequence::new(confidence))
+    pub fn new(kind: SequenceKind, confidence: f64) -> DifferenceSequence {
+        DifferenceSequence(MeanSequence::new(kind, confidence))
     }
 
     /// Adds one trial's pair and returns the interval of the difference after it.
@@ -157,8 +351,14 @@ impl DifferenceSequence {
 /// When an arm stops under the anytime rule.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct StopRule {
-    /// Confidence of the sequences.
+    /// The confidence sequence of rates and differences.
+    #[serde(default)]
+    pub sequence: SequenceKind,
+    /// Confidence of each arm's rate sequence: the spec's.
     pub confidence: f64,
+    /// Confidence of each paired difference's sequence: the spec's, with its error
+    /// split over the comparisons of the family (the spec's with no family).
+    pub difference_confidence: f64,
     /// An arm counts as measured once its paired interval is narrower than this on
     /// each side (a difference, e.g. 0.03 for 3 points).
     pub precision: f64,
@@ -214,12 +414,24 @@ impl std::fmt::Display for Stop {
     }
 }
 
-/// Where an arm stops against the first arm, from their outcomes on trials 0, 1, ...
-/// in trial order (both as long as either has run, aligned by trial): the number of
-/// trials it needs and why, or `None` while the rule has not fired. A pure function of
-/// the outcomes, so that the same episodes always stop at the same n.
-pub fn stop_point(first: &[bool], arm: &[bool], rule: &StopRule) -> Option<(u32, Stop)> {
-    let mut sequence = DifferenceSequence::new(rule.confidence);
+/// What the rule reads of an arm against the first arm.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Reading {
+    /// The trials that count: the stopping point once it stopped, else every trial both
+    /// ran (up to the most the rule runs).
+    pub trials: u32,
+    /// Where the rule stopped it (`None` while it has not fired).
+    pub stop: Option<Stop>,
+    /// The paired interval after those trials.
+    pub difference: Interval,
+}
+
+/// Reads an arm against the first arm from their outcomes on trials 0, 1, ... in trial
+/// order (both as long as either has run, aligned by trial): where the rule stops it,
+/// if it does, and the paired interval there. A pure function of the outcomes, so that
+/// the same episodes always stop at the same n.
+pub fn read(first: &[bool], arm: &[bool], rule: &StopRule) -> Reading {
+    let mut sequence = DifferenceSequence::new(rule.sequence, rule.difference_confidence);
     let n = first.len().min(arm.len()).min(rule.max_trials as usize);
     for (k, (&b, &o)) in first.iter().zip(arm).take(n).enumerate() {
         let difference = sequence.push(b, o);
@@ -227,14 +439,24 @@ pub fn stop_point(first: &[bool], arm: &[bool], rule: &StopRule) -> Option<(u32,
         if trials < rule.min_trials {
             continue;
         }
-        if difference.side_of_zero() != 0 {
-            return Some((trials, Stop::Separated { difference }));
-        }
-        if (difference.hi - difference.lo) / 2.0 < rule.precision {
-            return Some((trials, Stop::Precise { difference, precision: rule.precision }));
-        }
+        let stop = if difference.side_of_zero() != 0 {
+            Stop::Separated { difference }
+        } else if (difference.hi - difference.lo) / 2.0 < rule.precision {
+            Stop::Precise { difference, precision: rule.precision }
+        } else {
+            continue;
+        };
+        return Reading { trials, stop: Some(stop), difference };
     }
-    (n as u32 >= rule.max_trials).then_some((rule.max_trials, Stop::MaxTrials))
+    let stop = (n as u32 >= rule.max_trials).then_some(Stop::MaxTrials);
+    Reading { trials: n as u32, stop, difference: sequence.interval() }
+}
+
+/// Where an arm stops against the first arm ([`read`]): the number of trials it needs
+/// and why, or `None` while the rule has not fired.
+pub fn stop_point(first: &[bool], arm: &[bool], rule: &StopRule) -> Option<(u32, Stop)> {
+    let reading = read(first, arm, rule);
+    Some((reading.trials, reading.stop?))
 }
 
 /// Recorded evaluation outcomes, by (arm, round), then trial.
@@ -270,6 +492,10 @@ pub struct Anytime {
     pub vs_first: Option<Interval>,
     /// The arm it is compared with (`None` for a first arm).
     pub against: Option<u32>,
+    /// The confidence `vs_first` holds at on its own: the spec's, or less of the error
+    /// budget when a family shares it (`None` for a first arm).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vs_first_confidence: Option<f64>,
     /// Where and why it stopped (`None` while it runs, and for an evaluation the rule
     /// does not stop: see [`crate::spec::StoppingSpec`]).
     pub stop: Option<Stop>,
@@ -290,11 +516,31 @@ impl Spec {
         let stopping = self.stopping.filter(|s| s.rule == StopRuleName::Anytime)?;
         let max_trials = self.eval_trials(round);
         Some(StopRule {
+            sequence: stopping.sequence,
             confidence: self.confidence,
+            difference_confidence: 1.0 - (1.0 - self.confidence) / f64::from(self.family_size(round).max(1)),
             precision: stopping.precision.unwrap_or(0.0),
             min_trials: stopping.min_trials.unwrap_or(DEFAULT_MIN_TRIALS).min(max_trials),
             max_trials,
         })
+    }
+
+    /// The paired comparisons of round `round`: each evaluation in it of an arm that is
+    /// not its own baseline, whether or not the rule stops it.
+    pub fn comparisons(&self, round: u32) -> u32 {
+        (0..self.arms.len() as u32).filter(|&a| self.evaluates(a, round) && self.baseline(a) != a).count()
+            as u32
+    }
+
+    /// The comparisons whose intervals hold together with those of round `round` under
+    /// `[stopping] family`: 1 with no family (each on its own), the round's, or the
+    /// whole experiment's.
+    pub fn family_size(&self, round: u32) -> u32 {
+        match self.stopping.map(|s| s.family).unwrap_or_default() {
+            Family::None => 1,
+            Family::Round => self.comparisons(round),
+            Family::Experiment => (0..=self.round_count()).map(|r| self.comparisons(r)).sum(),
+        }
     }
 
     /// The name of arm `arm`.
@@ -350,11 +596,13 @@ pub fn evaluate(spec: &Spec, outcomes: &Outcomes) -> BTreeMap<(u32, u32), Anytim
             .map(|b| (b, prefix(outcomes, b, spec.baseline_round(b, round))))
             .collect();
         let mut stops: BTreeMap<u32, (u32, Stop)> = BTreeMap::new();
+        let mut readings: BTreeMap<u32, Reading> = BTreeMap::new();
         for &arm in &arms {
             let base = spec.baseline(arm);
             if base != arm && spec.evaluates(base, round) {
-                let point = stop_point(&theirs[&base], &mine[&arm], &rule);
-                stops.extend(point.map(|p| (arm, p)));
+                let reading = read(&theirs[&base], &mine[&arm], &rule);
+                stops.extend(reading.stop.map(|s| (arm, (reading.trials, s))));
+                readings.insert(arm, reading);
             }
         }
         for &base in arms.iter().filter(|&&a| spec.baseline(a) == a) {
@@ -374,13 +622,18 @@ pub fn evaluate(spec: &Spec, outcomes: &Outcomes) -> BTreeMap<(u32, u32), Anytim
             let mine = &mine[&arm];
             let stop = stops.get(&arm).copied();
             let trials = stop.map_or(mine.len() as u32, |s| s.0).min(mine.len() as u32);
-            let mut rate = RateSequence::new(rule.confidence);
+            let mut rate = RateSequence::new(rule.sequence, rule.confidence);
             mine.iter().take(trials as usize).for_each(|&s| {
                 rate.push(s);
             });
             let base = spec.baseline(arm);
+            // Its reading's interval is after the same trials; an arm the rule does not
+            // stop has none.
             let vs_first = (base != arm).then(|| {
-                let mut d = DifferenceSequence::new(rule.confidence);
+                if let Some(reading) = readings.get(&arm) {
+                    return reading.difference;
+                }
+                let mut d = DifferenceSequence::new(rule.sequence, rule.difference_confidence);
                 theirs[&base].iter().zip(mine).take(trials as usize).for_each(|(&b, &o)| {
                     d.push(b, o);
                 });
@@ -396,6 +649,7 @@ pub fn evaluate(spec: &Spec, outcomes: &Outcomes) -> BTreeMap<(u32, u32), Anytim
                     rate: rate.interval(),
                     vs_first,
                     against,
+                    vs_first_confidence: against.map(|_| rule.difference_confidence),
                     stop: stop.map(|s| s.1),
                 },
             );
@@ -410,6 +664,9 @@ mod tests {
     use crate::rng::{Rng, derive_seed};
     use crate::stats::{Pairs, wilson};
 
+    const EB: SequenceKind = SequenceKind::EmpiricalBernstein;
+    const BETTING: SequenceKind = SequenceKind::Betting;
+
     /// Hand-computed first steps of PrPl-EB at confidence 0.9 (alpha 0.1):
     /// log(2 / 0.1) = 2.9957; t = 1: mean 0.5, variance 0.25, lambda = min(sqrt(2 *
     /// 2.9957 / (0.25 * 1 * ln 2)), 0.5) = 0.5; x = 1: v = 4 * 0.25 = 1, psi(0.5) =
@@ -417,32 +674,158 @@ mod tests {
     /// the interval is still [0, 1].
     #[test]
     fn the_first_outcome_settles_nothing() {
-        let mut s = MeanSequence::new(0.9);
+        let mut s = EmpiricalBernstein::new(0.9);
         assert_eq!(s.push(1.0), Interval { lo: 0.0, hi: 1.0 });
-        assert_eq!(s.n(), 1);
+        assert_eq!(s.estimates.t, 1);
         let psi = (2f64.ln() - 0.5) / 4.0;
         assert!((s.sum_penalty - psi).abs() < 1e-12);
         assert!((s.sum_lambda - 0.5).abs() < 1e-12);
+        let mut b = MeanSequence::new(BETTING, 0.9);
+        assert_eq!((b.push(1.0), b.n()), (Interval { lo: 0.0, hi: 1.0 }, 1));
+    }
+
+    /// Hand-computed betting at confidence 0.9 (alpha 0.1: a gambler rejects at capital
+    /// 10 / theta = 20). Bets: l_1 = sqrt(2 ln 20 / (0.25 * 1 * ln 2)) = 5.880; after a
+    /// success the mean estimate is 0.75 and the variance (0.25 + 0.0625) / 2 = 0.15625,
+    /// so l_2 = sqrt(2 ln 20 / (0.15625 * 2 * ln 3)) = 4.178. After two successes, for
+    /// m above 0.5 / 4.178 = 0.1197 both bets are truncated at 0.5 / m, each factor is
+    /// 1 + (0.5 / m)(1 - m) = (1 + m) / (2m), and K+ = ((1 + m) / (2m))^2 >= 20 exactly
+    /// for m <= 1 / (2 sqrt 20 - 1) = 0.12588: candidates 0..=251 ((j + 0.5) / 2000 up
+    /// to 0.12575) are rejected, 252 (0.12625) is not. K- never grows on successes (its
+    /// factors are at most 1). So the interval is [0.12575, 1].
+    #[test]
+    fn betting_after_two_successes_by_hand() {
+        let mut s = Betting::new(0.9);
+        assert_eq!(s.push(1.0), Interval { lo: 0.0, hi: 1.0 }, "one success: 0.5 * 6.88 < 10 everywhere");
+        let i = s.push(1.0);
+        assert_eq!((s.first, s.last), (252, BETTING_GRID - 1));
+        assert_eq!(i, Interval { lo: 251.5 / 2000.0, hi: 1.0 });
+        let k = |m: f64| ((1.0 + m) / (2.0 * m)).powi(2);
+        assert!((s.above[252] - k(candidate(252))).abs() < 1e-12 && 0.5 * s.above[252] < 10.0);
+        // The same two outcomes as paired differences (other succeeds, base fails):
+        // the difference's lower end is 2 * 0.12575 - 1.
+        let mut d = DifferenceSequence::new(BETTING, 0.9);
+        d.push(false, true);
+        assert_eq!(d.push(false, true), Interval { lo: 2.0 * 251.5 / 2000.0 - 1.0, hi: 1.0 });
+    }
+
+    /// A difference separates from 0 exactly when its interval excludes 0: the grid has
+    /// no candidate at 1/2, and the interval's ends are rejected candidates.
+    #[test]
+    fn a_betting_difference_separates_with_its_interval() {
+        let rule = StopRule {
+            sequence: BETTING,
+            confidence: 0.9,
+            difference_confidence: 0.9,
+            precision: 0.0,
+            min_trials: 1,
+            max_trials: 400,
+        };
+        let mut rng = Rng::new(5);
+        for _ in 0..50 {
+            let base: Vec<bool> = (0..400).map(|_| rng.chance(0.5)).collect();
+            let arm: Vec<bool> = (0..400).map(|_| rng.chance(0.7)).collect();
+            let Some((n, Stop::Separated { difference })) = stop_point(&base, &arm, &rule) else { continue };
+            let mut d = DifferenceSequence::new(BETTING, 0.9);
+            let before: Vec<Interval> =
+                base.iter().zip(&arm).take(n as usize).map(|(&b, &o)| d.push(b, o)).collect();
+            assert_eq!(before.last(), Some(&difference));
+            assert!(difference.lo > 0.0, "{difference:?}");
+            assert!(
+                before[..n as usize - 1].iter().all(|i| i.side_of_zero() == 0),
+                "separated at n = {n} first"
+            );
+        }
     }
 
     #[test]
     fn intervals_shrink_around_the_rate_and_never_widen() {
-        let mut s = RateSequence::new(0.9);
-        let mut last = s.interval();
-        let mut rng = Rng::new(3);
-        for _ in 0..5000 {
-            let i = s.push(rng.chance(0.3));
-            assert!(i.lo >= last.lo && i.hi <= last.hi, "{i:?} after {last:?}");
-            last = i;
+        for kind in [EB, BETTING] {
+            let mut s = RateSequence::new(kind, 0.9);
+            let mut last = s.interval();
+            let mut rng = Rng::new(3);
+            for _ in 0..5000 {
+                let i = s.push(rng.chance(0.3));
+                assert!(i.lo >= last.lo && i.hi <= last.hi, "{kind:?}: {i:?} after {last:?}");
+                last = i;
+            }
+            assert!(last.lo < 0.3 && 0.3 < last.hi && last.hi - last.lo < 0.06, "{kind:?}: {last:?}");
         }
-        assert!(last.lo < 0.3 && 0.3 < last.hi && last.hi - last.lo < 0.06, "{last:?}");
+    }
+
+    /// On the same outcomes the betting sequence is narrower than the empirical-Bernstein
+    /// one where a stopping rule looks (the mean width over 200 streams at n = 50 and
+    /// 100, for a rate and for paired differences with few and with many discordant
+    /// pairs; the two come together as n grows, printed up to 1000), and it separates a
+    /// 12-point gain sooner (PIP's on the quickstart: base 72%, 5% of base successes
+    /// and 43% of base failures flip).
+    #[test]
+    fn betting_is_tighter_than_empirical_bernstein() {
+        let width = |i: Interval| i.hi - i.lo;
+        let checkpoints = [50, 100, 400, 1000];
+        for (what, p_base, p_other) in
+            [("rate 0.3", 0.3, 0.3), ("pairs 0.8 / 0.85", 0.8, 0.85), ("pairs 0.5 / 0.5", 0.5, 0.5)]
+        {
+            let mut sums = [[0.0; 4]; 2];
+            for k in 0..200 {
+                let mut rng = Rng::new(derive_seed(9, k));
+                let stream: Vec<(bool, bool)> =
+                    (0..1000).map(|_| (rng.chance(p_base), rng.chance(p_other))).collect();
+                for (sum, kind) in sums.iter_mut().zip([EB, BETTING]) {
+                    let mut rate = RateSequence::new(kind, 0.9);
+                    let mut pairs = DifferenceSequence::new(kind, 0.9);
+                    for (t, &(b, o)) in stream.iter().enumerate() {
+                        let i = if what.starts_with("rate") { rate.push(o) } else { pairs.push(b, o) };
+                        if let Some(slot) = checkpoints.iter().position(|&n| n == t + 1) {
+                            sum[slot] += width(i);
+                        }
+                    }
+                }
+            }
+            for (slot, n) in checkpoints.iter().enumerate() {
+                let ratio = sums[1][slot] / sums[0][slot];
+                eprintln!("{what}: betting width / empirical-Bernstein width at n = {n}: {ratio:.3}");
+                assert!(*n > 100 || ratio < 0.95, "{what} at n = {n}: {ratio}");
+            }
+        }
+        let rule = |sequence| StopRule {
+            sequence,
+            confidence: 0.9,
+            difference_confidence: 0.9,
+            precision: 0.0,
+            min_trials: 1,
+            max_trials: 1000,
+        };
+        let [eb, betting] = [EB, BETTING].map(|kind| {
+            let trials: u32 = (0..200)
+                .map(|k| {
+                    let mut rng = Rng::new(derive_seed(10, k));
+                    let base: Vec<bool> = (0..1000).map(|_| rng.chance(0.72)).collect();
+                    let arm: Vec<bool> =
+                        base.iter().map(|&b| b != rng.chance(if b { 0.05 } else { 0.43 })).collect();
+                    stop_point(&base, &arm, &rule(kind)).expect("runs to its end").0
+                })
+                .sum();
+            f64::from(trials) / 200.0
+        });
+        eprintln!(
+            "a 12-point gain separates after {eb:.1} trials (empirical Bernstein), {betting:.1} (betting)"
+        );
+        assert!(betting < 0.8 * eb, "{betting} {eb}");
     }
 
     /// The rule fires on the first n where the paired interval excludes 0, never
     /// before `min_trials`, and otherwise at `max_trials`.
     #[test]
     fn the_stopping_rule_on_hand_made_outcomes() {
-        let rule = StopRule { confidence: 0.9, precision: 0.0, min_trials: 10, max_trials: 400 };
+        let rule = StopRule {
+            sequence: EB,
+            confidence: 0.9,
+            difference_confidence: 0.9,
+            precision: 0.0,
+            min_trials: 10,
+            max_trials: 400,
+        };
         // The arm always fails where the first always succeeds: separated quickly.
         let (n, why) = stop_point(&[true; 400], &[false; 400], &rule).unwrap();
         assert!(matches!(why, Stop::Separated { difference } if difference.hi < 0.0), "{why:?}");
@@ -565,18 +948,24 @@ mod tests {
     }
 
     /// The guarantee, by simulation: at confidence 0.9, in at least 90% of 10,000
-    /// sequences the interval covers the true rate at every n up to 2000, for rates
+    /// sequences the interval covers the true rate at every n up to 2000 (betting: 1000),
+    /// for rates
     /// from 0.02 to 0.9, and the paired difference for discordance from 5% to 60%.
     /// Peeking at the fixed-n interval after every trial does not: printed beside.
     #[test]
     fn coverage_holds_at_every_n_and_peeking_does_not() {
         let (sequences, n, confidence) = (10_000, 2000, 0.9);
+        // Betting costs a pass over its live candidates per outcome: up to 1000 trials,
+        // the most the paper's specs run.
+        let steps = |kind: SequenceKind| if kind == BETTING { 1000 } else { n };
         for p in [0.02, 0.1, 0.3, 0.5, 0.9] {
-            let cs = share_always(sequences, |rng| {
-                let mut s = RateSequence::new(confidence);
-                (0..n).all(|_| {
-                    let i = s.push(rng.chance(p));
-                    i.lo <= p && p <= i.hi
+            let [eb, betting] = [EB, BETTING].map(|kind| {
+                share_always(sequences, |rng| {
+                    let mut s = RateSequence::new(kind, confidence);
+                    (0..steps(kind)).all(|_| {
+                        let i = s.push(rng.chance(p));
+                        i.lo <= p && p <= i.hi
+                    })
                 })
             });
             let peek = share_always(sequences, |rng| {
@@ -588,9 +977,10 @@ mod tests {
                 })
             });
             eprintln!(
-                "rate {p}: confidence sequence covers at every n in {cs:.4}, Wilson peeked at every n {peek:.4}"
+                "rate {p}: covered at every n by empirical Bernstein in {eb:.4}, by betting in {betting:.4}, \
+                 by Wilson peeked at every n in {peek:.4}"
             );
-            assert!(cs >= 0.9, "rate {p}: {cs}");
+            assert!(eb >= 0.9 && betting >= 0.9, "rate {p}: {eb} {betting}");
             assert!(peek < 0.9, "rate {p}: peeking covered {peek}");
         }
         // Pairs: discordance q split between the two sides as (q/2 + d/2, q/2 - d/2).
@@ -606,12 +996,14 @@ mod tests {
                     (true, true)
                 }
             };
-            let cs = share_always(sequences, |rng| {
-                let mut s = DifferenceSequence::new(confidence);
-                (0..n).all(|_| {
-                    let (b, o) = draw(rng);
-                    let i = s.push(b, o);
-                    i.lo <= d && d <= i.hi
+            let [eb, betting] = [EB, BETTING].map(|kind| {
+                share_always(sequences, |rng| {
+                    let mut s = DifferenceSequence::new(kind, confidence);
+                    (0..steps(kind)).all(|_| {
+                        let (b, o) = draw(rng);
+                        let i = s.push(b, o);
+                        i.lo <= d && d <= i.hi
+                    })
                 })
             });
             let peek = share_always(sequences, |rng| {
@@ -627,10 +1019,135 @@ mod tests {
                 })
             });
             eprintln!(
-                "difference {d:+} at discordance {q}: confidence sequence {cs:.4}, paired Wald peeked {peek:.4}"
+                "difference {d:+} at discordance {q}: empirical Bernstein {eb:.4}, betting {betting:.4}, \
+                 paired Wald peeked {peek:.4}"
             );
-            assert!(cs >= 0.9, "q {q} d {d}: {cs}");
+            assert!(eb >= 0.9 && betting >= 0.9, "q {q} d {d}: {eb} {betting}");
             assert!(peek < 0.9, "q {q} d {d}: peeking covered {peek}");
         }
+    }
+
+    /// A spec of `arms` arms, all improving, over `rounds` rounds, `trials` trials, with
+    /// the anytime rule on `sequence` and `family`.
+    fn family_spec(arms: usize, rounds: u32, trials: u32, sequence: SequenceKind, family: Family) -> Spec {
+        let arms: String = (0..arms)
+            .map(|a| {
+                format!(
+                    "[[arms]]\nname = \"a{a}\"\npolicy = \"p\"\nstrategy = {{ name = \"base\" }}\n\
+                     improve = {{ recipe = \"bc\" }}\n"
+                )
+            })
+            .collect();
+        let text = format!(
+            "name = \"f\"\ntask = \"peg-slot\"\ntrials = {trials}\n[policies]\np = \"sha256:{}\"\n\
+             [rounds]\ncount = {}\nrollouts = 10\n[stopping]\nrule = \"anytime\"\nsequence = \"{}\"\n\
+             family = \"{}\"\n{arms}",
+            "0".repeat(64),
+            rounds - 1,
+            sequence.name(),
+            family.name()
+        );
+        crate::spec::parse("f.toml", &text).unwrap()
+    }
+
+    /// Hand-counted families: 6 arms over 3 rounds make 5 comparisons a round; a round's
+    /// family splits 10% over 5, the experiment's over 15. With only the first arm
+    /// improving none of the later rounds has a comparison.
+    #[test]
+    fn a_family_splits_the_error_over_its_comparisons() {
+        for (family, size) in [(Family::None, 1), (Family::Round, 5), (Family::Experiment, 15)] {
+            let spec = family_spec(6, 3, 100, BETTING, family);
+            for round in 0..3 {
+                assert_eq!((spec.comparisons(round), spec.family_size(round)), (5, size), "{family:?}");
+                let rule = spec.stop_rule(round).unwrap();
+                assert!((rule.difference_confidence - (1.0 - 0.1 / f64::from(size))).abs() < 1e-15);
+                assert_eq!((rule.confidence, rule.sequence), (0.9, BETTING));
+            }
+        }
+        // The 4-arm spec with rounds: round 1 holds one comparison (better against base's
+        // round 0), so the experiment's family has 4.
+        let mut rounds = spec(200, true);
+        rounds.stopping =
+            Some(crate::spec::StoppingSpec { family: Family::Experiment, ..rounds.stopping.unwrap() });
+        assert_eq!((rounds.comparisons(0), rounds.comparisons(1), rounds.family_size(0)), (3, 1, 4));
+        // evaluate() puts the family's level on every comparison.
+        let all = evaluate(&rounds, &outcomes(&rounds, 0, 50));
+        assert_eq!(all[&(3, 0)].vs_first_confidence, Some(1.0 - 0.1 / 4.0));
+        assert_eq!(all[&(0, 0)].vs_first_confidence, None);
+    }
+
+    /// The family-wise guarantee, by simulation of 10,000 whole experiments: 6 arms (the
+    /// first and five compared with it) over 3 rounds, 500 trials, the anytime rule with
+    /// the experiment's family. Each arm's trials are paired with the first arm's (base
+    /// succeeds on 70%; an arm differs from base on about 14% of the trials). With every
+    /// arm equal to base, no comparison may separate; with two arms 2 points above and
+    /// below, none may separate with the wrong sign: in at most 10% of the experiments for
+    /// both sequences, and all 15 intervals cover their truth together in at least 90%.
+    /// Without the family the same experiments err far more often (printed).
+    #[test]
+    fn a_family_holds_together_under_the_stopping_rule() {
+        let (experiments, trials) = (10_000u64, 500u32);
+        for differences in [[0.0; 5], [0.02, -0.02, 0.0, 0.0, 0.0]] {
+            for sequence in [EB, BETTING] {
+                let mut line = Vec::new();
+                for family in [Family::None, Family::Experiment] {
+                    let spec = family_spec(6, 3, trials, sequence, family);
+                    let rules: Vec<StopRule> = (0..3).map(|r| spec.stop_rule(r).unwrap()).collect();
+                    let run = |k: u64| {
+                        let mut rng = Rng::new(derive_seed(31, k));
+                        let (mut wrong, mut covered) = (false, true);
+                        for rule in &rules {
+                            let base: Vec<bool> = (0..trials).map(|_| rng.chance(0.7)).collect();
+                            for &d in &differences {
+                                // Flip a base success with 0.1, a failure with (0.07 + d) / 0.3.
+                                let arm: Vec<bool> = base
+                                    .iter()
+                                    .map(|&b| b != rng.chance(if b { 0.1 } else { (0.07 + d) / 0.3 }))
+                                    .collect();
+                                let interval = read(&base, &arm, rule).difference;
+                                let sign = interval.side_of_zero();
+                                wrong |= sign != 0 && f64::from(sign) * d <= 0.0;
+                                covered &= interval.lo <= d && d <= interval.hi;
+                            }
+                        }
+                        (wrong, covered)
+                    };
+                    let (wrong, covered) = in_parallel(experiments, run);
+                    let (error, coverage) =
+                        (wrong as f64 / experiments as f64, covered as f64 / experiments as f64);
+                    line.push(format!(
+                        "family {}: family-wise error {error:.4}, all covered {coverage:.4}",
+                        family.name()
+                    ));
+                    if family == Family::Experiment {
+                        assert!(
+                            error <= 0.1 && coverage >= 0.9,
+                            "{differences:?} {sequence:?}: {error} {coverage}"
+                        );
+                    }
+                }
+                eprintln!("differences {differences:?}, {}: {}", sequence.name(), line.join("; "));
+            }
+        }
+    }
+
+    /// Runs `run(0..count)` over the machine's threads: how many runs gave true in each
+    /// of the two results.
+    fn in_parallel(count: u64, run: impl Fn(u64) -> (bool, bool) + Sync) -> (u64, u64) {
+        let threads = std::thread::available_parallelism().map_or(1, |n| n.get() as u64);
+        std::thread::scope(|scope| {
+            let handles: Vec<_> = (0..threads)
+                .map(|t| {
+                    let run = &run;
+                    scope.spawn(move || {
+                        (t..count)
+                            .step_by(threads as usize)
+                            .map(run)
+                            .fold((0, 0), |(a, b), (x, y)| (a + u64::from(x), b + u64::from(y)))
+                    })
+                })
+                .collect();
+            handles.into_iter().map(|h| h.join().expect("runs")).fold((0, 0), |(a, b), (x, y)| (a + x, b + y))
+        })
     }
 }

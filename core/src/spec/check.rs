@@ -300,6 +300,8 @@ impl Spec {
                 ("precision", stopping.precision.is_some()),
                 ("min_trials", stopping.min_trials.is_some()),
                 ("max_trials", stopping.max_trials.is_some()),
+                ("sequence", stopping.sequence != Default::default()),
+                ("family", stopping.family != Default::default()),
             ];
             if let Some((key, _)) = given.iter().find(|(_, g)| *g) {
                 return bad(format!(

@@ -249,6 +249,73 @@ pub struct StoppingSpec {
     /// The most trials an arm runs: the spec's `trials`, which this may only repeat.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_trials: Option<u32>,
+    /// Which confidence sequence the rule reads; left out (and so in the experiment's
+    /// id) when it is the default, so that older specs keep their ids and their stops.
+    #[serde(default, skip_serializing_if = "SequenceKind::is_default")]
+    pub sequence: SequenceKind,
+    /// Which comparisons share the spec's error budget; left out when "none".
+    #[serde(default, skip_serializing_if = "Family::is_none")]
+    pub family: Family,
+}
+
+/// `[stopping] sequence`: the confidence sequence of rates and paired differences
+/// ([`crate::sequential`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SequenceKind {
+    /// The predictable plug-in empirical-Bernstein sequence (closed form): the first
+    /// one flywheel had, kept as the default so that stored experiments stop where
+    /// they stopped.
+    #[default]
+    EmpiricalBernstein,
+    /// The hedged-capital betting sequence: tighter on the same outcomes.
+    Betting,
+}
+
+impl SequenceKind {
+    fn is_default(&self) -> bool {
+        *self == SequenceKind::default()
+    }
+
+    /// Its name in a spec and in tables.
+    pub fn name(self) -> &'static str {
+        match self {
+            SequenceKind::EmpiricalBernstein => "empirical-bernstein",
+            SequenceKind::Betting => "betting",
+        }
+    }
+}
+
+/// `[stopping] family`: the comparisons (each arm's paired difference to the arm it is
+/// compared with) whose intervals hold together at the spec's confidence. The error
+/// budget `1 - confidence` is split evenly over the family's comparisons (Bonferroni),
+/// which holds under any dependence between them and under the stopping rule, because
+/// each sequence holds at every n at once.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Family {
+    /// Each comparison holds at the spec's confidence on its own.
+    #[default]
+    None,
+    /// The comparisons of one round hold together.
+    Round,
+    /// Every comparison of every round holds together.
+    Experiment,
+}
+
+impl Family {
+    fn is_none(&self) -> bool {
+        *self == Family::None
+    }
+
+    /// Its name in a spec and in tables.
+    pub fn name(self) -> &'static str {
+        match self {
+            Family::None => "none",
+            Family::Round => "round",
+            Family::Experiment => "experiment",
+        }
+    }
 }
 
 /// `[stopping] rule`: a fixed number of trials per arm (today's design), or stopping
