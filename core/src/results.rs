@@ -10,7 +10,7 @@ use crate::metrics::{EpisodeMetrics, Summary, paired};
 use crate::pipeline::Stage;
 use crate::schedule::ExperimentState;
 use crate::sequential::{self, Anytime, Outcomes};
-use crate::spec::{IntervalKind, Replicate, Spec};
+use crate::spec::{Family, IntervalKind, Replicate, SequenceKind, Spec};
 use crate::stats::{Interval, clopper_pearson, wilson};
 
 /// An arm as the tables name it.
@@ -80,6 +80,27 @@ pub struct Saving {
     /// Episodes recorded past a stopping point (jobs in flight when the rule fired),
     /// kept in the database and left out of the rows.
     pub past_stop: u64,
+    /// The confidence sequence of the anytime intervals.
+    #[serde(default)]
+    pub sequence: SequenceKind,
+    /// The family the comparisons' error is split over.
+    #[serde(default)]
+    pub family: Family,
+    /// Per round with comparisons: how many, and the level each difference holds at.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub levels: Vec<RoundLevel>,
+}
+
+/// A round's paired comparisons and the level each one's anytime interval holds at.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RoundLevel {
+    pub round: u32,
+    pub comparisons: u32,
+    /// The comparisons whose intervals hold together with these at the spec's
+    /// confidence (1 with no family).
+    pub family: u32,
+    /// The confidence of each comparison's interval on its own.
+    pub confidence: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -216,10 +237,24 @@ pub fn compute(id: &str, state: ExperimentState, spec: &Spec, arms: &[Arm], epis
         row.anytime = anytime.get(&(row.arm, row.round)).copied();
         row.replicate = spec.arms.get(row.arm as usize).and_then(|a| a.replicate.clone());
     }
-    let saving = spec.stop_rule(0).map(|_| Saving {
+    let saving = spec.stop_rule(0).map(|rule| Saving {
         counted: eval.len() as u64,
         fixed: spec.stages().iter().filter(|s| matches!(s, Stage::Eval { .. })).map(|s| s.units(spec)).sum(),
         past_stop: (recorded.len() - eval.len()) as u64,
+        sequence: rule.sequence,
+        family: spec.stopping.map(|s| s.family).unwrap_or_default(),
+        levels: (0..=spec.round_count())
+            .filter(|&r| spec.comparisons(r) > 0)
+            .filter_map(|r| {
+                let rule = spec.stop_rule(r)?;
+                Some(RoundLevel {
+                    round: r,
+                    comparisons: spec.comparisons(r),
+                    family: spec.family_size(r),
+                    confidence: rule.difference_confidence,
+                })
+            })
+            .collect(),
     });
     let pooled = pooled(spec, &rows, &eval, &baseline);
     Results {
@@ -517,15 +552,46 @@ fn stop_text(results: &Results, row: &Row) -> String {
     row.anytime.and_then(|a| a.stopped(name)).unwrap_or_default()
 }
 
-/// The summary line of anytime stopping: the episodes counted against the fixed design.
-pub fn saving_line(saving: &Saving) -> String {
+/// The summary line of anytime stopping (`None` with a fixed design): the episodes
+/// counted against the fixed design, and which sequence and family the anytime
+/// intervals are, at which levels.
+pub fn saving_line(results: &Results) -> Option<String> {
+    let saving = results.saving.as_ref()?;
     let share = if saving.fixed == 0 { 0.0 } else { 1.0 - saving.counted as f64 / saving.fixed as f64 };
-    format!(
-        "anytime stopping: {} of the fixed design's {} evaluation episodes counted ({}% saved)\n",
+    Some(format!(
+        "anytime stopping: {} of the fixed design's {} evaluation episodes counted ({}% saved); {}\n",
         saving.counted,
         saving.fixed,
-        pct(share)
-    )
+        pct(share),
+        levels_text(results.confidence, saving)
+    ))
+}
+
+/// "betting sequences: rates at 90% each, the 5 differences of the experiment together
+/// at 90% (each at 98.00%)".
+fn levels_text(confidence: f64, saving: &Saving) -> String {
+    let level = |c: f64| format!("{:.2}%", 100.0 * c);
+    let whole = format!("{}%", pct(confidence).trim_end_matches(".0"));
+    let differences = match saving.family {
+        Family::None => format!("differences at {whole} each"),
+        Family::Experiment => {
+            let first = saving.levels.first();
+            format!(
+                "the {} differences of the experiment together at {whole} (each at {})",
+                first.map_or(0, |l| l.family),
+                first.map_or(whole.clone(), |l| level(l.confidence))
+            )
+        }
+        Family::Round => {
+            let rounds: Vec<String> = saving
+                .levels
+                .iter()
+                .map(|l| format!("round {}: {}, each at {}", l.round, l.family, level(l.confidence)))
+                .collect();
+            format!("each round's differences together at {whole} ({})", rounds.join("; "))
+        }
+    };
+    format!("{} sequences: rates at {whole} each, {differences}", saving.sequence.name())
 }
 
 /// A CSV field, quoted when it holds a comma, a quote or a newline.
@@ -584,8 +650,18 @@ pub fn table(results: &Results) -> Vec<Vec<String>> {
         "collected",
     ];
     let anytime = results.saving.is_some();
+    // With a family, the level the differences hold at on their own, when they share one.
+    let versus = match results.saving.as_ref().map(|s| (s.family, &s.levels)) {
+        Some((family, levels))
+            if family != Family::None && levels.windows(2).all(|w| w[0].confidence == w[1].confidence) =>
+        {
+            levels.first().map(|l| format!("vs first (anytime, {:.2}% each)", 100.0 * l.confidence))
+        }
+        _ => None,
+    }
+    .unwrap_or_else(|| "vs first (anytime)".to_owned());
     if anytime {
-        header.extend(["anytime CI", "vs first (anytime)", "stopped"]);
+        header.extend(["anytime CI", &versus, "stopped"]);
     }
     let mut rows: Vec<Vec<String>> = vec![header.iter().map(|h| h.to_string()).collect()];
     for r in &results.rows {
@@ -697,7 +773,7 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
                  diff_vs_previous,previous_lo,previous_hi,previous_p_value,\
                  failures_idle_share,variance_idle,variance_active,mean_steps,mean_perturbations,unstable,\
                  collected,collected_successes,anytime_trials,anytime_lo,anytime_hi,anytime_diff_lo,anytime_diff_hi,\
-                 stop_reason\n",
+                 stop_reason,anytime_diff_confidence\n",
             );
             for r in &results.rows {
                 let s = &r.summary;
@@ -712,6 +788,7 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
                     opt(a.and_then(|a| a.vs_first).map(|i| i.lo)),
                     opt(a.and_then(|a| a.vs_first).map(|i| i.hi)),
                     csv_field(&stop_text(results, r)),
+                    opt(a.and_then(|a| a.vs_first_confidence)),
                 ]
                 .join(",");
                 out += &format!(
@@ -750,9 +827,7 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
                 }
             );
             out += &aligned(&rows);
-            if let Some(saving) = &results.saving {
-                out += &saving_line(saving);
-            }
+            out += &saving_line(results).unwrap_or_default();
             if !results.pooled.is_empty() {
                 out += &pooled_table(results);
             }

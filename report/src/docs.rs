@@ -119,8 +119,8 @@ fn state_line(p: &Published) -> String {
         )
     };
     // What stopping saved is known once every arm has stopped or run out.
-    if let Some(saving) = r.saving.as_ref().filter(|_| r.state == "done") {
-        line += &format!("; {}", results::saving_line(saving).trim_end());
+    if let Some(saving) = results::saving_line(r).filter(|_| r.state == "done") {
+        line += &format!("; {}", saving.trim_end());
     }
     line + "."
 }

@@ -1,7 +1,9 @@
 //! Anytime stopping end to end, through the real `flywheel run` on the embedded
 //! coordinator: a clearly worse arm stops early, the arms it cannot be told from run
 //! every trial, and a run killed mid-way and resumed stops at the same n with the same
-//! table.
+//! table; with the betting sequence and a family, the coordinator stops at the n the
+//! pure rule gives on the recorded outcomes at the family's level, and the tables say
+//! which sequence and level.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -10,8 +12,9 @@ use coordinator::db::Db;
 use flywheel_core::results::Results;
 use flywheel_core::schedule::{ExperimentState, JobStatus};
 use flywheel_core::sequential::Stop;
+use flywheel_core::spec::{Family, SequenceKind};
 
-use crate::pipeline::{comparable, kill_after, results_of, run};
+use crate::pipeline::{comparable, episodes, kill_after, results_of, run};
 use crate::support::flywheel_bin;
 
 /// A BC policy for peg-slot (`flywheel train`, 60 epochs, hidden [256, 256], chunk 50,
@@ -125,4 +128,56 @@ async fn a_clearly_worse_arm_stops_early_and_a_resumed_run_stops_at_the_same_n()
     assert_eq!(check_stops(&resumed), n);
     assert_eq!(comparable(&resumed), comparable(&whole));
     assert_eq!(table(&data, &whole.experiment_id), text);
+}
+
+/// The same arms with `sequence = "betting"` and `family = "experiment"`: two
+/// comparisons share the 10%, so each difference holds at 95%. The coordinator stops
+/// noise where `read` stops it on the recorded outcomes under that rule, with the same
+/// interval (a 90% one would be narrower), twin and base run every trial, and the
+/// table, the CSV and the JSON say which sequence and levels.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn betting_with_a_family_stops_where_the_pure_rule_does() {
+    use flywheel_core::sequential::read;
+    let dir = tempfile::tempdir().unwrap();
+    let spec = dir.path().join("betting.toml");
+    let text = spec_text()
+        .replace("min_trials = 20\n", "min_trials = 20\nsequence = \"betting\"\nfamily = \"experiment\"\n");
+    std::fs::write(&spec, &text).unwrap();
+    let data = dir.path().join("data");
+    let results = results_of(&run(&data, &spec, &[]));
+    let n = check_stops(&results);
+    let parsed = flywheel_core::spec::parse("betting.toml", &text).unwrap();
+    let rule = parsed.stop_rule(0).unwrap();
+    assert!((rule.difference_confidence - 0.95).abs() < 1e-12, "{rule:?}");
+    let outcomes = |arm: u32, rows: &[coordinator::db::EpisodeRow]| {
+        let mut by_trial: Vec<(u32, bool)> =
+            rows.iter().filter(|e| e.arm == arm).map(|e| (e.trial, e.metrics.success)).collect();
+        by_trial.sort_unstable();
+        by_trial.into_iter().map(|(_, s)| s).collect::<Vec<bool>>()
+    };
+    let rows = episodes(&data, &results.experiment_id).await;
+    let (base, noise) = (outcomes(0, &rows), outcomes(2, &rows));
+    let reading = read(&base, &noise, &rule);
+    assert_eq!((reading.trials, reading.stop), (n, results.rows[2].anytime.unwrap().stop));
+    assert_eq!(results.rows[2].anytime.unwrap().vs_first, Some(reading.difference));
+    assert_eq!(results.rows[2].anytime.unwrap().vs_first_confidence, Some(rule.difference_confidence));
+    let text = table(&data, &results.experiment_id);
+    assert!(
+        text.contains("betting sequences: rates at 90% each, the 2 differences of the experiment together at 90% (each at 95.00%)"),
+        "{text}"
+    );
+    assert!(text.contains("vs first (anytime, 95.00% each)"), "{text}");
+    let saving = results.saving.unwrap();
+    assert_eq!((saving.sequence, saving.family), (SequenceKind::Betting, Family::Experiment));
+    let csv = Command::new(flywheel_bin())
+        .arg("--data-dir")
+        .arg(&data)
+        .args(["results", &results.experiment_id, "--format", "csv"])
+        .output()
+        .unwrap();
+    let csv = String::from_utf8(csv.stdout).unwrap();
+    let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+    let column = header.iter().position(|h| *h == "anytime_diff_confidence").unwrap();
+    let noise_row: Vec<&str> = csv.lines().nth(3).unwrap().split(',').collect();
+    assert_eq!(noise_row[column].parse::<f64>().unwrap(), rule.difference_confidence, "{csv}");
 }

@@ -268,7 +268,7 @@ async fn experiment(State(c): State<Coordinator>, Path(id): Path<String>) -> Ans
             @match &results {
                 Ok(r) => {
                     (cells_table(&results::table(r)))
-                    @if let Some(saving) = &r.saving { p { (results::saving_line(saving)) } }
+                    @if let Some(line) = results::saving_line(r) { p { (line) } }
                     @if r.rows.iter().any(|row| row.summary.episodes > 0) {
                         img src={ "/experiments/" (e.experiment_id) "/fig3.svg" } alt="Fig. 3: success per arm";
                         @if rounds {

@@ -294,6 +294,29 @@ strategy = { name = "noise", std = 0.1 }
         assert_ne!(defaults.id(), none.id());
     }
 
+    /// `sequence` and `family` left at their defaults keep the experiment's id (stored
+    /// experiments stop where they stopped); others change it and reach the rule.
+    #[test]
+    fn sequence_and_family_keep_the_id_at_their_defaults() {
+        use crate::spec::{Family, SequenceKind};
+        let anytime = parse("s.toml", &with("rule = \"anytime\"")).unwrap();
+        let defaults = parse(
+            "s.toml",
+            &with("rule = \"anytime\"\nsequence = \"empirical-bernstein\"\nfamily = \"none\""),
+        )
+        .unwrap();
+        assert_eq!(defaults.id(), anytime.id());
+        let rule = defaults.stop_rule(0).unwrap();
+        assert_eq!((rule.sequence, rule.difference_confidence), (SequenceKind::EmpiricalBernstein, 0.9));
+        let betting =
+            parse("s.toml", &with("rule = \"anytime\"\nsequence = \"betting\"\nfamily = \"round\"")).unwrap();
+        assert_ne!(betting.id(), anytime.id());
+        let stopping = betting.stopping.unwrap();
+        assert_eq!((stopping.sequence, stopping.family), (SequenceKind::Betting, Family::Round));
+        // One arm is compared with base: a family of one holds at the spec's level.
+        assert_eq!((betting.family_size(0), betting.stop_rule(0).unwrap().difference_confidence), (1, 0.9));
+    }
+
     /// `[placement] train = "any"` is the default and keeps the experiment's id; the
     /// others are kept, and place the trainings.
     #[test]
@@ -333,6 +356,20 @@ strategy = { name = "noise", std = 0.1 }
         let e = error("rule = \"sometimes\"");
         assert!(
             e.starts_with("s.toml:20:8: rule: unknown variant `sometimes`, expected `fixed` or `anytime`"),
+            "{e}"
+        );
+        assert_eq!(
+            error("rule = \"fixed\"\nfamily = \"experiment\""),
+            "s.toml:19:1: [stopping]: family is a setting of rule = \"anytime\": rule = \"fixed\" runs every trial"
+        );
+        let e = error("rule = \"anytime\"\nsequence = \"hoeffding\"");
+        assert!(
+            e.starts_with("s.toml:21:12: sequence: unknown variant `hoeffding`, expected `empirical-bernstein` or `betting`"),
+            "{e}"
+        );
+        let e = error("rule = \"anytime\"\nfamily = \"all\"");
+        assert!(
+            e.contains("family: unknown variant `all`, expected one of `none`, `round`, `experiment`"),
             "{e}"
         );
         let e = error("rule = \"anytime\"\ndecide = \"best\"");
