@@ -181,3 +181,103 @@ async fn betting_with_a_family_stops_where_the_pure_rule_does() {
     let noise_row: Vec<&str> = csv.lines().nth(3).unwrap().split(',').collect();
     assert_eq!(noise_row[column].parse::<f64>().unwrap(), rule.difference_confidence, "{csv}");
 }
+
+/// The confidence sequences agree with an independent implementation in Python
+/// (`tests/peers/confseq.py`, numpy, written from Waudby-Smith and Ramdas's equations
+/// and the conventions of `flywheel_core::sequential`'s docs, not from its code): at
+/// every n of 10 outcome streams (rates near 0, in the middle and near 1, paired
+/// differences with few and many discordant pairs, streams of 1 and 2 outcomes, and one
+/// whose sequence empties: 100 successes then 900 failures), for both sequences at the
+/// spec's 90%, a family of 5 and a family of 15, both ends within 1e-9.
+#[test]
+fn the_sequences_agree_with_an_independent_python_implementation() {
+    use flywheel_core::rng::{Rng, derive_seed};
+    use flywheel_core::sequential::MeanSequence;
+
+    let python = worker::native::BUILT_IN_ASSETS
+        .map(|a| Path::new(a).with_file_name("venv").join("bin/python3"))
+        .filter(|p| p.is_file())
+        .expect("the venv of scripts/setup.sh");
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/peers/confseq.py");
+    let mut streams: Vec<Vec<f64>> = Vec::new();
+    for (k, p) in [0.02, 0.3, 0.7, 0.97].into_iter().enumerate() {
+        let mut rng = Rng::new(derive_seed(41, k as u64));
+        streams.push((0..1000).map(|_| f64::from(u8::from(rng.chance(p)))).collect());
+    }
+    // Paired differences as the sequences see them: (other - base + 1) / 2.
+    for (k, (up, down)) in [(0.08, 0.02), (0.25, 0.25), (0.1, 0.3)].into_iter().enumerate() {
+        let mut rng = Rng::new(derive_seed(42, k as u64));
+        streams.push(
+            (0..1000)
+                .map(|_| {
+                    let u = rng.next_f64();
+                    if u < up {
+                        1.0
+                    } else if u < up + down {
+                        0.0
+                    } else {
+                        0.5
+                    }
+                })
+                .collect(),
+        );
+    }
+    streams.extend([vec![1.0], vec![0.0, 0.5]]);
+    streams.push((0..1000).map(|t| if t < 100 { 1.0 } else { 0.0 }).collect());
+    let confidences = [0.9, 1.0 - 0.1 / 5.0, 1.0 - 0.1 / 15.0];
+    let kinds = [SequenceKind::EmpiricalBernstein, SequenceKind::Betting];
+    let mut cases = Vec::new();
+    for kind in kinds {
+        for confidence in confidences {
+            for x in &streams {
+                cases.push((kind, confidence, x.clone()));
+            }
+        }
+    }
+    assert_eq!(cases.len(), 60);
+    let input = serde_json::json!({
+        "streams": cases
+            .iter()
+            .map(|(kind, confidence, x)| serde_json::json!({"sequence": kind.name(), "confidence": confidence, "x": x}))
+            .collect::<Vec<_>>()
+    });
+    let input_path = tempfile::NamedTempFile::new().unwrap();
+    std::fs::write(input_path.path(), input.to_string()).unwrap();
+    let out = Command::new(python)
+        .arg(&script)
+        .stdin(std::fs::File::open(input_path.path()).unwrap())
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}: {}", script.display(), String::from_utf8_lossy(&out.stderr));
+    let theirs: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let theirs = theirs["intervals"].as_array().unwrap();
+    assert_eq!(theirs.len(), cases.len());
+    let (mut worst, mut emptied) = (0.0f64, 0);
+    for ((kind, confidence, x), their) in cases.iter().zip(theirs) {
+        let mut mine = MeanSequence::new(*kind, *confidence);
+        let ends = |key: &str| -> Vec<f64> {
+            their[key].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect()
+        };
+        let (lo, hi) = (ends("lo"), ends("hi"));
+        assert_eq!((lo.len(), hi.len()), (x.len(), x.len()));
+        for (t, &xt) in x.iter().enumerate() {
+            let i = mine.push(xt);
+            let gap = (i.lo - lo[t]).abs().max((i.hi - hi[t]).abs());
+            assert!(
+                gap <= 1e-9,
+                "{} at {confidence}, stream of {} outcomes, n = {}: flywheel [{}, {}], Python [{}, {}]",
+                kind.name(),
+                x.len(),
+                t + 1,
+                i.lo,
+                i.hi,
+                lo[t],
+                hi[t]
+            );
+            worst = worst.max(gap);
+        }
+        emptied += usize::from(mine.interval().lo == mine.interval().hi);
+    }
+    assert!(emptied >= kinds.len() * confidences.len(), "the emptying stream must collapse every sequence");
+    eprintln!("confidence sequences: the largest difference from the Python implementation is {worst:.1e}");
+}
