@@ -85,7 +85,9 @@ fn anytime(status: &pb::StatusReply) -> String {
         }
         let versus = match (a.vs_first, a.against.and_then(|b| status.arms.iter().find(|x| x.arm == b))) {
             (Some(i), Some(first)) => {
-                format!("  vs {} [{:+.1}, {:+.1}]", first.name, 100.0 * i.lo, 100.0 * i.hi)
+                // The level the difference holds at on its own (a family's share of the error).
+                let level = a.vs_first_confidence.map_or(String::new(), |c| format!(" at {:.2}%", 100.0 * c));
+                format!("  vs {} [{:+.1}, {:+.1}]{level}", first.name, 100.0 * i.lo, 100.0 * i.hi)
             }
             _ => String::new(),
         };

@@ -253,3 +253,47 @@ fn bench_train_measures_both_sides_or_says_why_not() {
         assert!(stderr.contains("cannot import torch") && stderr.contains("give --python"), "{stderr}");
     }
 }
+
+/// `flywheel bench stopping` compares every sequence and family it is given on the same
+/// simulated specs: with two rounds of three arms (one clearly better, one equal to
+/// base), a line per sequence and family with its level (a round's 2 comparisons at
+/// 95%, the experiment's 4 at 97.5%), the clearly better arm separated in every spec, and
+/// a summary table; a sequence it does not know is refused by name.
+#[test]
+fn bench_stopping_compares_sequences_and_families() {
+    let out = Command::new(flywheel_bin())
+        .args(["bench", "stopping", "--rates", "0.5,0.95,0.5", "--rounds", "2", "--trials", "200"])
+        .args(["--runs", "40"])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    for (sequence, family, level) in [
+        ("empirical-bernstein", "none", "90.00"),
+        ("empirical-bernstein", "round", "95.00"),
+        ("empirical-bernstein", "experiment", "97.50"),
+        ("betting", "none", "90.00"),
+        ("betting", "round", "95.00"),
+        ("betting", "experiment", "97.50"),
+    ] {
+        assert!(
+            stdout.contains(&format!("{sequence} sequence, family {family} (each comparison at {level}%)")),
+            "{sequence} {family}: {stdout}"
+        );
+        assert!(stdout.contains(&format!("| {sequence} | {family} | {level}% | ")), "{stdout}");
+    }
+    assert_eq!(
+        stdout.matches("true difference +45.0 pts; separated 100.0% (wrong sign 0.00%)").count(),
+        6,
+        "{stdout}"
+    );
+    let out = Command::new(flywheel_bin())
+        .args(["bench", "stopping", "--rates", "0.5,0.6", "--sequence", "hoeffding"])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && stderr.contains("\"hoeffding\": expected empirical-bernstein or betting"),
+        "{stderr}"
+    );
+}
