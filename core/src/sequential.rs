@@ -1112,7 +1112,9 @@ mod tests {
                         }
                         (wrong, covered)
                     };
-                    let (wrong, covered) = in_parallel(experiments, run);
+                    let (wrong, covered) = (0..experiments)
+                        .map(run)
+                        .fold((0u64, 0u64), |(w, c), (x, y)| (w + u64::from(x), c + u64::from(y)));
                     let (error, coverage) =
                         (wrong as f64 / experiments as f64, covered as f64 / experiments as f64);
                     line.push(format!(
@@ -1129,25 +1131,5 @@ mod tests {
                 eprintln!("differences {differences:?}, {}: {}", sequence.name(), line.join("; "));
             }
         }
-    }
-
-    /// Runs `run(0..count)` over the machine's threads: how many runs gave true in each
-    /// of the two results.
-    fn in_parallel(count: u64, run: impl Fn(u64) -> (bool, bool) + Sync) -> (u64, u64) {
-        let threads = std::thread::available_parallelism().map_or(1, |n| n.get() as u64);
-        std::thread::scope(|scope| {
-            let handles: Vec<_> = (0..threads)
-                .map(|t| {
-                    let run = &run;
-                    scope.spawn(move || {
-                        (t..count)
-                            .step_by(threads as usize)
-                            .map(run)
-                            .fold((0, 0), |(a, b), (x, y)| (a + u64::from(x), b + u64::from(y)))
-                    })
-                })
-                .collect();
-            handles.into_iter().map(|h| h.join().expect("runs")).fold((0, 0), |(a, b), (x, y)| (a + x, b + y))
-        })
     }
 }
