@@ -13,6 +13,7 @@ mod bench_stopping;
 mod cluster;
 mod demos;
 mod doctor;
+mod export;
 mod finetune;
 mod progress;
 mod publish;
@@ -78,6 +79,8 @@ enum Command {
     /// its record with provenance, and the pages of every task published there
     /// (README.md with the tables and figures, claims.md beside the paper's).
     Publish(publish::Args),
+    /// Writes episodes (demonstrations, kept rollouts) as a LeRobot v3.0 dataset.
+    Export(export::Args),
 }
 
 /// The assets directory named on the command line, checked; `None` lets each task
@@ -135,6 +138,7 @@ fn main() -> ExitCode {
             cluster::run(&args, &cli.data_dir, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS)
         }
         Command::Publish(args) => publish::run(&args, &cli.data_dir).map(|()| ExitCode::SUCCESS),
+        Command::Export(args) => export::run(&args).map(|()| ExitCode::SUCCESS),
     };
     match result {
         Ok(code) => code,

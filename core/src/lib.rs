@@ -12,6 +12,7 @@ pub mod episode;
 pub mod idle;
 pub mod job;
 pub mod laplace;
+pub mod lerobot;
 pub mod limits;
 pub mod metrics;
 pub mod optim;

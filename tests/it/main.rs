@@ -7,6 +7,7 @@ mod cluster;
 mod dashboard;
 mod demos;
 mod deploy;
+mod export;
 mod faults;
 mod libtorch;
 mod metrics;

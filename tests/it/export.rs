@@ -1,0 +1,158 @@
+//! `flywheel export` end to end: real demonstrations and real PIP rollouts of the
+//! shipped policy (MuJoCo, libtorch) written as LeRobot v3.0 datasets and read back by
+//! pyarrow alone (`tests/peers/lerobot_parquet.py`, the setup's venv), which checks the
+//! files against LeRobot's loading rules; every frame it reads is the episode's step.
+//! LeRobot's own loader is `scripts/lerobot-check.sh`'s (it needs torch).
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use serde_json::Value;
+use worker::episode_file::read_episode;
+
+use crate::support::flywheel_bin;
+
+fn python() -> PathBuf {
+    worker::native::BUILT_IN_ASSETS
+        .map(|a| Path::new(a).with_file_name("venv").join("bin/python3"))
+        .filter(|p| p.is_file())
+        .expect("the venv of scripts/setup.sh")
+}
+
+#[track_caller]
+fn flywheel(args: &[&str]) -> String {
+    let out = Command::new(flywheel_bin()).args(args).output().unwrap();
+    assert!(out.status.success(), "flywheel {args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8(out.stdout).unwrap()
+}
+
+/// What pyarrow read of the dataset at `root`, after its checks passed.
+fn read_back(root: &Path) -> Value {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/peers/lerobot_parquet.py");
+    let out = Command::new(python()).arg(&script).arg(root).output().unwrap();
+    assert!(out.status.success(), "{}: {}", script.display(), String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// The f32 a float became in the dataset, as pyarrow gives it back (null for NaN).
+fn f32_json(x: f64) -> Value {
+    let x = x as f32;
+    if x.is_nan() { Value::Null } else { serde_json::json!(f64::from(x)) }
+}
+
+fn list(v: &[f64]) -> Value {
+    Value::Array(v.iter().map(|&x| f32_json(x)).collect())
+}
+
+/// Every frame of the dataset is its episode's step, in order, with the episode's
+/// labels; the files hold the episodes of `dir` in file-name order.
+fn check_frames(dir: &Path, read: &Value, task: &str) {
+    let mut names: Vec<PathBuf> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).collect();
+    names.sort();
+    let frames = &read["frames"];
+    let column = |key: &str, row: usize| frames[key][row].clone();
+    let mut row = 0;
+    for (e_index, path) in names.iter().enumerate() {
+        let episode = read_episode(path).unwrap();
+        let last = episode.steps.len() - 1;
+        assert_eq!(read["episodes"]["length"][e_index], episode.steps.len());
+        assert_eq!(read["episodes"]["flywheel/success"][e_index], episode.meta.success);
+        assert_eq!(read["episodes"]["flywheel/strategy"][e_index], episode.meta.strategy.as_str());
+        assert_eq!(read["episodes"]["flywheel/seed"][e_index], episode.meta.seed);
+        assert_eq!(read["episodes"]["flywheel/source"][e_index], path.file_name().unwrap().to_str().unwrap());
+        for (k, s) in episode.steps.iter().enumerate() {
+            let at = format!("{} step {k}", path.display());
+            assert_eq!(column("observation.state", row), list(&s.observation), "{at}");
+            assert_eq!(column("action", row), list(&s.action), "{at}");
+            assert_eq!(column("flywheel.joints", row), list(&s.joints), "{at}");
+            assert_eq!(column("next.reward", row), f32_json(f64::from(s.reward_stage)), "{at}");
+            assert_eq!(column("flywheel.reward_stage", row), s.reward_stage, "{at}");
+            assert_eq!(column("flywheel.idle", row), s.idle, "{at}");
+            assert_eq!(column("flywheel.perturbed", row), s.perturbed, "{at}");
+            assert_eq!(column("flywheel.paused", row), s.paused, "{at}");
+            assert_eq!(column("next.done", row), k == last, "{at}");
+            assert_eq!(column("next.success", row), k == last && episode.meta.success, "{at}");
+            if frames.get("flywheel.predicted_action").is_some() {
+                let predicted = s.predicted_action.clone().unwrap_or_else(|| vec![f64::NAN; s.action.len()]);
+                assert_eq!(column("flywheel.predicted_action", row), list(&predicted), "{at}");
+                let std: Vec<f64> = if s.coordinate_variance.is_empty() {
+                    vec![f64::NAN; s.action.len()]
+                } else {
+                    s.coordinate_variance.iter().map(|v| v.sqrt()).collect()
+                };
+                assert_eq!(column("flywheel.action_std", row), list(&std), "{at}");
+            }
+            assert_eq!(
+                (column("frame_index", row), column("episode_index", row)),
+                (k.into(), e_index.into())
+            );
+            row += 1;
+        }
+    }
+    assert_eq!(read["info"]["total_frames"], row);
+    assert_eq!(read["tasks"], serde_json::json!([task]));
+}
+
+/// Demonstrations (scripted, paused) and PIP rollouts of the shipped policy, each
+/// exported and read back whole; the rollouts carry the policy's predictions and
+/// scales, the demos do not declare them; an existing dataset is not overwritten, and
+/// `--outcome` keeps only the episodes asked for.
+#[test]
+fn demos_and_rollouts_export_as_lerobot_datasets() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = |name: &str| dir.path().join(name).to_str().unwrap().to_owned();
+    flywheel(&["demos", "--episodes", "3", "--seed", "4", "--out", &path("demos")]);
+    let policy = Path::new(env!("CARGO_MANIFEST_DIR")).join("experiments/policies/peg-slot-bc");
+    flywheel(&[
+        "rollout",
+        "--policy",
+        policy.to_str().unwrap(),
+        "--strategy",
+        "pip",
+        "--episodes",
+        "4",
+        "--seed",
+        "3",
+        "--out",
+        &path("rollouts"),
+    ]);
+    let said =
+        flywheel(&["export", &path("demos"), "--out", &path("demos-lerobot"), "--task", "insert the peg"]);
+    assert!(said.starts_with("exported 3 episodes ("), "{said}");
+    let demos = read_back(&dir.path().join("demos-lerobot"));
+    check_frames(&dir.path().join("demos"), &demos, "insert the peg");
+    assert!(demos["info"]["features"].get("flywheel.predicted_action").is_none(), "{}", demos["info"]);
+    assert!(
+        demos["frames"]["flywheel.paused"].as_array().unwrap().contains(&Value::Bool(true)),
+        "the demos pause"
+    );
+
+    flywheel(&["export", &path("rollouts"), "--out", &path("rollouts-lerobot")]);
+    let rollouts = read_back(&dir.path().join("rollouts-lerobot"));
+    check_frames(&dir.path().join("rollouts"), &rollouts, "peg-slot");
+    assert_eq!(rollouts["info"]["fps"], 50);
+    assert_eq!(
+        rollouts["info"]["features"]["action"]["names"],
+        serde_json::json!(["x", "y", "z", "gripper"])
+    );
+
+    let out = Command::new(flywheel_bin())
+        .args(["export", &path("rollouts"), "--out", &path("rollouts-lerobot")])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("exists and is not empty"), "{stderr}");
+    // The outcome of the first rollout, whichever it is, so that some episode matches.
+    let outcomes: Vec<bool> = rollouts["episodes"]["flywheel/success"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s.as_bool().unwrap())
+        .collect();
+    let outcome = if outcomes[0] { "success" } else { "failure" };
+    let kept = outcomes.iter().filter(|&&s| s == outcomes[0]).count();
+    let said = flywheel(&["export", &path("rollouts"), "--out", &path("some"), "--outcome", outcome]);
+    assert!(said.starts_with(&format!("exported {kept} episodes")), "{said}");
+    let some = read_back(&dir.path().join("some"));
+    assert!(some["episodes"]["flywheel/success"].as_array().unwrap().iter().all(|s| *s == outcomes[0]));
+}
