@@ -23,9 +23,22 @@ use parquet::file::properties::WriterProperties;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// A directory of MCAP episodes (`flywheel demos --out`, kept rollouts), exported in
-    /// file-name order.
-    episodes: PathBuf,
+    /// A directory of MCAP episodes (`flywheel demos --out`, `flywheel rollout --out`),
+    /// exported in file-name order; or give --experiment.
+    #[arg(required_unless_present = "experiment", conflicts_with = "experiment")]
+    episodes: Option<PathBuf>,
+    /// Or an experiment (id, prefix or name): the episodes it kept (its spec's `keep`),
+    /// in arm, round and trial order.
+    #[arg(long)]
+    experiment: Option<String>,
+    /// With --experiment: only these arms (repeatable, or comma separated).
+    #[arg(long, value_delimiter = ',', requires = "experiment")]
+    arm: Vec<String>,
+    /// With --experiment: only this round (0: the first evaluation and its collection).
+    #[arg(long, requires = "experiment")]
+    round: Option<u32>,
+    #[command(flatten)]
+    source: crate::cluster::ReadFrom,
     /// The dataset's directory (LeRobot's `root`); it must not exist or be empty.
     #[arg(long)]
     out: PathBuf,
@@ -41,20 +54,27 @@ pub struct Args {
     outcome: Option<String>,
 }
 
-pub fn run(args: &Args) -> anyhow::Result<()> {
+pub fn run(args: &Args, data_dir: &Path) -> anyhow::Result<()> {
     let started = std::time::Instant::now();
     if args.out.exists() && std::fs::read_dir(&args.out).map(|mut d| d.next().is_some()).unwrap_or(true) {
         bail!("{}: exists and is not empty: give a new directory for the dataset", args.out.display());
     }
-    let mut episodes = crate::train::load_episodes(&args.episodes)?;
+    let (mut episodes, from) = match (&args.episodes, &args.experiment) {
+        (Some(dir), _) => (crate::train::load_episodes(dir)?, dir.display().to_string()),
+        (None, Some(id)) => (
+            crate::cluster::runtime()?.block_on(kept_episodes(args, id, data_dir))?,
+            format!("experiment {id}"),
+        ),
+        (None, None) => bail!("give a directory of episodes or --experiment"),
+    };
     if let Some(outcome) = &args.outcome {
         episodes.retain(|(_, e)| e.meta.success == (outcome == "success"));
     }
     if episodes.is_empty() {
-        bail!("{}: no episodes to export", args.episodes.display());
+        bail!("{from}: no episodes to export");
     }
     let task = |e: &flywheel_core::episode::Episode| args.task.clone().unwrap_or_else(|| e.meta.task.clone());
-    let data = dataset(&episodes, &task).map_err(|e| anyhow::anyhow!("{}: {e}", args.episodes.display()))?;
+    let data = dataset(&episodes, &task).map_err(|e| anyhow::anyhow!("{from}: {e}"))?;
     let files = write(&data, &args.out, args.robot_type.as_deref())?;
     println!(
         "exported {} episodes ({} frames, {} data files) to {} in {:.2} s ({:.0} episodes/s)",
@@ -66,6 +86,48 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         data.episodes.len() as f64 / started.elapsed().as_secs_f64()
     );
     Ok(())
+}
+
+/// The episodes experiment `id` kept, of the arms and round asked for, named
+/// `ARM-rROUND-tTRIAL.mcap`, fetched from the coordinator (or the local database).
+async fn kept_episodes(
+    args: &Args,
+    id: &str,
+    data_dir: &Path,
+) -> anyhow::Result<Vec<(String, flywheel_core::episode::Episode)>> {
+    let (mut control, mut workers, embedded) = crate::cluster::open_source(&args.source, data_dir).await?;
+    let results = crate::rpc::results(&mut control, id).await?;
+    let names: std::collections::BTreeMap<u32, String> =
+        results.rows.iter().map(|r| (r.arm, r.name.clone())).collect();
+    if let Some(unknown) = args.arm.iter().find(|a| !names.values().any(|n| n == *a)) {
+        bail!(
+            "experiment {id}: no arm {unknown:?} (its arms: {})",
+            names.values().cloned().collect::<Vec<_>>().join(", ")
+        );
+    }
+    let mut kept = crate::rpc::episodes(&mut control, &results.experiment_id, true).await?;
+    kept.retain(|e| {
+        (args.arm.is_empty() || names.get(&e.arm).is_some_and(|n| args.arm.contains(n)))
+            && args.round.is_none_or(|r| e.round == r)
+    });
+    kept.sort_by_key(|e| (e.arm, e.round, e.trial));
+    let mut episodes = Vec::with_capacity(kept.len());
+    for e in &kept {
+        let hash = e.artifact.as_deref().expect("kept episodes have an artifact");
+        let bytes = client::fetch(&mut workers, hash).await.map_err(anyhow::Error::msg)?;
+        let name =
+            format!("{}-r{}-t{:05}.mcap", names.get(&e.arm).map_or("arm", String::as_str), e.round, e.trial);
+        episodes.push((name.clone(), worker::episode_file::read_from(&bytes, Path::new(&name))?));
+    }
+    if let Some(embedded) = embedded {
+        embedded.close().await?;
+    }
+    if episodes.is_empty() {
+        bail!(
+            "experiment {id}: kept no episodes of those arms and rounds (its spec's keep = \"all\" or \"failures\" keeps them)"
+        );
+    }
+    Ok(episodes)
 }
 
 /// Writes `data` as a LeRobot dataset into `out`; the number of data files.

@@ -138,7 +138,7 @@ fn main() -> ExitCode {
             cluster::run(&args, &cli.data_dir, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS)
         }
         Command::Publish(args) => publish::run(&args, &cli.data_dir).map(|()| ExitCode::SUCCESS),
-        Command::Export(args) => export::run(&args).map(|()| ExitCode::SUCCESS),
+        Command::Export(args) => export::run(&args, &cli.data_dir).map(|()| ExitCode::SUCCESS),
     };
     match result {
         Ok(code) => code,

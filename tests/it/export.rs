@@ -156,3 +156,53 @@ fn demos_and_rollouts_export_as_lerobot_datasets() {
     let some = read_back(&dir.path().join("some"));
     assert!(some["episodes"]["flywheel/success"].as_array().unwrap().iter().all(|s| *s == outcomes[0]));
 }
+
+/// An experiment's kept episodes, through the embedded coordinator: a spec keeping all
+/// of 6 trials per arm exports the arm and round asked for, named by arm, round and
+/// trial, in trial order, and an arm it lacks is named with the arms it has.
+#[test]
+fn an_experiments_kept_episodes_export_by_arm() {
+    let dir = tempfile::tempdir().unwrap();
+    let policy = Path::new(env!("CARGO_MANIFEST_DIR")).join("experiments/policies/peg-slot-bc");
+    let spec = dir.path().join("keep.toml");
+    std::fs::write(
+        &spec,
+        format!(
+            "name = \"keep\"\ntask = \"peg-slot\"\nseed = 8\ntrials = 6\nbatch = 3\nkeep = \"all\"\n\
+             [policies]\nbc = \"{}\"\n\
+             [[arms]]\nname = \"base\"\npolicy = \"bc\"\nstrategy = {{ name = \"base\" }}\n\
+             [[arms]]\nname = \"pip\"\npolicy = \"bc\"\nstrategy = {{ name = \"pip\" }}\n",
+            policy.display()
+        ),
+    )
+    .unwrap();
+    let data = dir.path().join("data");
+    let out = crate::pipeline::run(&data, &spec, &[]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let dataset = dir.path().join("pip-lerobot");
+    let data_arg = data.to_str().unwrap();
+    let dataset_arg = dataset.to_str().unwrap();
+    let said = flywheel(&[
+        "--data-dir",
+        data_arg,
+        "export",
+        "--experiment",
+        "keep",
+        "--arm",
+        "pip",
+        "--out",
+        dataset_arg,
+    ]);
+    assert!(said.starts_with("exported 6 episodes"), "{said}");
+    let read = read_back(&dataset);
+    let sources: Vec<String> = (0..6).map(|t| format!("pip-r0-t{t:05}.mcap")).collect();
+    assert_eq!(read["episodes"]["flywheel/source"], serde_json::json!(sources));
+    assert!(read["episodes"]["flywheel/strategy"].as_array().unwrap().iter().all(|s| s == "pip"));
+    let out = Command::new(flywheel_bin())
+        .args(["--data-dir", data_arg, "export", "--experiment", "keep", "--arm", "rnd", "--out"])
+        .arg(dir.path().join("none"))
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("no arm \"rnd\" (its arms: base, pip)"), "{stderr}");
+}
