@@ -10,14 +10,7 @@ use std::process::Command;
 use serde_json::Value;
 use worker::episode_file::read_episode;
 
-use crate::support::flywheel_bin;
-
-fn python() -> PathBuf {
-    worker::native::BUILT_IN_ASSETS
-        .map(|a| Path::new(a).with_file_name("venv").join("bin/python3"))
-        .filter(|p| p.is_file())
-        .expect("the venv of scripts/setup.sh")
-}
+use crate::support::{flywheel_bin, venv_python};
 
 #[track_caller]
 fn flywheel(args: &[&str]) -> String {
@@ -29,7 +22,7 @@ fn flywheel(args: &[&str]) -> String {
 /// What pyarrow read of the dataset at `root`, after its checks passed.
 fn read_back(root: &Path) -> Value {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/peers/lerobot_parquet.py");
-    let out = Command::new(python()).arg(&script).arg(root).output().unwrap();
+    let out = Command::new(venv_python()).arg(&script).arg(root).output().unwrap();
     assert!(out.status.success(), "{}: {}", script.display(), String::from_utf8_lossy(&out.stderr));
     serde_json::from_slice(&out.stdout).unwrap()
 }

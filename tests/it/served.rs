@@ -472,10 +472,7 @@ fn an_actions_only_policy_runs_where_it_can_and_says_where_it_cannot() {
 fn the_python_reference_server_agrees_with_the_policy_in_process() {
     use std::io::BufRead;
 
-    let python = worker::native::BUILT_IN_ASSETS
-        .map(|a| Path::new(a).with_file_name("venv").join("bin/python3"))
-        .filter(|p| p.is_file())
-        .expect("the venv of scripts/setup.sh");
+    let python = crate::support::venv_python();
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/policy_server.py");
     /// Kills the server however the test ends.
     struct Server(std::process::Child);

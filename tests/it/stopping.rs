@@ -194,10 +194,7 @@ fn the_sequences_agree_with_an_independent_python_implementation() {
     use flywheel_core::rng::{Rng, derive_seed};
     use flywheel_core::sequential::MeanSequence;
 
-    let python = worker::native::BUILT_IN_ASSETS
-        .map(|a| Path::new(a).with_file_name("venv").join("bin/python3"))
-        .filter(|p| p.is_file())
-        .expect("the venv of scripts/setup.sh");
+    let python = crate::support::venv_python();
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/peers/confseq.py");
     let mut streams: Vec<Vec<f64>> = Vec::new();
     for (k, p) in [0.02, 0.3, 0.7, 0.97].into_iter().enumerate() {

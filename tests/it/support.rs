@@ -18,6 +18,16 @@ pub fn assets() -> AssetsDir {
     AssetsDir::resolve(None).unwrap_or_else(|err| panic!("{err}"))
 }
 
+/// The Python of `scripts/setup.sh`'s venv (numpy, pyarrow, grpcio), for the tests'
+/// peers in Python.
+#[track_caller]
+pub fn venv_python() -> PathBuf {
+    worker::native::BUILT_IN_ASSETS
+        .map(|a| std::path::Path::new(a).with_file_name("venv").join("bin/python3"))
+        .filter(|p| p.is_file())
+        .expect("the venv of scripts/setup.sh")
+}
+
 /// The `flywheel` executable cargo built for these tests.
 pub fn flywheel_bin() -> PathBuf {
     PathBuf::from(env!("CARGO_BIN_EXE_flywheel"))
