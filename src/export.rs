@@ -12,8 +12,8 @@ use std::sync::Arc;
 use anyhow::{Context, bail};
 use arrow_array::builder::{ListBuilder, StringBuilder};
 use arrow_array::{
-    ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Int64Array, RecordBatch, StringArray,
-    UInt64Array,
+    ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Float64Array, Int64Array, RecordBatch,
+    StringArray, UInt64Array,
 };
 use arrow_schema::{DataType, Field, Schema};
 use flywheel_core::lerobot::{CHUNKS_SIZE, DATA_FILE_MB, Dataset, Dtype, Values, dataset};
@@ -52,6 +52,11 @@ pub struct Args {
     /// Only the successful episodes, or only the failed ones.
     #[arg(long, value_parser = ["success", "failure"])]
     outcome: Option<String>,
+    /// The state, action, joints, prediction and scale as float64: exactly flywheel's
+    /// values, so that `flywheel import` gives back the same episodes (default float32,
+    /// as LeRobot's datasets are).
+    #[arg(long)]
+    float64: bool,
 }
 
 pub fn run(args: &Args, data_dir: &Path) -> anyhow::Result<()> {
@@ -74,7 +79,8 @@ pub fn run(args: &Args, data_dir: &Path) -> anyhow::Result<()> {
         bail!("{from}: no episodes to export");
     }
     let task = |e: &flywheel_core::episode::Episode| args.task.clone().unwrap_or_else(|| e.meta.task.clone());
-    let data = dataset(&episodes, &task).map_err(|e| anyhow::anyhow!("{from}: {e}"))?;
+    let precision = if args.float64 { Dtype::Float64 } else { Dtype::Float32 };
+    let data = dataset(&episodes, &task, precision).map_err(|e| anyhow::anyhow!("{from}: {e}"))?;
     let files = write(&data, &args.out, args.robot_type.as_deref())?;
     println!(
         "exported {} episodes ({} frames, {} data files) to {} in {:.2} s ({:.0} episodes/s)",
@@ -169,6 +175,7 @@ fn write_frames(data: &Dataset, out: &Path) -> anyhow::Result<Vec<(u32, u32)>> {
         .map(|f| {
             let element = match f.dtype {
                 Dtype::Float32 => DataType::Float32,
+                Dtype::Float64 => DataType::Float64,
                 Dtype::Int64 => DataType::Int64,
                 Dtype::Bool => DataType::Boolean,
             };
@@ -227,6 +234,7 @@ fn column(values: &Values, dim: usize, rows: std::ops::Range<usize>) -> anyhow::
     let span = rows.start * dim..rows.end * dim;
     let flat: ArrayRef = match values {
         Values::F32(v) => Arc::new(Float32Array::from(v[span].to_vec())),
+        Values::F64(v) => Arc::new(Float64Array::from(v[span].to_vec())),
         Values::I64(v) => Arc::new(Int64Array::from(v[span].to_vec())),
         Values::Bool(v) => Arc::new(BooleanArray::from(v[span].to_vec())),
     };

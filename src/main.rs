@@ -15,6 +15,7 @@ mod demos;
 mod doctor;
 mod export;
 mod finetune;
+mod import;
 mod progress;
 mod publish;
 mod report;
@@ -81,6 +82,8 @@ enum Command {
     Publish(publish::Args),
     /// Writes episodes (demonstrations, kept rollouts) as a LeRobot v3.0 dataset.
     Export(export::Args),
+    /// Reads a LeRobot v3.0 dataset as demonstrations (MCAP files) for a task.
+    Import(import::Args),
 }
 
 /// The assets directory named on the command line, checked; `None` lets each task
@@ -139,6 +142,7 @@ fn main() -> ExitCode {
         }
         Command::Publish(args) => publish::run(&args, &cli.data_dir).map(|()| ExitCode::SUCCESS),
         Command::Export(args) => export::run(&args, &cli.data_dir).map(|()| ExitCode::SUCCESS),
+        Command::Import(args) => import::run(&args, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS),
     };
     match result {
         Ok(code) => code,

@@ -34,6 +34,7 @@ pub const DATA_PATH: &str = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Dtype {
     Float32,
+    Float64,
     Int64,
     Bool,
 }
@@ -42,6 +43,7 @@ impl Dtype {
     pub fn name(self) -> &'static str {
         match self {
             Dtype::Float32 => "float32",
+            Dtype::Float64 => "float64",
             Dtype::Int64 => "int64",
             Dtype::Bool => "bool",
         }
@@ -51,7 +53,7 @@ impl Dtype {
     pub fn bytes(self) -> u64 {
         match self {
             Dtype::Float32 => 4,
-            Dtype::Int64 => 8,
+            Dtype::Float64 | Dtype::Int64 => 8,
             Dtype::Bool => 1,
         }
     }
@@ -70,6 +72,7 @@ pub struct Feature {
 #[derive(Debug, Clone, PartialEq)]
 pub enum Values {
     F32(Vec<f32>),
+    F64(Vec<f64>),
     I64(Vec<i64>),
     Bool(Vec<bool>),
 }
@@ -85,6 +88,9 @@ impl Values {
                 .filter(|(i, x)| pick(*i) && !x.is_nan())
                 .map(|(_, &x)| f64::from(x))
                 .collect(),
+            Values::F64(v) => {
+                v.iter().enumerate().filter(|(i, x)| pick(*i) && !x.is_nan()).map(|(_, &x)| x).collect()
+            }
             Values::I64(v) => {
                 v.iter().enumerate().filter(|(i, _)| pick(*i)).map(|(_, &x)| x as f64).collect()
             }
@@ -136,8 +142,15 @@ fn mismatch(name: &str, what: &str, got: impl std::fmt::Debug, first: impl std::
 /// The dataset of `episodes` (name, episode), in order: episode i is `episode_index`
 /// i. `task` gives each episode's task text (LeRobot's natural-language task; tasks are
 /// numbered in order of first appearance). Every episode must have the task's
-/// dimensions and control rate, a whole number of frames per second.
-pub fn dataset(episodes: &[(String, Episode)], task: &dyn Fn(&Episode) -> String) -> Result<Dataset, String> {
+/// dimensions and control rate, a whole number of frames per second. `precision`
+/// (float32, LeRobot's usual, or float64, exactly flywheel's values) is the type of the
+/// state, action, joints, prediction and scale; rewards and timestamps are float32.
+pub fn dataset(
+    episodes: &[(String, Episode)],
+    task: &dyn Fn(&Episode) -> String,
+    precision: Dtype,
+) -> Result<Dataset, String> {
+    assert!(matches!(precision, Dtype::Float32 | Dtype::Float64), "a float type: {precision:?}");
     let Some((first_name, first)) = episodes.first() else { return Err("no episodes to export".to_owned()) };
     let hz = first.meta.control_hz;
     if !(hz >= 1.0 && hz.fract() == 0.0 && hz <= f64::from(u16::MAX)) {
@@ -195,29 +208,35 @@ pub fn dataset(episodes: &[(String, Episode)], task: &dyn Fn(&Episode) -> String
         names,
     };
     let mut features = vec![
-        feature("observation.state", Dtype::Float32, obs, None),
-        feature("action", Dtype::Float32, act, action_names.clone()),
+        feature("observation.state", precision, obs, None),
+        feature("action", precision, act, action_names.clone()),
         feature("next.reward", Dtype::Float32, 1, None),
         feature("next.done", Dtype::Bool, 1, None),
         feature("next.success", Dtype::Bool, 1, None),
-        feature("flywheel.joints", Dtype::Float32, joints, joint_names),
+    ];
+    // Imported episodes may have no joint positions.
+    if joints > 0 {
+        features.push(feature("flywheel.joints", precision, joints, joint_names));
+    }
+    features.extend([
         feature("flywheel.reward_stage", Dtype::Int64, 1, None),
         feature("flywheel.idle", Dtype::Bool, 1, None),
         feature("flywheel.perturbed", Dtype::Bool, 1, None),
         feature("flywheel.paused", Dtype::Bool, 1, None),
-    ];
+    ]);
     if predicted {
-        features.push(feature("flywheel.predicted_action", Dtype::Float32, act, action_names.clone()));
+        features.push(feature("flywheel.predicted_action", precision, act, action_names.clone()));
     }
     if scaled {
-        features.push(feature("flywheel.action_std", Dtype::Float32, act, action_names));
+        features.push(feature("flywheel.action_std", precision, act, action_names));
     }
     features.push(feature("timestamp", Dtype::Float32, 1, None));
     for key in ["frame_index", "episode_index", "index", "task_index"] {
         features.push(feature(key, Dtype::Int64, 1, None));
     }
     let frames: usize = episodes.iter().map(|(_, e)| e.steps.len()).sum();
-    let mut f32s: Vec<Vec<f32>> = features.iter().map(|f| Vec::with_capacity(frames * f.dim)).collect();
+    // Floats are kept as f64 and take their feature's type at the end.
+    let mut f32s: Vec<Vec<f64>> = features.iter().map(|f| Vec::with_capacity(frames * f.dim)).collect();
     let mut i64s: Vec<Vec<i64>> = features.iter().map(|_| Vec::new()).collect();
     let mut bools: Vec<Vec<bool>> = features.iter().map(|_| Vec::new()).collect();
     let at = |key: &str| features.iter().position(|f| f.key == key);
@@ -231,16 +250,16 @@ pub fn dataset(episodes: &[(String, Episode)], task: &dyn Fn(&Episode) -> String
         });
         let last = e.steps.len() - 1;
         for (k, s) in e.steps.iter().enumerate() {
-            let nan = || vec![f32::NAN; act];
-            let floats = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
-            let put_f32 = |f32s: &mut Vec<Vec<f32>>, key: &str, v: Vec<f32>| {
+            let nan = || vec![f64::NAN; act];
+            let floats = |v: &[f64]| v.to_vec();
+            let put_f32 = |f32s: &mut Vec<Vec<f64>>, key: &str, v: Vec<f64>| {
                 if let Some(i) = at(key) {
                     f32s[i].extend(v);
                 }
             };
             put_f32(&mut f32s, "observation.state", floats(&s.observation));
             put_f32(&mut f32s, "action", floats(&s.action));
-            put_f32(&mut f32s, "next.reward", vec![f32::from(s.reward_stage)]);
+            put_f32(&mut f32s, "next.reward", vec![f64::from(s.reward_stage)]);
             put_f32(&mut f32s, "flywheel.joints", floats(&s.joints));
             put_f32(
                 &mut f32s,
@@ -249,7 +268,7 @@ pub fn dataset(episodes: &[(String, Episode)], task: &dyn Fn(&Episode) -> String
             );
             let std: Vec<f64> = s.coordinate_variance.iter().map(|v| v.sqrt()).collect();
             put_f32(&mut f32s, "flywheel.action_std", if std.is_empty() { nan() } else { floats(&std) });
-            put_f32(&mut f32s, "timestamp", vec![(k as f64 / f64::from(fps)) as f32]);
+            put_f32(&mut f32s, "timestamp", vec![k as f64 / f64::from(fps)]);
             for (key, value) in [
                 ("next.done", k == last),
                 ("next.success", k == last && e.meta.success),
@@ -290,7 +309,8 @@ pub fn dataset(episodes: &[(String, Episode)], task: &dyn Fn(&Episode) -> String
         .iter()
         .enumerate()
         .map(|(i, f)| match f.dtype {
-            Dtype::Float32 => Values::F32(std::mem::take(&mut f32s[i])),
+            Dtype::Float32 => Values::F32(f32s[i].iter().map(|&x| x as f32).collect()),
+            Dtype::Float64 => Values::F64(std::mem::take(&mut f32s[i])),
             Dtype::Int64 => Values::I64(std::mem::take(&mut i64s[i])),
             Dtype::Bool => Values::Bool(std::mem::take(&mut bools[i])),
         })
@@ -348,7 +368,7 @@ impl Dataset {
                         Some(x) => match f.dtype {
                             Dtype::Bool => json!(x > 0.5),
                             Dtype::Int64 => json!(x as i64),
-                            Dtype::Float32 => json!(x),
+                            Dtype::Float32 | Dtype::Float64 => json!(x),
                         },
                     })
                     .collect()
@@ -383,6 +403,111 @@ fn quantile(values: &[f64], q: f64) -> Option<f64> {
     let at = q * (sorted.len() - 1) as f64;
     let (lo, hi) = (at.floor() as usize, at.ceil() as usize);
     Some(sorted[lo] + (sorted[hi] - sorted[lo]) * (at - lo as f64))
+}
+
+/// One frame of a LeRobot dataset, as `flywheel import` reads it: the state and action
+/// (already in the task's shape), and what the dataset has of flywheel's labels.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ImportedFrame {
+    pub episode_index: i64,
+    pub state: Vec<f64>,
+    pub action: Vec<f64>,
+    /// `flywheel.joints`, else empty.
+    pub joints: Vec<f64>,
+    /// `flywheel.reward_stage`, else `next.reward` rounded, else 0.
+    pub reward_stage: u8,
+    pub idle: bool,
+    pub perturbed: bool,
+    pub paused: bool,
+    /// `next.success`, when the dataset has it.
+    pub success: Option<bool>,
+}
+
+/// What an imported episode's metadata says of its task.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ImportTask {
+    pub name: String,
+    pub joint_names: Vec<String>,
+    pub control_hz: f64,
+    pub max_reward: u8,
+}
+
+/// The episodes of a dataset's frames (rows in order), one per `episode_index`, in the
+/// order they come: each episode's frames must be one run. An episode succeeded if any
+/// of its frames says `next.success`; a dataset without that column holds
+/// demonstrations, all successful (LeRobot's teleoperation datasets have none).
+/// `source` names the dataset in each episode's parameters.
+pub fn episodes_of(
+    frames: Vec<ImportedFrame>,
+    task: &ImportTask,
+    source: &str,
+) -> Result<Vec<Episode>, String> {
+    use crate::episode::{EndReason, EpisodeMeta, Step};
+    let mut episodes: Vec<Episode> = Vec::new();
+    let mut seen = std::collections::BTreeSet::new();
+    let mut current: Option<i64> = None;
+    let mut successes: Vec<Option<bool>> = Vec::new();
+    for (row, f) in frames.into_iter().enumerate() {
+        if current != Some(f.episode_index) {
+            if !seen.insert(f.episode_index) {
+                return Err(format!(
+                    "row {row}: episode {} continues after other episodes' frames: an episode's frames must be one run",
+                    f.episode_index
+                ));
+            }
+            current = Some(f.episode_index);
+            episodes.push(Episode {
+                meta: EpisodeMeta {
+                    task: task.name.clone(),
+                    seed: f.episode_index as u64,
+                    initial_joints: f.joints.clone(),
+                    initial_objects: Vec::new(),
+                    policy: format!("lerobot:{source}"),
+                    strategy: "demo".into(),
+                    params: serde_json::json!({"dataset": source, "episode_index": f.episode_index})
+                        .to_string(),
+                    joint_names: task.joint_names.clone(),
+                    control_hz: task.control_hz,
+                    success: false,
+                    max_reward: 0,
+                    end: EndReason::ScriptEnded,
+                    steps: 0,
+                    idle_segments: Vec::new(),
+                },
+                steps: Vec::new(),
+                frames: Vec::new(),
+            });
+            successes.push(None);
+        }
+        let e = episodes.last_mut().expect("just pushed");
+        let success = successes.last_mut().expect("just pushed");
+        if let Some(s) = f.success {
+            *success = Some(success.unwrap_or(false) || s);
+        }
+        e.meta.max_reward = e.meta.max_reward.max(f.reward_stage);
+        e.steps.push(Step {
+            step: e.steps.len() as u32,
+            observation: f.state,
+            action: f.action,
+            predicted_action: None,
+            joints: f.joints,
+            reward_stage: f.reward_stage,
+            idle: f.idle,
+            perturbed: f.perturbed,
+            paused: f.paused,
+            action_variance: None,
+            coordinate_variance: Vec::new(),
+        });
+    }
+    for (e, success) in episodes.iter_mut().zip(successes) {
+        e.meta.steps = e.steps.len() as u32;
+        e.meta.success = success.unwrap_or(true);
+        e.meta.end = if e.meta.success { EndReason::Success } else { EndReason::ScriptEnded };
+        if success.is_none() {
+            e.meta.max_reward = e.meta.max_reward.max(task.max_reward);
+        }
+    }
+    Ok(episodes)
 }
 
 #[cfg(test)]
@@ -435,7 +560,7 @@ mod tests {
             ("a.mcap".to_owned(), episode(3, true, true)),
             ("b.mcap".to_owned(), episode(2, false, true)),
         ];
-        let d = dataset(&episodes, &|e| format!("do {}", e.meta.task)).unwrap();
+        let d = dataset(&episodes, &|e| format!("do {}", e.meta.task), Dtype::Float32).unwrap();
         let values = |key: &str| d.values[d.features.iter().position(|f| f.key == key).unwrap()].clone();
         assert_eq!(d.frames, 5);
         assert_eq!(values("index"), Values::I64(vec![0, 1, 2, 3, 4]));
@@ -468,7 +593,9 @@ mod tests {
         );
         assert_eq!((info["total_frames"].clone(), info["splits"]["train"].clone()), (json!(5), json!("0:2")));
         // Demos have no predictions and no variances: those features are left out.
-        let demos = dataset(&[("d.mcap".to_owned(), episode(2, true, false))], &|_| "t".into()).unwrap();
+        let demos =
+            dataset(&[("d.mcap".to_owned(), episode(2, true, false))], &|_| "t".into(), Dtype::Float32)
+                .unwrap();
         assert!(
             demos
                 .features
@@ -485,7 +612,7 @@ mod tests {
     fn stats_by_hand() {
         let episodes =
             vec![("a".to_owned(), episode(3, true, true)), ("b".to_owned(), episode(2, false, true))];
-        let stats = dataset(&episodes, &|_| "t".into()).unwrap().stats();
+        let stats = dataset(&episodes, &|_| "t".into(), Dtype::Float32).unwrap().stats();
         let obs = &stats["observation.state"];
         assert_eq!(
             (obs["min"][0].clone(), obs["max"][0].clone(), obs["q50"][0].clone()),
@@ -508,13 +635,50 @@ mod tests {
     fn mismatched_episodes_are_refused_by_name() {
         let mut odd = episode(2, true, false);
         odd.steps[1].observation.pop();
-        let err = dataset(&[("a".into(), episode(2, true, false)), ("b.mcap".into(), odd)], &|_| "t".into())
-            .unwrap_err();
+        let two = [("a".into(), episode(2, true, false)), ("b.mcap".into(), odd)];
+        let err = dataset(&two, &|_| "t".into(), Dtype::Float32).unwrap_err();
         assert!(err.starts_with("b.mcap step 1: (observation, action, joints) sizes (2, 2, 2)"), "{err}");
         let mut slow = episode(2, true, false);
         slow.meta.control_hz = 12.5;
-        let err = dataset(&[("s.mcap".into(), slow)], &|_| "t".into()).unwrap_err();
+        let err = dataset(&[("s.mcap".into(), slow)], &|_| "t".into(), Dtype::Float32).unwrap_err();
         assert!(err.contains("s.mcap: control rate 12.5 Hz"), "{err}");
-        assert_eq!(dataset(&[], &|_| "t".into()).unwrap_err(), "no episodes to export");
+        assert_eq!(dataset(&[], &|_| "t".into(), Dtype::Float32).unwrap_err(), "no episodes to export");
+    }
+
+    /// Imported frames become episodes in order, with their labels; success comes from
+    /// `next.success`, else every episode is a successful demonstration; an episode that
+    /// comes back after another's frames is refused with its row.
+    #[test]
+    fn imported_frames_become_episodes() {
+        let frame = |episode_index: i64, success: Option<bool>| ImportedFrame {
+            episode_index,
+            state: vec![1.0, 2.0],
+            action: vec![0.5],
+            joints: Vec::new(),
+            reward_stage: 0,
+            idle: false,
+            perturbed: episode_index == 3,
+            paused: true,
+            success,
+        };
+        let task = ImportTask {
+            name: "peg-slot".into(),
+            joint_names: vec!["x".into()],
+            control_hz: 50.0,
+            max_reward: 2,
+        };
+        let e =
+            episodes_of(vec![frame(3, Some(false)), frame(3, Some(true)), frame(1, Some(false))], &task, "d")
+                .unwrap();
+        assert_eq!(e.len(), 2);
+        assert_eq!(
+            (e[0].meta.seed, e[0].meta.steps, e[0].meta.success, e[1].meta.success),
+            (3, 2, true, false)
+        );
+        assert!(e[0].steps.iter().all(|s| s.perturbed && s.paused) && e[0].steps[1].step == 1);
+        let demos = episodes_of(vec![frame(0, None)], &task, "d").unwrap();
+        assert_eq!((demos[0].meta.success, demos[0].meta.max_reward), (true, 2));
+        let err = episodes_of(vec![frame(0, None), frame(1, None), frame(0, None)], &task, "d").unwrap_err();
+        assert!(err.starts_with("row 2: episode 0 continues after"), "{err}");
     }
 }

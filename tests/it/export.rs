@@ -199,3 +199,70 @@ fn an_experiments_kept_episodes_export_by_arm() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && stderr.contains("no arm \"rnd\" (its arms: base, pip)"), "{stderr}");
 }
+
+/// Demonstrations exported (float64) and imported back train the same policy, bit for
+/// bit and by id, as the originals; a float32 export imports and trains too; a dataset
+/// that does not fit the task is refused naming the file, the feature and the value.
+#[test]
+fn exported_demos_imported_back_train_the_same_policy() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = |name: &str| dir.path().join(name).to_str().unwrap().to_owned();
+    flywheel(&["demos", "--episodes", "6", "--seed", "2", "--out", &path("demos")]);
+    flywheel(&["export", &path("demos"), "--out", &path("ds64"), "--float64"]);
+    let said = flywheel(&["import", &path("ds64"), "--out", &path("back")]);
+    assert!(said.starts_with("imported 6 episodes (6 successful, "), "{said}");
+    let train = |demos: &str, out: &str| {
+        flywheel(&[
+            "train",
+            "--demos",
+            &path(demos),
+            "--out",
+            &path(out),
+            "--epochs",
+            "2",
+            "--hidden",
+            "32,32",
+            "--batch",
+            "64",
+            "--select-trials",
+            "0",
+            "--warmup-steps",
+            "5",
+        ])
+    };
+    let (original, back) = (train("demos", "p-original"), train("back", "p-back"));
+    let id = |said: &str| said.split_whitespace().nth(1).unwrap().to_owned();
+    assert_eq!(id(&original), id(&back), "{original}\n{back}");
+    for file in ["weights.safetensors", "policy.json"] {
+        let bytes = |p: &str| std::fs::read(dir.path().join(p).join(file)).unwrap();
+        assert!(bytes("p-original") == bytes("p-back"), "{file} differs");
+    }
+    flywheel(&["export", &path("demos"), "--out", &path("ds32")]);
+    flywheel(&["import", &path("ds32"), "--out", &path("back32")]);
+    assert!(train("back32", "p-back32").starts_with("policy "));
+
+    let refused = |args: &[&str]| {
+        let out = Command::new(flywheel_bin()).args(args).output().unwrap();
+        assert!(!out.status.success());
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let info = dir.path().join("ds32/meta/info.json");
+    let e = refused(&[
+        "import",
+        &path("ds32"),
+        "--out",
+        &path("x"),
+        "--action",
+        "flywheel.joints",
+        "--state",
+        "action",
+    ]);
+    assert!(
+        e.contains("meta/info.json: action: float32 of shape [4], but task peg-slot observes 17 floats"),
+        "{e}"
+    );
+    let text = std::fs::read_to_string(&info).unwrap().replace("\"fps\": 50", "\"fps\": 30");
+    std::fs::write(&info, text).unwrap();
+    let e = refused(&["import", &path("ds32"), "--out", &path("y")]);
+    assert!(e.contains("meta/info.json: fps 30, but task peg-slot runs at 50 Hz"), "{e}");
+}

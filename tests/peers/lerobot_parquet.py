@@ -31,7 +31,7 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-TYPES = {"float32": pa.float32(), "int64": pa.int64(), "bool": pa.bool_()}
+TYPES = {"float32": pa.float32(), "float64": pa.float64(), "int64": pa.int64(), "bool": pa.bool_()}
 DEFAULTS = ["timestamp", "frame_index", "episode_index", "index", "task_index"]
 STATS = ["min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99"]
 
