@@ -61,9 +61,7 @@ pub struct Args {
 
 pub fn run(args: &Args, data_dir: &Path) -> anyhow::Result<()> {
     let started = std::time::Instant::now();
-    if args.out.exists() && std::fs::read_dir(&args.out).map(|mut d| d.next().is_some()).unwrap_or(true) {
-        bail!("{}: exists and is not empty: give a new directory for the dataset", args.out.display());
-    }
+    ensure_new(&args.out, "the dataset")?;
     let (mut episodes, from) = match (&args.episodes, &args.experiment) {
         (Some(dir), _) => (crate::train::load_episodes(dir)?, dir.display().to_string()),
         (None, Some(id)) => (
@@ -72,7 +70,8 @@ pub fn run(args: &Args, data_dir: &Path) -> anyhow::Result<()> {
         ),
         (None, None) => bail!("give a directory of episodes or --experiment"),
     };
-    if let Some(outcome) = &args.outcome {
+    // An experiment's episodes were chosen by outcome before they were fetched.
+    if let Some(outcome) = args.outcome.as_ref().filter(|_| args.episodes.is_some()) {
         episodes.retain(|(_, e)| e.meta.success == (outcome == "success"));
     }
     if episodes.is_empty() {
@@ -94,7 +93,16 @@ pub fn run(args: &Args, data_dir: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The episodes experiment `id` kept, of the arms and round asked for, named
+/// Refuses `dir` when it exists and is not empty: an export or import never writes into
+/// what is already there.
+pub(crate) fn ensure_new(dir: &Path, what: &str) -> anyhow::Result<()> {
+    if dir.exists() && std::fs::read_dir(dir).map(|mut d| d.next().is_some()).unwrap_or(true) {
+        bail!("{}: exists and is not empty: give a new directory for {what}", dir.display());
+    }
+    Ok(())
+}
+
+/// The episodes experiment `id` kept, of the arms, round and outcome asked for, named
 /// `ARM-rROUND-tTRIAL.mcap`, fetched from the coordinator (or the local database).
 async fn kept_episodes(
     args: &Args,
@@ -115,6 +123,7 @@ async fn kept_episodes(
     kept.retain(|e| {
         (args.arm.is_empty() || names.get(&e.arm).is_some_and(|n| args.arm.contains(n)))
             && args.round.is_none_or(|r| e.round == r)
+            && args.outcome.as_ref().is_none_or(|o| e.success == (o == "success"))
     });
     kept.sort_by_key(|e| (e.arm, e.round, e.trial));
     let mut episodes = Vec::with_capacity(kept.len());

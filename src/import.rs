@@ -36,9 +36,7 @@ pub struct Args {
 
 pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
     let started = std::time::Instant::now();
-    if args.out.exists() && std::fs::read_dir(&args.out).map(|mut d| d.next().is_some()).unwrap_or(true) {
-        bail!("{}: exists and is not empty: give a new directory for the episodes", args.out.display());
-    }
+    crate::export::ensure_new(&args.out, "the episodes")?;
     let assets = crate::explicit_assets(assets)?;
     let task = worker::tasks::make_task(&args.task, assets.as_ref())?;
     let spec = task.spec();
@@ -104,7 +102,7 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
             .with_context(|| format!("{}: not a parquet file", path.display()))?;
         for batch in reader {
             let batch = batch.with_context(|| format!("{}: cannot read", path.display()))?;
-            read_frames(&batch, args, joints, spec.act_dim, &mut frames)
+            read_frames(&batch, args, joints, (spec.obs_dim, spec.act_dim), &mut frames)
                 .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
         }
     }
@@ -174,7 +172,7 @@ fn read_frames(
     batch: &RecordBatch,
     args: &Args,
     joints: bool,
-    act_dim: usize,
+    (obs_dim, act_dim): (usize, usize),
     frames: &mut Vec<ImportedFrame>,
 ) -> Result<(), String> {
     let column = |key: &str| batch.column_by_name(key).cloned();
@@ -205,19 +203,18 @@ fn read_frames(
         flag("next.success")?,
     );
     let at = |v: &Option<Vec<bool>>, i: usize| v.as_ref().is_some_and(|v| v[i]);
-    for i in 0..batch.num_rows() {
-        if action[i].len() != act_dim {
-            return Err(format!(
-                "row {i}: {} has {} values, expected {act_dim}",
-                args.action,
-                action[i].len()
-            ));
+    let mut joint_rows = joint_rows.map(Vec::into_iter);
+    for (i, ((state, action), episode_index)) in state.into_iter().zip(action).zip(episode).enumerate() {
+        for (key, values, want) in [(&args.state, &state, obs_dim), (&args.action, &action, act_dim)] {
+            if values.len() != want {
+                return Err(format!("row {i}: {key} has {} values, expected {want}", values.len()));
+            }
         }
         frames.push(ImportedFrame {
-            episode_index: episode[i],
-            state: state[i].clone(),
-            action: action[i].clone(),
-            joints: joint_rows.as_ref().map_or_else(Vec::new, |j| j[i].clone()),
+            episode_index,
+            state,
+            action,
+            joints: joint_rows.as_mut().and_then(Iterator::next).unwrap_or_default(),
             reward_stage: stage.as_ref().map_or(0, |s| s[i].clamp(0, i64::from(u8::MAX)) as u8),
             idle: at(&idle, i),
             perturbed: at(&perturbed, i),

@@ -80,23 +80,14 @@ pub enum Values {
 impl Values {
     /// Coordinate `c` of every frame, as f64, NaNs left out.
     fn coordinate(&self, dim: usize, c: usize) -> Vec<f64> {
-        let pick = |i: usize| i % dim == c;
+        fn every<T: Copy>(v: &[T], dim: usize, c: usize, f: impl Fn(T) -> f64) -> Vec<f64> {
+            v.iter().skip(c).step_by(dim).map(|&x| f(x)).filter(|x| !x.is_nan()).collect()
+        }
         match self {
-            Values::F32(v) => v
-                .iter()
-                .enumerate()
-                .filter(|(i, x)| pick(*i) && !x.is_nan())
-                .map(|(_, &x)| f64::from(x))
-                .collect(),
-            Values::F64(v) => {
-                v.iter().enumerate().filter(|(i, x)| pick(*i) && !x.is_nan()).map(|(_, &x)| x).collect()
-            }
-            Values::I64(v) => {
-                v.iter().enumerate().filter(|(i, _)| pick(*i)).map(|(_, &x)| x as f64).collect()
-            }
-            Values::Bool(v) => {
-                v.iter().enumerate().filter(|(i, _)| pick(*i)).map(|(_, &x)| f64::from(u8::from(x))).collect()
-            }
+            Values::F32(v) => every(v, dim, c, f64::from),
+            Values::F64(v) => every(v, dim, c, |x| x),
+            Values::I64(v) => every(v, dim, c, |x| x as f64),
+            Values::Bool(v) => every(v, dim, c, |x| f64::from(u8::from(x))),
         }
     }
 }
@@ -236,10 +227,26 @@ pub fn dataset(
     }
     let frames: usize = episodes.iter().map(|(_, e)| e.steps.len()).sum();
     // Floats are kept as f64 and take their feature's type at the end.
-    let mut f32s: Vec<Vec<f64>> = features.iter().map(|f| Vec::with_capacity(frames * f.dim)).collect();
+    let mut floats: Vec<Vec<f64>> = features.iter().map(|f| Vec::with_capacity(frames * f.dim)).collect();
     let mut i64s: Vec<Vec<i64>> = features.iter().map(|_| Vec::new()).collect();
     let mut bools: Vec<Vec<bool>> = features.iter().map(|_| Vec::new()).collect();
+    // Each feature's column, found once: the optional ones may be absent.
     let at = |key: &str| features.iter().position(|f| f.key == key);
+    let [state_at, action_at, reward_at, joints_at, predicted_at, std_at, timestamp_at] = [
+        "observation.state",
+        "action",
+        "next.reward",
+        "flywheel.joints",
+        "flywheel.predicted_action",
+        "flywheel.action_std",
+        "timestamp",
+    ]
+    .map(at);
+    let bool_at = ["next.done", "next.success", "flywheel.idle", "flywheel.perturbed", "flywheel.paused"]
+        .map(|key| at(key).expect("a bool feature"));
+    let int_at = ["flywheel.reward_stage", "frame_index", "episode_index", "index", "task_index"]
+        .map(|key| at(key).expect("an int feature"));
+    let nan = vec![f64::NAN; act];
     let (mut tasks, mut records) = (Vec::<String>::new(), Vec::new());
     let mut row = 0u64;
     for (e_index, (name, e)) in episodes.iter().enumerate() {
@@ -250,42 +257,32 @@ pub fn dataset(
         });
         let last = e.steps.len() - 1;
         for (k, s) in e.steps.iter().enumerate() {
-            let nan = || vec![f64::NAN; act];
-            let floats = |v: &[f64]| v.to_vec();
-            let put_f32 = |f32s: &mut Vec<Vec<f64>>, key: &str, v: Vec<f64>| {
-                if let Some(i) = at(key) {
-                    f32s[i].extend(v);
+            let mut put = |at: Option<usize>, v: &[f64]| {
+                if let Some(i) = at {
+                    floats[i].extend_from_slice(v);
                 }
             };
-            put_f32(&mut f32s, "observation.state", floats(&s.observation));
-            put_f32(&mut f32s, "action", floats(&s.action));
-            put_f32(&mut f32s, "next.reward", vec![f64::from(s.reward_stage)]);
-            put_f32(&mut f32s, "flywheel.joints", floats(&s.joints));
-            put_f32(
-                &mut f32s,
-                "flywheel.predicted_action",
-                s.predicted_action.as_deref().map_or_else(nan, floats),
-            );
+            put(state_at, &s.observation);
+            put(action_at, &s.action);
+            put(reward_at, &[f64::from(s.reward_stage)]);
+            put(joints_at, &s.joints);
+            put(predicted_at, s.predicted_action.as_deref().unwrap_or(&nan));
             let std: Vec<f64> = s.coordinate_variance.iter().map(|v| v.sqrt()).collect();
-            put_f32(&mut f32s, "flywheel.action_std", if std.is_empty() { nan() } else { floats(&std) });
-            put_f32(&mut f32s, "timestamp", vec![k as f64 / f64::from(fps)]);
-            for (key, value) in [
-                ("next.done", k == last),
-                ("next.success", k == last && e.meta.success),
-                ("flywheel.idle", s.idle),
-                ("flywheel.perturbed", s.perturbed),
-                ("flywheel.paused", s.paused),
-            ] {
-                bools[at(key).expect("a bool feature")].push(value);
+            put(std_at, if std.is_empty() { &nan } else { &std });
+            put(timestamp_at, &[k as f64 / f64::from(fps)]);
+            let flags = [k == last, k == last && e.meta.success, s.idle, s.perturbed, s.paused];
+            for (&i, value) in bool_at.iter().zip(flags) {
+                bools[i].push(value);
             }
-            for (key, value) in [
-                ("flywheel.reward_stage", i64::from(s.reward_stage)),
-                ("frame_index", k as i64),
-                ("episode_index", e_index as i64),
-                ("index", (row + k as u64) as i64),
-                ("task_index", task_index as i64),
-            ] {
-                i64s[at(key).expect("an int feature")].push(value);
+            let ints = [
+                i64::from(s.reward_stage),
+                k as i64,
+                e_index as i64,
+                (row + k as u64) as i64,
+                task_index as i64,
+            ];
+            for (&i, value) in int_at.iter().zip(ints) {
+                i64s[i].push(value);
             }
         }
         let length = e.steps.len() as u32;
@@ -309,8 +306,8 @@ pub fn dataset(
         .iter()
         .enumerate()
         .map(|(i, f)| match f.dtype {
-            Dtype::Float32 => Values::F32(f32s[i].iter().map(|&x| x as f32).collect()),
-            Dtype::Float64 => Values::F64(std::mem::take(&mut f32s[i])),
+            Dtype::Float32 => Values::F32(floats[i].iter().map(|&x| x as f32).collect()),
+            Dtype::Float64 => Values::F64(std::mem::take(&mut floats[i])),
             Dtype::Int64 => Values::I64(std::mem::take(&mut i64s[i])),
             Dtype::Bool => Values::Bool(std::mem::take(&mut bools[i])),
         })
@@ -324,7 +321,7 @@ impl Dataset {
         self.features.iter().map(|f| f.dim as u64 * f.dtype.bytes()).sum()
     }
 
-    /// `meta/info.json`, given how many data files the frames went into.
+    /// `meta/info.json`, with `robot_type` (LeRobot's null when `None`).
     pub fn info(&self, robot_type: Option<&str>) -> Value {
         let features: serde_json::Map<String, Value> = self
             .features
@@ -357,6 +354,15 @@ impl Dataset {
         let mut out = serde_json::Map::new();
         for (f, values) in self.features.iter().zip(&self.values) {
             let columns: Vec<Vec<f64>> = (0..f.dim).map(|c| values.coordinate(f.dim, c)).collect();
+            // Sorted once for the five quantiles (the sums stay in frame order).
+            let sorted: Vec<Vec<f64>> = columns
+                .iter()
+                .map(|c| {
+                    let mut c = c.clone();
+                    c.sort_by(f64::total_cmp);
+                    c
+                })
+                .collect();
             let per = |g: &dyn Fn(&[f64]) -> Option<f64>| -> Vec<Option<f64>> {
                 columns.iter().map(|c| g(c)).collect()
             };
@@ -385,7 +391,7 @@ impl Dataset {
             entry.insert("std".into(), json!(per(&std)));
             entry.insert("count".into(), json!([columns.first().map_or(0, Vec::len)]));
             for (key, q) in [("q01", 0.01), ("q10", 0.1), ("q50", 0.5), ("q90", 0.9), ("q99", 0.99)] {
-                entry.insert(key.into(), json!(per(&|c: &[f64]| quantile(c, q))));
+                entry.insert(key.into(), json!(sorted.iter().map(|c| quantile(c, q)).collect::<Vec<_>>()));
             }
             out.insert(f.key.clone(), Value::Object(entry));
         }
@@ -393,13 +399,12 @@ impl Dataset {
     }
 }
 
-/// The `q` quantile of `values`, linear between order statistics (numpy's default).
-fn quantile(values: &[f64], q: f64) -> Option<f64> {
-    if values.is_empty() {
+/// The `q` quantile of `sorted` (ascending), linear between order statistics (numpy's
+/// default).
+fn quantile(sorted: &[f64], q: f64) -> Option<f64> {
+    if sorted.is_empty() {
         return None;
     }
-    let mut sorted = values.to_vec();
-    sorted.sort_by(f64::total_cmp);
     let at = q * (sorted.len() - 1) as f64;
     let (lo, hi) = (at.floor() as usize, at.ceil() as usize);
     Some(sorted[lo] + (sorted[hi] - sorted[lo]) * (at - lo as f64))

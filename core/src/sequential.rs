@@ -20,8 +20,9 @@
 //!   process", with the predictable plug-in bets of its eq. (26)): for each candidate
 //!   mean m, two gamblers bet on the outcomes being above and below m; m leaves the
 //!   sequence once either one's capital reaches 1/alpha (Ville's inequality). On the same
-//!   outcomes it is markedly tighter, since it pays only what the outcomes cost instead
-//!   of a Bernstein bound of it. Its set is found on a fixed grid of candidate means.
+//!   outcomes it is tighter where a stopping rule looks (20-36% at n = 50, 11-20% at
+//!   n = 100), since it pays what the outcomes cost instead of a Bernstein bound of it;
+//!   by n = 1000 the two are as wide. Its set is found on a fixed grid of candidate means.
 //!
 //! Success rates are Bernoulli outcomes; a paired difference is the mean of
 //! `other - base` in {-1, 0, 1}, mapped to {0, 1/2, 1}. Both report the running
@@ -99,14 +100,14 @@ impl Estimates {
         Estimates { t: 0, sum_x: 0.0, sum_sq: 0.0 }
     }
 
-    /// Before outcome `t + 1`: the mean and variance estimates of outcomes `1..=t`, and
-    /// the predictable plug-in bet `sqrt(2 log_term / (variance t' log(1 + t')))` with
-    /// `t' = t + 1` (untruncated).
-    fn before_next(&self, log_term: f64) -> (f64, f64, f64) {
+    /// Before outcome `t + 1`: the mean estimate of outcomes `1..=t`, and the
+    /// predictable plug-in bet `sqrt(2 log_term / (variance t' log(1 + t')))` with
+    /// `t' = t + 1` and the variance estimate of those outcomes (untruncated).
+    fn before_next(&self, log_term: f64) -> (f64, f64) {
         let t = (self.t + 1) as f64;
         let mean = (0.5 + self.sum_x) / t;
         let variance = (0.25 + self.sum_sq) / t;
-        (mean, variance, (2.0 * log_term / (variance * t * (1.0 + t).ln())).sqrt())
+        (mean, (2.0 * log_term / (variance * t * (1.0 + t).ln())).sqrt())
     }
 
     fn add(&mut self, x: f64) {
@@ -149,7 +150,7 @@ impl EmpiricalBernstein {
 
     fn push(&mut self, x: f64) -> Interval {
         // Predictable: the bet and the variance term use outcomes before this one.
-        let (mean_before, _, lambda) = self.estimates.before_next(self.log_term);
+        let (mean_before, lambda) = self.estimates.before_next(self.log_term);
         let lambda = lambda.min(MAX_LAMBDA);
         let v = 4.0 * (x - mean_before) * (x - mean_before);
         let psi = (-(1.0 - lambda).ln() - lambda) / 4.0;
@@ -265,7 +266,7 @@ impl Betting {
     }
 
     fn push(&mut self, x: f64) -> Interval {
-        let (_, _, lambda) = self.estimates.before_next(self.log_term);
+        let (_, lambda) = self.estimates.before_next(self.log_term);
         self.estimates.add(x);
         if self.first > self.last {
             return self.interval;

@@ -268,7 +268,8 @@ pub enum SequenceKind {
     /// they stopped.
     #[default]
     EmpiricalBernstein,
-    /// The hedged-capital betting sequence: tighter on the same outcomes.
+    /// The hedged-capital betting sequence: tighter on the same outcomes at the small n
+    /// where a stopping rule decides, as wide by n = 1000.
     Betting,
 }
 
