@@ -12,7 +12,7 @@ use anyhow::{Context, bail};
 use coordinator::server::{Config, Coordinator, Tokens, bind, random_hex};
 use flywheel_core::results::{render, render_sweep};
 use flywheel_core::schedule::ExperimentState;
-use flywheel_core::spec::{PolicyRef, Spec};
+use flywheel_core::spec::{DemoSource, PolicyRef, Spec};
 use proto::v1 as pb;
 use worker::remote::WorkerConfig;
 
@@ -330,8 +330,94 @@ pub(crate) fn read_spec(path: &Path) -> anyhow::Result<(Vec<Spec>, String)> {
     Ok((flywheel_core::spec::parse_points(&path.display().to_string(), &text)?, text))
 }
 
+/// What the points name by local path, bundled before anything is sent or opened:
+/// (the path as written, its bundle) for each policy and each `[demos] from`.
+struct LocalBundles {
+    policies: Vec<(String, Vec<u8>)>,
+    demos: Vec<(String, Vec<u8>)>,
+}
+
+/// The points' local policies and recorded demonstrations, each bundled and checked
+/// once ([`local_policies`], [`local_demos`]).
+fn local_bundles(
+    specs: &[Spec],
+    text: &str,
+    path: &Path,
+    assets: Option<&worker::native::AssetsDir>,
+) -> anyhow::Result<LocalBundles> {
+    Ok(LocalBundles {
+        policies: local_policies(specs, text, path)?,
+        demos: local_demos(specs, text, path, assets)?,
+    })
+}
+
+/// The recorded demonstrations the points' `[demos] from` name by path, each read,
+/// checked against the point's task (every episode of it, at least one successful) and
+/// bundled once: a directory of MCAP episodes as they are, a LeRobot v3.0 dataset
+/// (a directory with `meta/info.json`) converted as `flywheel import` does with its
+/// default features.
+fn local_demos(
+    specs: &[Spec],
+    text: &str,
+    path: &Path,
+    assets: Option<&worker::native::AssetsDir>,
+) -> anyhow::Result<Vec<(String, Vec<u8>)>> {
+    let base = path.parent().unwrap_or(Path::new("."));
+    let mut bundles: Vec<(String, Vec<u8>)> = Vec::new();
+    for spec in specs {
+        let Some(DemoSource::Path(p)) = spec.demos.as_ref().and_then(|d| d.from.as_ref()) else { continue };
+        if bundles.iter().any(|(q, _)| q == p) {
+            continue;
+        }
+        let (line, col) = flywheel_core::spec::demos_from_position(text).unwrap_or((1, 1));
+        let at = format!("{}:{line}:{col}: demos.from = {p:?}", path.display());
+        let files = demo_files(&base.join(p), &spec.task, assets).with_context(|| at.clone())?;
+        bundles.push((p.clone(), flywheel_core::bundle::pack(&files).with_context(|| at.clone())?));
+    }
+    Ok(bundles)
+}
+
+/// The demonstration files of `dir` for `task`: (file name, MCAP bytes), in name order.
+fn demo_files(
+    dir: &Path,
+    task: &str,
+    assets: Option<&worker::native::AssetsDir>,
+) -> anyhow::Result<Vec<(String, Vec<u8>)>> {
+    let mut files = Vec::new();
+    let mut successes = 0;
+    if dir.join("meta/info.json").is_file() {
+        let task = worker::tasks::make_task(task, assets)?;
+        for (name, episode) in
+            crate::import::read_dataset(dir, task.spec(), &crate::import::Features::LEROBOT)?
+        {
+            let mut bytes = std::io::Cursor::new(Vec::new());
+            worker::episode_file::write_to(&mut bytes, Path::new(&name), &episode)?;
+            successes += usize::from(episode.meta.success);
+            files.push((name, bytes.into_inner()));
+        }
+    } else {
+        for (name, episode) in crate::train::load_episodes(dir)? {
+            let file = dir.join(&name);
+            if episode.meta.task != task {
+                bail!("{}: an episode of {}, the spec's task is {task}", file.display(), episode.meta.task);
+            }
+            successes += usize::from(episode.meta.success);
+            let bytes = std::fs::read(&file).with_context(|| format!("{}: cannot read", file.display()))?;
+            files.push((name, bytes));
+        }
+    }
+    if successes == 0 {
+        bail!(
+            "{}: no successful demonstrations among {} episodes (MCAP files or a LeRobot v3.0 dataset)",
+            dir.display(),
+            files.len()
+        );
+    }
+    Ok(files)
+}
+
 /// The policies the points name by local path, each bundled and loaded once (it must
-/// fit the task) before anything is sent or opened: (the path as written, its bundle).
+/// fit the task): (the path as written, its bundle).
 fn local_policies(specs: &[Spec], text: &str, path: &Path) -> anyhow::Result<Vec<(String, Vec<u8>)>> {
     let base = path.parent().unwrap_or(Path::new("."));
     let mut bundles: Vec<(String, Vec<u8>)> = Vec::new();
@@ -418,18 +504,26 @@ fn pin_served(specs: &mut [Spec], text: &str, path: &Path) -> anyhow::Result<()>
     Ok(())
 }
 
-/// Uploads the `bundles` ([`local_policies`]) and names them in every point by their
+/// Uploads the `bundles` ([`local_bundles`]) and names them in every point by their
 /// artifact ids instead of their paths.
-async fn upload_policies(
+async fn upload_bundles(
     specs: &mut [Spec],
-    bundles: Vec<(String, Vec<u8>)>,
+    bundles: LocalBundles,
     workers: &mut client::Worker,
 ) -> anyhow::Result<()> {
-    for (path, bundle) in bundles {
+    for (path, bundle) in bundles.policies {
         let hash = client::upload(workers, bundle).await.map_err(status_err("uploading a policy"))?;
         for policy in specs.iter_mut().flat_map(|s| s.policies.values_mut()) {
             if *policy == PolicyRef::Path(path.clone()) {
                 *policy = PolicyRef::Artifact(hash.clone());
+            }
+        }
+    }
+    for (path, bundle) in bundles.demos {
+        let hash = client::upload(workers, bundle).await.map_err(status_err("uploading demonstrations"))?;
+        for from in specs.iter_mut().filter_map(|s| s.demos.as_mut()?.from.as_mut()) {
+            if *from == DemoSource::Path(path.clone()) {
+                *from = DemoSource::Artifact(hash.clone());
             }
         }
     }
@@ -627,11 +721,11 @@ pub fn worker(args: &WorkerArgs, data_dir: &Path, assets: Option<&Path>) -> anyh
 
 pub fn submit_cmd(args: &SubmitArgs) -> anyhow::Result<()> {
     let (mut specs, text) = read_spec(&args.spec)?;
-    let bundles = local_policies(&specs, &text, &args.spec)?;
+    let bundles = local_bundles(&specs, &text, &args.spec, None)?;
     pin_served(&mut specs, &text, &args.spec)?;
     runtime()?.block_on(async {
         let (mut control, mut workers) = control(&args.remote).await?;
-        upload_policies(&mut specs, bundles, &mut workers).await?;
+        upload_bundles(&mut specs, bundles, &mut workers).await?;
         // A sweep's points: one experiment each, one id a line.
         for spec in &specs {
             let (id, created) = submit(&mut control, spec, &args.spec).await?;
@@ -757,10 +851,10 @@ pub fn report_cmd(args: &ReportArgs, data_dir: &Path) -> anyhow::Result<()> {
 pub fn run(args: &RunArgs, data_dir: &Path, assets: Option<&Path>) -> anyhow::Result<()> {
     let slots = args.slots.unwrap_or_else(crate::default_threads);
     let assets = crate::explicit_assets(assets)?;
-    // A spec that does not parse, or names a policy that does not load, touches no
-    // database.
+    // A spec that does not parse, or names a policy or demonstrations that do not
+    // load, touches no database.
     let (mut specs, text) = read_spec(&args.spec)?;
-    let bundles = local_policies(&specs, &text, &args.spec)?;
+    let bundles = local_bundles(&specs, &text, &args.spec, assets.as_ref())?;
     pin_served(&mut specs, &text, &args.spec)?;
     runtime()?.block_on(async {
         let embedded = Embedded::start(data_dir, false, args.http.as_deref()).await?;
@@ -768,7 +862,7 @@ pub fn run(args: &RunArgs, data_dir: &Path, assets: Option<&Path>) -> anyhow::Re
             eprintln!("run: dashboard on {login} (metrics on /metrics)");
         }
         let (mut control, mut workers) = control(&embedded.remote).await?;
-        upload_policies(&mut specs, bundles, &mut workers).await?;
+        upload_bundles(&mut specs, bundles, &mut workers).await?;
         let started = Instant::now();
         let mut ids = Vec::new();
         for spec in &specs {

@@ -12,6 +12,7 @@ use arrow_array::cast::AsArray;
 use arrow_array::types::{Float32Type, Float64Type, Int32Type, Int64Type};
 use arrow_array::{Array, ArrayRef, RecordBatch};
 use arrow_schema::DataType;
+use flywheel_core::episode::Episode;
 use flywheel_core::lerobot::{ImportTask, ImportedFrame, episodes_of};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 
@@ -40,7 +41,46 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
     let assets = crate::explicit_assets(assets)?;
     let task = worker::tasks::make_task(&args.task, assets.as_ref())?;
     let spec = task.spec();
-    let info_path = args.dataset.join("meta/info.json");
+    let features = Features { state: &args.state, action: &args.action };
+    let episodes = read_dataset(&args.dataset, spec, &features)?;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("{}: cannot create", args.out.display()))?;
+    for (name, e) in &episodes {
+        worker::episode_file::write_episode(&args.out.join(name), e)?;
+    }
+    let successes = episodes.iter().filter(|(_, e)| e.meta.success).count();
+    println!(
+        "imported {} episodes ({} successful, {} frames) of {} into {} in {:.2} s",
+        episodes.len(),
+        successes,
+        episodes.iter().map(|(_, e)| e.steps.len()).sum::<usize>(),
+        spec.name,
+        args.out.display(),
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+/// The features of a dataset that are a task's observation and action.
+pub(crate) struct Features<'a> {
+    pub state: &'a str,
+    pub action: &'a str,
+}
+
+impl Features<'static> {
+    /// LeRobot's names, `flywheel import`'s defaults.
+    pub const LEROBOT: Features<'static> = Features { state: "observation.state", action: "action" };
+}
+
+/// The episodes of the LeRobot v3.0 dataset at `dataset`, as demonstrations of the task
+/// `spec`, each with its file name (an export's episodes keep the names they had; the
+/// others are numbered). A dataset whose version, fps, features or shapes do not fit
+/// is refused, naming `meta/info.json` (or the parquet file), the feature and the value.
+pub(crate) fn read_dataset(
+    dataset: &Path,
+    spec: &worker::task::TaskSpec,
+    features_of: &Features,
+) -> anyhow::Result<Vec<(String, Episode)>> {
+    let info_path = dataset.join("meta/info.json");
     let text = std::fs::read_to_string(&info_path)
         .with_context(|| format!("{}: cannot read", info_path.display()))?;
     let info: serde_json::Value =
@@ -74,15 +114,15 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
         }
         Ok(())
     };
-    dim(&args.state, "--state", spec.obs_dim, "observes")?;
-    dim(&args.action, "--action", spec.act_dim, "acts with")?;
+    dim(features_of.state, "--state", spec.obs_dim, "observes")?;
+    dim(features_of.action, "--action", spec.act_dim, "acts with")?;
     if !features.contains_key("episode_index") {
         return Err(bad("no feature \"episode_index\"".into()));
     }
     let joints =
         features.get("flywheel.joints").is_some_and(|f| f["shape"] == serde_json::json!([spec.act_dim]));
-    let mut paths: Vec<PathBuf> = std::fs::read_dir(args.dataset.join("data"))
-        .with_context(|| format!("{}: no data directory", args.dataset.display()))?
+    let mut paths: Vec<PathBuf> = std::fs::read_dir(dataset.join("data"))
+        .with_context(|| format!("{}: no data directory", dataset.display()))?
         .filter_map(|c| c.ok().map(|c| c.path()))
         .filter(|c| c.is_dir())
         .flat_map(|chunk| {
@@ -92,7 +132,7 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
         .collect();
     paths.sort();
     if paths.is_empty() {
-        bail!("{}: no data/chunk-*/file-*.parquet", args.dataset.display());
+        bail!("{}: no data/chunk-*/file-*.parquet", dataset.display());
     }
     let mut frames = Vec::new();
     for path in &paths {
@@ -102,7 +142,7 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
             .with_context(|| format!("{}: not a parquet file", path.display()))?;
         for batch in reader {
             let batch = batch.with_context(|| format!("{}: cannot read", path.display()))?;
-            read_frames(&batch, args, joints, (spec.obs_dim, spec.act_dim), &mut frames)
+            read_frames(&batch, features_of, joints, (spec.obs_dim, spec.act_dim), &mut frames)
                 .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
         }
     }
@@ -112,30 +152,19 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
         control_hz: spec.control_hz,
         max_reward: spec.max_reward,
     };
-    let source = args.dataset.display().to_string();
+    let source = dataset.display().to_string();
     let episodes = episodes_of(frames, &task_info, &source).map_err(|e| anyhow::anyhow!("{source}: {e}"))?;
-    let sources = sources(&args.dataset)?;
-    std::fs::create_dir_all(&args.out).with_context(|| format!("{}: cannot create", args.out.display()))?;
-    for e in &episodes {
-        // An export's episodes keep the names they had; others are numbered.
-        let name = sources
-            .get(&(e.meta.seed as i64))
-            .cloned()
-            .unwrap_or_else(|| format!("episode-{:06}.mcap", e.meta.seed));
-        let path = args.out.join(name);
-        worker::episode_file::write_episode(&path, e)?;
-    }
-    let successes = episodes.iter().filter(|e| e.meta.success).count();
-    println!(
-        "imported {} episodes ({} successful, {} frames) of {} into {} in {:.2} s",
-        episodes.len(),
-        successes,
-        episodes.iter().map(|e| e.steps.len()).sum::<usize>(),
-        spec.name,
-        args.out.display(),
-        started.elapsed().as_secs_f64()
-    );
-    Ok(())
+    let sources = sources(dataset)?;
+    Ok(episodes
+        .into_iter()
+        .map(|e| {
+            let name = sources
+                .get(&(e.meta.seed as i64))
+                .cloned()
+                .unwrap_or_else(|| format!("episode-{:06}.mcap", e.meta.seed));
+            (name, e)
+        })
+        .collect())
 }
 
 /// The file each episode came from, when `flywheel export` wrote the dataset (its
@@ -170,15 +199,15 @@ fn sources(dataset: &Path) -> anyhow::Result<std::collections::BTreeMap<i64, Str
 /// The frames of one record batch, appended to `frames`.
 fn read_frames(
     batch: &RecordBatch,
-    args: &Args,
+    features: &Features,
     joints: bool,
     (obs_dim, act_dim): (usize, usize),
     frames: &mut Vec<ImportedFrame>,
 ) -> Result<(), String> {
     let column = |key: &str| batch.column_by_name(key).cloned();
     let need = |key: &str| column(key).ok_or_else(|| format!("no column {key:?}"));
-    let state = vectors(&need(&args.state)?, &args.state)?;
-    let action = vectors(&need(&args.action)?, &args.action)?;
+    let state = vectors(&need(features.state)?, features.state)?;
+    let action = vectors(&need(features.action)?, features.action)?;
     let episode = integers(&need("episode_index")?, "episode_index")?;
     let joint_rows = if joints { Some(vectors(&need("flywheel.joints")?, "flywheel.joints")?) } else { None };
     let stage = match (column("flywheel.reward_stage"), column("next.reward")) {
@@ -205,7 +234,8 @@ fn read_frames(
     let at = |v: &Option<Vec<bool>>, i: usize| v.as_ref().is_some_and(|v| v[i]);
     let mut joint_rows = joint_rows.map(Vec::into_iter);
     for (i, ((state, action), episode_index)) in state.into_iter().zip(action).zip(episode).enumerate() {
-        for (key, values, want) in [(&args.state, &state, obs_dim), (&args.action, &action, act_dim)] {
+        for (key, values, want) in [(&features.state, &state, obs_dim), (&features.action, &action, act_dim)]
+        {
             if values.len() != want {
                 return Err(format!("row {i}: {key} has {} values, expected {want}", values.len()));
             }

@@ -25,7 +25,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::job::{DemosJob, FineTuneConfig, Recipe, RolloutJob, RoundData, ServedPolicy, TrainJob};
 use crate::rng::derive_seed;
-use crate::spec::{Keep, PolicyRef, Spec};
+use crate::spec::{DemoSource, Keep, PolicyRef, Spec};
 
 /// One stage of an experiment.
 #[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
@@ -249,9 +249,12 @@ impl Spec {
         trial >= self.first_collection_trial()
     }
 
-    /// The demo parts (one job each; empty without `[demos]`).
+    /// The demo parts (one job each; empty without `[demos]` and with `from`).
     pub fn demo_parts(&self) -> Range<u32> {
-        0..self.demos.as_ref().map_or(0, |d| d.episodes.div_ceil(d.batch))
+        match &self.demos {
+            Some(d) if d.from.is_none() => 0..d.episodes.div_ceil(d.batch),
+            _ => 0..0,
+        }
     }
 
     /// Whether arm `arm` has an evaluation in round `round` (every arm in round 0, the
@@ -325,6 +328,16 @@ pub enum Work {
 pub struct Planned {
     pub stage: Stage,
     pub work: Work,
+}
+
+/// The demo bundles a training reads, once they exist: the demo parts' outputs, or the
+/// bundle `[demos] from` pins (never a path: submit replaces it by its hash).
+fn demo_bundles(spec: &Spec, facts: &Facts) -> Option<Vec<String>> {
+    match spec.demos.as_ref().and_then(|d| d.from.as_ref()) {
+        Some(DemoSource::Artifact(hash)) => Some(vec![hash.clone()]),
+        Some(DemoSource::Path(_)) => None,
+        None => spec.demo_parts().map(|part| facts.outputs.get(&Stage::Demos { part }).cloned()).collect(),
+    }
 }
 
 /// The policy artifact arm `arm` runs in round `round`, once it exists.
@@ -407,17 +420,13 @@ pub fn work(spec: &Spec, facts: &Facts, stage: &Stage) -> Option<Work> {
                 pauses: demos.pauses.clone(),
             }))
         }
-        Stage::Train { policy } => {
-            let demos: Option<Vec<String>> =
-                spec.demo_parts().map(|part| facts.outputs.get(&Stage::Demos { part }).cloned()).collect();
-            Some(Work::Train(TrainJob {
-                task: spec.task.clone(),
-                demos: demos?,
-                config: spec.train.get(policy)?.clone(),
-                execution: spec.execution,
-                max_steps: spec.max_steps,
-            }))
-        }
+        Stage::Train { policy } => Some(Work::Train(TrainJob {
+            task: spec.task.clone(),
+            demos: demo_bundles(spec, facts)?,
+            config: spec.train.get(policy)?.clone(),
+            execution: spec.execution,
+            max_steps: spec.max_steps,
+        })),
         Stage::Eval { arm, round } => {
             let policy = policy_of(spec, facts, *arm, *round)?;
             let job = rollout(spec, policy, served_of(spec, *arm, *round), *arm as usize, spec.keep);
@@ -445,13 +454,7 @@ pub fn work(spec: &Spec, facts: &Facts, stage: &Stage) -> Option<Work> {
             let from = if config.data == RoundData::Accumulate { 0 } else { previous };
             let episodes_of =
                 (from..=previous).map(|r| Some((*arm, r, spec.collect_trials(r)?))).collect::<Option<_>>()?;
-            let demos = if config.data.uses_demos() {
-                spec.demo_parts()
-                    .map(|part| facts.outputs.get(&Stage::Demos { part }).cloned())
-                    .collect::<Option<_>>()?
-            } else {
-                Vec::new()
-            };
+            let demos = if config.data.uses_demos() { demo_bundles(spec, facts)? } else { Vec::new() };
             let select = (config.select_trials > 0)
                 .then(|| rollout(spec, parent.clone(), None, *arm as usize, Keep::None));
             Some(Work::FineTune { parent, config, episodes_of, demos, select })
@@ -671,5 +674,38 @@ strategy = { name = "base" }
         assert!(
             Stage::FineTune { arm: 0, round: 1 }.priority() < Stage::Eval { arm: 0, round: 0 }.priority()
         );
+    }
+
+    /// `[demos] from`: no demo stage, the training reads the pinned bundle at once, and
+    /// the rounds replay it; a path (not yet pinned) starts no training.
+    #[test]
+    fn recorded_demos_are_one_bundle_and_no_stage() {
+        let hash = "ab".repeat(32);
+        let text = SPEC.replace("episodes = 30\nbatch = 12\n", &format!("from = \"sha256:{hash}\"\n"));
+        let spec = crate::spec::parse("pipeline.toml", &text).unwrap();
+        assert_eq!(spec.demo_parts(), 0..0);
+        assert!(spec.stages().iter().all(|s| !matches!(s, Stage::Demos { .. })));
+        let mut facts = Facts::default();
+        let first = next(&spec, &facts);
+        assert_eq!(
+            stages(&first),
+            vec![Stage::Train { policy: "base".into() }, Stage::Eval { arm: 2, round: 0 }]
+        );
+        let Work::Train(t) = &first[0].work else { panic!("train work") };
+        assert_eq!(t.demos, vec![hash.clone()]);
+        for stage in [Stage::Train { policy: "base".into() }, Stage::Collect { arm: 0, round: 0 }] {
+            finish(&mut facts, &stage);
+        }
+        let Some(Work::FineTune { demos, .. }) = work(&spec, &facts, &Stage::FineTune { arm: 0, round: 1 })
+        else {
+            panic!("fine-tune work")
+        };
+        assert_eq!(demos, vec![hash], "demos+rollouts replays the bundle");
+
+        let path =
+            crate::spec::parse("p.toml", &SPEC.replace("episodes = 30\nbatch = 12\n", "from = \"demos\"\n"))
+                .unwrap();
+        assert_eq!(path.demos.as_ref().unwrap().from, Some(DemoSource::Path("demos".into())));
+        assert_eq!(stages(&next(&path, &Facts::default())), vec![Stage::Eval { arm: 2, round: 0 }]);
     }
 }

@@ -19,6 +19,25 @@ fn flywheel(args: &[&str]) -> String {
     String::from_utf8(out.stdout).unwrap()
 }
 
+/// `flywheel train` on the episodes in `demos` with a tiny BC recipe (the one
+/// `a_spec_trains_on_recorded_demonstrations` writes as `[train.base]`) into `out`.
+fn train_tiny(demos: &Path, out: &Path) -> String {
+    let mut args = vec!["train", "--demos", demos.to_str().unwrap(), "--out", out.to_str().unwrap()];
+    args.extend([
+        "--epochs",
+        "2",
+        "--hidden",
+        "32,32",
+        "--batch",
+        "64",
+        "--select-trials",
+        "0",
+        "--warmup-steps",
+        "5",
+    ]);
+    flywheel(&args)
+}
+
 /// What pyarrow read of the dataset at `root`, after its checks passed.
 fn read_back(root: &Path) -> Value {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/peers/lerobot_parquet.py");
@@ -211,25 +230,7 @@ fn exported_demos_imported_back_train_the_same_policy() {
     flywheel(&["export", &path("demos"), "--out", &path("ds64"), "--float64"]);
     let said = flywheel(&["import", &path("ds64"), "--out", &path("back")]);
     assert!(said.starts_with("imported 6 episodes (6 successful, "), "{said}");
-    let train = |demos: &str, out: &str| {
-        flywheel(&[
-            "train",
-            "--demos",
-            &path(demos),
-            "--out",
-            &path(out),
-            "--epochs",
-            "2",
-            "--hidden",
-            "32,32",
-            "--batch",
-            "64",
-            "--select-trials",
-            "0",
-            "--warmup-steps",
-            "5",
-        ])
-    };
+    let train = |demos: &str, out: &str| train_tiny(&dir.path().join(demos), &dir.path().join(out));
     let (original, back) = (train("demos", "p-original"), train("back", "p-back"));
     let id = |said: &str| said.split_whitespace().nth(1).unwrap().to_owned();
     assert_eq!(id(&original), id(&back), "{original}\n{back}");
@@ -265,4 +266,64 @@ fn exported_demos_imported_back_train_the_same_policy() {
     std::fs::write(&info, text).unwrap();
     let e = refused(&["import", &path("ds32"), "--out", &path("y")]);
     assert!(e.contains("meta/info.json: fps 30, but task peg-slot runs at 50 Hz"), "{e}");
+}
+
+/// `[demos] from`: a spec trains on recorded demonstrations, a directory of MCAP
+/// episodes or a LeRobot dataset, with no demo stage; both train the weights
+/// `flywheel train --demos` trains on the same episodes, bit for bit; a source that is
+/// missing or holds nothing to learn from is refused naming the spec's line, before a
+/// database exists.
+#[test]
+fn a_spec_trains_on_recorded_demonstrations() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = |name: &str| dir.path().join(name).to_str().unwrap().to_owned();
+    flywheel(&["demos", "--episodes", "6", "--seed", "2", "--out", &path("demos")]);
+    flywheel(&["export", &path("demos"), "--out", &path("ds64"), "--float64"]);
+    let spec_of = |from: &str| {
+        format!(
+            "name = \"recorded\"\ntask = \"peg-slot\"\nseed = 8\ntrials = 2\nbatch = 2\nmax_steps = 60\n\
+             [demos]\nfrom = \"{from}\"\n\
+             [train.base]\nepochs = 2\nhidden = [32, 32]\nbatch = 64\nselect_trials = 0\nwarmup_steps = 5\n\
+             [[arms]]\nname = \"base\"\npolicy = \"base\"\nstrategy = {{ name = \"base\" }}\n"
+        )
+    };
+    let weights = |bundle: &[u8]| {
+        let files = flywheel_core::bundle::unpack(bundle).unwrap();
+        files.into_iter().find(|(name, _)| name == "weights.safetensors").unwrap().1
+    };
+    let mut trained = Vec::new();
+    for from in ["demos", "ds64"] {
+        let spec = dir.path().join(format!("{from}.toml"));
+        std::fs::write(&spec, spec_of(from)).unwrap();
+        let data = dir.path().join(format!("data-{from}"));
+        let out = crate::pipeline::run(&data, &spec, &[]);
+        let results = crate::pipeline::results_of(&out);
+        assert_eq!(results.state, "done");
+        let stages: Vec<&str> = results.policies.iter().map(|(stage, _)| stage.as_str()).collect();
+        assert_eq!(stages, ["train base"], "{from}");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!stderr.contains("demos 0"), "no demo stage ran: {stderr}");
+        let hash = &results.policies[0].1;
+        trained.push(weights(&std::fs::read(data.join("artifacts").join(hash)).unwrap()));
+    }
+    assert!(trained[0] == trained[1], "a LeRobot dataset trains as its MCAP episodes do");
+    train_tiny(&dir.path().join("demos"), &dir.path().join("by-hand"));
+    let by_hand = std::fs::read(dir.path().join("by-hand/weights.safetensors")).unwrap();
+    assert!(trained[0] == by_hand, "the spec's training is flywheel train's");
+
+    std::fs::create_dir(dir.path().join("empty")).unwrap();
+    for (from, says) in [
+        ("missing", "missing: cannot list episodes"),
+        ("empty", "empty: no successful demonstrations among 0 episodes"),
+    ] {
+        let spec = dir.path().join(format!("{from}.toml"));
+        std::fs::write(&spec, spec_of(from)).unwrap();
+        let data = dir.path().join(format!("data-{from}"));
+        let out = crate::pipeline::run(&data, &spec, &[]);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{from}");
+        assert!(stderr.contains(&format!("{from}.toml:8:8: demos.from = \"{from}\"")), "{stderr}");
+        assert!(stderr.contains(says), "{stderr}");
+        assert!(!data.join("flywheel.db").exists(), "{from}: a refused spec made a database");
+    }
 }

@@ -20,8 +20,8 @@ use flywheel_core::schedule::plan_batches;
 use flywheel_core::schedule::{ExperimentState, JobStatus};
 use flywheel_core::sequential;
 use flywheel_core::sequential::Anytime;
-use flywheel_core::spec::PolicyRef;
 use flywheel_core::spec::Spec;
+use flywheel_core::spec::{DemoSource, PolicyRef};
 use tonic::Status;
 
 use crate::db::ArmRow;
@@ -445,6 +445,19 @@ impl Coordinator {
                     )));
                 }
             }
+        }
+        match spec.demos.as_ref().and_then(|d| d.from.as_ref()) {
+            Some(DemoSource::Artifact(hash)) if !self.artifact_path(hash).is_file() => {
+                return Err(Status::failed_precondition(format!(
+                    "demos.from: artifact {hash} is not on the coordinator: upload it first"
+                )));
+            }
+            Some(DemoSource::Path(path)) => {
+                return Err(Status::invalid_argument(format!(
+                    "demos.from = {path:?} is a local path: submit bundles and uploads it and sends its hash"
+                )));
+            }
+            _ => {}
         }
         let id = spec.id();
         if self.inner.db.experiment(&id).await?.is_some() {

@@ -80,11 +80,30 @@ impl Spec {
     /// `[demos]`: its counts and pauses, and that something uses them.
     fn check_demos(&self) -> Result<(), (Field, String)> {
         if let Some(demos) = &self.demos {
-            limits::count("episodes", demos.episodes.into(), 1, limits::DEMOS.into())
-                .and_then(|()| limits::count("batch", demos.batch.into(), 1, limits::DEMOS.into()))
-                .and_then(|()| limits::jobs("episodes", demos.episodes, demos.batch))
-                .map_err(|e| (Field::Demos, format!("[demos]: {e}")))?;
-            demos.pauses.validate().map_err(|e| (Field::Demos, format!("[demos.pauses]: {e}")))?;
+            if let Some(from) = &demos.from {
+                // What scripts demonstrations would silently do nothing beside `from`.
+                let scripted = [
+                    (demos.episodes != 0).then(|| format!("episodes = {}", demos.episodes)),
+                    (demos.seed != 0).then(|| format!("seed = {}", demos.seed)),
+                    (demos.batch != default_demo_batch()).then(|| format!("batch = {}", demos.batch)),
+                    (demos.pauses != PauseConfig::default()).then(|| "[demos.pauses]".to_owned()),
+                ];
+                if let Some(key) = scripted.into_iter().flatten().next() {
+                    return Err((
+                        Field::Demos,
+                        format!(
+                            "[demos]: from = {:?} gives recorded demonstrations, and {key} scripts them: give one or the other",
+                            String::from(from.clone())
+                        ),
+                    ));
+                }
+            } else {
+                limits::count("episodes", demos.episodes.into(), 1, limits::DEMOS.into())
+                    .and_then(|()| limits::count("batch", demos.batch.into(), 1, limits::DEMOS.into()))
+                    .and_then(|()| limits::jobs("episodes", demos.episodes, demos.batch))
+                    .map_err(|e| (Field::Demos, format!("[demos]: {e}")))?;
+                demos.pauses.validate().map_err(|e| (Field::Demos, format!("[demos.pauses]: {e}")))?;
+            }
             // A given policy's rounds may replay flywheel's demonstrations.
             if self.train.is_empty() && !self.round_data().is_some_and(RoundData::uses_demos) {
                 return Err((

@@ -133,11 +133,22 @@ impl RawImprove {
     }
 }
 
-/// Scripted demonstrations to collect (the `[demos]` table).
+/// The demonstrations `[train.NAME]` and the rounds learn from (the `[demos]` table):
+/// scripted ones to collect (`episodes`, `seed`, `batch`, `pauses`), or recorded ones
+/// given by `from`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DemosSpec {
-    /// Demonstrations to attempt; the successful ones are kept.
+    /// Recorded demonstrations instead of scripted ones: a directory of flywheel MCAP
+    /// episodes (`flywheel demos`, `flywheel import`) or a local LeRobot v3.0 dataset
+    /// (its root, holding `meta/info.json`), relative to the spec's file; or the
+    /// `sha256:<hex>` of the demo bundle they became. `flywheel submit` and `run`
+    /// check a path's episodes against the task, bundle and upload them and pin the
+    /// bundle's hash, so that the experiment's id names the demonstrations.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub from: Option<DemoSource>,
+    /// Scripted demonstrations to attempt; the successful ones are kept (0 with `from`).
+    #[serde(default)]
     pub episodes: u32,
     #[serde(default)]
     pub seed: u64,
@@ -150,6 +161,37 @@ pub struct DemosSpec {
 
 fn default_demo_batch() -> u32 {
     25
+}
+
+/// `[demos] from`: recorded demonstrations, as a path (which `flywheel submit` and
+/// `run` replace by its bundle's hash) or the hash of a demo bundle already stored. In
+/// TOML and in the stored spec alike it is one string: the path, or `sha256:<hex>`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(try_from = "String", into = "String")]
+pub enum DemoSource {
+    Path(String),
+    Artifact(String),
+}
+
+impl TryFrom<String> for DemoSource {
+    type Error = String;
+
+    fn try_from(text: String) -> Result<DemoSource, String> {
+        match PolicyRef::parse(&text) {
+            Ok(PolicyRef::Artifact(hash)) => Ok(DemoSource::Artifact(hash)),
+            Ok(_) => Ok(DemoSource::Path(text)),
+            Err(e) => Err(format!("from = {text:?}: {e}: expected a path or sha256:<hex>")),
+        }
+    }
+}
+
+impl From<DemoSource> for String {
+    fn from(source: DemoSource) -> String {
+        match source {
+            DemoSource::Path(path) => path,
+            DemoSource::Artifact(hash) => format!("sha256:{hash}"),
+        }
+    }
 }
 
 /// Iterative improvement (the `[rounds]` table): each round, every arm with `improve`
@@ -869,7 +911,18 @@ fn inline_field(text: &str, span: std::ops::Range<usize>, message: &str) -> Opti
 /// The line and column of `[policies]`'s `key = ...` value in `text`, for errors found
 /// after parsing (a policy directory that does not load).
 pub fn policy_position(text: &str, key: &str) -> Option<(usize, usize)> {
-    let table = text.find("[policies]")?;
+    value_position(text, "[policies]", key)
+}
+
+/// Where the value of `[demos] from` starts (line, column; 1-based).
+pub fn demos_from_position(text: &str) -> Option<(usize, usize)> {
+    value_position(text, "[demos]", "from")
+}
+
+/// Where the value of `key` in the table headed `header` starts (line, column;
+/// 1-based), for errors found after parsing.
+fn value_position(text: &str, header: &str, key: &str) -> Option<(usize, usize)> {
+    let table = text.find(header)?;
     let mut offset = table;
     for line in text[table..].split_inclusive('\n').skip(1) {
         offset += text[offset..].find(line)?;

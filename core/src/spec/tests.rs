@@ -107,6 +107,50 @@ strategy = { name = "pip", sigma = 0.9 }
         );
     }
 
+    /// `[demos] from` is a path or a bundle's hash, stored as the string it was
+    /// written as; beside it, what scripts demonstrations is refused by name; a spec
+    /// without it keeps its id (nothing new in its canonical JSON).
+    #[test]
+    fn recorded_demos_are_a_path_or_a_hash_and_exclude_scripted_ones() {
+        let improving = GOOD.replace(
+            "strategy = { name = \"pip\", sigma = 0.9 }",
+            "strategy = { name = \"pip\", sigma = 0.9 }\nimprove = { recipe = \"bc\" }",
+        ) + "\n[rounds]\ncount = 1\nrollouts = 4\n";
+        let with = |demos: &str| format!("{improving}\n[demos]\n{demos}\n");
+        let spec = parse("good.toml", &with("from = \"teleop/demos\"")).unwrap();
+        let demos = spec.demos.as_ref().unwrap();
+        assert_eq!(demos.from, Some(DemoSource::Path("teleop/demos".into())));
+        assert_eq!(demos.episodes, 0);
+        let hash = "AB".repeat(32);
+        let spec = parse("good.toml", &with(&format!("from = \"sha256:{hash}\""))).unwrap();
+        let from = spec.demos.as_ref().unwrap().from.clone().unwrap();
+        assert_eq!(from, DemoSource::Artifact(hash.to_ascii_lowercase()));
+        let json = serde_json::to_value(&spec).unwrap();
+        assert_eq!(json["demos"]["from"], format!("sha256:{}", hash.to_ascii_lowercase()));
+        let back: Spec = serde_json::from_value(json).unwrap();
+        assert_eq!(back, spec, "the stored spec reads back");
+
+        let scripted = parse("good.toml", &with("episodes = 10")).unwrap();
+        assert!(serde_json::to_value(&scripted).unwrap()["demos"].get("from").is_none());
+
+        for (extra, named) in [
+            ("episodes = 10", "episodes = 10"),
+            ("seed = 3", "seed = 3"),
+            ("batch = 5", "batch = 5"),
+            ("pauses = { max_steps = 400 }", "[demos.pauses]"),
+        ] {
+            let e = error(&with(&format!("from = \"teleop\"\n{extra}")));
+            assert!(
+                e.contains(&format!(
+                    "[demos]: from = \"teleop\" gives recorded demonstrations, and {named} scripts them: give one or the other"
+                )),
+                "{e}"
+            );
+        }
+        let e = error(&with("from = \"sha256:abc\""));
+        assert!(e.contains("`sha256:abc` is not a 64-digit hex SHA-256"), "{e}");
+    }
+
     #[test]
     fn errors_name_file_line_key_and_allowed_values() {
         assert_eq!(
