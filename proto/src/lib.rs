@@ -1,5 +1,5 @@
 //! flywheel's gRPC wire types, generated from `flywheel.proto` and `policy.proto` at
-//! build time.
+//! build time, and the Foxglove schemas its episode files' standard channels use.
 //!
 //! This is the only crate that knows protobuf: other crates convert these messages to
 //! their own domain types in one place.
@@ -16,6 +16,31 @@ pub mod policy {
         tonic::include_proto!("flywheel.policy.v1");
     }
 }
+
+/// Foxglove's well-known schemas of the episode files' standard channels
+/// (`foxglove/*.proto`): `/joint_states` as `JointStates`, `/camera` as
+/// `CompressedImage`, which Foxglove and Rerun decode natively.
+#[allow(clippy::all, missing_debug_implementations, unused_qualifications)]
+pub mod foxglove {
+    include!(concat!(env!("OUT_DIR"), "/foxglove.rs"));
+
+    /// Their encoding and decoding.
+    pub use prost::Message;
+}
+
+/// The protobuf well-known type the Foxglove schemas use (`google.protobuf.Timestamp`),
+/// generated here rather than taken from `prost-types`.
+#[allow(clippy::all, missing_debug_implementations, unused_qualifications)]
+pub mod google {
+    pub mod protobuf {
+        include!(concat!(env!("OUT_DIR"), "/google.protobuf.rs"));
+    }
+}
+
+/// The `FileDescriptorSet` of the Foxglove schemas, their imports included: the data
+/// of an MCAP schema record with encoding `protobuf` for either message, as Foxglove,
+/// Rerun and the `mcap` readers build their descriptor pools from it.
+pub const FOXGLOVE_DESCRIPTORS: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/foxglove.fds"));
 
 /// What a policy server's `Describe` names its protocol.
 pub const POLICY_PROTOCOL: &str = "flywheel.policy.v1";

@@ -82,6 +82,8 @@ fn protobuf_types_stay_at_the_wire() {
         "client/src",
         "coordinator/src/server/",
         "worker/src/remote/",
+        // The episode files' Foxglove channels: a wire format of their own.
+        "worker/src/episode_file.rs",
         "src/cluster.rs",
         "src/progress.rs",
         "src/rpc.rs",

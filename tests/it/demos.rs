@@ -1,13 +1,18 @@
-//! Scripted demonstrations end to end: success rates, pauses, MCAP files.
+//! Scripted demonstrations end to end: success rates, pauses, MCAP files (written with
+//! the Foxglove protobuf channels, older JSON ones still read).
+
+use std::path::Path;
 
 use flywheel_core::script::PauseConfig;
+use proto::foxglove::{JointStates, Message};
+use proto::google::protobuf::Timestamp;
 use worker::demos::{DemoRun, generate};
 use worker::episode_file::{read_episode, write_episode};
 use worker::render::RenderConfig;
 
 use crate::support::assert_same_episode;
 
-fn job<'a>(task: &'a str, episodes: usize, pauses: &'a PauseConfig, out: &'a std::path::Path) -> DemoRun<'a> {
+fn job<'a>(task: &'a str, episodes: usize, pauses: &'a PauseConfig, out: &'a Path) -> DemoRun<'a> {
     DemoRun { task, episodes, seed: 2026, pauses, out, threads: 2, assets: None, render: None }
 }
 
@@ -100,14 +105,47 @@ fn mcap_round_trip() {
     assert_eq!(
         channels,
         [
-            ("/joint_states".into(), "foxglove.JointStates".into(), "jsonschema".into()),
+            ("/joint_states".into(), "foxglove.JointStates".into(), "protobuf".into()),
             ("/step".into(), "flywheel.Step".into(), "jsonschema".into())
         ]
     );
+    let joints = summary.channels.values().find(|c| c.topic == "/joint_states").unwrap();
+    assert_eq!(joints.message_encoding, "protobuf");
+    assert!(joints.schema.as_ref().unwrap().data.as_ref() == proto::FOXGLOVE_DESCRIPTORS);
     let first = mcap::MessageStream::new(&bytes).unwrap().next().unwrap().unwrap();
-    let joint_states: serde_json::Value = serde_json::from_slice(&first.data).unwrap();
-    assert_eq!(joint_states["joints"][0]["name"], "x");
-    assert_eq!(joint_states["timestamp"], serde_json::json!({"sec": 0, "nsec": 0}));
+    let joint_states = JointStates::decode(first.data.as_ref()).unwrap();
+    assert_eq!(joint_states.timestamp, Some(Timestamp { seconds: 0, nanos: 0 }));
+    let names: Vec<&str> = joint_states.joints.iter().map(|j| j.name.as_str()).collect();
+    assert_eq!(names, episode.meta.joint_names);
+    let positions: Vec<f64> = joint_states.joints.iter().map(|j| j.position.unwrap()).collect();
+    assert_eq!(positions, episode.steps[0].joints);
+}
+
+/// A file written before the protobuf channels (`tests/fixtures/episode-json-channels.mcap`:
+/// `/joint_states` and `/camera` in JSON, the PNGs as base64, by build f3dd399) reads
+/// as it did; written again it has the protobuf channels and reads back the same
+/// episode, frames included.
+#[test]
+fn files_with_json_channels_still_read() {
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/episode-json-channels.mcap");
+    let old = read_episode(&fixture).unwrap();
+    assert_eq!((old.meta.task.as_str(), old.meta.steps, old.steps.len()), ("peg-slot", 390, 390));
+    let steps: Vec<u32> = old.frames.iter().map(|f| f.step).collect();
+    assert_eq!(steps, [0, 100, 200, 300]);
+    assert!(old.frames.iter().all(|f| f.format == "png" && f.data.starts_with(b"\x89PNG")));
+    let dir = tempfile::tempdir().unwrap();
+    let again = dir.path().join("again.mcap");
+    write_episode(&again, &old).unwrap();
+    let new = read_episode(&again).unwrap();
+    assert_same_episode(&new, &old);
+    assert_eq!(new.frames, old.frames);
+    let bytes = std::fs::read(&again).unwrap();
+    let summary = mcap::read::Summary::read(&bytes).unwrap().unwrap();
+    let camera = summary.channels.values().find(|c| c.topic == "/camera").unwrap();
+    assert_eq!(
+        (camera.message_encoding.as_str(), camera.schema.as_ref().unwrap().name.as_str()),
+        ("protobuf", "foxglove.CompressedImage")
+    );
 }
 
 /// A truncated file is refused with an error that names it.
@@ -144,5 +182,59 @@ fn rendered_demo_has_real_frames() {
         assert_eq!((info.width, info.height), (160, 120));
         let distinct: std::collections::BTreeSet<&[u8]> = pixels.chunks(3).collect();
         assert!(distinct.len() > 20, "frame {} has only {} colours", frame.step, distinct.len());
+    }
+}
+
+/// The official MCAP reader with its protobuf decoder (`tests/peers/mcap_reader.py`,
+/// the setup's venv) builds a descriptor pool from each schema record and decodes
+/// every `/joint_states` and `/camera` message of a rendered demo: the joints, their
+/// positions and times are the episode's steps, the images its frames, byte for byte.
+#[test]
+fn the_official_mcap_reader_decodes_the_protobuf_channels() {
+    let dir = tempfile::tempdir().unwrap();
+    let pauses = PauseConfig::teleop();
+    let render = RenderConfig { camera: None, width: 32, height: 24, every: 50 };
+    let job = DemoRun { render: Some(&render), ..job("peg-slot", 1, &pauses, dir.path()) };
+    let summary = generate(&job, &|_| {}).unwrap();
+    let episode = read_episode(&summary.files[0]).unwrap();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/peers/mcap_reader.py");
+    let out = std::process::Command::new(crate::support::venv_python())
+        .arg(&script)
+        .arg(&summary.files[0])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}: {}", script.display(), String::from_utf8_lossy(&out.stderr));
+    let read: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(
+        read["encodings"]["/joint_states"],
+        serde_json::json!(["protobuf", "protobuf", "foxglove.JointStates"])
+    );
+    assert_eq!(
+        read["encodings"]["/camera"],
+        serde_json::json!(["protobuf", "protobuf", "foxglove.CompressedImage"])
+    );
+    assert_eq!(read["encodings"]["/step"], serde_json::json!(["json", "jsonschema", "flywheel.Step"]));
+    let period_ns = (1e9 / episode.meta.control_hz).round() as u64;
+    let time = |step: u32| {
+        let ns = u64::from(step) * period_ns;
+        serde_json::json!([ns / 1_000_000_000, ns % 1_000_000_000])
+    };
+    let joint_states = read["joint_states"].as_array().unwrap();
+    assert_eq!(joint_states.len(), episode.steps.len());
+    for (message, step) in joint_states.iter().zip(&episode.steps) {
+        assert_eq!(serde_json::json!([message["sec"], message["nsec"]]), time(step.step));
+        assert_eq!(message["names"], serde_json::json!(episode.meta.joint_names));
+        assert_eq!(message["positions"], serde_json::json!(step.joints), "step {}", step.step);
+    }
+    let camera = read["camera"].as_array().unwrap();
+    assert_eq!(camera.len(), episode.frames.len());
+    assert!(camera.len() > 3);
+    for (message, frame) in camera.iter().zip(&episode.frames) {
+        assert_eq!(serde_json::json!([message["sec"], message["nsec"]]), time(frame.step));
+        assert_eq!(
+            (message["frame_id"].as_str(), message["format"].as_str()),
+            (Some("overview"), Some("png"))
+        );
+        assert_eq!(message["data"], flywheel_core::bundle::sha256_hex(&frame.data));
     }
 }

@@ -1,11 +1,16 @@
-//! Episodes as MCAP files: one file per episode, JSON-encoded channels that Foxglove
-//! and any MCAP reader understand, read back by flywheel as training data.
+//! Episodes as MCAP files: one file per episode, its standard channels in Foxglove's
+//! protobuf schemas, which Foxglove and Rerun decode natively, flywheel's own in JSON;
+//! read back by flywheel as training data.
 //!
-//! | channel | schema (jsonschema) | per control step |
+//! | channel | encoding, schema | per control step |
 //! | --- | --- | --- |
-//! | `/joint_states` | `foxglove.JointStates` | joint names and positions (plots out of the box) |
-//! | `/step` | `flywheel.Step` | observation, action, predicted action, reward stage, idle / perturbed / paused flags, action variance at queries |
-//! | `/camera` | `foxglove.CompressedImage` | PNG frames, only in rendered episodes |
+//! | `/joint_states` | protobuf `foxglove.JointStates` | joint names and positions (plots out of the box) |
+//! | `/step` | JSON, jsonschema `flywheel.Step` | observation, action, predicted action, reward stage, idle / perturbed / paused flags, action variance at queries |
+//! | `/camera` | protobuf `foxglove.CompressedImage` | PNG frames, only in rendered episodes |
+//!
+//! The protobuf schema records hold the `FileDescriptorSet` of `proto/foxglove/`
+//! ([`proto::FOXGLOVE_DESCRIPTORS`]). Files written before (both channels in JSON, the
+//! image as base64) read as they did: a channel's message encoding says which it is.
 //!
 //! The episode's [`EpisodeMeta`] is a metadata record named `flywheel.episode`, one
 //! JSON value per field. Message times are simulated time from the episode start, so
@@ -19,7 +24,8 @@ use base64::Engine;
 use base64::engine::general_purpose::STANDARD as BASE64;
 use flywheel_core::episode::Frame;
 use flywheel_core::episode::{Episode, EpisodeMeta, Step};
-use serde::{Deserialize, Serialize};
+use proto::foxglove::{CompressedImage, JointState, JointStates, Message};
+use serde::Deserialize;
 
 pub const JOINT_STATES_TOPIC: &str = "/joint_states";
 pub const STEP_TOPIC: &str = "/step";
@@ -39,43 +45,23 @@ pub enum RecordError {
     Malformed { path: PathBuf, what: String },
 }
 
-const JOINT_STATES_SCHEMA: &str = r#"{"title":"foxglove.JointStates","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer","minimum":0},"nsec":{"type":"integer","minimum":0,"maximum":999999999}}},"joints":{"type":"array","items":{"type":"object","properties":{"name":{"type":"string"},"position":{"type":"number"}}}}}}"#;
-
 const STEP_SCHEMA: &str = r#"{"title":"flywheel.Step","type":"object","properties":{"step":{"type":"integer"},"observation":{"type":"array","items":{"type":"number"}},"action":{"type":"array","items":{"type":"number"}},"predicted_action":{"type":["array","null"],"items":{"type":"number"}},"joints":{"type":"array","items":{"type":"number"}},"reward_stage":{"type":"integer"},"idle":{"type":"boolean"},"perturbed":{"type":"boolean"},"paused":{"type":"boolean"},"action_variance":{"type":["number","null"]},"coordinate_variance":{"type":"array","items":{"type":"number"}}}}"#;
 
-const COMPRESSED_IMAGE_SCHEMA: &str = r#"{"title":"foxglove.CompressedImage","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer","minimum":0},"nsec":{"type":"integer","minimum":0,"maximum":999999999}}},"frame_id":{"type":"string"},"data":{"type":"string","contentEncoding":"base64"},"format":{"type":"string"}}}"#;
-
-#[derive(Serialize, Deserialize)]
-struct Timestamp {
-    sec: u64,
-    nsec: u32,
-}
-
-impl Timestamp {
-    fn from_ns(ns: u64) -> Timestamp {
-        Timestamp { sec: ns / 1_000_000_000, nsec: (ns % 1_000_000_000) as u32 }
-    }
-}
-
-/// `foxglove.CompressedImage` in its JSON form: bytes as base64.
-#[derive(Serialize, Deserialize)]
-struct CompressedImage {
-    timestamp: Timestamp,
+/// `foxglove.CompressedImage` in the JSON form of files written before the protobuf
+/// channels: bytes as base64.
+#[derive(Deserialize)]
+struct JsonCompressedImage {
     frame_id: String,
     data: String,
     format: String,
 }
 
-#[derive(Serialize)]
-struct JointState<'a> {
-    name: &'a str,
-    position: f64,
-}
-
-#[derive(Serialize)]
-struct JointStates<'a> {
-    timestamp: Timestamp,
-    joints: Vec<JointState<'a>>,
+/// A message time as protobuf's well-known timestamp.
+fn timestamp(ns: u64) -> proto::google::protobuf::Timestamp {
+    proto::google::protobuf::Timestamp {
+        seconds: (ns / 1_000_000_000) as i64,
+        nanos: (ns % 1_000_000_000) as i32,
+    }
 }
 
 /// Writes `episode` to `path` (zstd-compressed chunks), replacing any file there.
@@ -98,14 +84,13 @@ pub fn write_to<W: Write + Seek>(w: W, path: &Path, episode: &Episode) -> Result
         .compression(Some(mcap::Compression::Zstd))
         .create(w)
         .map_err(mcap_err)?;
-    let joint_schema =
-        writer.add_schema("foxglove.JointStates", "jsonschema", JOINT_STATES_SCHEMA.as_bytes());
+    let joint_schema = writer.add_schema("foxglove.JointStates", "protobuf", proto::FOXGLOVE_DESCRIPTORS);
     let joint_schema = joint_schema.map_err(mcap_err)?;
     let step_schema =
         writer.add_schema("flywheel.Step", "jsonschema", STEP_SCHEMA.as_bytes()).map_err(mcap_err)?;
     let no_metadata = BTreeMap::new();
     let joints =
-        writer.add_channel(joint_schema, JOINT_STATES_TOPIC, "json", &no_metadata).map_err(mcap_err)?;
+        writer.add_channel(joint_schema, JOINT_STATES_TOPIC, "protobuf", &no_metadata).map_err(mcap_err)?;
     let steps = writer.add_channel(step_schema, STEP_TOPIC, "json", &no_metadata).map_err(mcap_err)?;
 
     let period_ns = (1e9 / episode.meta.control_hz).round() as u64;
@@ -113,13 +98,13 @@ pub fn write_to<W: Write + Seek>(w: W, path: &Path, episode: &Episode) -> Result
     for (sequence, step) in (0u32..).zip(&episode.steps) {
         let time = u64::from(step.step) * period_ns;
         let message = JointStates {
-            timestamp: Timestamp::from_ns(time),
-            joints: episode
-                .meta
-                .joint_names
-                .iter()
-                .zip(&step.joints)
-                .map(|(name, &position)| JointState { name, position })
+            timestamp: Some(timestamp(time)),
+            joints: (episode.meta.joint_names.iter().zip(&step.joints))
+                .map(|(name, &position)| JointState {
+                    name: name.clone(),
+                    position: Some(position),
+                    ..JointState::default()
+                })
                 .collect(),
         };
         let header = |channel_id| mcap::records::MessageHeader {
@@ -128,7 +113,7 @@ pub fn write_to<W: Write + Seek>(w: W, path: &Path, episode: &Episode) -> Result
             log_time: time,
             publish_time: time,
         };
-        serde_json::to_writer(&mut buf, &message).map_err(|e| json_err("joint states", e))?;
+        message.encode(&mut buf).expect("a Vec grows");
         writer.write_to_known_channel(&header(joints), &buf).map_err(mcap_err)?;
         buf.clear();
         serde_json::to_writer(&mut buf, step).map_err(|e| json_err("step", e))?;
@@ -137,19 +122,18 @@ pub fn write_to<W: Write + Seek>(w: W, path: &Path, episode: &Episode) -> Result
     }
 
     if !episode.frames.is_empty() {
-        let schema =
-            writer.add_schema("foxglove.CompressedImage", "jsonschema", COMPRESSED_IMAGE_SCHEMA.as_bytes());
-        let camera = writer.add_channel(schema.map_err(mcap_err)?, CAMERA_TOPIC, "json", &no_metadata);
+        let schema = writer.add_schema("foxglove.CompressedImage", "protobuf", proto::FOXGLOVE_DESCRIPTORS);
+        let camera = writer.add_channel(schema.map_err(mcap_err)?, CAMERA_TOPIC, "protobuf", &no_metadata);
         let camera = camera.map_err(mcap_err)?;
         for (sequence, frame) in (0u32..).zip(&episode.frames) {
             let time = u64::from(frame.step) * period_ns;
             let message = CompressedImage {
-                timestamp: Timestamp::from_ns(time),
+                timestamp: Some(timestamp(time)),
                 frame_id: frame.camera.clone(),
-                data: BASE64.encode(&frame.data),
+                data: frame.data.clone(),
                 format: frame.format.clone(),
             };
-            serde_json::to_writer(&mut buf, &message).map_err(|e| json_err("camera frame", e))?;
+            message.encode(&mut buf).expect("a Vec grows");
             let header = mcap::records::MessageHeader {
                 channel_id: camera,
                 sequence,
@@ -229,10 +213,11 @@ pub fn read_from(bytes: &[u8], path: &Path) -> Result<Episode, RecordError> {
     let malformed = |what: String| RecordError::Malformed { path: path.to_path_buf(), what };
     let json_err = |what: String| move |source| RecordError::Json { path: path.to_path_buf(), what, source };
     let mut meta = None;
-    let mut topics: BTreeMap<u16, String> = BTreeMap::new();
+    // Each channel's topic and message encoding.
+    let mut channels: BTreeMap<u16, (String, String)> = BTreeMap::new();
     let mut steps: Vec<Step> = Vec::new();
     // (log time, image): frames are numbered by step once the control rate is known.
-    let mut images: Vec<(u64, CompressedImage, Vec<u8>)> = Vec::new();
+    let mut images: Vec<(u64, CompressedImage)> = Vec::new();
     for_each_record(
         bytes,
         |record| {
@@ -241,21 +226,33 @@ pub fn read_from(bytes: &[u8], path: &Path) -> Result<Episode, RecordError> {
                     meta = Some(meta_from_map(&m.metadata).map_err(json_err("metadata".into()))?);
                 }
                 mcap::records::Record::Channel(c) => {
-                    topics.insert(c.id, c.topic);
+                    channels.insert(c.id, (c.topic, c.message_encoding));
                 }
                 mcap::records::Record::Message { header, data } => {
-                    let topic = topics.get(&header.channel_id).map(String::as_str);
-                    if topic == Some(STEP_TOPIC) {
+                    let Some((topic, encoding)) = channels.get(&header.channel_id) else { return Ok(()) };
+                    if topic == STEP_TOPIC {
                         let step: Step = serde_json::from_slice(&data)
                             .map_err(json_err(format!("step message {}", header.sequence)))?;
                         steps.push(step);
-                    } else if topic == Some(CAMERA_TOPIC) {
-                        let image: CompressedImage = serde_json::from_slice(&data)
-                            .map_err(json_err(format!("camera message {}", header.sequence)))?;
-                        let data = BASE64
-                            .decode(image.data.as_bytes())
-                            .map_err(|err| malformed(format!("camera message {}: {err}", header.sequence)))?;
-                        images.push((header.log_time, image, data));
+                    } else if topic == CAMERA_TOPIC {
+                        let what = || format!("camera message {}", header.sequence);
+                        let image = if encoding == "protobuf" {
+                            CompressedImage::decode(data.as_ref())
+                                .map_err(|err| malformed(format!("{}: {err}", what())))?
+                        } else {
+                            let json: JsonCompressedImage =
+                                serde_json::from_slice(&data).map_err(json_err(what()))?;
+                            let data = BASE64
+                                .decode(json.data.as_bytes())
+                                .map_err(|err| malformed(format!("{}: {err}", what())))?;
+                            CompressedImage {
+                                timestamp: None,
+                                frame_id: json.frame_id,
+                                data,
+                                format: json.format,
+                            }
+                        };
+                        images.push((header.log_time, image));
                     }
                 }
                 _ => {}
@@ -268,11 +265,11 @@ pub fn read_from(bytes: &[u8], path: &Path) -> Result<Episode, RecordError> {
     let period_ns = (1e9 / meta.control_hz).round() as u64;
     let frames = images
         .into_iter()
-        .map(|(time, image, data)| Frame {
+        .map(|(time, image)| Frame {
             step: (time / period_ns.max(1)) as u32,
             camera: image.frame_id,
             format: image.format,
-            data,
+            data: image.data,
         })
         .collect();
     if steps.len() != meta.steps as usize {
