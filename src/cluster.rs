@@ -396,13 +396,14 @@ fn demo_files(
             files.push((name, bytes.into_inner()));
         }
     } else {
-        for (name, episode) in crate::train::load_episodes(dir)? {
-            let file = dir.join(&name);
+        // Each file read once: parsed to check it, its bytes bundled as they are.
+        for (name, file) in crate::train::episode_files(dir)? {
+            let bytes = std::fs::read(&file).with_context(|| format!("{}: cannot read", file.display()))?;
+            let episode = worker::episode_file::read_from(&bytes, &file)?;
             if episode.meta.task != task {
                 bail!("{}: an episode of {}, the spec's task is {task}", file.display(), episode.meta.task);
             }
             successes += usize::from(episode.meta.success);
-            let bytes = std::fs::read(&file).with_context(|| format!("{}: cannot read", file.display()))?;
             files.push((name, bytes));
         }
     }

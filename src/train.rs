@@ -75,21 +75,23 @@ pub struct Args {
     threads: Option<usize>,
 }
 
-/// Reads every `*.mcap` in `dir`, sorted by name.
-pub fn load_episodes(dir: &Path) -> anyhow::Result<Vec<(String, Episode)>> {
+/// Every `*.mcap` in `dir`, sorted by name: (file name, path).
+pub fn episode_files(dir: &Path) -> anyhow::Result<Vec<(String, PathBuf)>> {
     let mut paths: Vec<PathBuf> = std::fs::read_dir(dir)
         .with_context(|| format!("{}: cannot list episodes", dir.display()))?
         .filter_map(|entry| entry.ok().map(|e| e.path()))
         .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
         .collect();
     paths.sort();
-    paths
-        .iter()
-        .map(|path| {
-            let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-            Ok((name, read_episode(path)?))
-        })
-        .collect()
+    Ok(paths
+        .into_iter()
+        .map(|path| (path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(), path))
+        .collect())
+}
+
+/// Reads every `*.mcap` in `dir`, sorted by name.
+pub fn load_episodes(dir: &Path) -> anyhow::Result<Vec<(String, Episode)>> {
+    episode_files(dir)?.into_iter().map(|(name, path)| Ok((name, read_episode(&path)?))).collect()
 }
 
 pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {

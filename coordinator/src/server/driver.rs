@@ -424,14 +424,19 @@ impl Coordinator {
     pub async fn submit_spec(&self, spec: Spec) -> Result<(String, bool), Status> {
         self.writable()?;
         spec.check().map_err(|(_, message)| Status::invalid_argument(message))?;
+        // A given artifact (a policy, recorded demonstrations) must be stored already.
+        let stored = |field: &str, hash: &str| {
+            if self.artifact_path(hash).is_file() {
+                Ok(())
+            } else {
+                Err(Status::failed_precondition(format!(
+                    "{field}: artifact {hash} is not on the coordinator: upload it first"
+                )))
+            }
+        };
         for (key, policy) in &spec.policies {
             match policy {
-                PolicyRef::Artifact(hash) if self.artifact_path(hash).is_file() => {}
-                PolicyRef::Artifact(hash) => {
-                    return Err(Status::failed_precondition(format!(
-                        "policies.{key}: artifact {hash} is not on the coordinator: upload it first"
-                    )));
-                }
+                PolicyRef::Artifact(hash) => stored(&format!("policies.{key}"), hash)?,
                 PolicyRef::Path(path) => {
                     return Err(Status::invalid_argument(format!(
                         "policies.{key} = {path:?} is a local path: submit uploads it and sends its hash"
@@ -447,17 +452,13 @@ impl Coordinator {
             }
         }
         match spec.demos.as_ref().and_then(|d| d.from.as_ref()) {
-            Some(DemoSource::Artifact(hash)) if !self.artifact_path(hash).is_file() => {
-                return Err(Status::failed_precondition(format!(
-                    "demos.from: artifact {hash} is not on the coordinator: upload it first"
-                )));
-            }
+            Some(DemoSource::Artifact(hash)) => stored("demos.from", hash)?,
             Some(DemoSource::Path(path)) => {
                 return Err(Status::invalid_argument(format!(
                     "demos.from = {path:?} is a local path: submit bundles and uploads it and sends its hash"
                 )));
             }
-            _ => {}
+            None => {}
         }
         let id = spec.id();
         if self.inner.db.experiment(&id).await?.is_some() {
