@@ -23,7 +23,9 @@ use std::ops::Range;
 
 use serde::{Deserialize, Serialize};
 
-use crate::job::{DemosJob, FineTuneConfig, Recipe, RolloutJob, RoundData, ServedPolicy, TrainJob};
+use crate::job::{
+    DemosJob, ExecutionSpec, FineTuneConfig, Recipe, RolloutJob, RoundData, ServedPolicy, TrainJob,
+};
 use crate::rng::derive_seed;
 use crate::spec::{DemoSource, Keep, PolicyRef, Spec};
 
@@ -420,13 +422,24 @@ pub fn work(spec: &Spec, facts: &Facts, stage: &Stage) -> Option<Work> {
                 pauses: demos.pauses.clone(),
             }))
         }
-        Stage::Train { policy } => Some(Work::Train(TrainJob {
-            task: spec.task.clone(),
-            demos: demo_bundles(spec, facts)?,
-            config: spec.train.get(policy)?.clone(),
-            execution: spec.execution,
-            max_steps: spec.max_steps,
-        })),
+        Stage::Train { policy } => {
+            let config = spec.train.get(policy)?.clone();
+            // The execution and step budget are the selection rollouts' alone: a
+            // training without them is the same work whatever the experiment's are, so
+            // sweep points that differ only there share it.
+            let (execution, max_steps) = if config.select_trials > 0 {
+                (spec.execution, spec.max_steps)
+            } else {
+                (ExecutionSpec::default(), None)
+            };
+            Some(Work::Train(TrainJob {
+                task: spec.task.clone(),
+                demos: demo_bundles(spec, facts)?,
+                config,
+                execution,
+                max_steps,
+            }))
+        }
         Stage::Eval { arm, round } => {
             let policy = policy_of(spec, facts, *arm, *round)?;
             let job = rollout(spec, policy, served_of(spec, *arm, *round), *arm as usize, spec.keep);
@@ -707,5 +720,37 @@ strategy = { name = "base" }
                 .unwrap();
         assert_eq!(path.demos.as_ref().unwrap().from, Some(DemoSource::Path("demos".into())));
         assert_eq!(stages(&next(&path, &Facts::default())), vec![Stage::Eval { arm: 2, round: 0 }]);
+    }
+
+    /// A training carries the experiment's execution and step budget only for its
+    /// selection rollouts: without them, two experiments that differ only there (the
+    /// points of a `max_steps` sweep) make the same training, and share it.
+    #[test]
+    fn a_training_without_selection_is_the_same_for_any_step_budget() {
+        let train_of = |select: u32, max_steps: u32| {
+            let text =
+                SPEC.replace("epochs = 2\n", &format!("epochs = 2\nselect_trials = {select}\n")).replace(
+                    "batch = 5\n",
+                    &format!(
+                        "batch = 5\nmax_steps = {max_steps}\nexecution = {{ open_loop = {} }}\n",
+                        max_steps / 50
+                    ),
+                );
+            let spec = crate::spec::parse("p.toml", &text).unwrap();
+            let mut facts = Facts::default();
+            for part in spec.demo_parts() {
+                finish(&mut facts, &Stage::Demos { part });
+            }
+            let Some(Work::Train(t)) = work(&spec, &facts, &Stage::Train { policy: "base".into() }) else {
+                panic!("train work")
+            };
+            serde_json::to_string(&t).unwrap()
+        };
+        assert_eq!(train_of(0, 500), train_of(0, 2500));
+        let unselected: TrainJob = serde_json::from_str(&train_of(0, 500)).unwrap();
+        assert_eq!((unselected.execution, unselected.max_steps), (ExecutionSpec::default(), None));
+        assert_ne!(train_of(5, 500), train_of(5, 2500), "selection rollouts run as the experiment does");
+        let selected: TrainJob = serde_json::from_str(&train_of(5, 2500)).unwrap();
+        assert_eq!((selected.execution.open_loop, selected.max_steps), (50, Some(2500)));
     }
 }
