@@ -160,8 +160,11 @@ pub struct JobRow {
     pub kind: String,
     pub payload_json: Option<String>,
     pub output_artifact: Option<String>,
-    /// The last worker that leased it (`None` for a stage whose output was cached).
+    /// The last worker that leased it (`None` for a stage whose output was cached, or
+    /// a rollout job copied from another experiment's).
     pub worker_id: Option<String>,
+    /// The job of another experiment whose episodes this rollout job copied.
+    pub reused_from: Option<u64>,
 }
 
 /// A job to insert.
@@ -174,6 +177,16 @@ pub struct NewJob {
     pub payload_json: String,
     /// An output already known (a cached stage): the job is stored done.
     pub output: Option<(String, String)>,
+    /// A done rollout job of another experiment with the same payload and trials
+    /// ([`Db::reusable_rollout`]): its episodes are copied, and the job is stored done.
+    pub reuse: Option<u64>,
+}
+
+/// A job as inserted: its id, and the (trial, success) of the episodes it copied.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Inserted {
+    pub id: u64,
+    pub copied: Vec<(u32, bool)>,
 }
 
 impl ArmRow {
@@ -228,6 +241,16 @@ pub struct TrialCounts {
     pub collect: bool,
     pub done: u64,
     pub successes: u64,
+}
+
+/// An experiment's episode counts ([`Db::episode_totals`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct EpisodeTotals {
+    pub episodes: u64,
+    /// Copied from another experiment's identical job.
+    pub reused: u64,
+    /// The wall time of those it made itself, summed.
+    pub wall_ms: u64,
 }
 
 /// A job state change to store.
@@ -303,32 +326,96 @@ impl Db {
         Ok(())
     }
 
-    /// Inserts jobs of an experiment in one transaction; returns their ids in order.
-    pub async fn insert_jobs(&self, experiment_id: &str, jobs: &[NewJob]) -> Result<Vec<u64>> {
+    /// Inserts jobs of an experiment in one transaction, with the episodes of those
+    /// that reuse another's; returns them in order.
+    pub async fn insert_jobs(&self, experiment_id: &str, jobs: &[NewJob]) -> Result<Vec<Inserted>> {
+        let now = now_unix_ms();
         let mut tx = self.pool.begin().await?;
-        let mut ids = Vec::with_capacity(jobs.len());
+        let mut inserted = Vec::with_capacity(jobs.len());
         for job in jobs {
             let (output, report) = job.output.clone().unzip();
+            let done = output.is_some() || job.reuse.is_some();
             let id: i64 = sqlx::query_scalar(
                 "INSERT INTO jobs (experiment_id, arm, round, trial_start, trial_end, state, kind, payload_json, \
-                 output_artifact, report_json) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
+                 output_artifact, report_json, reused_from) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
             )
             .bind(experiment_id)
             .bind(job.arm)
             .bind(job.round)
             .bind(job.trials.start)
             .bind(job.trials.end)
-            .bind(if output.is_some() { JobStatus::Done } else { JobStatus::Queued }.as_str())
+            .bind(if done { JobStatus::Done } else { JobStatus::Queued }.as_str())
             .bind(job.kind)
             .bind(&job.payload_json)
             .bind(output)
             .bind(report)
+            .bind(job.reuse.map(|j| j as i64))
             .fetch_one(&mut *tx)
             .await?;
-            ids.push(id as u64);
+            let mut copied = Vec::new();
+            if let Some(source) = job.reuse {
+                // The source's episodes under this experiment's arm, round and job; the
+                // worker, attempt and wall time stay the ones that made them.
+                let rows = sqlx::query(
+                    "INSERT OR IGNORE INTO episodes (experiment_id, arm, round, trial, seed, success, steps, \
+                     max_reward, end_reason, idle_segments, idle_steps, first_idle, perturbations, \
+                     perturbed_steps, variance_idle_sum, variance_idle_n, variance_active_sum, variance_active_n, \
+                     job_id, attempt, worker_id, wall_ms, episode_artifact, recorded_unix_ms, \
+                     variance_by_coordinate) \
+                     SELECT ?, ?, ?, e.trial, e.seed, e.success, e.steps, e.max_reward, e.end_reason, \
+                     e.idle_segments, e.idle_steps, e.first_idle, e.perturbations, e.perturbed_steps, \
+                     e.variance_idle_sum, e.variance_idle_n, e.variance_active_sum, e.variance_active_n, ?, \
+                     e.attempt, e.worker_id, e.wall_ms, e.episode_artifact, ?, e.variance_by_coordinate \
+                     FROM episodes e JOIN jobs s ON s.id = ? WHERE e.experiment_id = s.experiment_id \
+                     AND e.arm = s.arm AND e.round = s.round AND e.trial >= s.trial_start AND e.trial < s.trial_end \
+                     ORDER BY e.trial RETURNING trial, success",
+                )
+                .bind(experiment_id)
+                .bind(job.arm)
+                .bind(job.round)
+                .bind(id)
+                .bind(now)
+                .bind(source as i64)
+                .fetch_all(&mut *tx)
+                .await?;
+                copied = rows.iter().map(|r| Ok((r.try_get(0)?, r.try_get(1)?))).collect::<Result<_>>()?;
+                copied.sort_unstable();
+            }
+            inserted.push(Inserted { id: id as u64, copied });
         }
         tx.commit().await?;
-        Ok(ids)
+        Ok(inserted)
+    }
+
+    /// A done rollout job with this payload and these trials, every one of them
+    /// recorded, of another experiment or of another (arm, round) of this one (a round
+    /// whose fine-tune kept its parent evaluates the same policy again): the first
+    /// such, by id. Its episodes are this job's, since an episode depends on the
+    /// payload and the trial alone.
+    pub async fn reusable_rollout(
+        &self,
+        (experiment_id, arm, round): (&str, u32, u32),
+        payload_json: &str,
+        trials: std::ops::Range<u32>,
+    ) -> Result<Option<u64>> {
+        let id: Option<i64> = sqlx::query_scalar(
+            "SELECT s.id FROM jobs s WHERE s.kind = 'rollout' AND s.state = 'done' AND s.trial_start = ? \
+             AND s.trial_end = ? AND NOT (s.experiment_id = ? AND s.arm = ? AND s.round = ?) \
+             AND s.payload_json = ? \
+             AND (SELECT COUNT(*) FROM episodes e WHERE e.experiment_id = s.experiment_id AND e.arm = s.arm \
+             AND e.round = s.round AND e.trial >= s.trial_start AND e.trial < s.trial_end) \
+             = s.trial_end - s.trial_start \
+             ORDER BY s.id LIMIT 1",
+        )
+        .bind(trials.start)
+        .bind(trials.end)
+        .bind(experiment_id)
+        .bind(arm)
+        .bind(round)
+        .bind(payload_json)
+        .fetch_optional(&self.pool)
+        .await?;
+        Ok(id.map(|id| id as u64))
     }
 
     /// A cached stage output (artifact, report) by its input key.
@@ -414,7 +501,7 @@ impl Db {
             ($condition:literal) => {
                 concat!(
                     "SELECT j.id, j.experiment_id, e.seq, j.arm, j.round, j.trial_start, j.trial_end, j.state, ",
-                    "j.attempt, j.last_error, j.kind, j.payload_json, j.output_artifact, j.worker_id ",
+                    "j.attempt, j.last_error, j.kind, j.payload_json, j.output_artifact, j.worker_id, j.reused_from ",
                     "FROM jobs j JOIN experiments e ON e.id = j.experiment_id WHERE ",
                     $condition,
                     " ORDER BY j.id"
@@ -442,6 +529,7 @@ impl Db {
                     payload_json: r.try_get(11)?,
                     output_artifact: r.try_get(12)?,
                     worker_id: r.try_get(13)?,
+                    reused_from: r.try_get::<Option<i64>, _>(14)?.map(|j| j as u64),
                 })
             })
             .collect()
@@ -621,15 +709,22 @@ impl Db {
             .await?)
     }
 
-    /// An experiment's recorded episodes and the wall time they took, summed.
-    pub async fn episode_totals(&self, experiment_id: &str) -> Result<(u64, u64)> {
-        let (n, wall): (i64, i64) = sqlx::query_as(
-            "SELECT COUNT(*), COALESCE(SUM(wall_ms), 0) FROM episodes WHERE experiment_id = ?",
+    /// An experiment's recorded episodes, those of them copied from another
+    /// experiment's identical jobs, and the wall time the others took, summed.
+    pub async fn episode_totals(&self, experiment_id: &str) -> Result<EpisodeTotals> {
+        let (episodes, reused, wall): (i64, i64, i64) = sqlx::query_as(
+            "SELECT COUNT(*), COALESCE(SUM(j.reused_from IS NOT NULL), 0), \
+             COALESCE(SUM(CASE WHEN j.reused_from IS NULL THEN e.wall_ms ELSE 0 END), 0) \
+             FROM episodes e LEFT JOIN jobs j ON j.id = e.job_id WHERE e.experiment_id = ?",
         )
         .bind(experiment_id)
         .fetch_one(&self.pool)
         .await?;
-        Ok((n.max(0) as u64, wall.max(0) as u64))
+        Ok(EpisodeTotals {
+            episodes: episodes.max(0) as u64,
+            reused: reused.max(0) as u64,
+            wall_ms: wall.max(0) as u64,
+        })
     }
 
     pub async fn set_experiment_state(&self, id: &str, state: ExperimentState) -> Result<()> {

@@ -23,8 +23,12 @@ pub struct Provenance {
     pub created_unix_ms: i64,
     /// `None` while it runs.
     pub finished_unix_ms: Option<i64>,
-    /// Recorded episodes, and the wall time they took on their slots, summed.
+    /// Recorded episodes, those of them copied from another experiment's identical
+    /// rollout jobs (a sweep's points share them), and the wall time the others took on
+    /// their slots, summed.
     pub episodes: u64,
+    #[serde(default)]
+    pub reused_episodes: u64,
     pub episode_wall_ms: u64,
     /// Every worker that ran one of its jobs, as it registered.
     pub workers: Vec<RanOn>,

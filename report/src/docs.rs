@@ -198,7 +198,14 @@ fn task_section(p: &Published) -> String {
         vec!["wall time".into(), hours(v.elapsed_ms(p.published_unix_ms) as u64)],
         vec![
             "episodes recorded".into(),
-            format!("{} ({} of slot time)", v.episodes, hours(v.episode_wall_ms)),
+            match v.reused_episodes {
+                0 => format!("{} ({} of slot time)", v.episodes, hours(v.episode_wall_ms)),
+                reused => format!(
+                    "{} ({reused} copied from identical jobs of other experiments; {} of slot time for the rest)",
+                    v.episodes,
+                    hours(v.episode_wall_ms)
+                ),
+            },
         ],
         vec![
             "published by".into(),

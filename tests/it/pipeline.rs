@@ -184,13 +184,42 @@ async fn a_tiny_pipeline_runs_and_its_table_matches_the_database() {
         }
     }
 
-    // Every stage ran exactly once, by a worker, and ended done.
+    // Every stage ran exactly once and ended done: by a worker, or, for a round-1
+    // evaluation whose fine-tune kept its parent, by copying the round-0 job that
+    // ran the same work.
     let db = Db::open(&data.join("flywheel.db")).await.unwrap();
     let jobs = db.jobs(&results.experiment_id).await.unwrap();
     let count = |kind: &str| jobs.iter().filter(|j| j.kind == kind).count();
     assert_eq!((count("demos"), count("train"), count("finetune")), (2, 2, 2));
     assert_eq!(count("rollout"), 2 * 3 + 2 * 2 + 2 * 2, "2-trial batches: 3 evals, 2 collections, 2 evals");
-    assert!(jobs.iter().all(|j| j.state == JobStatus::Done && j.worker_id.is_some()), "{jobs:?}");
+    for job in &jobs {
+        assert_eq!(job.state, JobStatus::Done, "{job:?}");
+        match job.reused_from.map(|id| jobs.iter().find(|s| s.id == id).expect("a job of this run")) {
+            None => assert!(job.worker_id.is_some(), "{job:?}"),
+            Some(source) => {
+                assert_eq!(job.worker_id, None);
+                assert_eq!(
+                    (job.arm, job.round, source.round),
+                    (source.arm, 1, 0),
+                    "{job:?} copied {source:?}"
+                );
+                assert_eq!(
+                    (&job.payload_json, job.trial_start, job.trial_end),
+                    (&source.payload_json, source.trial_start, source.trial_end)
+                );
+                // The copied episodes are the source's, metrics and kept file alike.
+                let of = |round: u32| {
+                    rows.iter()
+                        .filter(|e| e.arm == job.arm && e.round == round && source.trial_start <= e.trial)
+                        .filter(|e| e.trial < source.trial_end)
+                        .map(|e| (e.trial, e.metrics.clone(), e.episode_artifact.clone(), e.wall_ms))
+                        .collect::<Vec<_>>()
+                };
+                assert_eq!(of(1).len(), (job.trial_end - job.trial_start) as usize);
+                assert_eq!(of(1), of(0));
+            }
+        }
+    }
     db.close().await;
     // The PMPO fine-tune trained on rejected samples; the round-1 policies are new.
     let policies: Vec<&str> = results.policies.iter().map(|(s, _)| s.as_str()).collect();

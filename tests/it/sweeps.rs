@@ -6,7 +6,9 @@
 use std::path::Path;
 use std::process::Command;
 
-use coordinator::db::Db;
+use std::collections::{BTreeMap, BTreeSet};
+
+use coordinator::db::{Db, JobRow};
 use flywheel_core::results::Results;
 
 use crate::pipeline::{TINY, comparable, kill_after, run};
@@ -24,6 +26,39 @@ fn sweep_spec() -> String {
 fn points_of(out: &std::process::Output) -> Vec<Results> {
     assert!(out.status.success(), "flywheel run failed:\n{}", String::from_utf8_lossy(&out.stderr));
     serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// Every rollout job over the experiments in `data`, grouped by what it runs (payload
+/// and trials): the points' identical rollouts share a group.
+async fn rollouts_by_work(data: &Path) -> Vec<Vec<JobRow>> {
+    let db = Db::open(&data.join("flywheel.db")).await.unwrap();
+    let mut groups: BTreeMap<(String, u32, u32), Vec<JobRow>> = BTreeMap::new();
+    for e in db.experiments().await.unwrap() {
+        for job in db.jobs(&e.id).await.unwrap().into_iter().filter(|j| j.kind == "rollout") {
+            let key = (job.payload_json.clone().unwrap(), job.trial_start, job.trial_end);
+            groups.entry(key).or_default().push(job);
+        }
+    }
+    db.close().await;
+    groups.into_values().collect()
+}
+
+/// Each rollout job's work ran once: one job of a group ran on a worker, and each
+/// other (of the other point, or of a later round whose fine-tune kept its parent)
+/// copied its episodes, naming it and no worker. Returns how many jobs copied.
+#[track_caller]
+fn each_rollout_ran_once(groups: &[Vec<JobRow>]) -> usize {
+    let mut copied = 0;
+    for group in groups {
+        let ran: Vec<&JobRow> = group.iter().filter(|j| j.worker_id.is_some()).collect();
+        assert_eq!(ran.len(), 1, "one job of each work ran on a worker: {group:#?}");
+        assert_eq!(ran[0].reused_from, None);
+        for job in group.iter().filter(|j| j.worker_id.is_none()) {
+            assert_eq!(job.reused_from, Some(ran[0].id), "{job:#?}");
+            copied += 1;
+        }
+    }
+    copied
 }
 
 /// Jobs of `kind` over every experiment in `data` that a worker ran (a cached stage's
@@ -63,6 +98,21 @@ async fn a_sweep_shares_its_stages_resumes_and_tables_every_point() {
     assert_eq!(ran(&whole_data, "demos").await, 2);
     assert_eq!(ran(&whole_data, "train").await, 2);
     assert_eq!(ran(&whole_data, "finetune").await, 3);
+    // So did the rollouts that sigma leaves unchanged: base's evaluations (rounds 0 and
+    // 1) and collection, and the pause-filtered policy's evaluation. Each ran once, and
+    // the other point copied its episodes; PIP's ran in each point.
+    let groups = rollouts_by_work(&whole_data).await;
+    for group in &groups {
+        let points: BTreeSet<&str> = group.iter().map(|j| j.experiment_id.as_str()).collect();
+        let pip = group.iter().any(|j| j.arm == 1);
+        assert_eq!(points.len(), if pip { 1 } else { 2 }, "{group:#?}");
+    }
+    let jobs: usize = groups.iter().map(Vec::len).sum();
+    assert_eq!(each_rollout_ran_once(&groups), jobs - groups.len());
+    let unswept =
+        |point: &Results| point.rows.iter().filter(|r| r.name != "pip").cloned().collect::<Vec<_>>();
+    assert_eq!(unswept(&whole[0]).len(), 3);
+    assert_eq!(unswept(&whole[0]), unswept(&whole[1]), "the copied arms read as the arms they copied");
 
     // Killed mid-way and run again, every point ends as the uninterrupted run did.
     let data = dir.path().join("killed");
@@ -81,6 +131,7 @@ async fn a_sweep_shares_its_stages_resumes_and_tables_every_point() {
         assert_eq!(comparable(a), comparable(b), "point {}", a.name);
     }
     assert_eq!(ran(&data, "train").await, 2, "a resumed sweep still trains each policy once");
+    each_rollout_ran_once(&rollouts_by_work(&data).await);
 
     // `flywheel results NAME` of the sweep: one table, the swept key as a column.
     let out = Command::new(flywheel_bin())

@@ -368,7 +368,7 @@ impl Coordinator {
                 *ran.entry(worker).or_default() += 1;
             }
         }
-        let (episodes, episode_wall_ms) = self.inner.db.episode_totals(&row.id).await?;
+        let totals = self.inner.db.episode_totals(&row.id).await?;
         let workers = self
             .inner
             .db
@@ -392,8 +392,9 @@ impl Coordinator {
             experiment_id: row.id,
             created_unix_ms: row.created_unix_ms,
             finished_unix_ms: row.finished_unix_ms,
-            episodes,
-            episode_wall_ms,
+            episodes: totals.episodes,
+            reused_episodes: totals.reused,
+            episode_wall_ms: totals.wall_ms,
             workers,
         })
     }

@@ -2,7 +2,8 @@
 //! finished jobs unlock (`advance`), and end what has ended (`settle`); and rebuilding a
 //! running experiment from its stored jobs at start-up (`load`).
 
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::{BTreeMap, BTreeSet, HashSet};
+use std::ops::Range;
 
 use flywheel_core::bundle::sha256_hex;
 use flywheel_core::job::FineTuneJob;
@@ -144,11 +145,21 @@ impl Coordinator {
     /// (outputs already cached from identical work are reused at once), until nothing
     /// more can start.
     ///
-    /// A stage whose identical work (kind and payload) is being made by another running
-    /// experiment right now (the points of a sweep share their demonstrations and
-    /// trainings) waits for it instead (`Running::waiting`): when that job ends, its
-    /// output is reused, or, when it failed, this experiment makes its own.
-    pub(super) async fn advance(&self, experiment_id: &str) -> Result<(), Status> {
+    /// A rollout job whose identical work (payload and trials) another experiment, or
+    /// another round of this one, has done is made by copying that job's episodes
+    /// (`Db::reusable_rollout`): the points of a sweep over keys that leave some
+    /// rollouts unchanged (the stopping rule, the rounds' recipe) run those once, and a
+    /// round whose fine-tune kept its parent does not evaluate it again. Rollouts of a served policy are never copied: its
+    /// answers are its server's, not the payload's.
+    ///
+    /// A stage whose identical work (kind, payload and trials) is being made by a
+    /// running experiment right now (the points of a sweep share their demonstrations,
+    /// trainings and rollouts) waits for it instead (`Running::waiting`): when that job
+    /// ends, its output or episodes are reused, or, when it failed, this experiment
+    /// makes its own.
+    ///
+    /// Returns whether it copied any episodes (they can stop an evaluation).
+    pub(super) async fn advance(&self, experiment_id: &str) -> Result<bool, Status> {
         let _guard = self.inner.advancing.lock().await;
         let mut waiting = BTreeSet::new();
         let result = self.advance_planned(experiment_id, &mut waiting).await;
@@ -163,19 +174,22 @@ impl Coordinator {
         &self,
         experiment_id: &str,
         waiting: &mut BTreeSet<Stage>,
-    ) -> Result<(), Status> {
+    ) -> Result<bool, Status> {
+        let mut copied_any = false;
         loop {
             let (spec, planned) = {
                 let scheduler = self.inner.scheduler.lock().expect("scheduler lock");
                 let experiments = self.inner.experiments.lock().expect("experiments lock");
-                let Some(running) = experiments.get(experiment_id) else { return Ok(()) };
+                let Some(running) = experiments.get(experiment_id) else { return Ok(copied_any) };
                 (running.spec.clone(), pipeline::next(&running.spec, &running.facts(&scheduler)))
             };
             let planned: Vec<_> = planned.into_iter().filter(|p| !waiting.contains(&p.stage)).collect();
             if planned.is_empty() {
-                return Ok(());
+                return Ok(copied_any);
             }
             let mut jobs: Vec<(Stage, NewJob)> = Vec::new();
+            // The rollout stages whose jobs another experiment's may stand for.
+            let mut shared = BTreeSet::new();
             for p in planned {
                 let (arm, round) = p.stage.columns(&spec);
                 let kind = p.stage.kind();
@@ -186,12 +200,26 @@ impl Coordinator {
                     trials: 0..1,
                     payload_json: payload,
                     output: None,
+                    reuse: None,
                 };
                 match p.work {
                     Work::Rollouts { job, trials } => {
                         let payload = serde_json::to_string(&job).expect("jobs serialise");
+                        if job.served.is_none() {
+                            shared.insert(p.stage.clone());
+                        }
                         for batch in plan_batches(trials, spec.batch) {
-                            jobs.push((p.stage.clone(), NewJob { trials: batch, ..single(payload.clone()) }));
+                            let reuse = match job.served {
+                                None => {
+                                    let at = (experiment_id, arm, round);
+                                    self.inner.db.reusable_rollout(at, &payload, batch.clone()).await?
+                                }
+                                Some(_) => None,
+                            };
+                            jobs.push((
+                                p.stage.clone(),
+                                NewJob { trials: batch, reuse, ..single(payload.clone()) },
+                            ));
                         }
                     }
                     Work::Demos(d) => {
@@ -228,7 +256,7 @@ impl Coordinator {
                     }
                 }
             }
-            let elsewhere = self.made_elsewhere(experiment_id, &jobs);
+            let elsewhere = self.made_elsewhere(&jobs, &shared);
             jobs.retain(|(stage, _)| {
                 let wait = elsewhere.contains(stage);
                 if wait {
@@ -237,39 +265,64 @@ impl Coordinator {
                 !wait
             });
             let new: Vec<NewJob> = jobs.iter().map(|(_, j)| j.clone()).collect();
-            let ids = self.inner.db.insert_jobs(experiment_id, &new).await?;
-            let mut scheduler = self.inner.scheduler.lock().expect("scheduler lock");
-            let mut experiments = self.inner.experiments.lock().expect("experiments lock");
-            let Some(running) = experiments.get_mut(experiment_id) else { return Ok(()) };
-            for (id, (stage, job)) in ids.into_iter().zip(jobs) {
-                let done = job.output.is_some();
-                let mut payload = None;
-                if let Some((artifact, _)) = job.output {
-                    running.outputs.insert(stage.clone(), artifact);
-                } else {
-                    payload = Some(Payload { kind: stage.kind(), json: job.payload_json });
+            let inserted = self.inner.db.insert_jobs(experiment_id, &new).await?;
+            let mut reused: BTreeMap<Stage, (u64, u32)> = BTreeMap::new();
+            {
+                let mut scheduler = self.inner.scheduler.lock().expect("scheduler lock");
+                let mut experiments = self.inner.experiments.lock().expect("experiments lock");
+                let Some(running) = experiments.get_mut(experiment_id) else { return Ok(copied_any) };
+                for (inserted, (stage, job)) in inserted.into_iter().zip(jobs) {
+                    let id = inserted.id;
+                    let done = job.output.is_some() || job.reuse.is_some();
+                    if job.reuse.is_some() {
+                        let (arm, round) = stage.columns(&spec);
+                        for &(trial, success) in &inserted.copied {
+                            running.record_outcome(arm, round, trial, success);
+                        }
+                        let count = reused.entry(stage.clone()).or_default();
+                        count.0 += 1;
+                        count.1 += inserted.copied.len() as u32;
+                        copied_any = true;
+                    }
+                    let mut payload = None;
+                    if let Some((artifact, _)) = job.output {
+                        running.outputs.insert(stage.clone(), artifact);
+                    } else if !done {
+                        payload = Some(Payload { kind: stage.kind(), json: job.payload_json });
+                    }
+                    scheduler.insert(Job {
+                        id,
+                        experiment: experiment_id.to_owned(),
+                        order: order(running.seq, &stage, &spec, job.trials.start),
+                        need: stage.need(&spec),
+                        trial_end: job.trials.end,
+                        attempt: 0,
+                        state: if done { JobState::Done } else { JobState::Queued },
+                        recorded: Default::default(),
+                    });
+                    running.jobs.insert(id, JobEntry { stage, payload });
                 }
-                scheduler.insert(Job {
-                    id,
-                    experiment: experiment_id.to_owned(),
-                    order: order(running.seq, &stage, &spec, job.trials.start),
-                    need: stage.need(&spec),
-                    trial_end: job.trials.end,
-                    attempt: 0,
-                    state: if done { JobState::Done } else { JobState::Queued },
-                    recorded: Default::default(),
-                });
-                running.jobs.insert(id, JobEntry { stage, payload });
+            }
+            for (stage, (jobs, trials)) in reused {
+                let detail =
+                    format!("{experiment_id} {}: {trials} trials of {jobs} jobs", stage.label(&spec));
+                let _ = self.inner.db.record_event("reused", &detail).await;
+            }
+            if copied_any {
+                self.inner.progress.send_modify(|p| *p += 1);
             }
         }
     }
 
-    /// The stages of `jobs` (to be created for `experiment_id`, none of them cached)
-    /// whose identical work a job of another running experiment is doing now.
-    fn made_elsewhere(&self, experiment_id: &str, jobs: &[(Stage, NewJob)]) -> BTreeSet<Stage> {
+    /// The stages of `jobs` (to be created) with a job that is neither cached nor
+    /// copied and whose identical work (kind, payload and trials) a job of a running
+    /// experiment is doing now: outputs, and the rollouts of the `shared` stages.
+    fn made_elsewhere(&self, jobs: &[(Stage, NewJob)], shared: &BTreeSet<Stage>) -> BTreeSet<Stage> {
         let wanted: Vec<(&Stage, &NewJob)> = jobs
             .iter()
-            .filter(|(s, j)| s.kind().has_output() && j.output.is_none())
+            .filter(|(s, j)| {
+                j.output.is_none() && j.reuse.is_none() && (s.kind().has_output() || shared.contains(s))
+            })
             .map(|(s, j)| (s, j))
             .collect();
         if wanted.is_empty() {
@@ -277,16 +330,23 @@ impl Coordinator {
         }
         let scheduler = self.inner.scheduler.lock().expect("scheduler lock");
         let experiments = self.inner.experiments.lock().expect("experiments lock");
-        let open: Vec<&Payload> = experiments
-            .iter()
-            .filter(|(id, _)| id.as_str() != experiment_id)
-            .flat_map(|(_, running)| &running.jobs)
-            .filter(|(id, _)| scheduler.job(**id).is_some_and(|j| !j.state.finished()))
-            .filter_map(|(_, entry)| entry.payload.as_ref())
+        // This experiment's own open jobs count too (a later round evaluating the
+        // policy an earlier round is evaluating still), never of the same stage: a
+        // stage's jobs are created together, and these are not created yet.
+        let open: HashSet<(JobKind, &str, Range<u32>)> = experiments
+            .values()
+            .flat_map(|running| &running.jobs)
+            .filter_map(|(id, entry)| {
+                let job = scheduler.job(*id).filter(|j| !j.state.finished())?;
+                let payload = entry.payload.as_ref()?;
+                Some((payload.kind, payload.json.as_str(), job.trials()))
+            })
             .collect();
         wanted
             .into_iter()
-            .filter(|(stage, job)| open.iter().any(|p| p.kind == stage.kind() && p.json == job.payload_json))
+            .filter(|(stage, job)| {
+                open.contains(&(stage.kind(), job.payload_json.as_str(), job.trials.clone()))
+            })
             .map(|(stage, _)| stage.clone())
             .collect()
     }
@@ -369,11 +429,21 @@ impl Coordinator {
     /// Skips what the stopping rule no longer needs, plans what the ended jobs of
     /// `experiment_id` unlock, then marks it done when every stage is done, or failed
     /// when a job failed and nothing is left running.
+    ///
+    /// Episodes copied from another experiment's jobs can stop an evaluation and end
+    /// stages at once, so it goes round again until nothing is copied.
     pub(super) async fn settle(&self, experiment_id: &str) {
-        self.stop_evaluations(experiment_id).await;
-        if let Err(e) = self.advance(experiment_id).await {
-            let _ =
-                self.inner.db.record_event("pipeline", &format!("{experiment_id}: {}", e.message())).await;
+        loop {
+            self.stop_evaluations(experiment_id).await;
+            match self.advance(experiment_id).await {
+                Ok(true) => continue,
+                Ok(false) => break,
+                Err(e) => {
+                    let detail = format!("{experiment_id}: {}", e.message());
+                    let _ = self.inner.db.record_event("pipeline", &detail).await;
+                    break;
+                }
+            }
         }
         let ended = {
             let scheduler = self.inner.scheduler.lock().expect("scheduler lock");

@@ -197,8 +197,13 @@ impl Coordinator {
             self.commit(vec![], later).await?;
         }
         ended.dedup();
+        let any_ended = !ended.is_empty();
         for experiment_id in ended {
             self.settle(&experiment_id).await;
+        }
+        if any_ended {
+            // Another experiment may wait for these rollouts, to copy them.
+            self.settle_waiting().await;
         }
         Ok(recorded)
     }

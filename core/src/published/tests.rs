@@ -285,6 +285,7 @@ fn provenance_elapsed_and_builds() {
         created_unix_ms: 1_000,
         finished_unix_ms: None,
         episodes: 0,
+        reused_episodes: 0,
         episode_wall_ms: 0,
         workers: vec![w("a"), w("b"), w("a")],
     };

@@ -58,6 +58,7 @@ fn record(task: &str, successes: [u32; 6]) -> Published {
             created_unix_ms: 0,
             finished_unix_ms: Some(3_600_000),
             episodes: 120,
+            reused_episodes: 0,
             episode_wall_ms: 120,
             workers: vec![RanOn {
                 name: "w".into(),
