@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
-# LeRobot's own loader on flywheel's exports: records 5 paused demonstrations and 5 PIP
-# rollouts of the shipped policy, exports each with `flywheel export`, and loads each
-# with lerobot 0.4.4's LeRobotDataset offline (tests/peers/lerobot_load.py), which
-# checks that every frame it yields is the frame in the parquet files, task included;
-# then writes the demos again through LeRobot's own API (tests/peers/lerobot_create.py),
-# imports that dataset with `flywheel import` and trains on it.
+# LeRobot's own loader on flywheel's exports: records 5 paused demonstrations (with a
+# 64x48 camera image at every step) and 5 PIP rollouts of the shipped policy, exports
+# each with `flywheel export`, and loads each with lerobot 0.4.4's LeRobotDataset
+# offline (tests/peers/lerobot_load.py), which checks that every frame it yields is the
+# frame in the parquet files, task and images included, and the images' stats; then
+# writes the demos again through LeRobot's own API (tests/peers/lerobot_create.py),
+# images included, imports that dataset with `flywheel import`, checks that its images
+# come back as the same pixels (tests/peers/same_images.py), and trains on it.
 # CI runs the pyarrow check (tests/it/export.rs) instead: lerobot needs torch and a
 # venv of about 7 GB. LEROBOT_PYTHON names a Python with lerobot 0.4.x; without it this
 # makes .deps/lerobot with pip (lerobot==0.4.4, numpy<2.4: with numpy 2.4 lerobot's own
@@ -23,7 +25,7 @@ fi
 work="$(mktemp -d)"
 trap 'rm -rf "$work"' EXIT
 flywheel=./target/release/flywheel
-$flywheel demos --episodes 5 --out "$work/demos"
+$flywheel demos --episodes 5 --out "$work/demos" --render --render-size 64x48 --render-every 1
 $flywheel rollout --policy experiments/policies/peg-slot-bc --strategy pip --episodes 5 --out "$work/rollouts"
 for what in demos rollouts; do
     $flywheel export "$work/$what" --out "$work/$what-lerobot" --task "insert the peg into the slot"
@@ -34,6 +36,9 @@ done
 HF_HUB_OFFLINE=1 "$py" tests/peers/lerobot_create.py "$work/demos-lerobot" "$work/by-lerobot"
 $flywheel import "$work/by-lerobot" --out "$work/imported"
 $flywheel import "$work/demos-lerobot" --out "$work/exported"
+# The camera frames came through LeRobot's writer (its own PNG encoder) and the import.
+$flywheel export "$work/imported" --out "$work/imported-lerobot"
+"$py" tests/peers/same_images.py "$work/demos-lerobot" "$work/imported-lerobot"
 # The same float32 values, so the same policy bits as training on flywheel's own export.
 for what in imported exported; do
     $flywheel train --demos "$work/$what" --out "$work/$what-policy" --epochs 3 --hidden 64,64 --select-trials 5

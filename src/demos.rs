@@ -61,7 +61,8 @@ pub struct Args {
     /// Frame size, WIDTHxHEIGHT.
     #[arg(long, default_value = "320x240", value_parser = parse_size, requires = "render")]
     render_size: (u32, u32),
-    /// Render after every N-th control step.
+    /// Render with every N-th control step's observation (1 for a LeRobot export's
+    /// image feature, which needs one at every frame).
     #[arg(long, default_value_t = 5, requires = "render")]
     render_every: u32,
 }

@@ -4,6 +4,8 @@
 //! `meta/info.json`, `meta/stats.json`, `meta/tasks.parquet`,
 //! `meta/episodes/chunk-000/file-000.parquet` and `data/chunk-XXX/file-XXX.parquet`,
 //! Snappy-compressed with one row group per episode, as LeRobot's own writer does.
+//! Camera frames are `image` columns, `struct<bytes: binary, path: string>` with the
+//! PNG inline and no path, as LeRobot's (Hugging Face `datasets`') `Image` stores them.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -12,11 +14,11 @@ use std::sync::Arc;
 use anyhow::{Context, bail};
 use arrow_array::builder::{ListBuilder, StringBuilder};
 use arrow_array::{
-    ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Float64Array, Int64Array, RecordBatch,
-    StringArray, UInt64Array,
+    ArrayRef, BinaryArray, BooleanArray, FixedSizeListArray, Float32Array, Float64Array, Int64Array,
+    RecordBatch, StringArray, StructArray, UInt64Array,
 };
-use arrow_schema::{DataType, Field, Schema};
-use flywheel_core::lerobot::{CHUNKS_SIZE, DATA_FILE_MB, Dataset, Dtype, Values, dataset};
+use arrow_schema::{DataType, Field, Fields, Schema};
+use flywheel_core::lerobot::{CHUNKS_SIZE, DATA_FILE_MB, Dataset, Dtype, Rgb, Values, dataset};
 use parquet::arrow::ArrowWriter;
 use parquet::basic::Compression;
 use parquet::file::properties::WriterProperties;
@@ -57,6 +59,10 @@ pub struct Args {
     /// as LeRobot's datasets are).
     #[arg(long)]
     float64: bool,
+    /// Leave the episodes' camera frames out (an image feature needs one at every
+    /// frame: episodes rendered every N > 1 steps export only without them).
+    #[arg(long)]
+    no_images: bool,
 }
 
 pub fn run(args: &Args, data_dir: &Path) -> anyhow::Result<()> {
@@ -77,9 +83,13 @@ pub fn run(args: &Args, data_dir: &Path) -> anyhow::Result<()> {
     if episodes.is_empty() {
         bail!("{from}: no episodes to export");
     }
+    if args.no_images {
+        episodes.iter_mut().for_each(|(_, e)| e.frames.clear());
+    }
     let task = |e: &flywheel_core::episode::Episode| args.task.clone().unwrap_or_else(|| e.meta.task.clone());
     let precision = if args.float64 { Dtype::Float64 } else { Dtype::Float32 };
-    let data = dataset(&episodes, &task, precision).map_err(|e| anyhow::anyhow!("{from}: {e}"))?;
+    let data =
+        dataset(&episodes, &task, precision, &decode_png).map_err(|e| anyhow::anyhow!("{from}: {e}"))?;
     let files = write(&data, &args.out, args.robot_type.as_deref())?;
     println!(
         "exported {} episodes ({} frames, {} data files) to {} in {:.2} s ({:.0} episodes/s)",
@@ -91,6 +101,32 @@ pub fn run(args: &Args, data_dir: &Path) -> anyhow::Result<()> {
         data.episodes.len() as f64 / started.elapsed().as_secs_f64()
     );
     Ok(())
+}
+
+/// A PNG frame as 8-bit RGB (what `flywheel demos --render` records).
+pub(crate) fn decode_png(data: &[u8]) -> Result<Rgb, String> {
+    let mut decoder = png::Decoder::new(std::io::Cursor::new(data));
+    decoder.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
+    let mut reader = decoder.read_info().map_err(|e| format!("not a PNG: {e}"))?;
+    let mut pixels = vec![0; reader.output_buffer_size().ok_or("a PNG too large")?];
+    let info = reader.next_frame(&mut pixels).map_err(|e| format!("not a PNG: {e}"))?;
+    if info.color_type != png::ColorType::Rgb || info.bit_depth != png::BitDepth::Eight {
+        return Err(format!(
+            "a {:?} {:?} PNG: only 8-bit RGB images export",
+            info.color_type, info.bit_depth
+        ));
+    }
+    pixels.truncate(info.buffer_size());
+    Ok(Rgb { width: info.width, height: info.height, pixels })
+}
+
+/// LeRobot's `image` column type: the encoded image and its file path (none here).
+fn image_type() -> DataType {
+    DataType::Struct(image_fields())
+}
+
+fn image_fields() -> Fields {
+    Fields::from(vec![Field::new("bytes", DataType::Binary, true), Field::new("path", DataType::Utf8, true)])
 }
 
 /// Refuses `dir` when it exists and is not empty: an export or import never writes into
@@ -187,6 +223,7 @@ fn write_frames(data: &Dataset, out: &Path) -> anyhow::Result<Vec<(u32, u32)>> {
                 Dtype::Float64 => DataType::Float64,
                 Dtype::Int64 => DataType::Int64,
                 Dtype::Bool => DataType::Boolean,
+                Dtype::Image => image_type(),
             };
             if f.dim == 1 {
                 Field::new(&f.key, element, false)
@@ -246,6 +283,11 @@ fn column(values: &Values, dim: usize, rows: std::ops::Range<usize>) -> anyhow::
         Values::F64(v) => Arc::new(Float64Array::from(v[span].to_vec())),
         Values::I64(v) => Arc::new(Int64Array::from(v[span].to_vec())),
         Values::Bool(v) => Arc::new(BooleanArray::from(v[span].to_vec())),
+        Values::Image(images) => {
+            let bytes: ArrayRef = Arc::new(BinaryArray::from_iter_values(&images[span]));
+            let paths: ArrayRef = Arc::new(StringArray::new_null(bytes.len()));
+            return Ok(Arc::new(StructArray::try_new(image_fields(), vec![bytes, paths], None)?));
+        }
     };
     if dim == 1 {
         return Ok(flat);

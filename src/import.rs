@@ -4,6 +4,9 @@
 //! trains on them like on scripted ones. The frames become episodes in
 //! `flywheel_core::lerobot::episodes_of`; this reads the parquet files and checks the
 //! dataset against the task, naming the file, the feature and the value that do not fit.
+//! Its `image` features (`observation.images.CAMERA`, inline PNG or JPEG) become the
+//! episodes' camera frames, each with its frame's step; `video` features are not read
+//! (flywheel decodes no video), and the import says so.
 
 use std::path::{Path, PathBuf};
 
@@ -43,6 +46,10 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
     let spec = task.spec();
     let features = Features { state: &args.state, action: &args.action };
     let episodes = read_dataset(&args.dataset, spec, &features)?;
+    let videos = video_features(&args.dataset)?;
+    if !videos.is_empty() {
+        eprintln!("import: left out the video features {} (flywheel reads no video)", videos.join(", "));
+    }
     std::fs::create_dir_all(&args.out).with_context(|| format!("{}: cannot create", args.out.display()))?;
     for (name, e) in &episodes {
         worker::episode_file::write_episode(&args.out.join(name), e)?;
@@ -121,6 +128,12 @@ pub(crate) fn read_dataset(
     }
     let joints =
         features.get("flywheel.joints").is_some_and(|f| f["shape"] == serde_json::json!([spec.act_dim]));
+    // The cameras: image features under LeRobot's observation.images. prefix.
+    let cameras: Vec<(String, String)> = features
+        .iter()
+        .filter(|(_, f)| f["dtype"] == "image")
+        .filter_map(|(key, _)| Some((key.clone(), key.strip_prefix("observation.images.")?.to_owned())))
+        .collect();
     let mut paths: Vec<PathBuf> = std::fs::read_dir(dataset.join("data"))
         .with_context(|| format!("{}: no data directory", dataset.display()))?
         .filter_map(|c| c.ok().map(|c| c.path()))
@@ -142,7 +155,7 @@ pub(crate) fn read_dataset(
             .with_context(|| format!("{}: not a parquet file", path.display()))?;
         for batch in reader {
             let batch = batch.with_context(|| format!("{}: cannot read", path.display()))?;
-            read_frames(&batch, features_of, joints, (spec.obs_dim, spec.act_dim), &mut frames)
+            read_frames(&batch, features_of, joints, &cameras, (spec.obs_dim, spec.act_dim), &mut frames)
                 .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
         }
     }
@@ -165,6 +178,16 @@ pub(crate) fn read_dataset(
             (name, e)
         })
         .collect())
+}
+
+/// The dataset's `video` features (in `meta/info.json`), which an import leaves out.
+fn video_features(dataset: &Path) -> anyhow::Result<Vec<String>> {
+    let path = dataset.join("meta/info.json");
+    let text = std::fs::read_to_string(&path).with_context(|| format!("{}: cannot read", path.display()))?;
+    let info: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
+    let features = info["features"].as_object().into_iter().flatten();
+    Ok(features.filter(|(_, f)| f["dtype"] == "video").map(|(k, _)| k.clone()).collect())
 }
 
 /// The file each episode came from, when `flywheel export` wrote the dataset (its
@@ -201,6 +224,7 @@ fn read_frames(
     batch: &RecordBatch,
     features: &Features,
     joints: bool,
+    cameras: &[(String, String)],
     (obs_dim, act_dim): (usize, usize),
     frames: &mut Vec<ImportedFrame>,
 ) -> Result<(), String> {
@@ -233,6 +257,10 @@ fn read_frames(
     );
     let at = |v: &Option<Vec<bool>>, i: usize| v.as_ref().is_some_and(|v| v[i]);
     let mut joint_rows = joint_rows.map(Vec::into_iter);
+    let images: Vec<(&str, Vec<Vec<u8>>)> = cameras
+        .iter()
+        .map(|(key, camera)| Ok((camera.as_str(), image_bytes(&need(key)?, key)?)))
+        .collect::<Result<_, String>>()?;
     for (i, ((state, action), episode_index)) in state.into_iter().zip(action).zip(episode).enumerate() {
         for (key, values, want) in [(&features.state, &state, obs_dim), (&features.action, &action, act_dim)]
         {
@@ -250,6 +278,7 @@ fn read_frames(
             perturbed: at(&perturbed, i),
             paused: at(&paused, i),
             success: success.as_ref().map(|s| s[i]),
+            images: images.iter().map(|(camera, rows)| (camera.to_string(), rows[i].clone())).collect(),
         });
     }
     Ok(())
@@ -290,6 +319,26 @@ fn vectors(column: &ArrayRef, key: &str) -> Result<Vec<Vec<f64>>, String> {
         DataType::Float32 | DataType::Float64 => Ok(floats(column)?.into_iter().map(|x| vec![x]).collect()),
         other => Err(format!("{key}: {other}, expected floats")),
     }
+}
+
+/// An `image` column (`struct<bytes, path>`, as LeRobot stores images inline) as each
+/// row's encoded bytes.
+fn image_bytes(column: &ArrayRef, key: &str) -> Result<Vec<Vec<u8>>, String> {
+    let Some(images) = column.as_struct_opt() else {
+        return Err(format!("{key}: {}, expected an image struct<bytes, path>", column.data_type()));
+    };
+    let Some(bytes) = images.column_by_name("bytes") else {
+        return Err(format!("{key}: no bytes field (an image stored as a path only is not read)"));
+    };
+    let rows: Vec<Option<&[u8]>> = match bytes.data_type() {
+        DataType::Binary => bytes.as_binary::<i32>().iter().collect(),
+        DataType::LargeBinary => bytes.as_binary::<i64>().iter().collect(),
+        other => return Err(format!("{key}: bytes of {other}, expected binary")),
+    };
+    rows.into_iter()
+        .enumerate()
+        .map(|(i, r)| r.map(<[u8]>::to_vec).ok_or_else(|| format!("row {i}: {key} has no image bytes")))
+        .collect()
 }
 
 /// An integer column (int64 or int32) as i64s.

@@ -77,7 +77,9 @@ pub struct EpisodeMeta {
     pub idle_segments: Vec<crate::idle::Segment>,
 }
 
-/// A camera image taken after control step `step`, compressed (`format` "png").
+/// A camera image taken with control step `step`'s observation (before its action),
+/// compressed (`format` "png"). Files recorded before Dec 23, 2026 took it after the
+/// step's action.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Frame {
     pub step: u32,

@@ -17,6 +17,14 @@
 //! `flywheel.paused`, and, for episodes a policy ran, `flywheel.predicted_action` and
 //! `flywheel.action_std` (NaN at the steps that have none: where no strategy replaced
 //! the action, where the policy was not queried).
+//!
+//! Camera frames, when the episodes have them, are `image` features, one per camera
+//! (`observation.images.CAMERA`, shape [height, width, 3]): the PNG as recorded, inline
+//! as LeRobot stores images (`struct<bytes, path>`), at every frame. A frame's image is
+//! the one taken with its observation, so every step of every episode needs one (a
+//! demonstration recorded with `--render-every 1`). Their stats are LeRobot's: per
+//! channel, of the pixels scaled to [0, 1], shape [3, 1, 1], `count` the images; exact
+//! over every pixel of every image (LeRobot samples about 100 images an episode).
 
 use serde_json::{Value, json};
 
@@ -37,6 +45,8 @@ pub enum Dtype {
     Float64,
     Int64,
     Bool,
+    /// One encoded image per frame (PNG).
+    Image,
 }
 
 impl Dtype {
@@ -46,26 +56,41 @@ impl Dtype {
             Dtype::Float64 => "float64",
             Dtype::Int64 => "int64",
             Dtype::Bool => "bool",
+            Dtype::Image => "image",
         }
     }
 
-    /// Bytes per element in memory (for sizing data files).
+    /// Bytes per element in memory (for sizing data files; an image's are its own).
     pub fn bytes(self) -> u64 {
         match self {
             Dtype::Float32 => 4,
             Dtype::Float64 | Dtype::Int64 => 8,
             Dtype::Bool => 1,
+            Dtype::Image => 0,
         }
     }
 }
 
-/// One feature of the dataset: shape `[dim]`.
+/// One feature of the dataset: shape `[dim]`, or an image's `[height, width, 3]`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Feature {
     pub key: String,
     pub dtype: Dtype,
+    /// Values per frame (1 for an image).
     pub dim: usize,
     pub names: Option<Vec<String>>,
+    /// An image feature's height and width.
+    pub image: Option<(u32, u32)>,
+}
+
+impl Feature {
+    /// Its `shape` in `meta/info.json`.
+    pub fn shape(&self) -> Vec<usize> {
+        match self.image {
+            Some((height, width)) => vec![height as usize, width as usize, 3],
+            None => vec![self.dim],
+        }
+    }
 }
 
 /// A feature's values over every frame, frame-major (`dim` values per frame).
@@ -75,6 +100,88 @@ pub enum Values {
     F64(Vec<f64>),
     I64(Vec<i64>),
     Bool(Vec<bool>),
+    /// The encoded image of each frame.
+    Image(Vec<Vec<u8>>),
+}
+
+/// A decoded image: row-major RGB, 8 bits a channel.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Rgb {
+    pub width: u32,
+    pub height: u32,
+    pub pixels: Vec<u8>,
+}
+
+/// Every pixel of an image feature, per channel: the image count and a histogram of
+/// each channel's values (exact stats, quantiles included, without keeping pixels).
+#[derive(Debug, Clone, PartialEq)]
+pub struct PixelStats {
+    pub images: u64,
+    pub histogram: [Box<[u64; 256]>; 3],
+}
+
+impl PixelStats {
+    fn new() -> PixelStats {
+        PixelStats { images: 0, histogram: std::array::from_fn(|_| Box::new([0; 256])) }
+    }
+
+    fn add(&mut self, image: &Rgb) {
+        self.images += 1;
+        for pixel in image.pixels.chunks_exact(3) {
+            for (c, &v) in pixel.iter().enumerate() {
+                self.histogram[c][usize::from(v)] += 1;
+            }
+        }
+    }
+
+    /// LeRobot's entry of the feature in `stats.json`: per channel ([3, 1, 1]) of the
+    /// values scaled to [0, 1], min, max, mean, population std and the quantiles
+    /// (linear between order statistics, as for every other feature); `count` is the
+    /// images.
+    fn json(&self) -> Value {
+        let per = |f: &dyn Fn(&[u64; 256]) -> Option<f64>| -> Value {
+            json!(self.histogram.iter().map(|h| json!([[f(h).map(|x| x / 255.0)]])).collect::<Vec<_>>())
+        };
+        let n = |h: &[u64; 256]| h.iter().sum::<u64>();
+        // The value of order statistic `r` (0-based).
+        let order = |h: &[u64; 256], r: u64| {
+            let mut seen = 0;
+            h.iter().position(|&c| {
+                seen += c;
+                seen > r
+            })
+        };
+        let mean = |h: &[u64; 256]| {
+            (n(h) > 0)
+                .then(|| h.iter().enumerate().map(|(v, &c)| v as f64 * c as f64).sum::<f64>() / n(h) as f64)
+        };
+        let mut entry = serde_json::Map::new();
+        entry.insert("min".into(), per(&|h| h.iter().position(|&c| c > 0).map(|v| v as f64)));
+        entry.insert("max".into(), per(&|h| h.iter().rposition(|&c| c > 0).map(|v| v as f64)));
+        entry.insert("mean".into(), per(&mean));
+        entry.insert(
+            "std".into(),
+            per(&|h| {
+                let m = mean(h)?;
+                let square: f64 = h.iter().enumerate().map(|(v, &c)| (v as f64 - m).powi(2) * c as f64).sum();
+                Some((square / n(h) as f64).sqrt())
+            }),
+        );
+        entry.insert("count".into(), json!([self.images]));
+        for (key, q) in [("q01", 0.01), ("q10", 0.1), ("q50", 0.5), ("q90", 0.9), ("q99", 0.99)] {
+            let quantile = |h: &[u64; 256]| {
+                let total = n(h);
+                if total == 0 {
+                    return None;
+                }
+                let at = q * (total - 1) as f64;
+                let (lo, hi) = (order(h, at.floor() as u64)?, order(h, at.ceil() as u64)?);
+                Some(lo as f64 + (hi as f64 - lo as f64) * (at - at.floor()))
+            };
+            entry.insert(key.into(), per(&quantile));
+        }
+        Value::Object(entry)
+    }
 }
 
 impl Values {
@@ -88,6 +195,7 @@ impl Values {
             Values::F64(v) => every(v, dim, c, |x| x),
             Values::I64(v) => every(v, dim, c, |x| x as f64),
             Values::Bool(v) => every(v, dim, c, |x| f64::from(u8::from(x))),
+            Values::Image(_) => Vec::new(),
         }
     }
 }
@@ -123,6 +231,8 @@ pub struct Dataset {
     pub episodes: Vec<EpisodeRecord>,
     /// Task texts by task index.
     pub tasks: Vec<String>,
+    /// Each image feature's pixels, by key.
+    pub pixels: std::collections::BTreeMap<String, PixelStats>,
 }
 
 /// Why episodes cannot be one dataset; names the episode.
@@ -136,10 +246,12 @@ fn mismatch(name: &str, what: &str, got: impl std::fmt::Debug, first: impl std::
 /// dimensions and control rate, a whole number of frames per second. `precision`
 /// (float32, LeRobot's usual, or float64, exactly flywheel's values) is the type of the
 /// state, action, joints, prediction and scale; rewards and timestamps are float32.
+/// `decode` decodes a camera frame (PNG) for the image stats and sizes.
 pub fn dataset(
     episodes: &[(String, Episode)],
     task: &dyn Fn(&Episode) -> String,
     precision: Dtype,
+    decode: &dyn Fn(&[u8]) -> Result<Rgb, String>,
 ) -> Result<Dataset, String> {
     assert!(matches!(precision, Dtype::Float32 | Dtype::Float64), "a float type: {precision:?}");
     let Some((first_name, first)) = episodes.first() else { return Err("no episodes to export".to_owned()) };
@@ -188,6 +300,7 @@ pub fn dataset(
             }
         }
     }
+    let (cameras, images, pixels, sizes) = camera_images(episodes, decode)?;
     let joint_names = (first.meta.joint_names.len() == joints).then(|| first.meta.joint_names.clone());
     let action_names = joint_names.clone().filter(|_| joints == act);
     let predicted = episodes.iter().any(|(_, e)| e.steps.iter().any(|s| s.predicted_action.is_some()));
@@ -197,14 +310,20 @@ pub fn dataset(
         dtype,
         dim,
         names,
+        image: None,
     };
-    let mut features = vec![
-        feature("observation.state", precision, obs, None),
+    let mut features = vec![feature("observation.state", precision, obs, None)];
+    for (camera, size) in cameras.iter().zip(&sizes) {
+        let names = ["height", "width", "channels"].map(str::to_owned).to_vec();
+        let key = format!("observation.images.{camera}");
+        features.push(Feature { image: Some(*size), ..feature(&key, Dtype::Image, 1, Some(names)) });
+    }
+    features.extend([
         feature("action", precision, act, action_names.clone()),
         feature("next.reward", Dtype::Float32, 1, None),
         feature("next.done", Dtype::Bool, 1, None),
         feature("next.success", Dtype::Bool, 1, None),
-    ];
+    ]);
     // Imported episodes may have no joint positions.
     if joints > 0 {
         features.push(feature("flywheel.joints", precision, joints, joint_names));
@@ -302,6 +421,7 @@ pub fn dataset(
         });
         row += u64::from(length);
     }
+    let mut images = images.into_iter();
     let values = features
         .iter()
         .enumerate()
@@ -310,15 +430,117 @@ pub fn dataset(
             Dtype::Float64 => Values::F64(std::mem::take(&mut floats[i])),
             Dtype::Int64 => Values::I64(std::mem::take(&mut i64s[i])),
             Dtype::Bool => Values::Bool(std::mem::take(&mut bools[i])),
+            Dtype::Image => Values::Image(images.next().expect("an image column per camera")),
         })
         .collect();
-    Ok(Dataset { fps, features, values, frames, episodes: records, tasks })
+    let pixels = cameras.iter().map(|c| format!("observation.images.{c}")).zip(pixels).collect();
+    Ok(Dataset { fps, features, values, frames, episodes: records, tasks, pixels })
+}
+
+/// The cameras of the episodes' frames (in order of first appearance in the first
+/// episode) and, per camera, the encoded image of every frame of every episode in
+/// order, its pixels, and its (height, width). Every episode must have each camera's
+/// image at each of its steps, all of one size, and no other camera; frames after
+/// the last step (of a step that ended the episode) are left out.
+#[allow(clippy::type_complexity)]
+fn camera_images(
+    episodes: &[(String, Episode)],
+    decode: &dyn Fn(&[u8]) -> Result<Rgb, String>,
+) -> Result<(Vec<String>, Vec<Vec<Vec<u8>>>, Vec<PixelStats>, Vec<(u32, u32)>), String> {
+    let mut cameras: Vec<String> = Vec::new();
+    if let Some((_, first)) = episodes.first() {
+        for f in &first.frames {
+            if !cameras.contains(&f.camera) {
+                cameras.push(f.camera.clone());
+            }
+        }
+    }
+    if let Some(bad) = cameras.iter().find(|c| c.is_empty() || c.contains('/')) {
+        return Err(format!(
+            "camera {bad:?}: an image feature is named observation.images.CAMERA, without '/'"
+        ));
+    }
+    let mut images: Vec<Vec<Vec<u8>>> = cameras.iter().map(|_| Vec::new()).collect();
+    let mut pixels: Vec<PixelStats> = cameras.iter().map(|_| PixelStats::new()).collect();
+    let mut sizes: Vec<Option<(u32, u32)>> = vec![None; cameras.len()];
+    for (name, e) in episodes {
+        let steps = e.steps.len();
+        let mut at: Vec<Vec<Option<&[u8]>>> = cameras.iter().map(|_| vec![None; steps]).collect();
+        for f in &e.frames {
+            let Some(c) = cameras.iter().position(|c| *c == f.camera) else {
+                return Err(format!(
+                    "{name}: frames of camera {:?}, which the first episode has not (its cameras: {cameras:?}): a dataset has one shape",
+                    f.camera
+                ));
+            };
+            if f.format != "png" {
+                return Err(format!(
+                    "{name}: a {:?} frame of camera {:?}: only PNG frames export",
+                    f.format, f.camera
+                ));
+            }
+            let Some(slot) = at[c].get_mut(f.step as usize) else { continue };
+            if slot.replace(&f.data).is_some() {
+                return Err(format!("{name}: two frames of camera {:?} at step {}", f.camera, f.step));
+            }
+        }
+        for (c, frames) in at.into_iter().enumerate() {
+            let have = frames.iter().filter(|f| f.is_some()).count();
+            if have < steps {
+                return Err(format!(
+                    "{name}: camera {:?} has frames at {have} of its {steps} steps: an image feature needs one at \
+                     every frame (record with --render-every 1, or export with --no-images)",
+                    cameras[c]
+                ));
+            }
+            for (k, data) in frames.into_iter().flatten().enumerate() {
+                let rgb =
+                    decode(data).map_err(|e| format!("{name}: camera {:?} step {k}: {e}", cameras[c]))?;
+                let size = (rgb.height, rgb.width);
+                if rgb.pixels.len() != rgb.width as usize * rgb.height as usize * 3 {
+                    return Err(format!("{name}: camera {:?} step {k}: not an RGB image", cameras[c]));
+                }
+                match sizes[c] {
+                    None => sizes[c] = Some(size),
+                    Some(first) if first != size => {
+                        return Err(mismatch(
+                            &format!("{name} step {k}"),
+                            "image (height, width)",
+                            size,
+                            first,
+                        ));
+                    }
+                    Some(_) => {}
+                }
+                pixels[c].add(&rgb);
+                images[c].push(data.to_vec());
+            }
+        }
+    }
+    let no_camera = episodes.iter().find(|(_, e)| e.frames.is_empty() && !cameras.is_empty());
+    if let Some((name, _)) = no_camera {
+        return Err(format!(
+            "{name}: no camera frames, but the first episode has {cameras:?}: a dataset has one shape"
+        ));
+    }
+    Ok((cameras, images, pixels, sizes.into_iter().map(|s| s.unwrap_or_default()).collect()))
 }
 
 impl Dataset {
-    /// Bytes a frame takes in memory, for closing data files at about [`DATA_FILE_MB`].
+    /// Bytes a frame takes in memory, for closing data files at about [`DATA_FILE_MB`]:
+    /// an image counts its mean encoded size.
     pub fn frame_bytes(&self) -> u64 {
-        self.features.iter().map(|f| f.dim as u64 * f.dtype.bytes()).sum()
+        let images: u64 = self
+            .values
+            .iter()
+            .map(|v| match v {
+                Values::Image(images) => {
+                    images.iter().map(|i| i.len() as u64).sum::<u64>() / images.len().max(1) as u64
+                }
+                _ => 0,
+            })
+            .sum();
+        images + self.features.iter().map(|f| f.dim as u64 * f.dtype.bytes()).sum::<u64>()
     }
 
     /// `meta/info.json`, with `robot_type` (LeRobot's null when `None`).
@@ -326,7 +548,7 @@ impl Dataset {
         let features: serde_json::Map<String, Value> = self
             .features
             .iter()
-            .map(|f| (f.key.clone(), json!({"dtype": f.dtype.name(), "shape": [f.dim], "names": f.names})))
+            .map(|f| (f.key.clone(), json!({"dtype": f.dtype.name(), "shape": f.shape(), "names": f.names})))
             .collect();
         json!({
             "codebase_version": CODEBASE_VERSION,
@@ -353,6 +575,10 @@ impl Dataset {
     pub fn stats(&self) -> Value {
         let mut out = serde_json::Map::new();
         for (f, values) in self.features.iter().zip(&self.values) {
+            if let Some(pixels) = self.pixels.get(&f.key) {
+                out.insert(f.key.clone(), pixels.json());
+                continue;
+            }
             let columns: Vec<Vec<f64>> = (0..f.dim).map(|c| values.coordinate(f.dim, c)).collect();
             // Sorted once for the five quantiles (the sums stay in frame order).
             let sorted: Vec<Vec<f64>> = columns
@@ -374,7 +600,7 @@ impl Dataset {
                         Some(x) => match f.dtype {
                             Dtype::Bool => json!(x > 0.5),
                             Dtype::Int64 => json!(x as i64),
-                            Dtype::Float32 | Dtype::Float64 => json!(x),
+                            Dtype::Float32 | Dtype::Float64 | Dtype::Image => json!(x),
                         },
                     })
                     .collect()
@@ -426,6 +652,20 @@ pub struct ImportedFrame {
     pub paused: bool,
     /// `next.success`, when the dataset has it.
     pub success: Option<bool>,
+    /// The frame's images (`observation.images.CAMERA`): camera and encoded bytes.
+    pub images: Vec<(String, Vec<u8>)>,
+}
+
+/// The format of an encoded image, by its signature ("png" or "jpeg"), as
+/// `foxglove.CompressedImage` names it.
+pub fn image_format(data: &[u8]) -> Option<&'static str> {
+    if data.starts_with(b"\x89PNG\r\n\x1a\n") {
+        Some("png")
+    } else if data.starts_with(&[0xFF, 0xD8, 0xFF]) {
+        Some("jpeg")
+    } else {
+        None
+    }
 }
 
 /// What an imported episode's metadata says of its task.
@@ -447,7 +687,7 @@ pub fn episodes_of(
     task: &ImportTask,
     source: &str,
 ) -> Result<Vec<Episode>, String> {
-    use crate::episode::{EndReason, EpisodeMeta, Step};
+    use crate::episode::{EndReason, EpisodeMeta, Frame, Step};
     let mut episodes: Vec<Episode> = Vec::new();
     let mut seen = std::collections::BTreeSet::new();
     let mut current: Option<i64> = None;
@@ -490,8 +730,17 @@ pub fn episodes_of(
             *success = Some(success.unwrap_or(false) || s);
         }
         e.meta.max_reward = e.meta.max_reward.max(f.reward_stage);
+        let step = e.steps.len() as u32;
+        for (camera, data) in f.images {
+            let Some(format) = image_format(&data) else {
+                return Err(format!(
+                    "row {row}: observation.images.{camera} is neither a PNG nor a JPEG image"
+                ));
+            };
+            e.frames.push(Frame { step, camera, format: format.into(), data });
+        }
         e.steps.push(Step {
-            step: e.steps.len() as u32,
+            step,
             observation: f.state,
             action: f.action,
             predicted_action: None,
@@ -518,7 +767,86 @@ pub fn episodes_of(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::episode::{EndReason, EpisodeMeta, Step};
+    use crate::episode::{EndReason, EpisodeMeta, Frame, Step};
+
+    fn no_frames(_: &[u8]) -> Result<Rgb, String> {
+        panic!("no episode here has frames")
+    }
+
+    /// A test image format: width, height, then the RGB bytes.
+    fn raw(data: &[u8]) -> Result<Rgb, String> {
+        match data {
+            [w, h, pixels @ ..] => {
+                Ok(Rgb { width: u32::from(*w), height: u32::from(*h), pixels: pixels.to_vec() })
+            }
+            _ => Err("too short".into()),
+        }
+    }
+
+    fn frame(step: u32, camera: &str, data: Vec<u8>) -> Frame {
+        Frame { step, camera: camera.into(), format: "png".into(), data }
+    }
+
+    /// Hand-checked: two cameras' images at every step become two image features of
+    /// shape [height, width, 3], each frame's image the one taken with its
+    /// observation (a frame past the last step is left out); the pixel stats are per
+    /// channel in [0, 1] of shape [3, 1, 1], the count being the images.
+    #[test]
+    fn camera_frames_are_image_features_by_hand() {
+        let mut a = episode(2, true, false);
+        // 2x1 images: step 0 red (255, 0, 0) and black; step 1 all 51; a third, after
+        // the last step, is not a frame.
+        let image = |p: [u8; 6]| [vec![2, 1], p.to_vec()].concat();
+        a.frames = vec![
+            frame(0, "top", image([255, 0, 0, 0, 0, 0])),
+            frame(0, "wrist", image([1; 6])),
+            frame(1, "top", image([51; 6])),
+            frame(1, "wrist", image([2; 6])),
+            frame(2, "top", image([9; 6])),
+        ];
+        let d = dataset(&[("a.mcap".into(), a.clone())], &|_| "t".into(), Dtype::Float32, &raw).unwrap();
+        let at = |key: &str| d.features.iter().position(|f| f.key == key).unwrap();
+        assert_eq!((at("observation.images.top"), at("observation.images.wrist")), (1, 2));
+        let top = &d.features[1];
+        assert_eq!((top.dtype, top.shape()), (Dtype::Image, vec![1, 2, 3]));
+        assert_eq!(d.values[1], Values::Image(vec![image([255, 0, 0, 0, 0, 0]), image([51; 6])]));
+        let info = d.info(None);
+        assert_eq!(
+            info["features"]["observation.images.wrist"],
+            json!({"dtype": "image", "shape": [1, 2, 3], "names": ["height", "width", "channels"]})
+        );
+        let stats = &d.stats()["observation.images.top"];
+        // Red over 4 pixels: 255, 0, 51, 51; green and blue: 0, 0, 51, 51.
+        assert_eq!(stats["count"], json!([2]));
+        assert_eq!(stats["max"], json!([[[1.0]], [[0.2]], [[0.2]]]));
+        assert_eq!(stats["min"], json!([[[0.0]], [[0.0]], [[0.0]]]));
+        assert_eq!(stats["mean"][0], json!([[(255.0 + 102.0) / 4.0 / 255.0]]));
+        assert_eq!(stats["mean"][1], json!([[0.1]]));
+        let std = (4.0f64 * 25.5 * 25.5 / 4.0).sqrt() / 255.0;
+        assert!((stats["std"][1][0][0].as_f64().unwrap() - std).abs() < 1e-12);
+        // Quantiles as numpy's on (0, 0, 51, 51): q50 at 1.5 is 25.5; q10 at 0.3 is 0.
+        assert_eq!((stats["q50"][1].clone(), stats["q10"][1].clone()), (json!([[0.1]]), json!([[0.0]])));
+        assert!((stats["q90"][1][0][0].as_f64().unwrap() - 0.2).abs() < 1e-12);
+
+        // Refused by name: a step without an image, another size, another camera.
+        let mut sparse = a.clone();
+        sparse.frames.remove(2);
+        let err = dataset(&[("s.mcap".into(), sparse)], &|_| "t".into(), Dtype::Float32, &raw).unwrap_err();
+        assert!(err.starts_with("s.mcap: camera \"top\" has frames at 1 of its 2 steps"), "{err}");
+        let mut big = a.clone();
+        big.frames[3] = frame(1, "wrist", [vec![1, 2], vec![0; 6]].concat());
+        let two = [("a.mcap".into(), a.clone()), ("b.mcap".into(), big)];
+        let err = dataset(&two, &|_| "t".into(), Dtype::Float32, &raw).unwrap_err();
+        assert!(err.starts_with("b.mcap step 1: image (height, width) (2, 1)"), "{err}");
+        let mut other = a.clone();
+        other.frames[1].camera = "side".into();
+        let two = [("a.mcap".into(), a.clone()), ("o.mcap".into(), other)];
+        let err = dataset(&two, &|_| "t".into(), Dtype::Float32, &raw).unwrap_err();
+        assert!(err.starts_with("o.mcap: frames of camera \"side\""), "{err}");
+        let plain = [("a.mcap".into(), a), ("p.mcap".into(), episode(2, true, false))];
+        let err = dataset(&plain, &|_| "t".into(), Dtype::Float32, &raw).unwrap_err();
+        assert!(err.starts_with("p.mcap: camera \"top\" has frames at 0 of its 2 steps"), "{err}");
+    }
 
     fn episode(steps: usize, success: bool, policy: bool) -> Episode {
         let step = |k: usize| Step {
@@ -565,7 +893,7 @@ mod tests {
             ("a.mcap".to_owned(), episode(3, true, true)),
             ("b.mcap".to_owned(), episode(2, false, true)),
         ];
-        let d = dataset(&episodes, &|e| format!("do {}", e.meta.task), Dtype::Float32).unwrap();
+        let d = dataset(&episodes, &|e| format!("do {}", e.meta.task), Dtype::Float32, &no_frames).unwrap();
         let values = |key: &str| d.values[d.features.iter().position(|f| f.key == key).unwrap()].clone();
         assert_eq!(d.frames, 5);
         assert_eq!(values("index"), Values::I64(vec![0, 1, 2, 3, 4]));
@@ -598,9 +926,13 @@ mod tests {
         );
         assert_eq!((info["total_frames"].clone(), info["splits"]["train"].clone()), (json!(5), json!("0:2")));
         // Demos have no predictions and no variances: those features are left out.
-        let demos =
-            dataset(&[("d.mcap".to_owned(), episode(2, true, false))], &|_| "t".into(), Dtype::Float32)
-                .unwrap();
+        let demos = dataset(
+            &[("d.mcap".to_owned(), episode(2, true, false))],
+            &|_| "t".into(),
+            Dtype::Float32,
+            &no_frames,
+        )
+        .unwrap();
         assert!(
             demos
                 .features
@@ -617,7 +949,7 @@ mod tests {
     fn stats_by_hand() {
         let episodes =
             vec![("a".to_owned(), episode(3, true, true)), ("b".to_owned(), episode(2, false, true))];
-        let stats = dataset(&episodes, &|_| "t".into(), Dtype::Float32).unwrap().stats();
+        let stats = dataset(&episodes, &|_| "t".into(), Dtype::Float32, &no_frames).unwrap().stats();
         let obs = &stats["observation.state"];
         assert_eq!(
             (obs["min"][0].clone(), obs["max"][0].clone(), obs["q50"][0].clone()),
@@ -641,13 +973,17 @@ mod tests {
         let mut odd = episode(2, true, false);
         odd.steps[1].observation.pop();
         let two = [("a".into(), episode(2, true, false)), ("b.mcap".into(), odd)];
-        let err = dataset(&two, &|_| "t".into(), Dtype::Float32).unwrap_err();
+        let err = dataset(&two, &|_| "t".into(), Dtype::Float32, &no_frames).unwrap_err();
         assert!(err.starts_with("b.mcap step 1: (observation, action, joints) sizes (2, 2, 2)"), "{err}");
         let mut slow = episode(2, true, false);
         slow.meta.control_hz = 12.5;
-        let err = dataset(&[("s.mcap".into(), slow)], &|_| "t".into(), Dtype::Float32).unwrap_err();
+        let err =
+            dataset(&[("s.mcap".into(), slow)], &|_| "t".into(), Dtype::Float32, &no_frames).unwrap_err();
         assert!(err.contains("s.mcap: control rate 12.5 Hz"), "{err}");
-        assert_eq!(dataset(&[], &|_| "t".into(), Dtype::Float32).unwrap_err(), "no episodes to export");
+        assert_eq!(
+            dataset(&[], &|_| "t".into(), Dtype::Float32, &no_frames).unwrap_err(),
+            "no episodes to export"
+        );
     }
 
     /// Imported frames become episodes in order, with their labels; success comes from
@@ -665,6 +1001,7 @@ mod tests {
             perturbed: episode_index == 3,
             paused: true,
             success,
+            images: vec![("top".into(), b"\x89PNG\r\n\x1a\n...".to_vec())],
         };
         let task = ImportTask {
             name: "peg-slot".into(),
@@ -681,6 +1018,14 @@ mod tests {
             (3, 2, true, false)
         );
         assert!(e[0].steps.iter().all(|s| s.perturbed && s.paused) && e[0].steps[1].step == 1);
+        // Each frame's image is a camera frame of its step.
+        let frames: Vec<(u32, &str, &str)> =
+            e[0].frames.iter().map(|f| (f.step, f.camera.as_str(), f.format.as_str())).collect();
+        assert_eq!(frames, [(0, "top", "png"), (1, "top", "png")]);
+        let mut gif = frame(0, None);
+        gif.images[0].1 = b"GIF89a".to_vec();
+        let err = episodes_of(vec![gif], &task, "d").unwrap_err();
+        assert_eq!(err, "row 0: observation.images.top is neither a PNG nor a JPEG image");
         let demos = episodes_of(vec![frame(0, None)], &task, "d").unwrap();
         assert_eq!((demos[0].meta.success, demos[0].meta.max_reward), (true, 2));
         let err = episodes_of(vec![frame(0, None), frame(1, None), frame(0, None)], &task, "d").unwrap_err();

@@ -46,6 +46,10 @@ fn read_back(root: &Path) -> Value {
     serde_json::from_slice(&out.stdout).unwrap()
 }
 
+fn read_json(path: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
 /// The f32 a float became in the dataset, as pyarrow gives it back (null for NaN).
 fn f32_json(x: f64) -> Value {
     let x = x as f32;
@@ -326,4 +330,73 @@ fn a_spec_trains_on_recorded_demonstrations() {
         assert!(stderr.contains(says), "{stderr}");
         assert!(!data.join("flywheel.db").exists(), "{from}: a refused spec made a database");
     }
+}
+
+/// Camera frames: demos rendered at every step export with an `image` feature whose
+/// every frame (read back by pyarrow, its PNG checked for size) is the episode's frame
+/// of that step, and whose stats are per channel; imported back, the episodes have
+/// the same frames, so exporting them again writes the same data file. Demos rendered
+/// every 5 steps are refused by name, and export with `--no-images`.
+#[test]
+fn rendered_demos_export_their_frames_as_images_and_import_back() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = |name: &str| dir.path().join(name).to_str().unwrap().to_owned();
+    let render = ["--render", "--render-size", "32x24"];
+    flywheel(
+        &[
+            &["demos", "--episodes", "2", "--seed", "5", "--out", &path("demos"), "--render-every", "1"],
+            &render[..],
+        ]
+        .concat(),
+    );
+    flywheel(&["export", &path("demos"), "--out", &path("ds"), "--float64"]);
+    let read = read_back(&dir.path().join("ds"));
+    let key = "observation.images.overview";
+    assert_eq!(
+        read["info"]["features"][key],
+        serde_json::json!({"dtype": "image", "shape": [24, 32, 3], "names": ["height", "width", "channels"]})
+    );
+    let mut names: Vec<PathBuf> =
+        std::fs::read_dir(dir.path().join("demos")).unwrap().map(|e| e.unwrap().path()).collect();
+    names.sort();
+    let mut want = Vec::new();
+    for name in &names {
+        let episode = read_episode(name).unwrap();
+        assert_eq!(episode.frames.len(), episode.steps.len(), "a frame with every step's observation");
+        for (k, frame) in episode.frames.iter().enumerate() {
+            assert_eq!(frame.step as usize, k);
+            want.push(Value::String(flywheel_core::bundle::sha256_hex(&frame.data)));
+        }
+    }
+    assert_eq!(read["frames"][key], Value::Array(want));
+    let stats = &read_json(&dir.path().join("ds/meta/stats.json"))[key];
+    assert_eq!(stats["count"], serde_json::json!([read["info"]["total_frames"]]));
+
+    flywheel(&["import", &path("ds"), "--out", &path("back")]);
+    for name in &names {
+        let (a, b) = (
+            read_episode(name).unwrap(),
+            read_episode(&dir.path().join("back").join(name.file_name().unwrap())).unwrap(),
+        );
+        assert_eq!((a.steps, a.frames), (b.steps, b.frames), "{}", name.display());
+    }
+    flywheel(&["export", &path("back"), "--out", &path("again"), "--float64"]);
+    let data =
+        |root: &str| std::fs::read(dir.path().join(root).join("data/chunk-000/file-000.parquet")).unwrap();
+    assert!(data("ds") == data("again"), "the imported episodes export as the originals did");
+
+    flywheel(
+        &[
+            &["demos", "--episodes", "1", "--seed", "5", "--out", &path("sparse"), "--render-every", "5"],
+            &render[..],
+        ]
+        .concat(),
+    );
+    let out =
+        Command::new(flywheel_bin()).args(["export", &path("sparse"), "--out", &path("s")]).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("camera \"overview\" has frames at "), "{stderr}");
+    assert!(stderr.contains("--render-every 1, or export with --no-images"), "{stderr}");
+    flywheel(&["export", &path("sparse"), "--out", &path("s"), "--no-images"]);
+    assert!(read_back(&dir.path().join("s"))["info"]["features"].get(key).is_none());
 }

@@ -17,21 +17,30 @@ Checked, each failure a line on stderr and exit status 1:
 - meta/tasks.parquet: `task_index` 0..T-1 in order, with the pandas index metadata that
   makes the task text the frame's index (LeRobot reads tasks.iloc[i].name);
 - meta/stats.json: every feature, with min, max, mean, std, count and q01..q99 of the
-  feature's length.
+  feature's length;
+- an `image` feature (shape [height, width, 3], names height, width, channels) is a
+  struct<bytes: binary, path: string> column whose every row is a PNG of that size
+  (decoded with the standard library's zlib: 8-bit RGB), and its stats are LeRobot's:
+  per channel, shape [3, 1, 1], in [0, 1], `count` the images.
 
 Printed: {"info": ..., "frames": {feature: [rows]}, "episodes": {column: [...]},
-"tasks": [...]}, where a row of a list feature is its list and NaN is null.
+"tasks": [...]}, where a row of a list feature is its list, NaN is null and an image
+is the sha256 of its bytes.
 """
 
+import hashlib
 import json
 import math
+import struct
 import sys
+import zlib
 from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 TYPES = {"float32": pa.float32(), "float64": pa.float64(), "int64": pa.int64(), "bool": pa.bool_()}
+IMAGE = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
 DEFAULTS = ["timestamp", "frame_index", "episode_index", "index", "task_index"]
 STATS = ["min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99"]
 
@@ -51,6 +60,28 @@ def plain(value):
     return value
 
 
+def png_size(data):
+    """(height, width) of an 8-bit RGB PNG, after checking that its pixels inflate to
+    that size; None when it is not one."""
+    if data[:8] != b"\x89PNG\r\n\x1a\n":
+        return None
+    at, idat, header = 8, b"", None
+    while at < len(data):
+        (length,) = struct.unpack(">I", data[at:at + 4])
+        kind, body = data[at + 4:at + 8], data[at + 8:at + 8 + length]
+        if kind == b"IHDR":
+            header = struct.unpack(">IIBBBBB", body)
+        elif kind == b"IDAT":
+            idat += body
+        at += 12 + length
+    if header is None or header[2:4] != (8, 2):
+        return None
+    width, height = header[0], header[1]
+    if len(zlib.decompress(idat)) != height * (1 + 3 * width):
+        return None
+    return height, width
+
+
 def main(root):
     root = Path(root)
     info = json.loads((root / "meta/info.json").read_text())
@@ -59,6 +90,13 @@ def main(root):
     for key in DEFAULTS:
         check(key in features, f"info.json: no default feature {key}")
     for key, f in features.items():
+        if f["dtype"] == "image":
+            shape = f["shape"]
+            ok = isinstance(shape, list) and len(shape) == 3 and shape[2] == 3 and min(shape) >= 1
+            check(ok, f"{key}: image shape {shape}")
+            check(f["names"] == ["height", "width", "channels"], f"{key}: image names {f['names']}")
+            check(key.startswith("observation.images."), f"{key}: not an observation.images. key")
+            continue
         check(f["dtype"] in TYPES, f"{key}: dtype {f['dtype']!r}")
         check(isinstance(f["shape"], list) and len(f["shape"]) == 1 and f["shape"][0] >= 1, f"{key}: shape {f['shape']}")
         if f["names"] is not None:
@@ -77,6 +115,14 @@ def main(root):
             if key not in names:
                 continue
             t = table.schema.field(key).type
+            if f["dtype"] == "image":
+                check(t == IMAGE, f"{path}: {key} is {t}, expected {IMAGE}")
+                for value in table.column(key).to_pylist():
+                    size = png_size(value["bytes"])
+                    check(size == tuple(f["shape"][:2]), f"{path}: {key}: an image of {size}, not {f['shape']}")
+                    check(value["path"] is None, f"{path}: {key}: an image with a path {value['path']!r}")
+                    frames[key].append(hashlib.sha256(value["bytes"]).hexdigest())
+                continue
             element = TYPES[f["dtype"]]
             n = f["shape"][0]
             if n == 1:
@@ -123,6 +169,14 @@ def main(root):
         if s is None:
             continue
         for name in STATS:
+            if f["dtype"] == "image":
+                value = s.get(name)
+                if name == "count":
+                    check(value is not None and len(value) == 1, f"stats.json: {key}.count")
+                    continue
+                ok = value is not None and len(value) == 3 and all(len(c) == 1 and len(c[0]) == 1 for c in value)
+                check(ok and all(0.0 <= c[0][0] <= 1.0 for c in value), f"stats.json: {key}.{name} {value}")
+                continue
             want = 1 if name == "count" else f["shape"][0]
             check(name in s and len(s[name]) == want, f"stats.json: {key}.{name}")
 

@@ -44,12 +44,13 @@ fn execute(
     for (action, &paused) in demo.actions.iter().zip(&demo.paused) {
         recorder.observe(task);
         let k = recorder.next_step();
+        // The camera sees what the observation does: the state the action is chosen in.
+        if let Some(camera) = camera.as_deref_mut().filter(|c| c.due(k)) {
+            recorder.push_frame(camera.capture(task.scene_mut(), k)?);
+        }
         if let Err(reason) = recorder.step(task, action, None, StepFlags { paused, ..StepFlags::default() }) {
             end = reason;
             break;
-        }
-        if let Some(camera) = camera.as_deref_mut().filter(|c| c.due(k)) {
-            recorder.push_frame(camera.capture(task.scene_mut(), k)?);
         }
     }
     let params = serde_json::to_string(pauses).expect("pause configs serialise");

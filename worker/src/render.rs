@@ -16,7 +16,7 @@ pub struct RenderConfig {
     pub camera: Option<String>,
     pub width: u32,
     pub height: u32,
-    /// Render after every `every`-th control step (1: every step).
+    /// Render with every `every`-th control step's observation (1: every step).
     pub every: u32,
 }
 
@@ -52,7 +52,7 @@ impl Camera {
         Ok(Camera { renderer, name, every: config.every.max(1), width: config.width, height: config.height })
     }
 
-    /// Whether a frame is due after control step `step`.
+    /// Whether a frame is due with control step `step`'s observation.
     pub fn due(&self, step: u32) -> bool {
         step.is_multiple_of(self.every)
     }
