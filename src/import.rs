@@ -27,9 +27,11 @@ pub struct Args {
     /// rate must be the dataset's.
     #[arg(long, default_value = "peg-slot")]
     task: String,
-    /// The feature that is the task's observation.
-    #[arg(long, default_value = "observation.state")]
-    state: String,
+    /// The feature that is the task's observation, or several (comma separated) whose
+    /// values, one after the other, are (for example
+    /// `observation.state,observation.environment_state`: joints, then object pose).
+    #[arg(long, default_value = "observation.state", value_delimiter = ',')]
+    state: Vec<String>,
     /// The feature that is the task's action (absolute joint targets).
     #[arg(long, default_value = "action")]
     action: String,
@@ -44,7 +46,8 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
     let assets = crate::explicit_assets(assets)?;
     let task = worker::tasks::make_task(&args.task, assets.as_ref())?;
     let spec = task.spec();
-    let features = Features { state: &args.state, action: &args.action };
+    let state: Vec<&str> = args.state.iter().map(String::as_str).collect();
+    let features = Features { state: &state, action: &args.action };
     let episodes = read_dataset(&args.dataset, spec, &features)?;
     let videos = video_features(&args.dataset)?;
     if !videos.is_empty() {
@@ -67,15 +70,16 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The features of a dataset that are a task's observation and action.
+/// The features of a dataset that are a task's observation (their values one after
+/// the other) and action.
 pub(crate) struct Features<'a> {
-    pub state: &'a str,
+    pub state: &'a [&'a str],
     pub action: &'a str,
 }
 
 impl Features<'static> {
     /// LeRobot's names, `flywheel import`'s defaults.
-    pub const LEROBOT: Features<'static> = Features { state: "observation.state", action: "action" };
+    pub const LEROBOT: Features<'static> = Features { state: &["observation.state"], action: "action" };
 }
 
 /// The episodes of the LeRobot v3.0 dataset at `dataset`, as demonstrations of the task
@@ -102,27 +106,53 @@ pub(crate) fn read_dataset(
         return Err(bad(format!("fps {fps}, but task {} runs at {} Hz", spec.name, spec.control_hz)));
     }
     let features = info["features"].as_object().ok_or_else(|| bad("no features".into()))?;
-    let dim = |key: &str, flag: &str, want: usize, what: &str| -> anyhow::Result<()> {
-        let Some(f) = features.get(key) else {
-            let names: Vec<&str> = features.keys().map(String::as_str).collect();
-            return Err(bad(format!(
-                "no feature {key:?} (its features: {}): give {flag} KEY",
-                names.join(", ")
-            )));
-        };
-        let shape: Vec<u64> =
-            f["shape"].as_array().into_iter().flatten().filter_map(|v| v.as_u64()).collect();
-        let dtype = f["dtype"].as_str().unwrap_or("");
-        if shape != [want as u64] || !matches!(dtype, "float32" | "float64") {
-            return Err(bad(format!(
-                "{key}: {dtype} of shape {shape:?}, but task {} {what} {want} floats",
-                spec.name
-            )));
+    // The features `keys` (flag `flag`) give `want` floats, one after the other.
+    let dims = |keys: &[&str], flag: &str, want: usize, what: &str| -> anyhow::Result<()> {
+        let mut dims = Vec::new();
+        for key in keys {
+            let Some(f) = features.get(*key) else {
+                let names: Vec<&str> = features.keys().map(String::as_str).collect();
+                return Err(bad(format!(
+                    "no feature {key:?} (its features: {}): give {flag} KEY",
+                    names.join(", ")
+                )));
+            };
+            let shape: Vec<u64> =
+                f["shape"].as_array().into_iter().flatten().filter_map(|v| v.as_u64()).collect();
+            let dtype = f["dtype"].as_str().unwrap_or("");
+            let [dim] = shape[..] else {
+                return Err(bad(format!(
+                    "{key}: {dtype} of shape {shape:?}, but task {} {what} floats",
+                    spec.name
+                )));
+            };
+            if !matches!(dtype, "float32" | "float64") {
+                return Err(bad(format!(
+                    "{key}: {dtype} of shape {shape:?}, but task {} {what} floats",
+                    spec.name
+                )));
+            }
+            dims.push((key, dtype, dim));
+        }
+        let total: u64 = dims.iter().map(|d| d.2).sum();
+        if total != want as u64 {
+            let got = match &dims[..] {
+                [(key, dtype, dim)] => format!("{key}: {dtype} of shape [{dim}]"),
+                many => {
+                    let keys: Vec<&str> = many.iter().map(|d| *d.0).collect();
+                    let sizes: Vec<String> = many.iter().map(|d| d.2.to_string()).collect();
+                    format!("{}: {} = {total} floats", keys.join(" + "), sizes.join(" + "))
+                }
+            };
+            return Err(bad(format!("{got}, but task {} {what} {want} floats", spec.name)));
         }
         Ok(())
     };
-    dim(features_of.state, "--state", spec.obs_dim, "observes")?;
-    dim(features_of.action, "--action", spec.act_dim, "acts with")?;
+    if features_of.state.is_empty() {
+        return Err(bad("--state names no feature".into()));
+    }
+    dims(features_of.state, "--state", spec.obs_dim, "observes")?;
+    dims(&[features_of.action], "--action", spec.act_dim, "acts with")?;
     if !features.contains_key("episode_index") {
         return Err(bad("no feature \"episode_index\"".into()));
     }
@@ -230,7 +260,12 @@ fn read_frames(
 ) -> Result<(), String> {
     let column = |key: &str| batch.column_by_name(key).cloned();
     let need = |key: &str| column(key).ok_or_else(|| format!("no column {key:?}"));
-    let state = vectors(&need(features.state)?, features.state)?;
+    let mut state: Vec<Vec<f64>> = vec![Vec::new(); batch.num_rows()];
+    for key in features.state {
+        for (row, values) in state.iter_mut().zip(vectors(&need(key)?, key)?) {
+            row.extend(values);
+        }
+    }
     let action = vectors(&need(features.action)?, features.action)?;
     let episode = integers(&need("episode_index")?, "episode_index")?;
     let joint_rows = if joints { Some(vectors(&need("flywheel.joints")?, "flywheel.joints")?) } else { None };
@@ -262,7 +297,9 @@ fn read_frames(
         .map(|(key, camera)| Ok((camera.as_str(), image_bytes(&need(key)?, key)?)))
         .collect::<Result<_, String>>()?;
     for (i, ((state, action), episode_index)) in state.into_iter().zip(action).zip(episode).enumerate() {
-        for (key, values, want) in [(&features.state, &state, obs_dim), (&features.action, &action, act_dim)]
+        let state_keys = features.state.join(" + ");
+        for (key, values, want) in
+            [(&state_keys.as_str(), &state, obs_dim), (&features.action, &action, act_dim)]
         {
             if values.len() != want {
                 return Err(format!("row {i}: {key} has {} values, expected {want}", values.len()));

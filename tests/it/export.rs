@@ -246,6 +246,38 @@ fn exported_demos_imported_back_train_the_same_policy() {
     flywheel(&["import", &path("ds32"), "--out", &path("back32")]);
     assert!(train("back32", "p-back32").starts_with("policy "));
 
+    // A state split over two features (joints, then the rest, as LeRobot datasets keep
+    // `observation.environment_state` apart) composes back with --state A,B.
+    let split = r#"
+import json, sys
+from pathlib import Path
+import pyarrow as pa, pyarrow.parquet as pq
+root = Path(sys.argv[1])
+info = json.loads((root / "meta/info.json").read_text())
+n = info["features"]["observation.state"]["shape"][0]
+for path in (root / "data").glob("chunk-*/file-*.parquet"):
+    t = pq.read_table(path)
+    rows = t.column("observation.state").to_pylist()
+    head = pa.array([r[:4] for r in rows], pa.list_(pa.float64(), 4))
+    tail = pa.array([r[4:] for r in rows], pa.list_(pa.float64(), n - 4))
+    i = t.schema.get_field_index("observation.state")
+    t = t.set_column(i, "observation.state", head).append_column("observation.environment_state", tail)
+    pq.write_table(t, path)
+info["features"]["observation.state"]["shape"] = [4]
+info["features"]["observation.environment_state"] = {"dtype": "float64", "shape": [n - 4], "names": None}
+(root / "meta/info.json").write_text(json.dumps(info))
+"#;
+    flywheel(&["export", &path("demos"), "--out", &path("split"), "--float64"]);
+    let out = Command::new(venv_python()).args(["-c", split, &path("split")]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let state = "observation.state,observation.environment_state";
+    flywheel(&["import", &path("split"), "--out", &path("composed"), "--state", state]);
+    for file in std::fs::read_dir(dir.path().join("back")).unwrap() {
+        let name = file.unwrap().file_name();
+        let (a, b) = (dir.path().join("back").join(&name), dir.path().join("composed").join(&name));
+        assert_eq!(read_episode(&a).unwrap().steps, read_episode(&b).unwrap().steps, "{name:?}");
+    }
+
     let refused = |args: &[&str]| {
         let out = Command::new(flywheel_bin()).args(args).output().unwrap();
         assert!(!out.status.success());
@@ -264,6 +296,26 @@ fn exported_demos_imported_back_train_the_same_policy() {
     ]);
     assert!(
         e.contains("meta/info.json: action: float32 of shape [4], but task peg-slot observes 17 floats"),
+        "{e}"
+    );
+    let e = refused(&["import", &path("split"), "--out", &path("z"), "--state", "observation.state"]);
+    assert!(
+        e.contains("observation.state: float64 of shape [4], but task peg-slot observes 17 floats"),
+        "{e}"
+    );
+    let e = refused(&[
+        "import",
+        &path("split"),
+        "--out",
+        &path("z"),
+        "--state",
+        &format!("{state},observation.state"),
+    ]);
+    assert!(
+        e.contains(
+            "observation.state + observation.environment_state + observation.state: 4 + 13 + 4 = 21 floats, but \
+             task peg-slot observes 17 floats"
+        ),
         "{e}"
     );
     let text = std::fs::read_to_string(&info).unwrap().replace("\"fps\": 50", "\"fps\": 30");
