@@ -3,7 +3,8 @@
 # and a PIP rollout of the shipped policy, loads each with rerun-sdk 0.41
 # (tests/peers/rerun_load.py) and checks that Rerun decoded /joint_states as
 # foxglove.JointStates (not an opaque McapMessage blob) with every step's joint names,
-# positions and time, and /camera as encoded PNG images, the same bytes that the
+# positions and time, /step as flywheel.episode.Step (decoded from the file's own
+# descriptors), and /camera as encoded PNG images, the same bytes that the
 # official MCAP reader (tests/peers/mcap_reader.py, which CI runs) decodes.
 # Not in CI: the rerun-sdk wheel is about 170 MB. RERUN_PYTHON names a Python with
 # rerun-sdk 0.41; without it this makes .deps/rerun with pip.
@@ -32,6 +33,7 @@ path, mcap, rerun = sys.argv[1], *(json.load(open(p)) for p in sys.argv[2:])
 components = set(rerun["components"])
 assert "/joint_states foxglove.JointStates:message" in components, sorted(components)
 assert "/joint_states McapMessage:data" not in components, "an opaque blob"
+assert "/step flywheel.episode.Step:message" in components, sorted(components)
 want = [{k: m[k] for k in ("sec", "nsec", "names", "positions")} for m in mcap["joint_states"]]
 assert rerun["joint_states"] == want, "joint states differ"
 assert rerun["images"] == sorted(m["data"] for m in mcap["camera"]), "images differ"

@@ -37,10 +37,18 @@ pub mod google {
     }
 }
 
-/// The `FileDescriptorSet` of the Foxglove schemas, their imports included: the data
-/// of an MCAP schema record with encoding `protobuf` for either message, as Foxglove,
-/// Rerun and the `mcap` readers build their descriptor pools from it.
-pub const FOXGLOVE_DESCRIPTORS: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/foxglove.fds"));
+/// flywheel's own channel of the episode files (`/step`: `flywheel.episode.Step`,
+/// `flywheel/episode.proto`).
+#[allow(clippy::all, missing_debug_implementations, unused_qualifications)]
+pub mod episode {
+    include!(concat!(env!("OUT_DIR"), "/flywheel.episode.rs"));
+}
+
+/// The `FileDescriptorSet` of the episode files' schemas (Foxglove's and
+/// `flywheel.episode`), their imports included: the data of an MCAP schema record with
+/// encoding `protobuf` for any of their messages, as Foxglove, Rerun and the `mcap`
+/// readers build their descriptor pools from it.
+pub const EPISODE_DESCRIPTORS: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/episode.fds"));
 
 /// What a policy server's `Describe` names its protocol.
 pub const POLICY_PROTOCOL: &str = "flywheel.policy.v1";

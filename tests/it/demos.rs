@@ -106,12 +106,12 @@ fn mcap_round_trip() {
         channels,
         [
             ("/joint_states".into(), "foxglove.JointStates".into(), "protobuf".into()),
-            ("/step".into(), "flywheel.Step".into(), "jsonschema".into())
+            ("/step".into(), "flywheel.episode.Step".into(), "protobuf".into())
         ]
     );
     let joints = summary.channels.values().find(|c| c.topic == "/joint_states").unwrap();
     assert_eq!(joints.message_encoding, "protobuf");
-    assert!(joints.schema.as_ref().unwrap().data.as_ref() == proto::FOXGLOVE_DESCRIPTORS);
+    assert!(joints.schema.as_ref().unwrap().data.as_ref() == proto::EPISODE_DESCRIPTORS);
     let first = mcap::MessageStream::new(&bytes).unwrap().next().unwrap().unwrap();
     let joint_states = JointStates::decode(first.data.as_ref()).unwrap();
     assert_eq!(joint_states.timestamp, Some(Timestamp { seconds: 0, nanos: 0 }));
@@ -122,9 +122,9 @@ fn mcap_round_trip() {
 }
 
 /// A file written before the protobuf channels (`tests/fixtures/episode-json-channels.mcap`:
-/// `/joint_states` and `/camera` in JSON, the PNGs as base64, by build f3dd399) reads
-/// as it did; written again it has the protobuf channels and reads back the same
-/// episode, frames included.
+/// `/joint_states`, `/step` and `/camera` in JSON, the PNGs as base64, by build
+/// f3dd399) reads as it did; written again it has the protobuf channels and reads back
+/// the same episode, frames included.
 #[test]
 fn files_with_json_channels_still_read() {
     let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/episode-json-channels.mcap");
@@ -141,11 +141,16 @@ fn files_with_json_channels_still_read() {
     assert_eq!(new.frames, old.frames);
     let bytes = std::fs::read(&again).unwrap();
     let summary = mcap::read::Summary::read(&bytes).unwrap().unwrap();
-    let camera = summary.channels.values().find(|c| c.topic == "/camera").unwrap();
-    assert_eq!(
-        (camera.message_encoding.as_str(), camera.schema.as_ref().unwrap().name.as_str()),
-        ("protobuf", "foxglove.CompressedImage")
-    );
+    let encoding = |topic: &str| {
+        let c = summary.channels.values().find(|c| c.topic == topic).unwrap();
+        (c.message_encoding.clone(), c.schema.as_ref().unwrap().name.clone())
+    };
+    assert_eq!(encoding("/camera"), ("protobuf".into(), "foxglove.CompressedImage".into()));
+    assert_eq!(encoding("/step"), ("protobuf".into(), "flywheel.episode.Step".into()));
+    // The same episode is smaller now than all-JSON f3dd399 wrote it.
+    let (before, now) = (std::fs::metadata(&fixture).unwrap().len(), bytes.len() as u64);
+    eprintln!("the fixture's episode: {before} bytes as f3dd399 wrote it, {now} now");
+    assert!(now < before, "{now} bytes now, {before} before");
 }
 
 /// A truncated file is refused with an error that names it.
@@ -187,8 +192,9 @@ fn rendered_demo_has_real_frames() {
 
 /// The official MCAP reader with its protobuf decoder (`tests/peers/mcap_reader.py`,
 /// the setup's venv) builds a descriptor pool from each schema record and decodes
-/// every `/joint_states` and `/camera` message of a rendered demo: the joints, their
-/// positions and times are the episode's steps, the images its frames, byte for byte.
+/// every message of a rendered demo: the joints, their positions and times are the
+/// episode's steps, `/step`'s fields the steps themselves, the images its frames, byte
+/// for byte.
 #[test]
 fn the_official_mcap_reader_decodes_the_protobuf_channels() {
     let dir = tempfile::tempdir().unwrap();
@@ -213,7 +219,29 @@ fn the_official_mcap_reader_decodes_the_protobuf_channels() {
         read["encodings"]["/camera"],
         serde_json::json!(["protobuf", "protobuf", "foxglove.CompressedImage"])
     );
-    assert_eq!(read["encodings"]["/step"], serde_json::json!(["json", "jsonschema", "flywheel.Step"]));
+    assert_eq!(
+        read["encodings"]["/step"],
+        serde_json::json!(["protobuf", "protobuf", "flywheel.episode.Step"])
+    );
+    let steps = read["steps"].as_array().unwrap();
+    assert_eq!(steps.len(), episode.steps.len());
+    for (message, step) in steps.iter().zip(&episode.steps) {
+        let want = serde_json::json!({
+            "step": step.step,
+            "observation": step.observation,
+            "action": step.action,
+            "predicted_action": step.predicted_action,
+            "joints": step.joints,
+            "reward_stage": step.reward_stage,
+            "idle": step.idle,
+            "perturbed": step.perturbed,
+            "paused": step.paused,
+            "action_variance": step.action_variance,
+            "coordinate_variance": step.coordinate_variance,
+        });
+        assert_eq!(message, &want, "step {}", step.step);
+    }
+    assert!(episode.steps.iter().any(|s| s.paused), "a paused demo, so the flags are seen set");
     let period_ns = (1e9 / episode.meta.control_hz).round() as u64;
     let time = |step: u32| {
         let ns = u64::from(step) * period_ns;

@@ -2,9 +2,10 @@
 decoder (`mcap-protobuf-support`), which builds a descriptor pool from each channel's
 schema (the FileDescriptorSet) and decodes every message with it: a set that misses
 an import, a schema name the set does not define, or a message that does not parse
-fails here. Prints, as JSON, what it decoded of the standard channels:
+fails here. Prints, as JSON, what it decoded of every channel:
 
     {"joint_states": [{"sec": 0, "nsec": 0, "names": [...], "positions": [...]}, ...],
+     "steps": [{"step": 0, "observation": [...], ..., "predicted_action": null, ...}, ...],
      "camera": [{"sec": ..., "nsec": ..., "frame_id": ..., "format": ..., "data": "<hex sha256>"}],
      "encodings": {"/joint_states": ["protobuf", "protobuf", "foxglove.JointStates"], ...}}
 """
@@ -18,7 +19,7 @@ from mcap_protobuf.decoder import DecoderFactory
 
 
 def main(path):
-    out = {"joint_states": [], "camera": [], "encodings": {}}
+    out = {"joint_states": [], "steps": [], "camera": [], "encodings": {}}
     with open(path, "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         summary = reader.get_summary()
@@ -26,9 +27,27 @@ def main(path):
             schema = summary.schemas[channel.schema_id]
             out["encodings"][channel.topic] = [channel.message_encoding, schema.encoding, schema.name]
         for _schema, channel, _message, decoded in reader.iter_decoded_messages(
-            topics=["/joint_states", "/camera"]
+            topics=["/joint_states", "/step", "/camera"]
         ):
-            if channel.topic == "/joint_states":
+            if channel.topic == "/step":
+                out["steps"].append(
+                    {
+                        "step": decoded.step,
+                        "observation": list(decoded.observation),
+                        "action": list(decoded.action),
+                        "predicted_action": list(decoded.predicted_action.values)
+                        if decoded.HasField("predicted_action")
+                        else None,
+                        "joints": list(decoded.joints),
+                        "reward_stage": decoded.reward_stage,
+                        "idle": decoded.idle,
+                        "perturbed": decoded.perturbed,
+                        "paused": decoded.paused,
+                        "action_variance": decoded.action_variance if decoded.HasField("action_variance") else None,
+                        "coordinate_variance": list(decoded.coordinate_variance),
+                    }
+                )
+            elif channel.topic == "/joint_states":
                 out["joint_states"].append(
                     {
                         "sec": decoded.timestamp.seconds,

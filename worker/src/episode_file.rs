@@ -1,16 +1,17 @@
-//! Episodes as MCAP files: one file per episode, its standard channels in Foxglove's
-//! protobuf schemas, which Foxglove and Rerun decode natively, flywheel's own in JSON;
-//! read back by flywheel as training data.
+//! Episodes as MCAP files: one file per episode, every channel protobuf: the standard
+//! ones in Foxglove's schemas, which Foxglove and Rerun decode natively, flywheel's own
+//! in `flywheel/episode.proto`; read back by flywheel as training data.
 //!
 //! | channel | encoding, schema | per control step |
 //! | --- | --- | --- |
 //! | `/joint_states` | protobuf `foxglove.JointStates` | joint names and positions (plots out of the box) |
-//! | `/step` | JSON, jsonschema `flywheel.Step` | observation, action, predicted action, reward stage, idle / perturbed / paused flags, action variance at queries |
+//! | `/step` | protobuf `flywheel.episode.Step` | observation, action, predicted action, reward stage, idle / perturbed / paused flags, action variance at queries |
 //! | `/camera` | protobuf `foxglove.CompressedImage` | PNG frames, only in rendered episodes |
 //!
-//! The protobuf schema records hold the `FileDescriptorSet` of `proto/foxglove/`
-//! ([`proto::FOXGLOVE_DESCRIPTORS`]). Files written before (both channels in JSON, the
-//! image as base64) read as they did: a channel's message encoding says which it is.
+//! The schema records hold the `FileDescriptorSet` of `proto/foxglove/` and
+//! `proto/flywheel/episode.proto` ([`proto::EPISODE_DESCRIPTORS`]). Files written before
+//! read as they did (`/step` in JSON until Dec 23, 2026, and the standard channels
+//! too before that, the image as base64): a channel's message encoding says which it is.
 //!
 //! The episode's [`EpisodeMeta`] is a metadata record named `flywheel.episode`, one
 //! JSON value per field. Message times are simulated time from the episode start, so
@@ -24,6 +25,7 @@ use base64::Engine;
 use base64::engine::general_purpose::STANDARD as BASE64;
 use flywheel_core::episode::Frame;
 use flywheel_core::episode::{Episode, EpisodeMeta, Step};
+use proto::episode::{Step as StepMessage, Values};
 use proto::foxglove::{CompressedImage, JointState, JointStates, Message};
 use serde::Deserialize;
 
@@ -45,7 +47,39 @@ pub enum RecordError {
     Malformed { path: PathBuf, what: String },
 }
 
-const STEP_SCHEMA: &str = r#"{"title":"flywheel.Step","type":"object","properties":{"step":{"type":"integer"},"observation":{"type":"array","items":{"type":"number"}},"action":{"type":"array","items":{"type":"number"}},"predicted_action":{"type":["array","null"],"items":{"type":"number"}},"joints":{"type":"array","items":{"type":"number"}},"reward_stage":{"type":"integer"},"idle":{"type":"boolean"},"perturbed":{"type":"boolean"},"paused":{"type":"boolean"},"action_variance":{"type":["number","null"]},"coordinate_variance":{"type":"array","items":{"type":"number"}}}}"#;
+/// A step as its `/step` message.
+fn step_message(step: &Step) -> StepMessage {
+    StepMessage {
+        step: step.step,
+        observation: step.observation.clone(),
+        action: step.action.clone(),
+        predicted_action: step.predicted_action.clone().map(|values| Values { values }),
+        joints: step.joints.clone(),
+        reward_stage: u32::from(step.reward_stage),
+        idle: step.idle,
+        perturbed: step.perturbed,
+        paused: step.paused,
+        action_variance: step.action_variance,
+        coordinate_variance: step.coordinate_variance.clone(),
+    }
+}
+
+/// A `/step` message as the step; `None` when its reward stage is not a byte.
+fn step_of(m: StepMessage) -> Option<Step> {
+    Some(Step {
+        step: m.step,
+        observation: m.observation,
+        action: m.action,
+        predicted_action: m.predicted_action.map(|v| v.values),
+        joints: m.joints,
+        reward_stage: u8::try_from(m.reward_stage).ok()?,
+        idle: m.idle,
+        perturbed: m.perturbed,
+        paused: m.paused,
+        action_variance: m.action_variance,
+        coordinate_variance: m.coordinate_variance,
+    })
+}
 
 /// `foxglove.CompressedImage` in the JSON form of files written before the protobuf
 /// channels: bytes as base64.
@@ -84,14 +118,14 @@ pub fn write_to<W: Write + Seek>(w: W, path: &Path, episode: &Episode) -> Result
         .compression(Some(mcap::Compression::Zstd))
         .create(w)
         .map_err(mcap_err)?;
-    let joint_schema = writer.add_schema("foxglove.JointStates", "protobuf", proto::FOXGLOVE_DESCRIPTORS);
+    let joint_schema = writer.add_schema("foxglove.JointStates", "protobuf", proto::EPISODE_DESCRIPTORS);
     let joint_schema = joint_schema.map_err(mcap_err)?;
-    let step_schema =
-        writer.add_schema("flywheel.Step", "jsonschema", STEP_SCHEMA.as_bytes()).map_err(mcap_err)?;
+    let step_schema = writer.add_schema("flywheel.episode.Step", "protobuf", proto::EPISODE_DESCRIPTORS);
+    let step_schema = step_schema.map_err(mcap_err)?;
     let no_metadata = BTreeMap::new();
     let joints =
         writer.add_channel(joint_schema, JOINT_STATES_TOPIC, "protobuf", &no_metadata).map_err(mcap_err)?;
-    let steps = writer.add_channel(step_schema, STEP_TOPIC, "json", &no_metadata).map_err(mcap_err)?;
+    let steps = writer.add_channel(step_schema, STEP_TOPIC, "protobuf", &no_metadata).map_err(mcap_err)?;
 
     let period_ns = (1e9 / episode.meta.control_hz).round() as u64;
     let mut buf = Vec::new();
@@ -116,13 +150,13 @@ pub fn write_to<W: Write + Seek>(w: W, path: &Path, episode: &Episode) -> Result
         message.encode(&mut buf).expect("a Vec grows");
         writer.write_to_known_channel(&header(joints), &buf).map_err(mcap_err)?;
         buf.clear();
-        serde_json::to_writer(&mut buf, step).map_err(|e| json_err("step", e))?;
+        step_message(step).encode(&mut buf).expect("a Vec grows");
         writer.write_to_known_channel(&header(steps), &buf).map_err(mcap_err)?;
         buf.clear();
     }
 
     if !episode.frames.is_empty() {
-        let schema = writer.add_schema("foxglove.CompressedImage", "protobuf", proto::FOXGLOVE_DESCRIPTORS);
+        let schema = writer.add_schema("foxglove.CompressedImage", "protobuf", proto::EPISODE_DESCRIPTORS);
         let camera = writer.add_channel(schema.map_err(mcap_err)?, CAMERA_TOPIC, "protobuf", &no_metadata);
         let camera = camera.map_err(mcap_err)?;
         for (sequence, frame) in (0u32..).zip(&episode.frames) {
@@ -231,8 +265,16 @@ pub fn read_from(bytes: &[u8], path: &Path) -> Result<Episode, RecordError> {
                 mcap::records::Record::Message { header, data } => {
                     let Some((topic, encoding)) = channels.get(&header.channel_id) else { return Ok(()) };
                     if topic == STEP_TOPIC {
-                        let step: Step = serde_json::from_slice(&data)
-                            .map_err(json_err(format!("step message {}", header.sequence)))?;
+                        let what = || format!("step message {}", header.sequence);
+                        let step: Step = if encoding == "protobuf" {
+                            let message = StepMessage::decode(data.as_ref())
+                                .map_err(|err| malformed(format!("{}: {err}", what())))?;
+                            let stage = message.reward_stage;
+                            step_of(message)
+                                .ok_or_else(|| malformed(format!("{}: reward stage {stage}", what())))?
+                        } else {
+                            serde_json::from_slice(&data).map_err(json_err(what()))?
+                        };
                         steps.push(step);
                     } else if topic == CAMERA_TOPIC {
                         let what = || format!("camera message {}", header.sequence);
