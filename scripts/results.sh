@@ -30,5 +30,12 @@ if [ -z "$suffix" ]; then
     name=aloha-transfer-cube-rounds spec=experiments/$name.toml
     $flywheel --data-dir "flywheel-data/$name" run "$spec"
     $flywheel --data-dir "flywheel-data/$name" publish "$name" --spec "$spec" --out docs/results/rounds
+    # The same in the regime study's long-pause regime, in the data directory of the
+    # regime draws, whose demonstrations, training and round-0 evaluations it reuses.
+    draws=experiments/regime-transfer-cube-draws.toml
+    name=aloha-transfer-cube-rounds-long spec=experiments/$name.toml
+    $flywheel --data-dir flywheel-data/regime-draws run "$draws"
+    $flywheel --data-dir flywheel-data/regime-draws run "$spec"
+    $flywheel --data-dir flywheel-data/regime-draws publish "$name" --spec "$spec" --out docs/results/rounds-long
 fi
 echo "results: $out/README.md, $out/claims.md"
