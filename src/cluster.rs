@@ -388,7 +388,7 @@ fn demo_files(
     if dir.join("meta/info.json").is_file() {
         let task = worker::tasks::make_task(task, assets)?;
         for (name, episode) in
-            crate::import::read_dataset(dir, task.spec(), &crate::import::Features::LEROBOT)?
+            crate::import::read_dataset(dir, task.spec(), &crate::import::Features::LEROBOT)?.episodes
         {
             let mut bytes = std::io::Cursor::new(Vec::new());
             worker::episode_file::write_to(&mut bytes, Path::new(&name), &episode)?;

@@ -48,8 +48,7 @@ pub fn run(args: &Args, assets: Option<&Path>) -> anyhow::Result<()> {
     let spec = task.spec();
     let state: Vec<&str> = args.state.iter().map(String::as_str).collect();
     let features = Features { state: &state, action: &args.action };
-    let episodes = read_dataset(&args.dataset, spec, &features)?;
-    let videos = video_features(&args.dataset)?;
+    let Imported { episodes, videos } = read_dataset(&args.dataset, spec, &features)?;
     if !videos.is_empty() {
         eprintln!("import: left out the video features {} (flywheel reads no video)", videos.join(", "));
     }
@@ -90,7 +89,7 @@ pub(crate) fn read_dataset(
     dataset: &Path,
     spec: &worker::task::TaskSpec,
     features_of: &Features,
-) -> anyhow::Result<Vec<(String, Episode)>> {
+) -> anyhow::Result<Imported> {
     let info_path = dataset.join("meta/info.json");
     let text = std::fs::read_to_string(&info_path)
         .with_context(|| format!("{}: cannot read", info_path.display()))?;
@@ -120,18 +119,12 @@ pub(crate) fn read_dataset(
             let shape: Vec<u64> =
                 f["shape"].as_array().into_iter().flatten().filter_map(|v| v.as_u64()).collect();
             let dtype = f["dtype"].as_str().unwrap_or("");
-            let [dim] = shape[..] else {
+            let (&[dim], "float32" | "float64") = (&shape[..], dtype) else {
                 return Err(bad(format!(
                     "{key}: {dtype} of shape {shape:?}, but task {} {what} floats",
                     spec.name
                 )));
             };
-            if !matches!(dtype, "float32" | "float64") {
-                return Err(bad(format!(
-                    "{key}: {dtype} of shape {shape:?}, but task {} {what} floats",
-                    spec.name
-                )));
-            }
             dims.push((key, dtype, dim));
         }
         let total: u64 = dims.iter().map(|d| d.2).sum();
@@ -198,7 +191,7 @@ pub(crate) fn read_dataset(
     let source = dataset.display().to_string();
     let episodes = episodes_of(frames, &task_info, &source).map_err(|e| anyhow::anyhow!("{source}: {e}"))?;
     let sources = sources(dataset)?;
-    Ok(episodes
+    let episodes = episodes
         .into_iter()
         .map(|e| {
             let name = sources
@@ -207,17 +200,17 @@ pub(crate) fn read_dataset(
                 .unwrap_or_else(|| format!("episode-{:06}.mcap", e.meta.seed));
             (name, e)
         })
-        .collect())
+        .collect();
+    let videos = features.iter().filter(|(_, f)| f["dtype"] == "video").map(|(k, _)| k.clone()).collect();
+    Ok(Imported { episodes, videos })
 }
 
-/// The dataset's `video` features (in `meta/info.json`), which an import leaves out.
-fn video_features(dataset: &Path) -> anyhow::Result<Vec<String>> {
-    let path = dataset.join("meta/info.json");
-    let text = std::fs::read_to_string(&path).with_context(|| format!("{}: cannot read", path.display()))?;
-    let info: serde_json::Value =
-        serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
-    let features = info["features"].as_object().into_iter().flatten();
-    Ok(features.filter(|(_, f)| f["dtype"] == "video").map(|(k, _)| k.clone()).collect())
+/// What [`read_dataset`] read of a dataset.
+pub(crate) struct Imported {
+    /// Its episodes, each with its file name.
+    pub episodes: Vec<(String, Episode)>,
+    /// Its `video` features, which flywheel does not read.
+    pub videos: Vec<String>,
 }
 
 /// The file each episode came from, when `flywheel export` wrote the dataset (its
@@ -292,12 +285,13 @@ fn read_frames(
     );
     let at = |v: &Option<Vec<bool>>, i: usize| v.as_ref().is_some_and(|v| v[i]);
     let mut joint_rows = joint_rows.map(Vec::into_iter);
-    let images: Vec<(&str, Vec<Vec<u8>>)> = cameras
+    // Each row's images are moved into its frame, not copied.
+    let mut images: Vec<(&str, std::vec::IntoIter<Vec<u8>>)> = cameras
         .iter()
-        .map(|(key, camera)| Ok((camera.as_str(), image_bytes(&need(key)?, key)?)))
+        .map(|(key, camera)| Ok((camera.as_str(), image_bytes(&need(key)?, key)?.into_iter())))
         .collect::<Result<_, String>>()?;
+    let state_keys = features.state.join(" + ");
     for (i, ((state, action), episode_index)) in state.into_iter().zip(action).zip(episode).enumerate() {
-        let state_keys = features.state.join(" + ");
         for (key, values, want) in
             [(&state_keys.as_str(), &state, obs_dim), (&features.action, &action, act_dim)]
         {
@@ -315,7 +309,10 @@ fn read_frames(
             perturbed: at(&perturbed, i),
             paused: at(&paused, i),
             success: success.as_ref().map(|s| s[i]),
-            images: images.iter().map(|(camera, rows)| (camera.to_string(), rows[i].clone())).collect(),
+            images: images
+                .iter_mut()
+                .map(|(camera, rows)| (camera.to_string(), rows.next().expect("a row's image")))
+                .collect(),
         });
     }
     Ok(())

@@ -161,9 +161,10 @@ pub struct JobRow {
     pub payload_json: Option<String>,
     pub output_artifact: Option<String>,
     /// The last worker that leased it (`None` for a stage whose output was cached, or
-    /// a rollout job copied from another experiment's).
+    /// a rollout job that copied another's episodes).
     pub worker_id: Option<String>,
-    /// The job of another experiment whose episodes this rollout job copied.
+    /// The job (of another experiment, or of another round) whose episodes this rollout
+    /// job copied.
     pub reused_from: Option<u64>,
 }
 
@@ -177,8 +178,8 @@ pub struct NewJob {
     pub payload_json: String,
     /// An output already known (a cached stage): the job is stored done.
     pub output: Option<(String, String)>,
-    /// A done rollout job of another experiment with the same payload and trials
-    /// ([`Db::reusable_rollout`]): its episodes are copied, and the job is stored done.
+    /// A done rollout job with the same payload and trials ([`Db::reusable_rollout`]):
+    /// its episodes are copied, and the job is stored done.
     pub reuse: Option<u64>,
 }
 
@@ -247,7 +248,7 @@ pub struct TrialCounts {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct EpisodeTotals {
     pub episodes: u64,
-    /// Copied from another experiment's identical job.
+    /// Copied from an identical job (`jobs.reused_from`).
     pub reused: u64,
     /// The wall time of those it made itself, summed.
     pub wall_ms: u64,
@@ -368,7 +369,7 @@ impl Db {
                      e.attempt, e.worker_id, e.wall_ms, e.episode_artifact, ?, e.variance_by_coordinate \
                      FROM episodes e JOIN jobs s ON s.id = ? WHERE e.experiment_id = s.experiment_id \
                      AND e.arm = s.arm AND e.round = s.round AND e.trial >= s.trial_start AND e.trial < s.trial_end \
-                     ORDER BY e.trial RETURNING trial, success",
+                     RETURNING trial, success",
                 )
                 .bind(experiment_id)
                 .bind(job.arm)
@@ -379,6 +380,7 @@ impl Db {
                 .fetch_all(&mut *tx)
                 .await?;
                 copied = rows.iter().map(|r| Ok((r.try_get(0)?, r.try_get(1)?))).collect::<Result<_>>()?;
+                // RETURNING gives no order.
                 copied.sort_unstable();
             }
             inserted.push(Inserted { id: id as u64, copied });
@@ -709,8 +711,8 @@ impl Db {
             .await?)
     }
 
-    /// An experiment's recorded episodes, those of them copied from another
-    /// experiment's identical jobs, and the wall time the others took, summed.
+    /// An experiment's recorded episodes, those of them copied from identical jobs, and
+    /// the wall time the others took, summed.
     pub async fn episode_totals(&self, experiment_id: &str) -> Result<EpisodeTotals> {
         let (episodes, reused, wall): (i64, i64, i64) = sqlx::query_as(
             "SELECT COUNT(*), COALESCE(SUM(j.reused_from IS NOT NULL), 0), \

@@ -313,10 +313,12 @@ pub fn dataset(
         image: None,
     };
     let mut features = vec![feature("observation.state", precision, obs, None)];
-    for (camera, size) in cameras.iter().zip(&sizes) {
+    let mut pixel_stats = std::collections::BTreeMap::new();
+    for ((camera, size), stats) in cameras.iter().zip(&sizes).zip(pixels) {
         let names = ["height", "width", "channels"].map(str::to_owned).to_vec();
         let key = format!("observation.images.{camera}");
         features.push(Feature { image: Some(*size), ..feature(&key, Dtype::Image, 1, Some(names)) });
+        pixel_stats.insert(key, stats);
     }
     features.extend([
         feature("action", precision, act, action_names.clone()),
@@ -433,8 +435,7 @@ pub fn dataset(
             Dtype::Image => Values::Image(images.next().expect("an image column per camera")),
         })
         .collect();
-    let pixels = cameras.iter().map(|c| format!("observation.images.{c}")).zip(pixels).collect();
-    Ok(Dataset { fps, features, values, frames, episodes: records, tasks, pixels })
+    Ok(Dataset { fps, features, values, frames, episodes: records, tasks, pixels: pixel_stats })
 }
 
 /// The cameras of the episodes' frames (in order of first appearance in the first
@@ -516,12 +517,6 @@ fn camera_images(
                 images[c].push(data.to_vec());
             }
         }
-    }
-    let no_camera = episodes.iter().find(|(_, e)| e.frames.is_empty() && !cameras.is_empty());
-    if let Some((name, _)) = no_camera {
-        return Err(format!(
-            "{name}: no camera frames, but the first episode has {cameras:?}: a dataset has one shape"
-        ));
     }
     Ok((cameras, images, pixels, sizes.into_iter().map(|s| s.unwrap_or_default()).collect()))
 }

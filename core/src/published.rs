@@ -23,9 +23,9 @@ pub struct Provenance {
     pub created_unix_ms: i64,
     /// `None` while it runs.
     pub finished_unix_ms: Option<i64>,
-    /// Recorded episodes, those of them copied from another experiment's identical
-    /// rollout jobs (a sweep's points share them), and the wall time the others took on
-    /// their slots, summed.
+    /// Recorded episodes, those of them copied from identical rollout jobs (of another
+    /// experiment, as a sweep's points share them, or of another round), and the wall
+    /// time the others took on their slots, summed.
     pub episodes: u64,
     #[serde(default)]
     pub reused_episodes: u64,

@@ -201,7 +201,7 @@ fn task_section(p: &Published) -> String {
             match v.reused_episodes {
                 0 => format!("{} ({} of slot time)", v.episodes, hours(v.episode_wall_ms)),
                 reused => format!(
-                    "{} ({reused} copied from identical jobs of other experiments; {} of slot time for the rest)",
+                    "{} ({reused} copied from identical jobs; {} of slot time for the rest)",
                     v.episodes,
                     hours(v.episode_wall_ms)
                 ),

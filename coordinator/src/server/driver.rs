@@ -149,8 +149,8 @@ impl Coordinator {
     /// another round of this one, has done is made by copying that job's episodes
     /// (`Db::reusable_rollout`): the points of a sweep over keys that leave some
     /// rollouts unchanged (the stopping rule, the rounds' recipe) run those once, and a
-    /// round whose fine-tune kept its parent does not evaluate it again. Rollouts of a served policy are never copied: its
-    /// answers are its server's, not the payload's.
+    /// round that evaluates the same policy again does not run it again. Rollouts of a
+    /// served policy are never copied: its answers are its server's, not the payload's.
     ///
     /// A stage whose identical work (kind, payload and trials) is being made by a
     /// running experiment right now (the points of a sweep share their demonstrations,
@@ -188,7 +188,7 @@ impl Coordinator {
                 return Ok(copied_any);
             }
             let mut jobs: Vec<(Stage, NewJob)> = Vec::new();
-            // The rollout stages whose jobs another experiment's may stand for.
+            // The rollout stages whose jobs an identical job (done or running) may stand for.
             let mut shared = BTreeSet::new();
             for p in planned {
                 let (arm, round) = p.stage.columns(&spec);
@@ -205,16 +205,16 @@ impl Coordinator {
                 match p.work {
                     Work::Rollouts { job, trials } => {
                         let payload = serde_json::to_string(&job).expect("jobs serialise");
-                        if job.served.is_none() {
+                        let shareable = job.served.is_none();
+                        if shareable {
                             shared.insert(p.stage.clone());
                         }
                         for batch in plan_batches(trials, spec.batch) {
-                            let reuse = match job.served {
-                                None => {
-                                    let at = (experiment_id, arm, round);
-                                    self.inner.db.reusable_rollout(at, &payload, batch.clone()).await?
-                                }
-                                Some(_) => None,
+                            let at = (experiment_id, arm, round);
+                            let reuse = if shareable {
+                                self.inner.db.reusable_rollout(at, &payload, batch.clone()).await?
+                            } else {
+                                None
                             };
                             jobs.push((
                                 p.stage.clone(),
