@@ -3,6 +3,7 @@
 use std::path::Path;
 use std::time::Instant;
 
+use flywheel_core::job::Model;
 use worker::policy::Policy;
 use worker::policy::train::{BcLearner, TrainConfig};
 use worker::rollout::{RolloutConfig, rollout};
@@ -59,16 +60,22 @@ enum What {
         #[arg(long, default_value_t = 300)]
         frames: usize,
     },
-    /// Samples/s of flywheel's BC step (`BcLearner`: forward, Laplace NLL, backward,
-    /// AdamW, EMA) against the same network, batch and optimiser in a PyTorch Python
-    /// loop (scripts/bench_train.py, run with the setup's venv) in the same run, one
-    /// thread each, best of `--repeats` interleaved measurements.
+    /// Samples/s of flywheel's BC step (`BcLearner`: forward, the objective, backward,
+    /// AdamW, EMA) against the same network, batch and optimiser in PyTorch in the same
+    /// run, one thread each, best of `--repeats` interleaved measurements. The MLP's
+    /// peer is a PyTorch loop (scripts/bench_train.py, with the setup's venv); ACT's is
+    /// LeRobot's own `ACTPolicy` of the same sizes (scripts/bench_train_act.py, with
+    /// `--python` of a venv that has lerobot).
     Train {
         /// The task whose observation and action dimensions the network has.
         #[arg(long, default_value = "peg-slot")]
         task: String,
-        #[arg(long, default_value_t = TrainConfig::default().batch)]
-        batch: u32,
+        /// The network, with its recipe's defaults.
+        #[arg(long, value_enum, default_value_t = crate::train::ModelArg::Mlp)]
+        model: crate::train::ModelArg,
+        /// Default: the network's.
+        #[arg(long)]
+        batch: Option<u32>,
         /// Timed steps per measurement (after `--warmup` untimed ones).
         #[arg(long, default_value_t = 300)]
         steps: usize,
@@ -177,10 +184,11 @@ pub fn run(args: &Args, data_dir: &Path, assets: Option<&Path>) -> anyhow::Resul
             );
             Ok(())
         }
-        What::Train { task, batch, steps, warmup, repeats, python } => {
+        What::Train { task, model, batch, steps, warmup, repeats, python } => {
             let assets = crate::explicit_assets(assets)?;
             let spec = make_task(task, assets.as_ref())?.spec().clone();
-            let config = TrainConfig { batch: *batch, ..TrainConfig::default() };
+            let defaults = TrainConfig::of(Model::from(*model));
+            let config = TrainConfig { batch: batch.unwrap_or(defaults.batch), ..defaults };
             let python = match python {
                 Some(p) => p.clone(),
                 None => worker::native::BUILT_IN_ASSETS
@@ -191,9 +199,16 @@ pub fn run(args: &Args, data_dir: &Path, assets: Option<&Path>) -> anyhow::Resul
                     })?,
             };
             worker::kernels::set_torch_threads(1);
+            let network = match &config.act {
+                None => format!("mlp hidden {:?}", config.hidden),
+                Some(a) => format!(
+                    "act d {} heads {} ff {} layers {}+{}+{} latent {}",
+                    a.d_model, a.heads, a.ff, a.vae_layers, a.enc_layers, a.dec_layers, a.latent
+                ),
+            };
             let shapes = format!(
-                "{}: obs {} act {} chunk {} hidden {:?} batch {}, one thread each",
-                spec.name, spec.obs_dim, spec.act_dim, config.chunk, config.hidden, config.batch
+                "{}: obs {} act {} chunk {} {network} batch {}, one thread each",
+                spec.name, spec.obs_dim, spec.act_dim, config.chunk, config.batch
             );
             let (mut ours, mut theirs, mut version) = (0.0f64, 0.0f64, String::new());
             for _ in 0..(*repeats).max(1) {
@@ -251,16 +266,42 @@ fn torch_rate(
     steps: usize,
     warmup: usize,
 ) -> anyhow::Result<(f64, String)> {
-    let hidden: Vec<String> = config.hidden.iter().map(u32::to_string).collect();
-    let out = std::process::Command::new(python)
-        .args(["-c", include_str!("../scripts/bench_train.py"), "--obs-dim"])
+    let mut command = std::process::Command::new(python);
+    match &config.act {
+        None => {
+            let hidden: Vec<String> = config.hidden.iter().map(u32::to_string).collect();
+            command.args(["-c", include_str!("../scripts/bench_train.py")]);
+            command.args(["--hidden", &hidden.join(","), "--min-scale", &config.min_scale.to_string()]);
+        }
+        Some(act) => {
+            // LeRobot's state-only ACT needs an environment state beside the robot's: the
+            // joints' positions and velocities are the state, the rest (object poses) the
+            // environment, as the LeRobot peer of the ACT measurements split them.
+            let state_dim = (2 * spec.act_dim).min(spec.obs_dim.saturating_sub(1)).max(1);
+            command.args(["-c", include_str!("../scripts/bench_train_act.py")]);
+            for (key, value) in [
+                ("--state-dim", state_dim.to_string()),
+                ("--d-model", act.d_model.to_string()),
+                ("--heads", act.heads.to_string()),
+                ("--ff", act.ff.to_string()),
+                ("--vae-layers", act.vae_layers.to_string()),
+                ("--enc-layers", act.enc_layers.to_string()),
+                ("--dec-layers", act.dec_layers.to_string()),
+                ("--latent", act.latent.to_string()),
+                ("--kl-weight", act.kl_weight.to_string()),
+                ("--dropout", act.dropout.to_string()),
+            ] {
+                command.args([key, &value]);
+            }
+        }
+    }
+    let out = command
+        .arg("--obs-dim")
         .arg(spec.obs_dim.to_string())
         .arg("--act-dim")
         .arg(spec.act_dim.to_string())
         .arg("--chunk")
         .arg(config.chunk.to_string())
-        .arg("--hidden")
-        .arg(hidden.join(","))
         .arg("--batch")
         .arg(config.batch.to_string())
         .arg("--samples")
@@ -273,8 +314,6 @@ fn torch_rate(
         .arg(config.lr.to_string())
         .arg("--weight-decay")
         .arg(config.weight_decay.to_string())
-        .arg("--min-scale")
-        .arg(config.min_scale.to_string())
         .env("OMP_NUM_THREADS", "1")
         .output()
         .map_err(|e| anyhow::anyhow!("{}: cannot run: {e}", python.display()))?;
@@ -293,12 +332,18 @@ fn torch_rate(
                 flywheel_core::versions::LIBTORCH
             );
         }
-        anyhow::bail!("{} scripts/bench_train.py failed ({}): {stderr}", python.display(), out.status);
+        let script = if config.act.is_some() { "bench_train_act.py" } else { "bench_train.py" };
+        anyhow::bail!("{} scripts/{script} failed ({}): {stderr}", python.display(), out.status);
     }
     let line: serde_json::Value = serde_json::from_slice(&out.stdout)?;
     let rate =
         line["samples_per_s"].as_f64().ok_or_else(|| anyhow::anyhow!("bench_train.py: no rate in {line}"))?;
-    Ok((rate, line["torch"].as_str().unwrap_or("?").to_owned()))
+    let torch = line["torch"].as_str().unwrap_or("?");
+    let version = match line["lerobot"].as_str() {
+        Some(lerobot) => format!("{torch} (lerobot {lerobot} ACTPolicy, {} parameters)", line["parameters"]),
+        None => torch.to_owned(),
+    };
+    Ok((rate, version))
 }
 
 /// Physics steps/s of bare stepping and control steps/s of the full episode loop,

@@ -309,55 +309,249 @@ pub struct FineTuneJob {
 /// softplus scale with an additive floor (robomimic's GMM head, beta-NLL), and the
 /// checkpoint chosen by rollout success on held-out start states (robomimic,
 /// diffusion_policy).
+///
+/// The network is an MLP, or ACT's transformer when `act` is present (`model = "act"`
+/// in a spec, [`ActConfig`]). The keys a network's recipe sets differently default per
+/// network ([`Model::defaults`]); what a config serialises is unchanged for the MLP,
+/// so stored experiments keep their ids.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(try_from = "RawTrainConfig")]
 pub struct TrainConfig {
     /// Actions predicted per query (paper: 50).
-    #[serde(default = "default_chunk")]
     pub chunk: u32,
-    #[serde(default = "default_hidden")]
+    /// The MLP's hidden widths (ACT sizes itself in `act`).
     pub hidden: Vec<u32>,
-    #[serde(default = "default_epochs")]
     pub epochs: u32,
-    #[serde(default = "default_train_batch")]
     pub batch: u32,
     /// Peak learning rate (reached after the warmup, then cosine-decayed to 0).
-    #[serde(default = "default_lr")]
     pub lr: f64,
     /// AdamW's decoupled weight decay (ACT: 1e-4).
-    #[serde(default = "default_weight_decay")]
     pub weight_decay: f64,
     /// Optimiser steps of linear warmup (diffusion_policy: 500).
-    #[serde(default = "default_warmup_steps")]
     pub warmup_steps: u32,
     /// Power of the EMA decay `1 - (1 + step)^-power` (diffusion_policy: 0.75); 0 keeps
     /// no average and saves the live weights.
-    #[serde(default = "default_ema_power")]
     pub ema_power: f64,
     /// Largest EMA decay (diffusion_policy: 0.9999).
-    #[serde(default = "default_ema_max")]
     pub ema_max: f64,
     /// Floor of the Laplace scale, in normalised action units: `b = softplus(raw) +
     /// min_scale`, so that the scale keeps its gradient down to the floor.
-    #[serde(default = "default_min_scale")]
     pub min_scale: f64,
     /// Held-out start states each checkpoint is rolled out from; 0 keeps the final
     /// weights without rollouts.
-    #[serde(default = "default_select_trials")]
     pub select_trials: u32,
     /// Epochs between checkpoint evaluations (the last epoch is always evaluated).
-    #[serde(default = "default_select_every")]
     pub select_every: u32,
     /// Share of episodes held out for the validation loss (at least one episode when
     /// there are two or more; 0 holds out none).
-    #[serde(default = "default_val_fraction")]
     pub val_fraction: f64,
-    #[serde(default)]
     pub seed: u64,
     /// The pause-filtered baseline: drop steps whose action moved less than this (l2)
     /// from the previous kept one (paper: 0.0015).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub filter_small_actions: Option<f64>,
+    /// ACT's sizes and loss weights: present exactly when the network is ACT.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub act: Option<ActConfig>,
+}
+
+/// The network a [`TrainConfig`] trains.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Model {
+    /// An MLP from the observation to the chunk's Laplace head.
+    #[default]
+    Mlp,
+    /// ACT (Zhao et al. 2023): a CVAE over the demonstration's chunk, a transformer
+    /// encoder over the latent and the observation, a decoder of `chunk` queries.
+    Act,
+}
+
+impl Model {
+    pub fn name(self) -> &'static str {
+        match self {
+            Model::Mlp => "mlp",
+            Model::Act => "act",
+        }
+    }
+
+    /// The recipe keys whose defaults differ by network.
+    pub fn defaults(self) -> ModelDefaults {
+        match self {
+            Model::Mlp => {
+                ModelDefaults { epochs: 60, batch: 256, lr: 1e-3, warmup_steps: 500, select_every: 10 }
+            }
+            // ACT's batch is 8 and its learning rate 1e-5 (LeRobot's slim peer here: 1e-4);
+            // these are the sizes measured on this 2-core machine (README, "ACT").
+            Model::Act => ModelDefaults {
+                epochs: ACT_DEFAULT_EPOCHS,
+                batch: ACT_DEFAULT_BATCH,
+                lr: ACT_DEFAULT_LR,
+                warmup_steps: 200,
+                select_every: 1,
+            },
+        }
+    }
+}
+
+/// ACT's default budget: passes over every (episode, step) sample of the
+/// demonstrations. On 60 transfer-cube demonstrations (24.5k training samples) 5
+/// epochs are 123k samples, about 35 minutes of one core here, two trainings side by
+/// side (docs/results/act): more than the 84k samples of the original recipe and of
+/// LeRobot's 35-minute peer on the same demonstrations.
+pub const ACT_DEFAULT_EPOCHS: u32 = 5;
+/// ACT's batch (ACT, LeRobot: 8). On one core a batch of 32 trains only 12% more
+/// samples a second than 8 (`flywheel bench train --model act`), for four times fewer
+/// steps.
+pub const ACT_DEFAULT_BATCH: u32 = 8;
+/// LeRobot's slim peer's learning rate (ACT's original: 1e-5 over 2000 epochs).
+pub const ACT_DEFAULT_LR: f64 = 1e-4;
+
+/// What [`Model::defaults`] gives.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ModelDefaults {
+    pub epochs: u32,
+    pub batch: u32,
+    pub lr: f64,
+    pub warmup_steps: u32,
+    pub select_every: u32,
+}
+
+/// ACT's network and its loss weights (`[train.NAME.act]`). The defaults are the slim
+/// state-only ACT that LeRobot trained on this machine (d 256, feed-forward 1024, 8
+/// heads, 2 CVAE-encoder, 2 encoder and 1 decoder layers, latent 32: about 4.3M
+/// parameters), with ACT's KL weight 10 and dropout 0.1.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ActConfig {
+    pub d_model: u32,
+    pub heads: u32,
+    /// Width of each layer's feed-forward block.
+    pub ff: u32,
+    /// Layers of the CVAE's encoder over [CLS, observation, action chunk] (training only).
+    pub vae_layers: u32,
+    /// Layers of the transformer encoder over [latent, observation].
+    pub enc_layers: u32,
+    /// Layers of the decoder of `chunk` learned queries.
+    pub dec_layers: u32,
+    /// Size of the CVAE's latent; at inference it is the prior's mean, 0.
+    pub latent: u32,
+    /// Weight of KL(q(z | chunk, observation) || N(0, I)) against the reconstruction
+    /// (ACT: 10).
+    pub kl_weight: f64,
+    /// Dropout in every attention and feed-forward block while training (ACT: 0.1).
+    pub dropout: f64,
+}
+
+impl Default for ActConfig {
+    /// Also what a missing key of `[train.NAME.act]` takes (`#[serde(default)]`).
+    fn default() -> ActConfig {
+        ActConfig {
+            d_model: 256,
+            heads: 8,
+            ff: 1024,
+            vae_layers: 2,
+            enc_layers: 2,
+            dec_layers: 1,
+            latent: 32,
+            kl_weight: 10.0,
+            dropout: 0.1,
+        }
+    }
+}
+
+impl ActConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        for (key, value, max) in [
+            ("act.d_model", self.d_model, limits::WIDTH),
+            ("act.heads", self.heads, 64),
+            ("act.ff", self.ff, limits::WIDTH),
+            ("act.enc_layers", self.enc_layers, limits::LAYERS as u32),
+            ("act.dec_layers", self.dec_layers, limits::LAYERS as u32),
+            ("act.vae_layers", self.vae_layers, limits::LAYERS as u32),
+            ("act.latent", self.latent, limits::WIDTH),
+        ] {
+            limits::count(key, value.into(), 1, max.into())?;
+        }
+        if !self.d_model.is_multiple_of(self.heads) {
+            return Err(format!(
+                "act.d_model = {}: expected a multiple of act.heads = {}",
+                self.d_model, self.heads
+            ));
+        }
+        if !(self.kl_weight.is_finite() && self.kl_weight >= 0.0) {
+            return Err(format!("act.kl_weight = {}: expected a weight >= 0", self.kl_weight));
+        }
+        if !(0.0..1.0).contains(&self.dropout) {
+            return Err(format!("act.dropout = {}: expected a probability in [0, 1)", self.dropout));
+        }
+        Ok(())
+    }
+}
+
+/// A [`TrainConfig`] as written: every key optional, so that the defaults can depend on
+/// the network. `flywheel train` fills one from its flags.
+#[derive(Debug, Clone, Default, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawTrainConfig {
+    pub model: Option<Model>,
+    pub chunk: Option<u32>,
+    pub hidden: Option<Vec<u32>>,
+    pub epochs: Option<u32>,
+    pub batch: Option<u32>,
+    pub lr: Option<f64>,
+    pub weight_decay: Option<f64>,
+    pub warmup_steps: Option<u32>,
+    pub ema_power: Option<f64>,
+    pub ema_max: Option<f64>,
+    pub min_scale: Option<f64>,
+    pub select_trials: Option<u32>,
+    pub select_every: Option<u32>,
+    pub val_fraction: Option<f64>,
+    pub seed: Option<u64>,
+    pub filter_small_actions: Option<f64>,
+    pub act: Option<ActConfig>,
+}
+
+impl TryFrom<RawTrainConfig> for TrainConfig {
+    type Error = String;
+
+    fn try_from(raw: RawTrainConfig) -> Result<TrainConfig, String> {
+        // A serialised ACT config names no model, only its `act` table.
+        let act = match (raw.model, raw.act) {
+            (Some(Model::Mlp), Some(_)) => {
+                return Err("act: ACT's sizes, but model = \"mlp\" (set model = \"act\" or drop act)".into());
+            }
+            (Some(Model::Act), act) => Some(act.unwrap_or_default()),
+            (None, act) => act,
+            (Some(Model::Mlp), None) => None,
+        };
+        let model = if act.is_some() { Model::Act } else { Model::Mlp };
+        // The default is let through: an ACT config is serialised with it (`hidden` is
+        // always written), and must read back.
+        if model == Model::Act && raw.hidden.as_ref().is_some_and(|h| *h != default_hidden()) {
+            return Err("hidden: the MLP's widths; ACT's sizes are in act (d_model, ff, layers)".into());
+        }
+        let d = model.defaults();
+        Ok(TrainConfig {
+            chunk: raw.chunk.unwrap_or_else(default_chunk),
+            hidden: raw.hidden.unwrap_or_else(default_hidden),
+            epochs: raw.epochs.unwrap_or(d.epochs),
+            batch: raw.batch.unwrap_or(d.batch),
+            lr: raw.lr.unwrap_or(d.lr),
+            weight_decay: raw.weight_decay.unwrap_or_else(default_weight_decay),
+            warmup_steps: raw.warmup_steps.unwrap_or(d.warmup_steps),
+            ema_power: raw.ema_power.unwrap_or_else(default_ema_power),
+            ema_max: raw.ema_max.unwrap_or_else(default_ema_max),
+            min_scale: raw.min_scale.unwrap_or_else(default_min_scale),
+            select_trials: raw.select_trials.unwrap_or_else(default_select_trials),
+            select_every: raw.select_every.unwrap_or(d.select_every),
+            val_fraction: raw.val_fraction.unwrap_or_else(default_val_fraction),
+            seed: raw.seed.unwrap_or(0),
+            filter_small_actions: raw.filter_small_actions,
+            act,
+        })
+    }
 }
 
 fn default_chunk() -> u32 {
@@ -366,22 +560,8 @@ fn default_chunk() -> u32 {
 fn default_hidden() -> Vec<u32> {
     vec![256, 256]
 }
-/// 60: on peg-slot's 1000 demos, three training seeds gave 24.5, 85.0 and 82.0% after
-/// 30 epochs and 72.0, 100.0 and 85.5% after 60 (README, "The BC recipe").
-fn default_epochs() -> u32 {
-    60
-}
-fn default_train_batch() -> u32 {
-    256
-}
-fn default_lr() -> f64 {
-    1e-3
-}
 fn default_weight_decay() -> f64 {
     1e-4
-}
-fn default_warmup_steps() -> u32 {
-    500
 }
 /// diffusion_policy's EMA power (also what fine-tunes average with).
 pub fn default_ema_power() -> f64 {
@@ -397,36 +577,31 @@ fn default_min_scale() -> f64 {
 fn default_select_trials() -> u32 {
     50
 }
-fn default_select_every() -> u32 {
-    10
-}
 fn default_val_fraction() -> f64 {
     0.1
 }
 
 impl Default for TrainConfig {
+    /// The MLP recipe. The MLP's 60 epochs: on peg-slot's 1000 demos, three training
+    /// seeds gave 24.5, 85.0 and 82.0% after 30 epochs and 72.0, 100.0 and 85.5% after
+    /// 60 (README, "The BC recipe").
     fn default() -> TrainConfig {
-        TrainConfig {
-            chunk: default_chunk(),
-            hidden: default_hidden(),
-            epochs: default_epochs(),
-            batch: default_train_batch(),
-            lr: default_lr(),
-            weight_decay: default_weight_decay(),
-            warmup_steps: default_warmup_steps(),
-            ema_power: default_ema_power(),
-            ema_max: default_ema_max(),
-            min_scale: default_min_scale(),
-            select_trials: default_select_trials(),
-            select_every: default_select_every(),
-            val_fraction: default_val_fraction(),
-            seed: 0,
-            filter_small_actions: None,
-        }
+        TrainConfig::of(Model::Mlp)
     }
 }
 
 impl TrainConfig {
+    /// Every default of `model`'s recipe.
+    pub fn of(model: Model) -> TrainConfig {
+        let raw = RawTrainConfig { model: Some(model), ..RawTrainConfig::default() };
+        TrainConfig::try_from(raw).expect("the defaults are consistent")
+    }
+
+    /// The network trained.
+    pub fn model(&self) -> Model {
+        if self.act.is_some() { Model::Act } else { Model::Mlp }
+    }
+
     pub fn validate(&self) -> Result<(), String> {
         for (key, value, max) in [
             ("chunk", self.chunk, limits::CHUNK),
@@ -439,6 +614,9 @@ impl TrainConfig {
         limits::count("select_trials", self.select_trials.into(), 0, limits::TRIALS.into())?;
         limits::count("warmup_steps", self.warmup_steps.into(), 0, limits::WARMUP_STEPS.into())?;
         check_widths(&self.hidden)?;
+        if let Some(act) = &self.act {
+            act.validate()?;
+        }
         if !(self.lr.is_finite() && self.lr > 0.0) {
             return Err(format!("lr = {}: expected a positive learning rate", self.lr));
         }

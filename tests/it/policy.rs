@@ -5,14 +5,16 @@ use std::ops::ControlFlow;
 use std::path::Path;
 
 use flywheel_core::episode::Episode;
+use flywheel_core::job::{ActConfig, Model};
 use flywheel_core::script::PauseConfig;
+use tch::nn;
 use worker::demos::{DemoRun, generate};
 use worker::episode_file::read_episode;
-use worker::policy::Policy;
 use worker::policy::finetune::{
     FineTuneConfig, FineTuneReport, Init, Recipe, Redetect, RoundData, fine_tune,
 };
 use worker::policy::train::{TrainConfig, TrainReport, train_bc};
+use worker::policy::{Arch, Network, Policy};
 use worker::rollout::{RolloutConfig, rollout};
 use worker::tasks::make_task;
 
@@ -483,5 +485,108 @@ fn concurrent_trainings_give_the_same_policies_as_alone() {
             handles.into_iter().map(|h| h.join().unwrap()).collect()
         });
         assert_eq!(together, alone, "round {round}");
+    }
+}
+
+/// A small ACT: the slim network's structure at a test's size.
+fn small_act() -> TrainConfig {
+    TrainConfig {
+        chunk: 10,
+        epochs: 3,
+        batch: 32,
+        lr: 1e-3,
+        warmup_steps: 10,
+        select_trials: 2,
+        select_every: 1,
+        act: Some(ActConfig {
+            d_model: 32,
+            heads: 4,
+            ff: 64,
+            vae_layers: 1,
+            enc_layers: 1,
+            dec_layers: 1,
+            latent: 8,
+            ..ActConfig::default()
+        }),
+        ..TrainConfig::of(Model::Act)
+    }
+}
+
+/// ACT end to end on real paused demos: training lowers the held-out NLL and rolls a
+/// checkpoint out after every epoch; the artifact is an ordinary policy (a Laplace
+/// head, recorded as ACT) whose traced module is the network rebuilt from its weights,
+/// at any batch; the same seed trains the same bits (its noise comes from flywheel's
+/// rng, not libtorch's generator) and another seed other ones; and BC and PMPO
+/// fine-tune it into a policy that names its parent.
+#[test]
+fn act_trains_reloads_and_fine_tunes() {
+    let dir = tempfile::tempdir().unwrap();
+    let paused = PauseConfig { probability: 1.0, ..PauseConfig::teleop() };
+    let (episodes, report) = demos_and_policy(dir.path(), 12, &paused, &small_act());
+    let first = report.epochs.first().unwrap().val_loss.unwrap();
+    let last = report.epochs.last().unwrap().val_loss.unwrap();
+    assert!(last < first, "validation NLL {first} -> {last}");
+    let evaluated: Vec<u32> = report.checkpoints.iter().map(|c| c.epoch).collect();
+    assert_eq!(evaluated, [1, 2, 3]);
+
+    let path = dir.path().join("policy");
+    let policy = Policy::load(&path).unwrap();
+    assert_eq!(policy.id(), report.id);
+    assert!(policy.has_distribution());
+    let arch = policy.meta.arch().unwrap();
+    assert!(matches!(&arch, Arch::Act(shape) if shape.sizes.d_model == 32 && shape.chunk == 10), "{arch:?}");
+    let recorded: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(path.join("policy.json")).unwrap()).unwrap();
+    assert_eq!(recorded["source"]["kind"], "act");
+    assert_eq!(recorded["recipe"]["bc"]["act"]["latent"], 8);
+
+    let mut vs = nn::VarStore::new(tch::Device::Cpu);
+    let net = Network::new(&vs.root(), &arch);
+    vs.load(path.join("weights.safetensors")).unwrap();
+    tch::manual_seed(11);
+    let obs = tch::Tensor::randn([5, policy.meta.obs_dim as i64], (tch::Kind::Float, tch::Device::Cpu));
+    let built = tch::no_grad(|| net.forward(&obs));
+    let module = tch::CModule::load(path.join("policy.pt")).unwrap();
+    let traced = tch::no_grad(|| module.forward_ts(&[&obs])).unwrap();
+    assert_eq!(traced.size(), [5, 2, 10, 4]);
+    let gap = (&built - &traced).abs().max().double_value(&[]);
+    assert!(gap < 1e-5, "traced module vs rebuilt network: {gap}");
+
+    let retrain = |seed: u64, out: &str| {
+        let mut task = make_task("peg-slot", None).unwrap();
+        let config = TrainConfig { seed, ..small_act() };
+        let select = RolloutConfig::open_loop(5);
+        train_bc(task.as_mut(), &episodes, &config, &select, &dir.path().join(out), &mut |_| {
+            ControlFlow::Continue(())
+        })
+        .unwrap()
+        .id
+    };
+    assert_eq!(retrain(0, "again"), report.id, "the same seed trains the same bits");
+    assert_ne!(retrain(1, "other"), report.id);
+
+    // Rollouts of the policy, and fine-tunes on them: successes are imitated (BC), and
+    // PMPO also pushes down the windows into idling of the failed ones.
+    let mut task = make_task("peg-slot", None).unwrap();
+    let rollout_config = RolloutConfig::open_loop(5);
+    let mut data: Named = (0..6)
+        .map(|i| (format!("r{i}"), rollout(task.as_mut(), &policy, 100 + i, &rollout_config).unwrap()))
+        .collect();
+    // Two paused demos as failures that idle, whatever the tiny policy achieved.
+    for (name, demo) in episodes.iter().take(2) {
+        let mut failed = demo.clone();
+        failed.meta.success = false;
+        data.push((format!("failed-{name}"), failed));
+    }
+    data.extend(episodes.iter().skip(2).take(2).cloned());
+    for (recipe, out) in [(Recipe::Bc, "bc"), (pmpo(0.9, 0.3), "pmpo")] {
+        let tuned = tune(&path, &data, &config(recipe), &dir.path().join(out)).unwrap();
+        assert!(tuned.accepted > 0);
+        let child = Policy::load(&dir.path().join(out)).unwrap();
+        assert_eq!(child.meta.parent.as_deref(), Some(policy.id()));
+        assert!(matches!(child.meta.arch(), Some(Arch::Act(_))));
+        if out == "pmpo" {
+            assert!(tuned.rejected > 0, "the paused failures idle");
+        }
     }
 }

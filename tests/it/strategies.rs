@@ -306,7 +306,7 @@ fn a_policy_predicting_nan_fails_its_episode_with_the_reason() {
         head: worker::policy::ScaleHead::Softplus { min_scale: 0.01 },
     };
     let store = nn::VarStore::new(tch::Device::Cpu);
-    let net = worker::policy::Mlp::new(&store.root(), &shape);
+    let net = worker::policy::Network::new(&store.root(), &worker::policy::Arch::Mlp(shape.clone()));
     let locations = (shape.chunk * shape.act_dim) as i64;
     tch::no_grad(|| {
         let bias = store.variables().remove("head.bias").unwrap();

@@ -431,3 +431,89 @@ strategy = { name = "noise", std = 0.1 }
         );
     }
 }
+
+mod models {
+    use super::super::*;
+    use crate::job::{ActConfig, Model};
+
+    const SPEC: &str = r#"
+name = "act"
+task = "aloha-transfer-cube"
+trials = 10
+
+[demos]
+episodes = 20
+
+[train.base]
+seed = 4
+
+[[arms]]
+name = "base"
+policy = "base"
+strategy = { name = "base" }
+"#;
+
+    fn with_train(table: &str) -> String {
+        SPEC.replace("[train.base]\nseed = 4\n", &format!("[train.base]\nseed = 4\n{table}\n"))
+    }
+
+    /// A training names no model: the MLP with its recipe, serialised as before ACT
+    /// existed (no model, no act key), so stored experiments keep their ids.
+    #[test]
+    fn the_mlp_is_the_default_and_serialises_as_before() {
+        let spec = parse("m.toml", SPEC).unwrap();
+        let config = &spec.train["base"];
+        assert_eq!(config.model(), Model::Mlp);
+        assert_eq!(
+            (config.epochs, config.batch, config.lr, config.warmup_steps, config.select_every),
+            (60, 256, 1e-3, 500, 10)
+        );
+        let json = serde_json::to_string(config).unwrap();
+        assert!(!json.contains("\"act\"") && !json.contains("\"model\""), "{json}");
+        assert_eq!(
+            json,
+            r#"{"chunk":50,"hidden":[256,256],"epochs":60,"batch":256,"lr":0.001,"weight_decay":0.0001,"warmup_steps":500,"ema_power":0.75,"ema_max":0.9999,"min_scale":0.01,"select_trials":50,"select_every":10,"val_fraction":0.1,"seed":4}"#
+        );
+        let explicit = parse("m.toml", &with_train("model = \"mlp\"")).unwrap();
+        assert_eq!(explicit.id(), spec.id());
+    }
+
+    /// `model = "act"` takes ACT's sizes and recipe defaults; a key given overrides
+    /// them; the config goes through JSON (a job's payload) unchanged.
+    #[test]
+    fn act_takes_its_own_defaults_and_round_trips() {
+        let spec = parse("m.toml", &with_train("model = \"act\"\nepochs = 3")).unwrap();
+        let config = &spec.train["base"];
+        assert_eq!(config.model(), Model::Act);
+        assert_eq!(config.act, Some(ActConfig::default()));
+        let act = Model::Act.defaults();
+        assert_eq!((config.epochs, config.batch, config.lr), (3, act.batch, act.lr));
+        let json = serde_json::to_string(config).unwrap();
+        assert!(json.contains(r#""act":{"d_model":256,"heads":8,"ff":1024"#), "{json}");
+        let back: TrainConfig = serde_json::from_str(&json).unwrap();
+        assert_eq!(&back, config);
+        let sized =
+            parse("m.toml", &with_train("model = \"act\"\nact = { d_model = 128, enc_layers = 4 }")).unwrap();
+        let sizes = sized.train["base"].act.clone().unwrap();
+        assert_eq!((sizes.d_model, sizes.enc_layers, sizes.ff), (128, 4, 1024));
+        assert_ne!(sized.id(), spec.id());
+    }
+
+    /// Mismatched keys are refused with the table's position and what to do.
+    #[test]
+    fn mismatched_and_bad_act_keys_are_refused() {
+        let e =
+            parse("m.toml", &with_train("model = \"mlp\"\nact = { d_model = 128 }")).unwrap_err().to_string();
+        assert!(e.starts_with("m.toml:") && e.contains("act: ACT's sizes, but model = \"mlp\""), "{e}");
+        let e = parse("m.toml", &with_train("model = \"act\"\nhidden = [64]")).unwrap_err().to_string();
+        assert!(e.contains("hidden: the MLP's widths"), "{e}");
+        let e = parse("m.toml", &with_train("model = \"transformer\"")).unwrap_err().to_string();
+        assert!(e.contains("unknown variant `transformer`, expected `mlp` or `act`"), "{e}");
+        let e = parse("m.toml", &with_train("act = { d_model = 100, heads = 8 }")).unwrap_err().to_string();
+        assert!(e.contains("act.d_model = 100: expected a multiple of act.heads = 8"), "{e}");
+        let e = parse("m.toml", &with_train("act = { dropout = 1.5 }")).unwrap_err().to_string();
+        assert!(e.contains("act.dropout = 1.5: expected a probability in [0, 1)"), "{e}");
+        let e = parse("m.toml", &with_train("act = { width = 3 }")).unwrap_err().to_string();
+        assert!(e.contains("unknown field `width`"), "{e}");
+    }
+}

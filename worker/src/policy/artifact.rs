@@ -27,6 +27,9 @@ pub enum Source {
         #[serde(default, skip_serializing_if = "Option::is_none")]
         min_scale: Option<f64>,
     },
+    /// Built by flywheel: an [`super::act::Act`] of these sizes with the softplus head's
+    /// scale floor `min_scale`, weights in `weights.safetensors`.
+    Act { act: flywheel_core::job::ActConfig, min_scale: f64 },
     /// A module scripted in Python (`torch.jit.script`): it holds its own parameters.
     Scripted,
     /// Served over the policy service at `url` ([`crate::remote::served`]): nothing on disk.
@@ -53,16 +56,24 @@ pub struct PolicyMeta {
 }
 
 impl PolicyMeta {
-    /// The network of a flywheel-built policy; `None` for a scripted one.
-    pub fn mlp_shape(&self) -> Option<super::model::MlpShape> {
+    /// The network of a flywheel-built policy; `None` for a scripted or served one.
+    pub fn arch(&self) -> Option<super::model::Arch> {
+        use super::model::Arch;
         match &self.source {
-            Source::Mlp { hidden, min_scale } => Some(super::model::MlpShape {
+            Source::Mlp { hidden, min_scale } => Some(Arch::Mlp(super::model::MlpShape {
                 obs_dim: self.obs_dim,
                 hidden: hidden.clone(),
                 chunk: self.chunk,
                 act_dim: self.act_dim,
                 head: super::model::ScaleHead::of(*min_scale),
-            }),
+            })),
+            Source::Act { act, min_scale } => Some(Arch::Act(super::act::ActShape {
+                obs_dim: self.obs_dim,
+                act_dim: self.act_dim,
+                chunk: self.chunk,
+                sizes: act.clone(),
+                min_scale: *min_scale,
+            })),
             Source::Scripted | Source::Served { .. } => None,
         }
     }

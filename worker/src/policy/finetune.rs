@@ -57,7 +57,7 @@ use tch::nn::{self, OptimizerConfig};
 use tch::{Device, Kind, Tensor, TrainableCModule};
 
 use super::artifact::{self, MODULE_FILE, Policy, PolicyMeta, Source, WEIGHTS_FILE};
-use super::model::{Average, Mlp, Snapshot};
+use super::model::{Average, Network, Snapshot};
 use super::select::Selector;
 use super::train::{Split, check_episode, laplace_nll, laplace_nll_capped, shuffle, to_split, trajectory_of};
 use crate::kernels::Kernels;
@@ -356,11 +356,13 @@ impl Nets {
         let mut vs = nn::VarStore::new(device);
         let net = Net::load(parent, meta, &mut vs)?;
         if config.init == Init::Scratch {
-            let Net::Mlp(_) = &net else {
-                return Err(Error::Training("init = scratch needs a flywheel-built MLP policy".into()));
+            let Net::Built(built) = &net else {
+                return Err(Error::Training(
+                    "init = scratch needs a flywheel-built policy (MLP or ACT)".into(),
+                ));
             };
             let mut fresh = nn::VarStore::new(device);
-            let _ = Mlp::seeded(&fresh.root(), &meta.mlp_shape().expect("an MLP"), config.seed as i64);
+            let _ = Network::seeded(&fresh.root(), &built.arch(), config.seed as i64);
             fresh.freeze();
             vs.copy(&fresh).map_err(|e| Error::Training(format!("fresh weights: {e}")))?;
         }
@@ -453,10 +455,10 @@ impl Data {
         let held_out: Vec<Trajectory> =
             trajectories(&val_accepted).into_iter().chain(trajectories(&val_demos)).collect();
 
-        // Flywheel's MLPs train on CUDA when libtorch sees a GPU; scripted modules stay
-        // on the CPU they were loaded on. Artifacts are always saved for the CPU.
+        // Flywheel's networks train on CUDA when libtorch sees a GPU; scripted modules
+        // stay on the CPU they were loaded on. Artifacts are always saved for the CPU.
         let device = match meta.source {
-            Source::Mlp { .. } => Device::cuda_if_available(),
+            Source::Mlp { .. } | Source::Act { .. } => Device::cuda_if_available(),
             Source::Scripted | Source::Served { .. } => Device::Cpu,
         };
         let split = |t: &[Trajectory], keep: Option<(&[Rejected], u32)>| {
@@ -570,8 +572,10 @@ fn kl_to_reference(ref_net: &Net, net: &Net, splits: &[&Split]) -> Result<f64> {
 
 /// The trainable network behind either kind of policy.
 enum Net {
-    /// Built by flywheel: weights from `weights.safetensors`, saved as a traced module.
-    Mlp(Mlp),
+    /// Built by flywheel (an MLP or ACT): weights from `weights.safetensors`, saved as a
+    /// traced module. Its likelihood is the policy's own, ACT's at the latent's prior
+    /// mean: the distribution the rollouts act with.
+    Built(Network),
     /// Scripted in Python: the module holds its parameters and is saved as itself.
     Scripted(TrainableCModule),
 }
@@ -579,12 +583,12 @@ enum Net {
 impl Net {
     fn load(dir: &Path, meta: &PolicyMeta, vs: &mut nn::VarStore) -> Result<Net> {
         match &meta.source {
-            Source::Mlp { .. } => {
-                let shape = meta.mlp_shape().expect("an MLP source has a shape");
-                let net = Mlp::new(&vs.root(), &shape);
+            Source::Mlp { .. } | Source::Act { .. } => {
+                let arch = meta.arch().expect("a built source has an architecture");
+                let net = Network::new(&vs.root(), &arch);
                 let weights = dir.join(WEIGHTS_FILE);
                 vs.load(&weights).map_err(|e| Error::Policy { path: weights, message: e.to_string() })?;
-                Ok(Net::Mlp(net))
+                Ok(Net::Built(net))
             }
             Source::Scripted => {
                 let path = dir.join(MODULE_FILE);
@@ -606,17 +610,17 @@ impl Net {
 
     fn forward(&self, obs: &Tensor) -> Result<Tensor> {
         match self {
-            Net::Mlp(net) => Ok(net.forward(obs)),
+            Net::Built(net) => Ok(net.forward(obs)),
             Net::Scripted(module) => module
                 .forward_ts(&[obs])
                 .map_err(|e| Error::Training(format!("scripted policy forward: {e}"))),
         }
     }
 
-    /// Writes `policy.pt` (and the weights of an MLP) into `out`.
+    /// Writes `policy.pt` (and the weights of a built network) into `out`.
     fn save(&self, vs: &nn::VarStore, out: &Path) -> Result<()> {
         match self {
-            Net::Mlp(net) => net.save(vs, out),
+            Net::Built(net) => net.save(vs, out),
             Net::Scripted(module) => {
                 let path = out.join(MODULE_FILE);
                 module.save(&path).map_err(|e| Error::Policy { path, message: e.to_string() })

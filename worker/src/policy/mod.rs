@@ -21,6 +21,7 @@
 //! `policy.pt` and the weights when present, packed by `flywheel_core::bundle`), which
 //! is also what a coordinator stores and serves.
 
+pub mod act;
 mod artifact;
 pub mod finetune;
 mod model;
@@ -31,7 +32,7 @@ pub use artifact::{
     CameraImage, META_FILE, Policy, PolicyMeta, Prediction, Source, artifact_dir, bundle, cache_bundle,
     unbundle,
 };
-pub use model::{Mlp, MlpShape, ScaleHead};
+pub use model::{Arch, Mlp, MlpShape, Network, ScaleHead};
 
 /// A policy to run on many threads: a directory each thread loads its own module
 /// from, or one connection to a server that every thread's queries share (and batch).

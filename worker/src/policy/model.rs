@@ -1,11 +1,15 @@
-//! The policy network flywheel builds from scratch: an MLP from the normalised
-//! observation to the Laplace location and log scale of an action chunk.
+//! The policy networks flywheel builds from scratch: an MLP from the normalised
+//! observation to the Laplace location and log scale of an action chunk, or ACT
+//! ([`super::act`]); [`Network`] is either, as training, fine-tuning and export see it.
 
 use std::path::Path;
 
 use tch::nn::{self, Module};
 use tch::{CModule, Device, Kind, Tensor};
 
+use flywheel_core::rng::Rng;
+
+use super::act::{Act, ActShape, Noise};
 use super::artifact::{MODULE_FILE, WEIGHTS_FILE};
 use crate::{Error, Result};
 
@@ -53,22 +57,17 @@ pub struct Mlp {
 /// seeded inside it.
 static GLOBAL_GENERATOR: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
-impl Mlp {
-    /// A network with libtorch's default initialisation, seeded with `seed` (the same
-    /// weights for the same seed and shape, whatever else runs in the process).
-    pub fn seeded(vs: &nn::Path<'_>, shape: &MlpShape, seed: i64) -> Mlp {
-        let _generator = GLOBAL_GENERATOR.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+/// Runs `build` holding [`GLOBAL_GENERATOR`], after seeding libtorch's generator when
+/// `seed` is given.
+fn with_generator<T>(seed: Option<i64>, build: impl FnOnce() -> T) -> T {
+    let _generator = GLOBAL_GENERATOR.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+    if let Some(seed) = seed {
         tch::manual_seed(seed);
-        Mlp::build(vs, shape)
     }
+    build()
+}
 
-    /// A network whose weights are overwritten next (loaded, copied): its initial draws
-    /// still take the lock, so as not to disturb a seeded one's.
-    pub fn new(vs: &nn::Path<'_>, shape: &MlpShape) -> Mlp {
-        let _generator = GLOBAL_GENERATOR.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
-        Mlp::build(vs, shape)
-    }
-
+impl Mlp {
     fn build(vs: &nn::Path<'_>, shape: &MlpShape) -> Mlp {
         let mut net = nn::seq();
         let mut width = shape.obs_dim as i64;
@@ -94,24 +93,110 @@ impl Mlp {
         };
         Tensor::stack(&[loc, log_scale], 1)
     }
+}
+
+/// Everything that fixes a [`Network`]'s parameters and function.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Arch {
+    Mlp(MlpShape),
+    Act(ActShape),
+}
+
+impl Arch {
+    /// The name `flywheel bench` and progress lines give it.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Arch::Mlp(_) => "mlp",
+            Arch::Act(_) => "act",
+        }
+    }
+
+    /// Floats of the observation the network reads.
+    pub fn obs_dim(&self) -> usize {
+        match self {
+            Arch::Mlp(shape) => shape.obs_dim,
+            Arch::Act(shape) => shape.obs_dim,
+        }
+    }
+}
+
+/// A network flywheel builds, trains and exports.
+#[derive(Debug)]
+pub enum Network {
+    Mlp(Mlp),
+    /// Boxed: ACT holds many more layers than the MLP.
+    Act(Box<Act>),
+}
+
+impl Network {
+    /// Fresh weights seeded with `seed`: the same weights for the same seed and
+    /// architecture, whatever else runs in the process.
+    pub fn seeded(vs: &nn::Path<'_>, arch: &Arch, seed: i64) -> Network {
+        with_generator(Some(seed), || Network::build(vs, arch))
+    }
+
+    /// A network whose weights are overwritten next (loaded, copied): its initial draws
+    /// still take the lock, so as not to disturb a seeded one's.
+    pub fn new(vs: &nn::Path<'_>, arch: &Arch) -> Network {
+        with_generator(None, || Network::build(vs, arch))
+    }
+
+    fn build(vs: &nn::Path<'_>, arch: &Arch) -> Network {
+        match arch {
+            Arch::Mlp(shape) => Network::Mlp(Mlp::build(vs, shape)),
+            Arch::Act(shape) => Network::Act(Box::new(Act::build(vs, shape))),
+        }
+    }
+
+    pub fn arch(&self) -> Arch {
+        match self {
+            Network::Mlp(net) => Arch::Mlp(net.shape.clone()),
+            Network::Act(net) => Arch::Act(net.shape().clone()),
+        }
+    }
+
+    /// The policy: `[B, obs_dim] -> [B, 2, chunk, act_dim]` (location, log scale).
+    pub fn forward(&self, obs: &Tensor) -> Tensor {
+        match self {
+            Network::Mlp(net) => net.forward(obs),
+            Network::Act(net) => net.forward(obs),
+        }
+    }
+
+    /// Behaviour cloning's objective on a batch: the MLP's masked Laplace NLL, or ACT's
+    /// CVAE objective with its training noise (dropout `dropout`, the latent's draw)
+    /// from `rng`; the MLP draws nothing.
+    pub fn objective(&self, obs: &Tensor, actions: &Tensor, mask: &Tensor, rng: &mut Rng) -> Tensor {
+        match self {
+            Network::Mlp(net) => super::train::laplace_nll(&net.forward(obs), actions, mask),
+            Network::Act(net) => {
+                let dropout = net.shape().sizes.dropout;
+                net.objective(obs, actions, mask, &mut Noise { rng, dropout })
+            }
+        }
+    }
 
     /// Writes the artifact's `policy.pt` (traced, for the CPU) and `weights.safetensors`
     /// into `out`, from the weights in `weights` (this network's store or one of the same
-    /// shape, such as its EMA), which stays as it is: the export is a CPU copy.
+    /// architecture, such as its EMA), which stays as it is: the export is a CPU copy.
     pub fn save(&self, weights: &nn::VarStore, out: &Path) -> Result<()> {
         let save_err = |path: &Path, e: tch::TchError| Error::Policy {
             path: path.to_path_buf(),
             message: e.to_string(),
         };
         let mut vs = nn::VarStore::new(Device::Cpu);
-        let copy = Mlp::new(&vs.root(), &self.shape);
+        let arch = self.arch();
+        let copy = Network::new(&vs.root(), &arch);
         vs.copy(weights).map_err(|e| Error::Training(format!("copying the weights for export: {e}")))?;
         vs.freeze();
-        let example = Tensor::zeros([1, self.shape.obs_dim as i64], (Kind::Float, Device::Cpu));
-        let traced = CModule::create_by_tracing("FlywheelMlp", "forward", &[example], &mut |x| {
-            vec![copy.forward(&x[0])]
-        })
-        .map_err(|e| Error::Training(format!("tracing the policy: {e}")))?;
+        let example = Tensor::zeros([1, arch.obs_dim() as i64], (Kind::Float, Device::Cpu));
+        let name = match arch {
+            Arch::Mlp(_) => "FlywheelMlp",
+            Arch::Act(_) => "FlywheelAct",
+        };
+        let traced =
+            CModule::create_by_tracing(name, "forward", &[example], &mut |x| vec![copy.forward(&x[0])])
+                .map_err(|e| Error::Training(format!("tracing the policy: {e}")))?;
         let module_path = out.join(MODULE_FILE);
         traced.save(&module_path).map_err(|e| save_err(&module_path, e))?;
         let weights = out.join(WEIGHTS_FILE);
@@ -222,12 +307,13 @@ mod tests {
     fn shipped_weights_are_the_module() {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../experiments/policies/peg-slot-bc");
         let policy = Policy::load(&dir).unwrap();
-        let shape = policy.meta.mlp_shape().expect("an MLP policy");
+        let arch = policy.meta.arch().expect("a flywheel-built policy");
+        assert!(matches!(arch, Arch::Mlp(_)), "{arch:?}");
         let mut vs = nn::VarStore::new(Device::Cpu);
-        let net = Mlp::new(&vs.root(), &shape);
+        let net = Network::new(&vs.root(), &arch);
         vs.load(dir.join(WEIGHTS_FILE)).unwrap();
         tch::manual_seed(7);
-        let obs = Tensor::randn([64, shape.obs_dim as i64], (Kind::Float, Device::Cpu)) * 2.0;
+        let obs = Tensor::randn([64, arch.obs_dim() as i64], (Kind::Float, Device::Cpu)) * 2.0;
         let built = tch::no_grad(|| net.forward(&obs));
         let traced = policy.forward(&obs).unwrap();
         assert_eq!(built.size(), traced.size());

@@ -34,8 +34,9 @@ use serde::Serialize;
 use tch::nn::{self, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
 
+use super::act::ActShape;
 use super::artifact::{self, PolicyMeta, Source};
-use super::model::{Average, Mlp, MlpShape, ScaleHead};
+use super::model::{Arch, Average, MlpShape, Network, ScaleHead};
 use super::select::Selector;
 use crate::kernels::Kernels;
 use crate::rollout::RolloutConfig;
@@ -208,8 +209,8 @@ impl BcData {
     }
 }
 
-/// Trains a fresh [`Mlp`] by behaviour cloning on `episodes` (named for the policy's
-/// metadata) and writes the artifact to `out`. Checkpoints are rolled out on `task`
+/// Trains a fresh [`Network`] (`config.act`: ACT, else an MLP) by behaviour cloning on
+/// `episodes` (named for the policy's metadata) and writes the artifact to `out`. Checkpoints are rolled out on `task`
 /// with `select` (the execution the policy will be evaluated with). `progress` sees
 /// every epoch; `Break` stops training there with [`Error::Stopped`].
 pub fn train_bc(
@@ -249,8 +250,8 @@ pub fn train_bc(
     // Training uses CUDA when libtorch sees a GPU; the artifact is always saved for CPU.
     let device = Device::cuda_if_available();
     let (train_split, val_split) = (train_split.into_device(device), val_split.into_device(device));
-    let shape = bc_shape(&spec, config);
-    let mut learner = BcLearner::new(&shape, config, device)?;
+    let arch = bc_arch(&spec, config);
+    let mut learner = BcLearner::new(&arch, config, device)?;
 
     let meta = PolicyMeta {
         task: spec.name.to_owned(),
@@ -259,7 +260,10 @@ pub fn train_bc(
         chunk,
         obs_norm,
         act_norm,
-        source: Source::Mlp { hidden: shape.hidden, min_scale: Some(config.min_scale) },
+        source: match arch {
+            Arch::Mlp(shape) => Source::Mlp { hidden: shape.hidden, min_scale: Some(config.min_scale) },
+            Arch::Act(shape) => Source::Act { act: shape.sizes, min_scale: config.min_scale },
+        },
         parent: None,
         recipe: serde_json::Value::Null,
         data: train_names,
@@ -349,34 +353,37 @@ pub fn train_bc(
     })
 }
 
-/// What one behaviour-cloning step updates: a seeded [`Mlp`], its AdamW (decoupled
-/// weight decay) and the EMA of its weights. `train_bc` runs every step through it,
-/// and `flywheel bench train` times it against the same step in PyTorch.
+/// What one behaviour-cloning step updates: a seeded [`Network`], its AdamW (decoupled
+/// weight decay) and the EMA of its weights, and the stream of its training noise
+/// (ACT's dropout and latent draws). `train_bc` runs every step through it, and
+/// `flywheel bench train` times it against the same step in PyTorch.
 pub struct BcLearner {
     _store: nn::VarStore,
-    net: Mlp,
+    net: Network,
     opt: nn::Optimizer,
     ema: Ema,
+    noise: Rng,
     steps: u64,
 }
 
 impl BcLearner {
-    /// A fresh network of `shape` seeded with `config.seed`, with `config`'s AdamW and EMA.
-    pub fn new(shape: &MlpShape, config: &TrainConfig, device: Device) -> Result<BcLearner> {
+    /// A fresh network of `arch` seeded with `config.seed`, with `config`'s AdamW and EMA.
+    pub fn new(arch: &Arch, config: &TrainConfig, device: Device) -> Result<BcLearner> {
         let store = nn::VarStore::new(device);
-        let net = Mlp::seeded(&store.root(), shape, config.seed as i64);
+        let net = Network::seeded(&store.root(), arch, config.seed as i64);
         let opt = nn::AdamW { wd: config.weight_decay, ..nn::AdamW::default() }
             .build(&store, config.lr)
             .map_err(|e| Error::Training(e.to_string()))?;
-        let ema = Ema::new(&store, shape, config.ema_power, config.ema_max)?;
-        Ok(BcLearner { _store: store, net, opt, ema, steps: 0 })
+        let ema = Ema::new(&store, arch, config.ema_power, config.ema_max)?;
+        let noise = Rng::new(flywheel_core::rng::derive_seed(config.seed, NOISE_STREAM));
+        Ok(BcLearner { _store: store, net, opt, ema, noise, steps: 0 })
     }
 
-    /// One step on a batch at learning rate `lr`: forward, the masked Laplace NLL,
-    /// backward, AdamW, the EMA; returns the batch's loss.
+    /// One step on a batch at learning rate `lr`: forward, the network's objective (the
+    /// masked Laplace NLL, or ACT's), backward, AdamW, the EMA; returns the batch's loss.
     pub fn step(&mut self, obs: &Tensor, actions: &Tensor, mask: &Tensor, lr: f64) -> f64 {
         self.opt.set_lr(lr);
-        let loss = laplace_nll(&self.net.forward(obs), actions, mask);
+        let loss = self.net.objective(obs, actions, mask, &mut self.noise);
         self.opt.backward_step(&loss);
         self.steps += 1;
         self.ema.update(self.steps);
@@ -384,15 +391,28 @@ impl BcLearner {
     }
 }
 
-/// The network `config` trains for `spec`'s task: its widths and chunk, the softplus
-/// scale head with `config.min_scale`.
-pub fn bc_shape(spec: &TaskSpec, config: &TrainConfig) -> MlpShape {
-    MlpShape {
-        obs_dim: spec.obs_dim,
-        hidden: config.hidden.iter().map(|&h| h as usize).collect(),
-        chunk: config.chunk as usize,
-        act_dim: spec.act_dim,
-        head: ScaleHead::Softplus { min_scale: config.min_scale },
+/// The seed stream (of `config.seed`) of a training's noise, apart from its split and
+/// batch order.
+const NOISE_STREAM: u64 = 0x4143_5400;
+
+/// The network `config` trains for `spec`'s task: an MLP of its widths, or ACT of its
+/// sizes, with its chunk and the softplus scale head with `config.min_scale`.
+pub fn bc_arch(spec: &TaskSpec, config: &TrainConfig) -> Arch {
+    match &config.act {
+        None => Arch::Mlp(MlpShape {
+            obs_dim: spec.obs_dim,
+            hidden: config.hidden.iter().map(|&h| h as usize).collect(),
+            chunk: config.chunk as usize,
+            act_dim: spec.act_dim,
+            head: ScaleHead::Softplus { min_scale: config.min_scale },
+        }),
+        Some(sizes) => Arch::Act(ActShape {
+            obs_dim: spec.obs_dim,
+            act_dim: spec.act_dim,
+            chunk: config.chunk as usize,
+            sizes: sizes.clone(),
+            min_scale: config.min_scale,
+        }),
     }
 }
 
@@ -407,11 +427,10 @@ impl BcLearner {
         steps: usize,
         warmup: usize,
     ) -> Result<f64> {
-        let shape = &bc_shape(spec, config);
-        let mut learner = BcLearner::new(shape, config, Device::Cpu)?;
-        let (n, chunk, act) = (samples as i64, shape.chunk as i64, shape.act_dim as i64);
+        let mut learner = BcLearner::new(&bc_arch(spec, config), config, Device::Cpu)?;
+        let (n, chunk, act) = (samples as i64, i64::from(config.chunk), spec.act_dim as i64);
         let options = (Kind::Float, Device::Cpu);
-        let obs = Tensor::randn([n, shape.obs_dim as i64], options);
+        let obs = Tensor::randn([n, spec.obs_dim as i64], options);
         let actions = Tensor::randn([n, chunk, act], options);
         let mask = Tensor::ones([n, chunk], options);
         let mut step = || {
@@ -440,14 +459,14 @@ impl std::fmt::Debug for BcLearner {
 /// its own (the one evaluated and saved).
 struct Ema {
     store: nn::VarStore,
-    net: Mlp,
+    net: Network,
     average: Average,
 }
 
 impl Ema {
-    fn new(live: &nn::VarStore, shape: &MlpShape, power: f64, max: f64) -> Result<Ema> {
+    fn new(live: &nn::VarStore, arch: &Arch, power: f64, max: f64) -> Result<Ema> {
         let mut store = nn::VarStore::new(live.device());
-        let net = Mlp::new(&store.root(), shape);
+        let net = Network::new(&store.root(), arch);
         let average = Average::into_store(&mut store, live, power, max)?;
         Ok(Ema { store, net, average })
     }
@@ -458,7 +477,7 @@ impl Ema {
     }
 
     /// The averaged network (the live one when the power is 0: its decay is 0).
-    fn net(&self) -> &Mlp {
+    fn net(&self) -> &Network {
         &self.net
     }
 
