@@ -201,8 +201,12 @@ const THETA: f64 = 0.5;
 /// `K-` rises with m, so that set is a run of neighbouring candidates; the interval
 /// reported is from the rejected candidate just below the run to the one just above
 /// (0 and 1 at the ends), which holds every mean the exact sequence holds. Should every
-/// candidate be rejected (probability under alpha), the interval becomes the midpoint
-/// of the last one and stays there.
+/// candidate be rejected, the interval stays that last bracket for ever after, as the
+/// reference (`confseq`) returns it: the exact set only shrinks, and it lay inside the
+/// bracket when the run was last non-empty, so it still does. (The exact set can live
+/// between two grid points: a rate of 1 empties the grid at n = 23,962, tied pairs at
+/// n = 11,979; a midpoint there would exclude the truth.) At such n the grid's
+/// resolution (1/2000) is the interval's width.
 ///
 /// Only the candidates still in the run are updated: a rejected one never returns.
 #[derive(Debug, Clone, PartialEq)]
@@ -287,15 +291,13 @@ impl Betting {
         while self.first <= self.last && self.rejects(self.last) {
             self.last -= 1;
         }
-        self.interval = if self.first > self.last {
-            let mid = 0.5 * (self.interval.lo + self.interval.hi);
-            Interval { lo: mid, hi: mid }
-        } else {
-            Interval {
+        // An emptied run keeps the last bracket (above).
+        if self.first <= self.last {
+            self.interval = Interval {
                 lo: if self.first == 0 { 0.0 } else { candidate(self.first - 1) },
                 hi: if self.last == BETTING_GRID - 1 { 1.0 } else { candidate(self.last + 1) },
-            }
-        };
+            };
+        }
         self.interval
     }
 }
@@ -737,6 +739,29 @@ mod tests {
                 "separated at n = {n} first"
             );
         }
+    }
+
+    /// The two streams that empty the grid (issue 46): a rate of 1 rejects every
+    /// candidate at n = 23,962, tied pairs (every x = 1/2) at n = 11,979. Up to the
+    /// trial limit the interval keeps the truth (1, and a difference of 0), never
+    /// widens, and ends as the last bracket: [0.99925, 1] and [-0.0015, +0.0015].
+    #[test]
+    fn an_emptied_grid_keeps_the_truth_to_the_trial_limit() {
+        let limit = crate::limits::TRIALS as usize;
+        let mut rate = RateSequence::new(BETTING, 0.9);
+        let mut pairs = DifferenceSequence::new(BETTING, 0.9);
+        let (mut last_rate, mut last_pairs) = (rate.interval(), pairs.interval());
+        for n in 1..=limit {
+            let (r, d) = (rate.push(true), pairs.push(n % 2 == 0, n % 2 == 0));
+            assert!(r.lo <= 1.0 && r.hi == 1.0, "rate 1 at n = {n}: {r:?}");
+            assert!(d.lo < 0.0 && 0.0 < d.hi, "tied pairs at n = {n}: {d:?}");
+            assert!(r.lo >= last_rate.lo && d.lo >= last_pairs.lo && d.hi <= last_pairs.hi, "n = {n}");
+            (last_rate, last_pairs) = (r, d);
+        }
+        assert_eq!(last_rate, Interval { lo: candidate(BETTING_GRID - 2), hi: 1.0 });
+        // Candidates 999 and 1000 (1/2 -+ 1/4000) fall together, by symmetry.
+        let (lo, hi) = (2.0 * candidate(998) - 1.0, 2.0 * candidate(1001) - 1.0);
+        assert!((last_pairs.lo - lo).abs() < 1e-12 && (last_pairs.hi - hi).abs() < 1e-12, "{last_pairs:?}");
     }
 
     #[test]

@@ -49,8 +49,8 @@ Theorem 2):
 
    S_t = candidates never rejected up to t; the interval runs from the grid
    point just below min S_t (or 0) to the grid point just above max S_t (or 1).
-   Once S_t is empty the interval is the midpoint of the previous interval,
-   for ever after.
+   Once S_t is empty the interval stays the last one (the bracket of the last
+   non-empty S_t) for ever after, as the reference implementation (confseq) does.
 
 Only numpy is used.
 """
@@ -143,12 +143,11 @@ def betting(x, alpha):
     lo_out = np.empty(T)
     hi_out = np.empty(T)
     lo_prev, hi_prev = 0.0, 1.0
-    collapsed = None
+    emptied = False
     for i in range(T):
-        if collapsed is None and not any_alive[i]:
-            collapsed = 0.5 * (lo_prev + hi_prev)
-        if collapsed is not None:
-            lo = hi = collapsed
+        emptied = emptied or not any_alive[i]
+        if emptied:
+            lo, hi = lo_prev, hi_prev
         else:
             a, b = int(j_lo[i]), int(j_hi[i])
             lo = 0.0 if a == 0 else float(m[a - 1])
