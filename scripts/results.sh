@@ -37,5 +37,18 @@ if [ -z "$suffix" ]; then
     $flywheel --data-dir flywheel-data/regime-draws run "$draws"
     $flywheel --data-dir flywheel-data/regime-draws run "$spec"
     $flywheel --data-dir flywheel-data/regime-draws publish "$name" --spec "$spec" --out docs/results/rounds-long
+    # ACT base policies on the transfer cube, three training draws (issue 40); PIP on
+    # them again with the idle detector's T at 60 (chosen on held-out start states,
+    # docs/results/act/selection), reusing the trainings; and results.json (every
+    # training, its recipe, time and results) from both records.
+    name=act-transfer-cube
+    for spec in experiments/$name.toml experiments/$name-t60.toml; do
+        $flywheel --data-dir "flywheel-data/$name" run "$spec"
+    done
+    $flywheel --data-dir "flywheel-data/$name" publish "$name" --spec "experiments/$name.toml" --out docs/results/act
+    $flywheel --data-dir "flywheel-data/$name" publish "$name-t60" --spec "experiments/$name-t60.toml" \
+        --out docs/results/act/t60
+    python3 scripts/act_results.py "flywheel-data/$name" docs/results/act/aloha-transfer-cube/published.json \
+        docs/results/act/t60/aloha-transfer-cube/published.json >docs/results/act/results.json
 fi
 echo "results: $out/README.md, $out/claims.md"
