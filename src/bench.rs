@@ -33,6 +33,9 @@ enum What {
     /// per arm, and how often it reaches the fixed design's conclusion, on evaluations
     /// simulated from given rates or resampled from a finished experiment.
     Stopping(crate::bench_stopping::Args),
+    /// The exact fixed-n coverage of the paired difference intervals (Newcombe's and
+    /// Wald's) over trials, rates and correlation, with few and with no discordant pairs.
+    Coverage(crate::bench_coverage::Args),
     /// Microseconds per policy query at batch 1, and the share of a rollout's time that
     /// the queries take (open loop 20, one thread).
     Policy {
@@ -108,6 +111,7 @@ pub fn run(args: &Args, data_dir: &Path, assets: Option<&Path>) -> anyhow::Resul
         What::Coordinator(args) => crate::bench_coordinator::run(args),
         What::Run(args) => crate::bench_run::run(args, assets),
         What::Stopping(args) => crate::bench_stopping::run(args, data_dir),
+        What::Coverage(args) => crate::bench_coverage::run(args),
         What::Served(args) => crate::bench_served::run(args),
         What::Policy { task, policy, queries, episodes } => {
             let assets = crate::explicit_assets(assets)?;

@@ -292,6 +292,7 @@ fn bench_spec(trials: u32, batch: u32, policy: String, name: &str) -> Spec {
         trials,
         confidence: 0.9,
         interval: IntervalKind::Wilson,
+        paired_interval: Default::default(),
         batch,
         max_steps: None,
         keep: Keep::None,

@@ -104,6 +104,7 @@ async fn orchestrated(
         trials: args.episodes,
         confidence: 0.9,
         interval: IntervalKind::Wilson,
+        paired_interval: Default::default(),
         batch: args.batch,
         max_steps: None,
         keep: job.keep,

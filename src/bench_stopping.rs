@@ -20,7 +20,7 @@ use anyhow::{Context, bail};
 use flywheel_core::rng::{Rng, derive_seed};
 use flywheel_core::sequential::{Stop, StopRule, read};
 use flywheel_core::spec::{Family, SequenceKind};
-use flywheel_core::stats::Pairs;
+use flywheel_core::stats::{PairedInterval, Pairs};
 
 use crate::cluster::{ReadFrom, open_source};
 use crate::rpc::{episodes, results};
@@ -66,7 +66,7 @@ pub struct Args {
     family: Vec<Family>,
 }
 
-fn sequence_kind(text: &str) -> Result<SequenceKind, String> {
+pub(crate) fn sequence_kind(text: &str) -> Result<SequenceKind, String> {
     [SequenceKind::EmpiricalBernstein, SequenceKind::Betting]
         .into_iter()
         .find(|k| k.name() == text)
@@ -238,7 +238,8 @@ fn simulate(
                     }
                     Stop::MaxTrials | Stop::Compared => 0,
                 };
-                let whole = Pairs::of(&outcomes[0], &outcomes[a]).difference_interval(level);
+                let whole = Pairs::of(&outcomes[0], &outcomes[a])
+                    .difference_interval(PairedInterval::default(), level);
                 t.agreed += u32::from(sign == whole.side_of_zero());
             }
             tallies[0].trials.push(longest);

@@ -7,6 +7,7 @@ use clap::{Parser, Subcommand};
 
 mod bench;
 mod bench_coordinator;
+mod bench_coverage;
 mod bench_run;
 mod bench_served;
 mod bench_stopping;
@@ -80,6 +81,9 @@ enum Command {
     /// its record with provenance, and the pages of every task published there
     /// (README.md with the tables and figures, claims.md beside the paper's).
     Publish(publish::Args),
+    /// Writes a results directory's pages again from its records alone (no database),
+    /// recomputing paired intervals recorded as Wald's as Newcombe's.
+    Pages(publish::PagesArgs),
     /// Writes episodes (demonstrations, kept rollouts) as a LeRobot v3.0 dataset.
     Export(export::Args),
     /// Reads a LeRobot v3.0 dataset as demonstrations (MCAP files) for a task.
@@ -141,6 +145,7 @@ fn main() -> ExitCode {
             cluster::run(&args, &cli.data_dir, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS)
         }
         Command::Publish(args) => publish::run(&args, &cli.data_dir).map(|()| ExitCode::SUCCESS),
+        Command::Pages(args) => publish::rewrite(&args).map(|()| ExitCode::SUCCESS),
         Command::Export(args) => export::run(&args, &cli.data_dir).map(|()| ExitCode::SUCCESS),
         Command::Import(args) => import::run(&args, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS),
     };

@@ -13,9 +13,11 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
-use flywheel_core::published::{self, COMPARED, IdleMeasures, Published, arms};
+use flywheel_core::published::sweep::{PointLine, SweepRecord};
+use flywheel_core::published::{self, COMPARED, IdleMeasures, Published, arms, reinterval};
 use flywheel_core::results::Results;
 use flywheel_core::spec::{PolicyRef, Spec};
+use flywheel_core::stats::PairedInterval;
 use flywheel_report::docs;
 
 use crate::cluster::{ReadFrom, open_source, read_spec, runtime};
@@ -136,7 +138,7 @@ async fn publish_sweep(
     points: Vec<Results>,
     args: &Args,
 ) -> anyhow::Result<Vec<PathBuf>> {
-    use flywheel_core::published::sweep::{SweepRecord, point_lines};
+    use flywheel_core::published::sweep::point_lines;
     let (specs, _) = read_spec(&args.spec)?;
     for r in &points {
         let Some(spec) = specs.iter().find(|s| s.name == r.name) else {
@@ -153,14 +155,7 @@ async fn publish_sweep(
     let lines = point_lines(&points);
     let confidence = points.first().map_or(0.9, |p| p.confidence);
     let task = points.first().map(|p| p.task.clone()).unwrap_or_default();
-    let title = format!("{}: PIP's gain against base failures that idle", args.experiment);
-    let stem = dir.join(format!("{}-gain", args.experiment));
-    let figures = match flywheel_report::gain_vs_idle(&lines, &title, confidence, &stem) {
-        Ok(files) => files,
-        // No point has both numbers yet: the page says so by its table.
-        Err(flywheel_report::Error::NoData { .. }) => Vec::new(),
-        Err(e) => return Err(e.into()),
-    };
+    let figures = gain_figure(&dir, &args.experiment, &lines, confidence)?;
     let record = SweepRecord {
         sweep: args.experiment.clone(),
         spec: args.spec.to_string_lossy().into_owned(),
@@ -180,19 +175,113 @@ async fn publish_sweep(
     };
     let record_path = dir.join(format!("{}.json", args.experiment));
     write(&record_path, &(serde_json::to_string_pretty(&record)? + "\n"))?;
-    let mut records: Vec<SweepRecord> = Vec::new();
-    for entry in std::fs::read_dir(&dir).with_context(|| format!("{}: cannot list", dir.display()))? {
+    let mut written = figures;
+    written.extend([record_path, sweeps_page(&dir)?]);
+    Ok(written)
+}
+
+/// A sweep's figure, PIP's gain against the share of base failures that idle, drawn
+/// from its `lines` into `dir` (none while no point has both numbers).
+fn gain_figure(
+    dir: &Path,
+    sweep: &str,
+    lines: &[PointLine],
+    confidence: f64,
+) -> anyhow::Result<Vec<PathBuf>> {
+    let title = format!("{sweep}: PIP's gain against base failures that idle");
+    let stem = dir.join(format!("{sweep}-gain"));
+    match flywheel_report::gain_vs_idle(lines, &title, confidence, &stem) {
+        Ok(files) => Ok(files),
+        // No point has both numbers yet: the page says so by its table.
+        Err(flywheel_report::Error::NoData { .. }) => Ok(Vec::new()),
+        Err(e) => Err(e.into()),
+    }
+}
+
+/// The sweep records of `dir` (`NAME.json`), in name order, with their paths.
+fn sweep_records(dir: &Path) -> anyhow::Result<Vec<(PathBuf, SweepRecord)>> {
+    let mut records = Vec::new();
+    for entry in std::fs::read_dir(dir).with_context(|| format!("{}: cannot list", dir.display()))? {
         let path = entry?.path();
         if path.extension().is_some_and(|e| e == "json") {
-            records.push(read_record(&path)?);
+            let record: SweepRecord = read_record(&path)?;
+            records.push((path, record));
         }
     }
-    records.sort_by(|a, b| a.sweep.cmp(&b.sweep));
+    records.sort_by(|a, b| a.1.sweep.cmp(&b.1.sweep));
+    Ok(records)
+}
+
+/// Rewrites `dir/README.md` from every sweep record in `dir`; returns the page.
+fn sweeps_page(dir: &Path) -> anyhow::Result<PathBuf> {
+    let records: Vec<SweepRecord> = sweep_records(dir)?.into_iter().map(|(_, r)| r).collect();
     let page = dir.join(docs::README);
     write(&page, &docs::sweeps_page(&records))?;
-    let mut written = figures;
-    written.extend([record_path, page]);
-    Ok(written)
+    Ok(page)
+}
+
+#[derive(Debug, clap::Args)]
+pub struct PagesArgs {
+    /// The results directory.
+    #[arg(default_value = "docs/results")]
+    out: PathBuf,
+}
+
+/// `flywheel pages`: every page of a results directory written again from its records
+/// alone, no database: each `TASK/published.json` with its task page and the figures
+/// drawn from its table, each sweep record of `regime/` with its figure and page, then
+/// `README.md` and `claims.md`. A record written with Wald paired intervals has them
+/// recomputed as Newcombe's from the counts it holds ([`reinterval`]) and is written
+/// back; one whose counts do not pin its tables down is kept as it is and said so.
+pub fn rewrite(args: &PagesArgs) -> anyhow::Result<()> {
+    let kind = PairedInterval::default();
+    let out = &args.out;
+    let mut written = Vec::new();
+    let said = |path: &Path, outcome: &Result<reinterval::Outcome, String>| match outcome {
+        Ok(reinterval::Outcome::Current) => {}
+        Ok(reinterval::Outcome::Recomputed(n)) => {
+            eprintln!("{}: {n} paired intervals recomputed as {}'s", path.display(), kind.name())
+        }
+        Err(e) => eprintln!("{}: kept with its Wald intervals: {e}", path.display()),
+    };
+    let mut tasks: Vec<PathBuf> = Vec::new();
+    for entry in std::fs::read_dir(out).with_context(|| format!("{}: cannot list", out.display()))? {
+        tasks.push(entry?.path());
+    }
+    tasks.sort();
+    for dir in tasks.iter().filter(|d| d.join(docs::RECORD).is_file()) {
+        let path = dir.join(docs::RECORD);
+        let mut record: Published = read_record(&path)?;
+        let outcome = reinterval::published(&mut record, kind);
+        said(&path, &outcome);
+        if let Ok(reinterval::Outcome::Recomputed(_)) = outcome {
+            write(&path, &(serde_json::to_string_pretty(&record)? + "\n"))?;
+            written.push(path);
+            written.extend(crate::report::result_figures(&record.results, dir, &mut false)?);
+        }
+        let files: Vec<PathBuf> = record.figures.iter().map(|f| out.join(f)).collect();
+        let page = dir.join(docs::README);
+        write(&page, &crate::report::summary_page(&record.results, &files, dir)?)?;
+        written.push(page);
+    }
+    let sweeps = out.join(SWEEPS);
+    if sweeps.is_dir() {
+        for (path, mut record) in sweep_records(&sweeps)? {
+            let outcome = reinterval::sweep(&mut record, kind);
+            said(&path, &outcome);
+            if let Ok(reinterval::Outcome::Recomputed(_)) = outcome {
+                written.extend(gain_figure(&sweeps, &record.sweep, &record.lines, record.confidence)?);
+                write(&path, &(serde_json::to_string_pretty(&record)? + "\n"))?;
+                written.push(path);
+            }
+        }
+        written.push(sweeps_page(&sweeps)?);
+    }
+    written.extend(pages(out)?);
+    for f in written {
+        println!("{}", f.display());
+    }
+    Ok(())
 }
 
 /// Rewrites `OUT/README.md` and `OUT/claims.md` from every `OUT/*/published.json`,

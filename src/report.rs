@@ -37,6 +37,39 @@ fn kept(figure: flywheel_report::Result<Vec<PathBuf>>, warned: &mut bool) -> any
     }
 }
 
+/// The figures drawn from the result table alone into `out`: Fig. 3 (success with
+/// intervals) and, with rounds, Fig. 5 (each round against the previous one).
+pub fn result_figures(results: &Results, out: &Path, warned: &mut bool) -> anyhow::Result<Vec<PathBuf>> {
+    let figures = flywheel_report::ExperimentFigures::of(results);
+    let mut files = kept(figures.success(&out.join("fig3-success")), warned)?;
+    if figures.has_rounds() {
+        files.extend(kept(figures.rounds(&out.join("fig5-rounds")), warned)?);
+    }
+    Ok(files)
+}
+
+/// The report's Markdown summary of `results`: the result table, notes on its
+/// intervals, and its `files`' figures (paths relative to `out`, the report's folder).
+/// A function of the results and the figure list alone, so that `flywheel pages` writes
+/// it again from a published record.
+pub fn summary_page(results: &Results, files: &[PathBuf], out: &Path) -> anyhow::Result<String> {
+    let table = render(results, "table").map_err(anyhow::Error::msg)?;
+    let notes = vec![
+        format!("Experiment `{}`, {}.", results.experiment_id, results.state),
+        format!(
+            "Success rates with {:.0}% {:?} intervals; differences paired on the same trial seeds ({} \
+             intervals, McNemar p).",
+            100.0 * results.confidence,
+            results.interval,
+            results.paired_interval.name()
+        ),
+        "Fig. 2 panels: l2 norm of the change in joint positions per step; shaded: idle segments found by the \
+         rollout's detector; marks: perturbed steps."
+            .to_owned(),
+    ];
+    Ok(flywheel_report::markdown(&format!("{} ({})", results.name, results.task), &table, &notes, files, out))
+}
+
 /// Writes the report of `results` into `out`, drawing Fig. 2 from the kept ones of
 /// its `episodes` (fetched through `workers`); returns the files written.
 pub async fn write(
@@ -48,13 +81,8 @@ pub async fn write(
 ) -> anyhow::Result<Vec<PathBuf>> {
     std::fs::create_dir_all(out)
         .with_context(|| format!("{}: cannot create the report directory", out.display()))?;
-    let figures = flywheel_report::ExperimentFigures::of(results);
-    let mut files = Vec::new();
     let mut warned = false;
-    files.extend(kept(figures.success(&out.join("fig3-success")), &mut warned)?);
-    if figures.has_rounds() {
-        files.extend(kept(figures.rounds(&out.join("fig5-rounds")), &mut warned)?);
-    }
+    let mut files = result_figures(results, out, &mut warned)?;
     let arms: Vec<String> = results.rows.iter().filter(|r| r.round == 0).map(|r| r.name.clone()).collect();
     for e in chosen(episodes, arms.len(), per_arm) {
         let hash = e.artifact.as_deref().expect("chosen episodes are kept");
@@ -71,26 +99,8 @@ pub async fn write(
         let figure = flywheel_report::joint_motion(&Trace { label, episode: &episode }, None, &stem);
         files.extend(kept(figure, &mut warned)?);
     }
-    let table = render(results, "table").map_err(anyhow::Error::msg)?;
-    let notes = vec![
-        format!("Experiment `{}`, {}.", results.experiment_id, results.state),
-        format!(
-            "Success rates with {:.0}% {:?} intervals; differences paired on the same trial seeds (McNemar p).",
-            100.0 * results.confidence,
-            results.interval
-        ),
-        "Fig. 2 panels: l2 norm of the change in joint positions per step; shaded: idle segments found by the \
-         rollout's detector; marks: perturbed steps."
-            .to_owned(),
-    ];
     let summary = out.join("README.md");
-    let text = flywheel_report::markdown(
-        &format!("{} ({})", results.name, results.task),
-        &table,
-        &notes,
-        &files,
-        out,
-    );
+    let text = summary_page(results, &files, out)?;
     std::fs::write(&summary, text)
         .with_context(|| format!("{}: cannot write the summary", summary.display()))?;
     files.push(summary);

@@ -8,9 +8,9 @@ use std::time::Instant;
 
 use flywheel_core::job::trial_seed;
 use flywheel_core::metrics::EpisodeMetrics;
-use flywheel_core::results::{Arm, Results, Trial, render, rows};
+use flywheel_core::results::{Arm, Results, Trial, intervals_text, render, rows};
 use flywheel_core::schedule::ExperimentState;
-use flywheel_core::spec::{ExecutionSpec, IntervalKind};
+use flywheel_core::spec::{ExecutionSpec, IntervalKind, PairedInterval};
 use flywheel_core::strategy::{self, IdleConfig, MeasureName, Strategy};
 use worker::episode_file::write_episode;
 use worker::policy::{Handle, artifact_dir};
@@ -317,7 +317,7 @@ fn table(
             wall_ms: 0,
         })
         .collect();
-    Results {
+    let mut results = Results {
         // Not an experiment: a local run has no id, and is done when it prints.
         experiment_id: "local".into(),
         name: "rollout".into(),
@@ -325,11 +325,15 @@ fn table(
         state: ExperimentState::Done.to_string(),
         confidence: args.confidence,
         interval: IntervalKind::Wilson,
+        paired_interval: PairedInterval::default(),
+        intervals: String::new(),
         trials_per_arm: args.episodes as u32,
-        rows: rows(args.confidence, IntervalKind::Wilson, &arms, &trials, &|_| 0),
+        rows: rows(args.confidence, IntervalKind::Wilson, PairedInterval::default(), &arms, &trials, &|_| 0),
         policies,
         pooled: Vec::new(),
         saving: None,
         sweep: None,
-    }
+    };
+    results.intervals = intervals_text(&results);
+    results
 }

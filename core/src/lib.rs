@@ -7,6 +7,7 @@
 
 pub mod bundle;
 pub mod chunking;
+pub mod coverage;
 pub mod dataset;
 pub mod episode;
 pub mod idle;

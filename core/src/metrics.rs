@@ -371,7 +371,7 @@ mod tests {
             .iter()
             .map(EpisodeMetrics::of)
             .collect();
-        assert_eq!(paired(&a, &b), Some(Pairs { n: 2, only_other: 1, only_base: 1 }));
+        assert_eq!(paired(&a, &b), Some(Pairs { n: 2, only_other: 1, only_base: 1, both: 0 }));
         assert_eq!(paired(&a, &b[..1]), None);
         let c: Vec<EpisodeMetrics> = [episode(5, true, vec![], vec![]), episode(1, true, vec![], vec![])]
             .iter()

@@ -141,13 +141,7 @@ pub fn compare(
     let pairs = paired_episodes(results, episodes, base, other, round);
     let paired = (!pairs.is_empty()).then(|| {
         let (b, o): (Vec<bool>, Vec<bool>) = pairs.iter().map(|(b, o)| (b.success, o.success)).unzip();
-        let p = Pairs::of(&b, &o);
-        Paired {
-            trials: p.n,
-            difference: p.difference(),
-            interval: p.difference_interval(results.confidence),
-            p_value: p.mcnemar_p(),
-        }
+        Paired::of(&Pairs::of(&b, &o), results.paired_interval, results.confidence)
     });
     Comparison { base: base.to_owned(), other: other.to_owned(), round, paired }
 }
@@ -559,6 +553,7 @@ pub fn utc(unix_ms: i64) -> String {
     format!("{year:04}-{month:02}-{day:02} {:02}:{:02}:{:02}", rem / 3600, rem % 3600 / 60, rem % 60)
 }
 
+pub mod reinterval;
 pub mod sweep;
 
 #[cfg(test)]

@@ -11,7 +11,7 @@ use crate::pipeline::Stage;
 use crate::schedule::ExperimentState;
 use crate::sequential::{self, Anytime, Outcomes};
 use crate::spec::{Family, IntervalKind, Replicate, SequenceKind, Spec};
-use crate::stats::{Interval, clopper_pearson, wilson};
+use crate::stats::{Interval, PairedInterval, Pairs, clopper_pearson, wilson};
 
 /// An arm as the tables name it.
 #[derive(Debug, Clone, PartialEq)]
@@ -103,12 +103,27 @@ pub struct RoundLevel {
     pub confidence: f64,
 }
 
+/// A paired comparison: the difference of success rates on the trials both sides
+/// recorded, its interval (the results' `paired_interval`, fixed-n) and the exact
+/// McNemar p.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Paired {
     pub trials: u64,
     pub difference: f64,
     pub interval: Interval,
     pub p_value: f64,
+}
+
+impl Paired {
+    /// The comparison `pairs` count, its interval `kind` at `confidence`.
+    pub fn of(pairs: &Pairs, kind: PairedInterval, confidence: f64) -> Paired {
+        Paired {
+            trials: pairs.n,
+            difference: pairs.difference(),
+            interval: pairs.difference_interval(kind, confidence),
+            p_value: pairs.mcnemar_p(),
+        }
+    }
 }
 
 /// One replicate's rate in a pooled row.
@@ -155,6 +170,15 @@ pub struct Results {
     pub state: String,
     pub confidence: f64,
     pub interval: IntervalKind,
+    /// The interval of every paired difference (`vs_first`, `vs_previous`); records
+    /// written before this field carry Wald's.
+    #[serde(default = "PairedInterval::recorded_before")]
+    pub paired_interval: PairedInterval,
+    /// Which intervals the rows carry, in words ([`intervals_text`]): under anytime
+    /// stopping, that `interval`, `vs_first` and `vs_previous` are fixed-n and
+    /// `anytime` holds the anytime-valid ones.
+    #[serde(default)]
+    pub intervals: String,
     pub trials_per_arm: u32,
     pub rows: Vec<Row>,
     /// The policies the pipeline made: (stage, artifact hash).
@@ -227,7 +251,7 @@ pub fn compute(id: &str, state: ExperimentState, spec: &Spec, arms: &[Arm], epis
     let collected: Vec<&Trial> = episodes.iter().filter(|e| spec.is_collection_trial(e.trial)).collect();
     // Each arm is compared with the first arm of its replicate.
     let baseline = |arm: u32| spec.baseline(arm);
-    let mut rows = rows(spec.confidence, spec.interval, arms, &eval, &baseline);
+    let mut rows = rows(spec.confidence, spec.interval, spec.paired_interval, arms, &eval, &baseline);
     rows.retain(|r| r.round == 0 || spec.arms.get(r.arm as usize).is_some_and(|a| a.improve.is_some()));
     for row in &mut rows {
         row.planned = Some(spec.eval_trials(row.round));
@@ -257,20 +281,24 @@ pub fn compute(id: &str, state: ExperimentState, spec: &Spec, arms: &[Arm], epis
             .collect(),
     });
     let pooled = pooled(spec, &rows, &eval, &baseline);
-    Results {
+    let mut results = Results {
         experiment_id: id.to_owned(),
         name: spec.name.clone(),
         task: spec.task.clone(),
         state: state.to_string(),
         confidence: spec.confidence,
         interval: spec.interval,
+        paired_interval: spec.paired_interval,
+        intervals: String::new(),
         trials_per_arm: spec.trials,
         rows,
         policies: Vec::new(),
         pooled,
         saving,
         sweep: spec.sweep.clone(),
-    }
+    };
+    results.intervals = intervals_text(&results);
+    results
 }
 
 /// The rows of replicated arms pooled per written arm and round.
@@ -335,10 +363,10 @@ fn pooled(spec: &Spec, rows: &[Row], eval: &[Trial], baseline: &dyn Fn(u32) -> u
                 })
                 .collect(),
             spread: if rates.is_empty() { 0.0 } else { spread },
-            vs_first: pair_all(&against_first, spec.confidence),
+            vs_first: pair_all(&against_first, spec.paired_interval, spec.confidence),
             replicates_above: above as u32,
             replicates_below: below as u32,
-            vs_previous: pair_all(&against_previous, spec.confidence),
+            vs_previous: pair_all(&against_previous, spec.paired_interval, spec.confidence),
         });
     }
     pooled
@@ -349,6 +377,7 @@ fn pooled(spec: &Spec, rows: &[Row], eval: &[Trial], baseline: &dyn Fn(u32) -> u
 pub fn rows(
     confidence: f64,
     interval_kind: IntervalKind,
+    paired_kind: PairedInterval,
     arms: &[Arm],
     episodes: &[Trial],
     baseline: &dyn Fn(u32) -> u32,
@@ -376,8 +405,9 @@ pub fn rows(
             let summary = Summary::of(&metrics, confidence);
             let interval = interval_of(interval_kind, summary.successes, summary.episodes, confidence);
             let base = baseline(arm.arm);
-            let vs_first = (base != arm.arm).then(|| pair(&latest(base), &mine, confidence)).flatten();
-            let vs_previous = round.checked_sub(1).and_then(|r| pair(&of(arm.arm, r), &mine, confidence));
+            let pair = |base: &[&Trial]| pair_all(&[(base.to_vec(), mine.clone())], paired_kind, confidence);
+            let vs_first = (base != arm.arm).then(|| pair(&latest(base))).flatten();
+            let vs_previous = round.checked_sub(1).and_then(|r| pair(&of(arm.arm, r)));
             let wall: u64 = mine.iter().map(|e| e.wall_ms).sum();
             rows.push(Row {
                 arm: arm.arm,
@@ -414,14 +444,13 @@ fn interval_of(kind: IntervalKind, successes: u64, n: u64, confidence: f64) -> I
     }
 }
 
-/// `other` against `base`, paired on the trials both recorded; `None` when they share none.
-fn pair(base: &[&Trial], other: &[&Trial], confidence: f64) -> Option<Paired> {
-    pair_all(&[(base.to_vec(), other.to_vec())], confidence)
-}
-
 /// Several (base, other) comparisons pooled: the pairs of each, on the trials both of
-/// its sides recorded, together.
-fn pair_all(comparisons: &[(Vec<&Trial>, Vec<&Trial>)], confidence: f64) -> Option<Paired> {
+/// its sides recorded, together; `None` without comparisons.
+fn pair_all(
+    comparisons: &[(Vec<&Trial>, Vec<&Trial>)],
+    kind: PairedInterval,
+    confidence: f64,
+) -> Option<Paired> {
     let common: Vec<(EpisodeMetrics, EpisodeMetrics)> = comparisons
         .iter()
         .flat_map(|(base, other)| {
@@ -434,12 +463,7 @@ fn pair_all(comparisons: &[(Vec<&Trial>, Vec<&Trial>)], confidence: f64) -> Opti
         return None;
     }
     let (base, other): (Vec<EpisodeMetrics>, Vec<EpisodeMetrics>) = common.into_iter().unzip();
-    paired(&base, &other).map(|p| Paired {
-        trials: p.n,
-        difference: p.difference(),
-        interval: p.difference_interval(confidence),
-        p_value: p.mcnemar_p(),
-    })
+    paired(&base, &other).map(|p| Paired::of(&p, kind, confidence))
 }
 
 /// The difference, its interval bounds and p as CSV fields (empty without a pairing).
@@ -492,19 +516,19 @@ fn aligned(rows: &[Vec<String>]) -> String {
 /// each replicate's rate and the spread, the pooled paired differences, and in how
 /// many replicates the difference to the first arm was significant each way.
 pub fn pooled_cells(results: &Results) -> Vec<Vec<String>> {
-    let ci = format!("{:.0}% CI", 100.0 * results.confidence);
+    let fixed = |h: &str| fixed_label(results, h);
     let header = [
         "arm",
         "round",
         "trials",
         "pooled success",
-        ci.as_str(),
+        &fixed(&format!("{:.0}% CI", 100.0 * results.confidence)),
         "per replicate",
         "spread",
-        "vs first (within replicates)",
+        &fixed("vs first (within replicates)"),
         "p",
         "replicates +/-",
-        "vs previous round",
+        &fixed("vs previous round"),
         "p ",
     ];
     let mut rows: Vec<Vec<String>> = vec![header.iter().map(|h| h.to_string()).collect()];
@@ -594,6 +618,30 @@ fn levels_text(confidence: f64, saving: &Saving) -> String {
     format!("{} sequences: rates at {whole} each, {differences}", saving.sequence.name())
 }
 
+/// A column of fixed-n intervals, `header`, marked "(fixed-n)" under anytime stopping:
+/// computed at a data-dependent n, they hold no anytime guarantee.
+fn fixed_label(results: &Results, header: &str) -> String {
+    if results.saving.is_some() { format!("{header} (fixed-n)") } else { header.to_owned() }
+}
+
+/// Which intervals the table's columns are: "Wilson intervals, Newcombe paired
+/// differences", and under anytime stopping which of them are fixed-n.
+pub fn intervals_text(results: &Results) -> String {
+    let rate = match results.interval {
+        IntervalKind::Wilson => "Wilson",
+        IntervalKind::ClopperPearson => "Clopper-Pearson",
+    };
+    let paired = results.paired_interval.name();
+    match &results.saving {
+        None => format!("{rate} intervals, {paired} paired differences"),
+        Some(s) => format!(
+            "{rate} intervals and {paired} paired differences at the stopped n (fixed-n, no anytime guarantee), \
+             anytime intervals: {} sequences",
+            s.sequence.name()
+        ),
+    }
+}
+
 /// A CSV field, quoted when it holds a comma, a quote or a newline.
 fn csv_field(text: &str) -> String {
     if text.contains([',', '"', '\n']) {
@@ -630,16 +678,22 @@ fn pct(x: f64) -> String {
 /// The result table's cells, the header first: what `render(_, "table")` aligns and
 /// the dashboard shows as HTML.
 pub fn table(results: &Results) -> Vec<Vec<String>> {
-    let ci = format!("{:.0}% CI", 100.0 * results.confidence);
+    let anytime = results.saving.is_some();
+    let fixed = |h: &str| fixed_label(results, h);
+    let (ci, first, previous) = (
+        fixed(&format!("{:.0}% CI", 100.0 * results.confidence)),
+        fixed("vs first"),
+        fixed("vs previous round"),
+    );
     let mut header = vec![
         "arm",
         "round",
         "trials",
         "success",
         &ci,
-        "vs first",
+        &first,
         "p",
-        "vs previous round",
+        &previous,
         "p ",
         "fail idle",
         "var idle",
@@ -649,7 +703,6 @@ pub fn table(results: &Results) -> Vec<Vec<String>> {
         "unstable",
         "collected",
     ];
-    let anytime = results.saving.is_some();
     // With a family, the level the differences hold at on their own, when they share one.
     let versus = match results.saving.as_ref().map(|s| (s.family, &s.levels)) {
         Some((family, levels))
@@ -816,15 +869,12 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
         "table" => {
             let rows = table(results);
             let mut out = format!(
-                "{} ({}), {}, {} trials per arm, {} intervals\n",
+                "{} ({}), {}, {} trials per arm, {}\n",
                 results.name,
                 &results.experiment_id[..12.min(results.experiment_id.len())],
                 results.task,
                 results.trials_per_arm,
-                match results.interval {
-                    IntervalKind::Wilson => "Wilson",
-                    IntervalKind::ClopperPearson => "Clopper-Pearson",
-                }
+                intervals_text(results)
             );
             out += &aligned(&rows);
             out += &saving_line(results).unwrap_or_default();
@@ -838,6 +888,14 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
         }
         other => Err(format!("unknown format {other:?} (expected table, csv or json)")),
     }
+}
+
+/// A spec's arms as the tables name them, strategies left out (for tests).
+#[cfg(test)]
+pub(crate) fn spec_arms(spec: &Spec) -> Vec<Arm> {
+    (0..spec.arms.len() as u32)
+        .map(|a| Arm { arm: a, name: spec.arms[a as usize].name.clone(), strategy: serde_json::Value::Null })
+        .collect()
 }
 
 #[cfg(test)]
@@ -892,13 +950,7 @@ mod tests {
                     [train.b]\n[[arms]]\nname = \"base\"\npolicy = \"b\"\nstrategy = { name = \"base\" }\n\
                     [[arms]]\nname = \"pip\"\npolicy = \"b\"\nstrategy = { name = \"pip\" }\n";
         let spec = crate::spec::parse("t.toml", text).unwrap();
-        let arms: Vec<Arm> = (0..spec.arms.len() as u32)
-            .map(|a| Arm {
-                arm: a,
-                name: spec.arms[a as usize].name.clone(),
-                strategy: serde_json::Value::Null,
-            })
-            .collect();
+        let arms = spec_arms(&spec);
         let base0 = arms.iter().find(|a| a.name == "base/draw0").unwrap().arm;
         let trials: Vec<Trial> = (0..4).map(|k| trial(base0, k, k % 2 == 0)).collect();
         let results = compute("x", ExperimentState::Running, &spec, &arms, &trials);

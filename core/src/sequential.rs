@@ -180,6 +180,14 @@ impl EmpiricalBernstein {
 /// interval then excludes 0. 2000 cells resolve a difference to 0.1 points.
 pub const BETTING_GRID: usize = 2000;
 
+/// Candidates a refinement puts into the last bracket (see [`Betting`]): each one
+/// divides the interval's width by about this much.
+pub const BETTING_REFINE: usize = 64;
+
+/// A bracket narrower than this is not refined again (far below any rate's meaning, and
+/// above where the candidates' arithmetic would lose its resolution).
+const REFINE_FLOOR: f64 = 1e-9;
+
 /// The hedged-capital weight on the gambler betting on "above m" (the paper's theta).
 const THETA: f64 = 0.5;
 
@@ -197,18 +205,23 @@ const THETA: f64 = 0.5;
 ///   so by Ville's inequality the true mean is ever rejected with probability at most
 ///   alpha.
 ///
-/// The sequence is the set of grid candidates never rejected so far. `K+` falls and
-/// `K-` rises with m, so that set is a run of neighbouring candidates; the interval
-/// reported is from the rejected candidate just below the run to the one just above
-/// (0 and 1 at the ends), which holds every mean the exact sequence holds. Should every
-/// candidate be rejected, the interval stays that last bracket for ever after, as the
-/// reference (`confseq`) returns it: the exact set only shrinks, and it lay inside the
-/// bracket when the run was last non-empty, so it still does. (The exact set can live
-/// between two grid points: a rate of 1 empties the grid at n = 23,962, tied pairs at
-/// n = 11,979; a midpoint there would exclude the truth.) At such n the grid's
-/// resolution (1/2000) is the interval's width.
+/// Every factor of `K+` is non-increasing in m and every factor of `K-` non-decreasing,
+/// so a candidate rejected by `K+` lies below every mean the exact sequence still holds
+/// (all smaller means are rejected with it), one rejected by `K-` above. The interval
+/// reported runs from the largest candidate rejected from below to the smallest
+/// rejected from above (0 and 1 when there is none): it holds every mean the exact
+/// sequence holds, and while grid candidates survive it is the run between the
+/// rejected neighbours. Candidates still in the sequence are a run of neighbours.
 ///
-/// Only the candidates still in the run are updated: a rejected one never returns.
+/// When every candidate is rejected (a rate of 1 at n = 23,962, tied pairs at
+/// n = 11,979: the exact set lies between two grid points), the bracket is refined:
+/// [`BETTING_REFINE`] new candidates, the midpoints of equal cells of the bracket,
+/// replay the outcomes so far (each outcome is kept with its bet, so a new candidate's
+/// capitals are the ones it would have had on the grid from the start, bit for bit)
+/// and the sequence goes on with those not rejected, so that the interval keeps
+/// shrinking with n. A candidate rejected from both sides at once means the exact set
+/// is empty (the truth was rejected, probability under alpha): the interval then stays
+/// the last bracket, as the reference (`confseq`) returns it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Betting {
     /// `log(2 / alpha)`: the bets'.
@@ -216,13 +229,51 @@ pub struct Betting {
     /// `1 / alpha`: a gambler's capital that rejects.
     threshold: f64,
     estimates: Estimates,
-    /// The run of candidates not yet rejected: `first..=last` (empty when `first > last`).
-    first: usize,
-    last: usize,
-    /// Per candidate: `K+` and `K-`, current inside the run.
+    /// Every outcome so far with the (untruncated) bet on it: what a candidate a
+    /// refinement adds replays.
+    history: Vec<(f64, f64)>,
+    /// The candidates, increasing: the grid, then each refinement's.
+    candidates: Candidates,
+    /// The candidates not yet rejected: a run of neighbours.
+    run: std::ops::Range<usize>,
+    /// Set once a candidate is rejected from both sides at once.
+    exhausted: bool,
+    interval: Interval,
+}
+
+/// Candidate means with the truncations `c / m` and `c / (1 - m)` of their bets and
+/// their capitals `K+` and `K-` (current for those still in the run).
+#[derive(Debug, Clone, PartialEq)]
+struct Candidates {
+    m: Vec<f64>,
+    above_cap: Vec<f64>,
+    below_cap: Vec<f64>,
     above: Vec<f64>,
     below: Vec<f64>,
-    interval: Interval,
+}
+
+impl Candidates {
+    fn of(m: Vec<f64>) -> Candidates {
+        Candidates {
+            above_cap: m.iter().map(|m| MAX_LAMBDA / m).collect(),
+            below_cap: m.iter().map(|m| MAX_LAMBDA / (1.0 - m)).collect(),
+            above: vec![1.0; m.len()],
+            below: vec![1.0; m.len()],
+            m,
+        }
+    }
+
+    /// One more outcome `x` with bet `lambda` on candidates `run`.
+    fn bet(&mut self, run: std::ops::Range<usize>, x: f64, lambda: f64) {
+        let (above, below) = (&mut self.above[run.clone()], &mut self.below[run.clone()]);
+        let (m, above_cap, below_cap) =
+            (&self.m[run.clone()], &self.above_cap[run.clone()], &self.below_cap[run]);
+        for j in 0..m.len() {
+            let gap = x - m[j];
+            above[j] *= 1.0 + lambda.min(above_cap[j]) * gap;
+            below[j] *= 1.0 - lambda.min(below_cap[j]) * gap;
+        }
+    }
 }
 
 /// Candidate `j` of the grid.
@@ -230,23 +281,19 @@ fn candidate(j: usize) -> f64 {
     (j as f64 + 0.5) / BETTING_GRID as f64
 }
 
-/// Per candidate m: m, and the truncations `c / m` and `c / (1 - m)` of its bets.
-struct Grid {
-    m: Vec<f64>,
-    above_cap: Vec<f64>,
-    below_cap: Vec<f64>,
+fn grid() -> &'static Candidates {
+    static GRID: std::sync::OnceLock<Candidates> = std::sync::OnceLock::new();
+    GRID.get_or_init(|| Candidates::of((0..BETTING_GRID).map(candidate).collect()))
 }
 
-fn grid() -> &'static Grid {
-    static GRID: std::sync::OnceLock<Grid> = std::sync::OnceLock::new();
-    GRID.get_or_init(|| {
-        let m: Vec<f64> = (0..BETTING_GRID).map(candidate).collect();
-        Grid {
-            above_cap: m.iter().map(|m| MAX_LAMBDA / m).collect(),
-            below_cap: m.iter().map(|m| MAX_LAMBDA / (1.0 - m)).collect(),
-            m,
-        }
-    })
+/// Which gambler's capital rejected a candidate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Side {
+    /// `K+`: the candidate lies below the sequence.
+    Below,
+    /// `K-`: above it.
+    Above,
+    Both,
 }
 
 impl Betting {
@@ -257,46 +304,93 @@ impl Betting {
             log_term: (2.0 / alpha).ln(),
             threshold: 1.0 / alpha,
             estimates: Estimates::new(),
-            first: 0,
-            last: BETTING_GRID - 1,
-            above: vec![1.0; BETTING_GRID],
-            below: vec![1.0; BETTING_GRID],
+            history: Vec::new(),
+            candidates: grid().clone(),
+            run: 0..BETTING_GRID,
+            exhausted: false,
             interval: Interval { lo: 0.0, hi: 1.0 },
         }
     }
 
-    fn rejects(&self, j: usize) -> bool {
-        THETA * self.above[j] >= self.threshold || (1.0 - THETA) * self.below[j] >= self.threshold
+    /// Which side rejects candidate `j` now, if any.
+    fn rejects(&self, j: usize) -> Option<Side> {
+        let below = THETA * self.candidates.above[j] >= self.threshold;
+        let above = (1.0 - THETA) * self.candidates.below[j] >= self.threshold;
+        match (below, above) {
+            (false, false) => None,
+            (true, false) => Some(Side::Below),
+            (false, true) => Some(Side::Above),
+            (true, true) => Some(Side::Both),
+        }
+    }
+
+    /// Candidate `j`, rejected from `side`, narrows the interval.
+    fn reject(&mut self, j: usize, side: Side) {
+        let m = self.candidates.m[j];
+        match side {
+            Side::Below => self.interval.lo = self.interval.lo.max(m),
+            Side::Above => self.interval.hi = self.interval.hi.min(m),
+            Side::Both => self.exhausted = true,
+        }
+    }
+
+    /// Drops the rejected candidates from both ends of the run.
+    fn drop_rejected(&mut self) {
+        while let Some(side) = (!self.run.is_empty()).then(|| self.rejects(self.run.start)).flatten() {
+            self.reject(self.run.start, side);
+            self.run.start += 1;
+        }
+        while let Some(side) = (!self.run.is_empty()).then(|| self.rejects(self.run.end - 1)).flatten() {
+            self.reject(self.run.end - 1, side);
+            self.run.end -= 1;
+        }
+    }
+
+    /// New candidates in the bracket, each replaying the outcomes so far; those not
+    /// rejected on the way are the run.
+    fn refine(&mut self) {
+        let Interval { lo, hi } = self.interval;
+        if hi - lo <= REFINE_FLOOR {
+            self.exhausted = true;
+            return;
+        }
+        let cells = BETTING_REFINE as f64;
+        self.candidates = Candidates::of(
+            (0..BETTING_REFINE).map(|k| lo + (hi - lo) * ((k as f64 + 0.5) / cells)).collect(),
+        );
+        self.run = 0..BETTING_REFINE;
+        let history = std::mem::take(&mut self.history);
+        for &(x, lambda) in &history {
+            if self.run.is_empty() || self.exhausted {
+                break;
+            }
+            self.candidates.bet(self.run.clone(), x, lambda);
+            self.drop_rejected();
+        }
+        self.history = history;
+        if self.exhausted {
+            // The exact set is empty: the last bracket stands.
+            self.interval = Interval { lo, hi };
+            self.run = 0..0;
+        }
     }
 
     fn push(&mut self, x: f64) -> Interval {
         let (_, lambda) = self.estimates.before_next(self.log_term);
         self.estimates.add(x);
-        if self.first > self.last {
+        self.history.push((x, lambda));
+        if self.exhausted {
             return self.interval;
         }
-        let run = self.first..=self.last;
-        let grid = grid();
-        let (above, below) = (&mut self.above[run.clone()], &mut self.below[run.clone()]);
-        let (m, above_cap, below_cap) =
-            (&grid.m[run.clone()], &grid.above_cap[run.clone()], &grid.below_cap[run]);
-        for j in 0..m.len() {
-            let gap = x - m[j];
-            above[j] *= 1.0 + lambda.min(above_cap[j]) * gap;
-            below[j] *= 1.0 - lambda.min(below_cap[j]) * gap;
+        let before = self.interval;
+        self.candidates.bet(self.run.clone(), x, lambda);
+        self.drop_rejected();
+        if self.exhausted {
+            self.interval = before;
+            self.run = 0..0;
         }
-        while self.first <= self.last && self.rejects(self.first) {
-            self.first += 1;
-        }
-        while self.first <= self.last && self.rejects(self.last) {
-            self.last -= 1;
-        }
-        // An emptied run keeps the last bracket (above).
-        if self.first <= self.last {
-            self.interval = Interval {
-                lo: if self.first == 0 { 0.0 } else { candidate(self.first - 1) },
-                hi: if self.last == BETTING_GRID - 1 { 1.0 } else { candidate(self.last + 1) },
-            };
+        while self.run.is_empty() && !self.exhausted {
+            self.refine();
         }
         self.interval
     }
@@ -701,10 +795,11 @@ mod tests {
         let mut s = Betting::new(0.9);
         assert_eq!(s.push(1.0), Interval { lo: 0.0, hi: 1.0 }, "one success: 0.5 * 6.88 < 10 everywhere");
         let i = s.push(1.0);
-        assert_eq!((s.first, s.last), (252, BETTING_GRID - 1));
+        assert_eq!(s.run, 252..BETTING_GRID);
         assert_eq!(i, Interval { lo: 251.5 / 2000.0, hi: 1.0 });
         let k = |m: f64| ((1.0 + m) / (2.0 * m)).powi(2);
-        assert!((s.above[252] - k(candidate(252))).abs() < 1e-12 && 0.5 * s.above[252] < 10.0);
+        let above = s.candidates.above[252];
+        assert!((above - k(candidate(252))).abs() < 1e-12 && 0.5 * above < 10.0);
         // The same two outcomes as paired differences (other succeeds, base fails):
         // the difference's lower end is 2 * 0.12575 - 1.
         let mut d = DifferenceSequence::new(BETTING, 0.9);
@@ -741,27 +836,60 @@ mod tests {
         }
     }
 
-    /// The two streams that empty the grid (issue 46): a rate of 1 rejects every
+    /// The two streams that empty the grid (issue 46): a rate of 1 rejects every grid
     /// candidate at n = 23,962, tied pairs (every x = 1/2) at n = 11,979. Up to the
-    /// trial limit the interval keeps the truth (1, and a difference of 0), never
-    /// widens, and ends as the last bracket: [0.99925, 1] and [-0.0015, +0.0015].
+    /// trial limit the interval keeps the truth (1, and a difference of 0) and never
+    /// widens; refined inside the last bracket, it goes on shrinking, to well under a
+    /// grid cell (1/2000 of a rate, 1/1000 of a difference) by the limit.
     #[test]
-    fn an_emptied_grid_keeps_the_truth_to_the_trial_limit() {
+    fn an_emptied_grid_keeps_the_truth_and_shrinks_to_the_trial_limit() {
         let limit = crate::limits::TRIALS as usize;
         let mut rate = RateSequence::new(BETTING, 0.9);
         let mut pairs = DifferenceSequence::new(BETTING, 0.9);
         let (mut last_rate, mut last_pairs) = (rate.interval(), pairs.interval());
+        let mut widths = Vec::new();
         for n in 1..=limit {
             let (r, d) = (rate.push(true), pairs.push(n % 2 == 0, n % 2 == 0));
-            assert!(r.lo <= 1.0 && r.hi == 1.0, "rate 1 at n = {n}: {r:?}");
+            assert!(r.lo < 1.0 && r.hi == 1.0, "rate 1 at n = {n}: {r:?}");
             assert!(d.lo < 0.0 && 0.0 < d.hi, "tied pairs at n = {n}: {d:?}");
             assert!(r.lo >= last_rate.lo && d.lo >= last_pairs.lo && d.hi <= last_pairs.hi, "n = {n}");
             (last_rate, last_pairs) = (r, d);
+            if [23_961, 23_962, 11_978, 11_979, limit].contains(&n) {
+                widths.push((n, r.hi - r.lo, d.hi - d.lo));
+            }
         }
-        assert_eq!(last_rate, Interval { lo: candidate(BETTING_GRID - 2), hi: 1.0 });
-        // Candidates 999 and 1000 (1/2 -+ 1/4000) fall together, by symmetry.
-        let (lo, hi) = (2.0 * candidate(998) - 1.0, 2.0 * candidate(1001) - 1.0);
-        assert!((last_pairs.lo - lo).abs() < 1e-12 && (last_pairs.hi - hi).abs() < 1e-12, "{last_pairs:?}");
+        eprintln!("(n, rate width, difference width): {widths:?}");
+        let cell = 1.0 / BETTING_GRID as f64;
+        assert!(last_rate.hi - last_rate.lo < 0.1 * cell, "{last_rate:?}");
+        assert!(last_pairs.hi - last_pairs.lo < 0.1 * 2.0 * cell, "{last_pairs:?}");
+    }
+
+    /// A refinement's candidates replay the outcomes so far: their capitals are the
+    /// ones they would have had from the first outcome on, so a refined sequence rejects
+    /// exactly what a sequence that held those candidates from the start rejects.
+    #[test]
+    fn refined_candidates_replay_the_outcomes_bit_for_bit() {
+        // A rate of 1 empties the grid at n = 23,962.
+        let mut s = Betting::new(0.9);
+        for _ in 0..30_000 {
+            s.push(1.0);
+        }
+        assert!(s.candidates.m.len() == BETTING_REFINE, "the grid emptied and was refined: {:?}", s.interval);
+        for j in s.run.clone() {
+            let m = s.candidates.m[j];
+            let mut fresh = Candidates::of(vec![m]);
+            for &(x, lambda) in &s.history {
+                fresh.bet(0..1, x, lambda);
+            }
+            assert_eq!(
+                (fresh.above[0], fresh.below[0]),
+                (s.candidates.above[j], s.candidates.below[j]),
+                "m {m}"
+            );
+        }
+        assert!(
+            s.interval.lo <= s.candidates.m[s.run.start] && s.candidates.m[s.run.end - 1] <= s.interval.hi
+        );
     }
 
     #[test]
@@ -1033,13 +1161,14 @@ mod tests {
                 })
             });
             let peek = share_always(sequences, |rng| {
-                let mut pairs = Pairs { n: 0, only_other: 0, only_base: 0 };
+                let mut pairs = Pairs { n: 0, only_other: 0, only_base: 0, both: 0 };
                 (0..n).all(|_| {
                     let (b, o) = draw(rng);
                     pairs.n += 1;
                     pairs.only_other += u64::from(!b && o);
                     pairs.only_base += u64::from(b && !o);
-                    let i = pairs.difference_interval(confidence);
+                    pairs.both += u64::from(b && o);
+                    let i = pairs.wald_interval(confidence);
                     // Before any discordant pair the Wald interval is a point: skip it.
                     pairs.only_other + pairs.only_base == 0 || (i.lo <= d && d <= i.hi)
                 })

@@ -173,6 +173,37 @@ fn beta_quantile(p: f64, a: f64, b: f64) -> f64 {
     0.5 * (lo + hi)
 }
 
+/// Which interval a paired difference of success rates gets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PairedInterval {
+    /// Newcombe's (1998) method 10: the Wilson intervals of the two rates combined
+    /// with the (continuity-corrected) correlation of the pairs. Keeps its width when
+    /// there are few or no discordant pairs.
+    #[default]
+    Newcombe,
+    /// `d +- z se`: zero width with no discordant pairs, undercovers with few.
+    Wald,
+}
+
+impl PairedInterval {
+    pub fn name(self) -> &'static str {
+        match self {
+            PairedInterval::Newcombe => "Newcombe",
+            PairedInterval::Wald => "Wald",
+        }
+    }
+
+    pub fn is_default(&self) -> bool {
+        *self == PairedInterval::default()
+    }
+
+    /// What a record written before the choice existed holds: Wald's.
+    pub fn recorded_before() -> PairedInterval {
+        PairedInterval::Wald
+    }
+}
+
 /// Paired binary outcomes of two arms over the same trials.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct Pairs {
@@ -181,6 +212,9 @@ pub struct Pairs {
     pub only_other: u64,
     /// Trials the base won and the other arm lost.
     pub only_base: u64,
+    /// Trials both arms won.
+    #[serde(default)]
+    pub both: u64,
 }
 
 impl Pairs {
@@ -189,7 +223,8 @@ impl Pairs {
         assert_eq!(base.len(), other.len(), "paired outcomes");
         let only_other = base.iter().zip(other).filter(|&(b, o)| !b && *o).count() as u64;
         let only_base = base.iter().zip(other).filter(|&(b, o)| *b && !o).count() as u64;
-        Pairs { n: base.len() as u64, only_other, only_base }
+        let both = base.iter().zip(other).filter(|&(b, o)| *b && *o).count() as u64;
+        Pairs { n: base.len() as u64, only_other, only_base, both }
     }
 
     /// Success rate of the other arm minus the base's.
@@ -197,9 +232,54 @@ impl Pairs {
         if self.n == 0 { 0.0 } else { (self.only_other as f64 - self.only_base as f64) / self.n as f64 }
     }
 
+    /// The interval `kind` for the difference at `confidence` (`[-1, 1]` with no pairs).
+    pub fn difference_interval(&self, kind: PairedInterval, confidence: f64) -> Interval {
+        match kind {
+            PairedInterval::Newcombe => self.newcombe_interval(confidence),
+            PairedInterval::Wald => self.wald_interval(confidence),
+        }
+    }
+
+    /// Newcombe's (1998, Statistics in Medicine 17:2635) method 10. With the cells
+    /// e (both won), f (only the other arm), g (only the base), h (neither), the rates
+    /// p1 = (e + f)/n (other) and p2 = (e + g)/n (base) and their Wilson intervals
+    /// (l1, u1) and (l2, u2), and the correlation phi of the 2x2 table, corrected
+    /// towards 0 by n/2 when positive:
+    /// `L = d - sqrt((p1 - l1)^2 - 2 phi (p1 - l1)(u2 - p2) + (u2 - p2)^2)`,
+    /// `U = d + sqrt((u1 - p1)^2 - 2 phi (u1 - p1)(p2 - l2) + (p2 - l2)^2)`.
+    pub fn newcombe_interval(&self, confidence: f64) -> Interval {
+        if self.n == 0 {
+            return Interval { lo: -1.0, hi: 1.0 };
+        }
+        let (e, f, g) = (self.both, self.only_other, self.only_base);
+        let h = self.n - e - f - g;
+        let nf = self.n as f64;
+        let (p1, p2) = ((e + f) as f64 / nf, (e + g) as f64 / nf);
+        let first = wilson(e + f, self.n, confidence);
+        let second = wilson(e + g, self.n, confidence);
+        let margins = [e + f, g + h, e + g, f + h].map(|m| m as f64);
+        let denominator = margins.iter().product::<f64>().sqrt();
+        let a = e as f64 * h as f64 - f as f64 * g as f64;
+        let phi = if denominator == 0.0 {
+            0.0
+        } else if a > nf / 2.0 {
+            (a - nf / 2.0) / denominator
+        } else if a >= 0.0 {
+            0.0
+        } else {
+            a / denominator
+        };
+        let spread = |x: f64, y: f64| (x * x - 2.0 * phi * x * y + y * y).max(0.0).sqrt();
+        let d = p1 - p2;
+        Interval {
+            lo: (d - spread(p1 - first.lo, second.hi - p2)).max(-1.0),
+            hi: (d + spread(first.hi - p1, p2 - second.lo)).min(1.0),
+        }
+    }
+
     /// The Wald interval for the paired difference:
     /// `d +- z sqrt((b + c) - (b - c)^2 / n) / n`, clipped to [-1, 1].
-    pub fn difference_interval(&self, confidence: f64) -> Interval {
+    pub fn wald_interval(&self, confidence: f64) -> Interval {
         if self.n == 0 {
             return Interval { lo: -1.0, hi: 1.0 };
         }
@@ -306,14 +386,14 @@ mod tests {
         let base = [true, true, false, false, false, false, false, false, false, false, false, true];
         let other = [false, false, true, true, true, true, true, true, true, true, false, true];
         let pairs = Pairs::of(&base, &other);
-        assert_eq!(pairs, Pairs { n: 12, only_other: 8, only_base: 2 });
+        assert_eq!(pairs, Pairs { n: 12, only_other: 8, only_base: 2, both: 1 });
         close(pairs.mcnemar_p(), 0.109375, 1e-12);
         close(pairs.difference(), 0.5, 1e-12);
-        assert_eq!(Pairs { n: 5, only_other: 0, only_base: 0 }.mcnemar_p(), 1.0);
+        assert_eq!(Pairs { n: 5, only_other: 0, only_base: 0, both: 0 }.mcnemar_p(), 1.0);
         // Equal discordant counts: p = 1.
-        assert_eq!(Pairs { n: 10, only_other: 3, only_base: 3 }.mcnemar_p(), 1.0);
+        assert_eq!(Pairs { n: 10, only_other: 3, only_base: 3, both: 0 }.mcnemar_p(), 1.0);
         // Large n does not underflow: 600 vs 400 of 1000 discordant is very significant.
-        let p = Pairs { n: 1000, only_other: 600, only_base: 400 }.mcnemar_p();
+        let p = Pairs { n: 1000, only_other: 600, only_base: 400, both: 0 }.mcnemar_p();
         assert!(p > 0.0 && p < 1e-9, "{p}");
     }
 
@@ -321,8 +401,55 @@ mod tests {
     /// at 90%: 0.5 +- 1.644854 * 0.220479 = [0.137344, 0.862656].
     #[test]
     fn paired_difference_interval_by_hand() {
-        let i = Pairs { n: 12, only_other: 8, only_base: 2 }.difference_interval(0.9);
+        let i = Pairs { n: 12, only_other: 8, only_base: 2, both: 1 }.wald_interval(0.9);
         close(i.lo, 0.137344, 1e-6);
         close(i.hi, 0.862656, 1e-6);
+    }
+
+    /// Newcombe (1998), Table III, method 10 at 95%, to the printed 4 digits: cells
+    /// (e both, f first only, g second only, h neither) with the first arm as "other".
+    #[test]
+    fn newcombe_reproduces_the_published_examples() {
+        let cases: [((u64, u64, u64, u64), (f64, f64)); 6] = [
+            ((36, 12, 2, 0), (0.0569, 0.3404)),
+            ((20, 12, 2, 16), (0.0562, 0.3292)),
+            ((2, 97, 1, 0), (0.8721, 0.9854)),
+            ((0, 29, 1, 0), (0.6666, 0.9882)),
+            ((2, 98, 0, 0), (0.9178, 0.9945)),
+            ((54, 0, 0, 0), (-0.0664, 0.0664)),
+        ];
+        for ((e, f, g, h), (lo, hi)) in cases {
+            let pairs = Pairs { n: e + f + g + h, only_other: f, only_base: g, both: e };
+            let i = pairs.difference_interval(PairedInterval::Newcombe, 0.95);
+            assert_eq!(
+                (format!("{:.4}", i.lo), format!("{:.4}", i.hi)),
+                (format!("{lo:.4}"), format!("{hi:.4}")),
+                "{e} {f} {g} {h}"
+            );
+        }
+    }
+
+    /// 200 trials both arms failed (or both won): Wald says [0, 0], Newcombe keeps a
+    /// width of about the Wilson interval of 0 of 200 on each side (1.3 points at 90%).
+    #[test]
+    fn all_ties_keep_a_width() {
+        for both in [0, 200] {
+            let ties = Pairs { n: 200, only_other: 0, only_base: 0, both };
+            let w = ties.difference_interval(PairedInterval::Wald, 0.9);
+            assert_eq!((w.lo, w.hi), (0.0, 0.0));
+            let i = ties.difference_interval(PairedInterval::Newcombe, 0.9);
+            let wilson_hi = wilson(0, 200, 0.9).hi;
+            close(i.hi, wilson_hi, 1e-12);
+            close(i.lo, -wilson_hi, 1e-12);
+            assert!(i.hi > 0.013 && i.hi < 0.014, "{i:?}");
+        }
+        // One discordant pair: Wald's interval is narrower than Newcombe's.
+        let one = Pairs { n: 200, only_other: 1, only_base: 0, both: 0 };
+        let (w, n) = (one.wald_interval(0.9), one.newcombe_interval(0.9));
+        assert!(n.lo < w.lo && n.hi > w.hi, "{w:?} {n:?}");
+        assert_eq!(
+            Pairs { n: 0, only_other: 0, only_base: 0, both: 0 }.newcombe_interval(0.9),
+            Interval { lo: -1.0, hi: 1.0 }
+        );
     }
 }

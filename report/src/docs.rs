@@ -11,7 +11,7 @@ use flywheel_core::published::{
     COMPARED, Parting, Published, Verdict, arm_line, arms, failures_idle, last_round, share, utc, variance,
 };
 use flywheel_core::results::{self, Paired};
-use flywheel_core::stats::Interval;
+use flywheel_core::stats::{Interval, PairedInterval};
 
 /// The file names in a published directory.
 pub const README: &str = "README.md";
@@ -137,15 +137,33 @@ pub fn commands(p: &Published, out: &str) -> Vec<String> {
     ]
 }
 
+/// What the pages' paired intervals are, from the records' `kinds` (one per record):
+/// Newcombe's, and which records still carry Wald's.
+pub fn paired_note<'a>(kinds: impl IntoIterator<Item = (&'a str, PairedInterval)>) -> String {
+    let wald: Vec<&str> =
+        kinds.into_iter().filter(|(_, k)| *k == PairedInterval::Wald).map(|(n, _)| n).collect();
+    let mut note = String::from(
+        "Paired differences carry Newcombe's interval (1998, method 10: the two rates' Wilson intervals \
+         and the pairs' correlation), which keeps a width when few or no trials are discordant; records \
+         first published with Wald's were recomputed from the counts they hold (`flywheel pages`), so a \
+         tie on every trial no longer reads [+0.0, +0.0].",
+    );
+    if !wald.is_empty() {
+        note += &format!(" Still with Wald's, their counts not recoverable: {}.", wald.join(", "));
+    }
+    note
+}
+
 /// `docs/results/README.md` (or that of another folder, `out`, as the commands name it).
 pub fn readme(tasks: &[Published], out: &str) -> String {
-    let mut md = String::from(
+    let paired = paired_note(tasks.iter().map(|p| (p.results.task.as_str(), p.results.paired_interval)));
+    let mut md = format!(
         "# Results: the paper's protocol on the ALOHA tasks\n\n\
          Written by `flywheel publish` from each experiment's database; do not edit it by hand. \
          [`claims.md`](claims.md) puts each claim of the paper beside these numbers. \
          Success rates carry Wilson intervals at the spec's confidence; differences are paired on \
          the same trial seeds (McNemar p); with replicates, each arm is paired with its own \
-         replicate's base and the pairs are pooled.\n\n## Reproducing\n\n\
+         replicate's base and the pairs are pooled. {paired}\n\n## Reproducing\n\n\
          `bash scripts/results.sh` runs every command below, resumably (an interrupted run goes on \
          where it stopped); `bash scripts/results.sh --smoke OUT` runs them on the smoke specs into \
          OUT, as CI does to check that these pages are what the commands write.\n\n```sh\n\
@@ -460,15 +478,16 @@ const CLAIMS_LIST: [(&str, &str); 8] = [
 /// `docs/results/claims.md`. The claims in the order of [`CLAIMS_LIST`], each read
 /// off a task by `claims_of`.
 pub fn claims(tasks: &[Published]) -> String {
-    let mut md = String::from(
+    let mut md = format!(
         "# The paper's claims beside ours\n\n\
          Written by `flywheel publish` from the records in this directory (`TASK/published.json`), \
          which [`README.md`](README.md) shows in full with the commands and builds that made them. \
          Intervals are at the spec's confidence (90%); differences are in points, paired on the same \
-         trials, pooled over the replicates. A verdict reads the sign of our interval against the \
+         trials, pooled over the replicates. {} A verdict reads the sign of our interval against the \
          paper's claim: *agrees*, *disagrees*, or *unsettled* when the interval holds 0 or the \
          replicates split. Why we disagree where we do: [`discussion.md`](discussion.md).\n\n\
          ## Summary\n\n",
+        paired_note(tasks.iter().map(|p| (p.results.task.as_str(), p.results.paired_interval)))
     );
     let per_task: Vec<Vec<(String, Verdict)>> = tasks.iter().map(claims_of).collect();
     let mut header = vec!["claim".to_owned(), "paper".into()];
@@ -658,13 +677,21 @@ mod tests;
 /// `OUT/regime/README.md`: every published sweep (its record), each with the commands
 /// that made it, when and where, its table of points and its figure.
 pub fn sweeps_page(records: &[flywheel_core::published::sweep::SweepRecord]) -> String {
-    let mut out = String::from(
+    let mut out = format!(
         "# The regime study: where does exploiting idling pay off?\n\n\
          Written by `flywheel publish` from the records beside this page (`NAME.json`), one\n\
          section per sweep. Each point is an experiment of its own on the same trials; every\n\
          point that ran is listed, finished or not. PIP and pause-filtered are paired with\n\
          base on the trials both counted (McNemar's exact p); base failures that idle use the\n\
-         spec's detector. The discussion is in [../discussion.md](../discussion.md).\n",
+         spec's detector. The discussion is in [../discussion.md](../discussion.md).\n\n{}\n",
+        paired_note(records.iter().map(|r| {
+            let kind = if r.points.iter().any(|p| p.paired_interval == PairedInterval::Wald) {
+                PairedInterval::Wald
+            } else {
+                PairedInterval::Newcombe
+            };
+            (r.sweep.as_str(), kind)
+        }))
     );
     for r in records {
         let (wall, slots) = r.times(r.published_unix_ms);

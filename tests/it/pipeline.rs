@@ -518,6 +518,15 @@ fn the_aloha_smoke_specs_run_and_publish_as_docs_results() {
         assert!(record.figures.iter().any(|f| f.ends_with("fig3-success.svg")), "{name}");
         eprintln!("{name}: {:.1} s", started.elapsed().as_secs_f64());
     }
+    // `flywheel pages` writes the same pages again from the records alone.
+    let pages = ["README.md", "claims.md", "aloha-transfer-cube/README.md", "aloha-insertion/README.md"];
+    let before: Vec<String> =
+        pages.iter().map(|p| std::fs::read_to_string(out.path().join(p)).unwrap()).collect();
+    let rewritten = Command::new(flywheel_bin()).arg("pages").arg(out.path()).output().unwrap();
+    assert!(rewritten.status.success(), "pages: {}", String::from_utf8_lossy(&rewritten.stderr));
+    for (page, before) in pages.iter().zip(&before) {
+        assert_eq!(&std::fs::read_to_string(out.path().join(page)).unwrap(), before, "{page}");
+    }
     for page in ["README.md", "claims.md"] {
         let made = std::fs::read_to_string(out.path().join(page)).unwrap();
         let committed = std::fs::read_to_string(root.join("docs/results").join(page)).unwrap();

@@ -167,6 +167,14 @@ async fn betting_with_a_family_stops_where_the_pure_rule_does() {
         "{text}"
     );
     assert!(text.contains("vs first (anytime, 95.00% each)"), "{text}");
+    // The stopped arm's fixed-n intervals say they are fixed-n, in the text and the JSON.
+    for label in ["90% CI (fixed-n)", "vs first (fixed-n)", "vs previous round (fixed-n)", "anytime CI"] {
+        assert!(text.contains(label), "{label}: {text}");
+    }
+    let fixed_n = "Wilson intervals and Newcombe paired differences at the stopped n (fixed-n, no anytime \
+                   guarantee), anytime intervals: betting sequences";
+    assert!(text.contains(fixed_n), "{text}");
+    assert_eq!(results.intervals, fixed_n);
     let saving = results.saving.unwrap();
     assert_eq!((saving.sequence, saving.family), (SequenceKind::Betting, Family::Experiment));
     let csv = Command::new(flywheel_bin())
@@ -186,8 +194,9 @@ async fn betting_with_a_family_stops_where_the_pure_rule_does() {
 /// (`tests/peers/confseq.py`, numpy, written from Waudby-Smith and Ramdas's equations
 /// and the conventions of `flywheel_core::sequential`'s docs, not from its code): at
 /// every n of 10 outcome streams (rates near 0, in the middle and near 1, paired
-/// differences with few and many discordant pairs, streams of 1 and 2 outcomes, and one
-/// whose sequence empties: 100 successes then 900 failures), for both sequences at the
+/// differences with few and many discordant pairs, streams of 1 and 2 outcomes, one
+/// whose sequence empties: 100 successes then 900 failures, and 30,000 successes and
+/// 15,000 ties, which empty the betting grid and refine it), for both sequences at the
 /// spec's 90%, a family of 5 and a family of 15, both ends within 1e-9.
 #[test]
 fn the_sequences_agree_with_an_independent_python_implementation() {
@@ -221,6 +230,9 @@ fn the_sequences_agree_with_an_independent_python_implementation() {
     }
     streams.extend([vec![1.0], vec![0.0, 0.5]]);
     streams.push((0..1000).map(|t| if t < 100 { 1.0 } else { 0.0 }).collect());
+    // Past the grid's emptying, through its refinements: a rate of 1 (n = 23,962) and
+    // tied pairs (n = 11,979).
+    streams.extend([vec![1.0; 30_000], vec![0.5; 15_000]]);
     let confidences = [0.9, 1.0 - 0.1 / 5.0, 1.0 - 0.1 / 15.0];
     let kinds = [SequenceKind::EmpiricalBernstein, SequenceKind::Betting];
     let mut cases = Vec::new();
@@ -231,7 +243,7 @@ fn the_sequences_agree_with_an_independent_python_implementation() {
             }
         }
     }
-    assert_eq!(cases.len(), 60);
+    assert_eq!(cases.len(), 72);
     let input = serde_json::json!({
         "streams": cases
             .iter()
@@ -284,4 +296,79 @@ fn the_sequences_agree_with_an_independent_python_implementation() {
     }
     assert!(emptied >= kinds.len() * confidences.len(), "the emptying stream must empty every sequence");
     eprintln!("confidence sequences: the largest difference from the Python implementation is {worst:.1e}");
+}
+
+/// Newcombe's paired interval and the exact coverage agree with an independent
+/// implementation in plain Python (`tests/peers/newcombe.py`, written from Newcombe's
+/// paper and the multinomial law, not from flywheel's code): every 2x2 table of 1 to
+/// 12 trials and a spread of larger ones at 90% and 95% within 1e-12 (given flywheel's
+/// z), and the coverage of both intervals on four cases within 1e-9.
+#[test]
+fn newcombe_agrees_with_an_independent_python_implementation() {
+    use flywheel_core::coverage::{PairedCase, exact};
+    use flywheel_core::stats::{PairedInterval, Pairs, z_two_sided};
+
+    let mut tables: Vec<[u64; 4]> = Vec::new();
+    for n in 1..=12u64 {
+        for e in 0..=n {
+            for f in 0..=n - e {
+                for g in 0..=n - e - f {
+                    tables.push([e, f, g, n - e - f - g]);
+                }
+            }
+        }
+    }
+    tables.extend([
+        [36, 12, 2, 0],
+        [20, 12, 2, 16],
+        [0, 0, 0, 200],
+        [200, 0, 0, 0],
+        [0, 1, 0, 199],
+        [500, 3, 40, 457],
+    ]);
+    let confidences = [0.9, 0.95];
+    let cases = [(0.02, 0.05, 0.0, 20u64), (0.5, 0.5, 0.9, 20), (0.72, 0.84, 0.6, 15), (0.97, 0.97, 0.0, 25)];
+    let input = serde_json::json!({
+        "tables": confidences
+            .iter()
+            .flat_map(|&c| tables.iter().map(move |t| serde_json::json!([t[0], t[1], t[2], t[3], z_two_sided(c)])))
+            .collect::<Vec<_>>(),
+        "cases": cases.iter().map(|&(b, o, r, n)| serde_json::json!([b, o, r, n, z_two_sided(0.9)])).collect::<Vec<_>>(),
+    });
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/peers/newcombe.py");
+    let mut child = Command::new(crate::support::venv_python())
+        .arg(&script)
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::io::Write::write_all(&mut child.stdin.take().unwrap(), input.to_string().as_bytes()).unwrap();
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success(), "{}: {}", script.display(), String::from_utf8_lossy(&out.stderr));
+    let theirs: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let intervals = theirs["intervals"].as_array().unwrap();
+    assert_eq!(intervals.len(), 2 * tables.len());
+    let mut worst = 0.0f64;
+    for (k, their) in intervals.iter().enumerate() {
+        let ([e, f, g, h], confidence) = (tables[k % tables.len()], confidences[k / tables.len()]);
+        let pairs = Pairs { n: e + f + g + h, only_other: f, only_base: g, both: e };
+        let mine = pairs.difference_interval(PairedInterval::Newcombe, confidence);
+        let (lo, hi) = (their[0].as_f64().unwrap(), their[1].as_f64().unwrap());
+        let gap = (mine.lo - lo).abs().max((mine.hi - hi).abs());
+        assert!(gap < 1e-12, "{e} {f} {g} {h} at {confidence}: {mine:?} vs [{lo}, {hi}]");
+        worst = worst.max(gap);
+    }
+    for (&(p_base, p_other, correlation, n), their) in
+        cases.iter().zip(theirs["coverage"].as_array().unwrap())
+    {
+        let case = PairedCase { p_base, p_other, correlation };
+        let newcombe = exact(PairedInterval::Newcombe, case, n, 0.9).unwrap();
+        let wald = exact(PairedInterval::Wald, case, n, 0.9).unwrap();
+        let want: Vec<f64> = their.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+        for (mine, theirs) in [newcombe.coverage, wald.coverage, newcombe.no_discordant].iter().zip(&want) {
+            assert!((mine - theirs).abs() < 1e-9, "{case:?} n {n}: {mine} vs {theirs}");
+        }
+    }
+    eprintln!("{} tables, worst gap {worst:.1e}", intervals.len());
 }

@@ -47,10 +47,16 @@ Theorem 2):
     m rejected at t  iff  theta K+_t(m) >= 1/alpha  or  (1 - theta) K-_t(m) >= 1/alpha
                      (i.e. max{theta K+, (1-theta) K-} >= 1/alpha)
 
-   S_t = candidates never rejected up to t; the interval runs from the grid
-   point just below min S_t (or 0) to the grid point just above max S_t (or 1).
-   Once S_t is empty the interval stays the last one (the bracket of the last
-   non-empty S_t) for ever after, as the reference implementation (confseq) does.
+   Every factor of K+ is non-increasing in m and every factor of K- non-decreasing,
+   so a candidate first rejected by K+ lies below the exact CS, one rejected by K-
+   above it. The interval runs from the largest candidate rejected by K+ (or 0) to
+   the smallest rejected by K- (or 1). When no candidate is left, the bracket is
+   refined: 64 candidates lo + (hi - lo) (k + 0.5) / 64 replay x_1..x_t from
+   capital 1 (the same arithmetic, in the same order) and the CS goes on with those
+   never rejected; again while none is left, until the bracket is under 1e-9. A
+   candidate rejected by K+ and K- at once means the exact CS is empty: the
+   interval then stays the last bracket for ever after, as the reference
+   implementation (confseq) returns it.
 
 Only numpy is used.
 """
@@ -61,6 +67,8 @@ import sys
 import numpy as np
 
 GRID_SIZE = 2000
+REFINE = 64
+REFINE_FLOOR = 1e-9
 C_TRUNC = 0.5
 THETA = 0.5
 
@@ -115,46 +123,103 @@ def empirical_bernstein(x, alpha):
     return lo_out, hi_out
 
 
+class _Candidates:
+    """Candidate means with their truncations and capitals K+ and K-."""
+
+    def __init__(self, m):
+        self.m = np.asarray(m, dtype=np.float64)
+        self.cap_plus = C_TRUNC / self.m
+        self.cap_minus = C_TRUNC / (1.0 - self.m)
+        self.k_plus = np.ones_like(self.m)
+        self.k_minus = np.ones_like(self.m)
+
+    def bet(self, a, b, x, lam):
+        d = x - self.m[a:b]
+        self.k_plus[a:b] *= 1.0 + np.minimum(lam, self.cap_plus[a:b]) * d
+        self.k_minus[a:b] *= 1.0 - np.minimum(lam, self.cap_minus[a:b]) * d
+
+
+class _Betting:
+    """One betting CS, outcome by outcome (see the module docstring)."""
+
+    def __init__(self, alpha, lam):
+        self.inv_alpha = 1.0 / alpha
+        self.lam = lam
+        self.c = _Candidates((np.arange(GRID_SIZE, dtype=np.float64) + 0.5) / GRID_SIZE)
+        self.a, self.b = 0, GRID_SIZE  # the candidates not yet rejected: a..b-1
+        self.lo, self.hi = 0.0, 1.0
+        self.exhausted = False
+
+    def _side(self, j):
+        plus = THETA * self.c.k_plus[j] >= self.inv_alpha
+        minus = (1.0 - THETA) * self.c.k_minus[j] >= self.inv_alpha
+        if plus and minus:
+            return "both"
+        return "below" if plus else ("above" if minus else None)
+
+    def _reject(self, j, side):
+        if side == "below":
+            self.lo = max(self.lo, float(self.c.m[j]))
+        elif side == "above":
+            self.hi = min(self.hi, float(self.c.m[j]))
+        else:
+            self.exhausted = True
+
+    def _drop(self):
+        while self.a < self.b:
+            side = self._side(self.a)
+            if side is None:
+                break
+            self._reject(self.a, side)
+            self.a += 1
+        while self.a < self.b:
+            side = self._side(self.b - 1)
+            if side is None:
+                break
+            self._reject(self.b - 1, side)
+            self.b -= 1
+
+    def _refine(self, x_seen):
+        lo, hi = self.lo, self.hi
+        if hi - lo <= REFINE_FLOOR:
+            self.exhausted = True
+            return
+        self.c = _Candidates([lo + (hi - lo) * ((k + 0.5) / REFINE) for k in range(REFINE)])
+        self.a, self.b = 0, REFINE
+        for i, xi in enumerate(x_seen):
+            if self.a >= self.b or self.exhausted:
+                break
+            self.c.bet(self.a, self.b, float(xi), float(self.lam[i]))
+            self._drop()
+        if self.exhausted:
+            self.lo, self.hi = lo, hi
+            self.a = self.b = 0
+
+    def push(self, t, x_seen):
+        if self.exhausted:
+            return self.lo, self.hi
+        before = (self.lo, self.hi)
+        self.c.bet(self.a, self.b, float(x_seen[t]), float(self.lam[t]))
+        self._drop()
+        if self.exhausted:
+            self.lo, self.hi = before
+            self.a = self.b = 0
+        while self.a >= self.b and not self.exhausted:
+            self._refine(x_seen[: t + 1])
+        return self.lo, self.hi
+
+
 def betting(x, alpha):
-    """Hedged-capital betting CS (Section 4) on a grid of 2000 candidate means."""
+    """Hedged-capital betting CS (Section 4) on a grid of 2000 candidate means,
+    refined inside the bracket whenever every candidate is rejected."""
     x = np.asarray(x, dtype=np.float64)
     T = x.shape[0]
     _, _, lam = plug_in_estimates(x, alpha)
-
-    m = (np.arange(GRID_SIZE, dtype=np.float64) + 0.5) / GRID_SIZE  # (G,)
-    cap_plus = C_TRUNC / m
-    cap_minus = C_TRUNC / (1.0 - m)
-    lam_plus = np.minimum(lam[:, None], cap_plus[None, :])  # (T, G)
-    lam_minus = np.minimum(lam[:, None], cap_minus[None, :])
-    diff = x[:, None] - m[None, :]
-
-    # Every factor is >= 1 - c = 1/2 > 0, so the products never hit 0 * inf.
-    k_plus = np.cumprod(1.0 + lam_plus * diff, axis=0)
-    k_minus = np.cumprod(1.0 - lam_minus * diff, axis=0)
-
-    inv_alpha = 1.0 / alpha
-    rejected = (THETA * k_plus >= inv_alpha) | ((1.0 - THETA) * k_minus >= inv_alpha)
-    alive = ~np.logical_or.accumulate(rejected, axis=0)  # S_t, (T, G)
-
-    any_alive = alive.any(axis=1)
-    j_lo = np.argmax(alive, axis=1)
-    j_hi = GRID_SIZE - 1 - np.argmax(alive[:, ::-1], axis=1)
-
+    cs = _Betting(alpha, lam)
     lo_out = np.empty(T)
     hi_out = np.empty(T)
-    lo_prev, hi_prev = 0.0, 1.0
-    emptied = False
-    for i in range(T):
-        emptied = emptied or not any_alive[i]
-        if emptied:
-            lo, hi = lo_prev, hi_prev
-        else:
-            a, b = int(j_lo[i]), int(j_hi[i])
-            lo = 0.0 if a == 0 else float(m[a - 1])
-            hi = 1.0 if b == GRID_SIZE - 1 else float(m[b + 1])
-        lo_out[i] = lo
-        hi_out[i] = hi
-        lo_prev, hi_prev = lo, hi
+    for t in range(T):
+        lo_out[t], hi_out[t] = cs.push(t, x)
     return lo_out, hi_out
 
 
@@ -217,19 +282,20 @@ def self_check():
         # Widths should be non-increasing (running intersection).
         check(np.all(np.diff(hi - lo) <= 1e-15), f"{name}: widths non-increasing (last stream)")
 
-    # Collapse: 100 ones then 900 zeros.
+    # Collapse: 100 ones then 900 zeros (no constant mean fits): EB collapses to a
+    # point; betting's exact set empties and it keeps its last bracket.
     x = np.concatenate([np.ones(100), np.zeros(900)])
-    for name, fn in SEQUENCES.items():
-        lo, hi = fn(x, alpha)
-        point = np.nonzero(lo == hi)[0]
-        if point.size == 0:
-            check(False, f"{name}: collapse never happened")
-            continue
-        first = int(point[0])
-        stays = bool(np.all(lo[first:] == hi[first:]))
-        moved = float(np.max(np.abs(lo[first:] - lo[first])))
-        check(stays, f"{name}: collapses to a point at n={first + 1} "
-                     f"(value {float(lo[first])!r}) and stays a point; max later drift {moved:.3g}")
+    lo, hi = empirical_bernstein(x, alpha)
+    point = np.nonzero(lo == hi)[0]
+    check(point.size > 0 and bool(np.all(lo[point[0]:] == hi[point[0]:])), "empirical-bernstein: collapses to a point")
+    lo, hi = betting(x, alpha)
+    check(bool(np.all(lo <= hi)) and bool(np.all(np.diff(hi - lo) <= 1e-15)), "betting: an interval, never widening")
+
+    # A rate of 1 past the grid's emptying (n = 23,962): the interval keeps the truth
+    # and narrows below a grid cell.
+    lo, hi = betting(np.ones(30000), alpha)
+    check(bool(np.all(hi == 1.0)) and float(hi[-1] - lo[-1]) < 0.5 / GRID_SIZE,
+          f"betting on 30000 successes: [{float(lo[-1])!r}, 1]")
 
     # Runtime.
     x = (rng.random(1000) < 0.5).astype(np.float64)

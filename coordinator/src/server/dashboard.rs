@@ -267,6 +267,7 @@ async fn experiment(State(c): State<Coordinator>, Path(id): Path<String>) -> Ans
             h2 { "Results" }
             @match &results {
                 Ok(r) => {
+                    p { (results::intervals_text(r)) }
                     (cells_table(&results::table(r)))
                     @if let Some(line) = results::saving_line(r) { p { (line) } }
                     @if r.rows.iter().any(|row| row.summary.episodes > 0) {

@@ -41,6 +41,7 @@ use crate::job::{
 };
 use crate::limits;
 use crate::script::PauseConfig;
+pub use crate::stats::PairedInterval;
 use crate::strategy::{IdleConfig, Strategy, Unchecked};
 
 mod check;
@@ -414,6 +415,8 @@ struct RawSpec {
     confidence: Spanned<f64>,
     #[serde(default)]
     interval: IntervalKind,
+    #[serde(default)]
+    paired_interval: PairedInterval,
     #[serde(default = "default_batch")]
     batch: Spanned<u32>,
     #[serde(default)]
@@ -560,6 +563,11 @@ pub struct Spec {
     pub trials: u32,
     pub confidence: f64,
     pub interval: IntervalKind,
+    /// The interval of the paired differences (Newcombe's unless a spec names Wald);
+    /// left out of the JSON at its default, so that specs written before it keep
+    /// their ids.
+    #[serde(default, skip_serializing_if = "PairedInterval::is_default")]
+    pub paired_interval: PairedInterval,
     pub batch: u32,
     pub max_steps: Option<u32>,
     pub keep: Keep,
@@ -774,6 +782,7 @@ fn parse_text(origin: &str, text: &str, sweep: bool) -> Result<Spec, SpecError> 
         trials: *raw.trials.get_ref(),
         confidence: *raw.confidence.get_ref(),
         interval: raw.interval,
+        paired_interval: raw.paired_interval,
         batch: *raw.batch.get_ref(),
         max_steps: raw.max_steps.as_ref().map(|m| *m.get_ref()),
         keep: raw.keep,

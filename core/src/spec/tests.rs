@@ -361,6 +361,24 @@ strategy = { name = "noise", std = 0.1 }
         assert_eq!((betting.family_size(0), betting.stop_rule(0).unwrap().difference_confidence), (1, 0.9));
     }
 
+    /// `paired_interval` defaults to Newcombe's and, left out or written at its default,
+    /// keeps the experiment's id (the interval is a view of the recorded trials); Wald's
+    /// must be asked for by name; anything else is refused with the key and the value.
+    #[test]
+    fn the_paired_interval_is_newcombe_unless_wald_is_named() {
+        use crate::stats::PairedInterval;
+        let plain = parse("s.toml", SPEC).unwrap();
+        assert_eq!(plain.paired_interval, PairedInterval::Newcombe);
+        let named = parse("s.toml", &format!("paired_interval = \"newcombe\"\n{SPEC}")).unwrap();
+        assert_eq!(named.id(), plain.id());
+        assert!(!serde_json::to_string(&named).unwrap().contains("paired_interval"));
+        let wald = parse("s.toml", &format!("paired_interval = \"wald\"\n{SPEC}")).unwrap();
+        assert_eq!(wald.paired_interval, PairedInterval::Wald);
+        assert_ne!(wald.id(), plain.id());
+        let err = parse("s.toml", &format!("paired_interval = \"tango\"\n{SPEC}")).unwrap_err().to_string();
+        assert!(err.contains("s.toml") && err.contains("paired_interval") && err.contains("tango"), "{err}");
+    }
+
     /// `[placement] train = "any"` is the default and keeps the experiment's id; the
     /// others are kept, and place the trainings.
     #[test]
