@@ -840,19 +840,28 @@ mod tests {
     /// candidate at n = 23,962, tied pairs (every x = 1/2) at n = 11,979. Up to the
     /// trial limit the interval keeps the truth (1, and a difference of 0) and never
     /// widens; refined inside the last bracket, it goes on shrinking, to well under a
-    /// grid cell (1/2000 of a rate, 1/1000 of a difference) by the limit.
+    /// grid cell (1/2000 of a rate, 1/1000 of a difference) by the limit. The other
+    /// edges the same way: a rate of 0, and outcomes alternating (mean 1/2).
     #[test]
     fn an_emptied_grid_keeps_the_truth_and_shrinks_to_the_trial_limit() {
         let limit = crate::limits::TRIALS as usize;
         let mut rate = RateSequence::new(BETTING, 0.9);
         let mut pairs = DifferenceSequence::new(BETTING, 0.9);
+        let mut zero = RateSequence::new(BETTING, 0.9);
+        let mut alternating = RateSequence::new(BETTING, 0.9);
         let (mut last_rate, mut last_pairs) = (rate.interval(), pairs.interval());
+        let (mut last_zero, mut last_alternating) = (zero.interval(), alternating.interval());
         let mut widths = Vec::new();
         for n in 1..=limit {
             let (r, d) = (rate.push(true), pairs.push(n % 2 == 0, n % 2 == 0));
             assert!(r.lo < 1.0 && r.hi == 1.0, "rate 1 at n = {n}: {r:?}");
             assert!(d.lo < 0.0 && 0.0 < d.hi, "tied pairs at n = {n}: {d:?}");
             assert!(r.lo >= last_rate.lo && d.lo >= last_pairs.lo && d.hi <= last_pairs.hi, "n = {n}");
+            let (z, a) = (zero.push(false), alternating.push(n % 2 == 0));
+            assert!(z.lo == 0.0 && 0.0 < z.hi && z.hi <= last_zero.hi, "rate 0 at n = {n}: {z:?}");
+            assert!(a.lo < 0.5 && 0.5 < a.hi, "alternating at n = {n}: {a:?}");
+            assert!(a.lo >= last_alternating.lo && a.hi <= last_alternating.hi, "alternating at n = {n}");
+            (last_zero, last_alternating) = (z, a);
             (last_rate, last_pairs) = (r, d);
             if [23_961, 23_962, 11_978, 11_979, limit].contains(&n) {
                 widths.push((n, r.hi - r.lo, d.hi - d.lo));
@@ -862,6 +871,8 @@ mod tests {
         let cell = 1.0 / BETTING_GRID as f64;
         assert!(last_rate.hi - last_rate.lo < 0.1 * cell, "{last_rate:?}");
         assert!(last_pairs.hi - last_pairs.lo < 0.1 * 2.0 * cell, "{last_pairs:?}");
+        assert!(last_zero.hi < 0.1 * cell, "{last_zero:?}");
+        eprintln!("rate 0 at the limit: {last_zero:?}; alternating: {last_alternating:?}");
     }
 
     /// A refinement's candidates replay the outcomes so far: their capitals are the

@@ -410,15 +410,16 @@ mod tests {
     /// (e both, f first only, g second only, h neither) with the first arm as "other".
     #[test]
     fn newcombe_reproduces_the_published_examples() {
-        let cases: [((u64, u64, u64, u64), (f64, f64)); 6] = [
-            ((36, 12, 2, 0), (0.0569, 0.3404)),
-            ((20, 12, 2, 16), (0.0562, 0.3292)),
-            ((2, 97, 1, 0), (0.8721, 0.9854)),
-            ((0, 29, 1, 0), (0.6666, 0.9882)),
-            ((2, 98, 0, 0), (0.9178, 0.9945)),
-            ((54, 0, 0, 0), (-0.0664, 0.0664)),
+        // (e, f, g, h) -> (lo, hi)
+        let cases: [([u64; 4], [f64; 2]); 6] = [
+            ([36, 12, 2, 0], [0.0569, 0.3404]),
+            ([20, 12, 2, 16], [0.0562, 0.3292]),
+            ([2, 97, 1, 0], [0.8721, 0.9854]),
+            ([0, 29, 1, 0], [0.6666, 0.9882]),
+            ([2, 98, 0, 0], [0.9178, 0.9945]),
+            ([54, 0, 0, 0], [-0.0664, 0.0664]),
         ];
-        for ((e, f, g, h), (lo, hi)) in cases {
+        for ([e, f, g, h], [lo, hi]) in cases {
             let pairs = Pairs { n: e + f + g + h, only_other: f, only_base: g, both: e };
             let i = pairs.difference_interval(PairedInterval::Newcombe, 0.95);
             assert_eq!(

@@ -255,10 +255,8 @@ mod tests {
         assert_eq!(cells(&p, 14, 40, 0.9), Ok(wald));
         assert!(cells(&p, 14, 39, 0.9).unwrap_err().contains("its row counts 39"));
         assert!(cells(&p, 8, 40, 0.9).unwrap_err().contains("8 successes"));
-        let widened = Paired {
-            interval: crate::stats::Interval { lo: p.interval.lo - 0.01, ..p.interval },
-            ..p.clone()
-        };
+        let widened =
+            Paired { interval: crate::stats::Interval { lo: p.interval.lo - 0.01, ..p.interval }, ..p };
         assert!(cells(&widened, 14, 40, 0.9).is_err());
         let (spec, arms, trials) = experiment("paired_interval = \"wald\"");
         let mut record = compute("x", ExperimentState::Done, &spec, &arms, &trials);
