@@ -517,6 +517,7 @@ fn aligned(rows: &[Vec<String>]) -> String {
 /// many replicates the difference to the first arm was significant each way.
 pub fn pooled_cells(results: &Results) -> Vec<Vec<String>> {
     let fixed = |h: &str| fixed_label(results, h);
+    let p = fixed("p");
     let header = [
         "arm",
         "round",
@@ -526,10 +527,10 @@ pub fn pooled_cells(results: &Results) -> Vec<Vec<String>> {
         "per replicate",
         "spread",
         &fixed("vs first (within replicates)"),
-        "p",
+        &p,
         "replicates +/-",
         &fixed("vs previous round"),
-        "p ",
+        &format!("{p} "),
     ];
     let mut rows: Vec<Vec<String>> = vec![header.iter().map(|h| h.to_string()).collect()];
     for r in &results.pooled {
@@ -680,11 +681,14 @@ fn pct(x: f64) -> String {
 pub fn table(results: &Results) -> Vec<Vec<String>> {
     let anytime = results.saving.is_some();
     let fixed = |h: &str| fixed_label(results, h);
-    let (ci, first, previous) = (
+    let (ci, first, previous, p) = (
         fixed(&format!("{:.0}% CI", 100.0 * results.confidence)),
         fixed("vs first"),
         fixed("vs previous round"),
+        fixed("p"),
     );
+    // The second p column differs from the first by a trailing space.
+    let previous_p = format!("{p} ");
     let mut header = vec![
         "arm",
         "round",
@@ -692,9 +696,9 @@ pub fn table(results: &Results) -> Vec<Vec<String>> {
         "success",
         &ci,
         &first,
-        "p",
+        &p,
         &previous,
-        "p ",
+        &previous_p,
         "fail idle",
         "var idle",
         "var non-idle",
@@ -714,7 +718,7 @@ pub fn table(results: &Results) -> Vec<Vec<String>> {
     }
     .unwrap_or_else(|| "vs first (anytime)".to_owned());
     if anytime {
-        header.extend(["anytime CI", &versus, "stopped"]);
+        header.extend(["anytime CI", &versus, "p (anytime)", "stopped"]);
     }
     let mut rows: Vec<Vec<String>> = vec![header.iter().map(|h| h.to_string()).collect()];
     for r in &results.rows {
@@ -747,6 +751,7 @@ pub fn table(results: &Results) -> Vec<Vec<String>> {
                 a.and_then(|a| a.vs_first)
                     .map_or("-".into(), |i| format!("[{:+.1}, {:+.1}]", 100.0 * i.lo, 100.0 * i.hi)),
             );
+            cell.push(a.and_then(|a| a.vs_first_p).map_or("-".into(), |p| format!("{p:.3}")));
             cell.push(Some(stop_text(results, r)).filter(|t| !t.is_empty()).unwrap_or("-".into()));
         }
     }
@@ -826,7 +831,7 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
                  diff_vs_previous,previous_lo,previous_hi,previous_p_value,\
                  failures_idle_share,variance_idle,variance_active,mean_steps,mean_perturbations,unstable,\
                  collected,collected_successes,anytime_trials,anytime_lo,anytime_hi,anytime_diff_lo,anytime_diff_hi,\
-                 stop_reason,anytime_diff_confidence\n",
+                 stop_reason,anytime_diff_confidence,anytime_p_value\n",
             );
             for r in &results.rows {
                 let s = &r.summary;
@@ -842,6 +847,7 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
                     opt(a.and_then(|a| a.vs_first).map(|i| i.hi)),
                     csv_field(&stop_text(results, r)),
                     opt(a.and_then(|a| a.vs_first_confidence)),
+                    opt(a.and_then(|a| a.vs_first_p)),
                 ]
                 .join(",");
                 out += &format!(

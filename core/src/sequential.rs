@@ -396,6 +396,69 @@ impl Betting {
     }
 }
 
+/// The e-process a sequence's bets make against the mean 1/2 (a paired difference of
+/// 0), with the same predictable bets its intervals use:
+///
+/// - betting: the hedged capital `theta K+ + (1 - theta) K-` at m = 1/2 (bets truncated
+///   at c / m = 1);
+/// - empirical Bernstein: `(E+ + E-) / 2` with `E+- = exp(+-sum l_i (x_i - 1/2) - sum
+///   v_i psi(l_i))`, the supermartingales whose crossing of 2 / alpha excludes 1/2.
+///
+/// Under a true difference of 0 each is a nonnegative supermartingale started at 1, so
+/// its running maximum reaches 1/alpha with probability at most alpha, at any n; and
+/// whenever the interval at level 1 - alpha excludes 0, it has (so p <= alpha).
+#[derive(Debug, Clone, PartialEq)]
+struct Evidence {
+    kind: SequenceKind,
+    log_term: f64,
+    estimates: Estimates,
+    /// Betting: `K+` and `K-` at 1/2.
+    above: f64,
+    below: f64,
+    /// Empirical Bernstein: `sum l_i (x_i - 1/2)` and `sum v_i psi(l_i)`.
+    sum_gap: f64,
+    sum_penalty: f64,
+    /// The running maximum of the e-process (1 before any outcome).
+    best: f64,
+}
+
+impl Evidence {
+    fn new(kind: SequenceKind, confidence: f64) -> Evidence {
+        Evidence {
+            kind,
+            log_term: (2.0 / (1.0 - confidence)).ln(),
+            estimates: Estimates::new(),
+            above: 1.0,
+            below: 1.0,
+            sum_gap: 0.0,
+            sum_penalty: 0.0,
+            best: 1.0,
+        }
+    }
+
+    fn push(&mut self, x: f64) {
+        let (mean_before, lambda) = self.estimates.before_next(self.log_term);
+        self.estimates.add(x);
+        let gap = x - 0.5;
+        let e = match self.kind {
+            SequenceKind::Betting => {
+                let l = lambda.min(MAX_LAMBDA / 0.5);
+                self.above *= 1.0 + l * gap;
+                self.below *= 1.0 - l * gap;
+                THETA * self.above + (1.0 - THETA) * self.below
+            }
+            SequenceKind::EmpiricalBernstein => {
+                let l = lambda.min(MAX_LAMBDA);
+                let v = 4.0 * (x - mean_before) * (x - mean_before);
+                self.sum_gap += l * gap;
+                self.sum_penalty += v * (-(1.0 - l).ln() - l) / 4.0;
+                0.5 * ((self.sum_gap - self.sum_penalty).exp() + (-self.sum_gap - self.sum_penalty).exp())
+            }
+        };
+        self.best = self.best.max(e);
+    }
+}
+
 /// A confidence sequence for a success rate.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RateSequence(MeanSequence);
@@ -419,29 +482,44 @@ impl RateSequence {
 }
 
 /// A confidence sequence for the paired difference `rate(other) - rate(base)` over
-/// trials both arms ran, in [-1, 1].
+/// trials both arms ran, in [-1, 1], with the e-process against a difference of 0
+/// that its bets make ([`Evidence`]): an anytime-valid p-value beside the interval.
 #[derive(Debug, Clone, PartialEq)]
-pub struct DifferenceSequence(MeanSequence);
+pub struct DifferenceSequence {
+    sequence: MeanSequence,
+    evidence: Evidence,
+}
 
 impl DifferenceSequence {
     pub fn new(kind: SequenceKind, confidence: f64) -> DifferenceSequence {
-        DifferenceSequence(MeanSequence::new(kind, confidence))
+        DifferenceSequence {
+            sequence: MeanSequence::new(kind, confidence),
+            evidence: Evidence::new(kind, confidence),
+        }
     }
 
     /// Adds one trial's pair and returns the interval of the difference after it.
     pub fn push(&mut self, base: bool, other: bool) -> Interval {
         let d = f64::from(u8::from(other)) - f64::from(u8::from(base));
-        let i = self.0.push((d + 1.0) / 2.0);
+        let x = (d + 1.0) / 2.0;
+        self.evidence.push(x);
+        let i = self.sequence.push(x);
         Interval { lo: 2.0 * i.lo - 1.0, hi: 2.0 * i.hi - 1.0 }
     }
 
     pub fn interval(&self) -> Interval {
-        let i = self.0.interval();
+        let i = self.sequence.interval();
         Interval { lo: 2.0 * i.lo - 1.0, hi: 2.0 * i.hi - 1.0 }
     }
 
+    /// The anytime-valid p-value of "no difference" after the pairs so far:
+    /// `min(1, 1 / max_t E_t)`, valid at any stopping time (Ville's inequality).
+    pub fn p_value(&self) -> f64 {
+        (1.0 / self.evidence.best).min(1.0)
+    }
+
     pub fn n(&self) -> u64 {
-        self.0.n()
+        self.sequence.n()
     }
 }
 
@@ -521,6 +599,8 @@ pub struct Reading {
     pub stop: Option<Stop>,
     /// The paired interval after those trials.
     pub difference: Interval,
+    /// The anytime-valid p-value of "no difference" after them.
+    pub p_value: f64,
 }
 
 /// Reads an arm against the first arm from their outcomes on trials 0, 1, ... in trial
@@ -543,10 +623,10 @@ pub fn read(first: &[bool], arm: &[bool], rule: &StopRule) -> Reading {
         } else {
             continue;
         };
-        return Reading { trials, stop: Some(stop), difference };
+        return Reading { trials, stop: Some(stop), difference, p_value: sequence.p_value() };
     }
     let stop = (n as u32 >= rule.max_trials).then_some(Stop::MaxTrials);
-    Reading { trials: n as u32, stop, difference: sequence.interval() }
+    Reading { trials: n as u32, stop, difference: sequence.interval(), p_value: sequence.p_value() }
 }
 
 /// Where an arm stops against the first arm ([`read`]): the number of trials it needs
@@ -593,6 +673,11 @@ pub struct Anytime {
     /// budget when a family shares it (`None` for a first arm).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub vs_first_confidence: Option<f64>,
+    /// The anytime-valid p-value of "no difference" to the arm it is compared with,
+    /// from the e-process of the same bets (`None` for a first arm, and in records
+    /// written before it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vs_first_p: Option<f64>,
     /// Where and why it stopped (`None` while it runs, and for an evaluation the rule
     /// does not stop: see [`crate::spec::StoppingSpec`]).
     pub stop: Option<Stop>,
@@ -726,15 +811,15 @@ pub fn evaluate(spec: &Spec, outcomes: &Outcomes) -> BTreeMap<(u32, u32), Anytim
             let base = spec.baseline(arm);
             // Its reading's interval is after the same trials; an arm the rule does not
             // stop has none.
-            let vs_first = (base != arm).then(|| {
+            let versus = (base != arm).then(|| {
                 if let Some(reading) = readings.get(&arm) {
-                    return reading.difference;
+                    return (reading.difference, reading.p_value);
                 }
                 let mut d = DifferenceSequence::new(rule.sequence, rule.difference_confidence);
                 theirs[&base].iter().zip(mine).take(trials as usize).for_each(|(&b, &o)| {
                     d.push(b, o);
                 });
-                d.interval()
+                (d.interval(), d.p_value())
             });
             let against = (base != arm).then_some(base);
             let successes = mine.iter().take(trials as usize).filter(|&&s| s).count() as u32;
@@ -744,9 +829,10 @@ pub fn evaluate(spec: &Spec, outcomes: &Outcomes) -> BTreeMap<(u32, u32), Anytim
                     trials,
                     successes,
                     rate: rate.interval(),
-                    vs_first,
+                    vs_first: versus.map(|v| v.0),
                     against,
                     vs_first_confidence: against.map(|_| rule.difference_confidence),
+                    vs_first_p: versus.map(|v| v.1),
                     stop: stop.map(|s| s.1),
                 },
             );
@@ -805,6 +891,62 @@ mod tests {
         let mut d = DifferenceSequence::new(BETTING, 0.9);
         d.push(false, true);
         assert_eq!(d.push(false, true), Interval { lo: 2.0 * 251.5 / 2000.0 - 1.0, hi: 1.0 });
+    }
+
+    /// The e-process by hand at 90%. Betting, two pairs the other arm alone won (x = 1):
+    /// bets 5.880 and 4.178, truncated at c / (1/2) = 1, so K+ = 1.5^2 = 2.25 and
+    /// K- = 0.5^2 = 0.25; the hedged capital is 1.0 after one pair, 1.25 after two:
+    /// p = 1 / 1.25 = 0.8. Empirical Bernstein, one such pair: bet 1/2, v = 4 (1 - 1/2)^2
+    /// = 1, psi = (ln 2 - 1/2) / 4, so E+- = exp(+-1/4 - psi) average 0.9828 < 1: p = 1.
+    #[test]
+    fn the_anytime_p_value_by_hand() {
+        let mut d = DifferenceSequence::new(BETTING, 0.9);
+        d.push(false, true);
+        assert!((d.p_value() - 1.0).abs() < 1e-12, "{}", d.p_value());
+        d.push(false, true);
+        assert!((d.p_value() - 0.8).abs() < 1e-12, "{}", d.p_value());
+        let mut e = DifferenceSequence::new(EB, 0.9);
+        e.push(false, true);
+        let psi = (2f64.ln() - 0.5) / 4.0;
+        let average = 0.5 * ((0.25 - psi).exp() + (-0.25 - psi).exp());
+        assert!(average < 1.0 && (average - 0.98279).abs() < 1e-5, "{average}");
+        assert_eq!(e.p_value(), 1.0);
+    }
+
+    /// The anytime p-value is valid and agrees with the interval: under no difference
+    /// (20% of pairs discordant each way) it reaches 0.1 at some n of 2000 in under 10%
+    /// of 2000 streams, for both sequences; and on streams with a difference, whenever
+    /// the interval at 90% excludes 0 the p-value is at most 0.1.
+    #[test]
+    fn the_anytime_p_value_holds_its_level_and_follows_the_interval() {
+        for kind in [EB, BETTING] {
+            let rejected = (0..2000u64)
+                .filter(|&k| {
+                    let mut rng = Rng::new(derive_seed(91, k));
+                    let mut d = DifferenceSequence::new(kind, 0.9);
+                    for _ in 0..2000 {
+                        let u = rng.next_f64();
+                        d.push(u < 0.2, (0.2..0.4).contains(&u));
+                    }
+                    d.p_value() <= 0.1
+                })
+                .count();
+            eprintln!("{kind:?}: p <= 0.1 under no difference in {rejected} of 2000 streams");
+            assert!(rejected < 200, "{kind:?}: {rejected}");
+            let mut rng = Rng::new(17);
+            let mut separated = 0;
+            for _ in 0..200 {
+                let mut d = DifferenceSequence::new(kind, 0.9);
+                for _ in 0..500 {
+                    let i = d.push(rng.chance(0.5), rng.chance(0.62));
+                    if i.side_of_zero() != 0 {
+                        separated += 1;
+                        assert!(d.p_value() <= 0.1, "{kind:?}: {i:?} with p {}", d.p_value());
+                    }
+                }
+            }
+            assert!(separated > 0, "{kind:?}: no stream separated, the check proves nothing");
+        }
     }
 
     /// A difference separates from 0 exactly when its interval excludes 0: the grid has

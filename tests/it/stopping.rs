@@ -168,9 +168,20 @@ async fn betting_with_a_family_stops_where_the_pure_rule_does() {
     );
     assert!(text.contains("vs first (anytime, 95.00% each)"), "{text}");
     // The stopped arm's fixed-n intervals say they are fixed-n, in the text and the JSON.
-    for label in ["90% CI (fixed-n)", "vs first (fixed-n)", "vs previous round (fixed-n)", "anytime CI"] {
+    for label in [
+        "90% CI (fixed-n)",
+        "vs first (fixed-n)",
+        "vs previous round (fixed-n)",
+        "p (fixed-n)",
+        "anytime CI",
+        "p (anytime)",
+    ] {
         assert!(text.contains(label), "{label}: {text}");
     }
+    // The separated arm's anytime p-value is under the level its interval holds at.
+    assert!(matches!(results.rows[2].anytime.unwrap().stop, Some(Stop::Separated { .. })));
+    let p = results.rows[2].anytime.unwrap().vs_first_p.unwrap();
+    assert!(p <= 1.0 - rule.difference_confidence, "{p}");
     let fixed_n = "Wilson intervals and Newcombe paired differences at the stopped n (fixed-n, no anytime \
                    guarantee), anytime intervals: betting sequences";
     assert!(text.contains(fixed_n), "{text}");
@@ -188,6 +199,8 @@ async fn betting_with_a_family_stops_where_the_pure_rule_does() {
     let column = header.iter().position(|h| *h == "anytime_diff_confidence").unwrap();
     let noise_row: Vec<&str> = csv.lines().nth(3).unwrap().split(',').collect();
     assert_eq!(noise_row[column].parse::<f64>().unwrap(), rule.difference_confidence, "{csv}");
+    let p_column = header.iter().position(|h| *h == "anytime_p_value").unwrap();
+    assert_eq!(noise_row[p_column].parse::<f64>().unwrap(), p, "{csv}");
 }
 
 /// The confidence sequences agree with an independent implementation in Python
