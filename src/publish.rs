@@ -215,8 +215,13 @@ fn sweep_records(dir: &Path) -> anyhow::Result<Vec<(PathBuf, SweepRecord)>> {
 /// Rewrites `dir/README.md` from every sweep record in `dir`; returns the page.
 fn sweeps_page(dir: &Path) -> anyhow::Result<PathBuf> {
     let records: Vec<SweepRecord> = sweep_records(dir)?.into_iter().map(|(_, r)| r).collect();
+    write_sweeps_page(dir, &records)
+}
+
+/// Writes `dir/README.md` from the sweep `records` (in name order); returns the page.
+fn write_sweeps_page(dir: &Path, records: &[SweepRecord]) -> anyhow::Result<PathBuf> {
     let page = dir.join(docs::README);
-    write(&page, &docs::sweeps_page(&records))?;
+    write(&page, &docs::sweeps_page(records))?;
     Ok(page)
 }
 
@@ -244,28 +249,25 @@ pub fn rewrite(args: &PagesArgs) -> anyhow::Result<()> {
         }
         Err(e) => eprintln!("{}: kept with its Wald intervals: {e}", path.display()),
     };
-    let mut tasks: Vec<PathBuf> = Vec::new();
-    for entry in std::fs::read_dir(out).with_context(|| format!("{}: cannot list", out.display()))? {
-        tasks.push(entry?.path());
-    }
-    tasks.sort();
-    for dir in tasks.iter().filter(|d| d.join(docs::RECORD).is_file()) {
+    let mut records = Vec::new();
+    for (dir, mut record) in task_records(out)? {
         let path = dir.join(docs::RECORD);
-        let mut record: Published = read_record(&path)?;
         let outcome = reinterval::published(&mut record, kind);
         said(&path, &outcome);
         if let Ok(reinterval::Outcome::Recomputed(_)) = outcome {
             write(&path, &(serde_json::to_string_pretty(&record)? + "\n"))?;
             written.push(path);
-            written.extend(crate::report::result_figures(&record.results, dir, &mut false)?);
+            written.extend(crate::report::result_figures(&record.results, &dir, &mut false)?);
         }
         let files: Vec<PathBuf> = record.figures.iter().map(|f| out.join(f)).collect();
         let page = dir.join(docs::README);
-        write(&page, &crate::report::summary_page(&record.results, &files, dir)?)?;
+        write(&page, &crate::report::summary_page(&record.results, &files, &dir)?)?;
         written.push(page);
+        records.push(record);
     }
     let sweeps = out.join(SWEEPS);
     if sweeps.is_dir() {
+        let mut swept = Vec::new();
         for (path, mut record) in sweep_records(&sweeps)? {
             let outcome = reinterval::sweep(&mut record, kind);
             said(&path, &outcome);
@@ -274,10 +276,11 @@ pub fn rewrite(args: &PagesArgs) -> anyhow::Result<()> {
                 write(&path, &(serde_json::to_string_pretty(&record)? + "\n"))?;
                 written.push(path);
             }
+            swept.push(record);
         }
-        written.push(sweeps_page(&sweeps)?);
+        written.push(write_sweeps_page(&sweeps, &swept)?);
     }
-    written.extend(pages(out)?);
+    written.extend(write_pages(out, &records)?);
     for f in written {
         println!("{}", f.display());
     }
@@ -287,20 +290,34 @@ pub fn rewrite(args: &PagesArgs) -> anyhow::Result<()> {
 /// Rewrites `OUT/README.md` and `OUT/claims.md` from every `OUT/*/published.json`,
 /// in task order; returns the pages.
 pub fn pages(out: &Path) -> anyhow::Result<Vec<PathBuf>> {
-    let mut records: Vec<Published> = Vec::new();
+    let records: Vec<Published> = task_records(out)?.into_iter().map(|(_, r)| r).collect();
+    write_pages(out, &records)
+}
+
+/// Every `OUT/*/published.json`, with its folder, in task order.
+fn task_records(out: &Path) -> anyhow::Result<Vec<(PathBuf, Published)>> {
+    let mut records: Vec<(PathBuf, Published)> = Vec::new();
     let listing = std::fs::read_dir(out).with_context(|| format!("{}: cannot list", out.display()))?;
     for entry in listing {
-        let path = entry?.path().join(docs::RECORD);
+        let dir = entry?.path();
+        let path = dir.join(docs::RECORD);
         if !path.is_file() {
             continue;
         }
-        records.push(read_record(&path)?);
+        let record = read_record(&path)?;
+        records.push((dir, record));
     }
-    records.sort_by(|a, b| a.results.task.cmp(&b.results.task));
+    records.sort_by(|a, b| a.1.results.task.cmp(&b.1.results.task));
+    Ok(records)
+}
+
+/// Writes `OUT/README.md` and `OUT/claims.md` from `records` (in task order); returns
+/// the pages.
+fn write_pages(out: &Path, records: &[Published]) -> anyhow::Result<Vec<PathBuf>> {
     let readme = out.join(docs::README);
-    write(&readme, &docs::readme(&records, &out.display().to_string()))?;
+    write(&readme, &docs::readme(records, &out.display().to_string()))?;
     let claims = out.join(docs::CLAIMS);
-    write(&claims, &docs::claims(&records))?;
+    write(&claims, &docs::claims(records))?;
     Ok(vec![readme, claims])
 }
 

@@ -393,15 +393,15 @@ pub fn arm_line(results: &Results, name: &str, round: u32) -> Option<ArmLine> {
         });
     }
     let row = results.rows.iter().find(|r| r.name == name && r.round == round)?;
-    let side = row.vs_first.as_ref().map_or(0, |p| p.interval.side_of_zero());
+    let (above, below) = crate::results::replicate_sides([row]);
     Some(ArmLine {
         successes: row.summary.successes,
         episodes: row.summary.episodes,
         rate: row.summary.success_rate,
         interval: row.interval,
         replicate_rates: vec![row.summary.success_rate],
-        above: u32::from(side > 0),
-        below: u32::from(side < 0),
+        above,
+        below,
         vs_first: row.vs_first.clone(),
         vs_previous: row.vs_previous.clone(),
     })

@@ -338,14 +338,7 @@ fn pooled(spec: &Spec, rows: &[Row], eval: &[Trial], baseline: &dyn Fn(u32) -> u
             Some(previous) => members.iter().map(|(_, r)| (of(r.arm, previous), of(r.arm, round))).collect(),
             None => Vec::new(),
         };
-        let above = members
-            .iter()
-            .filter(|(_, r)| r.vs_first.as_ref().is_some_and(|p| p.interval.side_of_zero() == 1))
-            .count();
-        let below = members
-            .iter()
-            .filter(|(_, r)| r.vs_first.as_ref().is_some_and(|p| p.interval.side_of_zero() == -1))
-            .count();
+        let (above, below) = replicate_sides(members.iter().map(|(_, r)| *r));
         pooled.push(PooledRow {
             name,
             round,
@@ -364,12 +357,24 @@ fn pooled(spec: &Spec, rows: &[Row], eval: &[Trial], baseline: &dyn Fn(u32) -> u
                 .collect(),
             spread: if rates.is_empty() { 0.0 } else { spread },
             vs_first: pair_all(&against_first, spec.paired_interval, spec.confidence),
-            replicates_above: above as u32,
-            replicates_below: below as u32,
+            replicates_above: above,
+            replicates_below: below,
             vs_previous: pair_all(&against_previous, spec.paired_interval, spec.confidence),
         });
     }
     pooled
+}
+
+/// Of `rows` (a written arm's replicates in one round), how many have their own
+/// interval against the first arm above 0, and how many below.
+pub(crate) fn replicate_sides<'a>(rows: impl IntoIterator<Item = &'a Row>) -> (u32, u32) {
+    rows.into_iter().fold((0, 0), |(above, below), r| {
+        match r.vs_first.as_ref().map(|p| p.interval.side_of_zero()) {
+            Some(1) => (above + 1, below),
+            Some(-1) => (above, below + 1),
+            _ => (above, below),
+        }
+    })
 }
 
 /// One row per arm and round (rounds in order, arms in order); each arm is paired with

@@ -83,6 +83,22 @@ impl MeanSequence {
             MeanSequence::Betting(s) => &s.estimates,
         }
     }
+
+    fn kind(&self) -> SequenceKind {
+        match self {
+            MeanSequence::EmpiricalBernstein(_) => SequenceKind::EmpiricalBernstein,
+            MeanSequence::Betting(_) => SequenceKind::Betting,
+        }
+    }
+
+    /// The mean estimate and the untruncated bet the next outcome gets.
+    fn next_bet(&self) -> (f64, f64) {
+        let log_term = match self {
+            MeanSequence::EmpiricalBernstein(s) => s.log_term,
+            MeanSequence::Betting(s) => s.log_term,
+        };
+        self.estimates().before_next(log_term)
+    }
 }
 
 /// The running mean and variance estimates both sequences bet with, each regularised by
@@ -409,9 +425,6 @@ impl Betting {
 /// whenever the interval at level 1 - alpha excludes 0, it has (so p <= alpha).
 #[derive(Debug, Clone, PartialEq)]
 struct Evidence {
-    kind: SequenceKind,
-    log_term: f64,
-    estimates: Estimates,
     /// Betting: `K+` and `K-` at 1/2.
     above: f64,
     below: f64,
@@ -423,24 +436,14 @@ struct Evidence {
 }
 
 impl Evidence {
-    fn new(kind: SequenceKind, confidence: f64) -> Evidence {
-        Evidence {
-            kind,
-            log_term: (2.0 / (1.0 - confidence)).ln(),
-            estimates: Estimates::new(),
-            above: 1.0,
-            below: 1.0,
-            sum_gap: 0.0,
-            sum_penalty: 0.0,
-            best: 1.0,
-        }
+    fn new() -> Evidence {
+        Evidence { above: 1.0, below: 1.0, sum_gap: 0.0, sum_penalty: 0.0, best: 1.0 }
     }
 
-    fn push(&mut self, x: f64) {
-        let (mean_before, lambda) = self.estimates.before_next(self.log_term);
-        self.estimates.add(x);
+    /// Outcome `x` with the bet `sequence` gives it (`next_bet`, before the outcome).
+    fn push(&mut self, kind: SequenceKind, x: f64, (mean_before, lambda): (f64, f64)) {
         let gap = x - 0.5;
-        let e = match self.kind {
+        let e = match kind {
             SequenceKind::Betting => {
                 let l = lambda.min(MAX_LAMBDA / 0.5);
                 self.above *= 1.0 + l * gap;
@@ -492,17 +495,14 @@ pub struct DifferenceSequence {
 
 impl DifferenceSequence {
     pub fn new(kind: SequenceKind, confidence: f64) -> DifferenceSequence {
-        DifferenceSequence {
-            sequence: MeanSequence::new(kind, confidence),
-            evidence: Evidence::new(kind, confidence),
-        }
+        DifferenceSequence { sequence: MeanSequence::new(kind, confidence), evidence: Evidence::new() }
     }
 
     /// Adds one trial's pair and returns the interval of the difference after it.
     pub fn push(&mut self, base: bool, other: bool) -> Interval {
         let d = f64::from(u8::from(other)) - f64::from(u8::from(base));
         let x = (d + 1.0) / 2.0;
-        self.evidence.push(x);
+        self.evidence.push(self.sequence.kind(), x, self.sequence.next_bet());
         let i = self.sequence.push(x);
         Interval { lo: 2.0 * i.lo - 1.0, hi: 2.0 * i.hi - 1.0 }
     }

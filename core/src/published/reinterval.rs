@@ -108,18 +108,11 @@ pub fn results(
         redo(&mut c.paired, s, n, &format!("{} vs {} round {}", c.other, c.base, c.round))?;
     }
     // Which replicates' own intervals lie above or below 0 follows their new intervals.
-    let sides: Vec<(String, u32, i8)> = new
-        .rows
-        .iter()
-        .filter_map(|r| {
-            let replicate = r.replicate.as_ref()?;
-            Some((replicate.arm.clone(), r.round, r.vs_first.as_ref()?.interval.side_of_zero()))
-        })
-        .collect();
     for p in &mut new.pooled {
-        let of =
-            |side: i8| sides.iter().filter(|(a, r, s)| *a == p.name && *r == p.round && *s == side).count();
-        (p.replicates_above, p.replicates_below) = (of(1) as u32, of(-1) as u32);
+        let members = new.rows.iter().filter(|r| {
+            r.round == p.round && r.replicate.as_ref().is_some_and(|replicate| replicate.arm == p.name)
+        });
+        (p.replicates_above, p.replicates_below) = crate::results::replicate_sides(members);
     }
     new.paired_interval = kind;
     new.intervals = crate::results::intervals_text(&new);
