@@ -306,6 +306,8 @@ fn bench_spec(trials: u32, batch: u32, policy: String, name: &str) -> Spec {
         idle: None,
         replicates: 1,
         sweep: None,
+        confirm: None,
+        confirms: None,
         arms: vec![Arm {
             name: "base".into(),
             policy: "p".into(),

@@ -118,6 +118,8 @@ async fn orchestrated(
         idle: None,
         replicates: 1,
         sweep: None,
+        confirm: None,
+        confirms: None,
         arms: vec![Arm {
             name: "arm".into(),
             policy: "policy".into(),

@@ -843,6 +843,160 @@ pub fn report_cmd(args: &ReportArgs, data_dir: &Path) -> anyhow::Result<()> {
     })
 }
 
+/// Follows `ids` to their end, each experiment then its `[confirm]` confirmation (which
+/// the coordinator submits as the experiment's last stage), while a worker of this
+/// process runs their jobs; returns their states. A first signal finishes what the
+/// worker is doing, gives the rest back, closes the database and exits 130 (the same
+/// command resumes); a second exits at once.
+async fn locally(
+    embedded: Embedded,
+    worker_config: WorkerConfig,
+    control: &mut client::Control,
+    ids: &[String],
+    who: &str,
+) -> anyhow::Result<(Embedded, Vec<String>, worker::remote::WorkerStats)> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let mut interrupts = Interrupts::new();
+    let worker = tokio::spawn(worker::remote::run(worker_config, Arc::clone(&stop)));
+    let follow = async {
+        let mut states = Vec::new();
+        for id in ids {
+            let state = watch(control, id, false).await?;
+            if state == ExperimentState::Done.as_str() {
+                for c in results(control, id).await?.confirmations {
+                    if c.state == ExperimentState::Running.as_str() {
+                        eprintln!(
+                            "{who}: confirming {} on {} fresh trials per policy (experiment {})",
+                            &id[..12.min(id.len())],
+                            c.trials,
+                            &c.experiment_id[..12]
+                        );
+                        watch(control, &c.experiment_id, false).await?;
+                    }
+                }
+            }
+            states.push(state);
+        }
+        anyhow::Ok(states)
+    };
+    let states = tokio::select! {
+        states = follow => Some(states?),
+        () = interrupts.next() => None,
+    };
+    stop.store(true, Ordering::Relaxed);
+    if states.is_none() {
+        eprintln!("{who}: stopping: {STOPPING}");
+        let who = who.to_owned();
+        tokio::spawn(async move {
+            interrupts.next().await;
+            eprintln!("{who}: stopping now: the unfinished jobs run again on the next run");
+            std::process::exit(130);
+        });
+    }
+    let stats = worker.await?.map_err(anyhow::Error::msg)?;
+    let Some(states) = states else {
+        // Stopped before the end: what the worker was doing is finished and recorded,
+        // its other jobs given back; the database closed, the same command resumes.
+        embedded.close().await?;
+        eprintln!(
+            "{who}: stopped after {} episodes and {} training jobs this run; the same command resumes",
+            stats.episodes, stats.outputs
+        );
+        std::process::exit(130);
+    };
+    Ok((embedded, states, stats))
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ConfirmArgs {
+    #[command(flatten)]
+    source: ReadFrom,
+    /// Experiment id (or a prefix, or its name).
+    experiment: String,
+    /// Fresh trials per policy; default: the spec's `[confirm] trials`, else its `trials`.
+    #[arg(long)]
+    trials: Option<u32>,
+    /// Simulations in parallel, on the data directory's database (with --coordinator,
+    /// the cluster's workers run it); default: one per CPU thread.
+    #[arg(long)]
+    slots: Option<usize>,
+    #[arg(long, default_value = "table", value_parser = ["table", "csv", "json"])]
+    format: String,
+}
+
+/// `flywheel confirm`: an ended experiment's policies run again on fresh trials (the
+/// database's next confirmation seed) as an experiment of their own, then the
+/// experiment's table with each claim beside its confirmation. On the data directory's
+/// database a local worker runs it; with --coordinator the cluster's workers do, and
+/// this follows it.
+pub fn confirm_cmd(args: &ConfirmArgs, data_dir: &Path, assets: Option<&Path>) -> anyhow::Result<()> {
+    let assets = crate::explicit_assets(assets)?;
+    runtime()?.block_on(async {
+        let request =
+            |id: &str| pb::ConfirmRequest { experiment_id: id.to_owned(), trials: args.trials.unwrap_or(0) };
+        let announce = |c: &pb::ConfirmReply| {
+            eprintln!(
+                "confirm: experiment {} ({}), confirmation {} on seed {:#x}",
+                &c.experiment_id[..12],
+                if c.created { "new" } else { "submitted before" },
+                c.index,
+                c.seed
+            )
+        };
+        let (mut control, embedded) = match &args.source.coordinator {
+            Some(_) => {
+                let (mut control, _, _) = open_source(&args.source, data_dir).await?;
+                let c = control
+                    .confirm(request(&args.experiment))
+                    .await
+                    .map_err(status_err("confirm"))?
+                    .into_inner();
+                announce(&c);
+                watch(&mut control, &c.experiment_id, false).await?;
+                (control, None)
+            }
+            None => {
+                let db = data_dir.join(coordinator::DB_FILE_NAME);
+                if !db.is_file() {
+                    bail!("{}: no database here: give the --data-dir `flywheel run` used", db.display());
+                }
+                let embedded = Embedded::start(data_dir, false, None).await?;
+                let (mut control, _) = control(&embedded.remote).await?;
+                let c = control
+                    .confirm(request(&args.experiment))
+                    .await
+                    .map_err(status_err("confirm"))?
+                    .into_inner();
+                announce(&c);
+                let slots = args.slots.unwrap_or_else(crate::default_threads);
+                let worker_config =
+                    embedded.local_worker("local", slots, data_dir.join("worker-cache"), assets);
+                let (embedded, states, _) = locally(
+                    embedded,
+                    worker_config,
+                    &mut control,
+                    std::slice::from_ref(&c.experiment_id),
+                    "confirm",
+                )
+                .await?;
+                if let Some(state) = states.iter().find(|s| *s != ExperimentState::Done.as_str()) {
+                    bail!(
+                        "confirmation {} ended {state}: `flywheel status` shows why",
+                        &c.experiment_id[..12]
+                    );
+                }
+                (control, Some(embedded))
+            }
+        };
+        let r = results(&mut control, &args.experiment).await?;
+        print!("{}", render(&r, &args.format).map_err(anyhow::Error::msg)?);
+        if let Some(e) = embedded {
+            e.close().await?;
+        }
+        anyhow::Ok(())
+    })
+}
+
 /// `flywheel run`: the embedded coordinator on DATA_DIR/flywheel.db, listening on
 /// loopback with a fresh token, and a local worker with `--slots` slots, through the
 /// same gRPC paths as a cluster. Every stage of the spec's pipeline runs here; a
@@ -890,41 +1044,8 @@ pub fn run(args: &RunArgs, data_dir: &Path, assets: Option<&Path>) -> anyhow::Re
             );
             ids.push(id);
         }
-        let stop = Arc::new(AtomicBool::new(false));
         let worker_config = embedded.local_worker("local", slots, data_dir.join("worker-cache"), assets);
-        let mut interrupts = Interrupts::new();
-        let worker = tokio::spawn(worker::remote::run(worker_config, Arc::clone(&stop)));
-        let follow = async {
-            let mut states = Vec::new();
-            for id in &ids {
-                states.push(watch(&mut control, id, false).await?);
-            }
-            anyhow::Ok(states)
-        };
-        let states = tokio::select! {
-            states = follow => Some(states?),
-            () = interrupts.next() => None,
-        };
-        stop.store(true, Ordering::Relaxed);
-        if states.is_none() {
-            eprintln!("run: stopping: {STOPPING}");
-            tokio::spawn(async move {
-                interrupts.next().await;
-                eprintln!("run: stopping now: the unfinished jobs run again on the next run");
-                std::process::exit(130);
-            });
-        }
-        let stats = worker.await?.map_err(anyhow::Error::msg)?;
-        let Some(states) = states else {
-            // Stopped before the end: what the worker was doing is finished and recorded,
-            // its other jobs given back; the database closed, the same command resumes.
-            embedded.close().await?;
-            eprintln!(
-                "run: stopped after {} episodes and {} training jobs this run; the same command resumes",
-                stats.episodes, stats.outputs
-            );
-            std::process::exit(130);
-        };
+        let (embedded, states, stats) = locally(embedded, worker_config, &mut control, &ids, "run").await?;
         let mut all = Vec::new();
         for id in &ids {
             let r = results(&mut control, id).await?;

@@ -74,6 +74,9 @@ enum Command {
     Results(cluster::ResultsArgs),
     /// Writes an experiment's figures (SVG and PNG) and a Markdown summary.
     Report(cluster::ReportArgs),
+    /// Confirms an ended experiment's claims on fresh trials: its policies run again,
+    /// each with its strategy, on start states no experiment used.
+    Confirm(cluster::ConfirmArgs),
     /// Runs an experiment spec on this machine: an embedded coordinator on the data
     /// directory's database and a local worker pool, through the same code paths.
     Run(cluster::RunArgs),
@@ -143,6 +146,9 @@ fn main() -> ExitCode {
         Command::Report(args) => cluster::report_cmd(&args, &cli.data_dir).map(|()| ExitCode::SUCCESS),
         Command::Run(args) => {
             cluster::run(&args, &cli.data_dir, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS)
+        }
+        Command::Confirm(args) => {
+            cluster::confirm_cmd(&args, &cli.data_dir, cli.assets.as_deref()).map(|()| ExitCode::SUCCESS)
         }
         Command::Publish(args) => publish::run(&args, &cli.data_dir).map(|()| ExitCode::SUCCESS),
         Command::Pages(args) => publish::rewrite(&args).map(|()| ExitCode::SUCCESS),

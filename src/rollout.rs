@@ -333,6 +333,9 @@ fn table(
         pooled: Vec::new(),
         saving: None,
         sweep: None,
+        confirms: None,
+        confirmations: Vec::new(),
+        searched_before: None,
     };
     results.intervals = intervals_text(&results);
     results

@@ -537,6 +537,24 @@ impl Db {
             .collect()
     }
 
+    /// Every experiment's round-0 rollout policies (artifact hashes or served ids), as
+    /// (experiment id, policy): what a search over specs shares.
+    pub async fn round0_policies(&self) -> Result<Vec<(String, String)>> {
+        let rows = sqlx::query(
+            "SELECT DISTINCT experiment_id, json_extract(payload_json, '$.policy') FROM jobs \
+             WHERE kind = 'rollout' AND round = 0 AND payload_json IS NOT NULL",
+        )
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter()
+            .filter_map(|r| match (r.try_get(0), r.try_get::<Option<String>, _>(1)) {
+                (Ok(e), Ok(Some(p))) => Some(Ok((e, p))),
+                (Err(e), _) | (_, Err(e)) => Some(Err(e.into())),
+                _ => None,
+            })
+            .collect()
+    }
+
     /// The recorded trials of an experiment: (arm, round, trial, success).
     pub async fn recorded_trials(&self, experiment_id: &str) -> Result<Vec<(u32, u32, u32, bool)>> {
         let rows = sqlx::query("SELECT arm, round, trial, success FROM episodes WHERE experiment_id = ?")

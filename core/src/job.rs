@@ -93,6 +93,13 @@ pub struct ServedPolicy {
     pub token_env: Option<String>,
 }
 
+/// The seed family of the checkpoint-selection start states: selection trial `i` starts
+/// from episode seed `derive_seed(SELECT_STREAM, i)`, whatever the training seed, so
+/// every replicate is judged on the same states. Experiments draw their trials from
+/// their own seed (`trial_seed(seed, i)`), so these are never evaluation trials (and a
+/// confirmation's seed is never this one: `crate::confirm::allocate`).
+pub const SELECT_STREAM: u64 = 0x5e1e_c7ed_c4ec_6b00;
+
 /// The episode seed of trial `trial`: the same in every arm (common random numbers).
 pub fn trial_seed(seed: u64, trial: u32) -> u64 {
     derive_seed(seed, u64::from(trial))

@@ -7,6 +7,7 @@
 
 pub mod bundle;
 pub mod chunking;
+pub mod confirm;
 pub mod coverage;
 pub mod dataset;
 pub mod episode;

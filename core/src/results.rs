@@ -4,6 +4,8 @@
 //! from plain data: the arms and the recorded trials (arm, round, trial, metrics),
 //! whether they come from the coordinator's database or a local `flywheel rollout`.
 
+use std::collections::BTreeMap;
+
 use serde::{Deserialize, Serialize};
 
 use crate::metrics::{EpisodeMetrics, Summary, paired};
@@ -193,6 +195,17 @@ pub struct Results {
     /// Which point of a sweep the experiment is.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub sweep: Option<crate::spec::SweepPoint>,
+    /// When the experiment is a confirmation: what it confirms.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub confirms: Option<crate::confirm::Confirms>,
+    /// The experiment's confirmations, oldest first, each with its claims checked.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub confirmations: Vec<crate::confirm::Confirmation>,
+    /// Experiments run on the same evaluation trials before this one (the same task and
+    /// trials seed, a round-0 policy in common): the size of the search its table's
+    /// claims come out of. `None` where the database was not asked.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub searched_before: Option<u32>,
 }
 
 /// A recorded episode, as listed for reports.
@@ -237,17 +250,7 @@ impl EpisodeRef {
 /// one row per evaluation stage, on its evaluation trials; collected episodes are
 /// counted beside the row of the policy that collected them.
 pub fn compute(id: &str, state: ExperimentState, spec: &Spec, arms: &[Arm], episodes: &[Trial]) -> Results {
-    // eval_trials(r) <= trials (the spec checks it): evaluation and collection never overlap.
-    let recorded: Vec<&Trial> = episodes.iter().filter(|e| e.trial < spec.eval_trials(e.round)).collect();
-    let mut outcomes = Outcomes::new();
-    for e in &recorded {
-        outcomes.record(spec, e.arm, e.round, e.trial, e.metrics.success);
-    }
-    let anytime = sequential::evaluate(spec, &outcomes);
-    // A stopped evaluation counts its trials before the stopping point only.
-    let counts =
-        |e: &Trial| anytime.get(&(e.arm, e.round)).is_none_or(|a| a.stop.is_none() || e.trial < a.trials);
-    let eval: Vec<Trial> = recorded.iter().filter(|e| counts(e)).map(|&e| e.clone()).collect();
+    let Counted { recorded, anytime, eval } = counted(spec, episodes);
     let collected: Vec<&Trial> = episodes.iter().filter(|e| spec.is_collection_trial(e.trial)).collect();
     // Each arm is compared with the first arm of its replicate.
     let baseline = |arm: u32| spec.baseline(arm);
@@ -264,7 +267,7 @@ pub fn compute(id: &str, state: ExperimentState, spec: &Spec, arms: &[Arm], epis
     let saving = spec.stop_rule(0).map(|rule| Saving {
         counted: eval.len() as u64,
         fixed: spec.stages().iter().filter(|s| matches!(s, Stage::Eval { .. })).map(|s| s.units(spec)).sum(),
-        past_stop: (recorded.len() - eval.len()) as u64,
+        past_stop: (recorded - eval.len()) as u64,
         sequence: rule.sequence,
         family: spec.stopping.map(|s| s.family).unwrap_or_default(),
         levels: (0..=spec.round_count())
@@ -296,9 +299,54 @@ pub fn compute(id: &str, state: ExperimentState, spec: &Spec, arms: &[Arm], epis
         pooled,
         saving,
         sweep: spec.sweep.clone(),
+        confirms: spec.confirms.clone(),
+        confirmations: Vec::new(),
+        searched_before: None,
     };
     results.intervals = intervals_text(&results);
     results
+}
+
+/// The evaluation trials of `spec` that its table counts: under anytime stopping, a
+/// stopped evaluation's trials before its stopping point only.
+struct Counted {
+    /// Evaluation trials recorded (collection trials left out).
+    recorded: usize,
+    anytime: BTreeMap<(u32, u32), Anytime>,
+    eval: Vec<Trial>,
+}
+
+fn counted(spec: &Spec, episodes: &[Trial]) -> Counted {
+    // eval_trials(r) <= trials (the spec checks it): evaluation and collection never overlap.
+    let recorded: Vec<&Trial> = episodes.iter().filter(|e| e.trial < spec.eval_trials(e.round)).collect();
+    let mut outcomes = Outcomes::new();
+    for e in &recorded {
+        outcomes.record(spec, e.arm, e.round, e.trial, e.metrics.success);
+    }
+    let anytime = sequential::evaluate(spec, &outcomes);
+    // A stopped evaluation counts its trials before the stopping point only.
+    let counts =
+        |e: &Trial| anytime.get(&(e.arm, e.round)).is_none_or(|a| a.stop.is_none() || e.trial < a.trials);
+    let eval: Vec<Trial> = recorded.iter().filter(|e| counts(e)).map(|&e| e.clone()).collect();
+    Counted { recorded: recorded.len(), anytime, eval }
+}
+
+/// The evaluation trials of `spec` its table counts (see [`compute`]).
+pub fn counted_trials(spec: &Spec, episodes: &[Trial]) -> Vec<Trial> {
+    counted(spec, episodes).eval
+}
+
+/// The round-0 comparisons `pairs` (base arm, other arm) of `trials` pooled: the
+/// pairs of each on the trials both sides have, together.
+pub fn pair_arms(
+    trials: &[Trial],
+    pairs: &[(u32, u32)],
+    kind: PairedInterval,
+    confidence: f64,
+) -> Option<Paired> {
+    let comparisons: Vec<(Vec<&Trial>, Vec<&Trial>)> =
+        pairs.iter().map(|&(b, o)| (episodes_of(trials, b, 0), episodes_of(trials, o, 0))).collect();
+    pair_all(&comparisons, kind, confidence)
 }
 
 /// The rows of replicated arms pooled per written arm and round.
@@ -504,7 +552,7 @@ pub fn table_paired(p: Option<&Paired>) -> (String, String) {
 }
 
 /// Rows of cells as left-aligned columns.
-fn aligned(rows: &[Vec<String>]) -> String {
+pub(crate) fn aligned(rows: &[Vec<String>]) -> String {
     let columns = rows.first().map_or(0, Vec::len);
     let widths: Vec<usize> =
         (0..columns).map(|c| rows.iter().map(|r| r[c].len()).max().unwrap_or(0)).collect();
@@ -892,6 +940,7 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
             if !results.pooled.is_empty() {
                 out += &pooled_table(results);
             }
+            out += &crate::confirm::claims_text(results);
             for (stage, hash) in &results.policies {
                 out += &format!("policy {stage}: sha256:{}\n", &hash[..16.min(hash.len())]);
             }

@@ -4,6 +4,7 @@
 mod architecture;
 mod cli;
 mod cluster;
+mod confirm;
 mod dashboard;
 mod demos;
 mod deploy;

@@ -225,6 +225,21 @@ impl pb::control_server::Control for Coordinator {
         }))
     }
 
+    async fn confirm(
+        &self,
+        request: Request<pb::ConfirmRequest>,
+    ) -> Result<Response<pb::ConfirmReply>, Status> {
+        let req = self.admit(request, Role::Admin)?;
+        let c =
+            Coordinator::confirm(self, &req.experiment_id, (req.trials > 0).then_some(req.trials)).await?;
+        Ok(Response::new(pb::ConfirmReply {
+            experiment_id: c.experiment_id,
+            created: c.created,
+            index: c.index,
+            seed: c.seed,
+        }))
+    }
+
     async fn cancel(&self, request: Request<pb::CancelRequest>) -> Result<Response<pb::CancelReply>, Status> {
         let experiment_id = self.admit_write(request, Role::Admin)?.experiment_id;
         let row = self.experiment_row(&experiment_id).await?;
@@ -355,6 +370,7 @@ impl Coordinator {
         let trials: Vec<results::Trial> = episodes.into_iter().map(EpisodeRow::into_trial).collect();
         let mut results = results::compute(&row.id, row.state, &spec, &arms, &trials);
         results.policies = policies;
+        self.with_confirmations(&row, &spec, &mut results).await?;
         Ok(results)
     }
 

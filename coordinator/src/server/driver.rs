@@ -448,19 +448,32 @@ impl Coordinator {
         let ended = {
             let scheduler = self.inner.scheduler.lock().expect("scheduler lock");
             let experiments = self.inner.experiments.lock().expect("experiments lock");
-            experiments.get(experiment_id).and_then(|running| match scheduler.progress(experiment_id) {
-                Progress::Running => None,
-                // A stage it needs is being made by another experiment.
-                _ if !running.waiting.is_empty() => None,
-                Progress::Failed => Some(ExperimentState::Failed),
-                Progress::Done if pipeline::complete(&running.spec, &running.facts(&scheduler)) => {
-                    Some(ExperimentState::Done)
-                }
-                // Every job ended yet stages are missing: a stage could not be planned.
-                Progress::Done => Some(ExperimentState::Failed),
+            experiments.get(experiment_id).and_then(|running| {
+                let state = match scheduler.progress(experiment_id) {
+                    Progress::Running => None,
+                    // A stage it needs is being made by another experiment.
+                    _ if !running.waiting.is_empty() => None,
+                    Progress::Failed => Some(ExperimentState::Failed),
+                    Progress::Done if pipeline::complete(&running.spec, &running.facts(&scheduler)) => {
+                        Some(ExperimentState::Done)
+                    }
+                    // Every job ended yet stages are missing: a stage could not be planned.
+                    Progress::Done => Some(ExperimentState::Failed),
+                };
+                let confirm = running.spec.confirm.is_some().then(|| running.spec.clone());
+                state.map(|s| (s, confirm))
             })
         };
-        if let Some(state) = ended {
+        if let Some((state, confirm)) = ended {
+            // `[confirm]`, the last stage: submitted before the experiment reads done, so
+            // that whoever waits for it finds its confirmation there. A confirmation that
+            // cannot be made is an event; the experiment's own results stand.
+            if let (ExperimentState::Done, Some(spec)) = (state, confirm)
+                && let Err(e) = Box::pin(self.confirm_spec(experiment_id, &spec, None, true)).await
+            {
+                let detail = format!("{experiment_id}: [confirm]: {}", e.message());
+                let _ = self.inner.db.record_event("confirm", &detail).await;
+            }
             // Wait for the writer to commit what came before.
             let _ = self.commit(vec![], vec![]).await;
             match self.inner.db.set_experiment_state(experiment_id, state).await {

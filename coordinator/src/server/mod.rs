@@ -29,6 +29,7 @@ use crate::db::{Db, EpisodeRow, JobUpdate};
 mod artifacts;
 mod auth;
 mod clock;
+mod confirm;
 mod control_api;
 mod dashboard;
 mod driver;
@@ -40,6 +41,7 @@ use artifacts::{Partial, database_gone, lock};
 use auth::Role;
 pub use auth::{MIN_TOKEN_BYTES, Tokens};
 pub use clock::Clock;
+pub use confirm::Confirmed;
 use driver::{job_update, load, stage_key, stored_spec};
 use wire::{internal, work_of};
 pub use worker_api::MAX_BATCH_REPORTS;
@@ -193,6 +195,8 @@ struct Inner {
     /// Held while planning new stages, so that two finishing jobs do not both create
     /// the stage they unlock.
     advancing: tokio::sync::Mutex<()>,
+    /// Held while a confirmation draws its index and seed.
+    confirming: tokio::sync::Mutex<()>,
     writer: mpsc::Sender<Write>,
     /// Bumped on every recorded trial or state change; status streams watch it.
     progress: watch::Sender<u64>,
@@ -408,6 +412,7 @@ impl Coordinator {
             scheduler: Mutex::new(scheduler),
             experiments: Mutex::new(experiments),
             advancing: tokio::sync::Mutex::new(()),
+            confirming: tokio::sync::Mutex::new(()),
             writer,
             progress,
             gone: gone.clone(),

@@ -12,7 +12,32 @@ impl Spec {
         self.check_replicates()?;
         self.check_arms()?;
         self.check_rounds()?;
-        self.check_stopping()
+        self.check_stopping()?;
+        self.check_confirm()
+    }
+
+    /// `[confirm]`, and a confirmation's record of what it confirms.
+    fn check_confirm(&self) -> Result<(), (Field, String)> {
+        if let Some(c) = &self.confirm {
+            limits::count("confirm.trials", c.trials.into(), 1, limits::TRIALS.into())
+                .and_then(|()| limits::jobs("confirm.trials", c.trials, self.batch.min(c.trials)))
+                .map_err(|e| (Field::Confirm, format!("[confirm]: {e}")))?;
+        }
+        if let Some(c) = &self.confirms {
+            if self.confirm.is_some() {
+                return Err((
+                    Field::Confirm,
+                    "a confirmation does not confirm itself: drop [confirm]".to_owned(),
+                ));
+            }
+            if c.arms.len() != self.arms.len() {
+                return Err((
+                    Field::Confirm,
+                    format!("confirms.arms lists {} policies for {} arms", c.arms.len(), self.arms.len()),
+                ));
+            }
+        }
+        Ok(())
     }
 
     /// The task, name, counts, confidence, execution, idle detector and policies.

@@ -446,6 +446,8 @@ struct RawSpec {
     /// Read by [`sweep::parse_points`]; [`parse`] refuses it.
     #[serde(default)]
     sweep: Option<Spanned<toml::Value>>,
+    #[serde(default)]
+    confirm: Option<Spanned<crate::confirm::ConfirmSpec>>,
 }
 
 fn default_replicates() -> Spanned<u32> {
@@ -603,6 +605,13 @@ pub struct Spec {
     /// written without one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub sweep: Option<SweepPoint>,
+    /// `[confirm]`: once every stage is done, the coordinator confirms the experiment's
+    /// claims on fresh trials (see [`crate::confirm`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub confirm: Option<crate::confirm::ConfirmSpec>,
+    /// Set only in a confirmation's spec, which the coordinator makes: what it confirms.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub confirms: Option<crate::confirm::Confirms>,
 }
 
 fn one() -> u32 {
@@ -656,6 +665,7 @@ pub enum Field {
     Train(String),
     Rounds,
     Stopping,
+    Confirm,
     Replicates,
     Arms,
     ArmName(usize),
@@ -824,6 +834,8 @@ fn parse_text(origin: &str, text: &str, sweep: bool) -> Result<Spec, SpecError> 
             })
             .collect::<Result<_, SpecError>>()?,
         sweep: None,
+        confirm: raw.confirm.as_ref().map(|c| *c.get_ref()),
+        confirms: None,
     };
     spec.check().map_err(|(field, message)| {
         let arm = |i: usize| &raw.arms.get_ref()[i];
@@ -846,6 +858,7 @@ fn parse_text(origin: &str, text: &str, sweep: bool) -> Result<Spec, SpecError> 
                 .unwrap_or_else(|| key_span(text, &format!("[train.{name}]"))),
             Field::Rounds => raw.rounds.as_ref().map_or(0..0, Spanned::span),
             Field::Stopping => raw.stopping.as_ref().map_or(0..0, Spanned::span),
+            Field::Confirm => raw.confirm.as_ref().map_or(0..0, Spanned::span),
             Field::Replicates => raw.replicates.span(),
             Field::Arms => raw.arms.span(),
             Field::ArmName(i) => arm(i).name.span(),

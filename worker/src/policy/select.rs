@@ -20,11 +20,7 @@ use crate::rollout::{RolloutConfig, rollout};
 use crate::task::Task;
 use crate::{Error, Result};
 
-/// The seed family of the checkpoint-selection start states: selection trial `i` starts
-/// from episode seed `derive_seed(SELECT_STREAM, i)`, whatever the training seed, so
-/// every replicate is judged on the same states. Experiments draw their trials from
-/// their own seed (`trial_seed(seed, i)`), so these are never evaluation trials.
-pub const SELECT_STREAM: u64 = 0x5e1e_c7ed_c4ec_6b00;
+pub use flywheel_core::job::SELECT_STREAM;
 
 /// The episode seed of selection trial `i`.
 pub fn select_seed(i: u32) -> u64 {
