@@ -50,5 +50,13 @@ if [ -z "$suffix" ]; then
         --out docs/results/act/t60
     python3 scripts/act_results.py "flywheel-data/$name" docs/results/act/aloha-transfer-cube/published.json \
         docs/results/act/t60/aloha-transfer-cube/published.json >docs/results/act/results.json
+    # The next lever on the same demonstrations, trials and draws: 7 epochs instead of 5
+    # (chosen from the held-out curves above), PIP at T 60.
+    name=act-transfer-cube-e7
+    $flywheel --data-dir "flywheel-data/$name" run "experiments/$name.toml"
+    $flywheel --data-dir "flywheel-data/$name" publish "$name" --spec "experiments/$name.toml" \
+        --out docs/results/act/e7
+    python3 scripts/act_results.py "flywheel-data/$name" docs/results/act/e7/aloha-transfer-cube/published.json \
+        >docs/results/act/e7/results.json
 fi
 echo "results: $out/README.md, $out/claims.md"

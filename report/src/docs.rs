@@ -243,6 +243,7 @@ fn task_section(p: &Published) -> String {
         }
     );
     md += &markdown_table(&results::pooled_cells(r));
+    md += &confirmation_section(r);
     md += "\n### Policies\n\n";
     for (stage, hash) in &r.policies {
         md += &format!("- {stage}: `sha256:{hash}`\n");
@@ -259,6 +260,41 @@ fn task_section(p: &Published) -> String {
     md += &markdown_table(&coordinate_rows(p, arms::BASE));
     md += "\n### Idle measures on base failures\n\n";
     md += &measure_section(p);
+    md
+}
+
+/// The experiment's confirmations (`flywheel confirm`, `[confirm]`): every claim of the
+/// tables beside the same comparison on fresh trials, and the size of the search; empty
+/// without either.
+fn confirmation_section(r: &results::Results) -> String {
+    let mut md = String::new();
+    if r.confirmations.is_empty() && r.searched_before.is_none_or(|n| n == 0) {
+        return md;
+    }
+    md += "\n### Confirmation on fresh trials\n\n";
+    if let Some(n) = r.searched_before.filter(|&n| n > 0) {
+        md += &format!(
+            "{n} earlier experiment{} ran on these evaluation trials (the same task, trials seed and a round-0 \
+             policy in common): the table's intervals do not know it.\n\n",
+            if n == 1 { "" } else { "s" }
+        );
+    }
+    for c in &r.confirmations {
+        let confirmed =
+            c.claims.iter().filter(|x| x.verdict == flywheel_core::confirm::Verdict::Confirmed).count();
+        md += &format!(
+            "Confirmation {} (`{}`, {}): every policy above again, with its strategy, on {} fresh trials from \
+             seed `{:#x}` (no experiment's, demonstrations' or selection's); {confirmed} of {} claims confirmed.\n\n",
+            c.index,
+            &c.experiment_id[..12.min(c.experiment_id.len())],
+            c.state,
+            c.trials,
+            c.seed,
+            c.claims.len()
+        );
+        md += &markdown_table(&flywheel_core::confirm::claim_cells(c));
+        md += "\n";
+    }
     md
 }
 

@@ -133,3 +133,38 @@ fn claims_read_the_numbers_they_name() {
     assert!(readme.contains("![t/fig3-success](t/fig3-success.svg)"), "{readme}");
     assert!(readme.contains("| wall time | 1 h 00 min |"), "{readme}");
 }
+
+#[test]
+fn a_confirmation_shows_beside_its_claims() {
+    use flywheel_core::confirm::{Claim, ClaimKind, Confirmation, Verdict};
+    let plain = record("aloha-insertion", [5, 9, 9, 6, 5, 2]);
+    // Without a confirmation or a search, no section.
+    assert!(!readme(std::slice::from_ref(&plain), "docs/results").contains("Confirmation on fresh trials"));
+    let mut confirmed = plain.clone();
+    let pip = confirmed.results.rows[1].vs_first.clone().unwrap();
+    confirmed.results.searched_before = Some(2);
+    confirmed.results.confirmations = vec![Confirmation {
+        experiment_id: "c0ffee00c0ffee00".into(),
+        index: 0,
+        seed: 0xabc,
+        state: "done".into(),
+        trials: 500,
+        claims: vec![Claim {
+            label: "pip r0 vs base r0".into(),
+            kind: ClaimKind::VsFirst,
+            pooled: false,
+            exploratory: pip.clone(),
+            confirmation: Some(pip),
+            confirmation_anytime: None,
+            verdict: Verdict::Confirmed,
+        }],
+    }];
+    let page = readme(&[confirmed], "docs/results");
+    assert!(page.contains("### Confirmation on fresh trials"), "{page}");
+    assert!(page.contains("2 earlier experiments ran on these evaluation trials"), "{page}");
+    assert!(
+        page.contains("on 500 fresh trials from seed `0xabc`") && page.contains("1 of 1 claims confirmed")
+    );
+    let row = page.lines().find(|l| l.starts_with("| pip r0 vs base r0 |")).unwrap();
+    assert!(row.contains("+20.0 [") && row.ends_with("| confirmed |"), "{row}");
+}
