@@ -5,8 +5,9 @@
 # embedded coordinator under flywheel-data/quickstart/: paused scripted demonstrations
 # on the built-in task, a pause-filtered BC policy trained on them beside the shipped
 # BC policy experiments/policies/peg-slot-bc, the five strategies on paired trials, one
-# improvement round (BC on successes, PIP + PMPO), ending with the
-# result table and the figures in flywheel-data/quickstart/report/. Run it again and it
+# improvement round (BC on successes, PIP + PMPO), every policy again on 500 fresh
+# trials ([confirm]), ending with the result table, its confirmation and the figures in
+# flywheel-data/quickstart/report/. Run it again and it
 # resumes (or, when done, prints the same table).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
