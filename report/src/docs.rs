@@ -298,6 +298,37 @@ fn confirmation_section(r: &results::Results) -> String {
     md
 }
 
+/// On the claims page, where any task was confirmed: how many of its claims held on
+/// how many fresh trials (the task sections of README.md list them one by one).
+fn confirmed_claims(tasks: &[Published]) -> String {
+    let confirmed: Vec<&Published> = tasks.iter().filter(|p| !p.results.confirmations.is_empty()).collect();
+    if confirmed.is_empty() {
+        return String::new();
+    }
+    let mut md = "\n## Confirmed on fresh trials\n\n".to_owned();
+    let mut rows = vec![
+        ["task", "confirmation", "fresh trials per policy", "claims confirmed", "not confirmed", "reversed"]
+            .map(str::to_owned)
+            .to_vec(),
+    ];
+    for p in confirmed {
+        for c in &p.results.confirmations {
+            let count = |v| c.claims.iter().filter(|x| x.verdict == v).count().to_string();
+            use flywheel_core::confirm::Verdict;
+            rows.push(vec![
+                p.results.task.clone(),
+                format!("{} (`{}`, {})", c.index, &c.experiment_id[..12.min(c.experiment_id.len())], c.state),
+                c.trials.to_string(),
+                format!("{} of {}", count(Verdict::Confirmed), c.claims.len()),
+                count(Verdict::NotConfirmed),
+                count(Verdict::Reversed),
+            ]);
+        }
+    }
+    md += &markdown_table(&rows);
+    md
+}
+
 /// Each figure once, its SVG shown, with links to its files (relative to the pages).
 fn figures(files: &[String]) -> String {
     let files: Vec<std::path::PathBuf> = files.iter().map(std::path::PathBuf::from).collect();
@@ -537,6 +568,7 @@ pub fn claims(tasks: &[Published]) -> String {
         rows.push(row);
     }
     md += &markdown_table(&rows);
+    md += &confirmed_claims(tasks);
 
     md += "\n## PIP's gain over base\n\n";
     md += "Round 0, every strategy against base on the same trials:\n\n";

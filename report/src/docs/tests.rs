@@ -159,6 +159,11 @@ fn a_confirmation_shows_beside_its_claims() {
             verdict: Verdict::Confirmed,
         }],
     }];
+    assert!(!claims(std::slice::from_ref(&plain)).contains("## Confirmed on fresh trials"));
+    let summary = claims(std::slice::from_ref(&confirmed));
+    let line =
+        summary.lines().find(|l| l.starts_with("| aloha-insertion | 0 (`c0ffee00c0ff`, done) |")).unwrap();
+    assert_eq!(line, "| aloha-insertion | 0 (`c0ffee00c0ff`, done) | 500 | 1 of 1 | 0 | 0 |");
     let page = readme(&[confirmed], "docs/results");
     assert!(page.contains("### Confirmation on fresh trials"), "{page}");
     assert!(page.contains("2 earlier experiments ran on these evaluation trials"), "{page}");
