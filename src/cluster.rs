@@ -861,7 +861,7 @@ async fn locally(
     let follow = async {
         let mut states = Vec::new();
         for id in ids {
-            let state = watch(control, id, false).await?;
+            let mut state = watch(control, id, false).await?;
             if state == ExperimentState::Done.as_str() {
                 for c in results(control, id).await?.confirmations {
                     if c.state == ExperimentState::Running.as_str() {
@@ -871,7 +871,10 @@ async fn locally(
                             c.trials,
                             &c.experiment_id[..12]
                         );
-                        watch(control, &c.experiment_id, false).await?;
+                        let ended = watch(control, &c.experiment_id, false).await?;
+                        if ended != ExperimentState::Done.as_str() {
+                            state = format!("done, its confirmation {} {ended}", &c.experiment_id[..12]);
+                        }
                     }
                 }
             }
@@ -952,7 +955,13 @@ pub fn confirm_cmd(args: &ConfirmArgs, data_dir: &Path, assets: Option<&Path>) -
                     .map_err(status_err("confirm"))?
                     .into_inner();
                 announce(&c);
-                watch(&mut control, &c.experiment_id, false).await?;
+                let state = watch(&mut control, &c.experiment_id, false).await?;
+                if state != ExperimentState::Done.as_str() {
+                    bail!(
+                        "confirmation {} ended {state}: `flywheel status` shows why",
+                        &c.experiment_id[..12]
+                    );
+                }
                 (control, None)
             }
             None => {

@@ -84,8 +84,9 @@ fn arm_name(spec: &Spec, arm: &Arm, round: u32) -> (String, Option<Replicate>) {
 /// The confirmation of `spec` (experiment `experiment`): every policy in `evaluated`
 /// with its arm's strategy, on `trials` trials from `seed`, round 0 first and the
 /// first arm first (so "vs first" is against the first arm's round-0 policy, as in the
-/// experiment's round 0). The spec's confidence, intervals, execution, idle detector,
-/// stopping rule and family carry over; it trains and improves nothing.
+/// experiment's round 0). The spec's confidence, intervals, execution, idle detector and
+/// replicates carry over; it trains and improves nothing, and runs every trial (a fixed
+/// design, whatever the spec's stopping rule, so that every claim's interval holds).
 pub fn confirmation_spec(
     spec: &Spec,
     experiment: &str,
@@ -116,11 +117,6 @@ pub fn confirmation_spec(
             replicate,
         });
     }
-    let stopping = spec.stopping.map(|mut s| {
-        // A confirmation on fewer trials than the rule's minimum runs them all.
-        s.min_trials = Some(s.min_trials.unwrap_or(crate::spec::DEFAULT_MIN_TRIALS).min(trials));
-        s
-    });
     let confirmation = Spec {
         name: format!("{}.confirm{index}", spec.name),
         task: spec.task.clone(),
@@ -136,11 +132,14 @@ pub fn confirmation_spec(
         demos: None,
         train: BTreeMap::new(),
         rounds: None,
-        stopping,
+        // Every policy runs every trial: a rule that stops arms against the first one
+        // would leave the other comparisons (vs previous round, later rounds) on
+        // adaptively stopped data, where a fixed-n interval does not hold.
+        stopping: None,
         placement: None,
         execution: spec.execution,
         idle: spec.idle,
-        replicates: 1,
+        replicates: spec.replicates,
         arms,
         sweep: None,
         confirm: None,
@@ -217,14 +216,9 @@ pub struct Claim {
     pub pooled: bool,
     /// As the table printed it, on the experiment's trials.
     pub exploratory: Paired,
-    /// The same two policies on the confirmation's trials (fixed-n, the spec's paired
-    /// interval), `None` before both have trials.
+    /// The same two policies on the confirmation's trials (the spec's paired interval;
+    /// a confirmation runs every trial), `None` before both have trials.
     pub confirmation: Option<Paired>,
-    /// Under anytime stopping, where the confirmation's own rule made the comparison
-    /// (a vs-first claim against the first arm's round-0 policy): its anytime-valid
-    /// interval, which the verdict then uses.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub confirmation_anytime: Option<Interval>,
     pub verdict: Verdict,
 }
 
@@ -240,6 +234,18 @@ pub struct Confirmation {
     pub claims: Vec<Claim>,
 }
 
+impl Confirmation {
+    /// How many of its claims the fresh trials confirmed.
+    pub fn confirmed(&self) -> usize {
+        self.count(Verdict::Confirmed)
+    }
+
+    /// How many of its claims have `verdict`.
+    pub fn count(&self, verdict: Verdict) -> usize {
+        self.claims.iter().filter(|c| c.verdict == verdict).count()
+    }
+}
+
 /// One side of a comparison: (arm, round) of the confirmed experiment.
 type Side = (u32, u32);
 
@@ -248,14 +254,8 @@ type Side = (u32, u32);
 type Wanted = (String, ClaimKind, bool, Paired, Vec<(Side, Side)>);
 
 /// The claims of `exploratory` (the results of `spec`) checked on the confirmation
-/// `confirmation` (its spec, results and recorded trials).
-pub fn claims(
-    spec: &Spec,
-    exploratory: &Results,
-    confirmation: &Spec,
-    confirmed: &Results,
-    trials: &[Trial],
-) -> Vec<Claim> {
+/// `confirmation` (its spec and recorded trials).
+pub fn claims(spec: &Spec, exploratory: &Results, confirmation: &Spec, trials: &[Trial]) -> Vec<Claim> {
     let Some(confirms) = &confirmation.confirms else { return Vec::new() };
     let index: BTreeMap<Side, u32> =
         confirms.arms.iter().enumerate().map(|(i, side)| (*side, i as u32)).collect();
@@ -308,6 +308,8 @@ pub fn claims(
     }
     wanted
         .into_iter()
+        // A comparison the table shows as "no data" claims nothing.
+        .filter(|(_, _, _, exploratory, _)| exploratory.trials > 0)
         .map(|(label, kind, pooled, exploratory, sides)| {
             let pairs: Option<Vec<(u32, u32)>> =
                 sides.iter().map(|(b, o)| Some((*index.get(b)?, *index.get(o)?))).collect();
@@ -315,23 +317,8 @@ pub fn claims(
                 results::pair_arms(&counted, pairs, confirmation.paired_interval, confirmation.confidence)
                     .filter(|p| p.trials > 0)
             });
-            // The confirmation's own anytime interval, where its rule compared exactly
-            // these two policies (one pair: a row, not a pool).
-            let confirmation_anytime = match pairs.as_deref() {
-                Some([(b, o)]) => confirmed
-                    .rows
-                    .iter()
-                    .find(|r| r.arm == *o && r.round == 0)
-                    .and_then(|r| r.anytime.as_ref())
-                    .filter(|a| a.against == Some(*b))
-                    .and_then(|a| a.vs_first),
-                _ => None,
-            };
-            let verdict = Verdict::of(
-                exploratory.difference,
-                confirmation_anytime.as_ref().or(confirmation.as_ref().map(|c| &c.interval)),
-            );
-            Claim { label, kind, pooled, exploratory, confirmation, confirmation_anytime, verdict }
+            let verdict = Verdict::of(exploratory.difference, confirmation.as_ref().map(|c| &c.interval));
+            Claim { label, kind, pooled, exploratory, confirmation, verdict }
         })
         .collect()
 }
@@ -342,18 +329,7 @@ pub fn claim_cells(confirmation: &Confirmation) -> Vec<Vec<String>> {
         vec![["claim", "exploratory", "p", "confirmation", "p", "verdict"].map(str::to_owned).to_vec()];
     for c in &confirmation.claims {
         let (explored, explored_p) = results::table_paired(Some(&c.exploratory));
-        let (fresh, fresh_p) = match (&c.confirmation, &c.confirmation_anytime) {
-            (Some(p), Some(a)) => (
-                format!(
-                    "{:+.1} [{:+.1}, {:+.1}] (anytime)",
-                    100.0 * p.difference,
-                    100.0 * a.lo,
-                    100.0 * a.hi
-                ),
-                format!("{:.3}", p.p_value),
-            ),
-            (p, _) => results::table_paired(p.as_ref()),
-        };
+        let (fresh, fresh_p) = results::table_paired(c.confirmation.as_ref());
         let label = if c.pooled { format!("{} (pooled)", c.label) } else { c.label.clone() };
         rows.push(vec![label, explored, explored_p, fresh, fresh_p, c.verdict.as_str().to_owned()]);
     }
@@ -379,7 +355,7 @@ pub fn claims_text(results: &Results) -> String {
         );
     }
     for c in &results.confirmations {
-        let confirmed = c.claims.iter().filter(|x| x.verdict == Verdict::Confirmed).count();
+        let confirmed = c.confirmed();
         out += &format!(
             "confirmation {} ({}, {}): {} fresh trials per policy from seed {:#x}; {confirmed} of {} claims confirmed\n",
             c.index,
@@ -521,12 +497,10 @@ strategy = { name = "pip", sigma = 0.6 }
             Evaluated { arm: 1, round: 0, policy: hash(1) },
         ];
         let c = confirmation_spec(&spec, "e", &evaluated, 40, 0, 5).unwrap();
-        let c_arms = arms;
         // Fresh trials: the two policies tie on every trial, so the claim does not hold.
         let tied: Vec<Trial> =
             (0..40).flat_map(|t| [trial(0, t, 5, t % 2 == 0), trial(1, t, 5, t % 2 == 0)]).collect();
-        let confirmed = results::compute("c", ExperimentState::Done, &c, &c_arms, &tied);
-        let found = claims(&spec, &exploratory, &c, &confirmed, &tied);
+        let found = claims(&spec, &exploratory, &c, &tied);
         assert_eq!(found.len(), 1);
         assert_eq!(found[0].label, "pip r0 vs base r0");
         assert_eq!(found[0].kind, ClaimKind::VsFirst);
@@ -536,15 +510,12 @@ strategy = { name = "pip", sigma = 0.6 }
         assert_eq!(found[0].verdict, Verdict::NotConfirmed);
         // Fresh trials where pip succeeds on all and base on none: confirmed.
         let gain: Vec<Trial> = (0..40).flat_map(|t| [trial(0, t, 5, false), trial(1, t, 5, true)]).collect();
-        let confirmed = results::compute("c", ExperimentState::Done, &c, &c_arms, &gain);
-        assert_eq!(claims(&spec, &exploratory, &c, &confirmed, &gain)[0].verdict, Verdict::Confirmed);
+        assert_eq!(claims(&spec, &exploratory, &c, &gain)[0].verdict, Verdict::Confirmed);
         // And the other way round: reversed.
         let loss: Vec<Trial> = (0..40).flat_map(|t| [trial(0, t, 5, true), trial(1, t, 5, false)]).collect();
-        let confirmed = results::compute("c", ExperimentState::Done, &c, &c_arms, &loss);
-        assert_eq!(claims(&spec, &exploratory, &c, &confirmed, &loss)[0].verdict, Verdict::Reversed);
+        assert_eq!(claims(&spec, &exploratory, &c, &loss)[0].verdict, Verdict::Reversed);
         // Before any fresh trial: pending.
-        let confirmed = results::compute("c", ExperimentState::Running, &c, &c_arms, &[]);
-        assert_eq!(claims(&spec, &exploratory, &c, &confirmed, &[])[0].verdict, Verdict::Pending);
+        assert_eq!(claims(&spec, &exploratory, &c, &[])[0].verdict, Verdict::Pending);
     }
 
     /// The trap the confirmation is for: an arm equal to base in distribution (each
@@ -582,8 +553,7 @@ strategy = { name = "pip", sigma = 0.6 }
                     .unwrap();
                 let c = confirmation_spec(&spec, "e", &evaluated, 400, 0, 5).unwrap();
                 let fresh = draw(&mut rng, 5, 400, p);
-                let confirmed = results::compute("c", ExperimentState::Done, &c, &arms, &fresh);
-                let [claim] = &claims(&spec, &exploratory, &c, &confirmed, &fresh)[..] else { panic!() };
+                let [claim] = &claims(&spec, &exploratory, &c, &fresh)[..] else { panic!() };
                 assert!(claim.exploratory.interval.side_of_zero() != 0, "searched until significant");
                 *out.entry(claim.verdict).or_insert(0u32) += 1;
             }
@@ -604,6 +574,55 @@ strategy = { name = "pip", sigma = 0.6 }
             "{gain:?}"
         );
         assert!(gain.get(&Verdict::Confirmed).copied().unwrap_or(0) >= 15, "{gain:?}");
+    }
+
+    /// A replicated spec: each draw's policy runs again as its own arm, the confirmation
+    /// keeps the replicates (so it passes the spec's checks), and the pooled claim pools
+    /// each draw's pairs.
+    #[test]
+    fn a_replicated_claim_is_pooled_over_its_draws() {
+        let text = r#"
+name = "r"
+task = "peg-slot"
+seed = 7
+trials = 4
+replicates = 2
+[demos]
+episodes = 2
+[train.p]
+epochs = 1
+[[arms]]
+name = "base"
+policy = "p"
+strategy = { name = "base" }
+[[arms]]
+name = "pip"
+policy = "p"
+strategy = { name = "pip", sigma = 0.6 }
+"#;
+        let spec = crate::spec::parse("r.toml", text).unwrap();
+        assert_eq!(spec.arms.len(), 4);
+        let arms = results::spec_arms(&spec);
+        // Each draw: pip succeeds on every trial, base on none.
+        let explored: Vec<Trial> =
+            (0..4).flat_map(|a| (0..4).map(move |t| trial(a, t, 7, a % 2 == 1))).collect();
+        let exploratory = results::compute("e", ExperimentState::Done, &spec, &arms, &explored);
+        let evaluated: Vec<Evaluated> =
+            (0..4).map(|a| Evaluated { arm: a, round: 0, policy: hash(a as u8 / 2 + 1) }).collect();
+        let c = confirmation_spec(&spec, "e", &evaluated, 30, 0, 5).unwrap();
+        assert_eq!(c.replicates, 2);
+        assert_eq!(
+            c.arms.iter().map(|a| a.name.as_str()).collect::<Vec<_>>(),
+            ["base/draw0", "pip/draw0", "base/draw1", "pip/draw1"]
+        );
+        let fresh: Vec<Trial> =
+            (0..4).flat_map(|a| (0..30).map(move |t| trial(a, t, 5, a % 2 == 1))).collect();
+        let found = claims(&spec, &exploratory, &c, &fresh);
+        let pooled: Vec<&Claim> = found.iter().filter(|x| x.pooled).collect();
+        let [claim] = &pooled[..] else { panic!("{found:?}") };
+        assert_eq!(claim.label, "pip r0 vs base r0");
+        assert_eq!(claim.confirmation.as_ref().unwrap().trials, 60);
+        assert_eq!(claim.verdict, Verdict::Confirmed);
     }
 
     #[test]

@@ -280,8 +280,7 @@ fn confirmation_section(r: &results::Results) -> String {
         );
     }
     for c in &r.confirmations {
-        let confirmed =
-            c.claims.iter().filter(|x| x.verdict == flywheel_core::confirm::Verdict::Confirmed).count();
+        let confirmed = c.confirmed();
         md += &format!(
             "Confirmation {} (`{}`, {}): every policy above again, with its strategy, on {} fresh trials from \
              seed `{:#x}` (no experiment's, demonstrations' or selection's); {confirmed} of {} claims confirmed.\n\n",
@@ -313,15 +312,14 @@ fn confirmed_claims(tasks: &[Published]) -> String {
     ];
     for p in confirmed {
         for c in &p.results.confirmations {
-            let count = |v| c.claims.iter().filter(|x| x.verdict == v).count().to_string();
             use flywheel_core::confirm::Verdict;
             rows.push(vec![
                 p.results.task.clone(),
                 format!("{} (`{}`, {})", c.index, &c.experiment_id[..12.min(c.experiment_id.len())], c.state),
                 c.trials.to_string(),
-                format!("{} of {}", count(Verdict::Confirmed), c.claims.len()),
-                count(Verdict::NotConfirmed),
-                count(Verdict::Reversed),
+                format!("{} of {}", c.confirmed(), c.claims.len()),
+                c.count(Verdict::NotConfirmed).to_string(),
+                c.count(Verdict::Reversed).to_string(),
             ]);
         }
     }

@@ -15,7 +15,7 @@ use tonic::Status;
 
 use super::Coordinator;
 use super::driver::stored_spec;
-use crate::db::{ArmRow, EpisodeRow, ExperimentRow};
+use crate::db::{EpisodeRow, ExperimentRow};
 
 /// A confirmation as [`Coordinator::confirm`] made or found it.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -77,10 +77,13 @@ impl Coordinator {
         // One at a time, so that two confirmations never draw the same index.
         let _one = self.inner.confirming.lock().await;
         let all = stored(self).await?;
-        if once
-            && let Some((row, c)) =
-                all.iter().find(|(_, s)| s.confirms.as_ref().is_some_and(|c| c.experiment == id))
-        {
+        let trials = trials.or(spec.confirm.map(|c| c.trials)).unwrap_or(spec.trials);
+        // `[confirm]` runs once; `flywheel confirm` again after an interruption resumes
+        // the confirmation it left running (the same trials), and otherwise draws anew.
+        if let Some((row, c)) = all.iter().find(|(row, s)| {
+            s.confirms.as_ref().is_some_and(|c| c.experiment == id)
+                && (once || (row.state == ExperimentState::Running && s.trials == trials))
+        }) {
             let index = c.confirms.as_ref().map_or(0, |c| c.index);
             return Ok(Confirmed { experiment_id: row.id.clone(), created: false, index, seed: c.seed });
         }
@@ -92,7 +95,6 @@ impl Coordinator {
         }
         let (index, seed) = confirm::allocate(done, &used);
         let evaluated = self.evaluated(id, spec).await?;
-        let trials = trials.or(spec.confirm.map(|c| c.trials)).unwrap_or(spec.trials);
         let confirmation =
             confirm::confirmation_spec(spec, id, &evaluated, trials, index, seed).map_err(|e| {
                 Status::failed_precondition(format!("experiment {}: {e}", &id[..12.min(id.len())]))
@@ -170,12 +172,9 @@ impl Coordinator {
         for (c_row, c_spec) in
             all.iter().filter(|(_, s)| s.confirms.as_ref().is_some_and(|c| c.experiment == row.id))
         {
-            let arms: Vec<results::Arm> =
-                self.inner.db.arms(&c_row.id).await?.into_iter().map(ArmRow::into_arm).collect();
             let trials: Vec<results::Trial> =
                 self.inner.db.episodes(&c_row.id).await?.into_iter().map(EpisodeRow::into_trial).collect();
-            let confirmed = results::compute(&c_row.id, c_row.state, c_spec, &arms, &trials);
-            let claims = confirm::claims(spec, results, c_spec, &confirmed, &trials);
+            let claims = confirm::claims(spec, results, c_spec, &trials);
             results.confirmations.push(Confirmation {
                 experiment_id: c_row.id.clone(),
                 index: c_spec.confirms.as_ref().map_or(0, |c| c.index),

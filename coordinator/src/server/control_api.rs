@@ -120,6 +120,12 @@ impl pb::control_server::Control for Coordinator {
         let req = self.admit(request, Role::Admin)?;
         let spec: Spec = serde_json::from_str(&req.spec_json)
             .map_err(|e| Status::invalid_argument(format!("{}: not a spec: {e}", req.origin)))?;
+        if spec.confirms.is_some() {
+            return Err(Status::invalid_argument(format!(
+                "{}: a spec with `confirms` is made by the coordinator: use Confirm (`flywheel confirm`)",
+                req.origin
+            )));
+        }
         let (experiment_id, created) = self.submit_spec(spec).await?;
         Ok(Response::new(pb::SubmitReply { experiment_id, created }))
     }

@@ -176,7 +176,8 @@ impl Spec {
                 format!("replicates = {}: expected 1 to {MAX_REPLICATES}", self.replicates),
             ));
         }
-        if self.replicates > 1 && self.train.is_empty() {
+        // A confirmation runs the replicates' trained policies as given artifacts.
+        if self.replicates > 1 && self.train.is_empty() && self.confirms.is_none() {
             return Err((
                 Field::Replicates,
                 format!(

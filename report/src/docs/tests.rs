@@ -155,7 +155,6 @@ fn a_confirmation_shows_beside_its_claims() {
             pooled: false,
             exploratory: pip.clone(),
             confirmation: Some(pip),
-            confirmation_anytime: None,
             verdict: Verdict::Confirmed,
         }],
     }];
