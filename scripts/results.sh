@@ -54,6 +54,10 @@ if [ -z "$suffix" ]; then
     # (chosen from the held-out curves above), PIP at T 60.
     name=act-transfer-cube-e7
     $flywheel --data-dir "flywheel-data/$name" run "experiments/$name.toml"
+    # Its confirmation on 200 fresh trials (the database's first), once.
+    $flywheel --data-dir "flywheel-data/$name" results "$name" --format json |
+        python3 -c 'import json, sys; sys.exit(0 if json.load(sys.stdin).get("confirmations") else 1)' ||
+        $flywheel --data-dir "flywheel-data/$name" confirm "$name" --trials 200
     $flywheel --data-dir "flywheel-data/$name" publish "$name" --spec "experiments/$name.toml" \
         --out docs/results/act/e7
     python3 scripts/act_results.py "flywheel-data/$name" docs/results/act/e7/aloha-transfer-cube/published.json \
