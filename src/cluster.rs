@@ -2,6 +2,7 @@
 //! and `run` (an embedded coordinator on a local database plus a local worker pool,
 //! through the same gRPC code paths, for one machine and CI).
 
+use flywheel_core::bundle::short;
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -752,7 +753,7 @@ pub fn status(args: &StatusArgs, data_dir: &Path) -> anyhow::Result<()> {
                 for e in list.experiments {
                     println!(
                         "{}  {:<9}  {}/{} episodes  {}{}",
-                        &e.experiment_id[..12],
+                        short(&e.experiment_id),
                         e.state,
                         e.trials_done,
                         e.trials_total,
@@ -867,13 +868,13 @@ async fn locally(
                     if c.state == ExperimentState::Running.as_str() {
                         eprintln!(
                             "{who}: confirming {} on {} fresh trials per policy (experiment {})",
-                            &id[..12.min(id.len())],
+                            short(id),
                             c.trials,
-                            &c.experiment_id[..12]
+                            short(&c.experiment_id)
                         );
                         let ended = watch(control, &c.experiment_id, false).await?;
                         if ended != ExperimentState::Done.as_str() {
-                            state = format!("done, its confirmation {} {ended}", &c.experiment_id[..12]);
+                            state = format!("done, its confirmation {} {ended}", short(&c.experiment_id));
                         }
                     }
                 }
@@ -940,7 +941,7 @@ pub fn confirm_cmd(args: &ConfirmArgs, data_dir: &Path, assets: Option<&Path>) -
         let announce = |c: &pb::ConfirmReply| {
             eprintln!(
                 "confirm: experiment {} ({}), confirmation {} on seed {:#x}",
-                &c.experiment_id[..12],
+                short(&c.experiment_id),
                 if c.created { "new" } else { "submitted before" },
                 c.index,
                 c.seed
@@ -959,7 +960,7 @@ pub fn confirm_cmd(args: &ConfirmArgs, data_dir: &Path, assets: Option<&Path>) -
                 if state != ExperimentState::Done.as_str() {
                     bail!(
                         "confirmation {} ended {state}: `flywheel status` shows why",
-                        &c.experiment_id[..12]
+                        short(&c.experiment_id)
                     );
                 }
                 (control, None)
@@ -991,7 +992,7 @@ pub fn confirm_cmd(args: &ConfirmArgs, data_dir: &Path, assets: Option<&Path>) -
                 if let Some(state) = states.iter().find(|s| *s != ExperimentState::Done.as_str()) {
                     bail!(
                         "confirmation {} ended {state}: `flywheel status` shows why",
-                        &c.experiment_id[..12]
+                        short(&c.experiment_id)
                     );
                 }
                 (control, Some(embedded))
@@ -1034,7 +1035,7 @@ pub fn run(args: &RunArgs, data_dir: &Path, assets: Option<&Path>) -> anyhow::Re
             let stages = spec.stages();
             eprintln!(
                 "run: experiment {} ({}{}), {} stages: {} arms x {} trials{}, {slots} slots, database {}",
-                &id[..12],
+                short(&id),
                 if created { "new" } else { "resumed" },
                 spec.sweep.as_ref().map_or(String::new(), |p| format!(
                     ", sweep point {} of {}: {}",
@@ -1093,7 +1094,7 @@ pub fn run(args: &RunArgs, data_dir: &Path, assets: Option<&Path>) -> anyhow::Re
             if state != ExperimentState::Done.as_str() {
                 bail!(
                     "experiment {id} ended {state}: `flywheel status {}` shows which stage failed",
-                    &id[..12]
+                    short(id)
                 );
             }
         }

@@ -10,6 +10,7 @@
 //! `OUT/*/published.json`, so tasks can be published one at a time, each from its own
 //! database, and the pages always show all of them.
 
+use flywheel_core::bundle::short;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
@@ -142,7 +143,7 @@ async fn publish_sweep(
     let (specs, _) = read_spec(&args.spec)?;
     for r in &points {
         let Some(spec) = specs.iter().find(|s| s.name == r.name) else {
-            bail!("{}: its sweep has no point {} ({})", args.spec.display(), r.name, &r.experiment_id[..12]);
+            bail!("{}: its sweep has no point {} ({})", args.spec.display(), r.name, short(&r.experiment_id));
         };
         check_spec_is(spec, r, &args.spec)?;
     }
@@ -332,8 +333,8 @@ fn check_spec_is(spec: &Spec, results: &Results, path: &Path) -> anyhow::Result<
         bail!(
             "{}: this spec is experiment {}, not {} ({}): publish names the spec it was run from",
             path.display(),
-            &spec.id()[..12],
-            &results.experiment_id[..12.min(results.experiment_id.len())],
+            short(&spec.id()),
+            short(&results.experiment_id),
             results.name
         );
     }

@@ -19,6 +19,12 @@ pub fn is_hash(text: &str) -> bool {
     text.len() == 64 && text.bytes().all(|b| matches!(b, b'0'..=b'9' | b'a'..=b'f'))
 }
 
+/// The first 12 characters of a hash or experiment id, as people see it (all of a
+/// shorter one).
+pub fn short(id: &str) -> &str {
+    id.get(..12).unwrap_or(id)
+}
+
 /// Why bytes are not a bundle.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum BundleError {
@@ -88,6 +94,13 @@ pub fn unpack(bytes: &[u8]) -> Result<Vec<(String, Vec<u8>)>, BundleError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn short_ids_are_their_first_twelve_characters() {
+        let id = sha256_hex(b"abc");
+        assert_eq!(short(&id), "ba7816bf8f01");
+        assert_eq!(short("abc"), "abc");
+    }
 
     #[test]
     fn sha256_of_abc() {

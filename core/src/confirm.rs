@@ -14,6 +14,7 @@
 //! variant of the same search, runs on new start states. Everything here is pure: the
 //! coordinator hands in what its database holds.
 
+use crate::bundle::short;
 use std::collections::{BTreeMap, BTreeSet};
 
 use serde::{Deserialize, Serialize};
@@ -348,18 +349,14 @@ pub fn claims_text(results: &Results) -> String {
         );
     }
     if let Some(c) = &results.confirms {
-        out += &format!(
-            "a confirmation (index {}) of experiment {}\n",
-            c.index,
-            &c.experiment[..12.min(c.experiment.len())]
-        );
+        out += &format!("a confirmation (index {}) of experiment {}\n", c.index, short(&c.experiment));
     }
     for c in &results.confirmations {
         let confirmed = c.confirmed();
         out += &format!(
             "confirmation {} ({}, {}): {} fresh trials per policy from seed {:#x}; {confirmed} of {} claims confirmed\n",
             c.index,
-            &c.experiment_id[..12.min(c.experiment_id.len())],
+            short(&c.experiment_id),
             c.state,
             c.trials,
             c.seed,

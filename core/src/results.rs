@@ -4,6 +4,7 @@
 //! from plain data: the arms and the recorded trials (arm, round, trial, metrics),
 //! whether they come from the coordinator's database or a local `flywheel rollout`.
 
+use crate::bundle::short;
 use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
@@ -930,7 +931,7 @@ pub fn render(results: &Results, format: &str) -> Result<String, String> {
             let mut out = format!(
                 "{} ({}), {}, {} trials per arm, {}\n",
                 results.name,
-                &results.experiment_id[..12.min(results.experiment_id.len())],
+                short(&results.experiment_id),
                 results.task,
                 results.trials_per_arm,
                 intervals_text(results)

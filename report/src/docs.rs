@@ -7,6 +7,7 @@
 //! the tasks and nothing else, so that CI can check that the committed pages are what
 //! the commands they name write, on the smoke specs.
 
+use flywheel_core::bundle::short;
 use flywheel_core::published::{
     COMPARED, Parting, Published, Verdict, arm_line, arms, failures_idle, last_round, share, utc, variance,
 };
@@ -285,7 +286,7 @@ fn confirmation_section(r: &results::Results) -> String {
             "Confirmation {} (`{}`, {}): every policy above again, with its strategy, on {} fresh trials from \
              seed `{:#x}` (no experiment's, demonstrations' or selection's); {confirmed} of {} claims confirmed.\n\n",
             c.index,
-            &c.experiment_id[..12.min(c.experiment_id.len())],
+            short(&c.experiment_id),
             c.state,
             c.trials,
             c.seed,
@@ -315,7 +316,7 @@ fn confirmed_claims(tasks: &[Published]) -> String {
             use flywheel_core::confirm::Verdict;
             rows.push(vec![
                 p.results.task.clone(),
-                format!("{} (`{}`, {})", c.index, &c.experiment_id[..12.min(c.experiment_id.len())], c.state),
+                format!("{} (`{}`, {})", c.index, short(&c.experiment_id), c.state),
                 c.trials.to_string(),
                 format!("{} of {}", c.confirmed(), c.claims.len()),
                 c.count(Verdict::NotConfirmed).to_string(),

@@ -3,6 +3,7 @@
 //! results show of them (its claims checked, the size of the search it came from).
 //! The decisions are the core's; this module reads the database for them.
 
+use flywheel_core::bundle::short;
 use std::collections::{BTreeMap, BTreeSet};
 
 use flywheel_core::confirm::{self, Confirmation, Evaluated, Searched};
@@ -51,7 +52,7 @@ impl Coordinator {
         if row.state == ExperimentState::Running {
             return Err(Status::failed_precondition(format!(
                 "experiment {} is still running: confirm it once it ended",
-                &row.id[..12]
+                short(&row.id)
             )));
         }
         let spec = stored_spec(&row).map_err(|e| Status::failed_precondition(format!("{}: {e}", row.id)))?;
@@ -70,8 +71,8 @@ impl Coordinator {
         if let Some(c) = &spec.confirms {
             return Err(Status::invalid_argument(format!(
                 "experiment {} is a confirmation (of {}): confirm that one again instead",
-                &id[..12.min(id.len())],
-                &c.experiment[..12.min(c.experiment.len())]
+                short(id),
+                short(&c.experiment)
             )));
         }
         // One at a time, so that two confirmations never draw the same index.
@@ -95,10 +96,8 @@ impl Coordinator {
         }
         let (index, seed) = confirm::allocate(done, &used);
         let evaluated = self.evaluated(id, spec).await?;
-        let confirmation =
-            confirm::confirmation_spec(spec, id, &evaluated, trials, index, seed).map_err(|e| {
-                Status::failed_precondition(format!("experiment {}: {e}", &id[..12.min(id.len())]))
-            })?;
+        let confirmation = confirm::confirmation_spec(spec, id, &evaluated, trials, index, seed)
+            .map_err(|e| Status::failed_precondition(format!("experiment {}: {e}", short(id))))?;
         let (experiment_id, created) = self.submit_spec(confirmation).await?;
         let _ =
             self.inner.db.record_event("confirm", &format!("{id} by {experiment_id} (index {index})")).await;

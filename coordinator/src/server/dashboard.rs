@@ -16,6 +16,7 @@
 //! every page answers 401 and shows nothing. Every answer forbids scripts
 //! (`Content-Security-Policy`), so an SVG opened on its own cannot run one either.
 
+use flywheel_core::bundle::short;
 use std::collections::HashMap;
 
 use axum::extract::{Path, Query, State};
@@ -313,10 +314,6 @@ fn bar(done: u64, total: u64) -> Markup {
 /// Two cells: `done/total`, and its bar.
 fn progress_cells(done: u64, total: u64) -> Markup {
     html! { td { (done) "/" (total) } td { (bar(done, total)) } }
-}
-
-fn short(id: &str) -> &str {
-    &id[..12.min(id.len())]
 }
 
 fn arms_table(arms: &[pb::ArmProgress]) -> Markup {

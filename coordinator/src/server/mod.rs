@@ -8,6 +8,7 @@
 //! committed. A coordinator restarted on the same database rebuilds the scheduler from
 //! the jobs and recorded trials of every running experiment.
 
+use flywheel_core::bundle::short;
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -539,7 +540,7 @@ impl Coordinator {
                 .filter(|j| j.state == flywheel_core::schedule::JobState::Queued)
                 .filter_map(|j| {
                     let kind = experiments.get(&j.experiment)?.jobs.get(&j.id)?.stage.kind_name();
-                    Some((j.experiment[..12.min(j.experiment.len())].to_owned(), kind))
+                    Some((short(&j.experiment).to_owned(), kind))
                 })
                 .collect();
             (queued, scheduler.live_workers(now).map(|(_, w)| w.capabilities.slots).collect())
