@@ -290,6 +290,18 @@ impl Embedded {
     }
 }
 
+/// `data_dir` when it holds a database (what commands without --coordinator read).
+fn local_db(data_dir: &Path) -> anyhow::Result<&Path> {
+    let db = data_dir.join(coordinator::DB_FILE_NAME);
+    if !db.is_file() {
+        bail!(
+            "{}: no database here: give --coordinator URL, or the --data-dir `flywheel run` used",
+            db.display()
+        );
+    }
+    Ok(data_dir)
+}
+
 /// Connects to the source's coordinator, starting the embedded one when none is named.
 pub(crate) async fn open_source(
     source: &ReadFrom,
@@ -305,14 +317,7 @@ pub(crate) async fn open_source(
             Ok((control, workers, None))
         }
         None => {
-            let db = data_dir.join(coordinator::DB_FILE_NAME);
-            if !db.is_file() {
-                bail!(
-                    "{}: no database here: give --coordinator URL, or the --data-dir `flywheel run` used",
-                    db.display()
-                );
-            }
-            let embedded = Embedded::start(data_dir, true, None).await?;
+            let embedded = Embedded::start(local_db(data_dir)?, true, None).await?;
             let (control, workers) = control(&embedded.remote).await?;
             Ok((control, workers, Some(embedded)))
         }
@@ -936,68 +941,46 @@ pub struct ConfirmArgs {
 pub fn confirm_cmd(args: &ConfirmArgs, data_dir: &Path, assets: Option<&Path>) -> anyhow::Result<()> {
     let assets = crate::explicit_assets(assets)?;
     runtime()?.block_on(async {
-        let request =
-            |id: &str| pb::ConfirmRequest { experiment_id: id.to_owned(), trials: args.trials.unwrap_or(0) };
-        let announce = |c: &pb::ConfirmReply| {
-            eprintln!(
-                "confirm: experiment {} ({}), confirmation {} on seed {:#x}",
-                short(&c.experiment_id),
-                if c.created { "new" } else { "submitted before" },
-                c.index,
-                c.seed
-            )
+        // On the data directory's database the confirmation runs here, else on the
+        // cluster's workers.
+        let embedded = match &args.source.coordinator {
+            Some(_) => None,
+            None => Some(Embedded::start(local_db(data_dir)?, false, None).await?),
         };
-        let (mut control, embedded) = match &args.source.coordinator {
-            Some(_) => {
-                let (mut control, _, _) = open_source(&args.source, data_dir).await?;
-                let c = control
-                    .confirm(request(&args.experiment))
-                    .await
-                    .map_err(status_err("confirm"))?
-                    .into_inner();
-                announce(&c);
-                let state = watch(&mut control, &c.experiment_id, false).await?;
-                if state != ExperimentState::Done.as_str() {
-                    bail!(
-                        "confirmation {} ended {state}: `flywheel status` shows why",
-                        short(&c.experiment_id)
-                    );
-                }
-                (control, None)
-            }
-            None => {
-                let db = data_dir.join(coordinator::DB_FILE_NAME);
-                if !db.is_file() {
-                    bail!("{}: no database here: give the --data-dir `flywheel run` used", db.display());
-                }
-                let embedded = Embedded::start(data_dir, false, None).await?;
-                let (mut control, _) = control(&embedded.remote).await?;
-                let c = control
-                    .confirm(request(&args.experiment))
-                    .await
-                    .map_err(status_err("confirm"))?
-                    .into_inner();
-                announce(&c);
+        let mut control = match &embedded {
+            Some(e) => control(&e.remote).await?.0,
+            None => open_source(&args.source, data_dir).await?.0,
+        };
+        let c = control
+            .confirm(pb::ConfirmRequest {
+                experiment_id: args.experiment.clone(),
+                trials: args.trials.unwrap_or(0),
+            })
+            .await
+            .map_err(status_err("confirm"))?
+            .into_inner();
+        eprintln!(
+            "confirm: experiment {} ({}), confirmation {} on seed {:#x}",
+            short(&c.experiment_id),
+            if c.created { "new" } else { "submitted before" },
+            c.index,
+            c.seed
+        );
+        let ids = std::slice::from_ref(&c.experiment_id);
+        let (embedded, state) = match embedded {
+            Some(embedded) => {
                 let slots = args.slots.unwrap_or_else(crate::default_threads);
                 let worker_config =
                     embedded.local_worker("local", slots, data_dir.join("worker-cache"), assets);
-                let (embedded, states, _) = locally(
-                    embedded,
-                    worker_config,
-                    &mut control,
-                    std::slice::from_ref(&c.experiment_id),
-                    "confirm",
-                )
-                .await?;
-                if let Some(state) = states.iter().find(|s| *s != ExperimentState::Done.as_str()) {
-                    bail!(
-                        "confirmation {} ended {state}: `flywheel status` shows why",
-                        short(&c.experiment_id)
-                    );
-                }
-                (control, Some(embedded))
+                let (embedded, states, _) =
+                    locally(embedded, worker_config, &mut control, ids, "confirm").await?;
+                (Some(embedded), states.into_iter().next().unwrap_or_default())
             }
+            None => (None, watch(&mut control, &c.experiment_id, false).await?),
         };
+        if state != ExperimentState::Done.as_str() {
+            bail!("confirmation {} ended {state}: `flywheel status` shows why", short(&c.experiment_id));
+        }
         let r = results(&mut control, &args.experiment).await?;
         print!("{}", render(&r, &args.format).map_err(anyhow::Error::msg)?);
         if let Some(e) = embedded {

@@ -250,9 +250,9 @@ impl Confirmation {
 /// One side of a comparison: (arm, round) of the confirmed experiment.
 type Side = (u32, u32);
 
-/// A claim to check: its label, kind, whether pooled, the exploratory comparison,
-/// and the (base, other) sides whose confirmation pairs it pools.
-type Wanted = (String, ClaimKind, bool, Paired, Vec<(Side, Side)>);
+/// A row the claims read: its arms (one, or a pooled row's replicates), its round,
+/// whether it is pooled, and its vs-first and vs-previous comparisons.
+type Group<'a> = (Vec<u32>, u32, bool, [&'a Option<Paired>; 2]);
 
 /// The claims of `exploratory` (the results of `spec`) checked on the confirmation
 /// `confirmation` (its spec and recorded trials).
@@ -279,16 +279,28 @@ pub fn claims(spec: &Spec, exploratory: &Results, confirmation: &Spec, trials: &
         let (b, br) = against(kind, arm, round);
         format!("{} r{round} vs {} r{br}", name(arm), name(b))
     };
-    let mut wanted: Vec<Wanted> = Vec::new();
-    for row in exploratory.rows.iter().filter(|r| r.replicate.is_none()) {
-        for (kind, paired) in [(ClaimKind::VsFirst, &row.vs_first), (ClaimKind::VsPrevious, &row.vs_previous)]
-        {
-            if let Some(p) = paired {
-                let sides = vec![(against(kind, row.arm, row.round), (row.arm, row.round))];
-                wanted.push((label(kind, row.arm, row.round), kind, false, p.clone(), sides));
-            }
-        }
-    }
+    // The claim of `members` (one row's arm, or a pooled row's replicates) in `round`:
+    // their pairs on the fresh trials, pooled.
+    let check = |kind: ClaimKind, members: &[u32], round: u32, pooled: bool, exploratory: &Paired| {
+        let pairs: Option<Vec<(u32, u32)>> = members
+            .iter()
+            .map(|&a| Some((*index.get(&against(kind, a, round))?, *index.get(&(a, round))?)))
+            .collect();
+        let confirmation = pairs.as_ref().and_then(|pairs| {
+            results::pair_arms(&counted, pairs, confirmation.paired_interval, confirmation.confidence)
+                .filter(|p| p.trials > 0)
+        });
+        let verdict = Verdict::of(exploratory.difference, confirmation.as_ref().map(|c| &c.interval));
+        let label = label(kind, members[0], round);
+        Claim { label, kind, pooled, exploratory: exploratory.clone(), confirmation, verdict }
+    };
+    // Every row the table prints on its own, then every pooled row over its replicates.
+    let mut groups: Vec<Group<'_>> = exploratory
+        .rows
+        .iter()
+        .filter(|r| r.replicate.is_none())
+        .map(|r| (vec![r.arm], r.round, false, [&r.vs_first, &r.vs_previous]))
+        .collect();
     for pooled in &exploratory.pooled {
         let members: Vec<u32> = exploratory
             .rows
@@ -296,32 +308,18 @@ pub fn claims(spec: &Spec, exploratory: &Results, confirmation: &Spec, trials: &
             .filter(|r| r.round == pooled.round && r.replicate.as_ref().is_some_and(|x| x.arm == pooled.name))
             .map(|r| r.arm)
             .collect();
-        let Some(&first) = members.first() else { continue };
-        for (kind, paired) in
-            [(ClaimKind::VsFirst, &pooled.vs_first), (ClaimKind::VsPrevious, &pooled.vs_previous)]
-        {
-            if let Some(p) = paired {
-                let sides =
-                    members.iter().map(|&a| (against(kind, a, pooled.round), (a, pooled.round))).collect();
-                wanted.push((label(kind, first, pooled.round), kind, true, p.clone(), sides));
+        groups.push((members, pooled.round, true, [&pooled.vs_first, &pooled.vs_previous]));
+    }
+    let mut claims = Vec::new();
+    for (members, round, pooled, paired) in groups.iter().filter(|g| !g.0.is_empty()) {
+        for (kind, p) in [ClaimKind::VsFirst, ClaimKind::VsPrevious].into_iter().zip(paired) {
+            // A comparison the table shows as "no data" claims nothing.
+            if let Some(p) = p.as_ref().filter(|p| p.trials > 0) {
+                claims.push(check(kind, members, *round, *pooled, p));
             }
         }
     }
-    wanted
-        .into_iter()
-        // A comparison the table shows as "no data" claims nothing.
-        .filter(|(_, _, _, exploratory, _)| exploratory.trials > 0)
-        .map(|(label, kind, pooled, exploratory, sides)| {
-            let pairs: Option<Vec<(u32, u32)>> =
-                sides.iter().map(|(b, o)| Some((*index.get(b)?, *index.get(o)?))).collect();
-            let confirmation = pairs.as_ref().and_then(|pairs| {
-                results::pair_arms(&counted, pairs, confirmation.paired_interval, confirmation.confidence)
-                    .filter(|p| p.trials > 0)
-            });
-            let verdict = Verdict::of(exploratory.difference, confirmation.as_ref().map(|c| &c.interval));
-            Claim { label, kind, pooled, exploratory, confirmation, verdict }
-        })
-        .collect()
+    claims
 }
 
 /// The cells of one confirmation's claims, the header first.
@@ -337,16 +335,23 @@ pub fn claim_cells(confirmation: &Confirmation) -> Vec<Vec<String>> {
     rows
 }
 
+/// The size of the search the results come out of, in words (`None` when nothing
+/// ran on their evaluation trials before them, or the database was not asked).
+pub fn searched_text(results: &Results) -> Option<String> {
+    let n = results.searched_before.filter(|&n| n > 0)?;
+    Some(format!(
+        "{n} earlier experiment{} ran on these evaluation trials (the same task, trials seed and a round-0 policy \
+         in common)",
+        if n == 1 { "" } else { "s" }
+    ))
+}
+
 /// The search size and each confirmation's claims, as the text table's last lines
 /// (empty when there is neither).
 pub fn claims_text(results: &Results) -> String {
     let mut out = String::new();
-    if let Some(n) = results.searched_before.filter(|&n| n > 0) {
-        out += &format!(
-            "searched: {n} earlier experiment{} ran on these evaluation trials (same task, trials seed and a \
-             policy in common); the intervals above do not know it\n",
-            if n == 1 { "" } else { "s" }
-        );
+    if let Some(searched) = searched_text(results) {
+        out += &format!("searched: {searched}; the intervals above do not know it\n");
     }
     if let Some(c) = &results.confirms {
         out += &format!("a confirmation (index {}) of experiment {}\n", c.index, short(&c.experiment));

@@ -269,16 +269,13 @@ fn task_section(p: &Published) -> String {
 /// without either.
 fn confirmation_section(r: &results::Results) -> String {
     let mut md = String::new();
-    if r.confirmations.is_empty() && r.searched_before.is_none_or(|n| n == 0) {
+    let searched = flywheel_core::confirm::searched_text(r);
+    if r.confirmations.is_empty() && searched.is_none() {
         return md;
     }
     md += "\n### Confirmation on fresh trials\n\n";
-    if let Some(n) = r.searched_before.filter(|&n| n > 0) {
-        md += &format!(
-            "{n} earlier experiment{} ran on these evaluation trials (the same task, trials seed and a round-0 \
-             policy in common): the table's intervals do not know it.\n\n",
-            if n == 1 { "" } else { "s" }
-        );
+    if let Some(searched) = searched {
+        md += &format!("{searched}: the table's intervals do not know it.\n\n");
     }
     for c in &r.confirmations {
         let confirmed = c.confirmed();

@@ -460,8 +460,8 @@ impl Coordinator {
                     // Every job ended yet stages are missing: a stage could not be planned.
                     Progress::Done => Some(ExperimentState::Failed),
                 };
-                let confirm = running.spec.confirm.is_some().then(|| running.spec.clone());
-                state.map(|s| (s, confirm))
+                // The spec is copied only for an experiment that ends with `[confirm]`.
+                state.map(|s| (s, running.spec.confirm.is_some().then(|| running.spec.clone())))
             })
         };
         if let Some((state, confirm)) = ended {
