@@ -122,6 +122,9 @@ pub struct SubmitArgs {
     remote: Remote,
     /// Experiment spec (TOML).
     spec: PathBuf,
+    /// Only these points of the spec's sweep (0-based, comma separated), as `run`.
+    #[arg(long, value_name = "INDICES", value_delimiter = ',')]
+    points: Option<Vec<u32>>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -175,6 +178,10 @@ pub struct RunArgs {
     /// (e.g. 127.0.0.1:9184); the address printed signs in with this run's token.
     #[arg(long, value_name = "ADDR")]
     http: Option<String>,
+    /// Only these points of the spec's sweep (0-based, comma separated), with the ids
+    /// they have in the whole sweep: one point run again, or a sweep run in parts.
+    #[arg(long, value_name = "INDICES", value_delimiter = ',')]
+    points: Option<Vec<u32>>,
 }
 
 pub(crate) async fn control(remote: &Remote) -> anyhow::Result<(client::Control, client::Worker)> {
@@ -334,6 +341,19 @@ pub(crate) fn read_spec(path: &Path) -> anyhow::Result<(Vec<Spec>, String)> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("{}: cannot read the spec", path.display()))?;
     Ok((flywheel_core::spec::parse_points(&path.display().to_string(), &text)?, text))
+}
+
+/// [`read_spec`], keeping only the sweep's points `wanted` when given (`--points`).
+fn read_points(path: &Path, wanted: Option<&[u32]>) -> anyhow::Result<(Vec<Spec>, String)> {
+    let (specs, text) = read_spec(path)?;
+    match wanted {
+        None => Ok((specs, text)),
+        Some(wanted) => Ok((
+            flywheel_core::spec::select_points(specs, wanted)
+                .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?,
+            text,
+        )),
+    }
 }
 
 /// What the points name by local path, bundled before anything is sent or opened:
@@ -727,7 +747,7 @@ pub fn worker(args: &WorkerArgs, data_dir: &Path, assets: Option<&Path>) -> anyh
 }
 
 pub fn submit_cmd(args: &SubmitArgs) -> anyhow::Result<()> {
-    let (mut specs, text) = read_spec(&args.spec)?;
+    let (mut specs, text) = read_points(&args.spec, args.points.as_deref())?;
     let bundles = local_bundles(&specs, &text, &args.spec, None)?;
     pin_served(&mut specs, &text, &args.spec)?;
     runtime()?.block_on(async {
@@ -1001,7 +1021,7 @@ pub fn run(args: &RunArgs, data_dir: &Path, assets: Option<&Path>) -> anyhow::Re
     let assets = crate::explicit_assets(assets)?;
     // A spec that does not parse, or names a policy or demonstrations that do not
     // load, touches no database.
-    let (mut specs, text) = read_spec(&args.spec)?;
+    let (mut specs, text) = read_points(&args.spec, args.points.as_deref())?;
     let bundles = local_bundles(&specs, &text, &args.spec, assets.as_ref())?;
     pin_served(&mut specs, &text, &args.spec)?;
     runtime()?.block_on(async {

@@ -47,7 +47,7 @@ use crate::strategy::{IdleConfig, Strategy, Unchecked};
 mod check;
 pub mod sweep;
 
-pub use sweep::{SweepPoint, parse_points};
+pub use sweep::{SweepPoint, parse_points, select_points};
 
 /// The known task names, the one list: specs are validated against it here (purely),
 /// and the worker's `make_task` accepts exactly these (`worker::tasks::TASK_NAMES`; a

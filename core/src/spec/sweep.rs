@@ -185,6 +185,24 @@ pub fn parse_points(origin: &str, text: &str) -> Result<Vec<Spec>, SpecError> {
     Ok(points)
 }
 
+/// The points of `points` (a spec's, from [`parse_points`]) whose indices are in
+/// `wanted`, in point order: a part of a sweep, run or submitted with the ids it has
+/// in the whole sweep. An index the sweep does not have, or a spec that is no sweep,
+/// is an error that names it.
+pub fn select_points(points: Vec<Spec>, wanted: &[u32]) -> Result<Vec<Spec>, String> {
+    let Some(n) = points.first().and_then(|p| p.sweep.as_ref()).map(|s| s.points) else {
+        return Err(format!("--points {}: the spec has no [sweep]", list(wanted)));
+    };
+    if let Some(bad) = wanted.iter().find(|&&i| i >= n) {
+        return Err(format!("--points {}: the sweep has points 0 to {}, not {bad}", list(wanted), n - 1));
+    }
+    Ok(points.into_iter().filter(|p| p.sweep.as_ref().is_some_and(|s| wanted.contains(&s.index))).collect())
+}
+
+fn list(indices: &[u32]) -> String {
+    indices.iter().map(u32::to_string).collect::<Vec<_>>().join(",")
+}
+
 /// The points as indices into each list: a grid's every combination, the first list
 /// slowest, or a zip's pairs.
 pub fn combine(mode: Mode, lengths: &[usize]) -> Result<Vec<Vec<usize>>, String> {
@@ -366,6 +384,20 @@ strategy = { name = "pip", sigma = 0.9 }
         let again =
             parse_points("s.toml", &with("trials = [10, 30]\n\"arms.1.strategy.sigma\" = [0.9, 0.5]\n"));
         assert_eq!(again.unwrap(), points);
+    }
+
+    #[test]
+    fn selected_points_keep_their_whole_sweep_ids() {
+        let text = with("trials = [10, 30]\n\"arms.1.strategy.sigma\" = [0.9, 0.5]\n");
+        let all = parse_points("s.toml", &text).unwrap();
+        let some = select_points(all.clone(), &[3, 1]).unwrap();
+        assert_eq!(some, vec![all[1].clone(), all[3].clone()]);
+        assert_eq!(
+            select_points(all.clone(), &[1, 4]).unwrap_err(),
+            "--points 1,4: the sweep has points 0 to 3, not 4"
+        );
+        let one = parse_points("s.toml", BASE).unwrap();
+        assert_eq!(select_points(one, &[0]).unwrap_err(), "--points 0: the spec has no [sweep]");
     }
 
     #[test]
