@@ -133,13 +133,14 @@ pub const SWEEPS: &str = "regime";
 /// A sweep's points into `OUT/regime/`: `NAME.json` (the record: each point's line,
 /// results and provenance), `NAME-gain.svg`/`.png` (PIP's gain against the share of
 /// base failures that idle) and the folder's README.md, rewritten from every record
-/// in it. Every point the database has is published, finished or not.
+/// in it. Every point the database has is published, finished or not, and every
+/// point the record already held that the database lacks is kept.
 async fn publish_sweep(
     control: &mut client::Control,
     points: Vec<Results>,
     args: &Args,
 ) -> anyhow::Result<Vec<PathBuf>> {
-    use flywheel_core::published::sweep::point_lines;
+    use flywheel_core::published::sweep::{merge_points, point_lines};
     let (specs, _) = read_spec(&args.spec)?;
     for r in &points {
         let Some(spec) = specs.iter().find(|s| s.name == r.name) else {
@@ -147,12 +148,31 @@ async fn publish_sweep(
         };
         check_spec_is(spec, r, &args.spec)?;
     }
-    let mut provenance = Vec::new();
-    for r in &points {
-        provenance.push(rpc::provenance(control, &r.experiment_id).await?);
+    let mut fresh = Vec::new();
+    for r in points {
+        let provenance = rpc::provenance(control, &r.experiment_id).await?;
+        fresh.push((r, provenance));
     }
     let dir = args.out.join(SWEEPS);
     std::fs::create_dir_all(&dir).with_context(|| format!("{}: cannot create", dir.display()))?;
+    // The points published before and not in this database (a sweep run in parts,
+    // `flywheel run --points`) stay as they were recorded.
+    let record_path = dir.join(format!("{}.json", args.experiment));
+    let recorded: Option<SweepRecord> = match record_path.exists() {
+        true => Some(read_record(&record_path)?),
+        false => None,
+    };
+    let current =
+        |r: &Results| specs.iter().any(|s| s.name == r.name && check_spec_is(s, r, &args.spec).is_ok());
+    let (merged, stale) = merge_points(recorded.as_ref(), fresh, current);
+    for name in stale {
+        eprintln!(
+            "publish: {}: point {name} left out: {} no longer has it",
+            record_path.display(),
+            args.spec.display()
+        );
+    }
+    let (points, provenance): (Vec<Results>, Vec<_>) = merged.into_iter().unzip();
     let lines = point_lines(&points);
     let confidence = points.first().map_or(0.9, |p| p.confidence);
     let task = points.first().map(|p| p.task.clone()).unwrap_or_default();
@@ -174,7 +194,6 @@ async fn publish_sweep(
         machine: machine(),
         published_unix_ms: coordinator::db::now_unix_ms(),
     };
-    let record_path = dir.join(format!("{}.json", args.experiment));
     write(&record_path, &(serde_json::to_string_pretty(&record)? + "\n"))?;
     let mut written = figures;
     written.extend([record_path, sweeps_page(&dir)?]);

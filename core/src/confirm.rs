@@ -245,6 +245,17 @@ impl Confirmation {
     pub fn count(&self, verdict: Verdict) -> usize {
         self.claims.iter().filter(|c| c.verdict == verdict).count()
     }
+
+    /// Its claim of arm `arm` (by name) in `round` against the first arm, on the row of
+    /// one arm (not pooled over replicates).
+    pub fn vs_first(&self, arm: &str, round: u32) -> Option<&Claim> {
+        let row = format!("{arm} r{round}");
+        self.claims.iter().find(|c| {
+            c.kind == ClaimKind::VsFirst
+                && !c.pooled
+                && c.label.split_once(" vs ").is_some_and(|(a, _)| a == row)
+        })
+    }
 }
 
 /// One side of a comparison: (arm, round) of the confirmed experiment.

@@ -747,7 +747,11 @@ pub fn sweeps_page(records: &[flywheel_core::published::sweep::SweepRecord]) -> 
          section per sweep. Each point is an experiment of its own on the same trials; every\n\
          point that ran is listed, finished or not. PIP and pause-filtered are paired with\n\
          base on the trials both counted (McNemar's exact p); base failures that idle use the\n\
-         spec's detector. The discussion is in [../discussion.md](../discussion.md).\n\n{}\n",
+         spec's detector. The last column is PIP's claim checked on fresh trials (`flywheel\n\
+         confirm POINT`: confirmed, not confirmed or reversed), \"-\" where the point was not\n\
+         confirmed. A sweep can be run and published in parts (`flywheel run --points`); the\n\
+         wall time counts the time some point ran. The discussion is in\n\
+         [../discussion.md](../discussion.md).\n\n{}\n",
         paired_note(records.iter().map(|r| {
             let kind = if r.points.iter().any(|p| p.paired_interval == PairedInterval::Wald) {
                 PairedInterval::Wald
@@ -767,7 +771,7 @@ pub fn sweeps_page(records: &[flywheel_core::published::sweep::SweepRecord]) -> 
             name = r.sweep
         );
         out += &format!(
-            "{done} of {} points done; {:.0} min of wall time since the first submission, {:.0} min of slot time in episodes; published {} by {} on {}.\n\n",
+            "{done} of {} points done; {:.0} min of wall time, {:.0} min of slot time in episodes; published {} by {} on {}.\n\n",
             r.lines.len(),
             wall / 60.0,
             slots / 60.0,

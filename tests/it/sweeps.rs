@@ -169,4 +169,47 @@ async fn a_sweep_shares_its_stages_resumes_and_tables_every_point() {
             .unwrap();
     assert_eq!(record["lines"].as_array().unwrap().len(), 2);
     assert!(out_dir.join("regime/tiny-sweep-gain.svg").is_file());
+
+    // One point run again alone in a fresh data directory (`--points 1`): the same
+    // experiment and the same table as in the whole sweep. An index the sweep lacks is
+    // refused, naming it.
+    let part_data = dir.path().join("part");
+    let bad = run(&part_data, &spec, &["--points", "1,2"]);
+    assert!(!bad.status.success());
+    let said = String::from_utf8_lossy(&bad.stderr);
+    assert!(said.contains("--points 1,2: the sweep has points 0 to 1, not 2"), "{said}");
+    let part = points_of(&run(&part_data, &spec, &["--points", "1"]));
+    assert_eq!(ids(&part), ids(&whole[1..]));
+    assert_eq!(comparable(&part[0]), comparable(&whole[1]));
+    // Confirmed there, and published into the record that holds both points: point 0
+    // stays as it was recorded, point 1 shows its claim on fresh trials.
+    let confirmed = Command::new(flywheel_bin())
+        .arg("--data-dir")
+        .arg(&part_data)
+        .args(["confirm", "tiny-sweep-p1", "--trials", "20", "--slots", "2"])
+        .output()
+        .unwrap();
+    assert!(confirmed.status.success(), "{}", String::from_utf8_lossy(&confirmed.stderr));
+    let published = Command::new(flywheel_bin())
+        .arg("--data-dir")
+        .arg(&part_data)
+        .args(["publish", "tiny-sweep", "--spec"])
+        .arg(&spec)
+        .arg("--out")
+        .arg(&out_dir)
+        .output()
+        .unwrap();
+    assert!(published.status.success(), "{}", String::from_utf8_lossy(&published.stderr));
+    let record: flywheel_core::published::sweep::SweepRecord =
+        serde_json::from_str(&std::fs::read_to_string(out_dir.join("regime/tiny-sweep.json")).unwrap())
+            .unwrap();
+    assert_eq!(ids(&record.points), ids(&whole));
+    assert_eq!(record.provenance.len(), 2);
+    assert!(record.lines[0].pip_confirmed.is_none());
+    let fresh = record.lines[1].pip_confirmed.clone().expect("point 1's PIP claim on fresh trials");
+    assert_eq!(fresh.paired.trials, 20);
+    let page = std::fs::read_to_string(out_dir.join("regime/README.md")).unwrap();
+    assert!(page.contains("2 of 2 points done"), "{page}");
+    assert!(page.contains("| PIP vs base on fresh trials, pts [90%] |"), "{page}");
+    assert!(page.contains(&format!("(20 pairs), {} |", fresh.verdict.as_str())), "{page}");
 }

@@ -5,7 +5,8 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::{arm_line, arms, failures_idle, share};
+use super::{Provenance, arm_line, arms, failures_idle, share};
+use crate::confirm::Verdict;
 use crate::results::{Paired, Results};
 use crate::stats::Interval;
 
@@ -25,6 +26,20 @@ pub struct PointLine {
     pub pip: Option<Paired>,
     /// The pause-filtered policy against base.
     pub filtered: Option<Paired>,
+    /// PIP against base on fresh trials (`flywheel confirm` of the point): its latest
+    /// confirmation that has trials for the claim.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pip_confirmed: Option<Confirmed>,
+}
+
+/// A claim of a point checked on fresh trials.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Confirmed {
+    /// The same two policies on the confirmation's trials.
+    pub paired: Paired,
+    pub verdict: Verdict,
+    /// The confirmation's seed.
+    pub seed: u64,
 }
 
 /// A count of a count, its share and interval.
@@ -63,6 +78,14 @@ pub fn point_lines(points: &[Results]) -> Vec<PointLine> {
                 }),
                 pip: paired(arms::PIP),
                 filtered: paired(arms::PAUSE_FILTERED),
+                pip_confirmed: r.confirmations.iter().rev().find_map(|c| {
+                    let claim = c.vs_first(arms::PIP, 0)?;
+                    Some(Confirmed {
+                        paired: claim.confirmation.clone()?,
+                        verdict: claim.verdict,
+                        seed: c.seed,
+                    })
+                }),
             }
         })
         .collect();
@@ -86,6 +109,7 @@ pub fn cells(lines: &[PointLine], confidence: f64) -> Vec<Vec<String>> {
         "p".to_owned(),
         format!("pause-filtered vs base, pts [{ci}]"),
         "p ".to_owned(),
+        format!("PIP vs base on fresh trials, pts [{ci}]"),
     ]);
     let rate = |r: &Option<Rate>| {
         r.map_or("no data".to_owned(), |r| {
@@ -99,17 +123,17 @@ pub fn cells(lines: &[PointLine], confidence: f64) -> Vec<Vec<String>> {
             )
         })
     };
+    let points = |p: &Paired| {
+        format!(
+            "{:+.1} [{:+.1}, {:+.1}] ({} pairs)",
+            100.0 * p.difference,
+            100.0 * p.interval.lo,
+            100.0 * p.interval.hi,
+            p.trials
+        )
+    };
     let paired = |p: &Option<Paired>| match p {
-        Some(p) => (
-            format!(
-                "{:+.1} [{:+.1}, {:+.1}] ({} pairs)",
-                100.0 * p.difference,
-                100.0 * p.interval.lo,
-                100.0 * p.interval.hi,
-                p.trials
-            ),
-            format!("{:.3}", p.p_value),
-        ),
+        Some(p) => (points(p), format!("{:.3}", p.p_value)),
         None => ("no data".to_owned(), "-".to_owned()),
     };
     let mut rows = vec![header];
@@ -126,6 +150,9 @@ pub fn cells(lines: &[PointLine], confidence: f64) -> Vec<Vec<String>> {
             pip_p,
             filtered,
             filtered_p,
+            l.pip_confirmed
+                .as_ref()
+                .map_or("-".to_owned(), |c| format!("{}, {}", points(&c.paired), c.verdict.as_str())),
         ]);
         rows.push(row);
     }
@@ -143,7 +170,7 @@ pub struct SweepRecord {
     pub lines: Vec<PointLine>,
     /// Each point's whole results and provenance, in point order.
     pub points: Vec<Results>,
-    pub provenance: Vec<super::Provenance>,
+    pub provenance: Vec<Provenance>,
     /// The figure files, relative to the page.
     pub figures: Vec<String>,
     pub published_by: String,
@@ -152,13 +179,55 @@ pub struct SweepRecord {
 }
 
 impl SweepRecord {
-    /// From the first point's submission to the last one's end (or `now` while any
-    /// runs), and the episodes' slot time summed, in seconds.
+    /// The wall time some point ran (from its submission to its end, or `now` while it
+    /// runs; points that ran together counted once, a point run again later apart), and
+    /// the episodes' slot time summed, in seconds.
     pub fn times(&self, now_unix_ms: i64) -> (f64, f64) {
-        let start = self.provenance.iter().map(|p| p.created_unix_ms).min().unwrap_or(now_unix_ms);
-        let end =
-            self.provenance.iter().map(|p| p.finished_unix_ms.unwrap_or(now_unix_ms)).max().unwrap_or(start);
+        let mut spans: Vec<(i64, i64)> = self
+            .provenance
+            .iter()
+            .map(|p| (p.created_unix_ms, p.finished_unix_ms.unwrap_or(now_unix_ms).max(p.created_unix_ms)))
+            .collect();
+        spans.sort_unstable();
+        let (mut wall, mut reached) = (0i64, i64::MIN);
+        for (start, end) in spans {
+            let start = start.max(reached);
+            if end > start {
+                wall += end - start;
+                reached = end;
+            }
+        }
         let slots: u64 = self.provenance.iter().map(|p| p.episode_wall_ms).sum();
-        ((end - start).max(0) as f64 / 1000.0, slots as f64 / 1000.0)
+        (wall as f64 / 1000.0, slots as f64 / 1000.0)
     }
+}
+
+/// The points a sweep's record is published with: every point of `fresh` (the
+/// database's, each with its provenance), and every point of `recorded` (the record
+/// published before) that the database lacks and that is still one of the spec's
+/// points (`current`), kept as it was recorded; in point order. A sweep can so be run
+/// in parts (`flywheel run --points`) and each part published into one record. Also
+/// the names of the recorded points left out because the spec no longer has them.
+pub fn merge_points(
+    recorded: Option<&SweepRecord>,
+    fresh: Vec<(Results, Provenance)>,
+    current: impl Fn(&Results) -> bool,
+) -> (Vec<(Results, Provenance)>, Vec<String>) {
+    let index = |r: &Results| r.sweep.as_ref().map_or(0, |s| s.index);
+    let mut points = fresh;
+    let mut stale = Vec::new();
+    if let Some(recorded) = recorded {
+        for (r, p) in recorded.points.iter().zip(&recorded.provenance) {
+            if points.iter().any(|(f, _)| index(f) == index(r)) {
+                continue;
+            }
+            if current(r) {
+                points.push((r.clone(), p.clone()));
+            } else {
+                stale.push(r.name.clone());
+            }
+        }
+    }
+    points.sort_by_key(|(r, _)| index(r));
+    (points, stale)
 }

@@ -342,3 +342,139 @@ fn sweep_points_line_up_in_order_with_their_values() {
     assert!(cells[2][5].starts_with("+50.0 ["), "{:?}", cells[2]);
     assert_eq!(cells[2][7], "no data");
 }
+
+fn ran(id: &str, created: i64, finished: Option<i64>) -> Provenance {
+    Provenance {
+        experiment_id: id.into(),
+        created_unix_ms: created,
+        finished_unix_ms: finished,
+        episodes: 0,
+        reused_episodes: 0,
+        episode_wall_ms: 1_000,
+        workers: Vec::new(),
+    }
+}
+
+fn point(name: &str, index: u32) -> Results {
+    let (mut r, _) = three_arms([[None; 4], [None; 4], [None; 4]]);
+    r.name = name.into();
+    r.experiment_id = format!("id-{name}");
+    r.sweep = Some(crate::spec::SweepPoint { sweep: "s".into(), index, points: 3, values: Vec::new() });
+    r
+}
+
+fn record(points: Vec<(Results, Provenance)>) -> sweep::SweepRecord {
+    let (points, provenance) = points.into_iter().unzip();
+    sweep::SweepRecord {
+        sweep: "s".into(),
+        spec: "s.toml".into(),
+        task: "peg-slot".into(),
+        confidence: 0.9,
+        lines: Vec::new(),
+        points,
+        provenance,
+        figures: Vec::new(),
+        published_by: "v".into(),
+        machine: "m".into(),
+        published_unix_ms: 0,
+    }
+}
+
+/// Points that ran together count once, a point run again a day later apart, and one
+/// still running up to `now`; slot time is summed.
+#[test]
+fn a_sweeps_wall_time_is_the_union_of_its_points_runs() {
+    let r = record(vec![
+        (point("s-p0", 0), ran("a", 0, Some(60_000))),
+        (point("s-p1", 1), ran("b", 30_000, Some(90_000))),
+        (point("s-p2", 2), ran("c", 86_400_000, Some(86_460_000))),
+    ]);
+    assert_eq!(r.times(0), (150.0, 3.0));
+    let running = record(vec![(point("s-p0", 0), ran("a", 10_000, None))]);
+    assert_eq!(running.times(25_000), (15.0, 1.0));
+}
+
+/// The database's points replace the record's; the record's others stay while they are
+/// still the spec's points, and are named when not.
+#[test]
+fn a_sweep_published_in_parts_keeps_its_other_points() {
+    let before = record(vec![
+        (point("s-p0", 0), ran("id-s-p0", 0, Some(1))),
+        (point("s-p1", 1), ran("id-s-p1", 0, Some(1))),
+        (point("s-p2", 2), ran("id-s-p2", 0, Some(1))),
+    ]);
+    let mut again = point("s-p1", 1);
+    again.state = "running".into();
+    let current = |r: &Results| r.experiment_id != "id-s-p2";
+    let (points, stale) = sweep::merge_points(Some(&before), vec![(again, ran("id-s-p1", 5, None))], current);
+    let got: Vec<(&str, &str, i64)> =
+        points.iter().map(|(r, p)| (r.name.as_str(), r.state.as_str(), p.created_unix_ms)).collect();
+    assert_eq!(got, vec![("s-p0", "done", 0), ("s-p1", "running", 5)]);
+    assert_eq!(stale, vec!["s-p2".to_owned()]);
+    let (points, stale) = sweep::merge_points(None, vec![(point("s-p2", 2), ran("x", 0, None))], current);
+    assert_eq!((points.len(), stale.len()), (1, 0));
+}
+
+/// A point's PIP claim on fresh trials: its latest confirmation that has trials for
+/// it, with the verdict; "-" on a point never confirmed.
+#[test]
+fn a_sweep_point_shows_pips_claim_on_fresh_trials() {
+    use crate::confirm::{Claim, ClaimKind, Confirmation, Verdict};
+    let paired = |difference: f64, lo: f64, hi: f64| Paired {
+        trials: 200,
+        difference,
+        interval: Interval { lo, hi },
+        p_value: 0.01,
+    };
+    let claim = |label: &str, kind: ClaimKind, confirmation: Option<Paired>, verdict: Verdict| Claim {
+        label: label.into(),
+        kind,
+        pooled: false,
+        exploratory: paired(0.035, 0.013, 0.064),
+        confirmation,
+        verdict,
+    };
+    let confirmation = |index: u32, claims: Vec<Claim>| Confirmation {
+        experiment_id: format!("c{index}"),
+        index,
+        seed: 7 + u64::from(index),
+        state: "done".into(),
+        trials: 200,
+        claims,
+    };
+    let mut confirmed = point("s-p0", 0);
+    confirmed.confirmations = vec![
+        confirmation(
+            0,
+            vec![
+                claim(
+                    "pip-bc r0 vs base r0",
+                    ClaimKind::VsFirst,
+                    Some(paired(-0.5, -0.6, -0.4)),
+                    Verdict::Reversed,
+                ),
+                claim(
+                    "pip r0 vs base r0",
+                    ClaimKind::VsFirst,
+                    Some(paired(0.03, 0.009, 0.056)),
+                    Verdict::Confirmed,
+                ),
+            ],
+        ),
+        // A later confirmation still running has no trials for the claim yet.
+        confirmation(1, vec![claim("pip r0 vs base r0", ClaimKind::VsFirst, None, Verdict::Pending)]),
+    ];
+    let lines = sweep::point_lines(&[confirmed, point("s-p1", 1)]);
+    let c = lines[0].pip_confirmed.clone().unwrap();
+    assert_eq!((c.paired.difference, c.verdict, c.seed), (0.03, Verdict::Confirmed, 7));
+    assert!(lines[1].pip_confirmed.is_none());
+    let cells = sweep::cells(&lines, 0.9);
+    assert_eq!(cells[0].last().unwrap(), "PIP vs base on fresh trials, pts [90%]");
+    assert_eq!(cells[1].last().unwrap(), "+3.0 [+0.9, +5.6] (200 pairs), confirmed");
+    assert_eq!(cells[2].last().unwrap(), "-");
+    // Records written before the column read without it, and write it only when set.
+    let json = serde_json::to_value(&lines[1]).unwrap();
+    assert!(json.get("pip_confirmed").is_none());
+    let back: sweep::PointLine = serde_json::from_value(json).unwrap();
+    assert_eq!(back, lines[1]);
+}
