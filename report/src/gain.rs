@@ -135,6 +135,7 @@ mod tests {
             failures_idle: idle.map(|s| Rate { part: 1, of: 2, share: s, interval: interval(s) }),
             pip: gain.map(|g| Paired { trials: 10, difference: g, interval: interval(g), p_value: 1.0 }),
             filtered: None,
+            pip_confirmed: None,
         }
     }
 

@@ -393,7 +393,7 @@ strategy = { name = "pip", sigma = 0.9 }
         let some = select_points(all.clone(), &[3, 1]).unwrap();
         assert_eq!(some, vec![all[1].clone(), all[3].clone()]);
         assert_eq!(
-            select_points(all.clone(), &[1, 4]).unwrap_err(),
+            select_points(all, &[1, 4]).unwrap_err(),
             "--points 1,4: the sweep has points 0 to 3, not 4"
         );
         let one = parse_points("s.toml", BASE).unwrap();
