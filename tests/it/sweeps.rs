@@ -178,8 +178,11 @@ async fn a_sweep_shares_its_stages_resumes_and_tables_every_point() {
     assert!(!bad.status.success());
     let said = String::from_utf8_lossy(&bad.stderr);
     assert!(said.contains("--points 1,2: the sweep has points 0 to 1, not 2"), "{said}");
-    let part = points_of(&run(&part_data, &spec, &["--points", "1"]));
+    let mut part = points_of(&run(&part_data, &spec, &["--points", "1"]));
     assert_eq!(ids(&part), ids(&whole[1..]));
+    // The search on record is the database's: alone there, the point has none before it.
+    assert_eq!((part[0].searched_before, whole[1].searched_before), (Some(0), Some(1)));
+    part[0].searched_before = whole[1].searched_before;
     assert_eq!(comparable(&part[0]), comparable(&whole[1]));
     // Confirmed there, and published into the record that holds both points: point 0
     // stays as it was recorded, point 1 shows its claim on fresh trials.
