@@ -62,5 +62,13 @@ if [ -z "$suffix" ]; then
         --out docs/results/act/e7
     python3 scripts/act_results.py "flywheel-data/$name" docs/results/act/e7/aloha-transfer-cube/published.json \
         >docs/results/act/e7/results.json
+    # The same recipe on insertion, three draws; its spec confirms it on 200 fresh
+    # trials as its last stage.
+    name=act-insertion
+    $flywheel --data-dir "flywheel-data/$name" run "experiments/$name.toml"
+    $flywheel --data-dir "flywheel-data/$name" publish "$name" --spec "experiments/$name.toml" \
+        --out docs/results/act/insertion
+    python3 scripts/act_results.py "flywheel-data/$name" docs/results/act/insertion/aloha-insertion/published.json \
+        >docs/results/act/insertion/results.json
 fi
 echo "results: $out/README.md, $out/claims.md"
