@@ -73,6 +73,21 @@ async fn ran(data: &Path, kind: &str) -> usize {
     n
 }
 
+/// `flywheel publish tiny-sweep` of the points in `data` into `out`.
+#[track_caller]
+fn publish(data: &Path, spec: &Path, out: &Path) {
+    let published = Command::new(flywheel_bin())
+        .arg("--data-dir")
+        .arg(data)
+        .args(["publish", "tiny-sweep", "--spec"])
+        .arg(spec)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .unwrap();
+    assert!(published.status.success(), "{}", String::from_utf8_lossy(&published.stderr));
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_sweep_shares_its_stages_resumes_and_tables_every_point() {
     let dir = tempfile::tempdir().unwrap();
@@ -151,16 +166,7 @@ async fn a_sweep_shares_its_stages_resumes_and_tables_every_point() {
 
     // `flywheel publish NAME` of the sweep: its record and page under OUT/regime.
     let out_dir = dir.path().join("results");
-    let published = Command::new(flywheel_bin())
-        .arg("--data-dir")
-        .arg(&data)
-        .args(["publish", "tiny-sweep", "--spec"])
-        .arg(&spec)
-        .arg("--out")
-        .arg(&out_dir)
-        .output()
-        .unwrap();
-    assert!(published.status.success(), "{}", String::from_utf8_lossy(&published.stderr));
+    publish(&data, &spec, &out_dir);
     let page = std::fs::read_to_string(out_dir.join("regime/README.md")).unwrap();
     assert!(page.contains("## tiny-sweep (peg-slot)") && page.contains("2 of 2 points done"), "{page}");
     assert!(page.contains("| arms.1.strategy.sigma | point | state | base success [90%]"), "{page}");
@@ -193,16 +199,7 @@ async fn a_sweep_shares_its_stages_resumes_and_tables_every_point() {
         .output()
         .unwrap();
     assert!(confirmed.status.success(), "{}", String::from_utf8_lossy(&confirmed.stderr));
-    let published = Command::new(flywheel_bin())
-        .arg("--data-dir")
-        .arg(&part_data)
-        .args(["publish", "tiny-sweep", "--spec"])
-        .arg(&spec)
-        .arg("--out")
-        .arg(&out_dir)
-        .output()
-        .unwrap();
-    assert!(published.status.success(), "{}", String::from_utf8_lossy(&published.stderr));
+    publish(&part_data, &spec, &out_dir);
     let record: flywheel_core::published::sweep::SweepRecord =
         serde_json::from_str(&std::fs::read_to_string(out_dir.join("regime/tiny-sweep.json")).unwrap())
             .unwrap();
