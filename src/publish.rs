@@ -142,11 +142,15 @@ async fn publish_sweep(
 ) -> anyhow::Result<Vec<PathBuf>> {
     use flywheel_core::published::sweep::{merge_points, point_lines};
     let (specs, _) = read_spec(&args.spec)?;
-    for r in &points {
+    // `r` is one of the spec's points, as run.
+    let point_of_spec = |r: &Results| -> anyhow::Result<()> {
         let Some(spec) = specs.iter().find(|s| s.name == r.name) else {
             bail!("{}: its sweep has no point {} ({})", args.spec.display(), r.name, short(&r.experiment_id));
         };
-        check_spec_is(spec, r, &args.spec)?;
+        check_spec_is(spec, r, &args.spec)
+    };
+    for r in &points {
+        point_of_spec(r)?;
     }
     let mut fresh = Vec::new();
     for r in points {
@@ -158,13 +162,9 @@ async fn publish_sweep(
     // The points published before and not in this database (a sweep run in parts,
     // `flywheel run --points`) stay as they were recorded.
     let record_path = dir.join(format!("{}.json", args.experiment));
-    let recorded: Option<SweepRecord> = match record_path.exists() {
-        true => Some(read_record(&record_path)?),
-        false => None,
-    };
-    let current =
-        |r: &Results| specs.iter().any(|s| s.name == r.name && check_spec_is(s, r, &args.spec).is_ok());
-    let (merged, stale) = merge_points(recorded.as_ref(), fresh, current);
+    let recorded: Option<SweepRecord> =
+        record_path.exists().then(|| read_record(&record_path)).transpose()?;
+    let (merged, stale) = merge_points(recorded.as_ref(), fresh, |r| point_of_spec(r).is_ok());
     for name in stale {
         eprintln!(
             "publish: {}: point {name} left out: {} no longer has it",

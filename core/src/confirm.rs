@@ -249,13 +249,18 @@ impl Confirmation {
     /// Its claim of arm `arm` (by name) in `round` against the first arm, on the row of
     /// one arm (not pooled over replicates).
     pub fn vs_first(&self, arm: &str, round: u32) -> Option<&Claim> {
-        let row = format!("{arm} r{round}");
+        let row = row_label(arm, round);
         self.claims.iter().find(|c| {
             c.kind == ClaimKind::VsFirst
                 && !c.pooled
                 && c.label.split_once(" vs ").is_some_and(|(a, _)| a == row)
         })
     }
+}
+
+/// One side of a claim's label (`pip r0`): the arm as written and the round.
+fn row_label(arm: &str, round: u32) -> String {
+    format!("{arm} r{round}")
 }
 
 /// One side of a comparison: (arm, round) of the confirmed experiment.
@@ -288,7 +293,7 @@ pub fn claims(spec: &Spec, exploratory: &Results, confirmation: &Spec, trials: &
     };
     let label = |kind: ClaimKind, arm: u32, round: u32| {
         let (b, br) = against(kind, arm, round);
-        format!("{} r{round} vs {} r{br}", name(arm), name(b))
+        format!("{} vs {}", row_label(&name(arm), round), row_label(&name(b), br))
     };
     // The claim of `members` (one row's arm, or a pooled row's replicates) in `round`:
     // their pairs on the fresh trials, pooled.
